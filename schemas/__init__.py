@@ -1,0 +1,1 @@
+"""travmap wire formats: versioned msgpack messages with numpy payloads."""

@@ -1,0 +1,1 @@
+"""travmap service: the Zenoh bus, the asyncio orchestrator, the CLI and sinks."""

@@ -1,0 +1,7 @@
+"""``python -m service`` is ``travmap``."""
+
+import sys
+
+from service.cli import main
+
+sys.exit(main())

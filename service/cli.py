@@ -1,0 +1,75 @@
+"""The ``travmap`` command line: one entry point, a subcommand per module.
+
+Each subcommand lives in its own module that exposes
+``add_parser(subparsers) -> argparse.ArgumentParser`` (which sets
+``func=main``) and ``main(args) -> int``. Modules are imported only to build
+the parser, so ``travmap --help`` stays fast; heavy imports sit inside
+``main``. Exit status: 0 success, 1 runtime failure, 2 bad input or usage.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+from collections.abc import Sequence
+
+__all__ = ["main"]
+
+# (module, one-line help). Order is the order of `travmap --help`.
+COMMANDS: tuple[tuple[str, str], ...] = (
+    ("service.demo", "run the whole system on the simulated arena and score it"),
+    ("service.serve", "run the traversability service on a Zenoh network"),
+    ("service.grid_cmd", "batch geometric layers (slope, step, roughness) from a point cloud"),
+    ("service.sim_cmd", "the simulated arena: record sensor streams to MCAP, ground truth"),
+    ("service.bench", "benchmarks against named peers, printed side by side"),
+    ("service.config", "print or check the configuration"),
+)
+
+EXIT_OK = 0
+EXIT_FAILURE = 1
+EXIT_USAGE = 2
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="travmap",
+        description=(
+            "Traversability maps for sloped, material-diverse terrain: slope from LiDAR, "
+            "friction from RGB-D through a VLM and a segmenter, fused as "
+            "T = mu*cos(alpha) - sin(alpha) and published over Zenoh."
+        ),
+    )
+    parser.add_argument(
+        "-v", "--verbose", action="count", default=0, help="more logging (-vv for debug)"
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for module_name, _help in COMMANDS:
+        try:
+            module = importlib.import_module(module_name)
+        except ModuleNotFoundError as exc:
+            if exc.name != module_name:
+                raise
+            continue
+        module.add_parser(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    level = logging.WARNING - 10 * min(args.verbose, 2)
+    logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return EXIT_USAGE
+    try:
+        rc: int = args.func(args)
+    except KeyboardInterrupt:
+        return 130
+    return rc
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,293 @@
+"""One typed configuration for the whole service, validated at load.
+
+Sources, later wins: the defaults below, a TOML file (``--config FILE``),
+then environment variables ``TRAVMAP_<SECTION>__<FIELD>`` (for example
+``TRAVMAP_FRICTION__D_MAX=8``). Values are validated by pydantic; a bad value
+raises :class:`ConfigError` naming the field. ``travmap config --print``
+dumps the defaults as TOML.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import tomllib
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+__all__ = [
+    "BusSection",
+    "CacheSection",
+    "ConfigError",
+    "FrictionSection",
+    "GeometrySection",
+    "GridSection",
+    "ServiceConfig",
+    "ServiceSection",
+    "TravSection",
+    "VLMSection",
+    "SegmenterSection",
+    "load_config",
+]
+
+ENV_PREFIX = "TRAVMAP_"
+
+
+class ConfigError(ValueError):
+    """A configuration value or file is invalid; the message names the field."""
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
+
+
+class GridSection(_Section):
+    """The global map: square cells in the world frame, grown in tiles."""
+
+    resolution: float = Field(0.25, gt=0, description="cell edge, m (paper: 0.25)")
+    tile_cells: int = Field(64, gt=0, description="cells per tile edge; the map grows by tiles")
+    max_extent_m: float = Field(400.0, gt=0, description="cap on the map's extent per axis, m")
+    frame: str = Field("map", min_length=1, description="world frame id")
+
+
+class GeometrySection(_Section):
+    """Slope from LiDAR (METHOD.md §1, eqs. 1-3)."""
+
+    alpha_max_rad: float = Field(1.22, gt=0, le=math.pi / 2, description="max traversable angle")
+    neighbour_radius: int = Field(1, ge=0, le=3, description="cells fused around each cell")
+    min_points: int = Field(6, ge=3, description="points needed for a plane in the neighbourhood")
+    max_weight: float = Field(500.0, gt=0, description="cap on a cell's point count (decay)")
+    fusion_max_dz: float = Field(0.2, gt=0, description="neighbours this far off in height, m, are not fused")
+    max_range_m: float = Field(40.0, gt=0, description="points farther from the LiDAR are dropped, m")
+    min_range_m: float = Field(0.5, ge=0, description="points nearer (the robot itself) are dropped, m")
+
+
+class FrictionSection(_Section):
+    """Friction from images (METHOD.md §2-3, eqs. 4-10)."""
+
+    mu_max: float = Field(1.5, gt=0, description="highest anticipated friction (eq. 7)")
+    d_max: float = Field(10.0, gt=0, description="pixels deeper than this are not projected, m")
+    conf_eps: float = Field(0.02, gt=0, lt=0.5, description="confidences clamped to [eps, 1-eps]")
+    pixel_stride: int = Field(2, ge=1, description="project every n-th pixel in u and v")
+
+
+class TravSection(_Section):
+    """Traversability (eqs. 11-15) and interpolation (eqs. 16-18)."""
+
+    mu_default: float | None = Field(
+        None, description="fallback mu for slope cells without friction; unset = skip (paper)"
+    )
+    interpolation: bool = Field(True, description="fill unknown cells from measured neighbours")
+    interp_radius: int = Field(2, ge=1, le=3, description="half-size of the window (2 = 5x5)")
+    publish_min_interval_s: float = Field(0.02, ge=0, description="fusion publishes at most this often")
+
+
+class CacheSection(_Section):
+    """The friction cache that keeps the VLM off the critical path."""
+
+    path: str | None = Field(None, description="JSON file the cache persists to; unset = memory only")
+    continuity: Literal["canonical", "paper", "off"] = Field(
+        "canonical", description="material identity: canonical names+aliases, the paper's shared word, or none"
+    )
+    mu_window: int = Field(8, ge=1, description="VLM answers averaged per material (1 = keep the first)")
+    max_prompts: int = Field(6, ge=1, description="materials segmented per frame, most recent first")
+    stale_s: float = Field(30.0, gt=0, description="a material unseen for this long is not prompted")
+
+
+class VLMSection(_Section):
+    """The material recognizer: an OpenAI-compatible Chat Completions endpoint."""
+
+    base_url: str = Field("http://127.0.0.1:8000/v1", description="endpoint, up to /v1")
+    model: str = Field("gpt-4.1-mini", min_length=1)
+    api_key_env: str = Field("OPENAI_API_KEY", description="environment variable holding the key")
+    timeout_s: float = Field(20.0, gt=0)
+    max_retries: int = Field(3, ge=0)
+    max_in_flight: int = Field(1, ge=1, description="VLM requests in flight at once")
+    refresh_distance_m: float = Field(3.0, gt=0, description="ask again after the robot moved this far")
+    refresh_unexplained: float = Field(
+        0.25, gt=0, le=1, description="ask again when this fraction of ground pixels has no mask"
+    )
+    refresh_image_change: float = Field(
+        0.35, gt=0, description="ask again when the colour histogram changed this much (0..2)"
+    )
+    stale_s: float = Field(20.0, gt=0, description="ask again when the last answer is this old")
+    min_interval_s: float = Field(1.0, ge=0, description="never ask more often than this")
+
+
+class SegmenterSection(_Section):
+    """The segmenter (SAM3 or the simulator), reached as a Zenoh queryable."""
+
+    timeout_s: float = Field(5.0, gt=0)
+    max_in_flight: int = Field(2, ge=1, description="segmentation requests in flight at once")
+
+
+class BusSection(_Section):
+    """The Zenoh session."""
+
+    robot: str = Field("robot", min_length=1, description="keys live under travmap/<robot>/")
+    mode: Literal["peer", "client", "router"] = "peer"
+    listen: tuple[str, ...] = ()
+    connect: tuple[str, ...] = ()
+    multicast_scouting: bool = False
+
+    @field_validator("robot")
+    @classmethod
+    def _robot_is_a_key_chunk(cls, v: str) -> str:
+        if any(c in v for c in "/*$#?") or v.strip() != v:
+            msg = f"robot name must be one key chunk without / * $ # ?, got {v!r}"
+            raise ValueError(msg)
+        return v
+
+
+class ServiceSection(_Section):
+    """The orchestrator."""
+
+    mode: Literal["improved", "paper"] = Field("improved", description="'paper' waits for the VLM per image")
+    pose_buffer_s: float = Field(10.0, gt=0, description="pose history kept for lookups, s")
+    pose_tolerance_s: float = Field(0.05, ge=0, description="a sensor frame needs a pose this close, s")
+    lidar_queue: int = Field(2, ge=1, description="LiDAR scans buffered (oldest dropped)")
+    camera_queue: int = Field(1, ge=1, description="camera frames buffered (oldest dropped)")
+    health_period_s: float = Field(1.0, gt=0)
+
+
+class ServiceConfig(_Section):
+    grid: GridSection = GridSection()
+    geometry: GeometrySection = GeometrySection()
+    friction: FrictionSection = FrictionSection()
+    trav: TravSection = TravSection()
+    cache: CacheSection = CacheSection()
+    vlm: VLMSection = VLMSection()
+    segmenter: SegmenterSection = SegmenterSection()
+    bus: BusSection = BusSection()
+    service: ServiceSection = ServiceSection()
+
+    def replace(self, **sections: Mapping[str, Any]) -> ServiceConfig:
+        """A copy with some fields of some sections changed (validated)."""
+        data = self.model_dump()
+        for name, values in sections.items():
+            if name not in data:
+                msg = f"unknown config section {name!r}"
+                raise ConfigError(msg)
+            data[name].update(values)
+        return _validate(data, source="override")
+
+    def to_toml(self) -> str:
+        return _to_toml(self.model_dump())
+
+
+def _validate(data: Mapping[str, Any], *, source: str) -> ServiceConfig:
+    try:
+        return ServiceConfig.model_validate(data)
+    except ValidationError as exc:
+        problems = "; ".join(
+            f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in exc.errors()
+        )
+        msg = f"invalid configuration ({source}): {problems}"
+        raise ConfigError(msg) from None
+
+
+def _env_overrides(environ: Mapping[str, str]) -> dict[str, dict[str, Any]]:
+    sections = ServiceConfig.model_fields
+    out: dict[str, dict[str, Any]] = {}
+    for key, raw in environ.items():
+        if not key.startswith(ENV_PREFIX) or "__" not in key:
+            continue
+        section, _, field = key[len(ENV_PREFIX) :].lower().partition("__")
+        if section not in sections:
+            msg = f"{key}: unknown config section {section!r}"
+            raise ConfigError(msg)
+        # JSON where it parses (numbers, booleans, lists, null), else the raw string.
+        try:
+            value: Any = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        out.setdefault(section, {})[field] = value
+    return out
+
+
+def load_config(
+    path: str | Path | None = None, *, environ: Mapping[str, str] | None = None
+) -> ServiceConfig:
+    """Defaults, then the TOML file (if given), then ``TRAVMAP_*`` variables."""
+    data: dict[str, dict[str, Any]] = {}
+    if path is not None:
+        p = Path(path)
+        try:
+            with p.open("rb") as f:
+                data = tomllib.load(f)
+        except FileNotFoundError:
+            msg = f"config file not found: {p}"
+            raise ConfigError(msg) from None
+        except tomllib.TOMLDecodeError as exc:
+            msg = f"config file {p} is not valid TOML: {exc}"
+            raise ConfigError(msg) from None
+    env = _env_overrides(os.environ if environ is None else environ)
+    for section, values in env.items():
+        data.setdefault(section, {}).update(values)
+    return _validate(data, source=str(path) if path else "defaults")
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int | float):
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, list | tuple):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    msg = f"cannot write {v!r} as TOML"
+    raise TypeError(msg)
+
+
+def _to_toml(data: Mapping[str, Mapping[str, Any]]) -> str:
+    lines: list[str] = []
+    for section, values in data.items():
+        cls = ServiceConfig.model_fields[section].annotation
+        fields = getattr(cls, "model_fields", {})
+        lines.append(f"[{section}]")
+        for key, value in values.items():
+            desc = fields[key].description if key in fields else None
+            if value is None:
+                lines.append(f"# {key} = (unset)" + (f"  # {desc}" if desc else ""))
+                continue
+            line = f"{key} = {_toml_value(value)}"
+            if desc:
+                line += f"  # {desc}"
+            lines.append(line)
+        lines.append("")
+    return "\n".join(lines)
+
+
+def add_parser(sub: Any) -> argparse.ArgumentParser:
+    p: argparse.ArgumentParser = sub.add_parser(
+        "config",
+        help="print or check the configuration",
+        description=(
+            "Print the effective configuration as TOML (defaults, then --config FILE, then "
+            "TRAVMAP_<SECTION>__<FIELD> environment variables), or check a file."
+        ),
+    )
+    p.add_argument("--print", action="store_true", dest="print_", help="print the configuration")
+    p.add_argument("--config", metavar="FILE", help="a TOML file to load on top of the defaults")
+    p.set_defaults(func=main)
+    return p
+
+
+def main(args: argparse.Namespace) -> int:
+    try:
+        cfg = load_config(args.config)
+    except ConfigError as exc:
+        print(f"travmap config: {exc}", file=sys.stderr)
+        return 2
+    if args.print_ or not args.config:
+        sys.stdout.write(cfg.to_toml())
+    else:
+        print(f"{args.config}: ok")
+    return 0

@@ -1,0 +1,427 @@
+"""``travmap demo``: the whole system on the simulated paper arena, scored.
+
+With no arguments this starts, on loopback only:
+
+1. a Zenoh router (in this process) that the others connect to;
+2. the simulated robot (``python -m service.sim_node``): LiDAR and RGB-D in
+   real time, the VLM simulator over HTTP (3-6 s answers) and the simulated
+   segmenter as a ``perception/segment`` worker;
+3. the service (``travmap serve``) in its own process;
+4. a monitor (here) that subscribes to the maps like any live dashboard,
+   measures latency, shows progress, and scores the final map against the
+   ground truth.
+
+Separate processes keep the renderer's CPU work from stalling the
+service's event loop. Results go to ``out/``: traversability.png,
+slope.png, friction.png, ground_truth.png, comparison.png, metrics.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+__all__ = ["DemoOptions", "add_parser", "main", "run_demo"]
+
+
+@dataclass(frozen=True, kw_only=True)
+class DemoOptions:
+    scene: str | None = None
+    mode: str = "improved"
+    rate: float = 1.0
+    duration_s: float | None = None
+    seed: int = 0
+    out: Path = Path("out")
+    vlm_latency_s: tuple[float, float] = (3.0, 6.0)
+    seg_latency_s: float = 0.15
+    interpolation: bool = True
+    continuity: str = "canonical"
+    progress: bool = True
+    robot: str = "robot"
+    extra_env: dict[str, str] = field(default_factory=dict)
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port: int = s.getsockname()[1]
+        return port
+
+
+@dataclass
+class _Monitor:
+    """What a live dashboard would keep: the newest grids and some timings."""
+
+    scan_recv: dict[int, int] = field(default_factory=dict)
+    latencies_ms: list[float] = field(default_factory=list)
+    matched_upto: int = -1
+    trav: Any = None
+    slope: Any = None
+    friction: Any = None
+    confidence: Any = None
+    health: dict[str, int] = field(default_factory=dict)
+    sim_t: float = 0.0
+    sim_duration: float = math.nan
+    sim_done: bool = False
+    grids: int = 0
+    bad: int = 0
+
+
+def _progress(mon: _Monitor, t_wall: float, final: bool = False) -> None:
+    dur = mon.sim_duration if math.isfinite(mon.sim_duration) else 0.0
+    frac = min(1.0, mon.sim_t / dur) if dur > 0 else 0.0
+    width = 30
+    bar = "#" * int(frac * width) + "." * (width - int(frac * width))
+    h = mon.health
+    line = (
+        f"\r[{bar}] {mon.sim_t:5.1f}/{dur:.1f} s sim  {t_wall:5.1f} s wall  "
+        f"scans {h.get('scans', 0)}  segmented {h.get('frames_segmented', 0)}  "
+        f"vlm {h.get('vlm_requests', 0)}  grids {mon.grids}"
+    )
+    end = "\n" if final else ""
+    if sys.stderr.isatty():
+        sys.stderr.write(line + end)
+    elif final or int(t_wall) % 10 == 0:
+        sys.stderr.write(line.lstrip("\r") + "\n")
+    sys.stderr.flush()
+
+
+async def _watch(bus: Any, keys: Any, mon: _Monitor, stop: asyncio.Event) -> None:
+    from schemas.codec import decode
+    from schemas.errors import SchemaError
+    from schemas.messages import GridMap, Health
+    from service.sim_node import sim_status_key
+
+    subs = {
+        "lidar": bus.subscribe(keys.lidar, maxsize=64),
+        "trav": bus.subscribe(keys.map_traversability, maxsize=4),
+        "slope": bus.subscribe(keys.map_slope, maxsize=2),
+        "friction": bus.subscribe(keys.map_friction, maxsize=2),
+        "confidence": bus.subscribe(keys.map_confidence, maxsize=2),
+        "health": bus.subscribe(keys.health("travmap"), maxsize=4),
+        "status": bus.subscribe(sim_status_key(keys), maxsize=8),
+    }
+
+    async def lidar() -> None:
+        async for s in subs["lidar"]:
+            # Only the stamp is needed; it sits in the envelope (zero-copy decode).
+            with contextlib.suppress(SchemaError):
+                mon.scan_recv[decode(s.payload).stamp_ns] = s.recv_ns
+
+    async def trav() -> None:
+        async for s in subs["trav"]:
+            try:
+                g = decode(s.payload, GridMap)
+            except SchemaError:
+                mon.bad += 1
+                continue
+            mon.trav = g
+            mon.grids += 1
+            for stamp in sorted(k for k in mon.scan_recv if mon.matched_upto < k <= g.stamp_ns):
+                mon.latencies_ms.append((s.recv_ns - mon.scan_recv.pop(stamp)) / 1e6)
+            mon.matched_upto = max(mon.matched_upto, g.stamp_ns)
+
+    async def keep(name: str) -> None:
+        async for s in subs[name]:
+            with contextlib.suppress(SchemaError):
+                setattr(mon, name, decode(s.payload, GridMap))
+
+    async def health() -> None:
+        async for s in subs["health"]:
+            with contextlib.suppress(SchemaError):
+                mon.health = dict(decode(s.payload, Health).counters)
+
+    async def status() -> None:
+        async for s in subs["status"]:
+            with contextlib.suppress(SchemaError):
+                h = decode(s.payload, Health)
+                mon.sim_t = float(h.gauges.get("t", 0.0))
+                mon.sim_duration = float(h.gauges.get("duration", math.nan))
+                if h.gauges.get("done", 0.0) > 0:
+                    mon.sim_done = True
+
+    tasks = [
+        asyncio.create_task(c)
+        for c in (lidar(), trav(), keep("slope"), keep("friction"), keep("confidence"), health(), status())
+    ]
+    await stop.wait()
+    for t in tasks:
+        t.cancel()
+    await asyncio.gather(*tasks, return_exceptions=True)
+
+
+def _align(grid: Any, layer: str, spec: Any) -> npt.NDArray[np.float64]:
+    """Resample an estimated layer onto the ground-truth grid (same lattice)."""
+    out = np.full(spec.shape, np.nan)
+    if grid is None:
+        return out
+    src = np.asarray(grid.layers[layer], dtype=np.float64)
+    if layer == "occupancy":
+        src = np.where(src < 0, np.nan, src)
+    di, dj = spec.offset_of(grid.spec)
+    h, w = src.shape
+    i0, j0 = max(0, di), max(0, dj)
+    i1, j1 = min(spec.height, di + h), min(spec.width, dj + w)
+    if i1 > i0 and j1 > j0:
+        out[i0:i1, j0:j1] = src[i0 - di : i1 - di, j0 - dj : j1 - dj]
+    return out
+
+
+def score(mon: _Monitor, scene: Any) -> tuple[dict[str, Any], dict[str, npt.NDArray[np.float64]]]:
+    from workers.metrics import coverage_pct, rmse
+    from workers.sim.ground_truth import ground_truth
+
+    gt = ground_truth(scene)
+    est = _align(mon.trav, "occupancy", gt.spec)
+    alpha = _align(mon.slope, "alpha", gt.spec)
+    mu = _align(mon.friction, "mu", gt.spec)
+    interp = _align(mon.trav, "interpolated", gt.spec)
+    both = np.isfinite(est) & np.isfinite(gt.trav)
+    metrics: dict[str, Any] = {
+        "rmse": rmse(est, gt.trav) if both.any() else None,
+        "rmse_ramps": rmse(est, gt.trav, gt.ramp_mask) if (both & gt.ramp_mask).any() else None,
+        "coverage_pct": coverage_pct(est, gt.ramp_mask),
+        "coverage_measured_pct": coverage_pct(np.where(interp > 0, np.nan, est), gt.ramp_mask),
+        "slope_mae_deg": None,
+        "mu_mae": None,
+        "cells_known": int(np.isfinite(est).sum()),
+    }
+    a_ok = np.isfinite(alpha)
+    if a_ok.any():
+        metrics["slope_mae_deg"] = float(np.degrees(np.abs(alpha - gt.alpha)[a_ok]).mean())
+    m_ok = np.isfinite(mu)
+    if m_ok.any():
+        metrics["mu_mae"] = float(np.abs(mu - gt.mu)[m_ok].mean())
+    layers = {"est": est, "gt": gt.trav, "alpha": alpha, "gt_alpha": gt.alpha, "mu": mu, "gt_mu": gt.mu}
+    return metrics, layers
+
+
+def write_pictures(out: Path, layers: dict[str, npt.NDArray[np.float64]], metrics: dict[str, Any]) -> None:
+    from service import render
+
+    est, gt = layers["est"], layers["gt"]
+    trav_img = render.colorize(est, 0, 100)
+    gt_img = render.colorize(gt, 0, 100)
+    err = np.where(np.isfinite(est), np.abs(est - gt), np.nan)
+    render.write_png(out / "traversability.png", render.stack([render.label(trav_img, "O_trav (estimate)"), render.legend(0, 100, "cost")]))
+    render.write_png(out / "ground_truth.png", render.stack([render.label(gt_img, "O_trav (ground truth)"), render.legend(0, 100, "cost")]))
+    slope_deg = np.degrees(layers["alpha"])
+    render.write_png(
+        out / "slope.png",
+        render.stack([render.label(render.colorize(slope_deg, 0, 30, cmap="viridis"), "slope (deg)"), render.legend(0, 30, "deg", cmap="viridis")]),
+    )
+    render.write_png(
+        out / "friction.png",
+        render.stack([render.label(render.colorize(layers["mu"], 0, 1.0, cmap="turbo"), "friction mu"), render.legend(0, 1.0, "mu", cmap="turbo")]),
+    )
+    rm = metrics.get("rmse")
+    title_err = f"|error| (RMSE {rm:.1f})" if rm is not None else "|error|"
+    comp = render.panel(
+        [
+            render.label(trav_img, "estimate"),
+            render.label(gt_img, "ground truth"),
+            render.label(render.colorize(err, 0, 100), title_err),
+        ]
+    )
+    render.write_png(out / "comparison.png", render.stack([comp, render.legend(0, 100, "cost")]))
+
+
+def _spawn(cmd: list[str], env: dict[str, str], log_path: Path) -> subprocess.Popen[bytes]:
+    log = log_path.open("wb")
+    return subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+
+
+def _stop(proc: subprocess.Popen[bytes], timeout_s: float = 3.0) -> int | None:
+    if proc.poll() is None:
+        with contextlib.suppress(ProcessLookupError):
+            proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(2.0)
+    return proc.returncode
+
+
+async def run_demo(opts: DemoOptions) -> dict[str, Any]:
+    from service.bus import Bus, BusConfig
+    from service.keys import Keys
+    from workers.sim.scene import load_scene
+
+    scene = load_scene(opts.scene)
+    out = opts.out
+    out.mkdir(parents=True, exist_ok=True)
+    zport, vport = free_port(), free_port()
+    endpoint = f"tcp/127.0.0.1:{zport}"
+    env = dict(os.environ)
+    env.update(
+        {
+            "PYTHONUNBUFFERED": "1",
+            "TRAVMAP_SERVICE__MODE": opts.mode,
+            "TRAVMAP_TRAV__INTERPOLATION": "true" if opts.interpolation else "false",
+            "TRAVMAP_CACHE__CONTINUITY": opts.continuity,
+        }
+    )
+    env.update(opts.extra_env)
+    py = sys.executable
+    common = ["--zenoh-mode", "client", "--zenoh-connect", endpoint, "--robot", opts.robot]
+    sim_cmd = [py, "-m", "service.sim_node", *common, "--vlm-port", str(vport), "--rate", str(opts.rate),
+               "--seed", str(opts.seed), "--vlm-latency", f"{opts.vlm_latency_s[0]},{opts.vlm_latency_s[1]}",
+               "--seg-latency", str(opts.seg_latency_s), "--start-delay", "2.0"]  # fmt: skip
+    if opts.scene:
+        sim_cmd += ["--scene", opts.scene]
+    if opts.duration_s is not None:
+        sim_cmd += ["--duration", str(opts.duration_s)]
+    svc_cmd = [py, "-m", "service", "serve", *common, "--vlm-url", f"http://127.0.0.1:{vport}/v1", "--mode", opts.mode]
+    keys = Keys(robot=opts.robot)
+    mon = _Monitor()
+    t_start = time.monotonic()
+    router = BusConfig(mode="router", listen=(endpoint,))
+    async with Bus.open(router) as bus:
+        stop = asyncio.Event()
+        watcher = asyncio.create_task(_watch(bus, keys, mon, stop))
+        svc = _spawn(svc_cmd, env, out / "service.log")
+        sim = _spawn(sim_cmd, env, out / "sim.log")
+        try:
+            last_draw = 0.0
+            while not mon.sim_done:
+                await asyncio.sleep(0.1)
+                now = time.monotonic() - t_start
+                if opts.progress and now - last_draw >= 0.5:
+                    _progress(mon, now)
+                    last_draw = now
+                if sim.poll() is not None and not mon.sim_done:
+                    msg = f"the simulator exited early (status {sim.returncode}); see {out / 'sim.log'}"
+                    raise RuntimeError(msg)
+                if svc.poll() is not None:
+                    msg = f"the service exited early (status {svc.returncode}); see {out / 'service.log'}"
+                    raise RuntimeError(msg)
+            await asyncio.sleep(1.0)  # the last scans' grids
+            if opts.progress:
+                _progress(mon, time.monotonic() - t_start, final=True)
+        finally:
+            _stop(svc)
+            _stop(sim)
+            stop.set()
+            await watcher
+    wall = time.monotonic() - t_start
+    metrics, layers = score(mon, scene)
+    lat = np.array(mon.latencies_ms) if mon.latencies_ms else np.array([math.nan])
+    h = mon.health
+    metrics.update(
+        {
+            "slope_mae_deg": metrics["slope_mae_deg"],
+            "scans_lidar": h.get("scans", 0),
+            "frames_camera": h.get("frames_camera", 0),
+            "frames_segmented": h.get("frames_segmented", 0),
+            "vlm_requests": h.get("vlm_requests", 0),
+            "trav_updates": h.get("trav_updates", 0),
+            "trav_latency_ms_p50": float(np.percentile(lat, 50)),
+            "trav_latency_ms_p99": float(np.percentile(lat, 99)),
+            "wall_s": round(wall, 2),
+            "mode": opts.mode,
+            "scene": scene.name,
+            "rate": opts.rate,
+            "seed": opts.seed,
+            "bad_messages": h.get("bad_messages", 0),
+            "no_pose": h.get("no_pose", 0),
+        }
+    )
+    for k, v in list(metrics.items()):
+        if isinstance(v, float):
+            metrics[k] = round(v, 3) if math.isfinite(v) else None
+    write_pictures(out, layers, metrics)
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    return metrics
+
+
+def _pair(text: str) -> tuple[float, float]:
+    parts = [float(p) for p in text.split(",")]
+    if len(parts) == 1:
+        parts = parts * 2
+    if len(parts) != 2 or parts[0] < 0 or parts[1] < parts[0]:
+        msg = f"expected LOW,HIGH seconds with 0 <= LOW <= HIGH, got {text!r}"
+        raise argparse.ArgumentTypeError(msg)
+    return (parts[0], parts[1])
+
+
+def add_parser(sub: Any) -> argparse.ArgumentParser:
+    p: argparse.ArgumentParser = sub.add_parser(
+        "demo",
+        help="run the whole system on the simulated arena and score it",
+        description=(
+            "Run everything on loopback: the simulated paper arena (LiDAR + RGB-D in real time), "
+            "the VLM simulator over HTTP, the simulated segmenter, and the service, then score the "
+            "map against the ground truth. Writes traversability.png, slope.png, friction.png, "
+            "ground_truth.png, comparison.png and metrics.json to --out."
+        ),
+    )
+    p.add_argument("--scene", metavar="FILE", help="scene file (default: the shipped paper-arena)")
+    p.add_argument("--mode", choices=("improved", "paper"), default="improved", help="pipeline (default improved)")
+    p.add_argument("--rate", type=float, default=1.0, help="playback speed; 0.17 is the paper's slowed run")
+    p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S simulated seconds")
+    p.add_argument("--seed", type=int, default=0, help="noise seed")
+    p.add_argument("--out", type=Path, default=Path("out"), help="output folder (default out/)")
+    p.add_argument("--vlm-latency", type=_pair, default=(3.0, 6.0), metavar="LOW,HIGH", help="VLM answer time, s")
+    p.add_argument("--no-interpolation", action="store_true", help="turn eqs. 16-18 off")
+    p.add_argument("--continuity", choices=("canonical", "paper", "off"), default="canonical")
+    p.add_argument("--json", action="store_true", help="print the metrics JSON as the last stdout line")
+    p.set_defaults(func=main)
+    return p
+
+
+def _table(m: dict[str, Any]) -> str:
+    rows = [
+        ("mode", m["mode"]), ("scene", m["scene"]), ("RMSE (eq. 19)", m["rmse"]),
+        ("RMSE on ramps", m["rmse_ramps"]), ("ramp coverage %", m["coverage_pct"]),
+        ("  measured only %", m["coverage_measured_pct"]), ("slope MAE deg", m["slope_mae_deg"]),
+        ("mu MAE", m["mu_mae"]), ("LiDAR scans", m["scans_lidar"]), ("camera frames", m["frames_camera"]),
+        ("frames segmented", m["frames_segmented"]), ("VLM requests", m["vlm_requests"]),
+        ("trav updates", m["trav_updates"]), ("trav latency p50 ms", m["trav_latency_ms_p50"]),
+        ("trav latency p99 ms", m["trav_latency_ms_p99"]), ("wall s", m["wall_s"]),
+    ]  # fmt: skip
+    return "\n".join(f"  {k:<22} {'-' if v is None else v}" for k, v in rows)
+
+
+def main(args: argparse.Namespace) -> int:
+    if args.rate <= 0:
+        print("travmap demo: --rate must be > 0", file=sys.stderr)
+        return 2
+    if args.scene:
+        from workers.sim.scene import load_scene
+
+        try:
+            load_scene(args.scene)
+        except (OSError, ValueError) as exc:
+            print(f"travmap demo: {exc}", file=sys.stderr)
+            return 2
+    opts = DemoOptions(
+        scene=args.scene, mode=args.mode, rate=args.rate, duration_s=args.duration, seed=args.seed,
+        out=args.out, vlm_latency_s=args.vlm_latency, interpolation=not args.no_interpolation,
+        continuity=args.continuity,
+    )  # fmt: skip
+    try:
+        metrics = asyncio.run(run_demo(opts))
+    except RuntimeError as exc:
+        print(f"travmap demo: {exc}", file=sys.stderr)
+        return 1
+    print(f"travmap demo: results in {opts.out}/")
+    print(_table(metrics))
+    if args.json:
+        print(json.dumps(metrics))
+    return 0

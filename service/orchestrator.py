@@ -1,0 +1,538 @@
+"""The orchestrator: asyncio tasks that turn sensor frames into published grids.
+
+Tasks (all on one event loop; CPU work is a few milliseconds per message):
+
+* **poses**: ``tf`` -> :class:`service.poses.PoseBuffer`.
+* **geometry**: every LiDAR scan -> pose lookup -> moments and slope refit of
+  the touched cells -> fusion signalled. Never awaits perception.
+* **camera**: pairs colour and depth by stamp, keeps only the newest frame.
+* **friction** (improved): the newest frame is segmented with the friction
+  cache's prompts at the segmenter's own rate, projected and fused.
+* **VLM scheduler** (improved): asks the VLM only when the cache is empty, the
+  robot moved, ground pixels are unexplained, the colours changed, or the
+  answer is stale; at most ``vlm.max_in_flight`` requests; it only ever writes
+  into the cache.
+* **paper** (``--mode paper``): one image at a time — VLM, then segmentation,
+  then projection — skipping frames that arrive meanwhile, as in the paper.
+* **fusion**: on any change, recomputes traversability and interpolation over
+  the changed window and publishes the grids, at most every
+  ``trav.publish_min_interval_s``.
+* **explain** queryable and **health** publisher.
+
+Bad messages are counted (``stats``) and skipped; nothing already in the map
+is lost.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import time
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from schemas.codec import decode, encode
+from schemas.errors import SchemaError
+from schemas.messages import (
+    CameraInfo,
+    CellQuery,
+    DepthImage,
+    GridMap,
+    Health,
+    Image,
+    MaterialEstimate,
+    MaterialInfo,
+    PointCloud,
+    Transform,
+)
+from service.bus import Bus, Sample
+from service.config import ServiceConfig
+from service.friction_cache import FrictionCache
+from service.keys import Keys
+from service.poses import PoseBuffer
+from workers.friction import CameraIntrinsics, FrictionParams
+from workers.geometry import SlopeParams, transform_points
+from workers.grid import Window
+from workers.perception.errors import PerceptionError
+from workers.perception.protocols import MaterialRecognizer, Segmenter, SegmentationOutput
+from workers.terrain_map import MapParams, TerrainMap
+from workers.traversability import TravParams, to_occupancy_int8
+
+__all__ = ["CameraFrame", "Orchestrator", "map_params_from_config"]
+
+log = logging.getLogger(__name__)
+
+
+def map_params_from_config(cfg: ServiceConfig) -> MapParams:
+    g, f, t = cfg.geometry, cfg.friction, cfg.trav
+    return MapParams(
+        resolution=cfg.grid.resolution,
+        tile_cells=cfg.grid.tile_cells,
+        max_extent_m=cfg.grid.max_extent_m,
+        frame=cfg.grid.frame,
+        slope=SlopeParams(
+            alpha_max_rad=g.alpha_max_rad,
+            neighbour_radius=g.neighbour_radius,
+            min_points=g.min_points,
+            max_weight=g.max_weight,
+            fusion_max_dz=g.fusion_max_dz,
+        ),
+        friction=FrictionParams(
+            mu_max=f.mu_max, d_max=f.d_max, conf_eps=f.conf_eps, pixel_stride=f.pixel_stride
+        ),
+        trav=TravParams(mu_max=f.mu_max, alpha_max_rad=g.alpha_max_rad, mu_default=t.mu_default),
+        interpolation=t.interpolation,
+        interp_radius=t.interp_radius,
+    )
+
+
+@dataclass(frozen=True, slots=True)
+class CameraFrame:
+    """One colour+depth pair with everything needed to project it."""
+
+    stamp_ns: int
+    rgb: npt.NDArray[np.uint8]
+    depth: npt.NDArray[np.float32]
+    intrinsics: CameraIntrinsics
+    T_w_c: npt.NDArray[np.float64]
+    recv_s: float
+
+
+def _histogram(rgb: npt.NDArray[np.uint8]) -> npt.NDArray[np.float64]:
+    """A coarse, normalised joint colour histogram of the lower (ground) half."""
+    lower = rgb[rgb.shape[0] // 2 :: 4, ::4].reshape(-1, 3) // 64
+    idx = lower[:, 0].astype(np.int64) * 16 + lower[:, 1] * 4 + lower[:, 2]
+    h = np.bincount(idx, minlength=64).astype(np.float64)
+    return h / max(h.sum(), 1.0)
+
+
+class Orchestrator:
+    """Runs the service's tasks on one bus until ``stop`` is set."""
+
+    def __init__(
+        self,
+        cfg: ServiceConfig,
+        bus: Bus,
+        keys: Keys,
+        recognizer: MaterialRecognizer,
+        segmenter: Segmenter,
+        *,
+        cache: FrictionCache | None = None,
+        clock: Callable[[], float] = time.time,
+        node: str = "travmap",
+    ) -> None:
+        self.cfg = cfg
+        self.bus = bus
+        self.keys = keys
+        self.recognizer = recognizer
+        self.segmenter = segmenter
+        self.clock = clock
+        self.node = node
+        c = cfg.cache
+        self.cache = cache or FrictionCache(
+            continuity="paper" if cfg.service.mode == "paper" else c.continuity,
+            mu_window=1 if cfg.service.mode == "paper" else c.mu_window,
+            max_prompts=c.max_prompts,
+            stale_s=c.stale_s,
+        )
+        self.map = TerrainMap(map_params_from_config(cfg))
+        self.poses = PoseBuffer(
+            horizon_s=cfg.service.pose_buffer_s, tolerance_s=cfg.service.pose_tolerance_s
+        )
+        self.stats: dict[str, int] = {
+            "scans": 0, "frames_camera": 0, "frames_segmented": 0, "frames_skipped": 0,
+            "vlm_requests": 0, "vlm_failures": 0, "seg_failures": 0, "trav_updates": 0,
+            "bad_messages": 0, "no_pose": 0, "explain_queries": 0, "errors": 0,
+        }
+        self._fusion_wake = asyncio.Event()
+        self._frame_wake = asyncio.Event()
+        self._latest: CameraFrame | None = None
+        self._latest_seq = 0
+        self._color: dict[int, Image] = {}
+        self._depth: dict[int, DepthImage] = {}
+        self._info: CameraInfo | None = None
+        self._newest_scan_ns = 0
+        self._vlm_in_flight = 0
+        self._vlm_last_s = -1e9
+        self._vlm_last_pos: npt.NDArray[np.float64] | None = None
+        self._vlm_last_hist: npt.NDArray[np.float64] | None = None
+        self._unexplained = 0.0
+        self._seq = 0
+        self._tasks: list[asyncio.Task[Any]] = []
+        self._pubs: dict[str, Any] = {}
+
+    # -- life cycle ---------------------------------------------------------------
+    async def run(self, stop: asyncio.Event) -> None:
+        k = self.keys
+        for key in (k.map_traversability, k.map_slope, k.map_friction, k.map_confidence):
+            self._pubs[key] = self.bus.publisher(key, congestion="block")
+        self._pubs["health"] = self.bus.publisher(k.health(self.node), congestion="drop")
+        self._pubs["materials"] = self.bus.publisher(k.perception_materials, congestion="block")
+        sv = self.cfg.service
+        subs = {
+            "tf": self.bus.subscribe(k.tf, maxsize=256),
+            "lidar": self.bus.subscribe(k.lidar, maxsize=sv.lidar_queue),
+            "color": self.bus.subscribe(k.camera_color, maxsize=max(2, sv.camera_queue)),
+            "depth": self.bus.subscribe(k.camera_depth, maxsize=max(2, sv.camera_queue)),
+            "info": self.bus.subscribe(k.camera_info, maxsize=2),
+        }
+        self._subs = subs
+        self.bus.queryable(k.map_explain, self._explain)
+        spawn = self._spawn
+        spawn(self._tf_loop(subs["tf"]), "tf")
+        spawn(self._lidar_loop(subs["lidar"]), "geometry")
+        spawn(self._camera_loop(subs["color"], "color"), "camera-color")
+        spawn(self._camera_loop(subs["depth"], "depth"), "camera-depth")
+        spawn(self._info_loop(subs["info"]), "camera-info")
+        spawn(self._fusion_loop(), "fusion")
+        spawn(self._health_loop(), "health")
+        if sv.mode == "paper":
+            spawn(self._paper_loop(), "paper")
+        else:
+            for n in range(self.cfg.segmenter.max_in_flight):
+                spawn(self._friction_loop(), f"friction-{n}")
+            spawn(self._vlm_scheduler(), "vlm-scheduler")
+        try:
+            await stop.wait()
+        finally:
+            for t in self._tasks:
+                t.cancel()
+            await asyncio.gather(*self._tasks, return_exceptions=True)
+            if self.cfg.cache.path:
+                with contextlib.suppress(OSError):
+                    self.cache.save(self.cfg.cache.path)
+
+    def _spawn(self, coro: Awaitable[None], name: str) -> None:
+        async def guarded() -> None:
+            try:
+                await coro
+            except asyncio.CancelledError:
+                raise
+            except Exception:
+                log.exception("task %s failed", name)
+                raise
+
+        self._tasks.append(asyncio.create_task(guarded(), name=name))
+
+    def _decode(self, sample: Sample, expect: type[Any]) -> Any:
+        try:
+            return decode(sample.payload, expect)
+        except SchemaError as exc:
+            self.stats["bad_messages"] += 1
+            log.warning("skipping bad message on %s: %s", sample.key, exc)
+            return None
+
+    # -- inputs -------------------------------------------------------------------
+    async def _tf_loop(self, sub: Any) -> None:
+        async for sample in sub:
+            msg = self._decode(sample, Transform)
+            if msg is None:
+                continue
+            try:
+                # Convention: stamp 0 marks a static transform (extrinsics).
+                self.poses.add(msg.parent, msg.child, msg.stamp_ns, msg.matrix, static=msg.stamp_ns == 0)
+            except ValueError as exc:
+                self.stats["bad_messages"] += 1
+                log.warning("skipping bad transform: %s", exc)
+
+    async def _lidar_loop(self, sub: Any) -> None:
+        g = self.cfg.geometry
+        frame = self.cfg.grid.frame
+        async for sample in sub:
+            msg = self._decode(sample, PointCloud)
+            if msg is None:
+                continue
+            T = self.poses.lookup(frame, msg.frame, msg.stamp_ns)
+            if T is None:
+                self.stats["no_pose"] += 1
+                continue
+            pts = msg.xyz
+            r2 = np.einsum("ij,ij->i", pts, pts)
+            keep = np.isfinite(r2) & (r2 <= g.max_range_m**2) & (r2 >= g.min_range_m**2)
+            if not keep.any():
+                continue
+            try:
+                points_w = transform_points(pts[keep], T)
+                self.map.integrate_scan(points_w, msg.stamp_ns * 1e-9)
+            except ValueError as exc:
+                self.stats["bad_messages"] += 1
+                log.warning("skipping scan: %s", exc)
+                continue
+            except Exception:
+                # A bug must not stop the geometry worker: count it, keep the map.
+                self.stats["errors"] += 1
+                log.exception("scan %d failed", msg.stamp_ns)
+                continue
+            self.stats["scans"] += 1
+            self._newest_scan_ns = max(self._newest_scan_ns, msg.stamp_ns)
+            self._fusion_wake.set()
+
+    async def _info_loop(self, sub: Any) -> None:
+        async for sample in sub:
+            msg = self._decode(sample, CameraInfo)
+            if msg is not None:
+                self._info = msg
+
+    async def _camera_loop(self, sub: Any, kind: str) -> None:
+        async for sample in sub:
+            msg = self._decode(sample, Image if kind == "color" else DepthImage)
+            if msg is None:
+                continue
+            store = self._color if kind == "color" else self._depth
+            store[msg.stamp_ns] = msg
+            while len(store) > 4:
+                del store[min(store)]
+            self._pair(msg.stamp_ns)
+
+    def _pair(self, stamp_ns: int) -> None:
+        color = self._color.get(stamp_ns)
+        depth = self._depth.get(stamp_ns)
+        if color is None or depth is None or self._info is None:
+            return
+        del self._color[stamp_ns], self._depth[stamp_ns]
+        self.stats["frames_camera"] += 1
+        T = self.poses.lookup(self.cfg.grid.frame, depth.frame, stamp_ns)
+        if T is None:
+            self.stats["no_pose"] += 1
+            return
+        rgb = color.data if color.encoding == "rgb8" else color.data[..., ::-1]
+        info = self._info
+        try:
+            intr = CameraIntrinsics.from_matrix(info.K, info.width, info.height)
+            metres = depth.metres()
+        except ValueError as exc:
+            self.stats["bad_messages"] += 1
+            log.warning("skipping camera frame: %s", exc)
+            return
+        if self._latest is not None:
+            self.stats["frames_skipped"] += 1  # replaced before anyone took it
+        self._latest = CameraFrame(stamp_ns, np.ascontiguousarray(rgb), metres, intr, T, self.clock())
+        self._latest_seq += 1
+        self._frame_wake.set()
+
+    async def _next_frame(self) -> CameraFrame:
+        while self._latest is None:
+            self._frame_wake.clear()
+            await self._frame_wake.wait()
+        frame, self._latest = self._latest, None
+        return frame
+
+    # -- perception -----------------------------------------------------------------
+    async def _segment_and_fuse(self, frame: CameraFrame, prompts: list[tuple[int, str]]) -> None:
+        if not prompts:
+            return
+        try:
+            out: SegmentationOutput = await asyncio.wait_for(
+                self.segmenter.segment(frame.rgb, [p for _, p in prompts], stamp_ns=frame.stamp_ns),
+                timeout=self.cfg.segmenter.timeout_s,
+            )
+        except (PerceptionError, TimeoutError, SchemaError) as exc:
+            self.stats["seg_failures"] += 1
+            log.warning("segmentation failed: %s", exc)
+            return
+        keep = [k for k in range(len(prompts)) if out.masks[k].any()]  # empty mask: not there
+        valid = (frame.depth > 0) & np.isfinite(frame.depth)
+        ground = valid[valid.shape[0] // 3 :]
+        if ground.any():
+            covered = out.masks[:, valid.shape[0] // 3 :].any(axis=0) if len(prompts) else ground & False
+            self._unexplained = float((ground & ~covered).sum() / ground.sum())
+        if not keep:
+            return
+        ids = np.array([prompts[k][0] for k in keep], dtype=np.int64)
+        mu = np.array([self.cache.mu_of(int(i)) for i in ids], dtype=np.float64)
+        try:
+            self.map.integrate_friction(
+                masks=out.masks[keep],
+                confidences=np.asarray(out.confidences, dtype=np.float32)[keep],
+                material_ids=ids,
+                mu=mu,
+                depth=frame.depth,
+                intrinsics=frame.intrinsics,
+                T_w_c=frame.T_w_c,
+                stamp_s=frame.stamp_ns * 1e-9,
+            )
+        except ValueError as exc:
+            self.stats["bad_messages"] += 1
+            log.warning("skipping friction frame: %s", exc)
+            return
+        except Exception:
+            self.stats["errors"] += 1
+            log.exception("friction frame %d failed", frame.stamp_ns)
+            return
+        self.stats["frames_segmented"] += 1
+        self._fusion_wake.set()
+
+    async def _friction_loop(self) -> None:
+        while True:
+            frame = await self._next_frame()
+            prompts = self.cache.prompts(self.clock())
+            if not prompts:
+                self.stats["frames_skipped"] += 1
+                self._maybe_ask_vlm(frame)
+                continue
+            await self._segment_and_fuse(frame, prompts)
+
+    def _vlm_due(self, frame: CameraFrame, now: float) -> str | None:
+        v = self.cfg.vlm
+        if self._vlm_in_flight >= v.max_in_flight or now - self._vlm_last_s < v.min_interval_s:
+            return None
+        if len(self.cache) == 0:
+            return "empty"
+        pos = frame.T_w_c[:3, 3]
+        if self._vlm_last_pos is not None and np.linalg.norm(pos - self._vlm_last_pos) > v.refresh_distance_m:
+            return "moved"
+        if self._unexplained > v.refresh_unexplained:
+            return "unexplained"
+        if self._vlm_last_hist is not None:
+            change = float(np.abs(_histogram(frame.rgb) - self._vlm_last_hist).sum())
+            if change > v.refresh_image_change:
+                return "image"
+        if now - self._vlm_last_s > v.stale_s:
+            return "stale"
+        return None
+
+    def _maybe_ask_vlm(self, frame: CameraFrame) -> None:
+        now = self.clock()
+        reason = self._vlm_due(frame, now)
+        if reason is None:
+            return
+        self._vlm_in_flight += 1
+        self._vlm_last_s = now
+        self._vlm_last_pos = frame.T_w_c[:3, 3].copy()
+        self._vlm_last_hist = _histogram(frame.rgb)
+        self._unexplained = 0.0
+        log.info("asking the VLM (%s)", reason)
+        self._spawn(self._ask_vlm(frame), f"vlm-{self.stats['vlm_requests']}")
+
+    async def _ask_vlm(self, frame: CameraFrame) -> list[int]:
+        self.stats["vlm_requests"] += 1
+        try:
+            answer = await self.recognizer.recognize(frame.rgb, hints=self.cache.hints())
+        except PerceptionError as exc:
+            self.stats["vlm_failures"] += 1
+            log.warning("VLM request failed: %s", exc)
+            return []
+        finally:
+            self._vlm_in_flight -= 1
+        ids = self.cache.update(answer, self.clock())
+        msg = MaterialEstimate(
+            stamp_ns=frame.stamp_ns,
+            materials=tuple(
+                MaterialInfo(name=self.cache.name_of(i), mu=self.cache.mu_of(i), confidence=None)
+                for i in ids
+            ),
+            source=answer.model,
+            latency_s=answer.latency_s,
+        )
+        self._pubs["materials"].put(encode(msg))
+        return ids
+
+    async def _vlm_scheduler(self) -> None:
+        """Looks at each new frame and decides whether the VLM should see it."""
+        seen = 0
+        while True:
+            await asyncio.sleep(0.05)
+            if self._latest is not None and self._latest_seq != seen:
+                seen = self._latest_seq
+                self._maybe_ask_vlm(self._latest)
+
+    async def _paper_loop(self) -> None:
+        """The paper's pipeline: VLM, then SAM, then projection, one image at a time."""
+        while True:
+            frame = await self._next_frame()
+            self._vlm_in_flight += 1
+            ids = await self._ask_vlm(frame)
+            if not ids:
+                continue
+            prompts = [(i, self.cache.materials[i].prompt) for i in ids]
+            await self._segment_and_fuse(frame, prompts)
+            # Frames that arrived meanwhile are skipped: only the newest is kept.
+
+    # -- outputs --------------------------------------------------------------------
+    async def _fusion_loop(self) -> None:
+        min_dt = self.cfg.trav.publish_min_interval_s
+        last = 0.0
+        while True:
+            await self._fusion_wake.wait()
+            self._fusion_wake.clear()
+            wait = last + min_dt - time.monotonic()
+            if wait > 0:
+                await asyncio.sleep(wait)
+                self._fusion_wake.clear()
+            last = time.monotonic()
+            window = self.map.take_dirty()
+            if window.empty:
+                continue
+            try:
+                changed = self.map.update_traversability(window)
+                self._publish(changed)
+            except Exception:
+                self.stats["errors"] += 1
+                log.exception("fusion of window %s failed", window)
+                continue
+            self.stats["trav_updates"] += 1
+
+    def _publish(self, changed: Window) -> None:
+        spec = self.map.spec
+        if spec is None:
+            return
+        self._seq += 1
+        L = self.map.layers
+        stamp = self._newest_scan_ns
+        win = (changed.i0, changed.i1, changed.j0, changed.j1)
+        k = self.keys
+
+        def grid(layers: dict[str, Any], kinds: dict[str, str]) -> bytes:
+            return encode(GridMap(stamp_ns=stamp, spec=spec, layers=layers, kinds=kinds, seq=self._seq, window=win))
+
+        self._pubs[k.map_traversability].put(
+            grid(
+                {"occupancy": to_occupancy_int8(L["trav"]), "interpolated": L["interp"]},
+                {"occupancy": "occupancy", "interpolated": "mask"},
+            )
+        )
+        self._pubs[k.map_slope].put(
+            grid(
+                {"alpha": L["alpha"], "step": L["step"], "roughness": L["rough"]},
+                {"alpha": "angle_rad", "step": "meters", "roughness": "meters"},
+            )
+        )
+        self._pubs[k.map_friction].put(
+            grid({"mu": self.map.mu_layer(), "material": L["material"]}, {"mu": "friction_mu", "material": "label"})
+        )
+        self._pubs[k.map_confidence].put(grid({"confidence": L["trav_c"]}, {"confidence": "confidence"}))
+
+    async def _explain(self, query: Any) -> bytes | None:
+        self.stats["explain_queries"] += 1
+        try:
+            q = decode(query.payload, CellQuery)
+            ex = self.map.explain(q.x, q.y, self.clock(), self.cache.names())
+        except (SchemaError, ValueError) as exc:
+            msg = f"cannot explain: {exc}"
+            raise ValueError(msg) from None
+        return encode(_explanation_msg(ex.to_dict()))
+
+    async def _health_loop(self) -> None:
+        while True:
+            await asyncio.sleep(self.cfg.service.health_period_s)
+            counters = dict(self.stats)
+            counters.update({f"bus_{k}": v for k, v in self.bus.stats().items() if isinstance(v, int)})
+            msg = Health(
+                node=self.node,
+                stamp_ns=time.time_ns(),
+                status="ok",
+                counters=counters,
+                gauges={"unexplained": self._unexplained, "materials": float(len(self.cache))},
+            )
+            self._pubs["health"].put(encode(msg))
+
+
+def _explanation_msg(fields: dict[str, Any]) -> Any:
+    from schemas.messages import CellExplanationMsg
+
+    return CellExplanationMsg(fields=fields)

@@ -1,0 +1,156 @@
+"""A bounded, time-indexed pose buffer: look up T_w_sensor at a sensor's stamp.
+
+Poses arrive as transforms ``parent -> child`` (a matrix mapping child-frame
+points into the parent frame). Dynamic transforms (``map -> base_link``) are
+kept for ``horizon_s``; static extrinsics (``base_link -> lidar``) are kept
+as the latest value. A lookup chains them: ``T_map_lidar(t) =
+T_map_base(t) @ T_base_lidar``. Between two samples the translation is
+interpolated linearly and the rotation by quaternion slerp; a stamp farther
+than ``tolerance_s`` from every sample is a miss (the caller counts and
+drops the frame).
+"""
+
+from __future__ import annotations
+
+import bisect
+from dataclasses import dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+
+__all__ = ["PoseBuffer", "quat_from_matrix", "matrix_from_quat"]
+
+F64 = npt.NDArray[np.float64]
+
+
+def quat_from_matrix(R: F64) -> F64:
+    """Unit quaternion (x, y, z, w) of a 3x3 rotation matrix."""
+    m = R
+    tr = m[0, 0] + m[1, 1] + m[2, 2]
+    if tr > 0:
+        s = np.sqrt(tr + 1.0) * 2
+        q = [(m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, 0.25 * s]
+    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
+        s = np.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2]) * 2
+        q = [0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s, (m[2, 1] - m[1, 2]) / s]
+    elif m[1, 1] > m[2, 2]:
+        s = np.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2]) * 2
+        q = [(m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s, (m[0, 2] - m[2, 0]) / s]
+    else:
+        s = np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1]) * 2
+        q = [(m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s, (m[1, 0] - m[0, 1]) / s]
+    out = np.asarray(q, dtype=np.float64)
+    return out / np.linalg.norm(out)
+
+
+def matrix_from_quat(q: F64) -> F64:
+    """3x3 rotation matrix of a quaternion (x, y, z, w)."""
+    x, y, z, w = q / np.linalg.norm(q)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def _slerp(q0: F64, q1: F64, a: float) -> F64:
+    d = float(np.dot(q0, q1))
+    if d < 0:
+        q1, d = -q1, -d
+    if d > 0.9995:
+        q = q0 + a * (q1 - q0)
+        return q / np.linalg.norm(q)
+    th = np.arccos(d)
+    return (np.sin((1 - a) * th) * q0 + np.sin(a * th) * q1) / np.sin(th)
+
+
+def _interp(T0: F64, T1: F64, a: float) -> F64:
+    out = np.eye(4)
+    out[:3, 3] = (1 - a) * T0[:3, 3] + a * T1[:3, 3]
+    out[:3, :3] = matrix_from_quat(_slerp(quat_from_matrix(T0[:3, :3]), quat_from_matrix(T1[:3, :3]), a))
+    return out
+
+
+@dataclass(slots=True)
+class _Track:
+    stamps: list[int] = field(default_factory=list)
+    poses: list[F64] = field(default_factory=list)
+
+
+@dataclass(slots=True)
+class PoseBuffer:
+    """Poses by child frame; stamps in integer nanoseconds."""
+
+    horizon_s: float = 10.0
+    tolerance_s: float = 0.05
+    _dynamic: dict[tuple[str, str], _Track] = field(default_factory=dict)
+    _static: dict[tuple[str, str], F64] = field(default_factory=dict)
+    misses: int = 0
+    hits: int = 0
+
+    def add(self, parent: str, child: str, stamp_ns: int, T: F64, *, static: bool = False) -> None:
+        """Record ``T_parent_child`` at ``stamp_ns``. Out-of-order stamps are inserted in order."""
+        if T.shape != (4, 4) or not np.isfinite(T).all():
+            msg = f"transform {parent}->{child} must be a finite 4x4 matrix"
+            raise ValueError(msg)
+        key = (parent, child)
+        if static:
+            self._static[key] = T
+            return
+        tr = self._dynamic.setdefault(key, _Track())
+        k = bisect.bisect_right(tr.stamps, stamp_ns)
+        tr.stamps.insert(k, stamp_ns)
+        tr.poses.insert(k, T)
+        cutoff = tr.stamps[-1] - int(self.horizon_s * 1e9)
+        drop = bisect.bisect_left(tr.stamps, cutoff)
+        if drop:
+            del tr.stamps[:drop]
+            del tr.poses[:drop]
+
+    def _edge(self, parent: str, child: str, stamp_ns: int) -> F64 | None:
+        key = (parent, child)
+        if key in self._static:
+            return self._static[key]
+        tr = self._dynamic.get(key)
+        if tr is None or not tr.stamps:
+            return None
+        tol = int(self.tolerance_s * 1e9)
+        k = bisect.bisect_left(tr.stamps, stamp_ns)
+        if k < len(tr.stamps) and tr.stamps[k] == stamp_ns:
+            return tr.poses[k]
+        if 0 < k < len(tr.stamps):
+            t0, t1 = tr.stamps[k - 1], tr.stamps[k]
+            if t1 - t0 <= 2 * tol or min(stamp_ns - t0, t1 - stamp_ns) <= tol:
+                return _interp(tr.poses[k - 1], tr.poses[k], (stamp_ns - t0) / (t1 - t0))
+            return None
+        nearest = 0 if k == 0 else len(tr.stamps) - 1
+        if abs(tr.stamps[nearest] - stamp_ns) <= tol:
+            return tr.poses[nearest]
+        return None
+
+    def _parent_of(self, child: str) -> str | None:
+        for parent, c in (*self._static, *self._dynamic):
+            if c == child:
+                return parent
+        return None
+
+    def lookup(self, target: str, child: str, stamp_ns: int) -> F64 | None:
+        """``T_target_child`` at ``stamp_ns`` by chaining edges up to ``target``; None on a miss."""
+        T = np.eye(4)
+        frame = child
+        for _ in range(8):
+            if frame == target:
+                self.hits += 1
+                return T
+            parent = self._parent_of(frame)
+            if parent is None:
+                break
+            edge = self._edge(parent, frame, stamp_ns)
+            if edge is None:
+                break
+            T = edge @ T
+            frame = parent
+        self.misses += 1
+        return None

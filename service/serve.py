@@ -1,0 +1,150 @@
+"""``travmap serve``: the traversability service on a Zenoh network.
+
+Start-up in order — config, bus session, VLM client, segmenter client,
+orchestrator — and tear-down in reverse on SIGINT/SIGTERM, within about a
+second. Every option can also come from the config file or
+``TRAVMAP_<SECTION>__<FIELD>`` variables; the command line wins.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import logging
+import os
+import signal
+import sys
+from typing import Any
+
+from service.config import ConfigError, ServiceConfig, load_config
+
+__all__ = ["add_parser", "apply_cli_overrides", "main", "run_service"]
+
+log = logging.getLogger(__name__)
+
+
+def add_common_bus_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--robot", help="robot name: keys live under travmap/<robot>/ (default robot)")
+    p.add_argument(
+        "--zenoh-listen", action="append", metavar="ENDPOINT", default=None,
+        help="Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)",
+    )
+    p.add_argument(
+        "--zenoh-connect", action="append", metavar="ENDPOINT", default=None,
+        help="Zenoh endpoint to connect to, e.g. tcp/192.168.1.10:7447 (repeatable)",
+    )
+    p.add_argument("--zenoh-mode", choices=("peer", "client", "router"), help="Zenoh session mode")
+
+
+def add_parser(sub: Any) -> argparse.ArgumentParser:
+    p: argparse.ArgumentParser = sub.add_parser(
+        "serve",
+        help="run the traversability service on a Zenoh network",
+        description=(
+            "Subscribe to LiDAR, camera and tf on travmap/<robot>/..., ask the VLM (an "
+            "OpenAI-compatible endpoint) for materials off the critical path, segment frames "
+            "through the perception/segment queryable, and publish map/traversability, "
+            "map/slope, map/friction and map/confidence."
+        ),
+    )
+    p.add_argument("--config", metavar="FILE", help="TOML configuration (see `travmap config --print`)")
+    p.add_argument("--mode", choices=("improved", "paper"), help="pipeline (default improved)")
+    p.add_argument("--vlm-url", metavar="URL", help="OpenAI-compatible base URL, e.g. http://host:8000/v1")
+    p.add_argument("--vlm-model", metavar="NAME", help="model name (default gpt-4.1-mini)")
+    add_common_bus_arguments(p)
+    p.set_defaults(func=main)
+    return p
+
+
+def apply_cli_overrides(cfg: ServiceConfig, args: argparse.Namespace) -> ServiceConfig:
+    bus: dict[str, Any] = {}
+    if getattr(args, "robot", None):
+        bus["robot"] = args.robot
+    if getattr(args, "zenoh_listen", None):
+        bus["listen"] = tuple(args.zenoh_listen)
+    if getattr(args, "zenoh_connect", None):
+        bus["connect"] = tuple(args.zenoh_connect)
+    if getattr(args, "zenoh_mode", None):
+        bus["mode"] = args.zenoh_mode
+    vlm: dict[str, Any] = {}
+    if getattr(args, "vlm_url", None):
+        vlm["base_url"] = args.vlm_url
+    if getattr(args, "vlm_model", None):
+        vlm["model"] = args.vlm_model
+    service: dict[str, Any] = {}
+    if getattr(args, "mode", None):
+        service["mode"] = args.mode
+    return cfg.replace(bus=bus, vlm=vlm, service=service)
+
+
+def bus_config(cfg: ServiceConfig) -> Any:
+    from service.bus import BusConfig
+
+    b = cfg.bus
+    return BusConfig(
+        mode=b.mode, listen=tuple(b.listen), connect=tuple(b.connect),
+        multicast_scouting=b.multicast_scouting,
+    )
+
+
+async def run_service(cfg: ServiceConfig, stop: asyncio.Event) -> dict[str, int]:
+    """Run until ``stop`` is set; returns the orchestrator's counters."""
+    from service.bus import Bus
+    from service.friction_cache import FrictionCache
+    from service.keys import Keys
+    from service.orchestrator import Orchestrator
+    from service.perception_pool import ZenohSegmenter
+    from workers.perception.openai_vlm import OpenAIVLM
+
+    keys = Keys(robot=cfg.bus.robot)
+    cache = None
+    if cfg.cache.path and os.path.exists(cfg.cache.path):
+        try:
+            cache = FrictionCache.load(
+                cfg.cache.path, mu_window=cfg.cache.mu_window,
+                max_prompts=cfg.cache.max_prompts, stale_s=cfg.cache.stale_s,
+            )
+            log.info("friction cache: %d materials from %s", len(cache), cfg.cache.path)
+        except (ValueError, KeyError) as exc:
+            log.warning("ignoring friction cache %s: %s", cfg.cache.path, exc)
+    async with Bus.open(bus_config(cfg)) as bus:
+        vlm = OpenAIVLM(
+            base_url=cfg.vlm.base_url,
+            model=cfg.vlm.model,
+            api_key=os.environ.get(cfg.vlm.api_key_env),
+            timeout_s=cfg.vlm.timeout_s,
+            max_retries=cfg.vlm.max_retries,
+            mu_max=cfg.friction.mu_max,
+        )
+        try:
+            seg = ZenohSegmenter(bus, keys, timeout_s=cfg.segmenter.timeout_s)
+            orch = Orchestrator(cfg, bus, keys, vlm, seg, cache=cache)
+            await orch.run(stop)
+            return dict(orch.stats)
+        finally:
+            await vlm.aclose()
+
+
+def install_stop_signals(stop: asyncio.Event) -> None:
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        with contextlib.suppress(NotImplementedError, RuntimeError):
+            loop.add_signal_handler(sig, stop.set)
+
+
+def main(args: argparse.Namespace) -> int:
+    try:
+        cfg = apply_cli_overrides(load_config(args.config), args)
+    except ConfigError as exc:
+        print(f"travmap serve: {exc}", file=sys.stderr)
+        return 2
+
+    async def _run() -> dict[str, int]:
+        stop = asyncio.Event()
+        install_stop_signals(stop)
+        return await run_service(cfg, stop)
+
+    stats = asyncio.run(_run())
+    log.warning("stopped: %s", stats)
+    return 0

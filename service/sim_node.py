@@ -1,0 +1,201 @@
+"""The simulated robot on the bus: sensors in real time, plus simulated perception.
+
+One process plays the arena at ``rate`` times real time and publishes what a
+real robot would: ``sensors/lidar``, ``sensors/camera/{color,depth,info}``
+and ``tf`` (``map -> base_link`` at every sensor stamp, the static mounts
+with stamp 0). Beside it, honest about being simulated, it serves the
+perception a real deployment would reach over the network:
+
+* the VLM simulator: OpenAI-compatible Chat Completions over HTTP on
+  loopback, answering from the renderer's label images (3-6 s by default);
+* a segmentation worker: :class:`workers.sim.segmenter.SimSegmenter` behind
+  the ``perception/segment`` queryable, with a liveliness token — the same
+  seam a SAM3 worker pool serves.
+
+It publishes its progress on ``sim/status`` and exits when the path ends.
+Run by ``travmap demo``; by hand: ``python -m service.sim_node --help``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import logging
+import sys
+import time
+
+import numpy as np
+
+from schemas.codec import encode
+from schemas.messages import CameraInfo, DepthImage, Health, Image, PointCloud, Transform
+from service.bus import Bus, BusConfig
+from service.keys import Keys
+from service.perception_pool import SegmentationWorker
+from workers.sim.frames import FrameRegistry, MaterialTable
+from workers.sim.scene import Scene, load_scene
+from workers.sim.segmenter import SimSegmenter, registry_label_source
+from workers.sim.sensors import CameraConfig, LidarConfig
+from workers.sim.simulator import CameraFrame, LidarScan, Simulator
+from workers.sim.vlm_server import VLMSimServer
+
+__all__ = ["SimNodeOptions", "run_sim_node"]
+
+log = logging.getLogger(__name__)
+
+FRAME_MAP, FRAME_BASE, FRAME_LIDAR, FRAME_CAMERA = "map", "base_link", "lidar", "camera_optical"
+
+
+def sim_status_key(keys: Keys) -> str:
+    return f"{keys.root}/sim/status"
+
+
+def material_table(scene: Scene) -> MaterialTable:
+    return MaterialTable(names=scene.material_names, friction=scene.frictions, aliases=scene.aliases)
+
+
+async def run_sim_node(
+    scene: Scene,
+    bus_cfg: BusConfig,
+    *,
+    robot: str = "robot",
+    rate: float = 1.0,
+    duration_s: float | None = None,
+    seed: int = 0,
+    vlm_port: int = 0,
+    vlm_latency_s: tuple[float, float] = (3.0, 6.0),
+    seg_latency_s: float = 0.15,
+    mu_noise: float = 0.1,
+    start_delay_s: float = 0.5,
+    ready: asyncio.Event | None = None,
+    camera: CameraConfig | None = None,
+    lidar: LidarConfig | None = None,
+) -> dict[str, int]:
+    """Play the scene once; returns counts of what was published.
+
+    ``camera``/``lidar`` override the sensors (defaults: D455-like 848x480,
+    OS1-128-like 128x1024); tests use small ones.
+    """
+    keys = Keys(robot=robot)
+    sim = Simulator(scene, seed=seed, camera=camera, lidar=lidar)
+    end = sim.duration_s if duration_s is None else min(duration_s, sim.duration_s)
+    table = material_table(scene)
+    registry = FrameRegistry(maxlen=128)
+    counts = {"scans": 0, "frames": 0, "late": 0}
+    with VLMSimServer(
+        registry, table, port=vlm_port, latency_s=vlm_latency_s, mu_noise=mu_noise, seed=seed
+    ) as vlm:
+        log.info("VLM simulator at %s", vlm.url)
+        async with Bus.open(bus_cfg) as bus:
+            seg = SimSegmenter(registry_label_source(registry), table, latency_s=seg_latency_s, seed=seed)
+            SegmentationWorker(bus, keys, seg, name="sim-segmenter").start()
+            pub = {
+                "tf": bus.publisher(keys.tf, congestion="block"),
+                "lidar": bus.publisher(keys.lidar, congestion="block"),
+                "color": bus.publisher(keys.camera_color, congestion="block"),
+                "depth": bus.publisher(keys.camera_depth, congestion="block"),
+                "info": bus.publisher(keys.camera_info, congestion="block"),
+                "status": bus.publisher(sim_status_key(keys), congestion="block"),
+            }
+            intr = sim.intrinsics
+            K = np.array([[intr.fx, 0, intr.cx], [0, intr.fy, intr.cy], [0, 0, 1]], dtype=np.float64)
+
+            def statics() -> None:
+                for child, T in ((FRAME_LIDAR, sim.T_base_l), (FRAME_CAMERA, sim.T_base_c)):
+                    pub["tf"].put(encode(Transform(stamp_ns=0, parent=FRAME_BASE, child=child, matrix=T)))
+
+            def status(done: bool, t: float) -> None:
+                msg = Health(
+                    node="sim", stamp_ns=time.time_ns(), status="ok",
+                    counters=dict(counts),
+                    gauges={"t": t, "duration": end, "rate": rate, "done": float(done)},
+                )
+                pub["status"].put(encode(msg))
+
+            await asyncio.sleep(start_delay_s)  # let subscribers' declarations arrive
+            if ready is not None:
+                ready.set()
+            statics()
+            t0 = time.monotonic()
+            last_status = 0.0
+            for ev in sim.events(0.0, end):
+                target = t0 + ev.t / rate
+                delay = target - time.monotonic()
+                if delay > 0:
+                    await asyncio.sleep(delay)
+                elif delay < -0.1:
+                    counts["late"] += 1
+                stamp = int(round(ev.t * 1e9))
+                pose = Transform(stamp_ns=stamp, parent=FRAME_MAP, child=FRAME_BASE, matrix=sim.pose_at(ev.t))
+                pub["tf"].put(encode(pose))
+                if isinstance(ev, LidarScan):
+                    pub["lidar"].put(encode(PointCloud(stamp_ns=stamp, frame=FRAME_LIDAR, xyz=ev.points_sensor, fields={})))
+                    counts["scans"] += 1
+                elif isinstance(ev, CameraFrame):
+                    registry.register(stamp, ev.rgb, ev.labels)
+                    pub["info"].put(encode(CameraInfo(
+                        stamp_ns=stamp, frame=FRAME_CAMERA, width=intr.width, height=intr.height,
+                        K=K, distortion_model="none", D=np.zeros(0),
+                    )))  # fmt: skip
+                    pub["color"].put(encode(Image(stamp_ns=stamp, frame=FRAME_CAMERA, encoding="rgb8", data=ev.rgb, seq=ev.seq)))
+                    pub["depth"].put(encode(DepthImage(stamp_ns=stamp, frame=FRAME_CAMERA, data=ev.depth, seq=ev.seq)))
+                    counts["frames"] += 1
+                if ev.t - last_status >= 0.5:
+                    last_status = ev.t
+                    statics()
+                    status(False, ev.t)
+            status(True, end)
+            await asyncio.sleep(0.2)
+            vs = vlm.stats()
+            counts.update(vlm_requests=vs.requests, vlm_unmatched=vs.unmatched)
+    return counts
+
+
+def _pair(text: str) -> tuple[float, float]:
+    parts = [float(p) for p in text.split(",")]
+    if len(parts) == 1:
+        return (parts[0], parts[0])
+    if len(parts) != 2:
+        msg = f"expected LOW,HIGH seconds, got {text!r}"
+        raise argparse.ArgumentTypeError(msg)
+    return (parts[0], parts[1])
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m service.sim_node", description=__doc__.split("\n\n")[0])
+    p.add_argument("--scene", help="scene file (default: the shipped paper-arena)")
+    p.add_argument("--robot", default="robot")
+    p.add_argument("--rate", type=float, default=1.0, help="playback speed (1.0 = real time)")
+    p.add_argument("--duration", type=float, default=None, help="stop after this many sim seconds")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--vlm-port", type=int, default=0, help="VLM simulator HTTP port on 127.0.0.1")
+    p.add_argument("--vlm-latency", type=_pair, default=(3.0, 6.0), help="LOW,HIGH seconds (paper: 3,6)")
+    p.add_argument("--seg-latency", type=float, default=0.15, help="segmentation latency, s")
+    p.add_argument("--start-delay", type=float, default=0.5, help="wait before the first frame, s")
+    p.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT")
+    p.add_argument("--zenoh-listen", action="append", default=[], metavar="ENDPOINT")
+    p.add_argument("--zenoh-mode", default="peer", choices=("peer", "client", "router"))
+    p.add_argument("-v", "--verbose", action="store_true")
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING)
+    if args.rate <= 0:
+        print("sim_node: --rate must be > 0", file=sys.stderr)
+        return 2
+    try:
+        scene = load_scene(args.scene)
+    except (OSError, ValueError) as exc:
+        print(f"sim_node: {exc}", file=sys.stderr)
+        return 2
+    cfg = BusConfig(mode=args.zenoh_mode, listen=tuple(args.zenoh_listen), connect=tuple(args.zenoh_connect))
+    counts = asyncio.run(
+        run_sim_node(
+            scene, cfg, robot=args.robot, rate=args.rate, duration_s=args.duration, seed=args.seed,
+            vlm_port=args.vlm_port, vlm_latency_s=args.vlm_latency, seg_latency_s=args.seg_latency,
+            start_delay_s=args.start_delay,
+        )
+    )
+    log.info("sim node done: %s", counts)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

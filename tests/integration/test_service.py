@@ -1,0 +1,253 @@
+"""The service end to end, on real Zenoh sessions on loopback.
+
+The robot side is :func:`service.sim_node.run_sim_node` (the simulator, the
+VLM simulator over real HTTP, the simulated segmenter behind the real
+``perception/segment`` queryable); the service side is the real
+:class:`service.orchestrator.Orchestrator` with the real OpenAI-compatible
+client and the Zenoh segmenter client. Small sensors keep it quick.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from schemas.codec import decode
+from schemas.messages import GridMap, Health
+from service.bus import Bus, BusConfig
+from service.config import ServiceConfig
+from service.keys import Keys
+from service.orchestrator import Orchestrator
+from service.perception_pool import ZenohSegmenter
+from service.sim_node import run_sim_node
+from workers.perception.openai_vlm import OpenAIVLM
+from workers.sim.ground_truth import ground_truth
+from workers.sim.scene import Scene, parse_scene
+from workers.sim.sensors import CameraConfig, LidarConfig
+
+from service.demo import free_port as free_tcp_port
+
+SHORT_SCENE: dict[str, Any] = {
+    "name": "short-test",
+    "resolution": 0.25,
+    "bounds": [[-1.0, -3.0], [11.0, 5.0]],
+    "ground": {"material": "concrete"},
+    "materials": {
+        "concrete": {"friction": 0.75, "color": [128, 128, 128], "aliases": ["grey concrete"]},
+        "snow": {"friction": 0.20, "color": [240, 244, 250], "aliases": ["white snow"]},
+        "rubber": {"friction": 0.80, "color": [40, 40, 45], "aliases": ["black rubber"]},
+    },
+    "ramps": [
+        {"center": [5.0, 2.0], "length": 3.0, "width": 1.5, "yaw_deg": 0.0, "slope_deg": 16.15, "material": "snow"},
+        {"center": [5.0, -2.0], "length": 3.0, "width": 1.5, "yaw_deg": 0.0, "slope_deg": 8.86, "material": "rubber"},
+    ],
+    "trajectory": {"speed": 0.5, "sensor_height": 0.8, "waypoints": [[0.0, 0.0], [9.0, 0.0]]},
+}  # fmt: skip
+
+SMALL_CAMERA = CameraConfig(width=212, height=120, fx=107.0, fy=107.0, pitch_deg=25.0)
+SMALL_LIDAR = LidarConfig(beams=32, columns=256)
+
+
+def _scene(**traj: Any) -> Scene:
+    data = json.loads(json.dumps(SHORT_SCENE))
+    data["trajectory"].update(traj)
+    return parse_scene(data)
+
+
+async def _run(
+    scene: Scene,
+    *,
+    vlm_latency_s: float,
+    rate: float = 1.0,
+    duration_s: float | None = None,
+    junk: bool = False,
+) -> tuple[Orchestrator, dict[str, Any]]:
+    """Robot and service on two sessions; returns the orchestrator and what a monitor saw."""
+    port, vport = free_tcp_port(), free_tcp_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    keys = Keys()
+    cfg = ServiceConfig().replace(vlm={"base_url": f"http://127.0.0.1:{vport}/v1", "min_interval_s": 0.2})
+    seen: dict[str, Any] = {"slope_times": [], "trav": None}
+    async with Bus.open(BusConfig(listen=(ep,), shared_memory=False)) as sbus:
+        vlm = OpenAIVLM(base_url=cfg.vlm.base_url, timeout_s=20.0)
+        seg = ZenohSegmenter(sbus, keys, timeout_s=2.0)
+        orch = Orchestrator(cfg, sbus, keys, vlm, seg)
+        stop = asyncio.Event()
+        service = asyncio.create_task(orch.run(stop))
+        slope_sub = sbus.subscribe(keys.map_slope, maxsize=64)
+        trav_sub = sbus.subscribe(keys.map_traversability, maxsize=4)
+
+        async def watch() -> None:
+            async def slopes() -> None:
+                last = -1
+                async for s in slope_sub:
+                    # A geometry update is a grid that includes a newer scan than the last one;
+                    # grids re-published for friction changes do not count.
+                    stamp = decode(s.payload, GridMap).stamp_ns
+                    if stamp > last:
+                        last = stamp
+                        seen["slope_times"].append(time.monotonic())
+
+            async def travs() -> None:
+                async for s in trav_sub:
+                    seen["trav"] = decode(s.payload, GridMap)
+
+            await asyncio.gather(slopes(), travs())
+
+        watcher = asyncio.create_task(watch())
+        robot_cfg = BusConfig(connect=(ep,), shared_memory=False)
+        junk_task = None
+        if junk:
+            junk_task = asyncio.create_task(_publish_junk(robot_cfg, keys))
+        counts = await run_sim_node(
+            scene, robot_cfg, rate=rate, duration_s=duration_s, vlm_port=vport,
+            vlm_latency_s=(vlm_latency_s, vlm_latency_s), seg_latency_s=0.05, mu_noise=0.05,
+            camera=SMALL_CAMERA, lidar=SMALL_LIDAR,
+        )  # fmt: skip
+        await asyncio.sleep(0.5)
+        if junk_task is not None:
+            junk_task.cancel()
+            await asyncio.gather(junk_task, return_exceptions=True)
+        stop.set()
+        await service
+        watcher.cancel()
+        await asyncio.gather(watcher, return_exceptions=True)
+        await vlm.aclose()
+    seen["counts"] = counts
+    return orch, seen
+
+
+async def _publish_junk(cfg: BusConfig, keys: Keys) -> None:
+    """Garbage and foreign messages on the sensor keys, 20 Hz."""
+    from schemas.codec import encode
+    from schemas.messages import Health
+
+    foreign = encode(Health(node="x", stamp_ns=1, status="ok", counters={}, gauges={}))
+    async with Bus.open(cfg) as bus:
+        pubs = [bus.publisher(k) for k in (keys.lidar, keys.camera_color, keys.camera_depth, keys.tf)]
+        rng = np.random.default_rng(0)
+        while True:
+            for p in pubs:
+                p.put(rng.bytes(64))
+                p.put(foreign)
+                p.put(b"\x81\xa6schema\xb0travmap/PointCloud\xa1v\x01")  # truncated real header
+            await asyncio.sleep(0.05)
+
+
+def _ramp_errors(scene: Scene, grid: GridMap) -> tuple[np.ndarray, float]:
+    gt = ground_truth(scene)
+    est = np.full(gt.spec.shape, np.nan)
+    occ = grid.layers["occupancy"].astype(np.float64)
+    occ[occ < 0] = np.nan
+    di, dj = gt.spec.offset_of(grid.spec)
+    h, w = occ.shape
+    i0, j0, i1, j1 = max(0, di), max(0, dj), min(gt.spec.height, di + h), min(gt.spec.width, dj + w)
+    est[i0:i1, j0:j1] = occ[i0 - di : i1 - di, j0 - dj : j1 - dj]
+    ramp = gt.ramp_mask
+    known = np.isfinite(est) & ramp
+    coverage = known.sum() / ramp.sum()
+    return np.abs(est - gt.trav)[known], float(coverage)
+
+
+@pytest.mark.timeout(90)
+async def test_ramps_are_mapped_end_to_end() -> None:
+    scene = _scene()
+    orch, seen = await _run(scene, vlm_latency_s=0.5, rate=2.0)
+    assert orch.stats["scans"] >= 0.8 * seen["counts"]["scans"]
+    assert orch.stats["frames_segmented"] > 10
+    assert orch.stats["vlm_requests"] >= 1
+    grid = seen["trav"]
+    assert grid is not None
+    err, coverage = _ramp_errors(scene, grid)
+    assert coverage > 0.6, f"ramp coverage {coverage:.2f}"
+    # GT on ramps: snow 16.15 deg -> 100 (slides), rubber 8.86 deg -> 36.4.
+    assert np.median(err) < 12.0, f"median |error| on ramps {np.median(err):.1f}"
+
+
+@pytest.mark.timeout(90)
+async def test_slow_vlm_does_not_slow_geometry() -> None:
+    scene = _scene(waypoints=[[0.0, 0.0], [3.0, 0.0]])  # 6 s of driving
+    _, fast = await _run(scene, vlm_latency_s=0.3)
+    _, slow = await _run(scene, vlm_latency_s=3.0)
+
+    def rate(times: list[float]) -> float:
+        return (len(times) - 1) / (times[-1] - times[0])
+
+    r_fast, r_slow = rate(fast["slope_times"]), rate(slow["slope_times"])
+    assert r_fast > 5.0  # LiDAR at 10 Hz
+    assert abs(r_slow - r_fast) / r_fast < 0.10, f"geometry {r_fast:.2f} Hz vs {r_slow:.2f} Hz"
+
+
+@pytest.mark.timeout(90)
+async def test_malformed_and_foreign_messages_are_counted_and_skipped() -> None:
+    scene = _scene(waypoints=[[0.0, 0.0], [2.5, 0.0]])
+    orch, seen = await _run(scene, vlm_latency_s=0.3, junk=True)
+    assert orch.stats["bad_messages"] >= 20
+    assert orch.stats["scans"] >= 0.8 * seen["counts"]["scans"]
+    assert seen["trav"] is not None
+    assert int((seen["trav"].layers["occupancy"] >= 0).sum()) > 100
+
+
+def _serve(port: int) -> subprocess.Popen[bytes]:
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    return subprocess.Popen(
+        [sys.executable, "-m", "service", "serve", "--zenoh-listen", f"tcp/127.0.0.1:{port}"],
+        env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+    )  # fmt: skip
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+async def test_signals_stop_the_service_within_two_seconds(sig: signal.Signals) -> None:
+    port = free_tcp_port()
+    proc = _serve(port)
+    try:
+        async with Bus.open(BusConfig(connect=(f"tcp/127.0.0.1:{port}",), shared_memory=False)) as bus:
+            sub = bus.subscribe(Keys().health("travmap"))
+            health = decode((await asyncio.wait_for(sub.get(), 20.0)).payload, Health)
+            assert health.status == "ok"
+        t0 = time.monotonic()
+        proc.send_signal(sig)
+        rc = await asyncio.to_thread(proc.wait, 5.0)
+        elapsed = time.monotonic() - t0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    out = proc.stdout.read().decode() if proc.stdout else ""
+    assert elapsed < 2.0, f"took {elapsed:.2f} s to stop\n{out}"
+    assert rc == 0, out
+    assert "Traceback" not in out
+
+
+@pytest.mark.timeout(120)
+def test_demo_command_writes_results(tmp_path: Path) -> None:
+    scene_file = tmp_path / "short.json"
+    scene_file.write_text(json.dumps(SHORT_SCENE))
+    out = tmp_path / "out"
+    proc = subprocess.run(
+        [sys.executable, "-m", "service", "demo", "--scene", str(scene_file), "--rate", "2.0",
+         "--vlm-latency", "0.5,1.0", "--out", str(out), "--json"],
+        capture_output=True, text=True, timeout=110, check=False,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    metrics = json.loads(proc.stdout.strip().splitlines()[-1])
+    for key in ("rmse", "coverage_pct", "slope_mae_deg", "scans_lidar", "frames_camera",
+                "frames_segmented", "vlm_requests", "trav_updates", "trav_latency_ms_p50",
+                "trav_latency_ms_p99", "wall_s", "mode", "scene"):  # fmt: skip
+        assert key in metrics
+    assert metrics["scene"] == "short-test"
+    assert metrics["coverage_pct"] > 50
+    assert metrics["rmse"] < 25
+    for name in ("traversability.png", "slope.png", "friction.png", "ground_truth.png", "comparison.png", "metrics.json"):
+        assert (out / name).stat().st_size > 0

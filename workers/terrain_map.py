@@ -1,0 +1,203 @@
+"""The global terrain map: every layer of one robot's map, updated by the kernels.
+
+A small stateful class over a :class:`workers.grid.TiledGrid` that applies
+the pure kernels in order — geometry (eqs. 1-3), friction projection and
+fusion (eqs. 4-10), traversability (eqs. 11-15), interpolation (eqs. 16-18)
+— and keeps track of the changed window, as a Nav2 layer does
+(``updateBounds`` then ``updateCosts``). No I/O, no clock: callers pass
+stamps in seconds.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from schemas.grid import GridSpec
+from workers.friction import (
+    CameraIntrinsics,
+    FrictionParams,
+    friction_mu,
+    fuse_friction,
+    project_masks,
+)
+from workers.geometry import SlopeParams, accumulate_moments, fit_slope
+from workers.grid import TiledGrid, Window
+from workers.interpolation import interpolate
+from workers.traversability import (
+    CellExplanation,
+    TravParams,
+    compute_traversability,
+    explain_cell,
+)
+
+__all__ = ["MapParams", "TerrainMap"]
+
+
+@dataclass(frozen=True, kw_only=True)
+class MapParams:
+    resolution: float = 0.25
+    tile_cells: int = 64
+    max_extent_m: float = 400.0
+    frame: str = "map"
+    slope: SlopeParams = SlopeParams()
+    friction: FrictionParams = FrictionParams()
+    trav: TravParams = TravParams()
+    interpolation: bool = True
+    interp_radius: int = 2
+
+
+LAYERS: tuple[tuple[str, str, Any, tuple[int, ...]], ...] = (
+    ("moments", "f8", 0.0, (10,)),
+    ("zmin", "f4", np.inf, ()),
+    ("zmax", "f4", -np.inf, ()),
+    ("alpha", "f4", np.nan, ()),
+    ("step", "f4", np.nan, ()),
+    ("rough", "f4", np.nan, ()),
+    ("slope_t", "f8", np.nan, ()),
+    ("fric_o", "f4", np.nan, ()),
+    ("fric_c", "f4", np.nan, ()),
+    ("material", "i2", -1, ()),
+    ("fric_t", "f8", np.nan, ()),
+    ("trav", "f4", np.nan, ()),
+    ("trav_c", "f4", np.nan, ()),
+    ("interp", "?", False, ()),
+)
+
+
+class TerrainMap:
+    """All layers of the map, grown as data arrives; see docs/DESIGN.md for the table."""
+
+    def __init__(self, params: MapParams | None = None) -> None:
+        self.params = params or MapParams()
+        p = self.params
+        self.grid = TiledGrid(
+            resolution=p.resolution,
+            tile_cells=p.tile_cells,
+            max_extent_m=p.max_extent_m,
+            frame=p.frame,
+        )
+        for name, dtype, fill, channels in LAYERS:
+            self.grid.add_layer(name, dtype, fill, channels)
+        self._dirty = Window.none()
+        self.scans = 0
+        self.frames = 0
+
+    @property
+    def spec(self) -> GridSpec | None:
+        return self.grid.spec
+
+    @property
+    def layers(self) -> dict[str, npt.NDArray[Any]]:
+        return self.grid.layers
+
+    def _ensure(self, xy_min: tuple[float, float], xy_max: tuple[float, float]) -> None:
+        di, dj = self.grid.ensure(xy_min, xy_max)
+        if (di, dj) != (0, 0) and not self._dirty.empty:
+            self._dirty = self._dirty.shifted(di, dj)
+
+    def _mark(self, w: Window) -> None:
+        self._dirty = self._dirty.union(w)
+
+    def integrate_scan(self, points_w: npt.NDArray[Any], stamp_s: float) -> Window:
+        """Add one scan (world frame, metres) and refit the slope of the touched cells."""
+        if points_w.ndim != 2 or points_w.shape[0] == 0:
+            msg = f"scan must be a non-empty (N, 3) array, got shape {points_w.shape}"
+            raise ValueError(msg)
+        lo = points_w[:, :2].min(axis=0)
+        hi = points_w[:, :2].max(axis=0)
+        self._ensure((float(lo[0]), float(lo[1])), (float(hi[0]), float(hi[1])))
+        spec = self.grid.spec
+        assert spec is not None
+        L = self.grid.layers
+        touched = accumulate_moments(
+            L["moments"], L["zmin"], L["zmax"], spec, points_w,
+            max_weight=self.params.slope.max_weight,
+        )
+        if touched.empty:
+            return touched
+        window = touched.grow(self.params.slope.neighbour_radius, spec.shape)
+        fit = fit_slope(
+            L["moments"], L["zmin"], L["zmax"], window, self.params.slope, resolution=spec.resolution
+        )
+        s = window.slices
+        L["alpha"][s] = fit.alpha
+        L["step"][s] = fit.step
+        L["rough"][s] = fit.rough
+        known = np.isfinite(fit.alpha)
+        L["slope_t"][s][known] = stamp_s
+        self.scans += 1
+        self._mark(window)
+        return window
+
+    def integrate_friction(
+        self,
+        *,
+        masks: npt.NDArray[np.bool_],
+        confidences: npt.NDArray[np.float32],
+        material_ids: npt.NDArray[np.int64],
+        mu: npt.NDArray[np.float64],
+        depth: npt.NDArray[np.float32],
+        intrinsics: CameraIntrinsics,
+        T_w_c: npt.NDArray[np.float64],
+        stamp_s: float,
+    ) -> Window:
+        """Project one frame's masks (K,H,W) and fuse them (eqs. 4-10)."""
+        d = self.params.friction.d_max
+        cam = T_w_c[:3, 3]
+        self._ensure((float(cam[0] - d), float(cam[1] - d)), (float(cam[0] + d), float(cam[1] + d)))
+        spec = self.grid.spec
+        assert spec is not None
+        obs = project_masks(masks, confidences, depth, intrinsics, T_w_c, spec, self.params.friction)
+        L = self.grid.layers
+        window = fuse_friction(
+            L["fric_o"], L["fric_c"], L["material"], L["fric_t"], obs,
+            np.asarray(mu, dtype=np.float64), np.asarray(material_ids, dtype=np.int64),
+            stamp_s, self.params.friction,
+        )
+        self.frames += 1
+        self._mark(window)
+        return window
+
+    def take_dirty(self) -> Window:
+        w, self._dirty = self._dirty, Window.none()
+        return w
+
+    def update_traversability(self, window: Window) -> Window:
+        """Recompute O_trav (and interpolation) over ``window``; returns what changed."""
+        spec = self.grid.spec
+        if spec is None or window.empty:
+            return Window.none()
+        L = self.grid.layers
+        r = self.params.interp_radius if self.params.interpolation else 0
+        # Interpolated cells depend on measured cells up to r away.
+        w = window.grow(r, spec.shape)
+        s = w.slices
+        trav, conf = compute_traversability(L["alpha"], L["fric_o"], L["fric_c"], w, self.params.trav)
+        L["trav"][s] = trav
+        L["trav_c"][s] = conf
+        L["interp"][s] = False
+        if self.params.interpolation:
+            # Interpolated cells outside the window still hold values: they are not measured.
+            measured = np.isfinite(L["trav"]) & ~L["interp"]
+            res = interpolate(L["trav"], L["trav_c"], measured, w, radius=r)
+            rs = res.window.slices
+            fill = res.interp_mask
+            # A weighted mean of values in [0, 100] is in [0, 100]; float32 rounding may not be.
+            L["trav"][rs][fill] = np.clip(res.values[fill], 0.0, 100.0)
+            L["trav_c"][rs][fill] = res.confidence[fill]
+            L["interp"][rs] = fill
+        return w
+
+    def mu_layer(self) -> npt.NDArray[np.float32]:
+        return friction_mu(self.grid.layers["fric_o"], self.params.friction.mu_max).astype(np.float32)
+
+    def explain(self, x: float, y: float, now_s: float, names: dict[int, str]) -> CellExplanation:
+        spec = self.grid.spec
+        if spec is None:
+            msg = "the map is empty"
+            raise ValueError(msg)
+        return explain_cell(self.grid.layers, spec, x, y, now_s, names)

@@ -23,6 +23,9 @@ COMMANDS: tuple[tuple[str, str], ...] = (
     ("service.serve", "run the traversability service on a Zenoh network"),
     ("service.grid_cmd", "batch geometric layers (slope, step, roughness) from a point cloud"),
     ("service.sim_cmd", "the simulated arena: record sensor streams to MCAP, ground truth"),
+    ("service.monitor_cmd", "watch a running service: maps, health, counters (live)"),
+    ("service.explain_cmd", "ask the service why a cell has its cost"),
+    ("service.router_cmd", "run a Zenoh router (for edge/cloud deployments without zenohd)"),
     ("service.bench", "benchmarks against named peers, printed side by side"),
     ("service.config", "print or check the configuration"),
 )

@@ -1,1 +1,61 @@
-"""travmap wire formats: versioned msgpack messages with numpy payloads."""
+"""travmap wire formats: versioned msgpack messages with numpy payloads.
+
+``schemas.messages`` holds the frozen message classes, ``schemas.codec`` the
+pure ``encode`` / ``decode`` functions, ``schemas.errors`` what decoding
+raises, ``schemas.grid`` the ``GridSpec`` shared with the kernels.
+"""
+
+from schemas.codec import decode, encode
+from schemas.errors import (
+    MalformedMessageError,
+    SchemaError,
+    UnexpectedSchemaError,
+    UnknownSchemaError,
+    UnsupportedVersionError,
+)
+from schemas.grid import GridSpec
+from schemas.messages import (
+    LAYER_KINDS,
+    MESSAGE_TYPES,
+    CameraInfo,
+    CellExplanationMsg,
+    CellQuery,
+    DepthImage,
+    GridMap,
+    Health,
+    Image,
+    MaterialEstimate,
+    MaterialInfo,
+    Message,
+    PointCloud,
+    SegmentationRequest,
+    SegmentationResult,
+    Transform,
+)
+
+__all__ = [
+    "LAYER_KINDS",
+    "MESSAGE_TYPES",
+    "CameraInfo",
+    "CellExplanationMsg",
+    "CellQuery",
+    "DepthImage",
+    "GridMap",
+    "GridSpec",
+    "Health",
+    "Image",
+    "MalformedMessageError",
+    "MaterialEstimate",
+    "MaterialInfo",
+    "Message",
+    "PointCloud",
+    "SchemaError",
+    "SegmentationRequest",
+    "SegmentationResult",
+    "Transform",
+    "UnexpectedSchemaError",
+    "UnknownSchemaError",
+    "UnsupportedVersionError",
+    "decode",
+    "encode",
+]

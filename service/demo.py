@@ -53,6 +53,7 @@ class DemoOptions:
     continuity: str = "canonical"
     progress: bool = True
     robot: str = "robot"
+    listen: tuple[str, ...] = ()
     extra_env: dict[str, str] = field(default_factory=dict)
 
 
@@ -104,7 +105,7 @@ def _progress(mon: _Monitor, t_wall: float, final: bool = False) -> None:
 async def _watch(bus: Any, keys: Any, mon: _Monitor, stop: asyncio.Event) -> None:
     from schemas.codec import decode
     from schemas.errors import SchemaError
-    from schemas.messages import GridMap, Health
+    from schemas.messages import GridMap, Health, PointCloud
     from service.sim_node import sim_status_key
 
     subs = {
@@ -121,7 +122,7 @@ async def _watch(bus: Any, keys: Any, mon: _Monitor, stop: asyncio.Event) -> Non
         async for s in subs["lidar"]:
             # Only the stamp is needed; it sits in the envelope (zero-copy decode).
             with contextlib.suppress(SchemaError):
-                mon.scan_recv[decode(s.payload).stamp_ns] = s.recv_ns
+                mon.scan_recv[decode(s.payload, PointCloud).stamp_ns] = s.recv_ns
 
     async def trav() -> None:
         async for s in subs["trav"]:
@@ -291,7 +292,8 @@ async def run_demo(opts: DemoOptions) -> dict[str, Any]:
     keys = Keys(robot=opts.robot)
     mon = _Monitor()
     t_start = time.monotonic()
-    router = BusConfig(mode="router", listen=(endpoint,))
+    # Extra listen endpoints let a live `travmap monitor --zenoh-connect ...` watch the run.
+    router = BusConfig(mode="router", listen=(endpoint, *opts.listen))
     async with Bus.open(router) as bus:
         stop = asyncio.Event()
         watcher = asyncio.create_task(_watch(bus, keys, mon, stop))
@@ -381,6 +383,10 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     p.add_argument("--no-interpolation", action="store_true", help="turn eqs. 16-18 off")
     p.add_argument("--continuity", choices=("canonical", "paper", "off"), default="canonical")
     p.add_argument("--json", action="store_true", help="print the metrics JSON as the last stdout line")
+    p.add_argument(
+        "--zenoh-listen", action="append", default=[], metavar="ENDPOINT",
+        help="also listen here (e.g. tcp/127.0.0.1:7447) so `travmap monitor` can watch live",
+    )
     p.set_defaults(func=main)
     return p
 
@@ -413,7 +419,7 @@ def main(args: argparse.Namespace) -> int:
     opts = DemoOptions(
         scene=args.scene, mode=args.mode, rate=args.rate, duration_s=args.duration, seed=args.seed,
         out=args.out, vlm_latency_s=args.vlm_latency, interpolation=not args.no_interpolation,
-        continuity=args.continuity,
+        continuity=args.continuity, listen=tuple(args.zenoh_listen),
     )  # fmt: skip
     try:
         metrics = asyncio.run(run_demo(opts))

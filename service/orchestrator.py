@@ -203,7 +203,7 @@ class Orchestrator:
             for t in self._tasks:
                 t.cancel()
             await asyncio.gather(*self._tasks, return_exceptions=True)
-            if self.cfg.cache.path:
+            if self.cfg.cache.path and len(self.cache):
                 with contextlib.suppress(OSError):
                     self.cache.save(self.cfg.cache.path)
 
@@ -420,6 +420,12 @@ class Orchestrator:
         finally:
             self._vlm_in_flight -= 1
         ids = self.cache.update(answer, self.clock())
+        if self.cfg.cache.path:
+            # Small file, written atomically: a restart starts from what was learnt.
+            try:
+                self.cache.save(self.cfg.cache.path)
+            except OSError as exc:
+                log.warning("could not save the friction cache: %s", exc)
         msg = MaterialEstimate(
             stamp_ns=frame.stamp_ns,
             materials=tuple(

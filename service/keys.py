@@ -1,0 +1,169 @@
+"""Zenoh key expressions of one travmap deployment, all under ``<prefix>/<robot>/``.
+
+Every key starts with ``root`` = ``<prefix>/<robot>`` (default ``travmap/robot``):
+
+| key under root            | attribute            | payload                      | pattern       |
+|---------------------------|----------------------|------------------------------|---------------|
+| sensors/lidar             | lidar                | PointCloud                   | pub/sub       |
+| sensors/camera/color      | camera_color         | Image                        | pub/sub DROP  |
+| sensors/camera/depth      | camera_depth         | DepthImage                   | pub/sub DROP  |
+| sensors/camera/info       | camera_info          | CameraInfo                   | pub/sub       |
+| tf                        | tf                   | Transform                    | pub/sub       |
+| map/traversability        | map_traversability   | GridMap                      | pub/sub BLOCK |
+| map/slope                 | map_slope            | GridMap                      | pub/sub BLOCK |
+| map/friction              | map_friction         | GridMap                      | pub/sub BLOCK |
+| map/confidence            | map_confidence       | GridMap                      | pub/sub BLOCK |
+| map/explain               | map_explain          | CellQuery -> CellExplanation | queryable     |
+| perception/segment        | perception_segment   | SegmentationRequest/Result   | queryable     |
+| perception/materials      | perception_materials | MaterialEstimate             | pub/sub       |
+| health/<node>             | health(node)         | Health                       | pub/sub       |
+| health/*                  | health_all           | (every node)                 | subscribe     |
+| perception/workers/<name> | worker(name)         | (none)                       | liveliness    |
+| perception/workers/*      | workers              | (every worker)               | liveliness    |
+
+Names (robot, node, worker) are single key chunks: non-empty, without ``/``
+or the characters Zenoh gives a meaning (``*``, ``$``, ``#``, ``?``), and not
+starting with ``@`` (Zenoh's verbatim chunks, e.g. ``@ros2_lv``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Final
+
+__all__ = ["Keys", "validate_chunk"]
+
+_FORBIDDEN: Final = frozenset("/*$#?")
+
+
+def validate_chunk(what: str, name: str) -> str:
+    """Return ``name`` if it can be one chunk of a concrete key; else raise ValueError naming it."""
+    if not isinstance(name, str):
+        msg = f"{what} must be a str, got {type(name).__name__}"
+        raise TypeError(msg)
+    bad = sorted(set(name) & _FORBIDDEN)
+    why = None
+    if not name:
+        why = "is empty"
+    elif bad:
+        why = "contains " + " ".join(repr(c) for c in bad)
+    elif name.startswith("@"):
+        why = "starts with '@'"
+    elif name != name.strip():
+        why = "has leading/trailing whitespace"
+    if why is not None:
+        msg = f"{what} {name!r} {why}: it must be a single Zenoh key chunk"
+        raise ValueError(msg)
+    return name
+
+
+@dataclass(frozen=True, kw_only=True, slots=True)
+class Keys:
+    """The keys of one robot's travmap (see the module docstring for the table).
+
+    ``prefix`` may have several chunks (``"fleet/travmap"``); ``robot`` is one chunk.
+    """
+
+    robot: str = "robot"
+    prefix: str = "travmap"
+
+    def __post_init__(self) -> None:
+        validate_chunk("Keys.robot", self.robot)
+        if not isinstance(self.prefix, str):
+            msg = f"Keys.prefix must be a str, got {type(self.prefix).__name__}"
+            raise TypeError(msg)
+        for chunk in self.prefix.split("/"):
+            validate_chunk(f"Keys.prefix {self.prefix!r}: chunk", chunk)
+
+    @property
+    def root(self) -> str:
+        return f"{self.prefix}/{self.robot}"
+
+    # sensors
+    @property
+    def lidar(self) -> str:
+        return f"{self.root}/sensors/lidar"
+
+    @property
+    def camera_color(self) -> str:
+        return f"{self.root}/sensors/camera/color"
+
+    @property
+    def camera_depth(self) -> str:
+        return f"{self.root}/sensors/camera/depth"
+
+    @property
+    def camera_info(self) -> str:
+        return f"{self.root}/sensors/camera/info"
+
+    @property
+    def tf(self) -> str:
+        return f"{self.root}/tf"
+
+    # map
+    @property
+    def map_traversability(self) -> str:
+        return f"{self.root}/map/traversability"
+
+    @property
+    def map_slope(self) -> str:
+        return f"{self.root}/map/slope"
+
+    @property
+    def map_friction(self) -> str:
+        return f"{self.root}/map/friction"
+
+    @property
+    def map_confidence(self) -> str:
+        return f"{self.root}/map/confidence"
+
+    @property
+    def map_explain(self) -> str:
+        """Queryable: ``CellQuery`` in, ``CellExplanationMsg`` out."""
+        return f"{self.root}/map/explain"
+
+    # perception
+    @property
+    def perception_segment(self) -> str:
+        """Queryable served by segmentation workers: ``SegmentationRequest`` -> ``Result``."""
+        return f"{self.root}/perception/segment"
+
+    @property
+    def perception_materials(self) -> str:
+        return f"{self.root}/perception/materials"
+
+    def worker(self, name: str) -> str:
+        """Liveliness token of segmentation worker ``name``."""
+        return f"{self.root}/perception/workers/{validate_chunk('worker name', name)}"
+
+    @property
+    def workers(self) -> str:
+        """Key expression matching every worker's liveliness token."""
+        return f"{self.root}/perception/workers/*"
+
+    # health
+    def health(self, node: str) -> str:
+        return f"{self.root}/health/{validate_chunk('node name', node)}"
+
+    @property
+    def health_all(self) -> str:
+        """Key expression matching every node's health reports."""
+        return f"{self.root}/health/*"
+
+    def all_keys(self) -> dict[str, str]:
+        """Every concrete, fixed key by property name (for docs, the README and tests)."""
+        names = (
+            "lidar",
+            "camera_color",
+            "camera_depth",
+            "camera_info",
+            "tf",
+            "map_traversability",
+            "map_slope",
+            "map_friction",
+            "map_confidence",
+            "map_explain",
+            "perception_segment",
+            "perception_materials",
+        )
+        return {n: getattr(self, n) for n in names}

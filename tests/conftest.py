@@ -1,0 +1,82 @@
+"""Shared fixtures: real Zenoh sessions on loopback, scouting off.
+
+* ``free_tcp_port()`` / ``free_port``: a free TCP port on 127.0.0.1 (Zenoh
+  cannot report the port it got for ``:0``, so pick one first).
+* ``zenoh_config``: a :class:`BusConfig` peer *listening* on
+  ``tcp/127.0.0.1:<free_port>``; ``peer_config``: one *connecting* to it.
+  Both have multicast/gossip scouting off, so a test only ever talks to the
+  sessions it opened, and shared memory off, so tests leave nothing in
+  /dev/shm (one test in test_bus.py turns it on).
+* ``bus`` / ``peer_bus``: :class:`Bus` sessions opened on those configs and
+  closed after the test (``peer_bus`` is connected to ``bus``).
+* ``eventually(predicate)``: poll instead of sleeping blindly while
+  declarations propagate (~0.02-0.3 s).
+
+Typical use::
+
+    async def test_x(bus: Bus, peer_bus: Bus) -> None:
+        sub = peer_bus.subscribe("t/x")
+        pub = bus.publisher("t/x")
+        assert await pub.wait_matching()
+"""
+
+from __future__ import annotations
+
+import asyncio
+import socket
+import time
+from collections.abc import AsyncIterator, Callable
+
+import pytest
+
+from service.bus import Bus, BusConfig
+
+
+def free_tcp_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port: int = s.getsockname()[1]
+        return port
+
+
+async def eventually(
+    predicate: Callable[[], bool], *, timeout_s: float = 2.0, interval_s: float = 0.01
+) -> bool:
+    """True as soon as ``predicate()`` holds; False after ``timeout_s``."""
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        if time.monotonic() >= deadline:
+            return False
+        await asyncio.sleep(interval_s)
+    return True
+
+
+@pytest.fixture
+def free_port() -> int:
+    return free_tcp_port()
+
+
+@pytest.fixture
+def zenoh_config(free_port: int) -> BusConfig:
+    """A peer listening on ``tcp/127.0.0.1:<free_port>``; no scouting, no SHM."""
+    return BusConfig(listen=(f"tcp/127.0.0.1:{free_port}",), shared_memory=False)
+
+
+@pytest.fixture
+def peer_config(free_port: int) -> BusConfig:
+    """A peer connecting to ``zenoh_config``'s endpoint; no scouting, no SHM."""
+    return BusConfig(connect=(f"tcp/127.0.0.1:{free_port}",), shared_memory=False)
+
+
+@pytest.fixture
+async def bus(zenoh_config: BusConfig) -> AsyncIterator[Bus]:
+    async with Bus.open(zenoh_config) as b:
+        yield b
+
+
+@pytest.fixture
+async def peer_bus(bus: Bus, peer_config: BusConfig) -> AsyncIterator[Bus]:
+    """A second session, connected to ``bus``."""
+    async with Bus.open(peer_config) as b:
+        yield b

@@ -8,7 +8,8 @@ Every key starts with ``root`` = ``<prefix>/<robot>`` (default ``travmap/robot``
 | sensors/camera/color      | camera_color         | Image                        | pub/sub DROP  |
 | sensors/camera/depth      | camera_depth         | DepthImage                   | pub/sub DROP  |
 | sensors/camera/info       | camera_info          | CameraInfo                   | pub/sub       |
-| tf                        | tf                   | Transform                    | pub/sub       |
+| tf                        | tf                   | Transform (moving frames)    | pub/sub       |
+| tf_static                 | tf_static            | Transform (fixed mounts)     | pub/sub       |
 | map/traversability        | map_traversability   | GridMap                      | pub/sub BLOCK |
 | map/slope                 | map_slope            | GridMap                      | pub/sub BLOCK |
 | map/friction              | map_friction         | GridMap                      | pub/sub BLOCK |
@@ -100,6 +101,11 @@ class Keys:
     def tf(self) -> str:
         return f"{self.root}/tf"
 
+    @property
+    def tf_static(self) -> str:
+        """Fixed transforms (sensor mounts), as ROS's /tf_static: kept as the latest value."""
+        return f"{self.root}/tf_static"
+
     # map
     @property
     def map_traversability(self) -> str:
@@ -158,6 +164,7 @@ class Keys:
             "camera_depth",
             "camera_info",
             "tf",
+            "tf_static",
             "map_traversability",
             "map_slope",
             "map_friction",

@@ -2,7 +2,7 @@
 
 Tasks (all on one event loop; CPU work is a few milliseconds per message):
 
-* **poses**: ``tf`` -> :class:`service.poses.PoseBuffer`.
+* **poses**: ``tf`` and ``tf_static`` -> :class:`service.poses.PoseBuffer`.
 * **geometry**: every LiDAR scan -> pose lookup -> moments and slope refit of
   the touched cells -> fusion signalled. Never awaits perception.
 * **camera**: pairs colour and depth by stamp, keeps only the newest frame.
@@ -176,6 +176,7 @@ class Orchestrator:
         sv = self.cfg.service
         subs = {
             "tf": self.bus.subscribe(k.tf, maxsize=256),
+            "tf_static": self.bus.subscribe(k.tf_static, maxsize=16),
             "lidar": self.bus.subscribe(k.lidar, maxsize=sv.lidar_queue),
             "color": self.bus.subscribe(k.camera_color, maxsize=max(2, sv.camera_queue)),
             "depth": self.bus.subscribe(k.camera_depth, maxsize=max(2, sv.camera_queue)),
@@ -184,7 +185,8 @@ class Orchestrator:
         self._subs = subs
         self.bus.queryable(k.map_explain, self._explain)
         spawn = self._spawn
-        spawn(self._tf_loop(subs["tf"]), "tf")
+        spawn(self._tf_loop(subs["tf"], static=False), "tf")
+        spawn(self._tf_loop(subs["tf_static"], static=True), "tf-static")
         spawn(self._lidar_loop(subs["lidar"]), "geometry")
         spawn(self._camera_loop(subs["color"], "color"), "camera-color")
         spawn(self._camera_loop(subs["depth"], "depth"), "camera-depth")
@@ -228,14 +230,13 @@ class Orchestrator:
             return None
 
     # -- inputs -------------------------------------------------------------------
-    async def _tf_loop(self, sub: Any) -> None:
+    async def _tf_loop(self, sub: Any, *, static: bool) -> None:
         async for sample in sub:
             msg = self._decode(sample, Transform)
             if msg is None:
                 continue
             try:
-                # Convention: stamp 0 marks a static transform (extrinsics).
-                self.poses.add(msg.parent, msg.child, msg.stamp_ns, msg.matrix, static=msg.stamp_ns == 0)
+                self.poses.add(msg.parent, msg.child, msg.stamp_ns, msg.matrix, static=static)
             except ValueError as exc:
                 self.stats["bad_messages"] += 1
                 log.warning("skipping bad transform: %s", exc)

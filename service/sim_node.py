@@ -2,8 +2,8 @@
 
 One process plays the arena at ``rate`` times real time and publishes what a
 real robot would: ``sensors/lidar``, ``sensors/camera/{color,depth,info}``
-and ``tf`` (``map -> base_link`` at every sensor stamp, the static mounts
-with stamp 0). Beside it, honest about being simulated, it serves the
+``tf`` (``map -> base_link`` at every sensor stamp) and ``tf_static`` (the
+sensor mounts). Stamps are wall-clock ns at the start plus sim time. Beside it, honest about being simulated, it serves the
 perception a real deployment would reach over the network:
 
 * the VLM simulator: OpenAI-compatible Chat Completions over HTTP on
@@ -90,9 +90,10 @@ async def run_sim_node(
             SegmentationWorker(bus, keys, seg, name="sim-segmenter").start()
             pub = {
                 "tf": bus.publisher(keys.tf, congestion="block"),
+                "tf_static": bus.publisher(keys.tf_static, congestion="block"),
                 "lidar": bus.publisher(keys.lidar, congestion="block"),
-                "color": bus.publisher(keys.camera_color, congestion="block"),
-                "depth": bus.publisher(keys.camera_depth, congestion="block"),
+                "color": bus.publisher(keys.camera_color, congestion="drop"),
+                "depth": bus.publisher(keys.camera_depth, congestion="drop"),
                 "info": bus.publisher(keys.camera_info, congestion="block"),
                 "status": bus.publisher(sim_status_key(keys), congestion="block"),
             }
@@ -101,7 +102,9 @@ async def run_sim_node(
 
             def statics() -> None:
                 for child, T in ((FRAME_LIDAR, sim.T_base_l), (FRAME_CAMERA, sim.T_base_c)):
-                    pub["tf"].put(encode(Transform(stamp_ns=0, parent=FRAME_BASE, child=child, matrix=T)))
+                    pub["tf_static"].put(
+                        encode(Transform(stamp_ns=epoch_ns, parent=FRAME_BASE, child=child, matrix=T))
+                    )
 
             def status(done: bool, t: float) -> None:
                 msg = Health(
@@ -111,6 +114,8 @@ async def run_sim_node(
                 )
                 pub["status"].put(encode(msg))
 
+            # Stamps are wall-clock nanoseconds at the start plus sim time, as a robot's would be.
+            epoch_ns = time.time_ns()
             await asyncio.sleep(start_delay_s)  # let subscribers' declarations arrive
             if ready is not None:
                 ready.set()
@@ -124,7 +129,7 @@ async def run_sim_node(
                     await asyncio.sleep(delay)
                 elif delay < -0.1:
                     counts["late"] += 1
-                stamp = int(round(ev.t * 1e9))
+                stamp = epoch_ns + int(round(ev.t * 1e9))
                 pose = Transform(stamp_ns=stamp, parent=FRAME_MAP, child=FRAME_BASE, matrix=sim.pose_at(ev.t))
                 pub["tf"].put(encode(pose))
                 if isinstance(ev, LidarScan):

@@ -186,8 +186,7 @@ class TerrainMap:
             res = interpolate(L["trav"], L["trav_c"], measured, w, radius=r)
             rs = res.window.slices
             fill = res.interp_mask
-            # A weighted mean of values in [0, 100] is in [0, 100]; float32 rounding may not be.
-            L["trav"][rs][fill] = np.clip(res.values[fill], 0.0, 100.0)
+            L["trav"][rs][fill] = res.values[fill]
             L["trav_c"][rs][fill] = res.confidence[fill]
             L["interp"][rs] = fill
         return w

@@ -1,0 +1,581 @@
+"""``travmap monitor``: watch a running service — its map, counters and rates, live.
+
+The monitor is an ordinary subscriber: it listens to ``map/traversability``
+(decoded: size, known and interpolated cells, mean cost, lethal cells), to
+the other map topics (counted only, for their rates and bytes) and to the
+service's health report ``health/<node>`` (counters, and their rates between
+two reports). Every ``--interval`` seconds it prints one status line —
+redrawn in place on a terminal, one line per interval otherwise, a JSON
+object per line with ``--json``.
+
+``--once`` waits (up to ``--timeout``) for one traversability grid and one
+health report, prints them and exits: 0, or 1 with a message naming what
+never came. ``--png FILE`` also writes the current traversability map as a
+picture (north-up, unknown grey).
+
+Across a slow link mind that every map topic carries the whole grid each
+time the service publishes (5 MB for 1600 x 1600 cells): run the live
+monitor on the robot, or use ``--once`` from afar.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import json
+import math
+import os
+import shutil
+import signal
+import sys
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Final, TextIO
+
+import numpy as np
+import numpy.typing as npt
+
+from schemas.codec import decode
+from schemas.errors import SchemaError
+from schemas.messages import GridMap, Health
+from service.keys import Keys, validate_chunk
+from workers.grid import LETHAL, UNKNOWN
+
+if TYPE_CHECKING:
+    from service.bus import BusConfig, Sample, Subscription
+
+__all__ = [
+    "MapSummary",
+    "MonitorOptions",
+    "MonitorState",
+    "add_parser",
+    "counter_rates",
+    "format_status",
+    "main",
+    "render_traversability",
+    "run_monitor",
+    "summarize_traversability",
+]
+
+#: Health counters shown with their rates (the orchestrator's names).
+RATE_COUNTERS: Final = ("scans", "frames_camera", "frames_segmented", "vlm_requests")
+#: Short names for the status line.
+_SHORT: Final = {
+    "scans": "scans",
+    "frames_camera": "cam",
+    "frames_segmented": "seg",
+    "vlm_requests": "vlm",
+}
+#: The map topics under the robot's root, in the order shown.
+MAP_TOPICS: Final = ("map/traversability", "map/slope", "map/friction", "map/confidence")
+
+EXIT_OK: Final = 0
+EXIT_FAILURE: Final = 1
+EXIT_USAGE: Final = 2
+
+
+# --- what the monitor computes (pure) -------------------------------------------------
+
+
+@dataclass(frozen=True, kw_only=True, slots=True)
+class MapSummary:
+    """What one traversability grid holds.
+
+    known: cells with a value 0..100 (measured or interpolated).
+    interpolated: known cells filled by interpolation (eqs. 16-18).
+    lethal: cells at ``LETHAL`` (100).
+    mean_cost: mean occupancy (0 free .. 100 lethal) over the known cells;
+    None when none is known. resolution: metres per cell. Percentages
+    (``known_pct``, ``interpolated_pct``) are of all cells of the grid, so
+    measured cells are ``known_pct - interpolated_pct``.
+    """
+
+    width: int
+    height: int
+    resolution: float
+    frame: str
+    seq: int
+    stamp_ns: int
+    known: int
+    interpolated: int
+    lethal: int
+    mean_cost: float | None
+
+    @property
+    def cells(self) -> int:
+        return self.width * self.height
+
+    @property
+    def known_pct(self) -> float:
+        return 100.0 * self.known / self.cells if self.cells else 0.0
+
+    @property
+    def interpolated_pct(self) -> float:
+        return 100.0 * self.interpolated / self.cells if self.cells else 0.0
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d.update(
+            cells=self.cells,
+            known_pct=round(self.known_pct, 3),
+            interpolated_pct=round(self.interpolated_pct, 3),
+        )
+        return d
+
+
+def _occupancy(grid: GridMap) -> npt.NDArray[np.int8]:
+    occ = grid.layers.get("occupancy")
+    if occ is None or grid.kinds.get("occupancy") != "occupancy":
+        msg = f"traversability grid has no 'occupancy' layer (layers: {sorted(grid.layers)})"
+        raise ValueError(msg)
+    return occ.astype(np.int8, copy=False)
+
+
+def summarize_traversability(grid: GridMap) -> MapSummary:
+    """Count what a ``map/traversability`` grid holds (see :class:`MapSummary`).
+
+    Needs the ``occupancy`` layer (kind ``occupancy``); the ``interpolated``
+    mask is optional (absent: nothing was interpolated). Raises ValueError
+    without an occupancy layer.
+    """
+    occ = _occupancy(grid)
+    known = occ != UNKNOWN
+    n_known = int(np.count_nonzero(known))
+    interp = grid.layers.get("interpolated")
+    n_interp = 0
+    if interp is not None and grid.kinds.get("interpolated") == "mask":
+        n_interp = int(np.count_nonzero(interp & known))
+    spec = grid.spec
+    return MapSummary(
+        width=spec.width,
+        height=spec.height,
+        resolution=spec.resolution,
+        frame=spec.frame,
+        seq=grid.seq,
+        stamp_ns=grid.stamp_ns,
+        known=n_known,
+        interpolated=n_interp,
+        lethal=int(np.count_nonzero(occ >= LETHAL)),
+        # int64 sum: an int8 sum of a 1600 x 1600 grid would overflow.
+        mean_cost=float(occ[known].sum(dtype=np.int64)) / n_known if n_known else None,
+    )
+
+
+def counter_rates(
+    prev: Health | None, cur: Health, names: tuple[str, ...] = RATE_COUNTERS
+) -> dict[str, float | None]:
+    """Per-second rates of ``names`` between two health reports of one node.
+
+    Time is the reports' own ``stamp_ns``. None where a rate cannot be told:
+    no previous report, no time between them, a counter missing, or a counter
+    that went down (the service restarted).
+    """
+    out: dict[str, float | None] = dict.fromkeys(names)
+    if prev is None or prev.node != cur.node:
+        return out
+    dt = (cur.stamp_ns - prev.stamp_ns) * 1e-9
+    if dt <= 0:
+        return out
+    for name in names:
+        a, b = prev.counters.get(name), cur.counters.get(name)
+        if a is not None and b is not None and b >= a:
+            out[name] = (b - a) / dt
+    return out
+
+
+def _finite(v: float | None) -> float | None:
+    """JSON has no NaN: unknown gauges become null."""
+    return v if v is None or math.isfinite(v) else None
+
+
+@dataclass
+class _Topic:
+    received: int = 0
+    bytes: int = 0
+    # at the previous tick, for rates
+    mark_received: int = 0
+    mark_bytes: int = 0
+
+
+@dataclass
+class MonitorState:
+    """What the monitor has seen so far; fed by the subscriptions, read once per tick.
+
+    ``clock``: seconds, monotonic (ages and rates of what arrives here).
+    """
+
+    keys: Keys
+    node: str = "travmap"
+    clock: Callable[[], float] = time.monotonic
+    grid: GridMap | None = None
+    summary: MapSummary | None = None
+    grid_recv_s: float | None = None
+    health: Health | None = None
+    prev_health: Health | None = None
+    health_recv_s: float | None = None
+    missed_grids: int = 0  # gaps in the traversability grids' seq
+    bad: int = 0  # messages the monitor could not read
+    topics: dict[str, _Topic] = field(default_factory=dict)
+    changed: asyncio.Event = field(default_factory=asyncio.Event)
+    _mark_s: float | None = None
+
+    def __post_init__(self) -> None:
+        validate_chunk("node name", self.node)
+        for t in MAP_TOPICS:
+            self.topics.setdefault(t, _Topic())
+        self._mark_s = self.clock()
+
+    def on_sample(self, topic: str, sample: Sample) -> None:
+        """A sample on ``topic`` (one of :data:`MAP_TOPICS`, or ``"health"``)."""
+        if topic != "health":
+            stats = self.topics.setdefault(topic, _Topic())
+            stats.received += 1
+            stats.bytes += len(sample.payload)
+        try:
+            if topic == "health":
+                self._on_health(decode(sample.payload, Health))
+            elif topic == "map/traversability":
+                self._on_grid(decode(sample.payload, GridMap))
+        except (SchemaError, ValueError):
+            self.bad += 1  # counted and shown; the last good state stays
+            return
+        self.changed.set()
+
+    def _on_grid(self, grid: GridMap) -> None:
+        summary = summarize_traversability(grid)  # ValueError: not a traversability grid
+        if self.grid is not None and grid.seq > self.grid.seq + 1:
+            self.missed_grids += grid.seq - self.grid.seq - 1
+        self.grid, self.summary, self.grid_recv_s = grid, summary, self.clock()
+
+    def _on_health(self, health: Health) -> None:
+        if self.health is not None and health.stamp_ns <= self.health.stamp_ns:
+            return  # a duplicate or a late one: rates need increasing stamps
+        self.prev_health, self.health, self.health_recv_s = self.health, health, self.clock()
+
+    @property
+    def complete(self) -> bool:
+        """Both a traversability grid and a health report have arrived."""
+        return self.summary is not None and self.health is not None
+
+    def tick(self) -> dict[str, Any]:
+        """The status now, as JSON-ready data; starts the next window for topic rates."""
+        now = self.clock()
+        dt = now - self._mark_s if self._mark_s is not None else 0.0
+        topics: dict[str, Any] = {}
+        for name, t in self.topics.items():
+            topics[name] = {
+                "received": t.received,
+                "hz": (t.received - t.mark_received) / dt if dt > 0 else None,
+                "bytes_per_s": (t.bytes - t.mark_bytes) / dt if dt > 0 else None,
+            }
+            t.mark_received, t.mark_bytes = t.received, t.bytes
+        self._mark_s = now
+        snap: dict[str, Any] = {
+            "key": self.keys.root,
+            "map": None,
+            "health": None,
+            "drops": {"service_bus": None, "missed_grids": self.missed_grids},
+            "bad_messages": {"service": None, "monitor": self.bad},
+            "topics": topics,
+        }
+        if self.summary is not None and self.grid_recv_s is not None:
+            snap["map"] = self.summary.to_dict() | {"age_s": round(now - self.grid_recv_s, 3)}
+        h = self.health
+        if h is not None and self.health_recv_s is not None:
+            c = h.counters
+            snap["health"] = {
+                "node": h.node,
+                "status": h.status,
+                "age_s": round(now - self.health_recv_s, 3),
+                "counters": dict(c),
+                "rates": counter_rates(self.prev_health, h),
+                "gauges": {k: _finite(v) for k, v in h.gauges.items()},
+            }
+            # The service's bus subscriptions count what they dropped as "<key>:dropped".
+            snap["drops"]["service_bus"] = sum(v for k, v in c.items() if k.endswith(":dropped"))
+            snap["bad_messages"]["service"] = c.get("bad_messages")
+        return snap
+
+
+def _num(v: float | None, fmt: str = ".1f") -> str:
+    return "-" if v is None else format(v, fmt)
+
+
+def _bytes(n: float | None) -> str:
+    if n is None:
+        return "-"
+    for unit, scale in (("MB", 1e6), ("kB", 1e3)):
+        if n >= scale:
+            return f"{n / scale:.1f} {unit}"
+    return f"{n:.0f} B"
+
+
+def format_status(snap: Mapping[str, Any]) -> str:
+    """One line for a :meth:`MonitorState.tick` snapshot."""
+    parts: list[str] = [str(snap["key"])]
+    m = snap.get("map")
+    if m is None:
+        parts.append("map: waiting")
+    else:
+        parts.append(
+            f"map {m['width']}x{m['height']}@{m['resolution']:g}m"
+            f" known {m['known_pct']:.1f}% interp {m['interpolated_pct']:.1f}%"
+            f" cost {_num(m['mean_cost'])} lethal {m['lethal']}"
+            f" seq {m['seq']} ({m['age_s']:.1f}s ago)"
+        )
+    h = snap.get("health")
+    if h is None:
+        parts.append("health: waiting")
+    else:
+        counters, rates = h["counters"], h["rates"]
+        shown = []
+        for name in RATE_COUNTERS:
+            if name in counters:
+                rate = rates.get(name)
+                shown.append(
+                    f"{_SHORT[name]} {counters[name]}"
+                    + (f" {rate:.1f}/s" if rate is not None else "")
+                )
+        status = "" if h["status"] == "ok" else f"[{h['status'].upper()}] "
+        parts.append(status + "  ".join(shown))
+        drops, bad = snap["drops"], snap["bad_messages"]
+        parts.append(
+            f"drops {drops['service_bus']} bad {bad['service']}"
+            f" no_pose {counters.get('no_pose', '-')} err {counters.get('errors', '-')}"
+        )
+    topics = snap.get("topics", {})
+    hz = topics.get("map/traversability", {}).get("hz")
+    rx = [t.get("bytes_per_s") for t in topics.values()]
+    total = sum(r for r in rx if r is not None) if any(r is not None for r in rx) else None
+    monitor = f"grids {_num(hz)} Hz, rx {_bytes(total)}/s"
+    if snap["drops"]["missed_grids"] or snap["bad_messages"]["monitor"]:
+        missed, unreadable = snap["drops"]["missed_grids"], snap["bad_messages"]["monitor"]
+        monitor += f", missed {missed}, unreadable {unreadable}"
+    parts.append(monitor)
+    return " | ".join(parts)
+
+
+def render_traversability(grid: GridMap, *, max_side_px: int = 800) -> npt.NDArray[np.uint8]:
+    """The grid's O_trav as an RGB picture with a title and a colour bar, north-up, unknown grey."""
+    from service.render import colorize, label, legend, stack
+
+    occ = _occupancy(grid)
+    values = np.where(occ == UNKNOWN, np.nan, occ.astype(np.float64))
+    h, w = occ.shape
+    scale = max(1, min(4, max_side_px // max(h, w, 1)))
+    title = f"O_trav {w}x{h} @ {grid.spec.resolution:g} m  seq {grid.seq}"
+    return stack(
+        [label(colorize(values, 0.0, 100.0), title, scale=scale), legend(0.0, 100.0, "cost")]
+    )
+
+
+def _write_png(path: Path, grid: GridMap) -> None:
+    from service.render import write_png
+
+    # Write beside and rename, so a viewer never reads half a file.
+    tmp = path.with_name(f".{path.stem}.tmp.png")
+    write_png(tmp, render_traversability(grid))
+    os.replace(tmp, path)
+
+
+# --- the command --------------------------------------------------------------------
+
+
+@dataclass(frozen=True, kw_only=True, slots=True)
+class MonitorOptions:
+    """node: whose health to read. timeout_s: ``once`` gives up after it, s.
+    interval_s: seconds between status lines. png: also write the map there."""
+
+    node: str = "travmap"
+    once: bool = False
+    timeout_s: float = 10.0
+    as_json: bool = False
+    png: Path | None = None
+    interval_s: float = 1.0
+
+    def __post_init__(self) -> None:
+        validate_chunk("node name", self.node)
+        for name in ("timeout_s", "interval_s"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+                msg = f"MonitorOptions.{name} must be > 0 seconds, got {v!r}"
+                raise ValueError(msg)
+
+
+async def _feed(state: MonitorState, topic: str, sub: Subscription) -> None:
+    async for sample in sub:
+        state.on_sample(topic, sample)
+
+
+async def run_monitor(
+    config: BusConfig,
+    keys: Keys,
+    options: MonitorOptions,
+    *,
+    out: TextIO | None = None,
+    err: TextIO | None = None,
+    stop: asyncio.Event | None = None,
+) -> int:
+    """Watch ``keys``' service on the network ``config``: until ``stop`` (live), or one report.
+
+    Returns the exit status: 0, or 1 when ``once`` timed out or the bus
+    could not open (the message goes to ``err``).
+    """
+    from service.bus import Bus, BusError
+
+    out = sys.stdout if out is None else out
+    err = sys.stderr if err is None else err
+    stop = asyncio.Event() if stop is None else stop
+    state = MonitorState(keys=keys, node=options.node)
+    tasks: list[asyncio.Task[None]] = []
+    try:
+        async with Bus.open(config) as bus:
+            health_key = keys.health(options.node)
+            subs = {"health": bus.subscribe(health_key, maxsize=4)}
+            # Only the newest grid matters; --once reads nothing but the traversability grid.
+            for topic in MAP_TOPICS[:1] if options.once else MAP_TOPICS:
+                subs[topic] = bus.subscribe(f"{keys.root}/{topic}", maxsize=1)
+            tasks = [asyncio.create_task(_feed(state, t, s)) for t, s in subs.items()]
+            try:
+                if options.once:
+                    return await _once(state, options, out, err)
+                await _live(state, options, out, stop)
+                return EXIT_OK
+            finally:
+                for t in tasks:
+                    t.cancel()
+                await asyncio.gather(*tasks, return_exceptions=True)
+    except BusError as exc:
+        print(f"travmap monitor: {exc}", file=err)
+        return EXIT_FAILURE
+
+
+async def _once(state: MonitorState, options: MonitorOptions, out: TextIO, err: TextIO) -> int:
+    keys = state.keys
+    deadline = time.monotonic() + options.timeout_s
+    while not state.complete:
+        state.changed.clear()
+        left = deadline - time.monotonic()
+        if left <= 0:
+            break
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(state.changed.wait(), left)
+    if not state.complete:
+        missing = []
+        if state.summary is None:
+            missing.append(f"no traversability grid on {keys.map_traversability}")
+        if state.health is None:
+            missing.append(f"no health report on {keys.health(state.node)}")
+        print(
+            f"travmap monitor: {' and '.join(missing)} within {options.timeout_s:g} s "
+            "(is travmap serve running and reachable? see --zenoh-connect)",
+            file=err,
+        )
+        return EXIT_FAILURE
+    snap = state.tick()
+    out.write((json.dumps(snap) if options.as_json else format_status(snap)) + "\n")
+    out.flush()
+    if options.png is not None and state.grid is not None:
+        _write_png(options.png, state.grid)
+    return EXIT_OK
+
+
+async def _live(
+    state: MonitorState, options: MonitorOptions, out: TextIO, stop: asyncio.Event
+) -> None:
+    redraw = not options.as_json and out.isatty()
+    written_seq: int | None = None
+    try:
+        while not stop.is_set():
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(stop.wait(), options.interval_s)
+            snap = state.tick()
+            if options.as_json:
+                out.write(json.dumps(snap) + "\n")
+            elif redraw:
+                width = shutil.get_terminal_size().columns
+                # Clear the line and rewrite it; cut to the width so it never wraps.
+                out.write("\r\x1b[2K" + format_status(snap)[: max(width - 1, 20)])
+            else:
+                out.write(format_status(snap) + "\n")
+            out.flush()
+            grid = state.grid
+            if options.png is not None and grid is not None and grid.seq != written_seq:
+                _write_png(options.png, grid)
+                written_seq = grid.seq
+    finally:
+        if redraw:
+            out.write("\n")
+            out.flush()
+
+
+def add_parser(sub: Any) -> argparse.ArgumentParser:
+    from service.serve import add_common_bus_arguments
+
+    p: argparse.ArgumentParser = sub.add_parser(
+        "monitor",
+        help="watch a running service: maps, health, counters (live)",
+        description=(
+            "Subscribe to travmap/<robot>/map/* and the service's health report and print a "
+            "status line every second: map size, known and interpolated cells, mean cost, "
+            "lethal cells, scan/frame/VLM counters with rates, drops and bad messages. "
+            "Without --zenoh-* options it dials the local router (tcp/127.0.0.1:7447)."
+        ),
+    )
+    p.add_argument(
+        "--once", action="store_true", help="wait for one grid and one health report, print, exit"
+    )
+    p.add_argument(
+        "--json", action="store_true", help="print JSON objects (one per line) instead of text"
+    )
+    p.add_argument(
+        "--timeout",
+        type=float,
+        default=10.0,
+        metavar="S",
+        help="--once gives up after S seconds (default 10)",
+    )
+    p.add_argument(
+        "--interval", type=float, default=1.0, metavar="S", help="seconds between lines (default 1)"
+    )
+    p.add_argument(
+        "--png", type=Path, metavar="FILE", help="also write the traversability map as a PNG"
+    )
+    p.add_argument(
+        "--node", default="travmap", help="whose health to read: health/<node> (default travmap)"
+    )
+    add_common_bus_arguments(p)
+    p.set_defaults(func=main)
+    return p
+
+
+def main(args: argparse.Namespace) -> int:
+    from service.router_cmd import operator_bus_config
+
+    try:
+        keys = Keys(robot=args.robot or "robot")
+        options = MonitorOptions(
+            node=args.node,
+            once=args.once,
+            timeout_s=args.timeout,
+            as_json=args.json,
+            png=args.png,
+            interval_s=args.interval,
+        )
+        config = operator_bus_config(args)
+    except (TypeError, ValueError) as exc:
+        print(f"travmap monitor: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+
+    async def _run() -> int:
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
+                loop.add_signal_handler(sig, stop.set)
+        return await run_monitor(config, keys, options, stop=stop)
+
+    return asyncio.run(_run())

@@ -1,0 +1,139 @@
+"""deploy/: every file loads with the loader that will read it in the field."""
+
+from __future__ import annotations
+
+import configparser
+import json
+import re
+import shlex
+from pathlib import Path
+from typing import Any
+
+import pytest
+import zenoh
+from ruamel.yaml import YAML  # a dependency of rosbags, so always installed
+
+from service import cli
+from service.config import load_config
+from service.keys import Keys
+
+DEPLOY = Path(__file__).resolve().parents[1] / "deploy"
+ROUTER = DEPLOY / "zenoh" / "router.json5"
+_EXAMPLE = re.compile(r"^\s*// BEGIN EXAMPLE (\w+)\n(.*?)^\s*// END EXAMPLE \1\n", re.S | re.M)
+
+
+# --- ServiceConfig files ----------------------------------------------------------------
+
+
+def test_edge_and_cloud_configs_load_and_describe_the_split() -> None:
+    edge = load_config(DEPLOY / "edge.toml", environ={})
+    cloud = load_config(DEPLOY / "cloud.toml", environ={})
+    for cfg in (edge, cloud):  # both are clients of the router on their own host
+        assert cfg.bus.mode == "client"
+        assert cfg.bus.connect == ("tcp/127.0.0.1:7447",)
+        assert cfg.bus.multicast_scouting is False
+    assert edge.bus.robot == cloud.bus.robot  # the same keys on both sides
+    assert edge.service.mode == "improved"
+    assert not edge.vlm.base_url.startswith("http://127.0.0.1")  # the VLM is on the GPU box
+    assert cloud.vlm.base_url.startswith("http://127.0.0.1:8000/")  # ... which hosts it
+    assert edge.vlm.model == cloud.vlm.model
+
+
+def test_env_overrides_still_apply_on_top_of_the_edge_config() -> None:
+    env = {"TRAVMAP_VLM__BASE_URL": "http://10.0.0.5:8000/v1"}
+    assert (
+        load_config(DEPLOY / "edge.toml", environ=env).vlm.base_url == env["TRAVMAP_VLM__BASE_URL"]
+    )
+
+
+# --- the router config ------------------------------------------------------------------
+
+
+def _get(cfg: zenoh.Config, key: str) -> Any:
+    return json.loads(cfg.get_json(key))
+
+
+def test_router_json5_loads_in_zenoh() -> None:
+    cfg = zenoh.Config.from_file(str(ROUTER))
+    assert _get(cfg, "mode") == "router"
+    assert _get(cfg, "listen/endpoints") == ["tcp/[::]:7447"]
+    assert _get(cfg, "scouting/multicast/enabled") is False
+    # The examples are commented out: no TLS, no ACL in the active config.
+    assert _get(cfg, "transport/link/tls/enable_mtls") is None
+    assert _get(cfg, "access_control/enabled") is False
+
+
+def test_router_json5_examples_are_valid_zenoh_config_when_uncommented() -> None:
+    text = ROUTER.read_text()
+    examples = {m.group(1) for m in _EXAMPLE.finditer(text)}
+    assert examples == {"tls", "access_control"}
+
+    def uncomment(m: re.Match[str]) -> str:
+        return re.sub(r"^(\s*)// ?", r"\1", m.group(2), flags=re.M)
+
+    # Zenoh rejects unknown keys and message kinds, so a misspelt example fails here.
+    cfg = zenoh.Config.from_json5(_EXAMPLE.sub(uncomment, text))
+    tls = _get(cfg, "transport/link/tls")
+    assert tls["enable_mtls"] is True
+    for name in ("root_ca_certificate", "listen_certificate", "listen_private_key"):
+        assert tls[name], name
+    acl = _get(cfg, "access_control")
+    assert acl["enabled"] is True
+    assert acl["default_permission"] == "deny"
+    [rule] = acl["rules"]
+    assert rule["key_exprs"] == ["travmap/**"]
+    assert {s["id"] for s in acl["subjects"]} == set(acl["policies"][0]["subjects"])
+
+
+# --- Nav2 -------------------------------------------------------------------------------
+
+
+def test_nav2_costmap_is_a_graded_static_layer() -> None:
+    doc = YAML(typ="safe").load((DEPLOY / "nav2" / "traversability_costmap.yaml").read_text())
+    params = doc["global_costmap"]["global_costmap"]["ros__parameters"]
+    # Nav2 reads these from the costmap node, not from under the layer's name.
+    assert params["trinary_costmap"] is False
+    assert params["lethal_cost_threshold"] == 100
+    assert params["track_unknown_space"] is True
+    layers = {name: params[name] for name in params["plugins"]}
+    [static] = [v for v in layers.values() if v["plugin"] == "nav2_costmap_2d::StaticLayer"]
+    assert "trinary_costmap" not in static  # would be ignored there
+    assert static["map_subscribe_transient_local"] is True
+    assert static["subscribe_to_updates"] is True
+    assert static["map_topic"].startswith("/travmap/")
+
+
+# --- systemd ----------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("unit", "command"), [("travmap-router.service", "router"), ("travmap-serve.service", "serve")]
+)
+def test_systemd_units_stop_cleanly_and_run_a_real_command(unit: str, command: str) -> None:
+    parser = configparser.ConfigParser(interpolation=None, strict=True)
+    parser.optionxform = str  # type: ignore[assignment,method-assign]  # keys are case-sensitive
+    parser.read_string((DEPLOY / "systemd" / unit).read_text())
+    svc = parser["Service"]
+    assert svc["Restart"] == "on-failure"
+    assert svc["KillSignal"] == "SIGINT"
+    assert svc["TimeoutStopSec"] == "5"
+    assert parser["Install"]["WantedBy"] == "multi-user.target"
+    argv = shlex.split(svc["ExecStart"])
+    assert argv[0].endswith("/bin/travmap")
+    # $ROUTER_ARGS (from the EnvironmentFile) expands to nothing when unset.
+    words = [a for a in argv[1:] if not a.startswith("$")]
+    args = cli.build_parser(cli._command_module(words)).parse_args(words)  # as `travmap` does
+    assert args.command == command
+    assert callable(args.func)
+
+
+# --- the README ---------------------------------------------------------------------------
+
+
+def test_readme_names_only_keys_that_exist() -> None:
+    text = (DEPLOY / "README.md").read_text()
+    keys = Keys()
+    known = set(keys.all_keys().values()) | {keys.workers, keys.health("travmap")}
+    named = set(re.findall(r"`(travmap/robot/[^`\s(]+)`", text))
+    assert keys.perception_segment in named  # the big one crossing the link
+    assert named <= known, named - known

@@ -497,3 +497,25 @@ def test_tum_rgbd_frame_projects() -> None:
     )
     fast = project_masks(mask, [0.8], depth, intr, np.eye(4), spec, FrictionParams(pixel_stride=2))
     assert as_dict(fast) == as_dict(ref)
+
+
+@pytest.mark.parametrize("project", IMPLS, ids=IMPL_IDS)
+def test_points_off_the_mapped_surface_are_dropped(project: Project) -> None:
+    # The LiDAR says cells j >= 7 have their surface 0.5 m up (a box top) and
+    # knows nothing of row 0: ground pixels (z = 0) there are not on it.
+    surface = np.zeros(SPEC.shape, np.float32)
+    surface[:, 7:] = 0.5
+    surface[0, :] = np.nan
+    masks = np.ones((1, 100, 100), bool)
+    obs = project(masks, np.array([0.9]), flat_depth(), DOWN, down_pose(), SPEC, surface_z=surface)
+    got = as_dict(obs)
+    assert all(j < 7 or i == 0 for i, j in got)
+    assert (0, 9) in got  # unknown surface: kept
+    assert (5, 3) in got
+    assert len(got) == 10 * 7 + 3
+    # Within the tolerance the surface check changes nothing.
+    near = np.full(SPEC.shape, 0.15, np.float32)
+    obs2 = project(masks, np.array([0.9]), flat_depth(), DOWN, down_pose(), SPEC, surface_z=near)
+    assert len(as_dict(obs2)) == 100
+    with pytest.raises(ValueError, match="surface_z must have the grid's shape"):
+        project(masks, np.array([0.9]), flat_depth(), DOWN, down_pose(), SPEC, surface_z=near[:5])

@@ -67,6 +67,12 @@ class FrictionParams:
     pixel_stride: project every n-th pixel along u and v (1 = all pixels).
     min_pixels: a cell needs at least this many pixels of its winning
         material in one frame to be observed.
+    surface_tol: when a surface height per cell is given (the LiDAR map), a
+        projected point more than this far above or below it is not on the
+        drivable surface of that cell (a ramp's side wall, a post) and is
+        dropped, metres. Beyond the paper: without it, the many pixels of a
+        vertical face seen from the side paint its material onto the ground
+        cell beside it.
     """
 
     mu_max: float = 1.5
@@ -74,6 +80,7 @@ class FrictionParams:
     conf_eps: float = 0.02
     pixel_stride: int = 1
     min_pixels: int = 1
+    surface_tol: float = 0.1
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.mu_max) and self.mu_max > 0):
@@ -84,6 +91,9 @@ class FrictionParams:
             raise ValueError(msg)
         if not (0 < self.conf_eps < 0.5):
             msg = f"FrictionParams.conf_eps must be in (0, 0.5), got {self.conf_eps!r}"
+            raise ValueError(msg)
+        if not (math.isfinite(self.surface_tol) and self.surface_tol > 0):
+            msg = f"FrictionParams.surface_tol must be finite and > 0 m, got {self.surface_tol!r}"
             raise ValueError(msg)
         for name in ("pixel_stride", "min_pixels"):
             v = getattr(self, name)
@@ -381,6 +391,18 @@ def _check_pose(T_w_c: npt.ArrayLike) -> npt.NDArray[np.float64]:
     return T
 
 
+def _check_surface(
+    surface_z: npt.NDArray[np.floating[Any]] | None, spec: GridSpec
+) -> npt.NDArray[np.floating[Any]] | None:
+    if surface_z is None:
+        return None
+    a = np.asarray(surface_z)
+    if a.shape != spec.shape:
+        msg = f"surface_z must have the grid's shape {spec.shape}, got {a.shape}"
+        raise ValueError(msg)
+    return a
+
+
 def _check_masks(
     masks: npt.ArrayLike, confidences: npt.ArrayLike, shape: tuple[int, ...]
 ) -> tuple[npt.NDArray[np.bool_], npt.NDArray[np.float64]]:
@@ -435,11 +457,14 @@ def project_masks_reference(  # noqa: PLR0917 - the positional contract of docs/
     T_w_c: npt.ArrayLike,
     spec: GridSpec,
     params: FrictionParams = FrictionParams(),
+    *,
+    surface_z: npt.NDArray[np.floating[Any]] | None = None,
 ) -> FrictionObservation:
     """Slow, obvious :func:`project_masks`: float64, per-pixel winner, a Counter per cell."""
     T = _check_pose(T_w_c)
     d = _check_depth(depth, intrinsics)
     m, conf = _check_masks(masks, confidences, d.shape)
+    surf = _check_surface(surface_z, spec)
     n_masks = m.shape[0]
     pts_c, rows, cols = backproject(
         d, intrinsics, d_max=params.d_max, pixel_stride=params.pixel_stride
@@ -451,6 +476,8 @@ def project_masks_reference(  # noqa: PLR0917 - the positional contract of docs/
         i, j = int(ci[n]), int(cj[n])
         if not (0 <= i < spec.height and 0 <= j < spec.width):
             continue
+        if surf is not None and abs(pts_w[n, 2] - surf[i, j]) > params.surface_tol:
+            continue  # NaN (no surface known) compares False: kept
         best = -1
         for k in range(n_masks):
             if m[k, rows[n], cols[n]] and (best < 0 or conf[k] > conf[best]):
@@ -517,6 +544,11 @@ def _count_pixels_py(  # noqa: PLR0917 - numba calls it positionally
     hh: int,
     ww: int,
     counts: npt.NDArray[np.int32],
+    rz_u: npt.NDArray[np.float64],
+    rz_v: npt.NDArray[np.float64],
+    cam_z: float,
+    surf: npt.NDArray[np.float32],
+    tol: float,
 ) -> None:
     """One pass over the pixels: winning mask, cell in the box, count (K, hh*ww).
 
@@ -544,7 +576,12 @@ def _count_pixels_py(  # noqa: PLR0917 - numba calls it positionally
             fi = ai + z * (ri_u[u] + ci)
             if not (fi >= 0.0 and fi < hh):
                 continue
-            counts[lab, int(fi) * ww + int(fj)] += 1
+            cell = int(fi) * ww + int(fj)
+            if tol > 0.0:
+                dz = cam_z + z * (rz_u[u] + rz_v[v]) - surf[cell]
+                if dz > tol or dz < -tol:  # NaN surface: both False, kept
+                    continue
+            counts[lab, cell] += 1
 
 
 _count_pixels = cast(
@@ -561,13 +598,17 @@ def project_masks(  # noqa: PLR0917 - the positional contract of docs/DESIGN.md
     T_w_c: npt.ArrayLike,
     spec: GridSpec,
     params: FrictionParams = FrictionParams(),
+    *,
+    surface_z: npt.NDArray[np.floating[Any]] | None = None,
 ) -> FrictionObservation:
     """Project a frame's material masks into grid cells (eqs. 4-6), one observation per cell.
 
     masks: (K, H, W) bool, one per material prompt. confidences: (K,) in [0, 1].
     depth: (H, W) float metres along the optical axis; 0 / NaN = no return.
     intrinsics: of the depth image. T_w_c: (4, 4) camera optical frame -> world.
-    spec: the grid; points outside it are dropped.
+    spec: the grid; points outside it are dropped. surface_z: optional (H, W)
+    height of each cell's drivable surface, metres (NaN = unknown); points
+    farther than ``params.surface_tol`` from it are dropped.
 
     Pixels with ``0 < z < d_max`` are projected. Where masks overlap, the
     higher-confidence mask wins the pixel (ties: the lower index). In each
@@ -584,6 +625,7 @@ def project_masks(  # noqa: PLR0917 - the positional contract of docs/DESIGN.md
     T = _check_pose(T_w_c)
     d = _check_depth(depth, intrinsics)
     m, conf = _check_masks(masks, confidences, d.shape)
+    surf = _check_surface(surface_z, spec)
     n_masks = m.shape[0]
     if n_masks == 0:
         return FrictionObservation.empty(0)
@@ -614,6 +656,12 @@ def project_masks(  # noqa: PLR0917 - the positional contract of docs/DESIGN.md
     hh, ww = box.shape
     ncell = hh * ww
     counts = np.zeros((n_masks, ncell), dtype=np.int32)
+    if surf is None:
+        box_surf = np.zeros(1, dtype=np.float32)
+        tol = 0.0
+    else:
+        box_surf = np.ascontiguousarray(surf[box.slices], dtype=np.float32).ravel()
+        tol = params.surface_tol
     _count_pixels(
         m,
         by_conf.astype(np.int64),
@@ -629,6 +677,11 @@ def project_masks(  # noqa: PLR0917 - the positional contract of docs/DESIGN.md
         hh,
         ww,
         counts,
+        R[2, 0] * rx,
+        R[2, 1] * ry + R[2, 2],
+        float(T[2, 3]),
+        box_surf,
+        tol,
     )
 
     # Most pixels wins; scanning the masks by descending confidence and

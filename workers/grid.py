@@ -128,7 +128,8 @@ class TiledGrid:
     The map starts empty and, as data arrives (``ensure``), grows its bounding
     box in whole tiles of ``tile_cells`` x ``tile_cells`` cells, so memory
     follows the area seen. It never grows past ``max_extent_m`` on either
-    axis: points beyond are the caller's to drop (``ensure`` reports it).
+    axis (which must hold at least one tile): points beyond the resulting
+    ``spec`` are the caller's to drop (``accumulate_moments`` does).
     The origin stays on the ``resolution`` lattice anchored at world (0, 0),
     so cells keep their identity when the map grows.
 
@@ -154,6 +155,13 @@ class TiledGrid:
             raise ValueError(msg)
         if not self.max_extent_m > 0:
             msg = f"TiledGrid.max_extent_m must be > 0, got {self.max_extent_m!r}"
+            raise ValueError(msg)
+        if self.max_extent_m + 1e-9 < self.tile_m:
+            # Growth is by whole tiles: a cap below one tile could not hold.
+            msg = (
+                f"TiledGrid.max_extent_m ({self.max_extent_m} m) is smaller than one tile "
+                f"(tile_cells {self.tile_cells} x resolution {self.resolution} = {self.tile_m} m)"
+            )
             raise ValueError(msg)
 
     @property
@@ -189,6 +197,9 @@ class TiledGrid:
         (0, 0 when the origin did not move). The extent is capped at
         ``max_extent_m``; the box is clipped to the cap around what exists.
         """
+        if not all(math.isfinite(v) for v in (*xy_min, *xy_max)):
+            msg = f"TiledGrid.ensure needs a finite box, got min={xy_min}, max={xy_max}"
+            raise ValueError(msg)
         t = self.tile_m
         ti0 = math.floor(xy_min[1] / t)
         ti1 = math.floor(xy_max[1] / t) + 1

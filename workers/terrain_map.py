@@ -10,7 +10,7 @@ stamps in seconds.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -27,6 +27,7 @@ from workers.friction import (
 from workers.geometry import SlopeParams, accumulate_moments, fit_slope
 from workers.grid import TiledGrid, Window
 from workers.interpolation import interpolate
+from workers.vertical import VerticalFilter, VerticalParams
 from workers.traversability import (
     CellExplanation,
     TravParams,
@@ -43,9 +44,11 @@ class MapParams:
     tile_cells: int = 64
     max_extent_m: float = 400.0
     frame: str = "map"
-    slope: SlopeParams = SlopeParams()
-    friction: FrictionParams = FrictionParams()
-    trav: TravParams = TravParams()
+    slope: SlopeParams = field(default_factory=SlopeParams)
+    # None: every point enters the plane fits, as in the paper.
+    vertical: VerticalParams | None = field(default_factory=VerticalParams)
+    friction: FrictionParams = field(default_factory=FrictionParams)
+    trav: TravParams = field(default_factory=TravParams)
     interpolation: bool = True
     interp_radius: int = 2
 
@@ -54,6 +57,7 @@ LAYERS: tuple[tuple[str, str, Any, tuple[int, ...]], ...] = (
     ("moments", "f8", 0.0, (10,)),
     ("zmin", "f4", np.inf, ()),
     ("zmax", "f4", -np.inf, ()),
+    ("zmean", "f4", np.nan, ()),
     ("alpha", "f4", np.nan, ()),
     ("step", "f4", np.nan, ()),
     ("rough", "f4", np.nan, ()),
@@ -82,6 +86,7 @@ class TerrainMap:
         )
         for name, dtype, fill, channels in LAYERS:
             self.grid.add_layer(name, dtype, fill, channels)
+        self._vertical = VerticalFilter(p.vertical) if p.vertical is not None else None
         self._dirty = Window.none()
         self.scans = 0
         self.frames = 0
@@ -113,10 +118,24 @@ class TerrainMap:
         spec = self.grid.spec
         assert spec is not None
         L = self.grid.layers
+        surface = points_w
+        vert = None
+        if self._vertical is not None:
+            vert = self._vertical.mark(points_w, spec, L["zmin"], L["zmax"])
+            if vert.any():
+                surface = points_w[~vert]
         touched = accumulate_moments(
-            L["moments"], L["zmin"], L["zmax"], spec, points_w,
+            L["moments"], L["zmin"], L["zmax"], spec, surface,
             max_weight=self.params.slope.max_weight,
         )
+        if vert is not None and vert.any():
+            # Faces stay out of the planes but not out of the height range: the
+            # step layer still reports them.
+            vi, vj = spec.world_to_cell(points_w[vert, :2])
+            ok = spec.contains(vi, vj)
+            z = points_w[vert, 2][ok].astype(np.float32)
+            np.minimum.at(L["zmin"], (vi[ok], vj[ok]), z)
+            np.maximum.at(L["zmax"], (vi[ok], vj[ok]), z)
         if touched.empty:
             return touched
         window = touched.grow(self.params.slope.neighbour_radius, spec.shape)
@@ -127,6 +146,9 @@ class TerrainMap:
         L["alpha"][s] = fit.alpha
         L["step"][s] = fit.step
         L["rough"][s] = fit.rough
+        mom = L["moments"][s]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            L["zmean"][s] = np.where(mom[..., 0] > 0, mom[..., 3] / mom[..., 0], np.nan)
         known = np.isfinite(fit.alpha)
         L["slope_t"][s][known] = stamp_s
         self.scans += 1
@@ -151,8 +173,12 @@ class TerrainMap:
         self._ensure((float(cam[0] - d), float(cam[1] - d)), (float(cam[0] + d), float(cam[1] + d)))
         spec = self.grid.spec
         assert spec is not None
-        obs = project_masks(masks, confidences, depth, intrinsics, T_w_c, spec, self.params.friction)
         L = self.grid.layers
+        # The LiDAR's surface height tells which pixels lie on a drivable surface.
+        obs = project_masks(
+            masks, confidences, depth, intrinsics, T_w_c, spec, self.params.friction,
+            surface_z=L["zmean"],
+        )
         window = fuse_friction(
             L["fric_o"], L["fric_c"], L["material"], L["fric_t"], obs,
             np.asarray(mu, dtype=np.float64), np.asarray(material_ids, dtype=np.int64),

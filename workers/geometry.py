@@ -1,0 +1,858 @@
+"""LiDAR geometry: per-cell raw moments and a neighbour-fused plane fit (eqs. 1-3).
+
+The slope pipeline of METHOD.md §1, as pure kernels over the map's layers:
+
+1. ``transform_points``: sensor points into the world frame, ``p_w = T_w_l p_l``.
+2. ``accumulate_moments``: each point adds to its cell's ten raw moments
+   ``MOMENT_FIELDS`` (x, y relative to the cell centre, so world coordinates of
+   kilometres keep their centimetres) and to the cell's ``zmin``/``zmax``.
+   Scans merge by addition, which is the paper's weighted average made exact;
+   a cap on a cell's weight (``max_weight``) lets a changed scene converge.
+3. ``fit_slope``: per cell, the moments of the cell and its neighbours are
+   fused (shifted into the centre cell's frame and added), the 3x3 covariance
+   is formed and its smallest eigenvector, oriented upward, is the normal
+   ``n_c``; ``alpha = arccos(n_c . z)`` (eq. 2). No ``eigh`` (METHOD: batched
+   it is ~20x slower): the smallest eigenvalue is the smallest root of the
+   characteristic cubic, reached by Newton's method from 0 (monotone, a few
+   steps), and its eigenvector is a cross product of two rows of ``A - l I``.
+   Only the cells of a given window are fitted (``refit_window``: the cells a
+   scan touched, grown by the neighbour radius).
+4. ``slope_occupancy``: ``O_slope = 100 alpha / alpha_max`` clamped (eq. 3).
+
+Beyond the paper, **step-aware fusion**: a neighbour joins a cell's fit only
+if its mean height is within ``fusion_max_dz`` of the centre cell's mean
+height. Without it, the vertical side wall of a ramp (or a kerb) is fused into
+the flat cells beside it and smears a large slope onto them.
+
+Each fast kernel (numba, compiled on first call and cached on disk) has a
+slow, obviously correct numpy reference beside it (``*_reference``); the tests
+run both on the same inputs.
+
+Units: metres and radians; frames as in docs/DESIGN.md (world ``map``, z up).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+from numba import njit
+
+from schemas.grid import GridSpec
+from workers.grid import Window
+
+__all__ = [
+    "MOMENT_FIELDS",
+    "N_MOMENTS",
+    "SlopeFit",
+    "SlopeParams",
+    "accumulate_moments",
+    "accumulate_moments_reference",
+    "fit_slope",
+    "fit_slope_reference",
+    "refit_window",
+    "slope_occupancy",
+    "transform_points",
+]
+
+F32 = npt.NDArray[np.float32]
+F64 = npt.NDArray[np.float64]
+
+MOMENT_FIELDS: tuple[str, ...] = ("n", "sx", "sy", "sz", "sxx", "sxy", "sxz", "syy", "syz", "szz")
+"""Channels of the ``moments`` layer: count and raw sums of x, y, z and their
+products; x, y in metres relative to the cell centre, z in metres (world)."""
+N_MOMENTS = len(MOMENT_FIELDS)
+
+
+@dataclass(frozen=True, kw_only=True, slots=True)
+class SlopeParams:
+    """Parameters of the slope fit (METHOD.md §1).
+
+    alpha_max_rad: the robot's maximum traversable angle, rad (eq. 3; paper 1.22).
+    neighbour_radius: cells fused around each cell, a (2r+1) x (2r+1) square;
+        1 (3x3) is the minimum METHOD allows at 0.25 m.
+    min_points: points (weight) needed in the fused neighbourhood for a fit.
+    max_weight: cap on one cell's point count; above it all ten moments of the
+        cell are scaled by ``max_weight / n`` (mean and covariance unchanged,
+        old scans' weight bounded so a changed scene converges).
+    fusion_max_dz: m; a neighbour joins the fit only if its mean height is
+        within this of the centre cell's (step-aware fusion; ``math.inf``
+        turns it off and fuses every neighbour, as the paper would).
+    min_spread_cells: the fused points must spread at least this many cells
+        (standard deviation) along their second principal axis. Far from the
+        sensor a neighbourhood often holds one scan ring, a line, around which
+        any plane fits: such cells stay unknown instead of taking a random slope.
+    """
+
+    alpha_max_rad: float = 1.22
+    neighbour_radius: int = 1
+    min_points: int = 6
+    max_weight: float = 500.0
+    fusion_max_dz: float = 0.2
+    min_spread_cells: float = 0.15
+
+    def __post_init__(self) -> None:
+        if not (0 < self.alpha_max_rad <= math.pi / 2):
+            msg = f"SlopeParams.alpha_max_rad must be in (0, pi/2] rad, got {self.alpha_max_rad!r}"
+            raise ValueError(msg)
+        if not _is_int(self.neighbour_radius) or self.neighbour_radius < 0:
+            msg = f"SlopeParams.neighbour_radius must be an int >= 0, got {self.neighbour_radius!r}"
+            raise ValueError(msg)
+        if not _is_int(self.min_points) or self.min_points < 3:
+            msg = f"SlopeParams.min_points must be an int >= 3, got {self.min_points!r}"
+            raise ValueError(msg)
+        _check_max_weight(self.max_weight, "SlopeParams.max_weight")
+        if not self.fusion_max_dz > 0:  # also rejects NaN; inf is allowed
+            msg = f"SlopeParams.fusion_max_dz must be > 0 m, got {self.fusion_max_dz!r}"
+            raise ValueError(msg)
+        if not (math.isfinite(self.min_spread_cells) and self.min_spread_cells >= 0):
+            msg = f"SlopeParams.min_spread_cells must be >= 0, got {self.min_spread_cells!r}"
+            raise ValueError(msg)
+
+
+@dataclass(frozen=True, kw_only=True, slots=True)
+class SlopeFit:
+    """The geometric layers of one window of the grid (arrays of ``window.shape``).
+
+    alpha: rad, float32, slope angle (eq. 2); NaN where unknown (the cell has
+        no point of its own, fewer than ``min_points`` in the fused
+        neighbourhood, or a degenerate, line-like neighbourhood).
+    normal: float32 (h, w, 3), unit plane normal in the world frame, n_z >= 0.
+    step: m, float32: the height range of the neighbourhood (``zmax - zmin``
+        over every neighbour with points, fused or not) less the rise the
+        fitted plane itself explains across the (2r+1)-cell square. A ramp
+        has ~0 (noise); a flat cell beside a 0.5 m wall has ~0.5.
+    rough: m, float32: RMS orthogonal residual of the fused points to the
+        plane (square root of the smallest covariance eigenvalue).
+    """
+
+    window: Window
+    alpha: F32
+    normal: F32
+    step: F32
+    rough: F32
+
+
+# ---------------------------------------------------------------- validation
+
+
+def _is_int(v: object) -> bool:
+    return isinstance(v, int | np.integer) and not isinstance(v, bool)
+
+
+def _check_max_weight(max_weight: float, name: str) -> None:
+    if not (math.isfinite(max_weight) and max_weight > 0):
+        msg = f"{name} must be a finite number > 0, got {max_weight!r}"
+        raise ValueError(msg)
+
+
+def _check_layers(
+    moments: npt.NDArray[Any],
+    zmin: npt.NDArray[Any],
+    zmax: npt.NDArray[Any],
+    shape: tuple[int, int] | None = None,
+) -> tuple[int, int]:
+    """The layers must be the map's own arrays: kernels write into them in place."""
+    if moments.ndim != 3 or moments.shape[2] != N_MOMENTS or moments.dtype != np.float64:
+        msg = f"moments must be float64 (H, W, {N_MOMENTS}), got {moments.dtype} {moments.shape}"
+        raise ValueError(msg)
+    hw = (int(moments.shape[0]), int(moments.shape[1]))
+    if shape is not None and hw != shape:
+        msg = f"moments shape {moments.shape[:2]} does not match the grid spec {shape}"
+        raise ValueError(msg)
+    for name, arr in (("zmin", zmin), ("zmax", zmax)):
+        if arr.shape != hw or arr.dtype != np.float32:
+            msg = f"{name} must be float32 {hw}, got {arr.dtype} {arr.shape}"
+            raise ValueError(msg)
+    return hw
+
+
+def _check_window(window: Window, shape: tuple[int, int]) -> None:
+    if window.i0 < 0 or window.j0 < 0 or window.i1 > shape[0] or window.j1 > shape[1]:
+        msg = f"window {window} is outside the grid of shape {shape}"
+        raise ValueError(msg)
+
+
+def _check_resolution(resolution: float) -> None:
+    if not (math.isfinite(resolution) and resolution > 0):
+        msg = f"resolution must be a finite number > 0 m, got {resolution!r}"
+        raise ValueError(msg)
+
+
+def _as_points(points: npt.ArrayLike, name: str = "points") -> npt.NDArray[np.floating[Any]]:
+    """(N, 3) C-contiguous float32/float64 view or copy of ``points`` (N, 3+)."""
+    a = np.asarray(points)
+    if a.ndim != 2 or a.shape[1] < 3:
+        msg = f"{name} must have shape (N, 3+), got {a.shape}"
+        raise ValueError(msg)
+    if a.shape[0] == 0:
+        msg = f"{name} is empty (0 points)"
+        raise ValueError(msg)
+    if a.dtype not in (np.float32, np.float64):
+        if not (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)):
+            msg = f"{name} must be a real-valued array, got dtype {a.dtype}"
+            raise ValueError(msg)
+        a = a.astype(np.float64)
+    if a.shape[1] != 3 or not a.flags.c_contiguous:
+        a = np.ascontiguousarray(a[:, :3])
+    return a
+
+
+def _raise_nonfinite(pts: npt.NDArray[np.floating[Any]], name: str) -> None:
+    bad = int((~np.isfinite(pts[:, :3]).all(axis=1)).sum())
+    msg = (
+        f"{name} holds {bad} non-finite (NaN/inf) point(s) of {pts.shape[0]}; "
+        "drop them first (read_points does)"
+    )
+    raise ValueError(msg)
+
+
+def _check_pose(T: npt.ArrayLike, name: str = "T") -> F64:
+    """A finite 4x4 homogeneous transform, or ValueError."""
+    Ta = np.asarray(T, dtype=np.float64)
+    if Ta.shape != (4, 4):
+        msg = f"{name} must be a 4x4 homogeneous matrix, got shape {Ta.shape}"
+        raise ValueError(msg)
+    if not np.isfinite(Ta).all():
+        msg = f"{name} (pose) holds non-finite values"
+        raise ValueError(msg)
+    if not np.allclose(Ta[3], (0.0, 0.0, 0.0, 1.0)):
+        msg = f"{name}'s bottom row must be [0, 0, 0, 1], got {Ta[3].tolist()}"
+        raise ValueError(msg)
+    return Ta
+
+
+# ---------------------------------------------------------------- transform
+
+
+def transform_points(points: npt.ArrayLike, T: npt.ArrayLike) -> F64:
+    """``p_a = T_a_b p_b`` for points (N, 3+) in frame b (extra columns ignored).
+
+    T: 4x4 homogeneous rigid transform (bottom row ``[0, 0, 0, 1]``).
+    Returns (N, 3) float64, metres, frame a.
+    """
+    Ta = _check_pose(T)
+    p = np.asarray(points)
+    if p.ndim != 2 or p.shape[1] < 3:
+        msg = f"points must have shape (N, 3+), got {p.shape}"
+        raise ValueError(msg)
+    out: F64 = p[:, :3].astype(np.float64) @ Ta[:3, :3].T + Ta[:3, 3]
+    return out
+
+
+# ---------------------------------------------------------------- accumulation (fast)
+
+
+@njit(cache=True, nogil=True)
+def _any_nonfinite(bits, exp_mask):  # type: ignore[no-untyped-def]  # numba kernel
+    # A float is NaN or inf exactly when its exponent bits are all set: a
+    # branch-free max over the masked bits, one read of the cloud (~0.1 ms).
+    top = bits.dtype.type(0)
+    for k in range(bits.shape[0]):
+        v = bits[k] & exp_mask
+        top = max(top, v)
+    return top == exp_mask
+
+
+@njit(cache=True, nogil=True)
+def _accumulate_kernel(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel, positional
+    moments, zmin, zmax, pts, ox, oy, res, max_weight, R, t, has_pose, min_r2, max_r2
+):
+    gate_range = min_r2 > 0.0 or max_r2 < np.inf
+    H = zmin.shape[0]
+    W = zmin.shape[1]
+    # Scalars, not array reads: the compiler cannot prove the moment stores
+    # leave R and t alone and would reload them for every point.
+    r00, r01, r02, t0 = R[0, 0], R[0, 1], R[0, 2], t[0]
+    r10, r11, r12, t1 = R[1, 0], R[1, 1], R[1, 2], t[1]
+    r20, r21, r22, t2 = R[2, 0], R[2, 1], R[2, 2], t[2]
+    i0, i1, j0, j1 = H, 0, W, 0
+    used = 0
+    # Cells whose count went over the cap, capped after the pass (so the cap
+    # keeps this scan's own mean and covariance); one entry per run of points.
+    over = np.empty(pts.shape[0], dtype=np.int64)
+    n_over = 0
+    for k in range(pts.shape[0]):
+        px = np.float64(pts[k, 0])
+        py = np.float64(pts[k, 1])
+        pz = np.float64(pts[k, 2])
+        if gate_range:
+            r2 = px * px + py * py + pz * pz
+            if r2 < min_r2 or r2 > max_r2:
+                continue
+        if has_pose:
+            x = r00 * px + r01 * py + r02 * pz + t0
+            y = r10 * px + r11 * py + r12 * pz + t1
+            z = r20 * px + r21 * py + r22 * pz + t2
+        else:
+            x, y, z = px, py, pz
+        # The same arithmetic as GridSpec.world_to_cell / cell_center, so a
+        # point on a cell edge lands in the same cell on every path. Bounds
+        # first, as floats (a far point must not overflow an int); inside,
+        # truncation is the floor.
+        u = (x - ox) / res
+        v = (y - oy) / res
+        if not (u >= 0.0 and u < W and v >= 0.0 and v < H):
+            continue
+        i = int(v)
+        j = int(u)
+        dx = x - (ox + (j + 0.5) * res)
+        dy = y - (oy + (i + 0.5) * res)
+        n = moments[i, j, 0] + 1.0
+        moments[i, j, 0] = n
+        moments[i, j, 1] += dx
+        moments[i, j, 2] += dy
+        moments[i, j, 3] += z
+        moments[i, j, 4] += dx * dx
+        moments[i, j, 5] += dx * dy
+        moments[i, j, 6] += dx * z
+        moments[i, j, 7] += dy * dy
+        moments[i, j, 8] += dy * z
+        moments[i, j, 9] += z * z
+        zf = np.float32(z)
+        zmin[i, j] = min(zmin[i, j], zf)
+        zmax[i, j] = max(zmax[i, j], zf)
+        if n > max_weight:
+            c = i * W + j
+            if n_over == 0 or over[n_over - 1] != c:
+                over[n_over] = c
+                n_over += 1
+        i0 = min(i0, i)
+        i1 = max(i1, i + 1)
+        j0 = min(j0, j)
+        j1 = max(j1, j + 1)
+        used += 1
+    for k in range(n_over):
+        i = over[k] // W
+        j = over[k] % W
+        n = moments[i, j, 0]
+        if n > max_weight:  # a cell listed twice is already capped
+            s = max_weight / n
+            for c in range(10):
+                moments[i, j, c] *= s
+            moments[i, j, 0] = max_weight
+    if used == 0:
+        return 0, 0, 0, 0, 0
+    return i0, i1, j0, j1, used
+
+
+def _pose_parts(T_w_l: npt.ArrayLike | None) -> tuple[F64, F64, bool]:
+    if T_w_l is None:
+        return np.eye(3), np.zeros(3), False
+    Ta = _check_pose(T_w_l)
+    if np.array_equal(Ta, np.eye(4)):
+        return np.eye(3), np.zeros(3), False  # the identity costs ~0.5 ms per 200k points
+    return np.ascontiguousarray(Ta[:3, :3]), np.ascontiguousarray(Ta[:3, 3]), True
+
+
+def _range_limits(min_range: float, max_range: float) -> tuple[float, float]:
+    if not (min_range >= 0 and max_range > min_range) or math.isnan(max_range):
+        msg = (
+            f"range limits must satisfy 0 <= min_range < max_range, "
+            f"got min_range={min_range!r}, max_range={max_range!r}"
+        )
+        raise ValueError(msg)
+    return min_range * min_range, max_range * max_range
+
+
+def accumulate_moments(
+    moments: F64,
+    zmin: F32,
+    zmax: F32,
+    spec: GridSpec,
+    points_w: npt.ArrayLike,
+    *,
+    max_weight: float = 500.0,
+    T_w_l: npt.ArrayLike | None = None,
+    min_range: float = 0.0,
+    max_range: float = math.inf,
+) -> Window:
+    """Add a cloud to the per-cell moments, in place; one pass over the points.
+
+    moments: float64 (H, W, 10) layer (``MOMENT_FIELDS``); zmin, zmax: float32
+    (H, W) layers (fill +inf / -inf). spec: the grid of those layers.
+    points_w: (N, 3+) float32/float64, metres, world frame; extra columns are
+    ignored; points outside the grid are dropped.
+    T_w_l: optional 4x4 pose; when given, ``points_w`` are in the sensor frame
+    l and are moved to the world inside the same pass (no (N, 3) temporary).
+    min_range, max_range: m; points whose distance from the origin of their
+    own frame (the sensor, with ``T_w_l``) is outside the limits are dropped.
+    After the pass, every touched cell whose count exceeds ``max_weight`` has
+    all ten moments scaled by ``max_weight / n``: mean and covariance stay,
+    the weight of old scans is bounded. zmin/zmax are extremes over all scans
+    and are not decayed.
+    Returns the touched window (``Window.none()`` if no point was used).
+    Raises ValueError for an empty cloud, a wrong shape, non-finite points or
+    a non-finite pose (nothing is written then).
+    """
+    hw = _check_layers(moments, zmin, zmax, spec.shape)
+    _check_max_weight(max_weight, "max_weight")
+    if not (moments.flags.c_contiguous and zmin.flags.c_contiguous and zmax.flags.c_contiguous):
+        msg = "moments, zmin and zmax must be C-contiguous arrays (the map's own layers)"
+        raise ValueError(msg)
+    pts = _as_points(points_w, "points_w")
+    R, t, has_pose = _pose_parts(T_w_l)
+    min_r2, max_r2 = _range_limits(min_range, max_range)
+    flat = pts.reshape(-1)
+    if pts.dtype == np.float32:
+        nonfinite = _any_nonfinite(flat.view(np.uint32), np.uint32(0x7F800000))
+    else:
+        nonfinite = _any_nonfinite(flat.view(np.uint64), np.uint64(0x7FF0000000000000))
+    if nonfinite:
+        _raise_nonfinite(pts, "points_w")
+    if hw[0] == 0 or hw[1] == 0:
+        return Window.none()
+    i0, i1, j0, j1, used = _accumulate_kernel(
+        moments,
+        zmin,
+        zmax,
+        pts,
+        float(spec.origin_x),
+        float(spec.origin_y),
+        float(spec.resolution),
+        float(max_weight),
+        R,
+        t,
+        has_pose,
+        min_r2,
+        max_r2,
+    )
+    if used == 0:
+        return Window.none()
+    return Window(int(i0), int(i1), int(j0), int(j1))
+
+
+# ---------------------------------------------------------------- accumulation (reference)
+
+
+def accumulate_moments_reference(
+    moments: F64,
+    zmin: F32,
+    zmax: F32,
+    spec: GridSpec,
+    points_w: npt.ArrayLike,
+    *,
+    max_weight: float = 500.0,
+    T_w_l: npt.ArrayLike | None = None,
+    min_range: float = 0.0,
+    max_range: float = math.inf,
+) -> Window:
+    """``accumulate_moments`` with plain numpy (ten ``np.bincount`` passes)."""
+    _check_layers(moments, zmin, zmax, spec.shape)
+    _check_max_weight(max_weight, "max_weight")
+    raw = np.asarray(_as_points(points_w, "points_w"), dtype=np.float64)
+    if not np.isfinite(raw).all():
+        _raise_nonfinite(raw, "points_w")
+    if T_w_l is not None:
+        _check_pose(T_w_l)
+    min_r2, max_r2 = _range_limits(min_range, max_range)
+    # Absurd (finite) coordinates overflow r2 and the int cast: they are dropped.
+    with np.errstate(over="ignore", invalid="ignore"):
+        if min_r2 > 0 or max_r2 < math.inf:
+            r2 = (raw * raw).sum(axis=1)
+            raw = raw[(r2 >= min_r2) & (r2 <= max_r2)]
+        pts = raw if T_w_l is None else transform_points(raw, T_w_l)
+        i, j = spec.world_to_cell(pts)
+    inside = spec.contains(i, j)
+    if not inside.any():
+        return Window.none()
+    i, j, p = i[inside], j[inside], pts[inside]
+    cx, cy = spec.cell_center(i, j)
+    dx, dy, z = p[:, 0] - cx, p[:, 1] - cy, p[:, 2]
+    terms = (np.ones_like(z), dx, dy, z, dx * dx, dx * dy, dx * z, dy * dy, dy * z, z * z)
+    flat = i * spec.width + j
+    size = spec.width * spec.height
+    for c, term in enumerate(terms):
+        moments[..., c] += np.bincount(flat, weights=term, minlength=size).reshape(spec.shape)
+    z32 = z.astype(np.float32)
+    np.minimum.at(zmin, (i, j), z32)
+    np.maximum.at(zmax, (i, j), z32)
+    touched = np.unique(flat)
+    ti, tj = touched // spec.width, touched % spec.width
+    n = moments[ti, tj, 0]
+    over = n > max_weight
+    moments[ti[over], tj[over]] *= (max_weight / n[over])[:, None]
+    moments[ti[over], tj[over], 0] = max_weight
+    return Window(int(i.min()), int(i.max()) + 1, int(j.min()), int(j.max()) + 1)
+
+
+# ---------------------------------------------------------------- plane fit (fast)
+#
+# Three passes, so the per-cell eigen solve runs as straight-line code over
+# compact arrays (which the compiler partly vectorises) instead of inside the branchy
+# neighbour loop: (1) fuse each cell's neighbourhood into a covariance,
+# (2) smallest eigenpair of every covariance, (3) write the layers.
+
+_NEWTON_STEPS = 6
+"""Newton steps every cell takes (enough for a planar patch, l3 << l2)."""
+_NEWTON_MAX_STEPS = 60
+"""Cap for the few cells (clustered eigenvalues) that need more."""
+
+
+@njit(cache=True, nogil=True, fastmath={"contract", "arcp"})
+def _fuse_window(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel, positional
+    moments, zmin, zmax, i0, i1, j0, j1, res, r, min_points, max_dz, cov, zrange, cells
+):
+    """Covariance (a, b, c, d, e, f) = (xx, xy, xz, yy, yz, zz) of each fitted cell."""
+    H = zmin.shape[0]
+    W = zmin.shape[1]
+    w = j1 - j0
+    k = 0
+    for i in range(i0, i1):
+        for j in range(j0, j1):
+            # zmax is -inf exactly where a cell never had a point: testing the
+            # compact float32 layer first keeps empty cells off the 80-byte
+            # moment rows.
+            if zmax[i, j] == -np.inf:
+                continue
+            nc = moments[i, j, 0]
+            if nc <= 0.0:
+                continue
+            mzc = moments[i, j, 3] / nc
+            wsum = Sx = Sy = Sz = Sxx = Sxy = Sxz = Syy = Syz = Szz = 0.0
+            zlo = np.inf
+            zhi = -np.inf
+            # Column by column: neighbours' moments (x, y about their own
+            # centres) are shifted in y into the column's sums, then each
+            # column once in x (x' = x + ox, y' = y + oy): a third of the
+            # flops of shifting every neighbour in both axes.
+            for dj in range(max(-r, -j), min(r, W - 1 - j) + 1):
+                jj = j + dj
+                cn = cx = cy = cz = cxx = cxy = cxz = cyy = cyz = czz = 0.0
+                for di in range(max(-r, -i), min(r, H - 1 - i) + 1):
+                    ii = i + di
+                    top = zmax[ii, jj]
+                    if top == -np.inf:
+                        continue
+                    zlo = min(zlo, zmin[ii, jj])
+                    zhi = max(zhi, top)
+                    n = moments[ii, jj, 0]
+                    sz = moments[ii, jj, 3]
+                    if not abs(sz - n * mzc) <= max_dz * n:
+                        continue  # step-aware fusion: a wall or kerb is not this plane
+                    oy = di * res
+                    sx = moments[ii, jj, 1]
+                    sy = moments[ii, jj, 2]
+                    cn += n
+                    cx += sx
+                    cy += sy + n * oy
+                    cz += sz
+                    cxx += moments[ii, jj, 4]
+                    cxy += moments[ii, jj, 5] + oy * sx
+                    cxz += moments[ii, jj, 6]
+                    cyy += moments[ii, jj, 7] + 2.0 * oy * sy + n * oy * oy
+                    cyz += moments[ii, jj, 8] + oy * sz
+                    czz += moments[ii, jj, 9]
+                ox = dj * res
+                wsum += cn
+                Sx += cx + cn * ox
+                Sy += cy
+                Sz += cz
+                Sxx += cxx + 2.0 * ox * cx + cn * ox * ox
+                Sxy += cxy + ox * cy
+                Sxz += cxz + ox * cz
+                Syy += cyy
+                Syz += cyz
+                Szz += czz
+            if wsum < min_points:
+                continue
+            inv = 1.0 / wsum
+            mx = Sx * inv
+            my = Sy * inv
+            mz = Sz * inv
+            cov[0, k] = Sxx * inv - mx * mx
+            cov[1, k] = Sxy * inv - mx * my
+            cov[2, k] = Sxz * inv - mx * mz
+            cov[3, k] = Syy * inv - my * my
+            cov[4, k] = Syz * inv - my * mz
+            cov[5, k] = Szz * inv - mz * mz
+            zrange[k] = zhi - zlo
+            cells[k] = (i - i0) * w + (j - j0)
+            k += 1
+    return k
+
+
+@njit(cache=True, nogil=True, fastmath={"contract", "arcp"})
+def _char_poly(a, b, c, d, e, f):  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba
+    """Coefficients of det(A - l I) = -l^3 + c2 l^2 - c1 l + c0."""
+    m_df = d * f - e * e
+    c2 = a + d + f
+    c1 = (a * d - b * b) + (a * f - c * c) + m_df
+    c0 = a * m_df - b * (b * f - c * e) + c * (b * e - c * d)
+    return c2, c1, c0
+
+
+@njit(cache=True, nogil=True, fastmath={"contract", "arcp"})
+def _newton_step(l3, c2, c1, c0):  # type: ignore[no-untyped-def]  # numba kernel
+    dp = (2.0 * c2 - 3.0 * l3) * l3 - c1
+    pv = ((c2 - l3) * l3 - c1) * l3 + c0
+    # From below p > 0 and p' < 0; rounding at the root may flip a sign: stay put.
+    return max(-pv / dp, 0.0) if dp < 0.0 else 0.0
+
+
+@njit(cache=True, nogil=True, fastmath={"contract", "arcp"})
+def _smallest_eigenvalues(cov, k, lam):  # type: ignore[no-untyped-def]  # numba kernel
+    """lam[0] = l3 (smallest), lam[1] = l2 (middle) of each covariance.
+
+    l3 is the smallest root of p(l) = det(A - l I). On [0, l3] p is positive,
+    decreasing and convex, so Newton's method from 0 climbs to l3
+    monotonically, without overshoot: 2-4 steps on a planar patch (l3 << l2).
+    A fixed number of steps for every cell keeps the loop branch-free (the
+    closed-form cubic would cost an acos and two cos per cell); the rare cell
+    with clustered eigenvalues, still moving, gets more steps after.
+    """
+    for q in range(k):
+        c2, c1, c0 = _char_poly(cov[0, q], cov[1, q], cov[2, q], cov[3, q], cov[4, q], cov[5, q])
+        l3 = 0.0
+        dl = 0.0
+        for _ in range(_NEWTON_STEPS):
+            dl = _newton_step(l3, c2, c1, c0)
+            l3 += dl
+        lam[0, q] = l3
+        lam[2, q] = dl
+    for q in range(k):
+        if lam[2, q] > 1e-8 * lam[0, q]:  # not converged yet (quadratic from here)
+            c2, c1, c0 = _char_poly(
+                cov[0, q], cov[1, q], cov[2, q], cov[3, q], cov[4, q], cov[5, q]
+            )
+            l3 = lam[0, q]
+            for _ in range(_NEWTON_MAX_STEPS - _NEWTON_STEPS):
+                dl = _newton_step(l3, c2, c1, c0)
+                l3 += dl
+                if dl <= 1e-8 * l3:
+                    break
+            lam[0, q] = l3
+    for q in range(k):
+        c2, c1, _ = _char_poly(cov[0, q], cov[1, q], cov[2, q], cov[3, q], cov[4, q], cov[5, q])
+        l3 = lam[0, q]
+        # l1 and l2 are the roots of t^2 - s t + p12 (from c2 and c1); the
+        # form 2 p12 / (s + sqrt(.)) does not cancel when l2 is small.
+        s12 = c2 - l3
+        p12 = max(c1 - l3 * s12, 0.0)
+        den = s12 + math.sqrt(max(s12 * s12 - 4.0 * p12, 0.0))
+        lam[1, q] = 2.0 * p12 / den if den > 0.0 else 0.0
+
+
+@njit(cache=True, nogil=True, fastmath={"contract", "arcp"})
+def _write_fit(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel, positional
+    cov, zrange, cells, lam, k, min_l2, extent, alpha, normal, step, rough
+):
+    """Normal (smallest eigenvector, upward), alpha, roughness and step of each cell."""
+    w = alpha.shape[1]
+    for q in range(k):
+        l3 = lam[0, q]
+        if lam[1, q] < min_l2:
+            continue  # a line of points (one scan ring): any plane through it fits
+        a, b, c, d, e, f = cov[0, q], cov[1, q], cov[2, q], cov[3, q], cov[4, q], cov[5, q]
+        # The eigenvector of l3 is orthogonal to the rows of A - l3 I: take
+        # the best conditioned of the three row cross products.
+        r0x, r0y, r0z = a - l3, b, c
+        r1x, r1y, r1z = b, d - l3, e
+        r2x, r2y, r2z = c, e, f - l3
+        ux = r0y * r1z - r0z * r1y
+        uy = r0z * r1x - r0x * r1z
+        uz = r0x * r1y - r0y * r1x
+        best = ux * ux + uy * uy + uz * uz
+        vx = r0y * r2z - r0z * r2y
+        vy = r0z * r2x - r0x * r2z
+        vz = r0x * r2y - r0y * r2x
+        nv = vx * vx + vy * vy + vz * vz
+        if nv > best:
+            ux, uy, uz, best = vx, vy, vz, nv
+        vx = r1y * r2z - r1z * r2y
+        vy = r1z * r2x - r1x * r2z
+        vz = r1x * r2y - r1y * r2x
+        nv = vx * vx + vy * vy + vz * vz
+        if nv > best:
+            ux, uy, uz, best = vx, vy, vz, nv
+        if not best > 0.0:
+            continue
+        s = 1.0 / math.sqrt(best)
+        if uz < 0.0:
+            s = -s  # orient upward
+        nx = ux * s
+        ny = uy * s
+        nz = uz * s
+        oi = cells[q] // w
+        oj = cells[q] - oi * w
+        h = math.sqrt(nx * nx + ny * ny)
+        alpha[oi, oj] = math.atan2(h, nz)  # = arccos(n_z) (eq. 2), better conditioned near 0
+        normal[oi, oj, 0] = nx
+        normal[oi, oj, 1] = ny
+        normal[oi, oj, 2] = nz
+        rough[oi, oj] = math.sqrt(max(l3, 0.0))
+        if nz > 0.0:
+            step[oi, oj] = max(0.0, zrange[q] - extent * (abs(nx) + abs(ny)) / nz)
+        else:
+            step[oi, oj] = 0.0  # a vertical plane explains any range
+
+
+def _fit_outputs(window: Window) -> tuple[F32, F32, F32, F32]:
+    h, w = window.shape
+    return (
+        np.full((h, w), np.nan, dtype=np.float32),
+        np.full((h, w, 3), np.nan, dtype=np.float32),
+        np.full((h, w), np.nan, dtype=np.float32),
+        np.full((h, w), np.nan, dtype=np.float32),
+    )
+
+
+def refit_window(touched: Window, shape: tuple[int, int], params: SlopeParams) -> Window:
+    """The cells whose fit a change to ``touched`` can alter: it grown by the radius."""
+    return touched.grow(params.neighbour_radius, shape)
+
+
+def fit_slope(
+    moments: F64,
+    zmin: F32,
+    zmax: F32,
+    window: Window,
+    params: SlopeParams,
+    *,
+    resolution: float,
+) -> SlopeFit:
+    """Slope, normal, step and roughness of the cells of ``window``.
+
+    moments, zmin, zmax: the map's layers (see ``accumulate_moments``); cells
+    outside ``window`` are read as neighbours but not fitted. A cell is empty
+    where ``zmax`` is -inf (the layers' fill), so a caller that clears cells
+    clears all three layers. resolution: the grid's cell edge, m (needed to
+    shift neighbours' moments into a cell's frame). To refresh after a scan,
+    pass ``refit_window(touched, ...)``.
+    A cell is fitted only if it has points of its own; its neighbours join the
+    fit only if their mean height is within ``params.fusion_max_dz`` of its own.
+    """
+    hw = _check_layers(moments, zmin, zmax)
+    _check_window(window, hw)
+    _check_resolution(resolution)
+    alpha, normal, step, rough = _fit_outputs(window)
+    if window.empty:
+        return SlopeFit(window=window, alpha=alpha, normal=normal, step=step, rough=rough)
+    size = window.shape[0] * window.shape[1]
+    # Scratch for the cells that reach the eigen solve; np.empty leaves the
+    # pages untouched, so only the used part costs anything.
+    cov = np.empty((6, size))
+    zrange = np.empty(size)
+    cells = np.empty(size, dtype=np.int64)
+    lam = np.empty((3, size))
+    k = _fuse_window(
+        np.ascontiguousarray(moments),
+        np.ascontiguousarray(zmin),
+        np.ascontiguousarray(zmax),
+        window.i0,
+        window.i1,
+        window.j0,
+        window.j1,
+        float(resolution),
+        int(params.neighbour_radius),
+        float(params.min_points),
+        float(params.fusion_max_dz),
+        cov,
+        zrange,
+        cells,
+    )
+    _smallest_eigenvalues(cov, k, lam)
+    extent = (2 * params.neighbour_radius + 1) * resolution
+    min_l2 = (params.min_spread_cells * resolution) ** 2
+    _write_fit(cov, zrange, cells, lam, k, min_l2, extent, alpha, normal, step, rough)
+    return SlopeFit(window=window, alpha=alpha, normal=normal, step=step, rough=rough)
+
+
+# ---------------------------------------------------------------- plane fit (reference)
+
+
+def _shift_moments(m: F64, dx: float, dy: float) -> F64:
+    """One cell's moments with x, y measured from a point (-dx, -dy) away."""
+    n, sx, sy, sz, sxx, sxy, sxz, syy, syz, szz = m
+    return np.array(
+        [
+            n,
+            sx + n * dx,
+            sy + n * dy,
+            sz,
+            sxx + 2 * dx * sx + n * dx * dx,
+            sxy + dx * sy + dy * sx + n * dx * dy,
+            sxz + dx * sz,
+            syy + 2 * dy * sy + n * dy * dy,
+            syz + dy * sz,
+            szz,
+        ]
+    )
+
+
+def fit_slope_reference(
+    moments: F64,
+    zmin: F32,
+    zmax: F32,
+    window: Window,
+    params: SlopeParams,
+    *,
+    resolution: float,
+) -> SlopeFit:
+    """``fit_slope`` cell by cell with ``np.linalg.eigh``: slow, obviously correct."""
+    hw = _check_layers(moments, zmin, zmax)
+    _check_window(window, hw)
+    _check_resolution(resolution)
+    alpha, normal, step, rough = _fit_outputs(window)
+    r = params.neighbour_radius
+    extent = (2 * r + 1) * resolution
+    for i in range(window.i0, window.i1):
+        for j in range(window.j0, window.j1):
+            if moments[i, j, 0] <= 0 or zmax[i, j] == -np.inf:
+                continue  # no point of its own: unknown
+            mean_z_centre = moments[i, j, 3] / moments[i, j, 0]
+            fused = np.zeros(N_MOMENTS)
+            z_lo, z_hi = math.inf, -math.inf
+            for ii in range(max(0, i - r), min(hw[0], i + r + 1)):
+                for jj in range(max(0, j - r), min(hw[1], j + r + 1)):
+                    if zmax[ii, jj] == -np.inf:
+                        continue  # never had a point
+                    z_lo = min(z_lo, float(zmin[ii, jj]))
+                    z_hi = max(z_hi, float(zmax[ii, jj]))
+                    m = moments[ii, jj]
+                    if m[0] <= 0 or abs(m[3] / m[0] - mean_z_centre) > params.fusion_max_dz:
+                        continue
+                    fused += _shift_moments(m, (jj - j) * resolution, (ii - i) * resolution)
+            n = fused[0]
+            if n < params.min_points:
+                continue
+            mean = fused[1:4] / n
+            sxx, sxy, sxz, syy, syz, szz = fused[4:]
+            second = np.array([[sxx, sxy, sxz], [sxy, syy, syz], [sxz, syz, szz]]) / n
+            cov = second - np.outer(mean, mean)
+            eigval, eigvec = np.linalg.eigh(cov)
+            if eigval[1] < (params.min_spread_cells * resolution) ** 2:
+                continue
+            nrm = eigvec[:, 0]
+            if nrm[2] < 0:
+                nrm = -nrm
+            o = (i - window.i0, j - window.j0)
+            alpha[o] = np.arccos(np.clip(nrm[2], -1.0, 1.0))  # eq. 2
+            normal[o] = nrm
+            rough[o] = math.sqrt(max(eigval[0], 0.0))
+            if nrm[2] > 0:
+                rise = extent * (abs(nrm[0]) + abs(nrm[1])) / nrm[2]
+                step[o] = max(0.0, (z_hi - z_lo) - rise)
+            else:
+                step[o] = 0.0
+    return SlopeFit(window=window, alpha=alpha, normal=normal, step=step, rough=rough)
+
+
+# ---------------------------------------------------------------- occupancy
+
+
+def slope_occupancy(alpha: npt.ArrayLike, alpha_max: float) -> npt.NDArray[np.floating[Any]]:
+    """``O_slope = 100 alpha / alpha_max`` clamped to [0, 100] (eq. 3); NaN stays NaN.
+
+    alpha: rad. alpha_max: rad, > 0 (paper: 1.22). Float32 in, float32 out.
+    """
+    if not (math.isfinite(alpha_max) and alpha_max > 0):
+        msg = f"alpha_max must be a finite angle > 0 rad, got {alpha_max!r}"
+        raise ValueError(msg)
+    a = np.asarray(alpha)
+    dtype = a.dtype if a.dtype in (np.float32, np.float64) else np.dtype(np.float64)
+    o = np.clip(100.0 * a.astype(np.float64) / alpha_max, 0.0, 100.0)  # clip keeps NaN
+    return o.astype(dtype)

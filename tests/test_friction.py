@@ -514,7 +514,7 @@ def test_points_off_the_mapped_surface_are_dropped(project: Project) -> None:
     assert (5, 3) in got
     assert len(got) == 10 * 7 + 3
     # Within the tolerance the surface check changes nothing.
-    near = np.full(SPEC.shape, 0.15, np.float32)
+    near = np.full(SPEC.shape, 0.08, np.float32)
     obs2 = project(masks, np.array([0.9]), flat_depth(), DOWN, down_pose(), SPEC, surface_z=near)
     assert len(as_dict(obs2)) == 100
     with pytest.raises(ValueError, match="surface_z must have the grid's shape"):

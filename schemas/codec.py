@@ -109,7 +109,7 @@ def _packed_masks(masks: npt.NDArray[np.bool_]) -> dict[str, Any]:
     return {"shape": list(masks.shape), "bits": np.packbits(masks, axis=None).tobytes()}
 
 
-def _fields_of(msg: Message) -> dict[str, Any]:  # noqa: PLR0911 (one return per schema)
+def _fields_of(msg: Message) -> dict[str, Any]:
     match msg:
         case PointCloud():
             return {

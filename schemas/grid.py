@@ -63,7 +63,11 @@ class GridSpec:
         width = math.ceil((xy_max[0] - ox) / resolution - 1e-9)
         height = math.ceil((xy_max[1] - oy) / resolution - 1e-9)
         return cls(
-            origin_x=ox, origin_y=oy, resolution=resolution, width=width, height=height,
+            origin_x=ox,
+            origin_y=oy,
+            resolution=resolution,
+            width=width,
+            height=height,
             frame=frame,
         )
 

@@ -28,11 +28,11 @@ __all__ = [
     "FrictionSection",
     "GeometrySection",
     "GridSection",
+    "SegmenterSection",
     "ServiceConfig",
     "ServiceSection",
     "TravSection",
     "VLMSection",
-    "SegmenterSection",
     "load_config",
 ]
 
@@ -63,9 +63,15 @@ class GeometrySection(_Section):
     neighbour_radius: int = Field(1, ge=0, le=3, description="cells fused around each cell")
     min_points: int = Field(6, ge=3, description="points needed for a plane in the neighbourhood")
     max_weight: float = Field(500.0, gt=0, description="cap on a cell's point count (decay)")
-    fusion_max_dz: float = Field(0.2, gt=0, description="neighbours this far off in height, m, are not fused")
-    max_range_m: float = Field(40.0, gt=0, description="points farther from the LiDAR are dropped, m")
-    min_range_m: float = Field(0.5, ge=0, description="points nearer (the robot itself) are dropped, m")
+    fusion_max_dz: float = Field(
+        0.2, gt=0, description="neighbours this far off in height, m, are not fused"
+    )
+    max_range_m: float = Field(
+        40.0, gt=0, description="points farther from the LiDAR are dropped, m"
+    )
+    min_range_m: float = Field(
+        0.5, ge=0, description="points nearer (the robot itself) are dropped, m"
+    )
 
 
 class FrictionSection(_Section):
@@ -85,19 +91,30 @@ class TravSection(_Section):
     )
     interpolation: bool = Field(True, description="fill unknown cells from measured neighbours")
     interp_radius: int = Field(2, ge=1, le=3, description="half-size of the window (2 = 5x5)")
-    publish_min_interval_s: float = Field(0.02, ge=0, description="fusion publishes at most this often")
+    publish_min_interval_s: float = Field(
+        0.02, ge=0, description="fusion publishes at most this often"
+    )
 
 
 class CacheSection(_Section):
     """The friction cache that keeps the VLM off the critical path."""
 
-    path: str | None = Field(None, description="JSON file the cache persists to; unset = memory only")
-    continuity: Literal["canonical", "paper", "off"] = Field(
-        "canonical", description="material identity: canonical names+aliases, the paper's shared word, or none"
+    path: str | None = Field(
+        None, description="JSON file the cache persists to; unset = memory only"
     )
-    mu_window: int = Field(8, ge=1, description="VLM answers averaged per material (1 = keep the first)")
-    max_prompts: int = Field(6, ge=1, description="materials segmented per frame, most recent first")
-    stale_s: float = Field(30.0, gt=0, description="a material unseen for this long is not prompted")
+    continuity: Literal["canonical", "paper", "off"] = Field(
+        "canonical",
+        description="material identity: canonical names+aliases, the paper's shared word, or none",
+    )
+    mu_window: int = Field(
+        8, ge=1, description="VLM answers averaged per material (1 = keep the first)"
+    )
+    max_prompts: int = Field(
+        6, ge=1, description="materials segmented per frame, most recent first"
+    )
+    stale_s: float = Field(
+        30.0, gt=0, description="a material unseen for this long is not prompted"
+    )
 
 
 class VLMSection(_Section):
@@ -109,7 +126,9 @@ class VLMSection(_Section):
     timeout_s: float = Field(20.0, gt=0)
     max_retries: int = Field(3, ge=0)
     max_in_flight: int = Field(1, ge=1, description="VLM requests in flight at once")
-    refresh_distance_m: float = Field(3.0, gt=0, description="ask again after the robot moved this far")
+    refresh_distance_m: float = Field(
+        3.0, gt=0, description="ask again after the robot moved this far"
+    )
     refresh_unexplained: float = Field(
         0.25, gt=0, le=1, description="ask again when this fraction of ground pixels has no mask"
     )
@@ -148,9 +167,13 @@ class BusSection(_Section):
 class ServiceSection(_Section):
     """The orchestrator."""
 
-    mode: Literal["improved", "paper"] = Field("improved", description="'paper' waits for the VLM per image")
+    mode: Literal["improved", "paper"] = Field(
+        "improved", description="'paper' waits for the VLM per image"
+    )
     pose_buffer_s: float = Field(10.0, gt=0, description="pose history kept for lookups, s")
-    pose_tolerance_s: float = Field(0.05, ge=0, description="a sensor frame needs a pose this close, s")
+    pose_tolerance_s: float = Field(
+        0.05, ge=0, description="a sensor frame needs a pose this close, s"
+    )
     lidar_queue: int = Field(2, ge=1, description="LiDAR scans buffered (oldest dropped)")
     camera_queue: int = Field(1, ge=1, description="camera frames buffered (oldest dropped)")
     health_period_s: float = Field(1.0, gt=0)

@@ -158,7 +158,15 @@ async def _watch(bus: Any, keys: Any, mon: _Monitor, stop: asyncio.Event) -> Non
 
     tasks = [
         asyncio.create_task(c)
-        for c in (lidar(), trav(), keep("slope"), keep("friction"), keep("confidence"), health(), status())
+        for c in (
+            lidar(),
+            trav(),
+            keep("slope"),
+            keep("friction"),
+            keep("confidence"),
+            health(),
+            status(),
+        )
     ]
     await stop.wait()
     for t in tasks:
@@ -208,27 +216,54 @@ def score(mon: _Monitor, scene: Any) -> tuple[dict[str, Any], dict[str, npt.NDAr
     m_ok = np.isfinite(mu)
     if m_ok.any():
         metrics["mu_mae"] = float(np.abs(mu - gt.mu)[m_ok].mean())
-    layers = {"est": est, "gt": gt.trav, "alpha": alpha, "gt_alpha": gt.alpha, "mu": mu, "gt_mu": gt.mu}
+    layers = {
+        "est": est,
+        "gt": gt.trav,
+        "alpha": alpha,
+        "gt_alpha": gt.alpha,
+        "mu": mu,
+        "gt_mu": gt.mu,
+    }
     return metrics, layers
 
 
-def write_pictures(out: Path, layers: dict[str, npt.NDArray[np.float64]], metrics: dict[str, Any]) -> None:
+def write_pictures(
+    out: Path, layers: dict[str, npt.NDArray[np.float64]], metrics: dict[str, Any]
+) -> None:
     from service import render
 
     est, gt = layers["est"], layers["gt"]
     trav_img = render.colorize(est, 0, 100)
     gt_img = render.colorize(gt, 0, 100)
     err = np.where(np.isfinite(est), np.abs(est - gt), np.nan)
-    render.write_png(out / "traversability.png", render.stack([render.label(trav_img, "O_trav (estimate)"), render.legend(0, 100, "cost")]))
-    render.write_png(out / "ground_truth.png", render.stack([render.label(gt_img, "O_trav (ground truth)"), render.legend(0, 100, "cost")]))
+    render.write_png(
+        out / "traversability.png",
+        render.stack([render.label(trav_img, "O_trav (estimate)"), render.legend(0, 100, "cost")]),
+    )
+    render.write_png(
+        out / "ground_truth.png",
+        render.stack(
+            [render.label(gt_img, "O_trav (ground truth)"), render.legend(0, 100, "cost")]
+        ),
+    )
     slope_deg = np.degrees(layers["alpha"])
     render.write_png(
         out / "slope.png",
-        render.stack([render.label(render.colorize(slope_deg, 0, 30, cmap="viridis"), "slope (deg)"), render.legend(0, 30, "deg", cmap="viridis")]),
+        render.stack(
+            [
+                render.label(render.colorize(slope_deg, 0, 30, cmap="viridis"), "slope (deg)"),
+                render.legend(0, 30, "deg", cmap="viridis"),
+            ]
+        ),
     )
     render.write_png(
         out / "friction.png",
-        render.stack([render.label(render.colorize(layers["mu"], 0, 1.0, cmap="turbo"), "friction mu"), render.legend(0, 1.0, "mu", cmap="turbo")]),
+        render.stack(
+            [
+                render.label(render.colorize(layers["mu"], 0, 1.0, cmap="turbo"), "friction mu"),
+                render.legend(0, 1.0, "mu", cmap="turbo"),
+            ]
+        ),
     )
     rm = metrics.get("rmse")
     title_err = f"|error| (RMSE {rm:.1f})" if rm is not None else "|error|"
@@ -244,7 +279,9 @@ def write_pictures(out: Path, layers: dict[str, npt.NDArray[np.float64]], metric
 
 def _spawn(cmd: list[str], env: dict[str, str], log_path: Path) -> subprocess.Popen[bytes]:
     log = log_path.open("wb")
-    return subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+    return subprocess.Popen(
+        cmd, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True
+    )
 
 
 def _stop(proc: subprocess.Popen[bytes], timeout_s: float = 3.0) -> int | None:
@@ -281,14 +318,27 @@ async def run_demo(opts: DemoOptions) -> dict[str, Any]:
     env.update(opts.extra_env)
     py = sys.executable
     common = ["--zenoh-mode", "client", "--zenoh-connect", endpoint, "--robot", opts.robot]
-    sim_cmd = [py, "-m", "service.sim_node", *common, "--vlm-port", str(vport), "--rate", str(opts.rate),
-               "--seed", str(opts.seed), "--vlm-latency", f"{opts.vlm_latency_s[0]},{opts.vlm_latency_s[1]}",
-               "--seg-latency", str(opts.seg_latency_s), "--start-delay", "2.0"]  # fmt: skip
+    lo, hi = opts.vlm_latency_s
+    sim_cmd = [
+        py, "-m", "service.sim_node", *common, "--vlm-port", str(vport),
+        "--rate", str(opts.rate), "--seed", str(opts.seed), "--vlm-latency", f"{lo},{hi}",
+        "--seg-latency", str(opts.seg_latency_s), "--start-delay", "2.0",
+    ]  # fmt: skip
     if opts.scene:
         sim_cmd += ["--scene", opts.scene]
     if opts.duration_s is not None:
         sim_cmd += ["--duration", str(opts.duration_s)]
-    svc_cmd = [py, "-m", "service", "serve", *common, "--vlm-url", f"http://127.0.0.1:{vport}/v1", "--mode", opts.mode]
+    svc_cmd = [
+        py,
+        "-m",
+        "service",
+        "serve",
+        *common,
+        "--vlm-url",
+        f"http://127.0.0.1:{vport}/v1",
+        "--mode",
+        opts.mode,
+    ]
     keys = Keys(robot=opts.robot)
     mon = _Monitor()
     t_start = time.monotonic()
@@ -308,10 +358,10 @@ async def run_demo(opts: DemoOptions) -> dict[str, Any]:
                     _progress(mon, now)
                     last_draw = now
                 if sim.poll() is not None and not mon.sim_done:
-                    msg = f"the simulator exited early (status {sim.returncode}); see {out / 'sim.log'}"
+                    msg = f"the simulator exited early ({sim.returncode}); see {out / 'sim.log'}"
                     raise RuntimeError(msg)
                 if svc.poll() is not None:
-                    msg = f"the service exited early (status {svc.returncode}); see {out / 'service.log'}"
+                    msg = f"the service exited early ({svc.returncode}); see {out / 'service.log'}"
                     raise RuntimeError(msg)
             await asyncio.sleep(1.0)  # the last scans' grids
             if opts.progress:
@@ -374,17 +424,37 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
         ),
     )
     p.add_argument("--scene", metavar="FILE", help="scene file (default: the shipped paper-arena)")
-    p.add_argument("--mode", choices=("improved", "paper"), default="improved", help="pipeline (default improved)")
-    p.add_argument("--rate", type=float, default=1.0, help="playback speed; 0.17 is the paper's slowed run")
-    p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S simulated seconds")
+    p.add_argument(
+        "--mode",
+        choices=("improved", "paper"),
+        default="improved",
+        help="pipeline (default improved)",
+    )
+    p.add_argument(
+        "--rate", type=float, default=1.0, help="playback speed; 0.17 is the paper's slowed run"
+    )
+    p.add_argument(
+        "--duration", type=float, default=None, metavar="S", help="stop after S simulated seconds"
+    )
     p.add_argument("--seed", type=int, default=0, help="noise seed")
     p.add_argument("--out", type=Path, default=Path("out"), help="output folder (default out/)")
-    p.add_argument("--vlm-latency", type=_pair, default=(3.0, 6.0), metavar="LOW,HIGH", help="VLM answer time, s")
+    p.add_argument(
+        "--vlm-latency",
+        type=_pair,
+        default=(3.0, 6.0),
+        metavar="LOW,HIGH",
+        help="VLM answer time, s",
+    )
     p.add_argument("--no-interpolation", action="store_true", help="turn eqs. 16-18 off")
     p.add_argument("--continuity", choices=("canonical", "paper", "off"), default="canonical")
-    p.add_argument("--json", action="store_true", help="print the metrics JSON as the last stdout line")
     p.add_argument(
-        "--zenoh-listen", action="append", default=[], metavar="ENDPOINT",
+        "--json", action="store_true", help="print the metrics JSON as the last stdout line"
+    )
+    p.add_argument(
+        "--zenoh-listen",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
         help="also listen here (e.g. tcp/127.0.0.1:7447) so `travmap monitor` can watch live",
     )
     p.set_defaults(func=main)
@@ -396,7 +466,8 @@ def _table(m: dict[str, Any]) -> str:
         ("mode", m["mode"]), ("scene", m["scene"]), ("RMSE (eq. 19)", m["rmse"]),
         ("RMSE on ramps", m["rmse_ramps"]), ("ramp coverage %", m["coverage_pct"]),
         ("  measured only %", m["coverage_measured_pct"]), ("slope MAE deg", m["slope_mae_deg"]),
-        ("mu MAE", m["mu_mae"]), ("LiDAR scans", m["scans_lidar"]), ("camera frames", m["frames_camera"]),
+        ("mu MAE", m["mu_mae"]), ("LiDAR scans", m["scans_lidar"]),
+        ("camera frames", m["frames_camera"]),
         ("frames segmented", m["frames_segmented"]), ("VLM requests", m["vlm_requests"]),
         ("trav updates", m["trav_updates"]), ("trav latency p50 ms", m["trav_latency_ms_p50"]),
         ("trav latency p99 ms", m["trav_latency_ms_p99"]), ("wall s", m["wall_s"]),

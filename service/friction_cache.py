@@ -182,7 +182,9 @@ class FrictionCache:
     @classmethod
     def from_dict(cls, d: dict[str, Any], **kwargs: Any) -> FrictionCache:
         if d.get("format") != CACHE_FORMAT:
-            msg = f"friction cache format {d.get('format')!r} is not supported (want {CACHE_FORMAT})"
+            msg = (
+                f"friction cache format {d.get('format')!r} is not supported (want {CACHE_FORMAT})"
+            )
             raise ValueError(msg)
         cache = cls(continuity=d.get("continuity", "canonical"), **kwargs)
         cache.registry = MaterialRegistry.from_dict(d["registry"])

@@ -59,7 +59,7 @@ from workers.friction import CameraIntrinsics, FrictionParams
 from workers.geometry import SlopeParams, transform_points
 from workers.grid import Window
 from workers.perception.errors import PerceptionError
-from workers.perception.protocols import MaterialRecognizer, Segmenter, SegmentationOutput
+from workers.perception.protocols import MaterialRecognizer, SegmentationOutput, Segmenter
 from workers.terrain_map import MapParams, TerrainMap
 from workers.traversability import TravParams, to_occupancy_int8
 
@@ -107,8 +107,8 @@ def _histogram(rgb: npt.NDArray[np.uint8]) -> npt.NDArray[np.float64]:
     """A coarse, normalised joint colour histogram of the lower (ground) half."""
     lower = rgb[rgb.shape[0] // 2 :: 4, ::4].reshape(-1, 3) // 64
     idx = lower[:, 0].astype(np.int64) * 16 + lower[:, 1] * 4 + lower[:, 2]
-    h = np.bincount(idx, minlength=64).astype(np.float64)
-    return h / max(h.sum(), 1.0)
+    h: npt.NDArray[np.float64] = np.bincount(idx, minlength=64).astype(np.float64)
+    return h / max(float(h.sum()), 1.0)
 
 
 class Orchestrator:
@@ -145,9 +145,18 @@ class Orchestrator:
             horizon_s=cfg.service.pose_buffer_s, tolerance_s=cfg.service.pose_tolerance_s
         )
         self.stats: dict[str, int] = {
-            "scans": 0, "frames_camera": 0, "frames_segmented": 0, "frames_skipped": 0,
-            "vlm_requests": 0, "vlm_failures": 0, "seg_failures": 0, "trav_updates": 0,
-            "bad_messages": 0, "no_pose": 0, "explain_queries": 0, "errors": 0,
+            "scans": 0,
+            "frames_camera": 0,
+            "frames_segmented": 0,
+            "frames_skipped": 0,
+            "vlm_requests": 0,
+            "vlm_failures": 0,
+            "seg_failures": 0,
+            "trav_updates": 0,
+            "bad_messages": 0,
+            "no_pose": 0,
+            "explain_queries": 0,
+            "errors": 0,
         }
         self._fusion_wake = asyncio.Event()
         self._frame_wake = asyncio.Event()
@@ -209,7 +218,7 @@ class Orchestrator:
                 with contextlib.suppress(OSError):
                     self.cache.save(self.cfg.cache.path)
 
-    def _spawn(self, coro: Awaitable[None], name: str) -> None:
+    def _spawn(self, coro: Awaitable[Any], name: str) -> None:
         async def guarded() -> None:
             try:
                 await coro
@@ -312,7 +321,9 @@ class Orchestrator:
             return
         if self._latest is not None:
             self.stats["frames_skipped"] += 1  # replaced before anyone took it
-        self._latest = CameraFrame(stamp_ns, np.ascontiguousarray(rgb), metres, intr, T, self.clock())
+        self._latest = CameraFrame(
+            stamp_ns, np.ascontiguousarray(rgb), metres, intr, T, self.clock()
+        )
         self._latest_seq += 1
         self._frame_wake.set()
 
@@ -340,7 +351,9 @@ class Orchestrator:
         valid = (frame.depth > 0) & np.isfinite(frame.depth)
         ground = valid[valid.shape[0] // 3 :]
         if ground.any():
-            covered = out.masks[:, valid.shape[0] // 3 :].any(axis=0) if len(prompts) else ground & False
+            covered = (
+                out.masks[:, valid.shape[0] // 3 :].any(axis=0) if len(prompts) else ground & False
+            )
             self._unexplained = float((ground & ~covered).sum() / ground.sum())
         if not keep:
             return
@@ -385,7 +398,10 @@ class Orchestrator:
         if len(self.cache) == 0:
             return "empty"
         pos = frame.T_w_c[:3, 3]
-        if self._vlm_last_pos is not None and np.linalg.norm(pos - self._vlm_last_pos) > v.refresh_distance_m:
+        if (
+            self._vlm_last_pos is not None
+            and np.linalg.norm(pos - self._vlm_last_pos) > v.refresh_distance_m
+        ):
             return "moved"
         if self._unexplained > v.refresh_unexplained:
             return "unexplained"
@@ -495,7 +511,11 @@ class Orchestrator:
         k = self.keys
 
         def grid(layers: dict[str, Any], kinds: dict[str, str]) -> bytes:
-            return encode(GridMap(stamp_ns=stamp, spec=spec, layers=layers, kinds=kinds, seq=self._seq, window=win))
+            return encode(
+                GridMap(
+                    stamp_ns=stamp, spec=spec, layers=layers, kinds=kinds, seq=self._seq, window=win
+                )
+            )
 
         self._pubs[k.map_traversability].put(
             grid(
@@ -510,9 +530,14 @@ class Orchestrator:
             )
         )
         self._pubs[k.map_friction].put(
-            grid({"mu": self.map.mu_layer(), "material": L["material"]}, {"mu": "friction_mu", "material": "label"})
+            grid(
+                {"mu": self.map.mu_layer(), "material": L["material"]},
+                {"mu": "friction_mu", "material": "label"},
+            )
         )
-        self._pubs[k.map_confidence].put(grid({"confidence": L["trav_c"]}, {"confidence": "confidence"}))
+        self._pubs[k.map_confidence].put(
+            grid({"confidence": L["trav_c"]}, {"confidence": "confidence"})
+        )
 
     async def _explain(self, query: Any) -> bytes | None:
         self.stats["explain_queries"] += 1
@@ -528,7 +553,9 @@ class Orchestrator:
         while True:
             await asyncio.sleep(self.cfg.service.health_period_s)
             counters = dict(self.stats)
-            counters.update({f"bus_{k}": v for k, v in self.bus.stats().items() if isinstance(v, int)})
+            counters.update(
+                {f"bus_{k}": v for k, v in self.bus.stats().items() if isinstance(v, int)}
+            )
             msg = Health(
                 node=self.node,
                 stamp_ns=time.time_ns(),

@@ -26,7 +26,7 @@ from schemas.messages import Image, SegmentationRequest, SegmentationResult
 from service.bus import Bus
 from service.keys import Keys
 from workers.perception.errors import SegmenterError
-from workers.perception.protocols import Segmenter, SegmentationOutput
+from workers.perception.protocols import SegmentationOutput, Segmenter
 
 __all__ = ["SegmentationWorker", "ZenohSegmenter"]
 
@@ -54,7 +54,9 @@ class ZenohSegmenter:
             prompts=tuple(prompts),
         )
         t0 = time.perf_counter()
-        replies = await self.bus.get(self.keys.perception_segment, encode(req), timeout_s=self.timeout_s)
+        replies = await self.bus.get(
+            self.keys.perception_segment, encode(req), timeout_s=self.timeout_s
+        )
         ok = [r for r in replies if r.ok]
         if not ok:
             self.failures += 1
@@ -81,7 +83,9 @@ class ZenohSegmenter:
 class SegmentationWorker:
     """Serves a local Segmenter on the bus, with a liveliness token."""
 
-    def __init__(self, bus: Bus, keys: Keys, segmenter: Segmenter, *, name: str = "worker0") -> None:
+    def __init__(
+        self, bus: Bus, keys: Keys, segmenter: Segmenter, *, name: str = "worker0"
+    ) -> None:
         self.bus = bus
         self.keys = keys
         self.segmenter = segmenter
@@ -102,7 +106,9 @@ class SegmentationWorker:
             raise ValueError(msg) from None
         rgb = req.image.data if req.image.encoding == "rgb8" else req.image.data[..., ::-1]
         t0 = time.perf_counter()
-        out = await self.segmenter.segment(np.ascontiguousarray(rgb), req.prompts, stamp_ns=req.stamp_ns)
+        out = await self.segmenter.segment(
+            np.ascontiguousarray(rgb), req.prompts, stamp_ns=req.stamp_ns
+        )
         self.served += 1
         res = SegmentationResult(
             request_id=req.request_id,

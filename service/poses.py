@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["PoseBuffer", "quat_from_matrix", "matrix_from_quat"]
+__all__ = ["PoseBuffer", "matrix_from_quat", "quat_from_matrix"]
 
 F64 = npt.NDArray[np.float64]
 
@@ -62,14 +62,17 @@ def _slerp(q0: F64, q1: F64, a: float) -> F64:
     if d > 0.9995:
         q = q0 + a * (q1 - q0)
         return q / np.linalg.norm(q)
-    th = np.arccos(d)
-    return (np.sin((1 - a) * th) * q0 + np.sin(a * th) * q1) / np.sin(th)
+    th = float(np.arccos(d))
+    out: F64 = (np.sin((1 - a) * th) * q0 + np.sin(a * th) * q1) / np.sin(th)
+    return out
 
 
 def _interp(T0: F64, T1: F64, a: float) -> F64:
     out = np.eye(4)
     out[:3, 3] = (1 - a) * T0[:3, 3] + a * T1[:3, 3]
-    out[:3, :3] = matrix_from_quat(_slerp(quat_from_matrix(T0[:3, :3]), quat_from_matrix(T1[:3, :3]), a))
+    out[:3, :3] = matrix_from_quat(
+        _slerp(quat_from_matrix(T0[:3, :3]), quat_from_matrix(T1[:3, :3]), a)
+    )
     return out
 
 

@@ -26,7 +26,8 @@ def _ramp(t: npt.NDArray[np.float64], stops: npt.NDArray[np.float64]) -> npt.NDA
     t = np.clip(t, 0.0, 1.0) * (len(stops) - 1)
     k = np.minimum(t.astype(np.int64), len(stops) - 2)
     f = (t - k)[..., None]
-    return (stops[k] * (1 - f) + stops[k + 1] * f).astype(np.uint8)
+    out: npt.NDArray[np.uint8] = (stops[k] * (1 - f) + stops[k + 1] * f).astype(np.uint8)
+    return out
 
 
 def colorize(
@@ -35,12 +36,13 @@ def colorize(
     """(H, W) floats (NaN = unknown) -> (H, W, 3) RGB, north-up."""
     v = np.asarray(values, dtype=np.float64)
     t = (v - vmin) / (vmax - vmin)
+    rgb: npt.NDArray[np.uint8]
     if cmap == "trav":
         rgb = _ramp(np.nan_to_num(t), _TRAV_STOPS)
     else:
         cv_map = {"viridis": cv2.COLORMAP_VIRIDIS, "turbo": cv2.COLORMAP_TURBO}[cmap]
         g = (np.clip(np.nan_to_num(t), 0, 1) * 255).astype(np.uint8)
-        rgb = cv2.applyColorMap(g, cv_map)[..., ::-1]
+        rgb = np.asarray(cv2.applyColorMap(g, cv_map)[..., ::-1], dtype=np.uint8)
     rgb = rgb.copy()
     rgb[~np.isfinite(v)] = UNKNOWN_RGB
     return np.ascontiguousarray(rgb[::-1])
@@ -48,13 +50,17 @@ def colorize(
 
 def label(img: npt.NDArray[np.uint8], text: str, *, scale: int = 4) -> npt.NDArray[np.uint8]:
     """Upscale (nearest) and add a title bar above."""
-    big = cv2.resize(img, (img.shape[1] * scale, img.shape[0] * scale), interpolation=cv2.INTER_NEAREST)
+    big = cv2.resize(
+        img, (img.shape[1] * scale, img.shape[0] * scale), interpolation=cv2.INTER_NEAREST
+    )
     bar = np.full((28, big.shape[1], 3), 255, dtype=np.uint8)
     cv2.putText(bar, text, (6, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (0, 0, 0), 1, cv2.LINE_AA)
     return np.vstack([bar, big])
 
 
-def legend(vmin: float, vmax: float, unit: str, *, cmap: str = "trav", width: int = 256) -> npt.NDArray[np.uint8]:
+def legend(
+    vmin: float, vmax: float, unit: str, *, cmap: str = "trav", width: int = 256
+) -> npt.NDArray[np.uint8]:
     """A horizontal colour bar with its range."""
     ramp = np.tile(np.linspace(vmin, vmax, width), (14, 1))
     bar = colorize(ramp, vmin, vmax, cmap=cmap)
@@ -62,7 +68,9 @@ def legend(vmin: float, vmax: float, unit: str, *, cmap: str = "trav", width: in
     canvas[4:18, 60 : 60 + width] = bar
     font = cv2.FONT_HERSHEY_SIMPLEX
     cv2.putText(canvas, f"{vmin:g}", (60, 34), font, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
-    cv2.putText(canvas, f"{vmax:g} {unit}", (60 + width - 20, 34), font, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(
+        canvas, f"{vmax:g} {unit}", (60 + width - 20, 34), font, 0.4, (0, 0, 0), 1, cv2.LINE_AA
+    )
     cv2.putText(canvas, "unknown", (2, 16), font, 0.32, UNKNOWN_RGB, 1, cv2.LINE_AA)
     return canvas
 

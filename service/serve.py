@@ -15,6 +15,7 @@ import logging
 import os
 import signal
 import sys
+from pathlib import Path
 from typing import Any
 
 from service.config import ConfigError, ServiceConfig, load_config
@@ -27,11 +28,17 @@ log = logging.getLogger(__name__)
 def add_common_bus_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--robot", help="robot name: keys live under travmap/<robot>/ (default robot)")
     p.add_argument(
-        "--zenoh-listen", action="append", metavar="ENDPOINT", default=None,
+        "--zenoh-listen",
+        action="append",
+        metavar="ENDPOINT",
+        default=None,
         help="Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)",
     )
     p.add_argument(
-        "--zenoh-connect", action="append", metavar="ENDPOINT", default=None,
+        "--zenoh-connect",
+        action="append",
+        metavar="ENDPOINT",
+        default=None,
         help="Zenoh endpoint to connect to, e.g. tcp/192.168.1.10:7447 (repeatable)",
     )
     p.add_argument("--zenoh-mode", choices=("peer", "client", "router"), help="Zenoh session mode")
@@ -48,9 +55,13 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
             "map/slope, map/friction and map/confidence."
         ),
     )
-    p.add_argument("--config", metavar="FILE", help="TOML configuration (see `travmap config --print`)")
+    p.add_argument(
+        "--config", metavar="FILE", help="TOML configuration (see `travmap config --print`)"
+    )
     p.add_argument("--mode", choices=("improved", "paper"), help="pipeline (default improved)")
-    p.add_argument("--vlm-url", metavar="URL", help="OpenAI-compatible base URL, e.g. http://host:8000/v1")
+    p.add_argument(
+        "--vlm-url", metavar="URL", help="OpenAI-compatible base URL, e.g. http://host:8000/v1"
+    )
     p.add_argument("--vlm-model", metavar="NAME", help="model name (default gpt-4.1-mini)")
     add_common_bus_arguments(p)
     p.set_defaults(func=main)
@@ -83,7 +94,9 @@ def bus_config(cfg: ServiceConfig) -> Any:
 
     b = cfg.bus
     return BusConfig(
-        mode=b.mode, listen=tuple(b.listen), connect=tuple(b.connect),
+        mode=b.mode,
+        listen=tuple(b.listen),
+        connect=tuple(b.connect),
         multicast_scouting=b.multicast_scouting,
     )
 
@@ -99,11 +112,15 @@ async def run_service(cfg: ServiceConfig, stop: asyncio.Event) -> dict[str, int]
 
     keys = Keys(robot=cfg.bus.robot)
     cache = None
-    if cfg.cache.path and os.path.exists(cfg.cache.path):
+    cache_file = Path(cfg.cache.path) if cfg.cache.path else None
+    exists = cache_file is not None and await asyncio.to_thread(cache_file.exists)
+    if cfg.cache.path and exists:
         try:
             cache = FrictionCache.load(
-                cfg.cache.path, mu_window=cfg.cache.mu_window,
-                max_prompts=cfg.cache.max_prompts, stale_s=cfg.cache.stale_s,
+                cfg.cache.path,
+                mu_window=cfg.cache.mu_window,
+                max_prompts=cfg.cache.max_prompts,
+                stale_s=cfg.cache.stale_s,
             )
             log.info("friction cache: %d materials from %s", len(cache), cfg.cache.path)
         except (ValueError, KeyError) as exc:

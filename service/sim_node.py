@@ -3,8 +3,9 @@
 One process plays the arena at ``rate`` times real time and publishes what a
 real robot would: ``sensors/lidar``, ``sensors/camera/{color,depth,info}``
 ``tf`` (``map -> base_link`` at every sensor stamp) and ``tf_static`` (the
-sensor mounts). Stamps are wall-clock ns at the start plus sim time. Beside it, honest about being simulated, it serves the
-perception a real deployment would reach over the network:
+sensor mounts). Stamps are wall-clock ns at the start plus sim time.
+Beside it, honest about being simulated, it serves the perception a real
+deployment would reach over the network:
 
 * the VLM simulator: OpenAI-compatible Chat Completions over HTTP on
   loopback, answering from the renderer's label images (3-6 s by default);
@@ -38,7 +39,7 @@ from workers.sim.sensors import CameraConfig, LidarConfig
 from workers.sim.simulator import CameraFrame, LidarScan, Simulator
 from workers.sim.vlm_server import VLMSimServer
 
-__all__ = ["SimNodeOptions", "run_sim_node"]
+__all__ = ["run_sim_node", "sim_status_key"]
 
 log = logging.getLogger(__name__)
 
@@ -50,7 +51,9 @@ def sim_status_key(keys: Keys) -> str:
 
 
 def material_table(scene: Scene) -> MaterialTable:
-    return MaterialTable(names=scene.material_names, friction=scene.frictions, aliases=scene.aliases)
+    return MaterialTable(
+        names=scene.material_names, friction=scene.frictions, aliases=scene.aliases
+    )
 
 
 async def run_sim_node(
@@ -86,7 +89,9 @@ async def run_sim_node(
     ) as vlm:
         log.info("VLM simulator at %s", vlm.url)
         async with Bus.open(bus_cfg) as bus:
-            seg = SimSegmenter(registry_label_source(registry), table, latency_s=seg_latency_s, seed=seed)
+            seg = SimSegmenter(
+                registry_label_source(registry), table, latency_s=seg_latency_s, seed=seed
+            )
             SegmentationWorker(bus, keys, seg, name="sim-segmenter").start()
             pub = {
                 "tf": bus.publisher(keys.tf, congestion="block"),
@@ -98,17 +103,23 @@ async def run_sim_node(
                 "status": bus.publisher(sim_status_key(keys), congestion="block"),
             }
             intr = sim.intrinsics
-            K = np.array([[intr.fx, 0, intr.cx], [0, intr.fy, intr.cy], [0, 0, 1]], dtype=np.float64)
+            K = np.array(
+                [[intr.fx, 0, intr.cx], [0, intr.fy, intr.cy], [0, 0, 1]], dtype=np.float64
+            )
 
             def statics() -> None:
                 for child, T in ((FRAME_LIDAR, sim.T_base_l), (FRAME_CAMERA, sim.T_base_c)):
                     pub["tf_static"].put(
-                        encode(Transform(stamp_ns=epoch_ns, parent=FRAME_BASE, child=child, matrix=T))
+                        encode(
+                            Transform(stamp_ns=epoch_ns, parent=FRAME_BASE, child=child, matrix=T)
+                        )
                     )
 
             def status(done: bool, t: float) -> None:
                 msg = Health(
-                    node="sim", stamp_ns=time.time_ns(), status="ok",
+                    node="sim",
+                    stamp_ns=time.time_ns(),
+                    status="ok",
                     counters=dict(counts),
                     gauges={"t": t, "duration": end, "rate": rate, "done": float(done)},
                 )
@@ -130,10 +141,18 @@ async def run_sim_node(
                 elif delay < -0.1:
                     counts["late"] += 1
                 stamp = epoch_ns + int(round(ev.t * 1e9))
-                pose = Transform(stamp_ns=stamp, parent=FRAME_MAP, child=FRAME_BASE, matrix=sim.pose_at(ev.t))
+                pose = Transform(
+                    stamp_ns=stamp, parent=FRAME_MAP, child=FRAME_BASE, matrix=sim.pose_at(ev.t)
+                )
                 pub["tf"].put(encode(pose))
                 if isinstance(ev, LidarScan):
-                    pub["lidar"].put(encode(PointCloud(stamp_ns=stamp, frame=FRAME_LIDAR, xyz=ev.points_sensor, fields={})))
+                    pub["lidar"].put(
+                        encode(
+                            PointCloud(
+                                stamp_ns=stamp, frame=FRAME_LIDAR, xyz=ev.points_sensor, fields={}
+                            )
+                        )
+                    )
                     counts["scans"] += 1
                 elif isinstance(ev, CameraFrame):
                     registry.register(stamp, ev.rgb, ev.labels)
@@ -141,8 +160,24 @@ async def run_sim_node(
                         stamp_ns=stamp, frame=FRAME_CAMERA, width=intr.width, height=intr.height,
                         K=K, distortion_model="none", D=np.zeros(0),
                     )))  # fmt: skip
-                    pub["color"].put(encode(Image(stamp_ns=stamp, frame=FRAME_CAMERA, encoding="rgb8", data=ev.rgb, seq=ev.seq)))
-                    pub["depth"].put(encode(DepthImage(stamp_ns=stamp, frame=FRAME_CAMERA, data=ev.depth, seq=ev.seq)))
+                    pub["color"].put(
+                        encode(
+                            Image(
+                                stamp_ns=stamp,
+                                frame=FRAME_CAMERA,
+                                encoding="rgb8",
+                                data=ev.rgb,
+                                seq=ev.seq,
+                            )
+                        )
+                    )
+                    pub["depth"].put(
+                        encode(
+                            DepthImage(
+                                stamp_ns=stamp, frame=FRAME_CAMERA, data=ev.depth, seq=ev.seq
+                            )
+                        )
+                    )
                     counts["frames"] += 1
                 if ev.t - last_status >= 0.5:
                     last_status = ev.t
@@ -166,14 +201,18 @@ def _pair(text: str) -> tuple[float, float]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m service.sim_node", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(
+        prog="python -m service.sim_node", description=__doc__.split("\n\n")[0]
+    )
     p.add_argument("--scene", help="scene file (default: the shipped paper-arena)")
     p.add_argument("--robot", default="robot")
     p.add_argument("--rate", type=float, default=1.0, help="playback speed (1.0 = real time)")
     p.add_argument("--duration", type=float, default=None, help="stop after this many sim seconds")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--vlm-port", type=int, default=0, help="VLM simulator HTTP port on 127.0.0.1")
-    p.add_argument("--vlm-latency", type=_pair, default=(3.0, 6.0), help="LOW,HIGH seconds (paper: 3,6)")
+    p.add_argument(
+        "--vlm-latency", type=_pair, default=(3.0, 6.0), help="LOW,HIGH seconds (paper: 3,6)"
+    )
     p.add_argument("--seg-latency", type=float, default=0.15, help="segmentation latency, s")
     p.add_argument("--start-delay", type=float, default=0.5, help="wait before the first frame, s")
     p.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT")
@@ -190,11 +229,20 @@ def main(argv: list[str] | None = None) -> int:
     except (OSError, ValueError) as exc:
         print(f"sim_node: {exc}", file=sys.stderr)
         return 2
-    cfg = BusConfig(mode=args.zenoh_mode, listen=tuple(args.zenoh_listen), connect=tuple(args.zenoh_connect))
+    cfg = BusConfig(
+        mode=args.zenoh_mode, listen=tuple(args.zenoh_listen), connect=tuple(args.zenoh_connect)
+    )
     counts = asyncio.run(
         run_sim_node(
-            scene, cfg, robot=args.robot, rate=args.rate, duration_s=args.duration, seed=args.seed,
-            vlm_port=args.vlm_port, vlm_latency_s=args.vlm_latency, seg_latency_s=args.seg_latency,
+            scene,
+            cfg,
+            robot=args.robot,
+            rate=args.rate,
+            duration_s=args.duration,
+            seed=args.seed,
+            vlm_port=args.vlm_port,
+            vlm_latency_s=args.vlm_latency,
+            seg_latency_s=args.seg_latency,
             start_delay_s=args.start_delay,
         )
     )

@@ -51,7 +51,9 @@ def test_unknown_section_and_bad_file(tmp_path: Path) -> None:
         load_config(tmp_path / "missing.toml", environ={})
 
 
-def test_config_command_prints_and_checks(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_config_command_prints_and_checks(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     assert cli_main(["config", "--print"]) == 0
     out = capsys.readouterr().out
     assert "[geometry]" in out

@@ -24,7 +24,12 @@ def test_canonical_identity_merges_table_ii_names_and_averages_mu() -> None:
     ids = [
         cache.update(_answer((name, mu), ("grey concrete", 0.75)), now_s=float(k))[0]
         for k, (name, mu) in enumerate(
-            [("light brown wood", 0.4), ("beige ply wood", 0.5), ("brown wood", 0.5), ("tan wood", 0.6)]
+            [
+                ("light brown wood", 0.4),
+                ("beige ply wood", 0.5),
+                ("brown wood", 0.5),
+                ("tan wood", 0.6),
+            ]
         )
     ]
     assert len(set(ids)) == 1

@@ -21,8 +21,12 @@ def _empty() -> tuple[np.ndarray, np.ndarray]:
 def _wall_scene(rng: np.random.Generator, n: int = 6000) -> tuple[np.ndarray, np.ndarray]:
     """Flat ground, then a 0.8 m box from x = 0 (a cell boundary) whose face looks at -x."""
     ground = np.column_stack([rng.uniform(-2, 0, n), rng.uniform(-2, 2, n), rng.normal(0, 0.01, n)])
-    top = np.column_stack([rng.uniform(0, 2, n // 2), rng.uniform(-2, 2, n // 2), 0.8 + rng.normal(0, 0.01, n // 2)])
-    wall = np.column_stack([rng.normal(0, 0.01, n // 2), rng.uniform(-2, 2, n // 2), rng.uniform(0, 0.8, n // 2)])
+    top = np.column_stack(
+        [rng.uniform(0, 2, n // 2), rng.uniform(-2, 2, n // 2), 0.8 + rng.normal(0, 0.01, n // 2)]
+    )
+    wall = np.column_stack(
+        [rng.normal(0, 0.01, n // 2), rng.uniform(-2, 2, n // 2), rng.uniform(0, 0.8, n // 2)]
+    )
     pts = np.vstack([ground, top, wall])
     truth = np.zeros(len(pts), bool)
     truth[len(ground) + len(top) :] = True
@@ -50,7 +54,9 @@ def test_memory_catches_a_few_stray_face_points_in_a_later_scan(impl: type) -> N
     np.minimum.at(zmin, (i, j), pts[:, 2].astype(np.float32))
     np.maximum.at(zmax, (i, j), pts[:, 2].astype(np.float32))
     # Later, from afar: a sparse scan that brings two face returns and a little ground.
-    later = np.array([[-0.003, 0.61, 0.55], [0.004, -1.3, 0.3], [-0.6, 0.6, 0.0], [-0.9, 0.2, 0.01]])
+    later = np.array(
+        [[-0.003, 0.61, 0.55], [0.004, -1.3, 0.3], [-0.6, 0.6, 0.0], [-0.9, 0.2, 0.01]]
+    )
     marked = f.mark(later, SPEC, zmin, zmax)
     assert marked.tolist() == [True, True, False, False]
     # Without the memory, the same scan looks innocent: no cell of it spans a step.

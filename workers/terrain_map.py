@@ -27,13 +27,13 @@ from workers.friction import (
 from workers.geometry import SlopeParams, accumulate_moments, fit_slope
 from workers.grid import TiledGrid, Window
 from workers.interpolation import interpolate
-from workers.vertical import VerticalFilter, VerticalParams
 from workers.traversability import (
     CellExplanation,
     TravParams,
     compute_traversability,
     explain_cell,
 )
+from workers.vertical import VerticalFilter, VerticalParams
 
 __all__ = ["MapParams", "TerrainMap"]
 
@@ -125,7 +125,11 @@ class TerrainMap:
             if vert.any():
                 surface = points_w[~vert]
         touched = accumulate_moments(
-            L["moments"], L["zmin"], L["zmax"], spec, surface,
+            L["moments"],
+            L["zmin"],
+            L["zmax"],
+            spec,
+            surface,
             max_weight=self.params.slope.max_weight,
         )
         if vert is not None and vert.any():
@@ -140,7 +144,12 @@ class TerrainMap:
             return touched
         window = touched.grow(self.params.slope.neighbour_radius, spec.shape)
         fit = fit_slope(
-            L["moments"], L["zmin"], L["zmax"], window, self.params.slope, resolution=spec.resolution
+            L["moments"],
+            L["zmin"],
+            L["zmax"],
+            window,
+            self.params.slope,
+            resolution=spec.resolution,
         )
         s = window.slices
         L["alpha"][s] = fit.alpha
@@ -176,13 +185,25 @@ class TerrainMap:
         L = self.grid.layers
         # The LiDAR's surface height tells which pixels lie on a drivable surface.
         obs = project_masks(
-            masks, confidences, depth, intrinsics, T_w_c, spec, self.params.friction,
+            masks,
+            confidences,
+            depth,
+            intrinsics,
+            T_w_c,
+            spec,
+            self.params.friction,
             surface_z=L["zmean"],
         )
         window = fuse_friction(
-            L["fric_o"], L["fric_c"], L["material"], L["fric_t"], obs,
-            np.asarray(mu, dtype=np.float64), np.asarray(material_ids, dtype=np.int64),
-            stamp_s, self.params.friction,
+            L["fric_o"],
+            L["fric_c"],
+            L["material"],
+            L["fric_t"],
+            obs,
+            np.asarray(mu, dtype=np.float64),
+            np.asarray(material_ids, dtype=np.int64),
+            stamp_s,
+            self.params.friction,
         )
         self.frames += 1
         self._mark(window)
@@ -202,7 +223,9 @@ class TerrainMap:
         # Interpolated cells depend on measured cells up to r away.
         w = window.grow(r, spec.shape)
         s = w.slices
-        trav, conf = compute_traversability(L["alpha"], L["fric_o"], L["fric_c"], w, self.params.trav)
+        trav, conf = compute_traversability(
+            L["alpha"], L["fric_o"], L["fric_c"], w, self.params.trav
+        )
         L["trav"][s] = trav
         L["trav_c"][s] = conf
         L["interp"][s] = False
@@ -218,7 +241,9 @@ class TerrainMap:
         return w
 
     def mu_layer(self) -> npt.NDArray[np.float32]:
-        return friction_mu(self.grid.layers["fric_o"], self.params.friction.mu_max).astype(np.float32)
+        return friction_mu(self.grid.layers["fric_o"], self.params.friction.mu_max).astype(
+            np.float32
+        )
 
     def explain(self, x: float, y: float, now_s: float, names: dict[int, str]) -> CellExplanation:
         spec = self.grid.spec

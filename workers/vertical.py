@@ -74,7 +74,7 @@ class VerticalParams:
                 raise ValueError(msg)
 
 
-def _mark_py(  # noqa: PLR0917, PLR0914 - numba calls it positionally
+def _mark_py(  # noqa: PLR0917 - numba calls it positionally
     pts: npt.NDArray[np.floating[Any]],
     ox: float,
     oy: float,
@@ -93,8 +93,8 @@ def _mark_py(  # noqa: PLR0917, PLR0914 - numba calls it positionally
     n = pts.shape[0]
     h, w = zmin.shape
     cell = np.full(n, -1, np.int64)
-    slo_c = {}
-    shi_c = {}
+    slo_c: dict[int, float] = {}
+    shi_c: dict[int, float] = {}
     # Pass 1: each touched cell's height range, this scan joined with the map's.
     for p in range(n):
         j = int(math.floor((pts[p, 0] - ox) / res))
@@ -125,10 +125,8 @@ def _mark_py(  # noqa: PLR0917, PLR0914 - numba calls it positionally
         k = (si + off) * span + (sj + off)
         z = pts[p, 2]
         if k in lo:
-            if z < lo[k]:
-                lo[k] = z
-            if z > hi[k]:
-                hi[k] = z
+            lo[k] = min(lo[k], z)
+            hi[k] = max(hi[k], z)
             cnt[k] += 1
         else:
             lo[k] = z
@@ -211,9 +209,10 @@ class VerticalFilter:
         if len(self._lo) > self.params.max_memory:
             self.reset()
         p = self.params
+        zlo = np.ascontiguousarray(zmin, dtype=np.float32)
+        zhi = np.ascontiguousarray(zmax, dtype=np.float32)
         _mark(
-            pts, spec.origin_x, spec.origin_y, spec.resolution,
-            np.ascontiguousarray(zmin, dtype=np.float32), np.ascontiguousarray(zmax, dtype=np.float32),
+            pts, spec.origin_x, spec.origin_y, spec.resolution, zlo, zhi,
             p.mixed_dz, p.sub, p.sub_dz, p.min_surface_points, self._lo, self._hi, self._cnt, out,
         )  # fmt: skip
         return out
@@ -254,12 +253,12 @@ class VerticalFilterReference:
         sj = np.floor(pts[:, 0] / fine).astype(np.int64)
         for n in np.flatnonzero(stepped):
             k = (int(si[n]), int(sj[n]))
-            z = float(pts[n, 2])
+            zf = float(pts[n, 2])
             r = self._range.get(k)
             if r is None:
-                self._range[k] = [z, z, 1.0]
+                self._range[k] = [zf, zf, 1.0]
             else:
-                r[0], r[1], r[2] = min(r[0], z), max(r[1], z), r[2] + 1
+                r[0], r[1], r[2] = min(r[0], zf), max(r[1], zf), r[2] + 1
 
         def tall(key: tuple[int, int]) -> bool:
             r = self._range.get(key)

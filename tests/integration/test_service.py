@@ -26,6 +26,7 @@ from schemas.codec import decode
 from schemas.messages import GridMap, Health
 from service.bus import Bus, BusConfig
 from service.config import ServiceConfig
+from service.demo import free_port as free_tcp_port
 from service.keys import Keys
 from service.orchestrator import Orchestrator
 from service.perception_pool import ZenohSegmenter
@@ -34,8 +35,6 @@ from workers.perception.openai_vlm import OpenAIVLM
 from workers.sim.ground_truth import ground_truth
 from workers.sim.scene import Scene, parse_scene
 from workers.sim.sensors import CameraConfig, LidarConfig
-
-from service.demo import free_port as free_tcp_port
 
 SHORT_SCENE: dict[str, Any] = {
     "name": "short-test",
@@ -48,8 +47,10 @@ SHORT_SCENE: dict[str, Any] = {
         "rubber": {"friction": 0.80, "color": [40, 40, 45], "aliases": ["black rubber"]},
     },
     "ramps": [
-        {"center": [5.0, 2.0], "length": 3.0, "width": 1.5, "yaw_deg": 0.0, "slope_deg": 16.15, "material": "snow"},
-        {"center": [5.0, -2.0], "length": 3.0, "width": 1.5, "yaw_deg": 0.0, "slope_deg": 8.86, "material": "rubber"},
+        {"center": [5.0, 2.0], "length": 3.0, "width": 1.5, "yaw_deg": 0.0, "slope_deg": 16.15,
+         "material": "snow"},
+        {"center": [5.0, -2.0], "length": 3.0, "width": 1.5, "yaw_deg": 0.0, "slope_deg": 8.86,
+         "material": "rubber"},
     ],
     "trajectory": {"speed": 0.5, "sensor_height": 0.8, "waypoints": [[0.0, 0.0], [9.0, 0.0]]},
 }  # fmt: skip
@@ -76,7 +77,9 @@ async def _run(
     port, vport = free_tcp_port(), free_tcp_port()
     ep = f"tcp/127.0.0.1:{port}"
     keys = Keys()
-    cfg = ServiceConfig().replace(vlm={"base_url": f"http://127.0.0.1:{vport}/v1", "min_interval_s": 0.2})
+    cfg = ServiceConfig().replace(
+        vlm={"base_url": f"http://127.0.0.1:{vport}/v1", "min_interval_s": 0.2}
+    )
     seen: dict[str, Any] = {"slope_times": [], "trav": None}
     async with Bus.open(BusConfig(listen=(ep,), shared_memory=False)) as sbus:
         vlm = OpenAIVLM(base_url=cfg.vlm.base_url, timeout_s=20.0)
@@ -134,7 +137,9 @@ async def _publish_junk(cfg: BusConfig, keys: Keys) -> None:
 
     foreign = encode(Health(node="x", stamp_ns=1, status="ok", counters={}, gauges={}))
     async with Bus.open(cfg) as bus:
-        pubs = [bus.publisher(k) for k in (keys.lidar, keys.camera_color, keys.camera_depth, keys.tf)]
+        pubs = [
+            bus.publisher(k) for k in (keys.lidar, keys.camera_color, keys.camera_depth, keys.tf)
+        ]
         rng = np.random.default_rng(0)
         while True:
             for p in pubs:
@@ -163,7 +168,9 @@ def _ramp_errors(scene: Scene, grid: GridMap) -> tuple[np.ndarray, float]:
 async def test_ramps_are_mapped_end_to_end() -> None:
     scene = _scene()
     orch, seen = await _run(scene, vlm_latency_s=0.5, rate=2.0)
-    assert orch.stats["scans"] >= 0.5 * seen["counts"]["scans"]  # drop-oldest under load is by design
+    assert (
+        orch.stats["scans"] >= 0.5 * seen["counts"]["scans"]
+    )  # drop-oldest under load is by design
     assert orch.stats["frames_segmented"] > 10
     assert orch.stats["vlm_requests"] >= 1
     grid = seen["trav"]
@@ -193,7 +200,9 @@ async def test_malformed_and_foreign_messages_are_counted_and_skipped() -> None:
     scene = _scene(waypoints=[[0.0, 0.0], [2.5, 0.0]])
     orch, seen = await _run(scene, vlm_latency_s=0.3, junk=True)
     assert orch.stats["bad_messages"] >= 20
-    assert orch.stats["scans"] >= 0.5 * seen["counts"]["scans"]  # drop-oldest under load is by design
+    assert (
+        orch.stats["scans"] >= 0.5 * seen["counts"]["scans"]
+    )  # drop-oldest under load is by design
     assert seen["trav"] is not None
     assert int((seen["trav"].layers["occupancy"] >= 0).sum()) > 100
 
@@ -212,7 +221,9 @@ async def test_signals_stop_the_service_within_two_seconds(sig: signal.Signals) 
     port = free_tcp_port()
     proc = _serve(port)
     try:
-        async with Bus.open(BusConfig(connect=(f"tcp/127.0.0.1:{port}",), shared_memory=False)) as bus:
+        async with Bus.open(
+            BusConfig(connect=(f"tcp/127.0.0.1:{port}",), shared_memory=False)
+        ) as bus:
             sub = bus.subscribe(Keys().health("travmap"))
             health = decode((await asyncio.wait_for(sub.get(), 20.0)).payload, Health)
             assert health.status == "ok"
@@ -249,5 +260,12 @@ def test_demo_command_writes_results(tmp_path: Path) -> None:
     assert metrics["scene"] == "short-test"
     assert metrics["coverage_pct"] > 50
     assert metrics["rmse"] < 25
-    for name in ("traversability.png", "slope.png", "friction.png", "ground_truth.png", "comparison.png", "metrics.json"):
+    for name in (
+        "traversability.png",
+        "slope.png",
+        "friction.png",
+        "ground_truth.png",
+        "comparison.png",
+        "metrics.json",
+    ):
         assert (out / name).stat().st_size > 0

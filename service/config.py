@@ -177,6 +177,11 @@ class ServiceSection(_Section):
     lidar_queue: int = Field(2, ge=1, description="LiDAR scans buffered (oldest dropped)")
     camera_queue: int = Field(1, ge=1, description="camera frames buffered (oldest dropped)")
     health_period_s: float = Field(1.0, gt=0)
+    slope_publish_hz: float = Field(
+        20.0, gt=0, description="map/slope at most this often (above the LiDAR rate: every scan)"
+    )
+    friction_publish_hz: float = Field(5.0, gt=0, description="map/friction at most this often")
+    confidence_publish_hz: float = Field(2.0, gt=0, description="map/confidence at most this often")
 
 
 class ServiceConfig(_Section):

@@ -81,6 +81,18 @@ class _Monitor:
     sim_done: bool = False
     grids: int = 0
     bad: int = 0
+    raw: dict[str, bytes] = field(default_factory=dict)
+
+    def decode_raw(self) -> None:
+        from schemas.codec import decode
+        from schemas.errors import SchemaError
+        from schemas.messages import GridMap
+
+        for name, payload in self.raw.items():
+            try:
+                setattr(self, name, decode(payload, GridMap))
+            except SchemaError:
+                self.bad += 1
 
 
 def _progress(mon: _Monitor, t_wall: float, final: bool = False) -> None:
@@ -138,9 +150,9 @@ async def _watch(bus: Any, keys: Any, mon: _Monitor, stop: asyncio.Event) -> Non
             mon.matched_upto = max(mon.matched_upto, g.stamp_ns)
 
     async def keep(name: str) -> None:
+        # Only the newest matters, and only at the end: keep the bytes, decode once.
         async for s in subs[name]:
-            with contextlib.suppress(SchemaError):
-                setattr(mon, name, decode(s.payload, GridMap))
+            mon.raw[name] = s.payload
 
     async def health() -> None:
         async for s in subs["health"]:
@@ -372,6 +384,7 @@ async def run_demo(opts: DemoOptions) -> dict[str, Any]:
             stop.set()
             await watcher
     wall = time.monotonic() - t_start
+    mon.decode_raw()
     metrics, layers = score(mon, scene)
     lat = np.array(mon.latencies_ms) if mon.latencies_ms else np.array([math.nan])
     h = mon.health

@@ -15,8 +15,10 @@ Tasks (all on one event loop; CPU work is a few milliseconds per message):
 * **paper** (``--mode paper``): one image at a time — VLM, then segmentation,
   then projection — skipping frames that arrive meanwhile, as in the paper.
 * **fusion**: on any change, recomputes traversability and interpolation over
-  the changed window and publishes the grids, at most every
-  ``trav.publish_min_interval_s``.
+  the changed window and publishes ``map/traversability``, at most every
+  ``trav.publish_min_interval_s``; ``map/friction`` and ``map/confidence``
+  follow at their own capped rates, and the geometry worker publishes
+  ``map/slope`` after each scan (capped at ``service.slope_publish_hz``).
 * **explain** queryable and **health** publisher.
 
 Bad messages are counted (``stats``) and skipped; nothing already in the map
@@ -56,7 +58,7 @@ from service.friction_cache import FrictionCache
 from service.keys import Keys
 from service.poses import PoseBuffer
 from workers.friction import CameraIntrinsics, FrictionParams
-from workers.geometry import SlopeParams, transform_points
+from workers.geometry import SlopeParams
 from workers.grid import Window
 from workers.perception.errors import PerceptionError
 from workers.perception.protocols import MaterialRecognizer, SegmentationOutput, Segmenter
@@ -172,6 +174,8 @@ class Orchestrator:
         self._vlm_last_hist: npt.NDArray[np.float64] | None = None
         self._unexplained = 0.0
         self._seq = 0
+        self._last_pub: dict[str, float] = {}
+        self._friction_changed = False
         self._tasks: list[asyncio.Task[Any]] = []
         self._pubs: dict[str, Any] = {}
 
@@ -261,14 +265,16 @@ class Orchestrator:
             if T is None:
                 self.stats["no_pose"] += 1
                 continue
-            pts = msg.xyz
-            r2 = np.einsum("ij,ij->i", pts, pts)
-            keep = np.isfinite(r2) & (r2 <= g.max_range_m**2) & (r2 >= g.min_range_m**2)
-            if not keep.any():
-                continue
+            xyz = msg.xyz
+            finite = np.isfinite(xyz).all(axis=1)
+            if not finite.all():
+                # Organized clouds mark "no return" with NaN: drop and count them.
+                self.stats["nonfinite_points"] += int((~finite).sum())
+                xyz = xyz[finite]
             try:
-                points_w = transform_points(pts[keep], T)
-                self.map.integrate_scan(points_w, msg.stamp_ns * 1e-9)
+                window = self.map.integrate_scan(
+                    xyz, T, msg.stamp_ns * 1e-9, min_range=g.min_range_m, max_range=g.max_range_m
+                )
             except ValueError as exc:
                 self.stats["bad_messages"] += 1
                 log.warning("skipping scan: %s", exc)
@@ -281,6 +287,7 @@ class Orchestrator:
             self.stats["scans"] += 1
             self._newest_scan_ns = max(self._newest_scan_ns, msg.stamp_ns)
             self._fusion_wake.set()
+            self._publish_slope(window)
 
     async def _info_loop(self, sub: Any) -> None:
         async for sample in sub:
@@ -379,6 +386,7 @@ class Orchestrator:
             log.exception("friction frame %d failed", frame.stamp_ns)
             return
         self.stats["frames_segmented"] += 1
+        self._friction_changed = True
         self._fusion_wake.set()
 
     async def _friction_loop(self) -> None:
@@ -500,44 +508,65 @@ class Orchestrator:
                 continue
             self.stats["trav_updates"] += 1
 
-    def _publish(self, changed: Window) -> None:
+    def _grid(self, layers: dict[str, Any], kinds: dict[str, str], changed: Window) -> bytes:
         spec = self.map.spec
-        if spec is None:
-            return
+        assert spec is not None
         self._seq += 1
+        return encode(
+            GridMap(
+                stamp_ns=self._newest_scan_ns, spec=spec, layers=layers, kinds=kinds,
+                seq=self._seq, window=(changed.i0, changed.i1, changed.j0, changed.j1),
+            )
+        )  # fmt: skip
+
+    def _due(self, topic: str, hz: float) -> bool:
+        """Rate limit per topic: at most ``hz`` publications a second."""
+        now = time.monotonic()
+        if now - self._last_pub.get(topic, -1e9) < 1.0 / hz:
+            return False
+        self._last_pub[topic] = now
+        return True
+
+    def _publish_slope(self, changed: Window) -> None:
+        """The geometry worker's output, at LiDAR rate (capped)."""
+        if self.map.spec is None or not self._due("slope", self.cfg.service.slope_publish_hz):
+            return
         L = self.map.layers
-        stamp = self._newest_scan_ns
-        win = (changed.i0, changed.i1, changed.j0, changed.j1)
-        k = self.keys
-
-        def grid(layers: dict[str, Any], kinds: dict[str, str]) -> bytes:
-            return encode(
-                GridMap(
-                    stamp_ns=stamp, spec=spec, layers=layers, kinds=kinds, seq=self._seq, window=win
-                )
-            )
-
-        self._pubs[k.map_traversability].put(
-            grid(
-                {"occupancy": to_occupancy_int8(L["trav"]), "interpolated": L["interp"]},
-                {"occupancy": "occupancy", "interpolated": "mask"},
-            )
-        )
-        self._pubs[k.map_slope].put(
-            grid(
+        self._pubs[self.keys.map_slope].put(
+            self._grid(
                 {"alpha": L["alpha"], "step": L["step"], "roughness": L["rough"]},
                 {"alpha": "angle_rad", "step": "meters", "roughness": "meters"},
+                changed,
             )
         )
-        self._pubs[k.map_friction].put(
-            grid(
-                {"mu": self.map.mu_layer(), "material": L["material"]},
-                {"mu": "friction_mu", "material": "label"},
+
+    def _publish(self, changed: Window) -> None:
+        """The fusion worker's output: traversability every update, the rest capped."""
+        if self.map.spec is None:
+            return
+        L = self.map.layers
+        k = self.keys
+        sv = self.cfg.service
+        self._pubs[k.map_traversability].put(
+            self._grid(
+                {"occupancy": to_occupancy_int8(L["trav"]), "interpolated": L["interp"]},
+                {"occupancy": "occupancy", "interpolated": "mask"},
+                changed,
             )
         )
-        self._pubs[k.map_confidence].put(
-            grid({"confidence": L["trav_c"]}, {"confidence": "confidence"})
-        )
+        if self._friction_changed and self._due("friction", sv.friction_publish_hz):
+            self._friction_changed = False
+            self._pubs[k.map_friction].put(
+                self._grid(
+                    {"mu": self.map.mu_layer(), "material": L["material"]},
+                    {"mu": "friction_mu", "material": "label"},
+                    changed,
+                )
+            )
+        if self._due("confidence", sv.confidence_publish_hz):
+            self._pubs[k.map_confidence].put(
+                self._grid({"confidence": L["trav_c"]}, {"confidence": "confidence"}, changed)
+            )
 
     async def _explain(self, query: Any) -> bytes | None:
         self.stats["explain_queries"] += 1

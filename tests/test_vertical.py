@@ -14,8 +14,13 @@ SPEC = GridSpec(origin_x=-2.0, origin_y=-2.0, resolution=0.25, width=16, height=
 IMPLS = [VerticalFilter, VerticalFilterReference]
 
 
-def _empty() -> tuple[np.ndarray, np.ndarray]:
-    return np.full(SPEC.shape, np.inf, np.float32), np.full(SPEC.shape, -np.inf, np.float32)
+def _empty() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """zmin, zmax and block layers of an empty map."""
+    return (
+        np.full(SPEC.shape, np.inf, np.float32),
+        np.full(SPEC.shape, -np.inf, np.float32),
+        np.full(SPEC.shape, -1, np.int32),
+    )
 
 
 def _wall_scene(rng: np.random.Generator, n: int = 6000) -> tuple[np.ndarray, np.ndarray]:
@@ -47,9 +52,9 @@ def test_wall_points_are_marked_and_surfaces_kept(impl: type) -> None:
 def test_memory_catches_a_few_stray_face_points_in_a_later_scan(impl: type) -> None:
     rng = np.random.default_rng(4)
     f = impl()
-    zmin, zmax = _empty()
+    zmin, zmax, block = _empty()
     pts, _ = _wall_scene(rng)
-    f.mark(pts, SPEC, zmin, zmax)
+    f.mark(pts, SPEC, zmin, zmax, block)
     i, j = SPEC.world_to_cell(pts[:, :2])
     np.minimum.at(zmin, (i, j), pts[:, 2].astype(np.float32))
     np.maximum.at(zmax, (i, j), pts[:, 2].astype(np.float32))
@@ -57,7 +62,7 @@ def test_memory_catches_a_few_stray_face_points_in_a_later_scan(impl: type) -> N
     later = np.array(
         [[-0.003, 0.61, 0.55], [0.004, -1.3, 0.3], [-0.6, 0.6, 0.0], [-0.9, 0.2, 0.01]]
     )
-    marked = f.mark(later, SPEC, zmin, zmax)
+    marked = f.mark(later, SPEC, zmin, zmax, block)
     assert marked.tolist() == [True, True, False, False]
     # Without the memory, the same scan looks innocent: no cell of it spans a step.
     assert not impl().mark(later, SPEC, *_empty()).any()
@@ -75,11 +80,11 @@ def test_sloped_and_flat_surfaces_are_never_marked(impl: type, slope_deg: float)
 def test_fast_agrees_with_reference_over_scans() -> None:
     rng = np.random.default_rng(3)
     fast, ref = VerticalFilter(), VerticalFilterReference()
-    zmin, zmax = _empty()
+    zmin, zmax, block = _empty()
     for _ in range(3):
         pts, _ = _wall_scene(rng, n=1500)
         pts = np.vstack([pts, rng.uniform(-3, 3, (300, 3))])  # some outside the grid, some noise
-        a = fast.mark(pts, SPEC, zmin, zmax)
+        a = fast.mark(pts, SPEC, zmin, zmax, block)
         b = ref.mark(pts, SPEC, zmin, zmax)
         assert np.array_equal(a, b)
         i, j = SPEC.world_to_cell(pts[:, :2])
@@ -88,12 +93,25 @@ def test_fast_agrees_with_reference_over_scans() -> None:
         np.maximum.at(zmax, (i[ok], j[ok]), pts[ok, 2].astype(np.float32))
 
 
+def test_memory_grows_and_resets_at_its_cap() -> None:
+    rng = np.random.default_rng(5)
+    pts, wall = _wall_scene(rng)
+    small = VerticalFilter(VerticalParams(max_memory=1024))
+    zmin, zmax, block = _empty()
+    assert small.mark(pts, SPEC, zmin, zmax, block)[wall].mean() > 0.95
+    assert 0 < small.remembered <= 1024
+    assert (block >= 0).sum() == small.remembered
+
+
 def test_bad_input() -> None:
     f = VerticalFilter()
     with pytest.raises(ValueError, match=r"\(N, 3\+\)"):
         f.mark(np.zeros((4, 2)), SPEC, *_empty())
     with pytest.raises(ValueError, match="grid's shape"):
-        f.mark(np.zeros((4, 3)), SPEC, np.zeros((2, 2), np.float32), np.zeros((2, 2), np.float32))
+        f.mark(np.zeros((4, 3)), SPEC, np.zeros((2, 2), np.float32), np.zeros((2, 2), np.float32),
+               np.zeros((2, 2), np.int32))  # fmt: skip
+    with pytest.raises(ValueError, match="int32 layer"):
+        f.mark(np.zeros((4, 3)), SPEC, *_empty()[:2], np.zeros(SPEC.shape, np.int64))
     with pytest.raises(ValueError, match="sub_dz"):
         VerticalParams(sub_dz=0.0)
     assert f.mark(np.zeros((0, 3)), SPEC, *_empty()).shape == (0,)

@@ -53,7 +53,9 @@ __all__ = [
     "accumulate_moments_reference",
     "fit_slope",
     "fit_slope_reference",
+    "fold_heights",
     "refit_window",
+    "sensor_to_world",
     "slope_occupancy",
     "transform_points",
 ]
@@ -241,6 +243,100 @@ def transform_points(points: npt.ArrayLike, T: npt.ArrayLike) -> F64:
         raise ValueError(msg)
     out: F64 = p[:, :3].astype(np.float64) @ Ta[:3, :3].T + Ta[:3, 3]
     return out
+
+
+@njit(cache=True, nogil=True)
+def _sensor_to_world(pts, R, t, min_r2, max_r2, out, bbox):  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel
+    m = 0
+    bad = 0
+    for p in range(pts.shape[0]):
+        x = float(pts[p, 0])
+        y = float(pts[p, 1])
+        z = float(pts[p, 2])
+        r2 = x * x + y * y + z * z
+        if not math.isfinite(r2):
+            bad += 1
+            continue
+        if r2 < min_r2 or r2 > max_r2:
+            continue
+        wx = R[0, 0] * x + R[0, 1] * y + R[0, 2] * z + t[0]
+        wy = R[1, 0] * x + R[1, 1] * y + R[1, 2] * z + t[1]
+        out[m, 0] = wx
+        out[m, 1] = wy
+        out[m, 2] = R[2, 0] * x + R[2, 1] * y + R[2, 2] * z + t[2]
+        if m == 0:
+            bbox[0] = wx
+            bbox[1] = wy
+            bbox[2] = wx
+            bbox[3] = wy
+        else:
+            bbox[0] = min(bbox[0], wx)
+            bbox[1] = min(bbox[1], wy)
+            bbox[2] = max(bbox[2], wx)
+            bbox[3] = max(bbox[3], wy)
+        m += 1
+    return m, bad
+
+
+def sensor_to_world(
+    points_s: npt.ArrayLike,
+    T_w_s: npt.ArrayLike,
+    *,
+    min_range: float = 0.0,
+    max_range: float = math.inf,
+) -> tuple[F64, tuple[float, float, float, float] | None]:
+    """Range-gate sensor-frame points and move them to the world, in one pass.
+
+    points_s: (N, 3+) metres, sensor frame. T_w_s: 4x4 sensor -> world.
+    Points nearer than ``min_range`` (the robot itself) or beyond ``max_range``
+    from the sensor are dropped. Returns the (M, 3) float64 world points and
+    their ``(xmin, ymin, xmax, ymax)`` box (None when none is left).
+    Non-finite points raise ValueError: a driver's NaN "no return" points
+    must be dropped (counted) where the cloud is read, not silently here.
+    """
+    Ta = _check_pose(T_w_s)
+    p = np.asarray(points_s)
+    if p.ndim != 2 or p.shape[1] < 3:
+        msg = f"points must have shape (N, 3+), got {p.shape}"
+        raise ValueError(msg)
+    min_r2, max_r2 = _range_limits(min_range, max_range)
+    out = np.empty((p.shape[0], 3), dtype=np.float64)
+    bbox = np.zeros(4, dtype=np.float64)
+    m, bad = _sensor_to_world(
+        p, np.ascontiguousarray(Ta[:3, :3]), np.ascontiguousarray(Ta[:3, 3]), min_r2, max_r2,
+        out, bbox,
+    )  # fmt: skip
+    if bad:
+        msg = f"{bad} of {p.shape[0]} points are NaN or infinite"
+        raise ValueError(msg)
+    if m == 0:
+        return out[:0], None
+    return out[:m], (float(bbox[0]), float(bbox[1]), float(bbox[2]), float(bbox[3]))
+
+
+@njit(cache=True, nogil=True)
+def _fold_heights(zmin, zmax, ox, oy, res, pts):  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel
+    h, w = zmin.shape
+    for p in range(pts.shape[0]):
+        j = int(math.floor((pts[p, 0] - ox) / res))
+        i = int(math.floor((pts[p, 1] - oy) / res))
+        if i < 0 or i >= h or j < 0 or j >= w:
+            continue
+        z = np.float32(pts[p, 2])
+        zmin[i, j] = min(zmin[i, j], z)
+        zmax[i, j] = max(zmax[i, j], z)
+
+
+def fold_heights(zmin: F32, zmax: F32, spec: GridSpec, points_w: npt.ArrayLike) -> None:
+    """Widen the cells' height range by points that stay out of the moments (in place)."""
+    pts = np.asarray(points_w)
+    if pts.ndim != 2 or pts.shape[1] < 3:
+        msg = f"points must have shape (N, 3+), got {pts.shape}"
+        raise ValueError(msg)
+    if zmin.shape != spec.shape or zmax.shape != spec.shape:
+        msg = f"zmin/zmax must have the grid's shape {spec.shape}"
+        raise ValueError(msg)
+    _fold_heights(zmin, zmax, spec.origin_x, spec.origin_y, spec.resolution, pts)
 
 
 # ---------------------------------------------------------------- accumulation (fast)

@@ -10,6 +10,7 @@ stamps in seconds.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -24,7 +25,13 @@ from workers.friction import (
     fuse_friction,
     project_masks,
 )
-from workers.geometry import SlopeParams, accumulate_moments, fit_slope
+from workers.geometry import (
+    SlopeParams,
+    accumulate_moments,
+    fit_slope,
+    fold_heights,
+    sensor_to_world,
+)
 from workers.grid import TiledGrid, Window
 from workers.interpolation import interpolate
 from workers.traversability import (
@@ -58,6 +65,7 @@ LAYERS: tuple[tuple[str, str, Any, tuple[int, ...]], ...] = (
     ("zmin", "f4", np.inf, ()),
     ("zmax", "f4", -np.inf, ()),
     ("zmean", "f4", np.nan, ()),
+    ("vblock", "i4", -1, ()),
     ("alpha", "f4", np.nan, ()),
     ("step", "f4", np.nan, ()),
     ("rough", "f4", np.nan, ()),
@@ -107,21 +115,32 @@ class TerrainMap:
     def _mark(self, w: Window) -> None:
         self._dirty = self._dirty.union(w)
 
-    def integrate_scan(self, points_w: npt.NDArray[Any], stamp_s: float) -> Window:
-        """Add one scan (world frame, metres) and refit the slope of the touched cells."""
-        if points_w.ndim != 2 or points_w.shape[0] == 0:
-            msg = f"scan must be a non-empty (N, 3) array, got shape {points_w.shape}"
+    def integrate_scan(
+        self,
+        points_s: npt.NDArray[Any],
+        T_w_s: npt.NDArray[np.float64],
+        stamp_s: float,
+        *,
+        min_range: float = 0.0,
+        max_range: float = math.inf,
+    ) -> Window:
+        """Add one scan (sensor frame, metres; ``T_w_s`` sensor -> world) and refit the
+        slope of the touched cells. Points outside ``[min_range, max_range]`` of the
+        sensor are dropped."""
+        if points_s.ndim != 2 or points_s.shape[0] == 0:
+            msg = f"scan must be a non-empty (N, 3) array, got shape {points_s.shape}"
             raise ValueError(msg)
-        lo = points_w[:, :2].min(axis=0)
-        hi = points_w[:, :2].max(axis=0)
-        self._ensure((float(lo[0]), float(lo[1])), (float(hi[0]), float(hi[1])))
+        points_w, box = sensor_to_world(points_s, T_w_s, min_range=min_range, max_range=max_range)
+        if box is None:
+            return Window.none()
+        self._ensure((box[0], box[1]), (box[2], box[3]))
         spec = self.grid.spec
         assert spec is not None
         L = self.grid.layers
         surface = points_w
         vert = None
         if self._vertical is not None:
-            vert = self._vertical.mark(points_w, spec, L["zmin"], L["zmax"])
+            vert = self._vertical.mark(points_w, spec, L["zmin"], L["zmax"], L["vblock"])
             if vert.any():
                 surface = points_w[~vert]
         touched = accumulate_moments(
@@ -135,11 +154,7 @@ class TerrainMap:
         if vert is not None and vert.any():
             # Faces stay out of the planes but not out of the height range: the
             # step layer still reports them.
-            vi, vj = spec.world_to_cell(points_w[vert, :2])
-            ok = spec.contains(vi, vj)
-            z = points_w[vert, 2][ok].astype(np.float32)
-            np.minimum.at(L["zmin"], (vi[ok], vj[ok]), z)
-            np.maximum.at(L["zmax"], (vi[ok], vj[ok]), z)
+            fold_heights(L["zmin"], L["zmax"], spec, points_w[vert])
         if touched.empty:
             return touched
         window = touched.grow(self.params.slope.neighbour_radius, spec.shape)

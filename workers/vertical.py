@@ -19,8 +19,8 @@ spread of its own. A drivable surface rises at most 5 cm * tan(alpha_max)
 within a sub-cell, so a sloped ramp top is never marked; a face taller than
 ``sub_dz`` always is, once a few scans have seen it.
 
-The memory is a sparse map of the sub-cells of stepped cells only, keyed on
-the world lattice (so it survives the map growing). A face that goes away
+The memory holds sub-cell ranges of stepped cells only, in blocks the map
+points to from a layer (so it moves with the map when the map grows). A face that goes away
 leaves its 5 cm strip excluded until :meth:`VerticalFilter.reset`.
 
 What this does not do: a flat-topped box keeps its top, so a slope-only cost
@@ -37,8 +37,6 @@ from typing import Any, cast
 import numba
 import numpy as np
 import numpy.typing as npt
-from numba import types
-from numba.typed import Dict
 
 from schemas.grid import GridSpec
 
@@ -50,13 +48,14 @@ class VerticalParams:
     """mixed_dz: a cell whose points span more height than this holds a step, m.
     sub: sub-cells per cell edge. sub_dz: a sub-cell spanning more is a vertical face, m.
     min_surface_points: a sub-cell beside a face needs this many points to count as surface.
-    max_memory: sub-cells remembered; past it the memory starts afresh."""
+    max_memory: stepped cells remembered (12 bytes per sub-cell each); past it the
+        memory starts afresh."""
 
     mixed_dz: float = 0.25
     sub: int = 5
     sub_dz: float = 0.12
     min_surface_points: int = 3
-    max_memory: int = 2_000_000
+    max_memory: int = 200_000
 
     def __post_init__(self) -> None:
         for name in ("mixed_dz", "sub_dz"):
@@ -78,80 +77,109 @@ def _mark_py(  # noqa: PLR0917 - numba calls it positionally
     pts: npt.NDArray[np.floating[Any]],
     ox: float,
     oy: float,
-    res: float,
+    fine: float,
     zmin: npt.NDArray[np.float32],
     zmax: npt.NDArray[np.float32],
     mixed_dz: float,
     sub: int,
     sub_dz: float,
     min_pts: int,
-    lo: Any,
-    hi: Any,
-    cnt: Any,
+    block: npt.NDArray[np.int32],
+    plo: npt.NDArray[np.float32],
+    phi: npt.NDArray[np.float32],
+    pcnt: npt.NDArray[np.int32],
+    used: int,
     out: npt.NDArray[np.bool_],
-) -> int:
+) -> tuple[int, int]:
+    """Returns (marked, blocks used); (-1, used) when the pool is full (nothing changed)."""
     n = pts.shape[0]
     h, w = zmin.shape
-    cell = np.full(n, -1, np.int64)
-    slo_c: dict[int, float] = {}
-    shi_c: dict[int, float] = {}
+    fi = np.empty(n, np.int64)  # sub-cell row from the grid origin, -1 outside
+    fj = np.empty(n, np.int64)
     # Pass 1: each touched cell's height range, this scan joined with the map's.
+    slo = zmin.copy()
+    shi = zmax.copy()
     for p in range(n):
-        j = int(math.floor((pts[p, 0] - ox) / res))
-        i = int(math.floor((pts[p, 1] - oy) / res))
-        if i < 0 or i >= h or j < 0 or j >= w:
+        si = int(math.floor((pts[p, 1] - oy) / fine))
+        sj = int(math.floor((pts[p, 0] - ox) / fine))
+        i = si // sub
+        j = sj // sub
+        if si < 0 or sj < 0 or i >= h or j >= w:
+            fi[p] = -1
             continue
-        c = i * w + j
-        cell[p] = c
-        z = pts[p, 2]
-        if c in slo_c:
-            slo_c[c] = min(slo_c[c], z)
-            shi_c[c] = max(shi_c[c], z)
-        else:
-            slo_c[c] = min(z, float(zmin[i, j]))
-            shi_c[c] = max(z, float(zmax[i, j]))
-    fine = res / sub
-    # Sub-cell keys on the world lattice, so they survive the map growing;
-    # non-negative for |x|, |y| below ~100 km at 5 cm.
-    off = 2147483648
-    span = 2 * off
+        fi[p] = si
+        fj[p] = sj
+        z = np.float32(pts[p, 2])
+        slo[i, j] = min(slo[i, j], z)
+        shi[i, j] = max(shi[i, j], z)
+    # The points of stepped cells, and blocks for the cells that have none yet
+    # (all or nothing: a full pool changes nothing and asks for a bigger one).
+    idx = np.empty(n, np.int64)
+    m = 0
+    need = 0
+    for p in range(n):
+        if fi[p] < 0:
+            continue
+        i = fi[p] // sub
+        j = fj[p] // sub
+        if shi[i, j] - slo[i, j] > mixed_dz:
+            idx[m] = p
+            m += 1
+            if block[i, j] == -1:
+                block[i, j] = -2
+                need += 1
+    if used + need > plo.shape[0]:
+        for q in range(m):
+            p = idx[q]
+            if block[fi[p] // sub, fj[p] // sub] == -2:
+                block[fi[p] // sub, fj[p] // sub] = -1
+        return -1, used
     # Pass 2: remember the sub-cell height ranges of stepped cells.
-    for p in range(n):
-        c = cell[p]
-        if c < 0 or shi_c[c] - slo_c[c] <= mixed_dz:
-            continue
-        si = int(math.floor(pts[p, 1] / fine))
-        sj = int(math.floor(pts[p, 0] / fine))
-        k = (si + off) * span + (sj + off)
-        z = pts[p, 2]
-        if k in lo:
-            lo[k] = min(lo[k], z)
-            hi[k] = max(hi[k], z)
-            cnt[k] += 1
+    for q in range(m):
+        p = idx[q]
+        i = fi[p] // sub
+        j = fj[p] // sub
+        if block[i, j] == -2:
+            block[i, j] = used
+            used += 1
+        b = block[i, j]
+        k = (fi[p] - i * sub) * sub + (fj[p] - j * sub)
+        z = np.float32(pts[p, 2])
+        if pcnt[b, k] == 0:
+            plo[b, k] = z
+            phi[b, k] = z
         else:
-            lo[k] = z
-            hi[k] = z
-            cnt[k] = 1
+            plo[b, k] = min(plo[b, k], z)
+            phi[b, k] = max(phi[b, k], z)
+        pcnt[b, k] += 1
     # Pass 3: mark the points of tall sub-cells, and of sparse ones beside them.
     marked = 0
-    for p in range(n):
-        c = cell[p]
-        if c < 0 or shi_c[c] - slo_c[c] <= mixed_dz:
-            continue
-        si = int(math.floor(pts[p, 1] / fine))
-        sj = int(math.floor(pts[p, 0] / fine))
-        k = (si + off) * span + (sj + off)
-        face = hi[k] - lo[k] > sub_dz
-        if not face and cnt[k] < min_pts:
+    for q in range(m):
+        p = idx[q]
+        i = fi[p] // sub
+        j = fj[p] // sub
+        b = block[i, j]
+        k = (fi[p] - i * sub) * sub + (fj[p] - j * sub)
+        face = phi[b, k] - plo[b, k] > sub_dz
+        if not face and pcnt[b, k] < min_pts:
             for di in range(-1, 2):
                 for dj in range(-1, 2):
-                    q = (si + di + off) * span + (sj + dj + off)
-                    if q in lo and hi[q] - lo[q] > sub_dz:
+                    qi = fi[p] + di
+                    qj = fj[p] + dj
+                    ci = qi // sub
+                    cj = qj // sub
+                    if qi < 0 or qj < 0 or ci >= h or cj >= w:
+                        continue
+                    qb = block[ci, cj]
+                    if qb < 0:
+                        continue
+                    qk = (qi - ci * sub) * sub + (qj - cj * sub)
+                    if pcnt[qb, qk] > 0 and phi[qb, qk] - plo[qb, qk] > sub_dz:
                         face = True
         if face:
             out[p] = True
             marked += 1
-    return marked
+    return marked, used
 
 
 _mark = cast("Any", numba.njit(cache=True, nogil=True)(_mark_py))
@@ -172,21 +200,29 @@ def _check_layers(spec: GridSpec, zmin: npt.NDArray[Any], zmax: npt.NDArray[Any]
 
 
 class VerticalFilter:
-    """Marks vertical-face points scan by scan, remembering stepped cells' sub-cells."""
+    """Marks vertical-face points scan by scan, remembering stepped cells' sub-cells.
+
+    The memory is a pool of ``sub`` x ``sub`` blocks; the map owns a ``block``
+    layer (int32, -1 = none) that says which block a cell uses, so the memory
+    moves with the map when it grows.
+    """
 
     def __init__(self, params: VerticalParams | None = None) -> None:
         self.params = params or VerticalParams()
         self.reset()
 
     def reset(self) -> None:
-        self._lo = Dict.empty(key_type=types.int64, value_type=types.float64)
-        self._hi = Dict.empty(key_type=types.int64, value_type=types.float64)
-        self._cnt = Dict.empty(key_type=types.int64, value_type=types.int64)
+        """Forget every block (the caller clears its ``block`` layer to -1)."""
+        n = self.params.sub * self.params.sub
+        self._lo = np.zeros((1024, n), np.float32)
+        self._hi = np.zeros((1024, n), np.float32)
+        self._cnt = np.zeros((1024, n), np.int32)
+        self._used = 0
 
     @property
     def remembered(self) -> int:
-        """Sub-cells in memory."""
-        return len(self._lo)
+        """Stepped cells in memory."""
+        return self._used
 
     def mark(
         self,
@@ -194,36 +230,57 @@ class VerticalFilter:
         spec: GridSpec,
         zmin: npt.NDArray[np.float32],
         zmax: npt.NDArray[np.float32],
+        block: npt.NDArray[np.int32],
     ) -> npt.NDArray[np.bool_]:
         """(N,) True for points on vertical faces.
 
         points_w: (N, 3+) metres, world frame. zmin/zmax: the map's height range
         per cell before this scan (``spec.shape``; +inf/-inf where empty).
-        Points outside ``spec`` are never marked.
+        block: the map's block layer, updated in place. Points outside ``spec``
+        are never marked.
         """
         pts = _check(points_w)
         _check_layers(spec, zmin, zmax)
+        if block.shape != spec.shape or block.dtype != np.int32:
+            msg = f"block must be an int32 layer of the grid's shape {spec.shape}"
+            raise ValueError(msg)
         out = np.zeros(pts.shape[0], dtype=np.bool_)
         if pts.shape[0] == 0:
             return out
-        if len(self._lo) > self.params.max_memory:
-            self.reset()
         p = self.params
         zlo = np.ascontiguousarray(zmin, dtype=np.float32)
         zhi = np.ascontiguousarray(zmax, dtype=np.float32)
-        _mark(
-            pts, spec.origin_x, spec.origin_y, spec.resolution, zlo, zhi,
-            p.mixed_dz, p.sub, p.sub_dz, p.min_surface_points, self._lo, self._hi, self._cnt, out,
-        )  # fmt: skip
-        return out
+        fresh = False
+        while True:
+            marked, used = _mark(
+                pts, spec.origin_x, spec.origin_y, spec.resolution / p.sub, zlo, zhi,
+                p.mixed_dz, p.sub, p.sub_dz, p.min_surface_points, block,
+                self._lo, self._hi, self._cnt, self._used, out,
+            )  # fmt: skip
+            if marked >= 0:
+                self._used = used
+                return out
+            if self._lo.shape[0] >= self.params.max_memory:
+                if fresh:  # one scan steps on more cells than the memory holds
+                    return out
+                self.reset()
+                block[...] = -1
+                fresh = True
+                continue
+            grow = min(2 * self._lo.shape[0], self.params.max_memory)
+            for name in ("_lo", "_hi", "_cnt"):
+                old = getattr(self, name)
+                new = np.zeros((grow, old.shape[1]), old.dtype)
+                new[: old.shape[0]] = old
+                setattr(self, name, new)
 
 
 class VerticalFilterReference:
-    """The same with Python dicts and numpy group-bys: the readable specification."""
+    """The same with Python dicts keyed on the world sub-cell lattice: the readable spec."""
 
     def __init__(self, params: VerticalParams | None = None) -> None:
         self.params = params or VerticalParams()
-        self._range: dict[tuple[int, int], list[float]] = {}  # (si, sj) -> [lo, hi, count]
+        self._range: dict[tuple[int, int], list[float]] = {}  # world (si, sj) -> [lo, hi, n]
 
     def mark(
         self,
@@ -231,29 +288,33 @@ class VerticalFilterReference:
         spec: GridSpec,
         zmin: npt.NDArray[np.float32],
         zmax: npt.NDArray[np.float32],
+        block: npt.NDArray[np.int32] | None = None,
     ) -> npt.NDArray[np.bool_]:
         pts = _check(points_w)
         _check_layers(spec, zmin, zmax)
         p = self.params
+        fine = spec.resolution / p.sub
         out = np.zeros(pts.shape[0], dtype=np.bool_)
-        i, j = spec.world_to_cell(pts[:, :2])
-        inside = spec.contains(i, j)
-        stepped = np.zeros(pts.shape[0], dtype=np.bool_)
+        si = np.floor((pts[:, 1] - spec.origin_y) / fine).astype(np.int64)
+        sj = np.floor((pts[:, 0] - spec.origin_x) / fine).astype(np.int64)
+        ci, cj = si // p.sub, sj // p.sub
+        inside = (si >= 0) & (sj >= 0) & (ci < spec.height) & (cj < spec.width)
+        # World-anchored keys: the grid's origin lies on the cell lattice.
+        oi = round(spec.origin_y / fine)
+        oj = round(spec.origin_x / fine)
         cells: dict[tuple[int, int], list[int]] = {}
         for n in np.flatnonzero(inside):
-            cells.setdefault((int(i[n]), int(j[n])), []).append(int(n))
-        for (ci, cj), members in cells.items():
-            z = pts[members, 2]
-            lo = min(float(z.min()), float(zmin[ci, cj]))
-            hi = max(float(z.max()), float(zmax[ci, cj]))
+            cells.setdefault((int(ci[n]), int(cj[n])), []).append(int(n))
+        stepped = np.zeros(pts.shape[0], dtype=np.bool_)
+        for (i, j), members in cells.items():
+            z = pts[members, 2].astype(np.float32)
+            lo = min(float(z.min()), float(zmin[i, j]))
+            hi = max(float(z.max()), float(zmax[i, j]))
             if hi - lo > p.mixed_dz:
                 stepped[members] = True
-        fine = spec.resolution / p.sub
-        si = np.floor(pts[:, 1] / fine).astype(np.int64)
-        sj = np.floor(pts[:, 0] / fine).astype(np.int64)
         for n in np.flatnonzero(stepped):
-            k = (int(si[n]), int(sj[n]))
-            zf = float(pts[n, 2])
+            k = (int(si[n]) + oi, int(sj[n]) + oj)
+            zf = float(np.float32(pts[n, 2]))
             r = self._range.get(k)
             if r is None:
                 self._range[k] = [zf, zf, 1.0]
@@ -265,7 +326,7 @@ class VerticalFilterReference:
             return r is not None and r[1] - r[0] > p.sub_dz
 
         for n in np.flatnonzero(stepped):
-            k = (int(si[n]), int(sj[n]))
+            k = (int(si[n]) + oi, int(sj[n]) + oj)
             face = tall(k)
             if not face and self._range[k][2] < p.min_surface_points:
                 face = any(tall((k[0] + a, k[1] + b)) for a in (-1, 0, 1) for b in (-1, 0, 1))

@@ -28,6 +28,7 @@ unpacked into a fresh array.
 from __future__ import annotations
 
 import math
+import struct
 from collections.abc import Callable
 from typing import Any, Final, TypeVar, cast, overload
 
@@ -62,7 +63,7 @@ from schemas.messages import (
     Transform,
 )
 
-__all__ = ["decode", "encode"]
+__all__ = ["decode", "encode", "peek_header", "publish_time", "read_publish_time"]
 
 M = TypeVar("M", bound=Message)
 
@@ -73,6 +74,59 @@ _DTYPE_BY_STR: Final[dict[str, np.dtype[np.generic]]] = {
 # A real array never has more axes than this; bounds the work a hostile shape can cause.
 _MAX_NDIM: Final = 8
 _BY_SCHEMA: Final[dict[str, type[Message]]] = {cls.SCHEMA: cls for cls in MESSAGE_TYPES}
+
+
+# --- publish-time attachment ------------------------------------------------------
+
+_PUB_TIME: Final = struct.Struct("<q")
+
+
+def publish_time(ns: int) -> bytes:
+    """The 8-byte attachment (int64 LE, wall-clock ns) a publisher adds at ``put``.
+
+    Latency "from a scan being published to a grid that includes it being
+    published" is then measured between the two attachments, whoever listens.
+    """
+    return _PUB_TIME.pack(ns)
+
+
+def read_publish_time(attachment: bytes | None) -> int | None:
+    """The publish time of a sample, or None if it carries no such attachment."""
+    if attachment is None or len(attachment) != _PUB_TIME.size:
+        return None
+    value: int = _PUB_TIME.unpack(attachment)[0]
+    return value
+
+
+# --- peeking ----------------------------------------------------------------------
+
+
+def peek_header(data: bytes | memoryview) -> tuple[str, int, int | None]:
+    """``(schema, version, stamp_ns)`` of a message without decoding its arrays.
+
+    Monitors and latency probes need only the stamp of a 1.5 MB point cloud:
+    this reads the envelope's leading keys and stops before the payload.
+    ``stamp_ns`` is None for messages without one.
+    """
+    try:
+        up = msgpack.Unpacker(raw=False, max_buffer_size=len(data))
+        up.feed(data)
+        n = up.read_map_header()
+        head: dict[str, Any] = {}
+        # Every schema puts its scalars (stamp_ns among them) before its arrays.
+        for _ in range(min(n, 4)):
+            key = up.unpack()
+            head[key] = up.unpack()
+            if key == "stamp_ns":
+                break
+    except (msgpack.UnpackException, ValueError, TypeError) as exc:
+        msg = f"not a travmap message: {exc}"
+        raise MalformedMessageError(msg) from None
+    schema, version, stamp = head.get("schema"), head.get("v"), head.get("stamp_ns")
+    if not isinstance(schema, str) or not isinstance(version, int):
+        msg = "not a travmap message: the envelope has no schema and version"
+        raise MalformedMessageError(msg)
+    return schema, version, stamp if isinstance(stamp, int) else None
 
 
 # --- encoding ---------------------------------------------------------------------

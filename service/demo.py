@@ -69,19 +69,38 @@ class _Monitor:
     """What a live dashboard would keep: the newest grids and some timings."""
 
     scan_recv: dict[int, int] = field(default_factory=dict)
-    latencies_ms: list[float] = field(default_factory=list)
-    matched_upto: int = -1
+    grid_pub: list[tuple[int, int]] = field(default_factory=list)
     trav: Any = None
     slope: Any = None
     friction: Any = None
     confidence: Any = None
     health: dict[str, int] = field(default_factory=dict)
+    gauges: dict[str, float] = field(default_factory=dict)
     sim_t: float = 0.0
     sim_duration: float = math.nan
     sim_done: bool = False
     grids: int = 0
     bad: int = 0
     raw: dict[str, bytes] = field(default_factory=dict)
+
+    def latencies_ms(self) -> list[float]:
+        """Scan published -> first grid published whose stamp is that scan's.
+
+        A grid's stamp is the newest scan in it, so that scan surely is in it;
+        a scan the service dropped (its queue keeps the newest) is in no grid
+        and is not counted here (the service counts drops). Matched after the
+        run, so the order in which this process read the two topics does not
+        matter.
+        """
+        first: dict[int, int] = {}
+        for stamp, t_grid in self.grid_pub:
+            if stamp not in first or t_grid < first[stamp]:
+                first[stamp] = t_grid
+        return [
+            (first[stamp] - t_scan) / 1e6
+            for stamp, t_scan in self.scan_recv.items()
+            if stamp in first
+        ]
 
     def decode_raw(self) -> None:
         from schemas.codec import decode
@@ -115,14 +134,14 @@ def _progress(mon: _Monitor, t_wall: float, final: bool = False) -> None:
 
 
 async def _watch(bus: Any, keys: Any, mon: _Monitor, stop: asyncio.Event) -> None:
-    from schemas.codec import decode
+    from schemas.codec import decode, peek_header, read_publish_time
     from schemas.errors import SchemaError
-    from schemas.messages import GridMap, Health, PointCloud
+    from schemas.messages import Health
     from service.sim_node import sim_status_key
 
     subs = {
         "lidar": bus.subscribe(keys.lidar, maxsize=64),
-        "trav": bus.subscribe(keys.map_traversability, maxsize=4),
+        "trav": bus.subscribe(keys.map_traversability, maxsize=256),
         "slope": bus.subscribe(keys.map_slope, maxsize=2),
         "friction": bus.subscribe(keys.map_friction, maxsize=2),
         "confidence": bus.subscribe(keys.map_confidence, maxsize=2),
@@ -132,22 +151,27 @@ async def _watch(bus: Any, keys: Any, mon: _Monitor, stop: asyncio.Event) -> Non
 
     async def lidar() -> None:
         async for s in subs["lidar"]:
-            # Only the stamp is needed; it sits in the envelope (zero-copy decode).
+            # Only the stamp is needed: read the envelope, not the 1.5 MB of points.
             with contextlib.suppress(SchemaError):
-                mon.scan_recv[decode(s.payload, PointCloud).stamp_ns] = s.recv_ns
+                _, _, stamp = peek_header(s.payload)
+                if stamp is not None:
+                    sent = read_publish_time(s.attachment)
+                    mon.scan_recv[stamp] = sent if sent is not None else s.recv_ns
 
     async def trav() -> None:
+        # Stamps and publish times only; the newest grid is decoded once, at the end.
         async for s in subs["trav"]:
             try:
-                g = decode(s.payload, GridMap)
+                _, _, stamp = peek_header(s.payload)
             except SchemaError:
                 mon.bad += 1
                 continue
-            mon.trav = g
+            if stamp is None:
+                continue
+            sent = read_publish_time(s.attachment)
+            mon.grid_pub.append((stamp, sent if sent is not None else s.recv_ns))
+            mon.raw["trav"] = s.payload
             mon.grids += 1
-            for stamp in sorted(k for k in mon.scan_recv if mon.matched_upto < k <= g.stamp_ns):
-                mon.latencies_ms.append((s.recv_ns - mon.scan_recv.pop(stamp)) / 1e6)
-            mon.matched_upto = max(mon.matched_upto, g.stamp_ns)
 
     async def keep(name: str) -> None:
         # Only the newest matters, and only at the end: keep the bytes, decode once.
@@ -157,7 +181,9 @@ async def _watch(bus: Any, keys: Any, mon: _Monitor, stop: asyncio.Event) -> Non
     async def health() -> None:
         async for s in subs["health"]:
             with contextlib.suppress(SchemaError):
-                mon.health = dict(decode(s.payload, Health).counters)
+                h = decode(s.payload, Health)
+                mon.health = dict(h.counters)
+                mon.gauges = dict(h.gauges)
 
     async def status() -> None:
         async for s in subs["status"]:
@@ -386,7 +412,9 @@ async def run_demo(opts: DemoOptions) -> dict[str, Any]:
     wall = time.monotonic() - t_start
     mon.decode_raw()
     metrics, layers = score(mon, scene)
-    lat = np.array(mon.latencies_ms) if mon.latencies_ms else np.array([math.nan])
+    lat_list = mon.latencies_ms()
+    (out / "latency_ms.json").write_text(json.dumps([round(x, 2) for x in lat_list]))
+    lat = np.array(lat_list) if lat_list else np.array([math.nan])
     h = mon.health
     metrics.update(
         {
@@ -398,6 +426,8 @@ async def run_demo(opts: DemoOptions) -> dict[str, Any]:
             "trav_updates": h.get("trav_updates", 0),
             "trav_latency_ms_p50": float(np.percentile(lat, 50)),
             "trav_latency_ms_p99": float(np.percentile(lat, 99)),
+            "service_latency_ms_p50": mon.gauges.get("scan_to_grid_ms_p50"),
+            "service_latency_ms_p99": mon.gauges.get("scan_to_grid_ms_p99"),
             "wall_s": round(wall, 2),
             "mode": opts.mode,
             "scene": scene.name,

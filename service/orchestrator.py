@@ -31,6 +31,7 @@ import asyncio
 import contextlib
 import logging
 import time
+from collections import deque
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 from typing import Any
@@ -38,7 +39,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from schemas.codec import decode, encode
+from schemas.codec import decode, encode, publish_time, read_publish_time
 from schemas.errors import SchemaError
 from schemas.messages import (
     CameraInfo,
@@ -175,13 +176,41 @@ class Orchestrator:
         self._unexplained = 0.0
         self._seq = 0
         self._last_pub: dict[str, float] = {}
+        # Reception times of scans not yet in a published grid, and the last
+        # latencies (ms) from reception to publication, for health.
+        self._pending_scans: list[int] = []
+        self._latency_ms: deque[float] = deque(maxlen=500)
         self._friction_changed = False
         self._tasks: list[asyncio.Task[Any]] = []
         self._pubs: dict[str, Any] = {}
 
     # -- life cycle ---------------------------------------------------------------
+    def warm_up(self) -> None:
+        """Run every kernel once on a throwaway map, so the first real scan does not
+        pay for loading (or, on a fresh checkout, compiling) the numba kernels."""
+        scratch = TerrainMap(self.map.params)
+        rng = np.random.default_rng(0)
+        pts = np.column_stack([rng.uniform(-3, 3, (2000, 2)), rng.normal(0, 0.01, 2000)])
+        pts[:200, 2] += 0.5  # a step, so the vertical-face filter runs too
+        T = np.eye(4)
+        T[2, 3] = 1.0
+        scratch.integrate_scan(pts - [0, 0, 1.0], T, 0.0)
+        intr = CameraIntrinsics(fx=50.0, fy=50.0, cx=31.5, cy=23.5, width=64, height=48)
+        T_c = np.eye(4)
+        T_c[:3, :3] = np.diag([1.0, -1.0, -1.0])  # looking down from 1 m
+        T_c[2, 3] = 1.0
+        scratch.integrate_friction(
+            masks=np.ones((1, 48, 64), bool), confidences=np.array([0.9], np.float32),
+            material_ids=np.array([0]), mu=np.array([0.5]), depth=np.ones((48, 64), np.float32),
+            intrinsics=intr, T_w_c=T_c, stamp_s=0.0,
+        )  # fmt: skip
+        scratch.update_traversability(scratch.take_dirty())
+
     async def run(self, stop: asyncio.Event) -> None:
         k = self.keys
+        t0 = time.perf_counter()
+        self.warm_up()
+        log.info("kernels warm in %.2f s", time.perf_counter() - t0)
         for key in (k.map_traversability, k.map_slope, k.map_friction, k.map_confidence):
             self._pubs[key] = self.bus.publisher(key, congestion="block")
         self._pubs["health"] = self.bus.publisher(k.health(self.node), congestion="drop")
@@ -285,8 +314,13 @@ class Orchestrator:
                 log.exception("scan %d failed", msg.stamp_ns)
                 continue
             self.stats["scans"] += 1
+            sent = read_publish_time(sample.attachment)
+            self._pending_scans.append(sent if sent is not None else sample.recv_ns)
             self._newest_scan_ns = max(self._newest_scan_ns, msg.stamp_ns)
             self._fusion_wake.set()
+            # Let the fusion worker publish traversability first; slope is not on
+            # the latency path.
+            await asyncio.sleep(0)
             self._publish_slope(window)
 
     async def _info_loop(self, sub: Any) -> None:
@@ -547,13 +581,15 @@ class Orchestrator:
         L = self.map.layers
         k = self.keys
         sv = self.cfg.service
-        self._pubs[k.map_traversability].put(
-            self._grid(
-                {"occupancy": to_occupancy_int8(L["trav"]), "interpolated": L["interp"]},
-                {"occupancy": "occupancy", "interpolated": "mask"},
-                changed,
-            )
+        grid = self._grid(
+            {"occupancy": to_occupancy_int8(L["trav"]), "interpolated": L["interp"]},
+            {"occupancy": "occupancy", "interpolated": "mask"},
+            changed,
         )
+        now_ns = time.time_ns()
+        self._pubs[k.map_traversability].put(grid, attachment=publish_time(now_ns))
+        self._latency_ms.extend((now_ns - r) / 1e6 for r in self._pending_scans)
+        self._pending_scans.clear()
         if self._friction_changed and self._due("friction", sv.friction_publish_hz):
             self._friction_changed = False
             self._pubs[k.map_friction].put(
@@ -578,6 +614,15 @@ class Orchestrator:
             raise ValueError(msg) from None
         return encode(_explanation_msg(ex.to_dict()))
 
+    def _latency_gauges(self) -> dict[str, float]:
+        if not self._latency_ms:
+            return {}
+        lat = np.fromiter(self._latency_ms, dtype=np.float64)
+        return {
+            "scan_to_grid_ms_p50": float(np.percentile(lat, 50)),
+            "scan_to_grid_ms_p99": float(np.percentile(lat, 99)),
+        }
+
     async def _health_loop(self) -> None:
         while True:
             await asyncio.sleep(self.cfg.service.health_period_s)
@@ -590,7 +635,11 @@ class Orchestrator:
                 stamp_ns=time.time_ns(),
                 status="ok",
                 counters=counters,
-                gauges={"unexplained": self._unexplained, "materials": float(len(self.cache))},
+                gauges={
+                    "unexplained": self._unexplained,
+                    "materials": float(len(self.cache)),
+                    **self._latency_gauges(),
+                },
             )
             self._pubs["health"].put(encode(msg))
 

@@ -27,7 +27,7 @@ import time
 
 import numpy as np
 
-from schemas.codec import encode
+from schemas.codec import encode, publish_time
 from schemas.messages import CameraInfo, DepthImage, Health, Image, PointCloud, Transform
 from service.bus import Bus, BusConfig
 from service.keys import Keys
@@ -146,13 +146,13 @@ async def run_sim_node(
                 )
                 pub["tf"].put(encode(pose))
                 if isinstance(ev, LidarScan):
-                    pub["lidar"].put(
-                        encode(
-                            PointCloud(
-                                stamp_ns=stamp, frame=FRAME_LIDAR, xyz=ev.points_sensor, fields={}
-                            )
+                    cloud = encode(
+                        PointCloud(
+                            stamp_ns=stamp, frame=FRAME_LIDAR, xyz=ev.points_sensor, fields={}
                         )
                     )
+                    # The attachment says when it went out: latency is publish to publish.
+                    pub["lidar"].put(cloud, attachment=publish_time(time.time_ns()))
                     counts["scans"] += 1
                 elif isinstance(ev, CameraFrame):
                     registry.register(stamp, ev.rgb, ev.labels)

@@ -518,3 +518,17 @@ def test_corrupted_and_truncated_messages_raise_only_schema_errors(
     except SchemaError:
         return
     assert isinstance(msg, MESSAGE_TYPES)  # a flip inside array data is still a valid message
+
+
+def test_peek_header_reads_the_stamp_without_the_payload() -> None:
+    from schemas.codec import peek_header
+    from schemas.messages import Health, PointCloud
+
+    cloud = PointCloud(stamp_ns=42, frame="lidar", xyz=np.zeros((1000, 3), np.float32), fields={})
+    assert peek_header(encode(cloud)) == ("travmap/PointCloud", 1, 42)
+    h = Health(node="n", stamp_ns=7, status="ok", counters={}, gauges={})
+    assert peek_header(encode(h)) == ("travmap/Health", 1, 7)
+    with pytest.raises(MalformedMessageError):
+        peek_header(b"\x00\x01garbage")
+    with pytest.raises(MalformedMessageError):
+        peek_header(msgpack.packb({"a": 1}))

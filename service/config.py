@@ -67,7 +67,7 @@ class GeometrySection(_Section):
         0.2, gt=0, description="neighbours this far off in height, m, are not fused"
     )
     max_range_m: float = Field(
-        40.0, gt=0, description="points farther from the LiDAR are dropped, m"
+        20.0, gt=0, description="points farther from the LiDAR are dropped, m (sparse beyond)"
     )
     min_range_m: float = Field(
         0.5, ge=0, description="points nearer (the robot itself) are dropped, m"
@@ -92,7 +92,7 @@ class TravSection(_Section):
     interpolation: bool = Field(True, description="fill unknown cells from measured neighbours")
     interp_radius: int = Field(2, ge=1, le=3, description="half-size of the window (2 = 5x5)")
     publish_min_interval_s: float = Field(
-        0.02, ge=0, description="fusion publishes at most this often"
+        0.0, ge=0, description="fusion publishes at most this often (0: on every change)"
     )
 
 
@@ -173,6 +173,9 @@ class ServiceSection(_Section):
     pose_buffer_s: float = Field(10.0, gt=0, description="pose history kept for lookups, s")
     pose_tolerance_s: float = Field(
         0.05, ge=0, description="a sensor frame needs a pose this close, s"
+    )
+    pose_wait_s: float = Field(
+        0.05, ge=0, description="a sensor frame waits this long for its pose to arrive, s"
     )
     lidar_queue: int = Field(2, ge=1, description="LiDAR scans buffered (oldest dropped)")
     camera_queue: int = Field(1, ge=1, description="camera frames buffered (oldest dropped)")

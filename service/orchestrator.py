@@ -66,9 +66,13 @@ from workers.perception.protocols import MaterialRecognizer, SegmentationOutput,
 from workers.terrain_map import MapParams, TerrainMap
 from workers.traversability import TravParams, to_occupancy_int8
 
-__all__ = ["CameraFrame", "Orchestrator", "map_params_from_config"]
+__all__ = ["CameraFrame", "Orchestrator", "OrchestratorError", "map_params_from_config"]
 
 log = logging.getLogger(__name__)
+
+
+class OrchestratorError(RuntimeError):
+    """A worker task failed on something other than a bad message."""
 
 
 def map_params_from_config(cfg: ServiceConfig) -> MapParams:
@@ -162,6 +166,7 @@ class Orchestrator:
             "errors": 0,
         }
         self._fusion_wake = asyncio.Event()
+        self._pose_arrived = asyncio.Event()
         self._frame_wake = asyncio.Event()
         self._latest: CameraFrame | None = None
         self._latest_seq = 0
@@ -182,6 +187,8 @@ class Orchestrator:
         self._latency_ms: deque[float] = deque(maxlen=500)
         self._friction_changed = False
         self._tasks: list[asyncio.Task[Any]] = []
+        self._stop: asyncio.Event | None = None
+        self._failure: tuple[str, BaseException] | None = None
         self._pubs: dict[str, Any] = {}
 
     # -- life cycle ---------------------------------------------------------------
@@ -241,6 +248,7 @@ class Orchestrator:
             for n in range(self.cfg.segmenter.max_in_flight):
                 spawn(self._friction_loop(), f"friction-{n}")
             spawn(self._vlm_scheduler(), "vlm-scheduler")
+        self._stop = stop
         try:
             await stop.wait()
         finally:
@@ -250,6 +258,10 @@ class Orchestrator:
             if self.cfg.cache.path and len(self.cache):
                 with contextlib.suppress(OSError):
                     self.cache.save(self.cfg.cache.path)
+        if self._failure is not None:
+            name, exc = self._failure
+            msg = f"orchestrator task {name!r} failed: {exc}"
+            raise OrchestratorError(msg) from exc
 
     def _spawn(self, coro: Awaitable[Any], name: str) -> None:
         async def guarded() -> None:
@@ -257,9 +269,15 @@ class Orchestrator:
                 await coro
             except asyncio.CancelledError:
                 raise
-            except Exception:
-                log.exception("task %s failed", name)
-                raise
+            except Exception as exc:
+                # Per-message errors are handled inside the loops; reaching here is
+                # a bug. Stop the service (exit status 1) so a supervisor restarts
+                # it, rather than serve a map that silently stopped updating.
+                log.exception("task %s failed; stopping", name)
+                if self._failure is None:
+                    self._failure = (name, exc)
+                if self._stop is not None:
+                    self._stop.set()
 
         self._tasks.append(asyncio.create_task(guarded(), name=name))
 
@@ -279,18 +297,18 @@ class Orchestrator:
                 continue
             try:
                 self.poses.add(msg.parent, msg.child, msg.stamp_ns, msg.matrix, static=static)
+                self._pose_arrived.set()
             except ValueError as exc:
                 self.stats["bad_messages"] += 1
                 log.warning("skipping bad transform: %s", exc)
 
     async def _lidar_loop(self, sub: Any) -> None:
         g = self.cfg.geometry
-        frame = self.cfg.grid.frame
         async for sample in sub:
             msg = self._decode(sample, PointCloud)
             if msg is None:
                 continue
-            T = self.poses.lookup(frame, msg.frame, msg.stamp_ns)
+            T = await self._wait_pose(msg.frame, msg.stamp_ns)
             if T is None:
                 self.stats["no_pose"] += 1
                 continue
@@ -338,16 +356,33 @@ class Orchestrator:
             store[msg.stamp_ns] = msg
             while len(store) > 4:
                 del store[min(store)]
-            self._pair(msg.stamp_ns)
+            await self._pair(msg.stamp_ns)
 
-    def _pair(self, stamp_ns: int) -> None:
+    async def _wait_pose(self, child: str, stamp_ns: int) -> npt.NDArray[np.float64] | None:
+        """T_map_child at ``stamp_ns``, waiting up to ``pose_wait_s`` for its transform.
+
+        As a tf2 message filter does: a sensor message and the pose of its
+        stamp travel on different keys and may arrive in either order.
+        """
+        target = self.cfg.grid.frame
+        deadline = time.monotonic() + self.cfg.service.pose_wait_s
+        while True:
+            T = self.poses.lookup(target, child, stamp_ns)
+            remaining = deadline - time.monotonic()
+            if T is not None or remaining <= 0:
+                return T
+            self._pose_arrived.clear()
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self._pose_arrived.wait(), remaining)
+
+    async def _pair(self, stamp_ns: int) -> None:
         color = self._color.get(stamp_ns)
         depth = self._depth.get(stamp_ns)
         if color is None or depth is None or self._info is None:
             return
         del self._color[stamp_ns], self._depth[stamp_ns]
         self.stats["frames_camera"] += 1
-        T = self.poses.lookup(self.cfg.grid.frame, depth.frame, stamp_ns)
+        T = await self._wait_pose(depth.frame, stamp_ns)
         if T is None:
             self.stats["no_pose"] += 1
             return

@@ -162,6 +162,12 @@ def main(args: argparse.Namespace) -> int:
         install_stop_signals(stop)
         return await run_service(cfg, stop)
 
-    stats = asyncio.run(_run())
-    log.warning("stopped: %s", stats)
+    from service.orchestrator import OrchestratorError
+
+    try:
+        stats = asyncio.run(_run())
+    except OrchestratorError as exc:
+        print(f"travmap serve: {exc}", file=sys.stderr)
+        return 1
+    log.info("stopped: %s", stats)
     return 0

@@ -69,6 +69,12 @@ class GeometrySection(_Section):
     max_range_m: float = Field(
         20.0, gt=0, description="points farther from the LiDAR are dropped, m (sparse beyond)"
     )
+    min_spread_cells: float = Field(
+        0.15, ge=0, description="a fit needs points spread this many cells across (not one ring)"
+    )
+    vertical_filter: bool = Field(
+        True, description="keep points on vertical faces out of the plane fits (beyond the paper)"
+    )
     min_range_m: float = Field(
         0.5, ge=0, description="points nearer (the robot itself) are dropped, m"
     )
@@ -81,6 +87,10 @@ class FrictionSection(_Section):
     d_max: float = Field(10.0, gt=0, description="pixels deeper than this are not projected, m")
     conf_eps: float = Field(0.02, gt=0, lt=0.5, description="confidences clamped to [eps, 1-eps]")
     pixel_stride: int = Field(2, ge=1, description="project every n-th pixel in u and v")
+    surface_check: bool = Field(
+        True, description="drop pixels off the LiDAR surface, e.g. walls (beyond the paper)"
+    )
+    surface_tol: float = Field(0.1, gt=0, description="how far off the surface a pixel may lie, m")
 
 
 class TravSection(_Section):

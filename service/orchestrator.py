@@ -30,6 +30,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import math
 import time
 from collections import deque
 from collections.abc import Awaitable, Callable
@@ -65,6 +66,7 @@ from workers.perception.errors import PerceptionError
 from workers.perception.protocols import MaterialRecognizer, SegmentationOutput, Segmenter
 from workers.terrain_map import MapParams, TerrainMap
 from workers.traversability import TravParams, to_occupancy_int8
+from workers.vertical import VerticalParams
 
 __all__ = ["CameraFrame", "Orchestrator", "OrchestratorError", "map_params_from_config"]
 
@@ -76,7 +78,11 @@ class OrchestratorError(RuntimeError):
 
 
 def map_params_from_config(cfg: ServiceConfig) -> MapParams:
+    """The map's kernels as configured. ``service.mode = "paper"`` is the paper's
+    method throughout: plain 3x3 moment fusion, every LiDAR point in the planes,
+    every masked pixel projected (no vertical-face filter, no surface check)."""
     g, f, t = cfg.geometry, cfg.friction, cfg.trav
+    paper = cfg.service.mode == "paper"
     return MapParams(
         resolution=cfg.grid.resolution,
         tile_cells=cfg.grid.tile_cells,
@@ -87,10 +93,17 @@ def map_params_from_config(cfg: ServiceConfig) -> MapParams:
             neighbour_radius=g.neighbour_radius,
             min_points=g.min_points,
             max_weight=g.max_weight,
-            fusion_max_dz=g.fusion_max_dz,
+            fusion_max_dz=math.inf if paper else g.fusion_max_dz,
+            min_spread_cells=g.min_spread_cells,
         ),
+        vertical=None if paper or not g.vertical_filter else VerticalParams(),
+        surface_check=not paper and f.surface_check,
         friction=FrictionParams(
-            mu_max=f.mu_max, d_max=f.d_max, conf_eps=f.conf_eps, pixel_stride=f.pixel_stride
+            mu_max=f.mu_max,
+            d_max=f.d_max,
+            conf_eps=f.conf_eps,
+            pixel_stride=f.pixel_stride,
+            surface_tol=f.surface_tol,
         ),
         trav=TravParams(mu_max=f.mu_max, alpha_max_rad=g.alpha_max_rad, mu_default=t.mu_default),
         interpolation=t.interpolation,

@@ -56,6 +56,8 @@ class MapParams:
     vertical: VerticalParams | None = field(default_factory=VerticalParams)
     friction: FrictionParams = field(default_factory=FrictionParams)
     trav: TravParams = field(default_factory=TravParams)
+    # Beyond the paper: drop pixels that do not lie on the LiDAR's surface.
+    surface_check: bool = True
     interpolation: bool = True
     interp_radius: int = 2
 
@@ -207,7 +209,7 @@ class TerrainMap:
             T_w_c,
             spec,
             self.params.friction,
-            surface_z=L["zmean"],
+            surface_z=L["zmean"] if self.params.surface_check else None,
         )
         window = fuse_friction(
             L["fric_o"],

@@ -761,7 +761,11 @@ class Bus:
                 raise
             except Exception as exc:  # a broken handler must answer, not take the bus down
                 qable.errors += 1
-                log.exception("query handler for %s failed on %s", qable.key, q.key)
+                if isinstance(exc, ValueError | LookupError):
+                    # The handler's way to say "bad request": one line, no traceback.
+                    log.warning("query on %s refused: %s", q.key, exc)
+                else:
+                    log.exception("query handler for %s failed on %s", qable.key, q.key)
                 _reply_err(zq, f"{type(exc).__name__}: {exc}")
                 return
             if payload is not None:

@@ -434,7 +434,7 @@ class Orchestrator:
             )
         except (PerceptionError, TimeoutError, SchemaError) as exc:
             self.stats["seg_failures"] += 1
-            log.warning("segmentation failed: %s", exc)
+            log.warning("segmentation failed: %s", str(exc) or type(exc).__name__)
             return
         keep = [k for k in range(len(prompts)) if out.masks[k].any()]  # empty mask: not there
         valid = (frame.depth > 0) & np.isfinite(frame.depth)

@@ -25,7 +25,7 @@ from schemas.errors import SchemaError
 from schemas.messages import Image, SegmentationRequest, SegmentationResult
 from service.bus import Bus
 from service.keys import Keys
-from workers.perception.errors import SegmenterError
+from workers.perception.errors import PerceptionError, SegmenterError
 from workers.perception.protocols import SegmentationOutput, Segmenter
 
 __all__ = ["SegmentationWorker", "ZenohSegmenter"]
@@ -106,9 +106,13 @@ class SegmentationWorker:
             raise ValueError(msg) from None
         rgb = req.image.data if req.image.encoding == "rgb8" else req.image.data[..., ::-1]
         t0 = time.perf_counter()
-        out = await self.segmenter.segment(
-            np.ascontiguousarray(rgb), req.prompts, stamp_ns=req.stamp_ns
-        )
+        try:
+            out = await self.segmenter.segment(
+                np.ascontiguousarray(rgb), req.prompts, stamp_ns=req.stamp_ns
+            )
+        except PerceptionError as exc:
+            self.errors += 1
+            raise ValueError(str(exc)) from None  # answered as an error reply
         self.served += 1
         res = SegmentationResult(
             request_id=req.request_id,

@@ -82,7 +82,10 @@ async def run_sim_node(
     sim = Simulator(scene, seed=seed, camera=camera, lidar=lidar)
     end = sim.duration_s if duration_s is None else min(duration_s, sim.duration_s)
     table = material_table(scene)
-    registry = FrameRegistry(maxlen=128)
+    # Long enough for the paper's pipeline: a frame is segmented only after the
+    # VLM has answered on it (3-6 s, more under load), in sim time times rate.
+    cam_hz = sim.camera_rate_hz or 10.0
+    registry = FrameRegistry(maxlen=min(600, int(15.0 * cam_hz * rate) + 16))
     counts = {"scans": 0, "frames": 0, "late": 0}
     with VLMSimServer(
         registry, table, port=vlm_port, latency_s=vlm_latency_s, mu_noise=mu_noise, seed=seed
@@ -133,13 +136,18 @@ async def run_sim_node(
             statics()
             t0 = time.monotonic()
             last_status = 0.0
-            for ev in sim.events(0.0, end):
+            events = sim.events(0.0, end)
+            while True:
+                # Render in a thread (numpy releases the GIL) so the loop keeps
+                # answering segmentation queries while a frame is drawn.
+                ev = await asyncio.to_thread(next, events, None)
+                if ev is None:
+                    break
                 target = t0 + ev.t / rate
                 delay = target - time.monotonic()
-                if delay > 0:
-                    await asyncio.sleep(delay)
-                elif delay < -0.1:
+                if delay < -0.1:
                     counts["late"] += 1
+                await asyncio.sleep(max(0.0, delay))
                 stamp = epoch_ns + int(round(ev.t * 1e9))
                 pose = Transform(
                     stamp_ns=stamp, parent=FRAME_MAP, child=FRAME_BASE, matrix=sim.pose_at(ev.t)

@@ -360,7 +360,7 @@ async def run_demo(opts: DemoOptions) -> dict[str, Any]:
     sim_cmd = [
         py, "-m", "service.sim_node", *common, "--vlm-port", str(vport),
         "--rate", str(opts.rate), "--seed", str(opts.seed), "--vlm-latency", f"{lo},{hi}",
-        "--seg-latency", str(opts.seg_latency_s), "--start-delay", "2.0",
+        "--seg-latency", str(opts.seg_latency_s), "--start-delay", "1.0",
     ]  # fmt: skip
     if opts.scene:
         sim_cmd += ["--scene", opts.scene]
@@ -386,8 +386,22 @@ async def run_demo(opts: DemoOptions) -> dict[str, Any]:
         stop = asyncio.Event()
         watcher = asyncio.create_task(_watch(bus, keys, mon, stop))
         svc = _spawn(svc_cmd, env, out / "service.log")
-        sim = _spawn(sim_cmd, env, out / "sim.log")
+        sim: subprocess.Popen[bytes] | None = None
         try:
+            # The service reports health once its kernels are warm (on a fresh
+            # checkout numba compiles them first): only then does the robot start.
+            if opts.progress:
+                sys.stderr.write("travmap demo: starting the service (a first run compiles)\n")
+            deadline = time.monotonic() + 120.0
+            while not mon.health:
+                if svc.poll() is not None:
+                    msg = f"the service exited early ({svc.returncode}); see {out / 'service.log'}"
+                    raise RuntimeError(msg)
+                if time.monotonic() > deadline:
+                    msg = f"the service did not come up in 120 s; see {out / 'service.log'}"
+                    raise RuntimeError(msg)
+                await asyncio.sleep(0.1)
+            sim = _spawn(sim_cmd, env, out / "sim.log")
             last_draw = 0.0
             while not mon.sim_done:
                 await asyncio.sleep(0.1)
@@ -406,7 +420,8 @@ async def run_demo(opts: DemoOptions) -> dict[str, Any]:
                 _progress(mon, time.monotonic() - t_start, final=True)
         finally:
             _stop(svc)
-            _stop(sim)
+            if sim is not None:
+                _stop(sim)
             stop.set()
             await watcher
     wall = time.monotonic() - t_start

@@ -15,6 +15,9 @@ demo: $(STAMP)
 	$(VENV)/bin/travmap demo
 
 test: $(STAMP)
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
+	$(VENV)/bin/mypy
 	$(PY) -m pytest -q
 
 test-slow: $(STAMP)
@@ -28,6 +31,8 @@ typecheck: $(STAMP)
 	$(VENV)/bin/mypy
 
 bench: $(STAMP)
+	@# Open3D (the peer) needs Debian's libusb-1.0-0; best effort, the bench runs without it.
+	-@command -v apt-get >/dev/null && ! dpkg -s libusb-1.0-0 >/dev/null 2>&1 && apt-get install -y -q libusb-1.0-0 >/dev/null
 	$(PY) -m pip install -q --disable-pip-version-check -e '.[bench]' || echo "open3d-cpu unavailable: the peer column will be empty"
 	$(VENV)/bin/travmap bench geometry
 	$(VENV)/bin/travmap bench projection

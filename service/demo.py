@@ -460,17 +460,9 @@ async def run_demo(opts: DemoOptions) -> dict[str, Any]:
     return metrics
 
 
-def _pair(text: str) -> tuple[float, float]:
-    parts = [float(p) for p in text.split(",")]
-    if len(parts) == 1:
-        parts = parts * 2
-    if len(parts) != 2 or parts[0] < 0 or parts[1] < parts[0]:
-        msg = f"expected LOW,HIGH seconds with 0 <= LOW <= HIGH, got {text!r}"
-        raise argparse.ArgumentTypeError(msg)
-    return (parts[0], parts[1])
-
-
 def add_parser(sub: Any) -> argparse.ArgumentParser:
+    from service.sim_node import seconds_range
+
     p: argparse.ArgumentParser = sub.add_parser(
         "demo",
         help="run the whole system on the simulated arena and score it",
@@ -498,7 +490,7 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=Path("out"), help="output folder (default out/)")
     p.add_argument(
         "--vlm-latency",
-        type=_pair,
+        type=seconds_range,
         default=(3.0, 6.0),
         metavar="LOW,HIGH",
         help="VLM answer time, s",

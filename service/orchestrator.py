@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import logging
 import math
 import time
@@ -294,6 +295,19 @@ class Orchestrator:
 
         self._tasks.append(asyncio.create_task(guarded(), name=name))
 
+    def _counted(self, what: str, update: Callable[[], Window]) -> Window | None:
+        """Apply one map update; a bad input (ValueError) or a bug is counted and
+        logged, the map keeps what it had, and the worker goes on (None)."""
+        try:
+            return update()
+        except ValueError as exc:
+            self.stats["bad_messages"] += 1
+            log.warning("skipping %s: %s", what, exc)
+        except Exception:
+            self.stats["errors"] += 1
+            log.exception("%s failed", what)
+        return None
+
     def _decode(self, sample: Sample, expect: type[Any]) -> Any:
         try:
             return decode(sample.payload, expect)
@@ -331,18 +345,18 @@ class Orchestrator:
                 # Organized clouds mark "no return" with NaN: drop and count them.
                 self.stats["nonfinite_points"] += int((~finite).sum())
                 xyz = xyz[finite]
-            try:
-                window = self.map.integrate_scan(
-                    xyz, T, msg.stamp_ns * 1e-9, min_range=g.min_range_m, max_range=g.max_range_m
-                )
-            except ValueError as exc:
-                self.stats["bad_messages"] += 1
-                log.warning("skipping scan: %s", exc)
-                continue
-            except Exception:
-                # A bug must not stop the geometry worker: count it, keep the map.
-                self.stats["errors"] += 1
-                log.exception("scan %d failed", msg.stamp_ns)
+            window = self._counted(
+                f"scan {msg.stamp_ns}",
+                functools.partial(
+                    self.map.integrate_scan,
+                    xyz,
+                    T,
+                    msg.stamp_ns * 1e-9,
+                    min_range=g.min_range_m,
+                    max_range=g.max_range_m,
+                ),
+            )
+            if window is None:
                 continue
             self.stats["scans"] += 1
             sent = read_publish_time(sample.attachment)
@@ -448,8 +462,9 @@ class Orchestrator:
             return
         ids = np.array([prompts[k][0] for k in keep], dtype=np.int64)
         mu = np.array([self.cache.mu_of(int(i)) for i in ids], dtype=np.float64)
-        try:
-            self.map.integrate_friction(
+        fused = self._counted(
+            f"camera frame {frame.stamp_ns}",
+            lambda: self.map.integrate_friction(
                 masks=out.masks[keep],
                 confidences=np.asarray(out.confidences, dtype=np.float32)[keep],
                 material_ids=ids,
@@ -458,14 +473,9 @@ class Orchestrator:
                 intrinsics=frame.intrinsics,
                 T_w_c=frame.T_w_c,
                 stamp_s=frame.stamp_ns * 1e-9,
-            )
-        except ValueError as exc:
-            self.stats["bad_messages"] += 1
-            log.warning("skipping friction frame: %s", exc)
-            return
-        except Exception:
-            self.stats["errors"] += 1
-            log.exception("friction frame %d failed", frame.stamp_ns)
+            ),
+        )
+        if fused is None:
             return
         self.stats["frames_segmented"] += 1
         self._friction_changed = True

@@ -39,7 +39,7 @@ from workers.sim.sensors import CameraConfig, LidarConfig
 from workers.sim.simulator import CameraFrame, LidarScan, Simulator
 from workers.sim.vlm_server import VLMSimServer
 
-__all__ = ["run_sim_node", "sim_status_key"]
+__all__ = ["run_sim_node", "seconds_range", "sim_status_key"]
 
 log = logging.getLogger(__name__)
 
@@ -198,12 +198,16 @@ async def run_sim_node(
     return counts
 
 
-def _pair(text: str) -> tuple[float, float]:
-    parts = [float(p) for p in text.split(",")]
+def seconds_range(text: str) -> tuple[float, float]:
+    """argparse type for ``LOW,HIGH`` seconds (or one value for both)."""
+    try:
+        parts = [float(p) for p in text.split(",")]
+    except ValueError:
+        parts = []
     if len(parts) == 1:
-        return (parts[0], parts[0])
-    if len(parts) != 2:
-        msg = f"expected LOW,HIGH seconds, got {text!r}"
+        parts = parts * 2
+    if len(parts) != 2 or not 0 <= parts[0] <= parts[1]:
+        msg = f"expected LOW,HIGH seconds with 0 <= LOW <= HIGH, got {text!r}"
         raise argparse.ArgumentTypeError(msg)
     return (parts[0], parts[1])
 
@@ -219,7 +223,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--vlm-port", type=int, default=0, help="VLM simulator HTTP port on 127.0.0.1")
     p.add_argument(
-        "--vlm-latency", type=_pair, default=(3.0, 6.0), help="LOW,HIGH seconds (paper: 3,6)"
+        "--vlm-latency",
+        type=seconds_range,
+        default=(3.0, 6.0),
+        help="LOW,HIGH s (paper: 3,6)",
     )
     p.add_argument("--seg-latency", type=float, default=0.15, help="segmentation latency, s")
     p.add_argument("--start-delay", type=float, default=0.5, help="wait before the first frame, s")

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import cv2
+import numba
 import numpy as np
 import numpy.typing as npt
 
@@ -139,13 +140,14 @@ def interpolate(
     r = radius
     sl = grown.slices
     m = measured[sl]
-    # Masked writes (np.where, copyto(where=)) cost ~20x an arithmetic pass
-    # on scattered masks, so unmeasured cells are zeroed by multiplying with
-    # the mask; fmin/fmax map their NaNs to finite values first.
-    mf = m.astype(np.float32)
-    c = np.fmin(np.fmax(conf[sl].astype(np.float32, copy=False), conf_eps), 1.0 - conf_eps)
-    o = np.fmin(np.fmax(trav[sl].astype(np.float32, copy=False), 0.0), 100.0)
-    cw = c * mf
+    # Per-cell terms of eqs. 16-18 in one compiled pass (the numpy version
+    # took ~10 whole-window temporaries, and masked writes are slow on
+    # scattered masks): C_i O_i, C_i and logit(C_i), zero where unmeasured.
+    gh, gw = grown.shape
+    cwo = np.empty((gh, gw), np.float32)
+    cw = np.empty((gh, gw), np.float32)
+    logit = np.empty((gh, gw), np.float32)
+    _terms(trav[sl], conf[sl], m, float(conf_eps), cwo, cw, logit)
     # Eq. 17 as a kernel: 1 out to Chebyshev distance r, 2 on the inner ring
     # (the centre's weight is moot: a filled cell is never measured). Zero
     # padding stands for "no measured cell" beyond the map's edge; cells of
@@ -155,10 +157,8 @@ def interpolate(
     n = 2 * r + 1
     k17 = np.ones((n, n), dtype=np.float32)
     k17[r - 1 : r + 2, r - 1 : r + 2] = 2.0
-    num = _correlate(cw * o, k17)
+    num = _correlate(cwo, k17)
     den = _correlate(cw, k17)
-    logit = np.log(c / (1.0 - c))
-    logit *= mf
     logodds = _box_sum(logit, n)
     inner = (
         slice(window.i0 - grown.i0, window.i1 - grown.i0),
@@ -167,28 +167,60 @@ def interpolate(
     num, den, logodds = num[inner], den[inner], logodds[inner]
 
     own = measured[window.slices]
-    # One contributor adds at least eps (C_i >= eps, d_i >= 1); half of it
-    # separates "some" from "none" whatever the filter's rounding.
-    fill = den > 0.5 * conf_eps
-    fill &= ~own
-    interp = np.full(window.shape, np.nan, dtype=np.float32)
-    np.divide(num, den, out=interp, where=fill)
-    # A weighted mean of values in [0, 100] lies in [0, 100]; float32 filter
-    # sums can overshoot by an ulp (100.00001), which int8 publishing rejects.
-    np.clip(interp, 0.0, 100.0, out=interp)
-    # Eq. 18 as summed log-odds, clipped where the final clamp would act
-    # anyway (this also keeps exp() finite); `interp * 0` carries its NaNs over.
-    lim = np.float32(math.log((1.0 - conf_eps) / conf_eps))
-    x = np.minimum(logodds, lim)
-    np.maximum(x, -lim, out=x)
-    np.negative(x, out=x)
-    np.exp(x, out=x)
-    x += 1.0
-    c_interp = np.reciprocal(x, out=x)
-    c_interp += interp * 0.0
-    values = np.where(own, trav[window.slices], interp).astype(np.float32, copy=False)
-    confidence = np.where(own, conf[window.slices], c_interp).astype(np.float32, copy=False)
+    h, w = window.shape
+    values = np.empty((h, w), np.float32)
+    confidence = np.empty((h, w), np.float32)
+    fill = np.empty((h, w), np.bool_)
+    lim = math.log((1.0 - conf_eps) / conf_eps)
+    _finish(
+        np.ascontiguousarray(num), np.ascontiguousarray(den), np.ascontiguousarray(logodds),
+        own, trav[window.slices], conf[window.slices], float(conf_eps), lim,
+        values, confidence, fill,
+    )  # fmt: skip
     return InterpResult(window, values, confidence, fill)
+
+
+@numba.njit(cache=True, nogil=True)
+def _terms(trav, conf, measured, eps, cwo, cw, logit):  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel
+    for i in range(trav.shape[0]):
+        for j in range(trav.shape[1]):
+            if not measured[i, j]:
+                cwo[i, j] = 0.0
+                cw[i, j] = 0.0
+                logit[i, j] = 0.0
+                continue
+            c = float(conf[i, j])
+            c = eps if math.isnan(c) else min(max(c, eps), 1.0 - eps)
+            o = float(trav[i, j])
+            o = 0.0 if math.isnan(o) else min(max(o, 0.0), 100.0)
+            cw[i, j] = c
+            cwo[i, j] = c * o
+            logit[i, j] = math.log(c / (1.0 - c))
+
+
+@numba.njit(cache=True, nogil=True)
+def _finish(num, den, logodds, own, trav, conf, eps, lim, values, confidence, fill):  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel
+    for i in range(num.shape[0]):
+        for j in range(num.shape[1]):
+            if own[i, j]:
+                values[i, j] = trav[i, j]
+                confidence[i, j] = conf[i, j]
+                fill[i, j] = False
+                continue
+            # One contributor adds at least eps (C_i >= eps, d_i >= 1); half of
+            # it separates "some" from "none" whatever the filter's rounding.
+            if not den[i, j] > 0.5 * eps:
+                values[i, j] = np.nan
+                confidence[i, j] = np.nan
+                fill[i, j] = False
+                continue
+            fill[i, j] = True
+            # A weighted mean of values in [0, 100] lies in [0, 100]; float32
+            # filter sums can overshoot by an ulp, which int8 publishing rejects.
+            values[i, j] = min(max(num[i, j] / den[i, j], 0.0), 100.0)
+            # Eq. 18 as summed log-odds, clipped where the final clamp acts anyway.
+            x = min(max(float(logodds[i, j]), -lim), lim)
+            confidence[i, j] = 1.0 / (1.0 + math.exp(-x))
 
 
 def fold_confidence(confidences: Sequence[float], eps: float = 0.02) -> float:

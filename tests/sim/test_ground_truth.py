@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import math
 from pathlib import Path
@@ -32,8 +31,6 @@ def test_trav_occupancy_worked_values(mu: float, alpha_deg: float, expected: flo
 
 @given(mu=st.floats(0.0, 1.5), alpha=st.floats(0.0, 1.5))
 def test_trav_occupancy_matches_the_map_kernel(mu: float, alpha: float) -> None:
-    if importlib.util.find_spec("workers.traversability") is None:
-        pytest.skip("workers/traversability.py is not written yet")
     from workers.traversability import trav_occupancy as kernel
 
     assert float(trav_occupancy(mu, alpha)) == pytest.approx(float(kernel(mu, alpha)), abs=1e-9)

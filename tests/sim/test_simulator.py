@@ -127,10 +127,8 @@ def test_lidar_points_on_a_ramp_give_its_slope() -> None:
 
 
 def test_lidar_slope_through_the_geometry_kernel() -> None:
-    try:
-        from workers.geometry import SlopeParams, accumulate_moments, fit_slope
-    except ImportError as exc:
-        pytest.skip(f"workers/geometry.py does not export the slope kernels yet: {exc}")
+    from workers.geometry import SlopeParams, accumulate_moments, fit_slope
+
     sim = Simulator(ARENA, seed=2, camera_rate_hz=None)
     spec = ARENA.grid_spec()
     moments = np.zeros((*spec.shape, 10))

@@ -128,7 +128,7 @@ def _progress(mon: _Monitor, t_wall: float, final: bool = False) -> None:
     end = "\n" if final else ""
     if sys.stderr.isatty():
         sys.stderr.write(line + end)
-    elif final or int(t_wall) % 10 == 0:
+    elif final or int(t_wall) // 10 != int(t_wall - 0.5) // 10:  # every 10 s in a log
         sys.stderr.write(line.lstrip("\r") + "\n")
     sys.stderr.flush()
 

@@ -45,6 +45,7 @@ from schemas.codec import decode, encode, publish_time, read_publish_time
 from schemas.errors import SchemaError
 from schemas.messages import (
     CameraInfo,
+    CellExplanationMsg,
     CellQuery,
     DepthImage,
     GridMap,
@@ -670,7 +671,7 @@ class Orchestrator:
         except (SchemaError, ValueError) as exc:
             msg = f"cannot explain: {exc}"
             raise ValueError(msg) from None
-        return encode(_explanation_msg(ex.to_dict()))
+        return encode(CellExplanationMsg(fields=ex.to_dict()))
 
     def _latency_gauges(self) -> dict[str, float]:
         if not self._latency_ms:
@@ -700,9 +701,3 @@ class Orchestrator:
                 },
             )
             self._pubs["health"].put(encode(msg))
-
-
-def _explanation_msg(fields: dict[str, Any]) -> Any:
-    from schemas.messages import CellExplanationMsg
-
-    return CellExplanationMsg(fields=fields)

@@ -22,8 +22,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from schemas.codec import decode
-from schemas.messages import GridMap, Health
+from schemas.codec import decode, encode
+from schemas.messages import CellExplanationMsg, CellQuery, GridMap, Health
 from service.bus import Bus, BusConfig
 from service.config import ServiceConfig
 from service.demo import free_port as free_tcp_port
@@ -118,6 +118,11 @@ async def _run(
             camera=SMALL_CAMERA, lidar=SMALL_LIDAR,
         )  # fmt: skip
         await asyncio.sleep(0.5)
+        # Ask the real map/explain queryable about a snow-ramp cell and one off the map.
+        seen["explain"] = [
+            await sbus.get(keys.map_explain, encode(CellQuery(x=x, y=y)), timeout_s=2.0)
+            for x, y in ((5.4, 2.1), (500.0, 0.0))
+        ]
         if junk_task is not None:
             junk_task.cancel()
             await asyncio.gather(junk_task, return_exceptions=True)
@@ -179,6 +184,14 @@ async def test_ramps_are_mapped_end_to_end() -> None:
     assert coverage > 0.6, f"ramp coverage {coverage:.2f}"
     # GT on ramps: snow 16.15 deg -> 100 (slides), rubber 8.86 deg -> 36.4.
     assert np.median(err) < 12.0, f"median |error| on ramps {np.median(err):.1f}"
+    on_ramp, off_map = seen["explain"]
+    fields = decode(on_ramp[0].payload, CellExplanationMsg).fields
+    assert fields["source"] in ("measured", "interpolated")
+    assert "snow" in str(fields["material"])
+    assert fields["alpha_deg"] == pytest.approx(16.15, abs=3.0)
+    assert fields["o_trav"] == pytest.approx(100.0, abs=5.0)
+    assert not off_map[0].ok
+    assert "outside" in (off_map[0].error or "")
 
 
 @pytest.mark.timeout(90)

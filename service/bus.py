@@ -33,6 +33,7 @@ Usage::
 
 from __future__ import annotations
 
+import abc
 import argparse
 import asyncio
 import contextlib
@@ -263,7 +264,7 @@ def _to_loop(loop: asyncio.AbstractEventLoop, fn: Callable[..., object], *args: 
 # --- the thread -> loop hand-off --------------------------------------------------
 
 
-class _Inbox(Generic[_T]):
+class _Inbox(abc.ABC, Generic[_T]):
     """Items pushed from Zenoh threads, awaited by one asyncio loop; bounded by subclasses."""
 
     def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
@@ -276,11 +277,11 @@ class _Inbox(Generic[_T]):
         self.dropped = 0
 
     # subclasses: the buffer, called with the lock held
-    def _add(self, item: _T) -> None:
-        raise NotImplementedError
+    @abc.abstractmethod
+    def _add(self, item: _T) -> None: ...
 
-    def _pop(self) -> _T | None:
-        raise NotImplementedError
+    @abc.abstractmethod
+    def _pop(self) -> _T | None: ...
 
     def push(self, item: _T) -> None:
         """Any thread: buffer ``item`` and wake the loop if no wake-up is pending."""

@@ -148,7 +148,7 @@ class BusConfig:
     def from_args(cls, args: argparse.Namespace) -> BusConfig:
         """Build from the options of :func:`add_bus_arguments`."""
         return cls(
-            mode=args.zenoh_mode,
+            mode=args.zenoh_mode or "peer",
             listen=tuple(args.zenoh_listen or ()),
             connect=tuple(args.zenoh_connect or ()),
             multicast_scouting=args.zenoh_scouting,
@@ -182,9 +182,12 @@ class BusConfig:
 
 
 def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
-    """Add ``--zenoh-mode``, ``--zenoh-listen``, ``--zenoh-connect``, ``--zenoh-scouting``."""
+    """Add ``--zenoh-mode``, ``--zenoh-listen``, ``--zenoh-connect``, ``--zenoh-scouting``.
+
+    Unset options stay None, so a config file's values are not overridden.
+    """
     group = parser.add_argument_group("zenoh")
-    group.add_argument("--zenoh-mode", choices=_MODES, default="peer", help="session mode")
+    group.add_argument("--zenoh-mode", choices=_MODES, help="session mode (default peer)")
     group.add_argument(
         "--zenoh-listen",
         action="append",

@@ -26,22 +26,11 @@ log = logging.getLogger(__name__)
 
 
 def add_common_bus_arguments(p: argparse.ArgumentParser) -> None:
+    """``--robot`` and the Zenoh options of :func:`service.bus.add_bus_arguments`."""
+    from service.bus import add_bus_arguments
+
     p.add_argument("--robot", help="robot name: keys live under travmap/<robot>/ (default robot)")
-    p.add_argument(
-        "--zenoh-listen",
-        action="append",
-        metavar="ENDPOINT",
-        default=None,
-        help="Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)",
-    )
-    p.add_argument(
-        "--zenoh-connect",
-        action="append",
-        metavar="ENDPOINT",
-        default=None,
-        help="Zenoh endpoint to connect to, e.g. tcp/192.168.1.10:7447 (repeatable)",
-    )
-    p.add_argument("--zenoh-mode", choices=("peer", "client", "router"), help="Zenoh session mode")
+    add_bus_arguments(p)
 
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:
@@ -78,6 +67,8 @@ def apply_cli_overrides(cfg: ServiceConfig, args: argparse.Namespace) -> Service
         bus["connect"] = tuple(args.zenoh_connect)
     if getattr(args, "zenoh_mode", None):
         bus["mode"] = args.zenoh_mode
+    if getattr(args, "zenoh_scouting", False):
+        bus["multicast_scouting"] = True
     vlm: dict[str, Any] = {}
     if getattr(args, "vlm_url", None):
         vlm["base_url"] = args.vlm_url

@@ -9,10 +9,10 @@ import math
 import numpy as np
 import pytest
 
-from service import bench
-from service.bench.common import jsonable, median_ms, print_json_last, table
-from service.bench.geometry import synthetic_scan
+from service.cli import bench
 from service.cli import main as cli
+from service.cli.bench.common import jsonable, median_ms, print_json_last, table
+from service.cli.bench.geometry import synthetic_scan
 
 KEYS = {
     "points",

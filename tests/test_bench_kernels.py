@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from service.bench import fusion, projection
+from service.cli.bench import fusion, projection
 
 
 def parse(module: object, argv: list[str]) -> argparse.Namespace:

@@ -14,7 +14,7 @@ import numpy.typing as npt
 import pytest
 
 from service.cli import main as cli
-from service.grid_cmd import pose_matrix
+from service.cli.grid import pose_matrix
 
 DENSITY = 640.0  # points per m^2: ~40 per 0.25 m cell
 

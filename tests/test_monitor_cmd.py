@@ -29,9 +29,8 @@ from schemas.codec import encode
 from schemas.grid import GridSpec
 from schemas.messages import CellExplanationMsg, CellQuery, GridMap, Health
 from service.bus import Bus, BusConfig, Query, Sample
-from service.explain_cmd import DISCOVERY_S, format_explanation, run_explain
-from service.keys import Keys
-from service.monitor_cmd import (
+from service.cli.explain import DISCOVERY_S, format_explanation, run_explain
+from service.cli.monitor import (
     MonitorOptions,
     MonitorState,
     counter_rates,
@@ -39,6 +38,7 @@ from service.monitor_cmd import (
     run_monitor,
     summarize_traversability,
 )
+from service.keys import Keys
 
 REPO = Path(__file__).resolve().parents[1]
 KEYS = Keys()

@@ -18,7 +18,7 @@ from conftest import free_tcp_port
 
 from service import cli
 from service.bus import Bus, BusConfig
-from service.router_cmd import (
+from service.cli.router import (
     DEFAULT_ROUTER,
     RouterConfigError,
     listen_endpoints,

@@ -25,8 +25,8 @@ import pytest
 from schemas.codec import decode, encode
 from schemas.messages import CellExplanationMsg, CellQuery, GridMap, Health
 from service.bus import Bus, BusConfig
+from service.cli.demo import free_port as free_tcp_port
 from service.config import ServiceConfig
-from service.demo import free_port as free_tcp_port
 from service.keys import Keys
 from service.orchestrator import Orchestrator
 from service.perception_pool import ZenohSegmenter

@@ -14,7 +14,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from schemas.grid import GridSpec
-from service import sim_cmd
+from service.cli import sim as sim_cmd
 from workers.sim.ground_truth import ground_truth, trav_occupancy
 from workers.sim.scene import paper_arena, parse_scene
 from workers.sim.terrain import NO_RAMP, Terrain

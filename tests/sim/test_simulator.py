@@ -14,7 +14,7 @@ import numpy as np
 import numpy.typing as npt
 import pytest
 
-from service import sim_cmd
+from service.cli import sim as sim_cmd
 from workers.sim.record import TOPICS, RecordError, quaternion_xyzw, record_mcap
 from workers.sim.scene import paper_arena
 from workers.sim.sensors import CameraConfig, LidarConfig, texture_noise

@@ -77,7 +77,7 @@ def _format_plain(result: dict[str, Any]) -> str:
 
 
 def main(args: argparse.Namespace) -> int:
-    from service.bench.common import print_json_last, single_thread
+    from service.cli.bench.common import print_json_last, single_thread
 
     name = args.bench
     if name is None:
@@ -88,7 +88,8 @@ def main(args: argparse.Namespace) -> int:
     module = _load(name)
     if module is None:
         print(
-            f"travmap bench {name}: not available (module service.bench.{name} is not installed)",
+            f"travmap bench {name}: not available "
+            f"(module service.cli.bench.{name} is not installed)",
             file=sys.stderr,
         )
         return EXIT_USAGE

@@ -19,14 +19,14 @@ __all__ = ["main"]
 
 # (module, one-line help). Order is the order of `travmap --help`.
 COMMANDS: tuple[tuple[str, str], ...] = (
-    ("service.demo", "run the whole system on the simulated arena and score it"),
-    ("service.serve", "run the traversability service on a Zenoh network"),
-    ("service.grid_cmd", "batch geometric layers (slope, step, roughness) from a point cloud"),
-    ("service.sim_cmd", "the simulated arena: record sensor streams to MCAP, ground truth"),
-    ("service.monitor_cmd", "watch a running service: maps, health, counters (live)"),
-    ("service.explain_cmd", "ask the service why a cell has its cost"),
-    ("service.router_cmd", "run a Zenoh router (for edge/cloud deployments without zenohd)"),
-    ("service.bench", "benchmarks against named peers, printed side by side"),
+    ("service.cli.demo", "run the whole system on the simulated arena and score it"),
+    ("service.cli.serve", "run the traversability service on a Zenoh network"),
+    ("service.cli.grid", "batch geometric layers (slope, step, roughness) from a point cloud"),
+    ("service.cli.sim", "the simulated arena: record sensor streams to MCAP, ground truth"),
+    ("service.cli.monitor", "watch a running service: maps, health, counters (live)"),
+    ("service.cli.explain", "ask the service why a cell has its cost"),
+    ("service.cli.router", "run a Zenoh router (for edge/cloud deployments without zenohd)"),
+    ("service.cli.bench", "benchmarks against named peers, printed side by side"),
     ("service.config", "print or check the configuration"),
 )
 

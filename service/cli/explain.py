@@ -162,7 +162,7 @@ async def run_explain(
 
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:
-    from service.serve import add_common_bus_arguments
+    from service.cli.serve import add_common_bus_arguments
 
     p: argparse.ArgumentParser = sub.add_parser(
         "explain",
@@ -190,7 +190,7 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
 
 
 def main(args: argparse.Namespace) -> int:
-    from service.router_cmd import operator_bus_config
+    from service.cli.router import operator_bus_config
 
     try:
         if not (math.isfinite(args.x) and math.isfinite(args.y)):

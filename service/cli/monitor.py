@@ -513,7 +513,7 @@ async def _live(
 
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:
-    from service.serve import add_common_bus_arguments
+    from service.cli.serve import add_common_bus_arguments
 
     p: argparse.ArgumentParser = sub.add_parser(
         "monitor",
@@ -553,7 +553,7 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
 
 
 def main(args: argparse.Namespace) -> int:
-    from service.router_cmd import operator_bus_config
+    from service.cli.router import operator_bus_config
 
     try:
         keys = Keys(robot=args.robot or "robot")

@@ -34,7 +34,7 @@ import numpy as np
 import numpy.typing as npt
 
 from schemas.grid import GridSpec
-from service.bench.common import median_ms, table
+from service.cli.bench.common import median_ms, table
 from workers.geometry import (
     N_MOMENTS,
     SlopeFit,

@@ -8,6 +8,12 @@ T_map_base(t) @ T_base_lidar``. Between two samples the translation is
 interpolated linearly and the rotation by quaternion slerp; a stamp farther
 than ``tolerance_s`` from every sample is a miss (the caller counts and
 drops the frame).
+
+Time going backwards (a bag loop, a simulator restart): a dynamic stamp more
+than ``jump_back_s`` older than the newest of its edge clears every dynamic
+edge, as tf2 does ("jump back in time, clearing buffer"), and counts one in
+``jumps``. Without this each new pose would be older than the newest ever
+seen, pruned at once, and every lookup would miss for good.
 """
 
 from __future__ import annotations
@@ -17,6 +23,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import numpy.typing as npt
+
+from service.clock_jump import ClockJumpDetector
 
 __all__ = ["PoseBuffer", "matrix_from_quat", "quat_from_matrix"]
 
@@ -84,14 +92,37 @@ class _Track:
 
 @dataclass(slots=True)
 class PoseBuffer:
-    """Poses by child frame; stamps in integer nanoseconds."""
+    """Poses by child frame; stamps in integer nanoseconds.
+
+    horizon_s: dynamic history kept per edge, s. tolerance_s: how far from a
+    sample a lookup may be, s. jump_back_s: a stamp this much older than its
+    edge's newest is a clock jump back, s (clears the dynamic edges).
+    ``jumps`` counts those; ``hits``/``misses`` count lookups.
+    """
 
     horizon_s: float = 10.0
     tolerance_s: float = 0.05
+    jump_back_s: float = 1.0
     _dynamic: dict[tuple[str, str], _Track] = field(default_factory=dict)
     _static: dict[tuple[str, str], F64] = field(default_factory=dict)
+    _clocks: dict[tuple[str, str], ClockJumpDetector] = field(default_factory=dict)
     misses: int = 0
     hits: int = 0
+    jumps: int = 0
+
+    def __post_init__(self) -> None:
+        if not self.horizon_s > 0 or not self.tolerance_s >= 0 or not self.jump_back_s > 0:
+            msg = (
+                "PoseBuffer needs horizon_s > 0, tolerance_s >= 0 and jump_back_s > 0, got "
+                f"{self.horizon_s!r}, {self.tolerance_s!r}, {self.jump_back_s!r}"
+            )
+            raise ValueError(msg)
+
+    def clear(self) -> None:
+        """Drop every dynamic pose (static extrinsics stay: they do not depend on time)."""
+        self._dynamic.clear()
+        for clock in self._clocks.values():
+            clock.reset()
 
     def add(self, parent: str, child: str, stamp_ns: int, T: F64, *, static: bool = False) -> None:
         """Record ``T_parent_child`` at ``stamp_ns``. Out-of-order stamps are inserted in order."""
@@ -102,6 +133,14 @@ class PoseBuffer:
         if static:
             self._static[key] = T
             return
+        clock = self._clocks.get(key)
+        if clock is None:
+            clock = self._clocks[key] = ClockJumpDetector(self.jump_back_s, f"tf {parent}->{child}")
+        if clock.observe(stamp_ns):
+            # As tf2: the whole buffer goes, every edge's history belongs to the old time line.
+            self.jumps += 1
+            self.clear()
+            clock.observe(stamp_ns)
         tr = self._dynamic.setdefault(key, _Track())
         k = bisect.bisect_right(tr.stamps, stamp_ns)
         tr.stamps.insert(k, stamp_ns)

@@ -66,3 +66,44 @@ def test_rejects_non_finite_transforms() -> None:
     bad[0, 3] = np.nan
     with pytest.raises(ValueError, match="finite 4x4"):
         buf.add("map", "base", 0, bad)
+
+
+def test_jump_back_in_time_clears_the_buffer_and_is_counted(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    # A bag loop: 20 s of poses, then the stamps start over at 0.
+    buf = PoseBuffer(horizon_s=10.0, tolerance_s=0.05, jump_back_s=1.0)
+    ext = np.eye(4)
+    buf.add("base", "lidar", 0, ext, static=True)
+    for k in range(200):
+        buf.add("map", "base", 1_000_000_000 + k * 100_000_000, _pose(k * 0.1, 0.0))
+    assert buf.jumps == 0
+    with caplog.at_level("WARNING"):
+        for k in range(5):
+            buf.add("map", "base", k * 100_000_000, _pose(50.0 + k, 0.0))
+    assert buf.jumps == 1
+    assert "jump back in time" in caplog.text
+    # The new time line is usable at once (before the fix every new pose was pruned).
+    T = buf.lookup("map", "lidar", 200_000_000)
+    assert T is not None
+    assert T[0, 3] == pytest.approx(52.0)
+    # The old time line is gone: its stamps no longer resolve to the old poses.
+    assert buf.lookup("map", "base", 15_000_000_000) is None
+    # Static extrinsics survive the jump.
+    assert buf.lookup("base", "lidar", 0) is not None
+
+
+def test_small_out_of_order_steps_are_not_jumps() -> None:
+    buf = PoseBuffer(jump_back_s=1.0)
+    buf.add("map", "base", 2_000_000_000, _pose(2.0, 0.0))
+    buf.add("map", "base", 1_500_000_000, _pose(1.5, 0.0))  # 0.5 s late: out of order
+    buf.add("map", "base", 2_100_000_000, _pose(2.1, 0.0))
+    assert buf.jumps == 0
+    T = buf.lookup("map", "base", 1_500_000_000)
+    assert T is not None
+    assert T[0, 3] == pytest.approx(1.5)
+
+
+def test_pose_buffer_rejects_bad_settings() -> None:
+    with pytest.raises(ValueError, match="jump_back_s"):
+        PoseBuffer(jump_back_s=0.0)

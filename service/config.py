@@ -19,7 +19,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 __all__ = [
     "BusSection",
@@ -96,8 +96,20 @@ class FrictionSection(_Section):
 class TravSection(_Section):
     """Traversability (eqs. 11-15) and interpolation (eqs. 16-18)."""
 
-    mu_default: float | None = Field(
-        None, description="fallback mu for slope cells without friction; unset = skip (paper)"
+    mu_assumed: float | None = Field(
+        0.4,
+        ge=0,
+        description=(
+            "improved mode: friction mu assumed (conservative) where slope is known but "
+            "friction is not; such cells are marked 'assumed'; unset = leave them unknown. "
+            "Paper mode never assumes"
+        ),
+    )
+    mu_assumed_confidence: float = Field(
+        0.1,
+        gt=0,
+        lt=1,
+        description="confidence (0..1) of an assumed-friction cell: low, on purpose",
     )
     interpolation: bool = Field(True, description="fill unknown cells from measured neighbours")
     interp_radius: int = Field(2, ge=1, le=3, description="half-size of the window (2 = 5x5)")
@@ -123,7 +135,15 @@ class CacheSection(_Section):
         6, ge=1, description="materials segmented per frame, most recent first"
     )
     stale_s: float = Field(
-        30.0, gt=0, description="a material unseen for this long is not prompted"
+        30.0, gt=0, description="a material unseen for this long is not prompted, s"
+    )
+    restored_stale_s: float = Field(
+        600.0,
+        ge=0,
+        description="materials read from the file are prompted for this long after start-up, s",
+    )
+    max_hints: int = Field(
+        5, ge=1, description="known materials listed in a VLM prompt, most relevant first"
     )
 
 
@@ -132,8 +152,27 @@ class VLMSection(_Section):
 
     base_url: str = Field("http://127.0.0.1:8000/v1", description="endpoint, up to /v1")
     model: str = Field("gpt-4.1-mini", min_length=1)
-    api_key_env: str = Field("OPENAI_API_KEY", description="environment variable holding the key")
-    timeout_s: float = Field(20.0, gt=0)
+    api_key_env: str = Field(
+        "OPENAI_API_KEY",
+        description="environment variable holding the key; unset variable = no key sent",
+    )
+    allow_insecure_key: bool = Field(
+        False,
+        description="allow sending the key over plain http to a host other than loopback",
+    )
+    timeout_s: float = Field(
+        20.0, gt=0, description="first per-attempt timeout, before any latency is observed, s"
+    )
+    timeout_min_s: float = Field(5.0, gt=0, description="the adaptive timeout's floor, s")
+    timeout_max_s: float = Field(
+        120.0, gt=0, description="the adaptive timeout's ceiling (a slow endpoint's limit), s"
+    )
+    timeout_factor: float = Field(
+        2.0, ge=1, description="adaptive timeout = factor x p90 of recent latencies"
+    )
+    timeout_window: int = Field(
+        20, ge=1, description="recent request latencies the adaptive timeout looks at"
+    )
     max_retries: int = Field(3, ge=0)
     max_in_flight: int = Field(1, ge=1, description="VLM requests in flight at once")
     refresh_distance_m: float = Field(
@@ -146,7 +185,20 @@ class VLMSection(_Section):
         0.35, gt=0, description="ask again when the colour histogram changed this much (0..2)"
     )
     stale_s: float = Field(20.0, gt=0, description="ask again when the last answer is this old")
-    min_interval_s: float = Field(1.0, ge=0, description="never ask more often than this")
+    min_interval_s: float = Field(1.0, ge=0, description="never ask more often than this, s")
+
+    @model_validator(mode="after")
+    def _timeouts_ordered(self) -> VLMSection:
+        if not self.timeout_min_s <= self.timeout_max_s:
+            msg = (
+                f"timeout_min_s ({self.timeout_min_s}) must be <= timeout_max_s "
+                f"({self.timeout_max_s})"
+            )
+            raise ValueError(msg)
+        if not self.timeout_s <= self.timeout_max_s:
+            msg = f"timeout_s ({self.timeout_s}) must be <= timeout_max_s ({self.timeout_max_s})"
+            raise ValueError(msg)
+        return self
 
 
 class SegmenterSection(_Section):
@@ -189,12 +241,39 @@ class ServiceSection(_Section):
     )
     lidar_queue: int = Field(2, ge=1, description="LiDAR scans buffered (oldest dropped)")
     camera_queue: int = Field(1, ge=1, description="camera frames buffered (oldest dropped)")
-    health_period_s: float = Field(1.0, gt=0)
+    clock_jump_s: float = Field(
+        1.0,
+        gt=0,
+        description=(
+            "a stamp this much older than the newest seen is a clock jump back (bag loop, "
+            "simulator restart): pose buffer, camera pairing and grid stamp start over, s"
+        ),
+    )
+    health_period_s: float = Field(1.0, gt=0, description="health is published this often, s")
+    health_pose_timeout_s: float = Field(
+        2.0, gt=0, description="health is degraded when no pose arrived for this long, s"
+    )
+    health_window_s: float = Field(
+        10.0,
+        gt=0,
+        description="health looks at failures and drops that rose within this window, s",
+    )
     slope_publish_hz: float = Field(
         20.0, gt=0, description="map/slope at most this often (above the LiDAR rate: every scan)"
     )
     friction_publish_hz: float = Field(5.0, gt=0, description="map/friction at most this often")
     confidence_publish_hz: float = Field(2.0, gt=0, description="map/confidence at most this often")
+
+    @model_validator(mode="after")
+    def _jump_within_history(self) -> ServiceSection:
+        # A step back within the pose history is an out-of-order pose, not a jump.
+        if self.clock_jump_s > self.pose_buffer_s:
+            msg = (
+                f"clock_jump_s ({self.clock_jump_s}) must be <= pose_buffer_s "
+                f"({self.pose_buffer_s})"
+            )
+            raise ValueError(msg)
+        return self
 
 
 class ServiceConfig(_Section):
@@ -207,6 +286,14 @@ class ServiceConfig(_Section):
     segmenter: SegmenterSection = SegmenterSection()
     bus: BusSection = BusSection()
     service: ServiceSection = ServiceSection()
+
+    @model_validator(mode="after")
+    def _assumed_mu_in_range(self) -> ServiceConfig:
+        mu = self.trav.mu_assumed
+        if mu is not None and mu > self.friction.mu_max:
+            msg = f"trav.mu_assumed ({mu}) must be <= friction.mu_max ({self.friction.mu_max})"
+            raise ValueError(msg)
+        return self
 
     def replace(self, **sections: Mapping[str, Any]) -> ServiceConfig:
         """A copy with some fields of some sections changed (validated)."""

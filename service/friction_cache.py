@@ -15,23 +15,41 @@ entry is one material identity (METHOD.md §6 and "improved"):
   and takes the latest mu.
 
 The cache is plain data plus a JSON round trip (``to_dict``/``from_dict``,
-``save``/``load``) so it persists across restarts.
+``save``/``load``) so it persists across restarts:
+
+* the write is durable: temporary file, ``fsync``, rename, ``fsync`` of the
+  directory (a power cut leaves the old file or the new one, never none);
+* the *configuration* decides continuity, ``mu_window``, ``max_prompts`` and
+  staleness; the file only brings the materials and their names;
+* a corrupt file (not JSON, wrong shapes, ``null``, a NaN mu) is renamed
+  ``<file>.corrupt-<UTC time>`` with a warning and the service starts empty
+  (:meth:`FrictionCache.restore`), it never stops start-up;
+* entries read from the file are prompted at once after a restart, for
+  ``restored_stale_s`` counted from the load (their ``last_seen_s`` is on the
+  previous run's clock, long stale): a rebooted robot segments with what it
+  knew before the VLM has answered once.
 """
 
 from __future__ import annotations
 
 import json
+import logging
+import math
 import os
 import tempfile
+import time
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+from service.config import ServiceConfig
 from workers.materials import MaterialRegistry, normalise_name, shares_word
 from workers.perception.protocols import MaterialAnswer, MaterialGuess
 
-__all__ = ["CachedMaterial", "FrictionCache"]
+__all__ = ["CachedMaterial", "FrictionCache", "cache_from_config", "fsync_directory"]
+
+log = logging.getLogger(__name__)
 
 Continuity = Literal["canonical", "paper", "off"]
 CACHE_FORMAT = 1
@@ -51,6 +69,9 @@ class CachedMaterial:
     answers: int = 1
     mu_samples: deque[float] = field(default_factory=deque)
     names_seen: set[str] = field(default_factory=set)
+    # Service-clock time the entry was read from a file (None: learnt in this run).
+    # Not persisted: it belongs to this run.
+    restored_s: float | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -77,18 +98,39 @@ class FrictionCache:
         mu_window: int = 8,
         max_prompts: int = 6,
         stale_s: float = 30.0,
+        max_hints: int = 5,
+        restored_stale_s: float = 600.0,
         default_confidence: float = 0.7,
     ) -> None:
+        """Args (times in seconds on the service clock):
+
+        continuity: how names map to materials (module docstring).
+        mu_window: VLM answers averaged per material (canonical).
+        max_prompts: materials segmented per frame, most recently seen first.
+        stale_s: a material unseen for this long is not prompted.
+        max_hints: materials listed in the next VLM prompt, most relevant first.
+        restored_stale_s: an entry read from a file is prompted for this long
+            after the load even though the VLM has not seen it again.
+        default_confidence: confidence of an answer that gives none, 0..1.
+        """
         if continuity not in ("canonical", "paper", "off"):
             msg = f"continuity must be 'canonical', 'paper' or 'off', got {continuity!r}"
             raise ValueError(msg)
-        if mu_window < 1 or max_prompts < 1 or not stale_s > 0:
-            msg = "mu_window and max_prompts must be >= 1 and stale_s > 0"
+        if mu_window < 1 or max_prompts < 1 or max_hints < 1:
+            msg = (
+                "mu_window, max_prompts and max_hints must be >= 1, got "
+                f"{mu_window}, {max_prompts}, {max_hints}"
+            )
+            raise ValueError(msg)
+        if not (stale_s > 0 and restored_stale_s >= 0):
+            msg = f"need stale_s > 0 and restored_stale_s >= 0, got {stale_s}, {restored_stale_s}"
             raise ValueError(msg)
         self.continuity: Continuity = continuity
         self.mu_window = mu_window
         self.max_prompts = max_prompts
         self.stale_s = stale_s
+        self.max_hints = max_hints
+        self.restored_stale_s = restored_stale_s
         self.default_confidence = default_confidence
         self.registry = MaterialRegistry()
         self.materials: dict[int, CachedMaterial] = {}
@@ -149,18 +191,33 @@ class FrictionCache:
         self.updates += 1
         return ids
 
+    def _fresh(self, m: CachedMaterial, now_s: float) -> bool:
+        if now_s - m.last_seen_s <= self.stale_s:
+            return True
+        # Read from a file: usable for a while after the load, so a restart does not
+        # wait for the VLM (deploy/edge.toml: "a rebooted robot segments at once").
+        return m.restored_s is not None and now_s - m.restored_s <= self.restored_stale_s
+
     def prompts(self, now_s: float) -> list[tuple[int, str]]:
-        """(id, prompt) to segment, most recently seen first, stale ones left out."""
-        fresh = [m for m in self.materials.values() if now_s - m.last_seen_s <= self.stale_s]
+        """(id, prompt) to segment, most recently seen first, stale ones left out.
+
+        ``now_s``: service clock, s. Entries restored from a file count as fresh
+        for ``restored_stale_s`` after the load.
+        """
+        fresh = [m for m in self.materials.values() if self._fresh(m, now_s)]
         fresh.sort(key=lambda m: m.last_seen_s, reverse=True)
         return [(m.id, m.prompt) for m in fresh[: self.max_prompts]]
 
-    def hints(self) -> list[MaterialGuess]:
-        """Known materials for the next VLM prompt (the paper's continuity)."""
-        return [
-            MaterialGuess(name=m.prompt, mu=m.mu, confidence=m.confidence)
-            for m in self.materials.values()
-        ]
+    def hints(self, limit: int | None = None) -> list[MaterialGuess]:
+        """The few most relevant known materials for the next VLM prompt (continuity).
+
+        At most ``limit`` (default ``max_hints``): most recently seen first, then
+        the most often named. Listing every material ever seen would grow the
+        prompt without bound and invite the model to name materials not in view.
+        """
+        n = self.max_hints if limit is None else limit
+        ranked = sorted(self.materials.values(), key=lambda m: (-m.last_seen_s, -m.answers, m.id))
+        return [MaterialGuess(name=m.prompt, mu=m.mu, confidence=m.confidence) for m in ranked[:n]]
 
     def mu_of(self, material_id: int) -> float:
         return self.materials[material_id].mu
@@ -180,45 +237,217 @@ class FrictionCache:
         }
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any], **kwargs: Any) -> FrictionCache:
+    def from_dict(cls, d: Any, *, now_s: float | None = None, **kwargs: Any) -> FrictionCache:
+        """Inverse of :meth:`to_dict`, checked field by field.
+
+        ``kwargs`` are the constructor's (the configuration) and win over the
+        file: ``continuity`` is taken from the file only when not given. With
+        ``now_s`` (service clock, s) the entries count as restored then (see
+        :meth:`prompts`). Raises ``ValueError`` naming what is wrong.
+        """
+        if not isinstance(d, dict):
+            msg = f"friction cache must be a JSON object, got {type(d).__name__}"
+            raise ValueError(msg)
         if d.get("format") != CACHE_FORMAT:
             msg = (
                 f"friction cache format {d.get('format')!r} is not supported (want {CACHE_FORMAT})"
             )
             raise ValueError(msg)
-        cache = cls(continuity=d.get("continuity", "canonical"), **kwargs)
-        cache.registry = MaterialRegistry.from_dict(d["registry"])
-        for md in d["materials"]:
-            m = CachedMaterial(
-                id=int(md["id"]),
-                name=str(md["name"]),
-                prompt=str(md["prompt"]),
-                mu=float(md["mu"]),
-                confidence=float(md["confidence"]),
-                first_seen_s=float(md["first_seen_s"]),
-                last_seen_s=float(md["last_seen_s"]),
-                answers=int(md["answers"]),
-                mu_samples=deque(md["mu_samples"], maxlen=cache.mu_window),
-                names_seen=set(md["names_seen"]),
-            )
+        file_continuity = d.get("continuity", "canonical")
+        kwargs.setdefault("continuity", file_continuity)
+        if kwargs["continuity"] != file_continuity:
+            log.info(
+                "friction cache: written with continuity %r, the configuration's %r applies",
+                file_continuity, kwargs["continuity"],
+            )  # fmt: skip
+        cache = cls(**kwargs)
+        registry = d.get("registry")
+        if not isinstance(registry, dict):
+            msg = "friction cache needs a 'registry' object"
+            raise ValueError(msg)
+        cache.registry = MaterialRegistry.from_dict(registry)
+        items = d.get("materials")
+        if not isinstance(items, list):
+            msg = "friction cache needs a 'materials' list"
+            raise ValueError(msg)
+        for pos, md in enumerate(items):
+            m = _material_from_dict(md, pos, cache.mu_window, len(cache.registry))
+            if m.id in cache.materials:
+                msg = f"friction cache: material {pos} repeats id {m.id}"
+                raise ValueError(msg)
+            if cache.continuity == "canonical":
+                if file_continuity == "canonical" and m.mu_samples:
+                    # The configured window applies to what was averaged before.
+                    m.mu = sum(m.mu_samples) / len(m.mu_samples)
+                else:
+                    # Other rules do not keep the samples: start the average from the mu.
+                    m.mu_samples = deque([m.mu], maxlen=cache.mu_window)
+            m.restored_s = now_s
             cache.materials[m.id] = m
         return cache
 
     def save(self, path: str | Path) -> None:
-        """Atomic write: a crash mid-save never leaves a torn file."""
+        """Atomic and durable write: temporary file, fsync, rename, fsync of the directory.
+
+        A crash or power cut mid-save leaves the old file or the new one,
+        never a torn or empty one.
+        """
         p = Path(path)
         p.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=p.name, suffix=".tmp")
-        with os.fdopen(fd, "w") as f:
-            json.dump(self.to_dict(), f, indent=1)
-        Path(tmp).replace(p)
+        try:
+            with os.fdopen(fd, "w") as f:
+                json.dump(self.to_dict(), f, indent=1, allow_nan=False)
+                f.flush()
+                os.fsync(f.fileno())
+            Path(tmp).replace(p)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+        # The rename lives in the directory: without this a power cut can lose it.
+        fsync_directory(p.parent)
 
     @classmethod
-    def load(cls, path: str | Path, **kwargs: Any) -> FrictionCache:
+    def load(cls, path: str | Path, *, now_s: float | None = None, **kwargs: Any) -> FrictionCache:
+        """Read a file written by :meth:`save`; ``ValueError`` when it is not one."""
         try:
-            with Path(path).open() as f:
+            with Path(path).open(encoding="utf-8") as f:
                 data = json.load(f)
         except json.JSONDecodeError as exc:
             msg = f"friction cache {path} is not valid JSON: {exc}"
             raise ValueError(msg) from None
-        return cls.from_dict(data, **kwargs)
+        except UnicodeDecodeError as exc:
+            msg = f"friction cache {path} is not UTF-8 text: {exc}"
+            raise ValueError(msg) from None
+        try:
+            return cls.from_dict(data, now_s=now_s, **kwargs)
+        except ValueError as exc:
+            msg = f"friction cache {path}: {exc}"
+            raise ValueError(msg) from None
+
+    @classmethod
+    def restore(cls, path: str | Path, *, now_s: float, **kwargs: Any) -> FrictionCache:
+        """The cache in ``path`` if there is a good one, else an empty cache; never raises
+        for the file's content.
+
+        A corrupt file is renamed ``<path>.corrupt-<UTC time>`` (kept for a
+        post-mortem, and so the next save does not overwrite the evidence)
+        with a warning. A missing file is a first start. An unreadable one
+        (permissions) is left where it is, with a warning.
+        """
+        p = Path(path)
+        try:
+            cache = cls.load(p, now_s=now_s, **kwargs)
+        except FileNotFoundError:
+            return cls(**kwargs)
+        except ValueError as exc:
+            aside = _set_aside(p)
+            log.warning("%s; set aside as %s, starting with an empty cache", exc, aside)
+            return cls(**kwargs)
+        except OSError as exc:
+            log.warning("cannot read the friction cache %s (%s); starting empty", p, exc)
+            return cls(**kwargs)
+        log.info("friction cache: %d materials from %s", len(cache), p)
+        return cache
+
+
+def cache_from_config(cfg: ServiceConfig, *, now_s: float) -> FrictionCache:
+    """The service's cache: the configuration's rules, the file's materials (if any).
+
+    ``service.mode = "paper"`` is the paper's continuity with the first mu
+    kept. ``now_s`` (service clock, s) is when restored entries count from.
+    """
+    c = cfg.cache
+    paper = cfg.service.mode == "paper"
+    kwargs: dict[str, Any] = {
+        "continuity": "paper" if paper else c.continuity,
+        "mu_window": 1 if paper else c.mu_window,
+        "max_prompts": c.max_prompts,
+        "stale_s": c.stale_s,
+        "max_hints": c.max_hints,
+        "restored_stale_s": c.restored_stale_s,
+    }
+    if c.path:
+        return FrictionCache.restore(c.path, now_s=now_s, **kwargs)
+    return FrictionCache(**kwargs)
+
+
+def fsync_directory(path: str | Path) -> None:
+    """``fsync`` a directory so a rename or a new file in it survives a power cut.
+
+    Silently a no-op where directories cannot be opened (Windows).
+    """
+    try:
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _set_aside(p: Path) -> Path:
+    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+    aside = p.with_name(f"{p.name}.corrupt-{stamp}")
+    n = 1
+    while aside.exists():
+        aside = p.with_name(f"{p.name}.corrupt-{stamp}-{n}")
+        n += 1
+    p.replace(aside)
+    return aside
+
+
+def _number(md: dict[str, Any], key: str, pos: int) -> float:
+    v = md.get(key)
+    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+        msg = f"material {pos}: {key!r} must be a finite number, got {v!r}"
+        raise ValueError(msg)
+    return float(v)
+
+
+def _material_from_dict(md: Any, pos: int, mu_window: int, n_registered: int) -> CachedMaterial:
+    """One checked entry of the file's ``materials`` list."""
+    if not isinstance(md, dict):
+        msg = f"material {pos} must be an object, got {md!r:.60}"
+        raise ValueError(msg)
+    mid = md.get("id")
+    if isinstance(mid, bool) or not isinstance(mid, int) or not 0 <= mid < n_registered:
+        msg = f"material {pos}: id {mid!r} is not one of the registry's 0..{n_registered - 1}"
+        raise ValueError(msg)
+    for key in ("name", "prompt"):
+        if not isinstance(md.get(key), str) or not md[key].strip():
+            msg = f"material {pos}: {key!r} must be a non-empty string, got {md.get(key)!r}"
+            raise ValueError(msg)
+    mu = _number(md, "mu", pos)
+    conf = _number(md, "confidence", pos)
+    if mu < 0 or not 0 <= conf <= 1:
+        msg = f"material {pos}: need mu >= 0 and confidence in [0, 1], got {mu}, {conf}"
+        raise ValueError(msg)
+    answers = md.get("answers", 1)
+    if isinstance(answers, bool) or not isinstance(answers, int) or answers < 1:
+        msg = f"material {pos}: 'answers' must be an integer >= 1, got {answers!r}"
+        raise ValueError(msg)
+    samples = md.get("mu_samples", [])
+    names = md.get("names_seen", [])
+    if not isinstance(samples, list) or not all(
+        not isinstance(x, bool) and isinstance(x, int | float) and math.isfinite(x) and x >= 0
+        for x in samples
+    ):
+        msg = f"material {pos}: 'mu_samples' must be a list of finite mu >= 0"
+        raise ValueError(msg)
+    if not isinstance(names, list) or not all(isinstance(x, str) for x in names):
+        msg = f"material {pos}: 'names_seen' must be a list of strings"
+        raise ValueError(msg)
+    return CachedMaterial(
+        id=mid,
+        name=md["name"],
+        prompt=md["prompt"],
+        mu=mu,
+        confidence=conf,
+        first_seen_s=_number(md, "first_seen_s", pos),
+        last_seen_s=_number(md, "last_seen_s", pos),
+        answers=answers,
+        mu_samples=deque((float(x) for x in samples), maxlen=mu_window),
+        names_seen=set(names),
+    )

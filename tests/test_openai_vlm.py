@@ -32,13 +32,14 @@ from workers.perception import (
 from workers.perception.fake import ScriptedRecognizer
 from workers.perception.openai_vlm import (
     RESPONSE_SCHEMA,
+    InsecureKeyError,
     backoff_delay,
     parse_materials,
     retry_after_s,
 )
 from workers.sim.vlm_server import parse_hints
 
-BASE = "http://vlm.test/v1"
+BASE = "https://vlm.test/v1"  # a key only goes over https to another host
 Handler = Callable[[httpx.Request], httpx.Response]
 
 
@@ -185,6 +186,51 @@ async def test_api_key_from_environment_or_none(monkeypatch: pytest.MonkeyPatch)
         await vlm.recognize(two_colour_image())
     assert seen[0].headers["authorization"] == "Bearer sk-env"
     assert "authorization" not in seen[1].headers
+
+
+async def test_an_unset_configured_key_variable_sends_no_key(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # Regression: the configured variable unset fell back to OPENAI_API_KEY, so that
+    # key went to whatever host vlm.base_url named.
+    seen: list[httpx.Request] = []
+    monkeypatch.setenv("OPENAI_API_KEY", "sk-not-for-this-host")
+    monkeypatch.delenv("TRAVMAP_TEST_VLM_KEY", raising=False)
+    transport = httpx.MockTransport(ok_handler(seen))
+    async with OpenAIVLM(
+        base_url=BASE, api_key_env="TRAVMAP_TEST_VLM_KEY", transport=transport
+    ) as vlm:
+        await vlm.recognize(two_colour_image())
+    monkeypatch.setenv("TRAVMAP_TEST_VLM_KEY", "sk-vllm")
+    async with OpenAIVLM(
+        base_url=BASE, api_key_env="TRAVMAP_TEST_VLM_KEY", transport=transport
+    ) as vlm:
+        await vlm.recognize(two_colour_image())
+    assert "authorization" not in seen[0].headers
+    assert seen[1].headers["authorization"] == "Bearer sk-vllm"
+
+
+@pytest.mark.parametrize(
+    ("url", "allowed"),
+    [
+        ("http://gpu.example:8000/v1", False),
+        ("http://10.0.0.5:8000/v1", False),
+        ("https://gpu.example:8000/v1", True),
+        ("http://127.0.0.1:8000/v1", True),
+        ("http://127.3.2.1:8000/v1", True),
+        ("http://localhost:8000/v1", True),
+        ("http://[::1]:8000/v1", True),
+    ],
+)
+async def test_a_key_is_refused_over_plain_http_to_another_host(url: str, allowed: bool) -> None:
+    if allowed:
+        await OpenAIVLM(base_url=url, api_key="sk-x").aclose()
+    else:
+        with pytest.raises(InsecureKeyError, match=r"plain http.*allow_insecure_key"):
+            OpenAIVLM(base_url=url, api_key="sk-x")
+        await OpenAIVLM(base_url=url, api_key="sk-x", allow_insecure_key=True).aclose()
+    # No key: nothing to protect, any URL is fine.
+    await OpenAIVLM(base_url=url, api_key_env=None).aclose()
 
 
 # -- the answer -------------------------------------------------------------------------

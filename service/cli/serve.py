@@ -12,15 +12,14 @@ import argparse
 import asyncio
 import contextlib
 import logging
-import os
 import signal
 import sys
-from pathlib import Path
+import time
 from typing import Any
 
 from service.config import ConfigError, ServiceConfig, load_config
 
-__all__ = ["add_parser", "apply_cli_overrides", "main", "run_service"]
+__all__ = ["add_parser", "apply_cli_overrides", "main", "run_service", "vlm_client"]
 
 log = logging.getLogger(__name__)
 
@@ -92,39 +91,46 @@ def bus_config(cfg: ServiceConfig) -> Any:
     )
 
 
+def vlm_client(cfg: ServiceConfig) -> Any:
+    """The OpenAI-compatible VLM client as configured (``[vlm]``).
+
+    The key comes only from the variable ``vlm.api_key_env`` names (unset: no
+    key, never ``OPENAI_API_KEY`` instead); a key over plain http to a
+    non-loopback host raises ``ValueError`` unless ``vlm.allow_insecure_key``.
+    The timeout adapts to the endpoint's latency within
+    ``[vlm.timeout_min_s, vlm.timeout_max_s]``.
+    """
+    from workers.perception.openai_vlm import OpenAIVLM
+
+    v = cfg.vlm
+    return OpenAIVLM(
+        base_url=v.base_url,
+        model=v.model,
+        api_key_env=v.api_key_env,
+        allow_insecure_key=v.allow_insecure_key,
+        timeout_s=v.timeout_s,
+        timeout_min_s=min(v.timeout_min_s, v.timeout_s),
+        timeout_max_s=v.timeout_max_s,
+        timeout_factor=v.timeout_factor,
+        timeout_window=v.timeout_window,
+        max_retries=v.max_retries,
+        mu_max=cfg.friction.mu_max,
+    )
+
+
 async def run_service(cfg: ServiceConfig, stop: asyncio.Event) -> dict[str, int]:
     """Run until ``stop`` is set; returns the orchestrator's counters."""
     from service.bus import Bus
-    from service.friction_cache import FrictionCache
+    from service.friction_cache import cache_from_config
     from service.keys import Keys
     from service.orchestrator import Orchestrator
     from service.perception_pool import ZenohSegmenter
-    from workers.perception.openai_vlm import OpenAIVLM
 
     keys = Keys(robot=cfg.bus.robot)
-    cache = None
-    cache_file = Path(cfg.cache.path) if cfg.cache.path else None
-    exists = cache_file is not None and await asyncio.to_thread(cache_file.exists)
-    if cfg.cache.path and exists:
-        try:
-            cache = FrictionCache.load(
-                cfg.cache.path,
-                mu_window=cfg.cache.mu_window,
-                max_prompts=cfg.cache.max_prompts,
-                stale_s=cfg.cache.stale_s,
-            )
-            log.info("friction cache: %d materials from %s", len(cache), cfg.cache.path)
-        except (ValueError, KeyError) as exc:
-            log.warning("ignoring friction cache %s: %s", cfg.cache.path, exc)
+    # A corrupt file is set aside with a warning; the configuration's rules apply.
+    cache = await asyncio.to_thread(cache_from_config, cfg, now_s=time.time())
     async with Bus.open(bus_config(cfg)) as bus:
-        vlm = OpenAIVLM(
-            base_url=cfg.vlm.base_url,
-            model=cfg.vlm.model,
-            api_key=os.environ.get(cfg.vlm.api_key_env),
-            timeout_s=cfg.vlm.timeout_s,
-            max_retries=cfg.vlm.max_retries,
-            mu_max=cfg.friction.mu_max,
-        )
+        vlm = vlm_client(cfg)
         try:
             seg = ZenohSegmenter(bus, keys, timeout_s=cfg.segmenter.timeout_s)
             orch = Orchestrator(cfg, bus, keys, vlm, seg, cache=cache)
@@ -154,9 +160,13 @@ def main(args: argparse.Namespace) -> int:
         return await run_service(cfg, stop)
 
     from service.orchestrator import OrchestratorError
+    from workers.perception.openai_vlm import InsecureKeyError
 
     try:
         stats = asyncio.run(_run())
+    except InsecureKeyError as exc:
+        print(f"travmap serve: {exc}", file=sys.stderr)
+        return 2
     except OrchestratorError as exc:
         print(f"travmap serve: {exc}", file=sys.stderr)
         return 1

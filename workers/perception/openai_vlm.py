@@ -10,6 +10,17 @@ image as a ``data:image/jpeg;base64`` URL, with a strict ``json_schema``
 response format. The answer is checked here anyway (count, ranges), because
 several compatible servers ignore ``strict``.
 
+The API key: ``api_key`` if given, else the variable ``api_key_env`` names
+(default ``OPENAI_API_KEY``); an unset variable means no key, never another
+variable's. A key is refused over plain http to a host other than loopback
+(it would cross the network in clear) unless ``allow_insecure_key``.
+
+Timeouts: fixed ``timeout_s`` by default; with ``timeout_max_s`` each attempt
+waits what :class:`~workers.perception.adaptive_timeout.AdaptiveTimeout`
+says (a multiple of the endpoint's recent p90 latency, between
+``timeout_min_s`` and ``timeout_max_s``), so a slow self-hosted model is
+waited for instead of failing every request.
+
 Retries follow the OpenAI client's rules: 408, 409, 429 and 5xx, and
 connection errors and timeouts, are retried up to ``max_retries`` times,
 waiting what ``retry-after-ms`` / ``retry-after`` advise when given, else an
@@ -24,6 +35,7 @@ from __future__ import annotations
 import asyncio
 import base64
 import email.utils
+import ipaddress
 import json
 import logging
 import math
@@ -41,6 +53,7 @@ import httpx
 import numpy as np
 import numpy.typing as npt
 
+from workers.perception.adaptive_timeout import AdaptiveTimeout
 from workers.perception.errors import (
     VLMError,
     VLMQuotaExceeded,
@@ -56,11 +69,13 @@ __all__ = [
     "HINTS_KEY",
     "RESPONSE_SCHEMA",
     "RETRYABLE_STATUS",
+    "InsecureKeyError",
     "OpenAIVLM",
     "VLMClientStats",
     "backoff_delay",
     "build_prompt",
     "encode_jpeg",
+    "is_loopback_url",
     "parse_materials",
     "retry_after_s",
 ]
@@ -117,6 +132,8 @@ class VLMClientStats:
         answers: recognize calls that returned an answer.
         failures: recognize calls that raised.
         last_latency_s: wall time of the last successful call, seconds.
+        timeouts: attempts that got no answer in time.
+        timeout_s: the timeout the next attempt will use, seconds.
     """
 
     requests: int
@@ -124,6 +141,23 @@ class VLMClientStats:
     answers: int
     failures: int
     last_latency_s: float | None
+    timeouts: int = 0
+    timeout_s: float | None = None
+
+
+class InsecureKeyError(ValueError):
+    """An API key would go over plain http to another host; the message says how to fix it."""
+
+
+def is_loopback_url(url: str) -> bool:
+    """True when ``url``'s host is this machine (``localhost``, 127.0.0.0/8, ``::1``)."""
+    host = httpx.URL(url).host
+    if host.lower() == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
 
 
 def build_prompt(*, max_materials: int, mu_max: float, hints: Sequence[MaterialGuess]) -> str:
@@ -271,10 +305,16 @@ class OpenAIVLM:
 
     Args:
         base_url: API root, e.g. ``http://127.0.0.1:8000/v1``.
-        api_key: bearer token; default the ``OPENAI_API_KEY`` environment
-            variable; none sent when neither is set (local servers).
+        api_key: bearer token; None: the variable ``api_key_env`` names.
+        api_key_env: environment variable holding the key (None: none); unset
+            means no key is sent (local servers), with no fallback.
+        allow_insecure_key: allow a key over plain http to a non-loopback host.
         model: model name sent with each request.
-        timeout_s: per-attempt timeout (connect, read, write, pool), seconds.
+        timeout_s: per-attempt timeout (connect, read, write, pool), seconds;
+            with ``timeout_max_s`` the first attempt's, before any latency is known.
+        timeout_min_s, timeout_max_s: bounds of the adaptive timeout, seconds;
+            ``timeout_max_s=None`` keeps the timeout fixed at ``timeout_s``.
+        timeout_factor: adaptive timeout = factor x p90 of recent latencies.
         max_retries: retries after the first attempt.
         jpeg_quality: quality of the JPEG sent, 1..100.
         max_materials: materials asked for; more in an answer is an error.
@@ -294,8 +334,14 @@ class OpenAIVLM:
         *,
         base_url: str = DEFAULT_BASE_URL,
         api_key: str | None = None,
+        api_key_env: str | None = "OPENAI_API_KEY",
+        allow_insecure_key: bool = False,
         model: str = DEFAULT_MODEL,
         timeout_s: float = 30.0,
+        timeout_min_s: float | None = None,
+        timeout_max_s: float | None = None,
+        timeout_factor: float = 2.0,
+        timeout_window: int = 20,
         max_retries: int = 2,
         jpeg_quality: int = 85,
         max_materials: int = 3,
@@ -347,7 +393,31 @@ class OpenAIVLM:
         self.max_retry_after_s = float(max_retry_after_s)
         self.temperature = temperature
         self.max_completion_tokens = max_completion_tokens
-        key = api_key if api_key is not None else os.environ.get("OPENAI_API_KEY")
+        if timeout_max_s is None:
+            # Fixed: floor = ceiling = timeout_s.
+            self._timeout = AdaptiveTimeout(
+                initial_s=self.timeout_s, floor_s=self.timeout_s, ceiling_s=self.timeout_s
+            )
+        else:
+            floor = min(self.timeout_s, timeout_max_s) if timeout_min_s is None else timeout_min_s
+            self._timeout = AdaptiveTimeout(
+                initial_s=self.timeout_s, floor_s=floor, ceiling_s=timeout_max_s,
+                factor=timeout_factor, window=timeout_window,
+            )  # fmt: skip
+        key = api_key
+        source = "api_key"
+        if key is None and api_key_env:
+            key = os.environ.get(api_key_env) or None
+            source = f"${api_key_env}"
+        plain = self.base_url.startswith("http://") and not is_loopback_url(self.base_url)
+        if key and plain and not allow_insecure_key:
+            host = httpx.URL(self.base_url).host
+            msg = (
+                f"refusing to send the API key ({source}) over plain http to {host!r}: "
+                "it would cross the network unencrypted. Use an https:// base_url, "
+                "or set vlm.allow_insecure_key = true for a trusted link"
+            )
+            raise InsecureKeyError(msg)
         headers = {"User-Agent": "travmap/0.1"}
         if key:
             headers["Authorization"] = f"Bearer {key}"
@@ -364,6 +434,7 @@ class OpenAIVLM:
         self._retries = 0
         self._answers = 0
         self._failures = 0
+        self._timeouts = 0
         self._last_latency_s: float | None = None
 
     async def __aenter__(self) -> Self:
@@ -391,6 +462,8 @@ class OpenAIVLM:
             answers=self._answers,
             failures=self._failures,
             last_latency_s=self._last_latency_s,
+            timeouts=self._timeouts,
+            timeout_s=self._timeout.current_s(),
         )
 
     def request_body(
@@ -481,18 +554,28 @@ class OpenAIVLM:
             resp: httpx.Response | None = None
             failure: VLMError
             retry = True  # timeouts and connection errors are worth another try
+            timeout = self._timeout.current_s()
+            t0 = time.monotonic()
             try:
-                answer = await self._client.post("chat/completions", json=body)
+                # Connecting is not the model's work: a long adaptive timeout must not
+                # make an unreachable host hang that long.
+                answer = await self._client.post(
+                    "chat/completions",
+                    json=body,
+                    timeout=httpx.Timeout(timeout, connect=min(timeout, self.timeout_s)),
+                )
             except httpx.TimeoutException:
+                self._timeouts += 1
+                self._timeout.timed_out(time.monotonic() - t0)
                 failure = VLMTimeout(
-                    f"no answer from {url} within {self.timeout_s:g} s "
-                    f"after {attempt + 1} attempt(s)"
+                    f"no answer from {url} within {timeout:g} s after {attempt + 1} attempt(s)"
                 )
             except httpx.TransportError as exc:
                 failure = VLMError(f"cannot reach {url}: {type(exc).__name__}: {exc}")
             except RuntimeError as exc:  # httpx: the client was closed underneath us
                 raise VLMError(f"cannot send to {url}: {exc}") from None
             else:
+                self._timeout.observe(time.monotonic() - t0)
                 if answer.is_success:
                     return answer
                 resp = answer

@@ -97,8 +97,8 @@ async def run_service(cfg: ServiceConfig, stop: asyncio.Event) -> dict[str, int]
     from service.bus import Bus
     from service.friction_cache import FrictionCache
     from service.keys import Keys
-    from service.orchestrator import Orchestrator
     from service.perception_pool import ZenohSegmenter
+    from service.pipelines import Orchestrator
     from workers.perception.openai_vlm import OpenAIVLM
 
     keys = Keys(robot=cfg.bus.robot)
@@ -153,7 +153,7 @@ def main(args: argparse.Namespace) -> int:
         install_stop_signals(stop)
         return await run_service(cfg, stop)
 
-    from service.orchestrator import OrchestratorError
+    from service.pipelines import OrchestratorError
 
     try:
         stats = asyncio.run(_run())

@@ -3,7 +3,7 @@
 The robot side is :func:`service.sim_node.run_sim_node` (the simulator, the
 VLM simulator over real HTTP, the simulated segmenter behind the real
 ``perception/segment`` queryable); the service side is the real
-:class:`service.orchestrator.Orchestrator` with the real OpenAI-compatible
+:class:`service.pipelines.Orchestrator` with the real OpenAI-compatible
 client and the Zenoh segmenter client. Small sensors keep it quick.
 """
 
@@ -28,8 +28,8 @@ from service.bus import Bus, BusConfig
 from service.cli.demo import free_port as free_tcp_port
 from service.config import ServiceConfig
 from service.keys import Keys
-from service.orchestrator import Orchestrator
 from service.perception_pool import ZenohSegmenter
+from service.pipelines import Orchestrator
 from service.sim_node import run_sim_node
 from workers.perception.openai_vlm import OpenAIVLM
 from workers.sim.ground_truth import ground_truth

@@ -1,0 +1,143 @@
+"""What every pipeline shares: the configuration, the bus, the map and its inputs.
+
+One :class:`Runtime` is built by the orchestrator and handed to each
+pipeline. It holds the state that more than one pipeline reads (the map, the
+pose buffer, the friction cache, the counters) and the few helpers they all
+use (decode-or-count, apply-or-count, wait for a pose). Each pipeline owns
+its own inputs and outputs; the map has one writer per layer (geometry
+writes the slope layers, friction the friction layers, fusion the
+traversability layers), all on one event loop.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import math
+import time
+from collections import Counter
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from schemas.codec import decode
+from schemas.errors import SchemaError
+from service.bus import Bus, Sample
+from service.config import ServiceConfig
+from service.friction_cache import FrictionCache
+from service.keys import Keys
+from service.poses import PoseBuffer
+from workers.friction import FrictionParams
+from workers.geometry import SlopeParams
+from workers.grid import Window
+from workers.terrain_map import MapParams, TerrainMap
+from workers.traversability import TravParams
+from workers.vertical import VerticalParams
+
+__all__ = ["Runtime", "map_params_from_config"]
+
+log = logging.getLogger(__name__)
+
+Spawn = Callable[[Awaitable[Any], str], None]
+
+
+def map_params_from_config(cfg: ServiceConfig) -> MapParams:
+    """The map's kernels as configured. ``service.mode = "paper"`` is the paper's
+    method throughout: plain 3x3 moment fusion, every LiDAR point in the planes,
+    every masked pixel projected (no vertical-face filter, no surface check)."""
+    g, f, t = cfg.geometry, cfg.friction, cfg.trav
+    paper = cfg.service.mode == "paper"
+    return MapParams(
+        resolution=cfg.grid.resolution,
+        tile_cells=cfg.grid.tile_cells,
+        max_extent_m=cfg.grid.max_extent_m,
+        frame=cfg.grid.frame,
+        slope=SlopeParams(
+            alpha_max_rad=g.alpha_max_rad,
+            neighbour_radius=g.neighbour_radius,
+            min_points=g.min_points,
+            max_weight=g.max_weight,
+            fusion_max_dz=math.inf if paper else g.fusion_max_dz,
+            min_spread_cells=g.min_spread_cells,
+        ),
+        vertical=None if paper or not g.vertical_filter else VerticalParams(),
+        surface_check=not paper and f.surface_check,
+        friction=FrictionParams(
+            mu_max=f.mu_max,
+            d_max=f.d_max,
+            conf_eps=f.conf_eps,
+            pixel_stride=f.pixel_stride,
+            surface_tol=f.surface_tol,
+        ),
+        trav=TravParams(mu_max=f.mu_max, alpha_max_rad=g.alpha_max_rad, mu_default=t.mu_default),
+        interpolation=t.interpolation,
+        interp_radius=t.interp_radius,
+    )
+
+
+@dataclass
+class Runtime:
+    """The shared state of one running service (one robot, one map).
+
+    ``stats`` is a :class:`collections.Counter`: a counter a pipeline names
+    for the first time starts at zero, so counting can never fail.
+    ``clock`` gives seconds (wall clock by default; experiments inject a
+    simulated one).
+    """
+
+    cfg: ServiceConfig
+    bus: Bus
+    keys: Keys
+    map: TerrainMap
+    poses: PoseBuffer
+    cache: FrictionCache
+    spawn: Spawn
+    clock: Callable[[], float] = time.time
+    stats: Counter[str] = field(default_factory=Counter)
+    #: Set whenever a pipeline changed the map; the fusion pipeline waits on it.
+    fusion_wake: asyncio.Event = field(default_factory=asyncio.Event)
+    #: Set whenever a transform arrived; pose waits wake on it.
+    pose_arrived: asyncio.Event = field(default_factory=asyncio.Event)
+
+    def decode(self, sample: Sample, expect: type[Any]) -> Any:
+        """The message in ``sample``, or None (counted, logged) if it does not decode."""
+        try:
+            return decode(sample.payload, expect)
+        except SchemaError as exc:
+            self.stats["bad_messages"] += 1
+            log.warning("skipping bad message on %s: %s", sample.key, exc)
+            return None
+
+    def counted(self, what: str, update: Callable[[], Window]) -> Window | None:
+        """Apply one map update; a bad input (ValueError) or a bug is counted and
+        logged, the map keeps what it had, and the pipeline goes on (None)."""
+        try:
+            return update()
+        except ValueError as exc:
+            self.stats["bad_messages"] += 1
+            log.warning("skipping %s: %s", what, exc)
+        except Exception:
+            self.stats["errors"] += 1
+            log.exception("%s failed", what)
+        return None
+
+    async def wait_pose(self, child: str, stamp_ns: int) -> npt.NDArray[np.float64] | None:
+        """T_map_child at ``stamp_ns``, waiting up to ``pose_wait_s`` for its transform.
+
+        As a tf2 message filter does: a sensor message and the pose of its
+        stamp travel on different keys and may arrive in either order.
+        """
+        target = self.cfg.grid.frame
+        deadline = time.monotonic() + self.cfg.service.pose_wait_s
+        while True:
+            T = self.poses.lookup(target, child, stamp_ns)
+            remaining = deadline - time.monotonic()
+            if T is not None or remaining <= 0:
+                return T
+            self.pose_arrived.clear()
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self.pose_arrived.wait(), remaining)

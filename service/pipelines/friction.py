@@ -1,0 +1,105 @@
+"""The friction pipeline: camera frame -> segmentation -> projection -> friction window.
+
+Improved mode segments the newest frame with the friction cache's prompts at
+the segmenter's own rate, whatever the VLM is doing. A reply is checked
+against its request (:func:`workers.perception.validate.check_segmentation`)
+before it touches the map; a bad one is counted and skipped.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+
+import numpy as np
+
+from schemas.errors import SchemaError
+from service.pipelines.camera import CameraFrame, CameraPairing
+from service.pipelines.context import Runtime
+from service.pipelines.publish import MapPublisher
+from service.pipelines.vlm import VlmScheduler
+from workers.perception.errors import PerceptionError
+from workers.perception.protocols import SegmentationOutput, Segmenter
+from workers.perception.validate import check_segmentation
+
+__all__ = ["FrictionPipeline"]
+
+log = logging.getLogger(__name__)
+
+
+class FrictionPipeline:
+    """Owns the segmenter; writes the friction layers of the map."""
+
+    def __init__(
+        self,
+        rt: Runtime,
+        segmenter: Segmenter,
+        camera: CameraPairing,
+        vlm: VlmScheduler,
+        publisher: MapPublisher,
+    ) -> None:
+        self.rt = rt
+        self.segmenter = segmenter
+        self.camera = camera
+        self.vlm = vlm
+        self.publisher = publisher
+
+    async def segment_and_fuse(self, frame: CameraFrame, prompts: list[tuple[int, str]]) -> bool:
+        """Segment ``frame`` for ``prompts`` (cache id, prompt) and fuse what was found.
+
+        Returns whether the map changed.
+        """
+        rt = self.rt
+        if not prompts:
+            return False
+        texts = [p for _, p in prompts]
+        try:
+            out: SegmentationOutput = await asyncio.wait_for(
+                self.segmenter.segment(frame.rgb, texts, stamp_ns=frame.stamp_ns),
+                timeout=rt.cfg.segmenter.timeout_s,
+            )
+            out = check_segmentation(out, texts, frame.depth.shape[:2])
+        except (PerceptionError, TimeoutError, SchemaError, ValueError) as exc:
+            rt.stats["seg_failures"] += 1
+            log.warning("segmentation failed: %s", str(exc) or type(exc).__name__)
+            return False
+        keep = [k for k in range(len(prompts)) if out.masks[k].any()]  # empty mask: not there
+        valid = (frame.depth > 0) & np.isfinite(frame.depth)
+        ground = valid[valid.shape[0] // 3 :]
+        if ground.any():
+            covered = out.masks[:, valid.shape[0] // 3 :].any(axis=0)
+            self.vlm.unexplained = float((ground & ~covered).sum() / ground.sum())
+        if not keep:
+            return False
+        ids = np.array([prompts[k][0] for k in keep], dtype=np.int64)
+        mu = np.array([rt.cache.mu_of(int(i)) for i in ids], dtype=np.float64)
+        fused = rt.counted(
+            f"camera frame {frame.stamp_ns}",
+            lambda: rt.map.integrate_friction(
+                masks=out.masks[keep],
+                confidences=np.asarray(out.confidences, dtype=np.float32)[keep],
+                material_ids=ids,
+                mu=mu,
+                depth=frame.depth,
+                intrinsics=frame.intrinsics,
+                T_w_c=frame.T_w_c,
+                stamp_s=frame.stamp_ns * 1e-9,
+            ),
+        )
+        if fused is None:
+            return False
+        rt.stats["frames_segmented"] += 1
+        self.publisher.friction_changed()
+        rt.fusion_wake.set()
+        return True
+
+    async def run(self) -> None:
+        """Improved mode: every frame, the cached prompts; the VLM only when due."""
+        while True:
+            frame = await self.camera.next_frame()
+            prompts = self.rt.cache.prompts(self.rt.clock())
+            if not prompts:
+                self.rt.stats["frames_skipped"] += 1
+                self.vlm.maybe_ask(frame)
+                continue
+            await self.segment_and_fuse(frame, prompts)

@@ -1,0 +1,58 @@
+"""The fusion pipeline: dirty windows -> traversability + interpolation -> publish.
+
+Wakes on any change of the map, recomputes eqs. 11-18 over the changed
+window only, and hands it to the publisher, at most every
+``trav.publish_min_interval_s``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+
+from service.pipelines.context import Runtime
+from service.pipelines.publish import MapPublisher
+from workers.grid import Window
+
+__all__ = ["FusionPipeline"]
+
+log = logging.getLogger(__name__)
+
+
+class FusionPipeline:
+    """Writes the traversability layers of the map."""
+
+    def __init__(self, rt: Runtime, publisher: MapPublisher) -> None:
+        self.rt = rt
+        self.publisher = publisher
+
+    def update(self) -> Window | None:
+        """Fuse and publish what changed since the last call; the window, or None."""
+        rt = self.rt
+        window = rt.map.take_dirty()
+        if window.empty:
+            return None
+        try:
+            changed = rt.map.update_traversability(window)
+            self.publisher.traversability(changed)
+        except Exception:
+            rt.stats["errors"] += 1
+            log.exception("fusion of window %s failed", window)
+            return None
+        rt.stats["trav_updates"] += 1
+        return changed
+
+    async def run(self) -> None:
+        min_dt = self.rt.cfg.trav.publish_min_interval_s
+        wake = self.rt.fusion_wake
+        last = 0.0
+        while True:
+            await wake.wait()
+            wake.clear()
+            wait = last + min_dt - time.monotonic()
+            if wait > 0:
+                await asyncio.sleep(wait)
+                wake.clear()
+            last = time.monotonic()
+            self.update()

@@ -1,0 +1,81 @@
+"""The geometry pipeline: LiDAR scan + pose -> moments, refit -> slope window.
+
+Never awaits perception: a scan is decoded, posed (waiting briefly for its
+transform, as a tf2 message filter does), accumulated into the per-cell
+moments and refitted over the cells it touched; the changed window wakes the
+fusion pipeline, and the slope layers are published (rate capped).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import functools
+from typing import Any
+
+import numpy as np
+
+from schemas.codec import read_publish_time
+from schemas.messages import PointCloud
+from service.pipelines.context import Runtime
+from service.pipelines.publish import MapPublisher
+from workers.grid import Window
+
+__all__ = ["GeometryPipeline"]
+
+
+class GeometryPipeline:
+    """Owns ``sensors/lidar``; writes the slope layers of the map."""
+
+    def __init__(self, rt: Runtime, publisher: MapPublisher) -> None:
+        self.rt = rt
+        self.publisher = publisher
+
+    async def process(self, msg: PointCloud, sent_ns: int) -> Window | None:
+        """Integrate one scan; None when it was skipped (no pose, bad points).
+
+        ``sent_ns``: when the scan left the robot (or arrived), for latency.
+        """
+        rt = self.rt
+        g = rt.cfg.geometry
+        T = await rt.wait_pose(msg.frame, msg.stamp_ns)
+        if T is None:
+            rt.stats["no_pose"] += 1
+            return None
+        xyz = msg.xyz
+        finite = np.isfinite(xyz).all(axis=1)
+        if not finite.all():
+            # Organised clouds mark "no return" with NaN: drop and count them.
+            rt.stats["nonfinite_points"] += int((~finite).sum())
+            xyz = xyz[finite]
+        window = rt.counted(
+            f"scan {msg.stamp_ns}",
+            functools.partial(
+                rt.map.integrate_scan,
+                xyz,
+                T,
+                msg.stamp_ns * 1e-9,
+                min_range=g.min_range_m,
+                max_range=g.max_range_m,
+            ),
+        )
+        if window is None:
+            return None
+        rt.stats["scans"] += 1
+        if not window.empty:
+            self.publisher.scan_arrived(sent_ns, msg.stamp_ns)
+            rt.fusion_wake.set()
+        return window
+
+    async def run(self, sub: Any) -> None:
+        async for sample in sub:
+            msg = self.rt.decode(sample, PointCloud)
+            if msg is None:
+                continue
+            sent = read_publish_time(sample.attachment)
+            window = await self.process(msg, sent if sent is not None else sample.recv_ns)
+            if window is None or window.empty:
+                continue
+            # Let the fusion pipeline publish traversability first; slope is not
+            # on the latency path.
+            await asyncio.sleep(0)
+            self.publisher.slope(window)

@@ -1,0 +1,218 @@
+"""The orchestrator: wires the pipelines on one bus and runs them until stopped.
+
+Each concurrent job is one small class that owns its inputs and outputs:
+
+* :class:`~service.pipelines.tf.TfListener`: ``tf``, ``tf_static`` -> pose buffer;
+* :class:`~service.pipelines.geometry.GeometryPipeline`: LiDAR -> slope window;
+* :class:`~service.pipelines.camera.CameraPairing`: colour + depth -> newest frame;
+* :class:`~service.pipelines.friction.FrictionPipeline`: frame -> segmentation -> friction;
+* :class:`~service.pipelines.vlm.VlmScheduler`: when to ask the VLM (improved mode);
+* :class:`~service.pipelines.paper.PaperPipeline`: the paper's one-image loop (paper mode);
+* :class:`~service.pipelines.fusion.FusionPipeline`: dirty windows -> traversability;
+* :class:`~service.pipelines.publish.MapPublisher`: every ``map/*`` grid;
+* :class:`~service.pipelines.health.HealthReporter`, :class:`~service.pipelines.health.Explainer`.
+
+All run on one event loop; the map has one writer per layer. Bad messages
+are counted (``stats``) and skipped; nothing already in the map is lost. A
+task that fails on anything else stops the service (exit status 1), so a
+supervisor restarts it rather than serve a map that silently stopped.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import time
+from collections import Counter
+from collections.abc import Awaitable, Callable
+from typing import Any
+
+import numpy as np
+
+from schemas.messages import DepthImage, Image
+from service.bus import Bus
+from service.config import ServiceConfig
+from service.friction_cache import FrictionCache
+from service.keys import Keys
+from service.pipelines.camera import CameraPairing
+from service.pipelines.context import Runtime, map_params_from_config
+from service.pipelines.friction import FrictionPipeline
+from service.pipelines.fusion import FusionPipeline
+from service.pipelines.geometry import GeometryPipeline
+from service.pipelines.health import Explainer, HealthReporter
+from service.pipelines.paper import PaperPipeline
+from service.pipelines.publish import MapPublisher
+from service.pipelines.tf import TfListener
+from service.pipelines.vlm import VlmScheduler
+from service.poses import PoseBuffer
+from workers.friction import CameraIntrinsics
+from workers.perception.protocols import MaterialRecognizer, Segmenter
+from workers.terrain_map import TerrainMap
+
+__all__ = ["Orchestrator", "OrchestratorError"]
+
+log = logging.getLogger(__name__)
+
+#: Counters every health message shows, even before they first count.
+COUNTERS = (
+    "scans", "frames_camera", "frames_segmented", "frames_skipped", "vlm_requests",
+    "vlm_failures", "seg_failures", "trav_updates", "bad_messages", "no_pose",
+    "nonfinite_points", "explain_queries", "errors",
+)  # fmt: skip
+
+
+class OrchestratorError(RuntimeError):
+    """A pipeline task failed on something other than a bad message."""
+
+
+class Orchestrator:
+    """Builds the runtime and the pipelines; ``run`` serves until ``stop`` is set."""
+
+    def __init__(
+        self,
+        cfg: ServiceConfig,
+        bus: Bus,
+        keys: Keys,
+        recognizer: MaterialRecognizer,
+        segmenter: Segmenter,
+        *,
+        cache: FrictionCache | None = None,
+        clock: Callable[[], float] = time.time,
+        node: str = "travmap",
+    ) -> None:
+        self.cfg = cfg
+        self.node = node
+        self.recognizer = recognizer
+        self.segmenter = segmenter
+        c = cfg.cache
+        paper = cfg.service.mode == "paper"
+        cache = cache or FrictionCache(
+            continuity="paper" if paper else c.continuity,
+            mu_window=1 if paper else c.mu_window,
+            max_prompts=c.max_prompts,
+            stale_s=c.stale_s,
+        )
+        self.rt = Runtime(
+            cfg=cfg,
+            bus=bus,
+            keys=keys,
+            map=TerrainMap(map_params_from_config(cfg)),
+            poses=PoseBuffer(
+                horizon_s=cfg.service.pose_buffer_s, tolerance_s=cfg.service.pose_tolerance_s
+            ),
+            cache=cache,
+            spawn=self._spawn,
+            clock=clock,
+            stats=Counter(dict.fromkeys(COUNTERS, 0)),
+        )
+        self._tasks: set[asyncio.Task[Any]] = set()
+        self._stop: asyncio.Event | None = None
+        self._failure: tuple[str, BaseException] | None = None
+
+    # The runtime's state, for callers and tests.
+    @property
+    def stats(self) -> Counter[str]:
+        return self.rt.stats
+
+    @property
+    def map(self) -> TerrainMap:
+        return self.rt.map
+
+    @property
+    def cache(self) -> FrictionCache:
+        return self.rt.cache
+
+    @property
+    def poses(self) -> PoseBuffer:
+        return self.rt.poses
+
+    # -- life cycle ---------------------------------------------------------------
+    def warm_up(self) -> None:
+        """Run every kernel once on a throwaway map, so the first real scan does not
+        pay for loading (or, on a fresh checkout, compiling) the numba kernels."""
+        scratch = TerrainMap(self.rt.map.params)
+        rng = np.random.default_rng(0)
+        pts = np.column_stack([rng.uniform(-3, 3, (2000, 2)), rng.normal(0, 0.01, 2000)])
+        pts[:200, 2] += 0.5  # a step, so the vertical-face filter runs too
+        T = np.eye(4)
+        T[2, 3] = 1.0
+        scratch.integrate_scan(pts - [0, 0, 1.0], T, 0.0)
+        intr = CameraIntrinsics(fx=50.0, fy=50.0, cx=31.5, cy=23.5, width=64, height=48)
+        T_c = np.eye(4)
+        T_c[:3, :3] = np.diag([1.0, -1.0, -1.0])  # looking down from 1 m
+        T_c[2, 3] = 1.0
+        scratch.integrate_friction(
+            masks=np.ones((1, 48, 64), bool), confidences=np.array([0.9], np.float32),
+            material_ids=np.array([0]), mu=np.array([0.5]), depth=np.ones((48, 64), np.float32),
+            intrinsics=intr, T_w_c=T_c, stamp_s=0.0,
+        )  # fmt: skip
+        scratch.update_traversability(scratch.take_dirty())
+
+    async def run(self, stop: asyncio.Event) -> None:
+        rt = self.rt
+        k, sv, bus = rt.keys, self.cfg.service, rt.bus
+        t0 = time.perf_counter()
+        self.warm_up()
+        log.info("kernels warm in %.2f s", time.perf_counter() - t0)
+        publisher = MapPublisher(rt)
+        tf = TfListener(rt)
+        geometry = GeometryPipeline(rt, publisher)
+        camera = CameraPairing(rt)
+        vlm = VlmScheduler(rt, self.recognizer)
+        friction = FrictionPipeline(rt, self.segmenter, camera, vlm, publisher)
+        fusion = FusionPipeline(rt, publisher)
+        health = HealthReporter(rt, self.node, publisher, vlm)
+        bus.queryable(k.map_explain, Explainer(rt))
+        cam_q = max(2, sv.camera_queue)
+        spawn = self._spawn
+        spawn(tf.run(bus.subscribe(k.tf, maxsize=256), static=False), "tf")
+        spawn(tf.run(bus.subscribe(k.tf_static, maxsize=16), static=True), "tf-static")
+        spawn(geometry.run(bus.subscribe(k.lidar, maxsize=sv.lidar_queue)), "geometry")
+        spawn(camera.run_images(bus.subscribe(k.camera_color, maxsize=cam_q), Image), "color")
+        spawn(camera.run_images(bus.subscribe(k.camera_depth, maxsize=cam_q), DepthImage), "depth")
+        spawn(camera.run_info(bus.subscribe(k.camera_info, maxsize=2)), "camera-info")
+        spawn(fusion.run(), "fusion")
+        spawn(health.run(), "health")
+        if sv.mode == "paper":
+            spawn(PaperPipeline(camera, vlm, friction).run(), "paper")
+        else:
+            for n in range(self.cfg.segmenter.max_in_flight):
+                spawn(friction.run(), f"friction-{n}")
+            spawn(vlm.run(camera), "vlm-scheduler")
+        self._stop = stop
+        try:
+            await stop.wait()
+        finally:
+            tasks = list(self._tasks)
+            for t in tasks:
+                t.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
+            if self.cfg.cache.path and len(rt.cache):
+                with contextlib.suppress(OSError):
+                    rt.cache.save(self.cfg.cache.path)
+        if self._failure is not None:
+            name, exc = self._failure
+            msg = f"orchestrator task {name!r} failed: {exc}"
+            raise OrchestratorError(msg) from exc
+
+    def _spawn(self, coro: Awaitable[Any], name: str) -> None:
+        async def guarded() -> None:
+            try:
+                await coro
+            except asyncio.CancelledError:
+                raise
+            except Exception as exc:
+                # Per-message errors are handled inside the pipelines; reaching
+                # here is a bug. Stop the service (exit status 1) so a supervisor
+                # restarts it, rather than serve a map that silently stopped.
+                log.exception("task %s failed; stopping", name)
+                if self._failure is None:
+                    self._failure = (name, exc)
+                if self._stop is not None:
+                    self._stop.set()
+
+        task = asyncio.create_task(guarded(), name=name)
+        self._tasks.add(task)
+        # Finished tasks (one per VLM request) leave the set, so it stays bounded.
+        task.add_done_callback(self._tasks.discard)

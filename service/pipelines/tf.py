@@ -1,0 +1,36 @@
+"""The transform listener: ``tf`` and ``tf_static`` into the pose buffer."""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+from schemas.messages import Transform
+from service.pipelines.context import Runtime
+
+__all__ = ["TfListener"]
+
+log = logging.getLogger(__name__)
+
+
+class TfListener:
+    """Feeds :class:`service.poses.PoseBuffer` and wakes pose waits."""
+
+    def __init__(self, rt: Runtime) -> None:
+        self.rt = rt
+
+    def handle(self, msg: Transform, *, static: bool) -> None:
+        """Add one transform; a bad one is counted and skipped."""
+        try:
+            self.rt.poses.add(msg.parent, msg.child, msg.stamp_ns, msg.matrix, static=static)
+        except ValueError as exc:
+            self.rt.stats["bad_messages"] += 1
+            log.warning("skipping bad transform: %s", exc)
+            return
+        self.rt.pose_arrived.set()
+
+    async def run(self, sub: Any, *, static: bool) -> None:
+        async for sample in sub:
+            msg = self.rt.decode(sample, Transform)
+            if msg is not None:
+                self.handle(msg, static=static)

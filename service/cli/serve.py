@@ -123,8 +123,8 @@ async def run_service(cfg: ServiceConfig, stop: asyncio.Event) -> dict[str, int]
     from service.bus import Bus
     from service.friction_cache import cache_from_config
     from service.keys import Keys
-    from service.orchestrator import Orchestrator
     from service.perception_pool import ZenohSegmenter
+    from service.pipelines import Orchestrator
 
     keys = Keys(robot=cfg.bus.robot)
     # A corrupt file is set aside with a warning; the configuration's rules apply.
@@ -159,7 +159,7 @@ def main(args: argparse.Namespace) -> int:
         install_stop_signals(stop)
         return await run_service(cfg, stop)
 
-    from service.orchestrator import OrchestratorError
+    from service.pipelines import OrchestratorError
     from workers.perception.openai_vlm import InsecureKeyError
 
     try:

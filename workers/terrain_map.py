@@ -79,6 +79,8 @@ LAYERS: tuple[tuple[str, str, Any, tuple[int, ...]], ...] = (
     ("trav", "f4", np.nan, ()),
     ("trav_c", "f4", np.nan, ()),
     ("interp", "?", False, ()),
+    # Slope known, friction not: O_trav uses TravParams.mu_default (improved mode).
+    ("assumed", "?", False, ()),
 )
 
 
@@ -245,6 +247,8 @@ class TerrainMap:
         )
         L["trav"][s] = trav
         L["trav_c"][s] = conf
+        # Where the kernel fell back to the assumed mu (none when mu_default is None).
+        L["assumed"][s] = np.isnan(L["fric_o"][s]) & np.isfinite(trav)
         L["interp"][s] = False
         if self.params.interpolation:
             # Interpolated cells outside the window still hold values: they are not measured.
@@ -267,4 +271,4 @@ class TerrainMap:
         if spec is None:
             msg = "the map is empty"
             raise ValueError(msg)
-        return explain_cell(self.grid.layers, spec, x, y, now_s, names)
+        return explain_cell(self.grid.layers, spec, x, y, now_s, names, params=self.params.trav)

@@ -221,7 +221,7 @@ def compute_traversability_reference(
 
 # ---------------------------------------------------------------- explanations
 
-Source = Literal["measured", "interpolated", "unknown"]
+Source = Literal["measured", "assumed", "interpolated", "unknown"]
 
 
 @dataclass(frozen=True, kw_only=True, slots=True)
@@ -232,8 +232,10 @@ class CellExplanation:
     degrees. mu: friction coefficient (eq. 7 inverted). material: canonical
     name. confidence: of the traversability value. age_s: seconds since the
     cell's inputs were last updated (the newer of slope and friction).
-    source: measured, interpolated (eqs. 16-18) or unknown. o_trav, o_slope
-    (eq. 3), o_friction (eq. 7): occupancies in [0, 100].
+    source: measured, assumed (slope measured, friction not: the cost uses
+    ``mu_assumed``), interpolated (eqs. 16-18) or unknown. o_trav, o_slope
+    (eq. 3), o_friction (eq. 7): occupancies in [0, 100]. mu_assumed: the
+    friction assumed for an ``assumed`` cell, else None.
     """
 
     i: int
@@ -249,6 +251,7 @@ class CellExplanation:
     o_trav: float | None
     o_slope: float | None
     o_friction: float | None
+    mu_assumed: float | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready: plain floats, ints, strings and None."""
@@ -276,8 +279,8 @@ def explain_cell(  # noqa: PLR0917 - the positional contract of docs/DESIGN.md
     """Explain the cell containing world point (x, y), metres, at time ``now_s``, s.
 
     layers: the map's layers by name (docs/DESIGN.md); any of ``alpha``,
-    ``fric_o``, ``material``, ``trav``, ``trav_c``, ``interp``, ``slope_t``,
-    ``fric_t`` may be missing, and then reads as unknown. Every present layer
+    ``fric_o``, ``material``, ``trav``, ``trav_c``, ``interp``, ``assumed``,
+    ``slope_t``, ``fric_t`` may be missing, and then reads as unknown. Every present layer
     must have ``spec.shape``. material_names: canonical id -> name.
     Raises ``ValueError`` for a point outside the grid.
     """
@@ -299,10 +302,13 @@ def explain_cell(  # noqa: PLR0917 - the positional contract of docs/DESIGN.md
     o_fric = _cell(layers, "fric_o", i, j)
     o_trav = _cell(layers, "trav", i, j)
     interp = layers.get("interp")
+    assumed = layers.get("assumed")
     if o_trav is None:
         source: Source = "unknown"
     elif interp is not None and bool(interp[i, j]):
         source = "interpolated"
+    elif assumed is not None and bool(assumed[i, j]):
+        source = "assumed"
     else:
         source = "measured"
     mat = layers.get("material")
@@ -324,4 +330,5 @@ def explain_cell(  # noqa: PLR0917 - the positional contract of docs/DESIGN.md
         # Eq. 3, the slope cost alone, clamped like eq. 15.
         o_slope=None if alpha is None else min(100.0 * alpha / params.alpha_max_rad, 100.0),
         o_friction=o_fric,
+        mu_assumed=params.mu_default if source == "assumed" else None,
     )

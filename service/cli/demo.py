@@ -50,6 +50,7 @@ class DemoOptions:
     vlm_latency_s: tuple[float, float] = (3.0, 6.0)
     seg_latency_s: float = 0.15
     interpolation: bool = True
+    assumed: bool = True
     continuity: str = "canonical"
     progress: bool = True
     robot: str = "robot"
@@ -238,15 +239,29 @@ def score(mon: _Monitor, scene: Any) -> tuple[dict[str, Any], dict[str, npt.NDAr
     alpha = _align(mon.slope, "alpha", gt.spec)
     mu = _align(mon.friction, "mu", gt.spec)
     interp = _align(mon.trav, "interpolated", gt.spec)
-    both = np.isfinite(est) & np.isfinite(gt.trav)
+    # Cells costed from slope with the assumed mu (improved mode; absent: none).
+    assumed = _align(mon.trav, "assumed", gt.spec) > 0
+    est_friction = np.where(assumed, np.nan, est)  # only cells whose friction is known
+    # RMSE (eq. 19) over cells whose friction is known, as the paper scores it; the
+    # assumed cells' error is reported beside it.
+    both = np.isfinite(est_friction) & np.isfinite(gt.trav)
+    arena = np.isfinite(gt.trav)
+    known_all = np.isfinite(est) & arena
+    ramps = both & gt.ramp_mask
     metrics: dict[str, Any] = {
-        "rmse": rmse(est, gt.trav) if both.any() else None,
-        "rmse_ramps": rmse(est, gt.trav, gt.ramp_mask) if (both & gt.ramp_mask).any() else None,
+        "rmse": rmse(est_friction, gt.trav) if both.any() else None,
+        "rmse_ramps": rmse(est_friction, gt.trav, gt.ramp_mask) if ramps.any() else None,
+        "rmse_with_assumed": rmse(est, gt.trav) if known_all.any() else None,
         "coverage_pct": coverage_pct(est, gt.ramp_mask),
+        "coverage_without_assumed_pct": coverage_pct(est_friction, gt.ramp_mask),
         "coverage_measured_pct": coverage_pct(np.where(interp > 0, np.nan, est), gt.ramp_mask),
+        # Of the whole arena (the LiDAR sees 360 degrees, the camera 89).
+        "known_pct": coverage_pct(est, arena) if arena.any() else None,
+        "known_without_assumed_pct": coverage_pct(est_friction, arena) if arena.any() else None,
         "slope_mae_deg": None,
         "mu_mae": None,
         "cells_known": int(np.isfinite(est).sum()),
+        "cells_assumed": int((assumed & np.isfinite(est)).sum()),
     }
     a_ok = np.isfinite(alpha)
     if a_ok.any():
@@ -350,6 +365,7 @@ async def run_demo(opts: DemoOptions) -> dict[str, Any]:
             "PYTHONUNBUFFERED": "1",
             "TRAVMAP_SERVICE__MODE": opts.mode,
             "TRAVMAP_TRAV__INTERPOLATION": "true" if opts.interpolation else "false",
+            **({} if opts.assumed else {"TRAVMAP_TRAV__MU_ASSUMED": "null"}),
             "TRAVMAP_CACHE__CONTINUITY": opts.continuity,
         }
     )
@@ -496,6 +512,11 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
         help="VLM answer time, s",
     )
     p.add_argument("--no-interpolation", action="store_true", help="turn eqs. 16-18 off")
+    p.add_argument(
+        "--no-assumed",
+        action="store_true",
+        help="leave slope-only cells unknown (no trav.mu_assumed), as the paper does",
+    )
     p.add_argument("--continuity", choices=("canonical", "paper", "off"), default="canonical")
     p.add_argument(
         "--json", action="store_true", help="print the metrics JSON as the last stdout line"
@@ -514,8 +535,13 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
 def _table(m: dict[str, Any]) -> str:
     rows = [
         ("mode", m["mode"]), ("scene", m["scene"]), ("RMSE (eq. 19)", m["rmse"]),
+        ("  with assumed cells", m["rmse_with_assumed"]),
         ("RMSE on ramps", m["rmse_ramps"]), ("ramp coverage %", m["coverage_pct"]),
-        ("  measured only %", m["coverage_measured_pct"]), ("slope MAE deg", m["slope_mae_deg"]),
+        ("  without assumed %", m["coverage_without_assumed_pct"]),
+        ("  measured only %", m["coverage_measured_pct"]),
+        ("arena known %", m["known_pct"]),
+        ("  without assumed %", m["known_without_assumed_pct"]),
+        ("slope MAE deg", m["slope_mae_deg"]),
         ("mu MAE", m["mu_mae"]), ("LiDAR scans", m["scans_lidar"]),
         ("camera frames", m["frames_camera"]),
         ("frames segmented", m["frames_segmented"]), ("VLM requests", m["vlm_requests"]),
@@ -540,6 +566,7 @@ def main(args: argparse.Namespace) -> int:
     opts = DemoOptions(
         scene=args.scene, mode=args.mode, rate=args.rate, duration_s=args.duration, seed=args.seed,
         out=args.out, vlm_latency_s=args.vlm_latency, interpolation=not args.no_interpolation,
+        assumed=not args.no_assumed,
         continuity=args.continuity, listen=tuple(args.zenoh_listen),
     )  # fmt: skip
     try:

@@ -97,6 +97,7 @@ _ROWS: Final = (
     ("alpha_deg", "alpha", ".1f", " deg"),
     ("o_slope", "O_slope", ".1f", ""),
     ("mu", "mu", ".3f", ""),
+    ("mu_assumed", "mu assumed", ".3f", "  (friction unknown here: a conservative mu)"),
     ("material", "material", "", ""),
     ("o_friction", "O_friction", ".1f", ""),
     ("confidence", "confidence", ".3f", ""),

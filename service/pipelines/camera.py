@@ -3,6 +3,11 @@
 Colour and depth arrive on separate keys and are paired by exact stamp. Only
 the newest complete frame is kept: perception is slower than the camera, and
 a frame replaced before anyone took it is counted as skipped.
+
+A pair perception cannot use (mono8, empty, depth or intrinsics at another
+size) is counted in ``bad_frames`` and skipped. A jump back in time (bag
+loop) clears the unpaired images: otherwise each new image would be the
+oldest in its store and deleted at once, for ever.
 """
 
 from __future__ import annotations
@@ -16,8 +21,10 @@ import numpy as np
 import numpy.typing as npt
 
 from schemas.messages import CameraInfo, DepthImage, Image
+from service.clock_jump import ClockJumpDetector
 from service.pipelines.context import Runtime
 from workers.friction import CameraIntrinsics
+from workers.perception.validate import CameraFrameError, check_camera_frame
 
 __all__ = ["CameraFrame", "CameraPairing"]
 
@@ -55,9 +62,14 @@ class CameraPairing:
         self._color: dict[int, Image] = {}
         self._depth: dict[int, DepthImage] = {}
         self.info: CameraInfo | None = None
+        self.clock = ClockJumpDetector(rt.cfg.service.clock_jump_s, "camera")
 
     async def add(self, msg: Image | DepthImage) -> None:
         """One colour or depth image; pairs it when its partner is there."""
+        if self.clock.observe(msg.stamp_ns):
+            self.rt.stats["clock_jumps"] += 1
+            self._color.clear()
+            self._depth.clear()
         store: dict[int, Any] = self._color if isinstance(msg, Image) else self._depth
         store[msg.stamp_ns] = msg
         while len(store) > _UNPAIRED:
@@ -72,12 +84,20 @@ class CameraPairing:
             return
         del self._color[stamp_ns], self._depth[stamp_ns]
         rt.stats["frames_camera"] += 1
+        info = self.info
+        try:
+            check_camera_frame(
+                color.encoding, color.data.shape, depth.data.shape, (info.width, info.height)
+            )
+        except CameraFrameError as exc:
+            rt.stats["bad_frames"] += 1
+            log.warning("skipping camera frame %d: %s", stamp_ns, exc)
+            return
         T = await rt.wait_pose(depth.frame, stamp_ns)
         if T is None:
             rt.stats["no_pose"] += 1
             return
         rgb = color.data if color.encoding == "rgb8" else color.data[..., ::-1]
-        info = self.info
         try:
             intr = CameraIntrinsics.from_matrix(info.K, info.width, info.height)
             metres = depth.metres()

@@ -48,7 +48,9 @@ Spawn = Callable[[Awaitable[Any], str], None]
 def map_params_from_config(cfg: ServiceConfig) -> MapParams:
     """The map's kernels as configured. ``service.mode = "paper"`` is the paper's
     method throughout: plain 3x3 moment fusion, every LiDAR point in the planes,
-    every masked pixel projected (no vertical-face filter, no surface check)."""
+    every masked pixel projected (no vertical-face filter, no surface check), and
+    no cost where friction is unknown. Improved mode costs slope-only cells with
+    the conservative ``trav.mu_assumed`` (marked ``assumed``)."""
     g, f, t = cfg.geometry, cfg.friction, cfg.trav
     paper = cfg.service.mode == "paper"
     return MapParams(
@@ -73,7 +75,12 @@ def map_params_from_config(cfg: ServiceConfig) -> MapParams:
             pixel_stride=f.pixel_stride,
             surface_tol=f.surface_tol,
         ),
-        trav=TravParams(mu_max=f.mu_max, alpha_max_rad=g.alpha_max_rad, mu_default=t.mu_default),
+        trav=TravParams(
+            mu_max=f.mu_max,
+            alpha_max_rad=g.alpha_max_rad,
+            mu_default=None if paper else t.mu_assumed,
+            mu_default_confidence=t.mu_assumed_confidence,
+        ),
         interpolation=t.interpolation,
         interp_radius=t.interp_radius,
     )
@@ -102,6 +109,8 @@ class Runtime:
     fusion_wake: asyncio.Event = field(default_factory=asyncio.Event)
     #: Set whenever a transform arrived; pose waits wake on it.
     pose_arrived: asyncio.Event = field(default_factory=asyncio.Event)
+    #: ``time.monotonic()`` of the last dynamic transform (None: none yet), for health.
+    last_pose_mono: float | None = None
 
     def decode(self, sample: Sample, expect: type[Any]) -> Any:
         """The message in ``sample``, or None (counted, logged) if it does not decode."""

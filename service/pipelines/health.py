@@ -1,9 +1,25 @@
-"""Health and explanations: the service's own state, on ``health/<node>`` and ``map/explain``."""
+"""Health and explanations: the service's own state, on ``health/<node>`` and ``map/explain``.
+
+The status is derived from the counters, not asserted: ``degraded`` when
+
+* no dynamic pose arrived for ``service.health_pose_timeout_s`` (after one did,
+  or since start-up once that long has passed): every sensor frame is dropped;
+* segmentation or VLM failures rose within ``service.health_window_s``;
+* LiDAR or tf drops (queues full), bad messages or bad frames rose within
+  that window (camera drops are by design: only the newest frame is used);
+* the map is at its extent cap (``grid.max_extent_m``): it cannot grow.
+
+The reasons go in the log (once per change) and, as 1/0 gauges
+``degraded_<reason>``, in the message, so a monitor can show why.
+"""
 
 from __future__ import annotations
 
 import asyncio
+import logging
+import math
 import time
+from collections import deque
 from typing import Any
 
 from schemas.codec import decode, encode
@@ -15,6 +31,15 @@ from service.pipelines.vlm import VlmScheduler
 
 __all__ = ["Explainer", "HealthReporter"]
 
+log = logging.getLogger(__name__)
+
+#: Counters whose rise within the window degrades health (reason, counters).
+RISING: tuple[tuple[str, tuple[str, ...]], ...] = (
+    ("segmentation_failing", ("seg_failures",)),
+    ("vlm_failing", ("vlm_failures",)),
+    ("input_rejected", ("bad_messages", "bad_frames")),
+)
+
 
 class HealthReporter:
     """Publishes the counters and gauges every ``service.health_period_s``."""
@@ -25,20 +50,69 @@ class HealthReporter:
         self.publisher = publisher
         self.vlm = vlm
         self._pub = rt.bus.publisher(rt.keys.health(node), congestion="drop")
+        self._started = time.monotonic()
+        # (monotonic time, counters) snapshots covering the last health_window_s.
+        self._history: deque[tuple[float, dict[str, int]]] = deque()
+        self._last_reasons: tuple[str, ...] = ()
+
+    def at_extent_cap(self) -> bool:
+        """True when the map cannot grow any more along one axis (grid.max_extent_m)."""
+        spec = self.rt.map.spec
+        if spec is None:
+            return False
+        p = self.rt.map.params
+        tile_m = p.tile_cells * p.resolution
+        max_tiles = max(1, math.floor(p.max_extent_m / tile_m + 1e-9))
+        return max(spec.height, spec.width) // p.tile_cells >= max_tiles
+
+    def reasons(self, counters: dict[str, int], now: float) -> list[str]:
+        """Why the service is degraded now (empty: ok). ``now``: ``time.monotonic()``, s."""
+        sv = self.rt.cfg.service
+        out: list[str] = []
+        last_pose = self.rt.last_pose_mono
+        since = now - (self._started if last_pose is None else last_pose)
+        if since > sv.health_pose_timeout_s:
+            out.append("no_pose")
+        self._history.append((now, counters))
+        while self._history and self._history[0][0] < now - sv.health_window_s:
+            self._history.popleft()
+        old = self._history[0][1]
+
+        def rose(names: tuple[str, ...]) -> bool:
+            return any(counters.get(n, 0) > old.get(n, 0) for n in names)
+
+        out += [reason for reason, names in RISING if rose(names)]
+        # LiDAR scans and transforms must not be dropped; camera frames are by design
+        # (only the newest is segmented), so they do not count here.
+        k = self.rt.keys
+        drops = tuple(f"bus_{key}:dropped" for key in (k.lidar, k.tf, k.tf_static))
+        if rose(drops):
+            out.append("dropping")
+        if self.at_extent_cap():
+            out.append("map_at_extent_cap")
+        return out
 
     def message(self) -> Health:
         rt = self.rt
         counters = dict(rt.stats)
         counters.update({f"bus_{k}": v for k, v in rt.bus.stats().items() if isinstance(v, int)})
+        reasons = self.reasons(counters, time.monotonic())
+        if tuple(reasons) != self._last_reasons:
+            if reasons:
+                log.warning("health degraded: %s", ", ".join(reasons))
+            else:
+                log.info("health ok again")
+            self._last_reasons = tuple(reasons)
         return Health(
             node=self.node,
             stamp_ns=time.time_ns(),
-            status="ok",
+            status="degraded" if reasons else "ok",
             counters=counters,
             gauges={
                 "unexplained": self.vlm.unexplained,
                 "materials": float(len(rt.cache)),
                 **self.publisher.latency_gauges(),
+                **{f"degraded_{r}": 1.0 for r in reasons},
             },
         )
 

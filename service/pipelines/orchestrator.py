@@ -33,7 +33,7 @@ import numpy as np
 from schemas.messages import DepthImage, Image
 from service.bus import Bus
 from service.config import ServiceConfig
-from service.friction_cache import FrictionCache
+from service.friction_cache import FrictionCache, cache_from_config
 from service.keys import Keys
 from service.pipelines.camera import CameraPairing
 from service.pipelines.context import Runtime, map_params_from_config
@@ -57,8 +57,8 @@ log = logging.getLogger(__name__)
 #: Counters every health message shows, even before they first count.
 COUNTERS = (
     "scans", "frames_camera", "frames_segmented", "frames_skipped", "vlm_requests",
-    "vlm_failures", "seg_failures", "trav_updates", "bad_messages", "no_pose",
-    "nonfinite_points", "explain_queries", "errors",
+    "vlm_failures", "seg_failures", "trav_updates", "bad_messages", "bad_frames", "no_pose",
+    "nonfinite_points", "clock_jumps", "explain_queries", "errors",
 )  # fmt: skip
 
 
@@ -85,21 +85,17 @@ class Orchestrator:
         self.node = node
         self.recognizer = recognizer
         self.segmenter = segmenter
-        c = cfg.cache
-        paper = cfg.service.mode == "paper"
-        cache = cache or FrictionCache(
-            continuity="paper" if paper else c.continuity,
-            mu_window=1 if paper else c.mu_window,
-            max_prompts=c.max_prompts,
-            stale_s=c.stale_s,
-        )
+        if cache is None:
+            cache = cache_from_config(cfg, now_s=clock())
         self.rt = Runtime(
             cfg=cfg,
             bus=bus,
             keys=keys,
             map=TerrainMap(map_params_from_config(cfg)),
             poses=PoseBuffer(
-                horizon_s=cfg.service.pose_buffer_s, tolerance_s=cfg.service.pose_tolerance_s
+                horizon_s=cfg.service.pose_buffer_s,
+                tolerance_s=cfg.service.pose_tolerance_s,
+                jump_back_s=cfg.service.clock_jump_s,
             ),
             cache=cache,
             spawn=self._spawn,

@@ -17,6 +17,7 @@ import numpy as np
 
 from schemas.codec import encode, publish_time
 from schemas.messages import GridMap
+from service.clock_jump import ClockJumpDetector
 from service.pipelines.context import Runtime
 from workers.grid import Window
 from workers.traversability import to_occupancy_int8
@@ -39,6 +40,9 @@ class MapPublisher:
         self._friction_changed = False
         #: Stamp (ns) of the newest scan in the map: the grids' stamp.
         self.stamp_ns = 0
+        # After a jump back (bag loop) the stamp starts over, rather than freeze at
+        # the old time line's newest for ever.
+        self._clock = ClockJumpDetector(rt.cfg.service.clock_jump_s, "grid stamp")
         # Publication (or reception) times of scans not yet in a published grid,
         # and the last latencies (ms) from there to publication, for health.
         self._pending_scans: deque[int] = deque(maxlen=1000)
@@ -47,7 +51,11 @@ class MapPublisher:
     def scan_arrived(self, sent_ns: int, stamp_ns: int) -> None:
         """A scan changed the map: its latency runs until the next traversability grid."""
         self._pending_scans.append(sent_ns)
-        self.stamp_ns = max(self.stamp_ns, stamp_ns)
+        if self._clock.observe(stamp_ns):
+            self.rt.stats["clock_jumps"] += 1
+            self.stamp_ns = stamp_ns
+        else:
+            self.stamp_ns = max(self.stamp_ns, stamp_ns)
 
     def friction_changed(self) -> None:
         self._friction_changed = True
@@ -93,8 +101,13 @@ class MapPublisher:
         k = rt.keys
         sv = rt.cfg.service
         grid = self._grid(
-            {"occupancy": to_occupancy_int8(L["trav"]), "interpolated": L["interp"]},
-            {"occupancy": "occupancy", "interpolated": "mask"},
+            {
+                "occupancy": to_occupancy_int8(L["trav"]),
+                "interpolated": L["interp"],
+                # Costed from slope with the assumed mu: friction unknown there.
+                "assumed": L["assumed"],
+            },
+            {"occupancy": "occupancy", "interpolated": "mask", "assumed": "mask"},
             changed,
         )
         now_ns = time.time_ns()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import time
 from typing import Any
 
 from schemas.messages import Transform
@@ -20,14 +21,23 @@ class TfListener:
         self.rt = rt
 
     def handle(self, msg: Transform, *, static: bool) -> None:
-        """Add one transform; a bad one is counted and skipped."""
+        """Add one transform; a bad one is counted and skipped.
+
+        A jump back in time (the pose buffer clears itself, as tf2) is counted in
+        ``clock_jumps``.
+        """
+        rt = self.rt
+        jumps = rt.poses.jumps
         try:
-            self.rt.poses.add(msg.parent, msg.child, msg.stamp_ns, msg.matrix, static=static)
+            rt.poses.add(msg.parent, msg.child, msg.stamp_ns, msg.matrix, static=static)
         except ValueError as exc:
-            self.rt.stats["bad_messages"] += 1
+            rt.stats["bad_messages"] += 1
             log.warning("skipping bad transform: %s", exc)
             return
-        self.rt.pose_arrived.set()
+        rt.stats["clock_jumps"] += rt.poses.jumps - jumps
+        if not static:
+            rt.last_pose_mono = time.monotonic()
+        rt.pose_arrived.set()
 
     async def run(self, sub: Any, *, static: bool) -> None:
         async for sample in sub:

@@ -101,7 +101,8 @@ class VlmScheduler:
         rt.stats["vlm_requests"] += 1
         try:
             answer = await self.recognizer.recognize(frame.rgb, hints=rt.cache.hints())
-        except PerceptionError as exc:
+        except (PerceptionError, ValueError) as exc:
+            # ValueError: an image the client cannot encode; counted like any failure.
             rt.stats["vlm_failures"] += 1
             log.warning("VLM request failed: %s", exc)
             return []

@@ -16,11 +16,50 @@ import numpy as np
 from workers.perception.errors import SegmenterError
 from workers.perception.protocols import SegmentationOutput
 
-__all__ = ["SegmentationReplyError", "check_segmentation"]
+__all__ = ["CameraFrameError", "SegmentationReplyError", "check_camera_frame", "check_segmentation"]
+
+#: Colour encodings perception can use (the VLM and the segmenter need colour).
+COLOUR_ENCODINGS = ("rgb8", "bgr8")
 
 
 class SegmentationReplyError(SegmenterError):
     """A segmenter answered, but the answer does not fit the request."""
+
+
+class CameraFrameError(ValueError):
+    """A colour + depth pair that perception cannot use; the message says why."""
+
+
+def check_camera_frame(
+    encoding: str,
+    colour_shape: tuple[int, ...],
+    depth_shape: tuple[int, ...],
+    info_wh: tuple[int, int],
+) -> None:
+    """Check one colour + depth pair before perception sees it.
+
+    encoding: the colour image's encoding; colour_shape: its array shape,
+    (H, W, 3) pixels; depth_shape: the depth image's (H, W); info_wh: the
+    camera info's (width, height) pixels.
+
+    Raises:
+        CameraFrameError: mono8 or another non-colour encoding, an empty
+            image, depth at another size than colour, or intrinsics for
+            another size.
+    """
+    if encoding not in COLOUR_ENCODINGS:
+        msg = f"colour image is {encoding!r}; perception needs one of {list(COLOUR_ENCODINGS)}"
+        raise CameraFrameError(msg)
+    if len(colour_shape) != 3 or colour_shape[2] != 3 or min(colour_shape[:2]) < 1:
+        msg = f"colour image must be (H, W, 3) with H, W >= 1, got shape {colour_shape}"
+        raise CameraFrameError(msg)
+    if tuple(depth_shape) != tuple(colour_shape[:2]):
+        msg = f"depth is {tuple(depth_shape)} (H, W), colour is {tuple(colour_shape[:2])}"
+        raise CameraFrameError(msg)
+    w, h = info_wh
+    if (h, w) != tuple(colour_shape[:2]):
+        msg = f"camera info is for {w}x{h} pixels, the image is {colour_shape[1]}x{colour_shape[0]}"
+        raise CameraFrameError(msg)
 
 
 def check_segmentation(

@@ -239,7 +239,10 @@ async def test_signals_stop_the_service_within_two_seconds(sig: signal.Signals) 
         ) as bus:
             sub = bus.subscribe(Keys().health("travmap"))
             health = decode((await asyncio.wait_for(sub.get(), 20.0)).payload, Health)
-            assert health.status == "ok"
+            # No robot is connected: once health_pose_timeout_s has passed, that is the
+            # one reason for "degraded" (health follows the counters).
+            reasons = sorted(k for k in health.gauges if k.startswith("degraded_"))
+            assert (health.status, reasons) in [("ok", []), ("degraded", ["degraded_no_pose"])]
         t0 = time.monotonic()
         proc.send_signal(sig)
         rc = await asyncio.to_thread(proc.wait, 5.0)

@@ -62,3 +62,28 @@ def test_config_command_prints_and_checks(
     bad.write_text("[trav]\ninterp_radius = 9\n")
     assert cli_main(["config", "--config", str(bad)]) == 2
     assert "trav.interp_radius" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("environ", "field"),
+    [
+        ({"TRAVMAP_SERVICE__CLOCK_JUMP_S": "0"}, "service.clock_jump_s"),
+        ({"TRAVMAP_SERVICE__CLOCK_JUMP_S": "30"}, "clock_jump_s"),  # > pose_buffer_s
+        ({"TRAVMAP_SERVICE__HEALTH_POSE_TIMEOUT_S": "-1"}, "service.health_pose_timeout_s"),
+        ({"TRAVMAP_SERVICE__HEALTH_WINDOW_S": "0"}, "service.health_window_s"),
+        ({"TRAVMAP_VLM__TIMEOUT_FACTOR": "0.5"}, "vlm.timeout_factor"),
+        ({"TRAVMAP_VLM__TIMEOUT_MAX_S": "10"}, "timeout_s"),  # below timeout_s = 20
+        ({"TRAVMAP_CACHE__MAX_HINTS": "0"}, "cache.max_hints"),
+        ({"TRAVMAP_CACHE__RESTORED_STALE_S": "-1"}, "cache.restored_stale_s"),
+        ({"TRAVMAP_TRAV__MU_ASSUMED_CONFIDENCE": "1"}, "trav.mu_assumed_confidence"),
+    ],
+)
+def test_reliability_settings_are_validated(environ: dict[str, str], field: str) -> None:
+    with pytest.raises(ConfigError, match=field.replace(".", r"\.")):
+        load_config(None, environ=environ)
+
+
+def test_mu_assumed_can_be_unset_from_the_environment() -> None:
+    assert ServiceConfig().trav.mu_assumed == 0.4
+    cfg = load_config(None, environ={"TRAVMAP_TRAV__MU_ASSUMED": "null"})
+    assert cfg.trav.mu_assumed is None

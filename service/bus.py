@@ -46,6 +46,7 @@ import time
 from collections import Counter, deque
 from collections.abc import AsyncIterator, Awaitable, Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Final, Generic, Literal, Self, TypeVar
 
 import zenoh
@@ -102,6 +103,10 @@ class BusConfig:
     that was not named; turn on to discover peers on the LAN.
     shared_memory: Zenoh's SHM transport for large payloads between processes
     on one host (payloads >= 3 KiB; ~4x the throughput of TCP for 2 MiB).
+    tls_root_ca: PEM file of the CA that signed the router's certificate; needed
+    for ``tls/`` endpoints. tls_cert / tls_key: this process's certificate and
+    private key (PEM), for a router with mutual TLS (``enable_mtls``), whose
+    access-control policy knows this process by the certificate's common name.
     """
 
     mode: Mode = "peer"
@@ -110,6 +115,9 @@ class BusConfig:
     multicast_scouting: bool = False
     gossip_scouting: bool = False
     shared_memory: bool = True
+    tls_root_ca: str | None = None
+    tls_cert: str | None = None
+    tls_key: str | None = None
 
     def __post_init__(self) -> None:
         if self.mode not in _MODES:
@@ -134,6 +142,12 @@ class BusConfig:
         if self.mode == "client" and not self.connect and not self.multicast_scouting:
             msg = "BusConfig: a client needs a router to connect to (--zenoh-connect)"
             raise ValueError(msg)
+        if (self.tls_cert is None) != (self.tls_key is None):
+            msg = "BusConfig: tls_cert and tls_key go together (--zenoh-tls-cert, --zenoh-tls-key)"
+            raise ValueError(msg)
+        if self.tls_cert is not None and self.tls_root_ca is None:
+            msg = "BusConfig: a TLS certificate needs the CA that verifies peers (--zenoh-tls-ca)"
+            raise ValueError(msg)
 
     @classmethod
     def loopback(cls, port: int, *, listen: bool = True) -> BusConfig:
@@ -153,6 +167,9 @@ class BusConfig:
             connect=tuple(args.zenoh_connect or ()),
             multicast_scouting=args.zenoh_scouting,
             gossip_scouting=args.zenoh_scouting,
+            tls_root_ca=getattr(args, "zenoh_tls_ca", None),
+            tls_cert=getattr(args, "zenoh_tls_cert", None),
+            tls_key=getattr(args, "zenoh_tls_key", None),
         )
 
     def to_zenoh(self) -> zenoh.Config:
@@ -166,6 +183,8 @@ class BusConfig:
             "scouting/gossip/enabled": self.gossip_scouting,
             "transport/shared_memory/enabled": self.shared_memory,
         }
+        if self.tls_root_ca is not None:
+            settings["transport/link/tls"] = self._tls()
         for key, value in settings.items():
             try:
                 cfg.insert_json5(key, json.dumps(value))
@@ -173,6 +192,32 @@ class BusConfig:
                 msg = f"Zenoh rejected {key}={value!r}: {exc}"
                 raise ValueError(msg) from None
         return cfg
+
+    def _tls(self) -> dict[str, object]:
+        """Zenoh's ``transport/link/tls`` section; every file must exist (named if not)."""
+        files = (
+            ("tls_root_ca", self.tls_root_ca),
+            ("tls_cert", self.tls_cert),
+            ("tls_key", self.tls_key),
+        )
+        for name, path in files:
+            if path is not None and not Path(path).is_file():
+                msg = f"BusConfig.{name}: no such file {path!r}"
+                raise ValueError(msg)
+        tls: dict[str, object] = {
+            "root_ca_certificate": self.tls_root_ca,
+            "verify_name_on_connect": True,
+        }
+        if self.tls_cert is not None:
+            # The same identity whether this session dials or listens.
+            tls.update(
+                enable_mtls=True,
+                connect_certificate=self.tls_cert,
+                connect_private_key=self.tls_key,
+                listen_certificate=self.tls_cert,
+                listen_private_key=self.tls_key,
+            )
+        return tls
 
     def describe(self) -> str:
         parts: list[str] = [self.mode]
@@ -205,6 +250,17 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="discover peers by multicast and gossip scouting (off: only named endpoints)",
     )
+    group.add_argument(
+        "--zenoh-tls-ca",
+        metavar="PEM",
+        help="CA certificate that verifies the router, for tls/ endpoints",
+    )
+    group.add_argument(
+        "--zenoh-tls-cert",
+        metavar="PEM",
+        help="this process's certificate, for a router with mutual TLS and access control",
+    )
+    group.add_argument("--zenoh-tls-key", metavar="PEM", help="the private key of --zenoh-tls-cert")
 
 
 # --- values handed to the loop ----------------------------------------------------

@@ -164,6 +164,9 @@ class BusSection(_Section):
     listen: tuple[str, ...] = ()
     connect: tuple[str, ...] = ()
     multicast_scouting: bool = False
+    tls_root_ca: str | None = Field(None, description="PEM: the CA that verifies the router")
+    tls_cert: str | None = Field(None, description="PEM: this process's certificate (mutual TLS)")
+    tls_key: str | None = Field(None, description="PEM: the private key of tls_cert")
 
     @field_validator("robot")
     @classmethod

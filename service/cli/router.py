@@ -210,6 +210,9 @@ def operator_bus_config(args: argparse.Namespace) -> BusConfig:
         mode=getattr(args, "zenoh_mode", None) or "peer",
         listen=listen,
         connect=connect,
+        tls_root_ca=getattr(args, "zenoh_tls_ca", None),
+        tls_cert=getattr(args, "zenoh_tls_cert", None),
+        tls_key=getattr(args, "zenoh_tls_key", None),
     )
 
 

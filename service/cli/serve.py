@@ -69,6 +69,9 @@ def apply_cli_overrides(cfg: ServiceConfig, args: argparse.Namespace) -> Service
         bus["mode"] = args.zenoh_mode
     if getattr(args, "zenoh_scouting", False):
         bus["multicast_scouting"] = True
+    for opt in ("tls_ca", "tls_cert", "tls_key"):
+        if getattr(args, f"zenoh_{opt}", None):
+            bus["tls_root_ca" if opt == "tls_ca" else opt] = getattr(args, f"zenoh_{opt}")
     vlm: dict[str, Any] = {}
     if getattr(args, "vlm_url", None):
         vlm["base_url"] = args.vlm_url
@@ -89,6 +92,9 @@ def bus_config(cfg: ServiceConfig) -> Any:
         listen=tuple(b.listen),
         connect=tuple(b.connect),
         multicast_scouting=b.multicast_scouting,
+        tls_root_ca=b.tls_root_ca,
+        tls_cert=b.tls_cert,
+        tls_key=b.tls_key,
     )
 
 

@@ -21,6 +21,8 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
+from schemas.limits import MessageLimits
+
 __all__ = [
     "BusSection",
     "CacheSection",
@@ -28,6 +30,7 @@ __all__ = [
     "FrictionSection",
     "GeometrySection",
     "GridSection",
+    "LimitsSection",
     "SegmenterSection",
     "ServiceConfig",
     "ServiceSection",
@@ -200,6 +203,24 @@ class ServiceSection(_Section):
     confidence_publish_hz: float = Field(2.0, gt=0, description="map/confidence at most this often")
 
 
+class LimitsSection(_Section):
+    """Size limits on every message read off the bus (a bad one is counted and skipped)."""
+
+    max_bytes: int = Field(64 << 20, ge=1, description="encoded size of one message, bytes")
+    max_points: int = Field(2_000_000, ge=1, description="points in one cloud")
+    max_pixels: int = Field(4096 * 4096, ge=1, description="pixels (H*W) in one image")
+    max_grid_cells: int = Field(16_000_000, ge=1, description="cells in one grid layer")
+    max_prompts: int = Field(16, ge=1, description="prompts (and masks) per segmentation")
+    max_string: int = Field(256, ge=1, description="characters in any name, frame id or prompt")
+    max_entries: int = Field(512, ge=1, description="health entries, materials, point fields")
+    log_period_s: float = Field(
+        5.0, ge=0, description="one warning per key and reason per period, with a count"
+    )
+
+    def message_limits(self) -> MessageLimits:
+        return MessageLimits(**self.model_dump(exclude={"log_period_s"}))
+
+
 class ServiceConfig(_Section):
     grid: GridSection = GridSection()
     geometry: GeometrySection = GeometrySection()
@@ -210,6 +231,7 @@ class ServiceConfig(_Section):
     segmenter: SegmenterSection = SegmenterSection()
     bus: BusSection = BusSection()
     service: ServiceSection = ServiceSection()
+    limits: LimitsSection = LimitsSection()
 
     def replace(self, **sections: Mapping[str, Any]) -> ServiceConfig:
         """A copy with some fields of some sections changed (validated)."""

@@ -82,8 +82,7 @@ class CameraPairing:
             intr = CameraIntrinsics.from_matrix(info.K, info.width, info.height)
             metres = depth.metres()
         except ValueError as exc:
-            rt.stats["bad_messages"] += 1
-            log.warning("skipping camera frame: %s", exc)
+            rt.skip("camera", f"camera frame {stamp_ns}", exc)
             return
         if self.latest is not None:
             rt.stats["frames_skipped"] += 1  # replaced before anyone took it

@@ -26,10 +26,12 @@ import numpy.typing as npt
 
 from schemas.codec import decode
 from schemas.errors import SchemaError
+from schemas.limits import MessageLimits, check, check_size
 from service.bus import Bus, Sample
 from service.config import ServiceConfig
 from service.friction_cache import FrictionCache
 from service.keys import Keys
+from service.lograte import RateLimitedLog
 from service.poses import PoseBuffer
 from workers.friction import FrictionParams
 from workers.geometry import SlopeParams
@@ -102,15 +104,29 @@ class Runtime:
     fusion_wake: asyncio.Event = field(default_factory=asyncio.Event)
     #: Set whenever a transform arrived; pose waits wake on it.
     pose_arrived: asyncio.Event = field(default_factory=asyncio.Event)
+    #: Warnings about bad input: one line per key and reason per period, counted.
+    warn: RateLimitedLog = field(init=False)
+    limits: MessageLimits = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.warn = RateLimitedLog(log, period_s=self.cfg.limits.log_period_s)
+        self.limits = self.cfg.limits.message_limits()
 
     def decode(self, sample: Sample, expect: type[Any]) -> Any:
-        """The message in ``sample``, or None (counted, logged) if it does not decode."""
+        """The message in ``sample``, or None (counted, logged) if it does not decode
+        or exceeds the configured size limits."""
         try:
-            return decode(sample.payload, expect)
+            check_size(len(sample.payload), self.limits, what=f"message on {sample.key}")
+            return check(decode(sample.payload, expect), self.limits)
         except SchemaError as exc:
             self.stats["bad_messages"] += 1
-            log.warning("skipping bad message on %s: %s", sample.key, exc)
+            self.warn.warning(sample.key, type(exc).__name__, f"skipping bad message: {exc}")
             return None
+
+    def skip(self, key: str, what: str, exc: BaseException) -> None:
+        """Count and (rate-limited) log an input that was skipped for ``exc``."""
+        self.stats["bad_messages"] += 1
+        self.warn.warning(key, type(exc).__name__, f"skipping {what}: {exc}")
 
     def counted(self, what: str, update: Callable[[], Window]) -> Window | None:
         """Apply one map update; a bad input (ValueError) or a bug is counted and
@@ -118,8 +134,7 @@ class Runtime:
         try:
             return update()
         except ValueError as exc:
-            self.stats["bad_messages"] += 1
-            log.warning("skipping %s: %s", what, exc)
+            self.skip(what.split(" ", 1)[0], what, exc)
         except Exception:
             self.stats["errors"] += 1
             log.exception("%s failed", what)

@@ -61,7 +61,8 @@ class FrictionPipeline:
             out = check_segmentation(out, texts, frame.depth.shape[:2])
         except (PerceptionError, TimeoutError, SchemaError, ValueError) as exc:
             rt.stats["seg_failures"] += 1
-            log.warning("segmentation failed: %s", str(exc) or type(exc).__name__)
+            why = str(exc) or type(exc).__name__
+            rt.warn.warning("segmentation", type(exc).__name__, f"frame skipped: {why}")
             return False
         keep = [k for k in range(len(prompts)) if out.masks[k].any()]  # empty mask: not there
         valid = (frame.depth > 0) & np.isfinite(frame.depth)

@@ -60,10 +60,14 @@ class GeometryPipeline:
         )
         if window is None:
             return None
+        if window.empty:
+            # Every point out of range or off the map: nothing changed (counted apart,
+            # so a sensor pointed at the sky is visible in health).
+            rt.stats["scans_empty"] += 1
+            return window
         rt.stats["scans"] += 1
-        if not window.empty:
-            self.publisher.scan_arrived(sent_ns, msg.stamp_ns)
-            rt.fusion_wake.set()
+        self.publisher.scan_arrived(sent_ns, msg.stamp_ns)
+        rt.fusion_wake.set()
         return window
 
     async def run(self, sub: Any) -> None:

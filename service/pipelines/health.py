@@ -46,6 +46,7 @@ class HealthReporter:
         while True:
             await asyncio.sleep(self.rt.cfg.service.health_period_s)
             self._pub.put(encode(self.message()))
+            self.rt.warn.flush()
 
 
 class Explainer:

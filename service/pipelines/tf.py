@@ -24,8 +24,7 @@ class TfListener:
         try:
             self.rt.poses.add(msg.parent, msg.child, msg.stamp_ns, msg.matrix, static=static)
         except ValueError as exc:
-            self.rt.stats["bad_messages"] += 1
-            log.warning("skipping bad transform: %s", exc)
+            self.rt.skip("tf", f"transform {msg.parent} -> {msg.child}", exc)
             return
         self.rt.pose_arrived.set()
 

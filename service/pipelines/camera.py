@@ -91,7 +91,9 @@ class CameraPairing:
             )
         except CameraFrameError as exc:
             rt.stats["bad_frames"] += 1
-            log.warning("skipping camera frame %d: %s", stamp_ns, exc)
+            rt.warn.warning(
+                "camera", type(exc).__name__, f"skipping camera frame {stamp_ns}: {exc}"
+            )
             return
         T = await rt.wait_pose(depth.frame, stamp_ns)
         if T is None:
@@ -102,8 +104,7 @@ class CameraPairing:
             intr = CameraIntrinsics.from_matrix(info.K, info.width, info.height)
             metres = depth.metres()
         except ValueError as exc:
-            rt.stats["bad_messages"] += 1
-            log.warning("skipping camera frame: %s", exc)
+            rt.skip("camera", f"camera frame {stamp_ns}", exc)
             return
         if self.latest is not None:
             rt.stats["frames_skipped"] += 1  # replaced before anyone took it

@@ -31,8 +31,7 @@ class TfListener:
         try:
             rt.poses.add(msg.parent, msg.child, msg.stamp_ns, msg.matrix, static=static)
         except ValueError as exc:
-            rt.stats["bad_messages"] += 1
-            log.warning("skipping bad transform: %s", exc)
+            rt.skip("tf", f"transform {msg.parent} -> {msg.child}", exc)
             return
         rt.stats["clock_jumps"] += rt.poses.jumps - jumps
         if not static:

@@ -394,5 +394,5 @@ async def test_scans_that_add_no_cells_leave_nothing_pending(bus: Bus) -> None:
         window = await geometry.process(msg, sent_ns=k)
         assert window is not None
         assert window.empty
-    assert rt.stats["scans"] == 200
+    assert rt.stats["scans_empty"] == 200  # counted apart, and nothing pending
     assert len(publisher._pending_scans) == 0

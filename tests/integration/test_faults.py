@@ -319,27 +319,31 @@ async def test_time_going_backwards_is_detected_and_the_map_keeps_updating() -> 
 @pytest.mark.timeout(90)
 async def test_health_follows_the_counters() -> None:
     cfg = _config(health_pose_timeout_s=0.6, health_window_s=1.0)
-    seg = ScriptedRemoteSegmenter(["good"] * 20 + ["small"])
+    seg = ScriptedRemoteSegmenter(["good"])
     async with running(seg, cfg) as svc:
-        await _drive(svc, 100.0, 15)
-        assert await eventually(lambda: svc.health[-1].status == "ok", timeout_s=5.0), svc.health[
-            -1
-        ]
-        # The robot goes quiet: no poses.
-        n = len(svc.health)
-        assert await eventually(
-            lambda: (
-                svc.health[-1].status == "degraded" and "degraded_no_pose" in svc.health[-1].gauges
-            ),
-            timeout_s=5.0,
+
+        def reasons() -> set[str]:
+            return {k for k in svc.health[-1].gauges if k.startswith("degraded_")}
+
+        # Poses flow, segmentation works: ok (checked while the robot drives).
+        driving = asyncio.create_task(_drive(svc, 100.0, 30))
+        assert await eventually(lambda: svc.health[-1].status == "ok", timeout_s=3.0), (
+            svc.health[-1]
         )
-        assert len(svc.health) > n
-        # It comes back, and the segmenter starts failing: degraded for that reason.
-        await _drive(svc, 102.0, 15)
-        last = svc.health[-1]
-        assert last.status == "degraded", last
-        assert "degraded_segmentation_failing" in last.gauges
-        assert "degraded_no_pose" not in last.gauges
+        await driving
+        # The robot goes quiet: no poses.
+        assert await eventually(
+            lambda: svc.health[-1].status == "degraded" and reasons() == {"degraded_no_pose"},
+            timeout_s=5.0,
+        ), svc.health[-1]
+        # It comes back, and the segmenter starts failing: degraded for that reason only.
+        seg.script = ["small"]
+        driving = asyncio.create_task(_drive(svc, 104.0, 30))
+        assert await eventually(
+            lambda: reasons() == {"degraded_segmentation_failing"}, timeout_s=3.0
+        ), svc.health[-1]
+        assert svc.health[-1].status == "degraded"
+        await driving
 
 
 @pytest.mark.timeout(90)

@@ -327,9 +327,9 @@ async def test_health_follows_the_counters() -> None:
 
         # Poses flow, segmentation works: ok (checked while the robot drives).
         driving = asyncio.create_task(_drive(svc, 100.0, 30))
-        assert await eventually(lambda: svc.health[-1].status == "ok", timeout_s=3.0), (
-            svc.health[-1]
-        )
+        assert await eventually(lambda: svc.health[-1].status == "ok", timeout_s=3.0), svc.health[
+            -1
+        ]
         await driving
         # The robot goes quiet: no poses.
         assert await eventually(

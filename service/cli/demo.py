@@ -254,7 +254,10 @@ def score(mon: _Monitor, scene: Any) -> tuple[dict[str, Any], dict[str, npt.NDAr
         "rmse_with_assumed": rmse(est, gt.trav) if known_all.any() else None,
         "coverage_pct": coverage_pct(est, gt.ramp_mask),
         "coverage_without_assumed_pct": coverage_pct(est_friction, gt.ramp_mask),
-        "coverage_measured_pct": coverage_pct(np.where(interp > 0, np.nan, est), gt.ramp_mask),
+        # Slope and friction both measured: neither interpolated nor assumed.
+        "coverage_measured_pct": coverage_pct(
+            np.where(interp > 0, np.nan, est_friction), gt.ramp_mask
+        ),
         # Of the whole arena (the LiDAR sees 360 degrees, the camera 89).
         "known_pct": coverage_pct(est, arena) if arena.any() else None,
         "known_without_assumed_pct": coverage_pct(est_friction, arena) if arena.any() else None,

@@ -366,7 +366,10 @@ class Transform:
             msg = f"Transform.matrix: must be finite with last row [0, 0, 0, 1], got {m.tolist()}"
             raise ValueError(msg)
         r = m[:3, :3]
-        err = float(np.abs(r @ r.T - np.eye(3)).max())
+        # A rotation's entries lie in [-1, 1]; checking that first keeps a hostile
+        # 1e300 from overflowing the product below.
+        big = float(np.abs(r).max()) > 1.0 + self._ORTHO_TOL
+        err = math.inf if big else float(np.abs(r @ r.T - np.eye(3)).max())
         if err > self._ORTHO_TOL or np.linalg.det(r) <= 0:
             msg = (
                 f"Transform.matrix: rotation must be orthonormal with det +1 "

@@ -380,6 +380,12 @@ def load_config(
         except tomllib.TOMLDecodeError as exc:
             msg = f"config file {p} is not valid TOML: {exc}"
             raise ConfigError(msg) from None
+        except UnicodeDecodeError as exc:
+            msg = f"config file {p} is not UTF-8 text (byte {exc.start}): TOML must be UTF-8"
+            raise ConfigError(msg) from None
+        except OSError as exc:  # a directory, no permission, ...
+            msg = f"config file {p} cannot be read: {exc.strerror or exc}"
+            raise ConfigError(msg) from None
     env = _env_overrides(os.environ if environ is None else environ)
     for section, values in env.items():
         data.setdefault(section, {}).update(values)

@@ -34,6 +34,7 @@ __all__ = [
     "SegmenterSection",
     "ServiceConfig",
     "ServiceSection",
+    "StoreSection",
     "TravSection",
     "VLMSection",
     "load_config",
@@ -282,6 +283,18 @@ class ServiceSection(_Section):
         return self
 
 
+class StoreSection(_Section):
+    """What the service keeps on disk across restarts."""
+
+    snapshot_path: str | None = Field(
+        None,
+        description="file the map and friction cache are snapshotted to; unset = no snapshots",
+    )
+    snapshot_period_s: float = Field(
+        30.0, gt=0, description="snapshot at most this often while the map changes, s"
+    )
+
+
 class LimitsSection(_Section):
     """Size limits on every message read off the bus (a bad one is counted and skipped)."""
 
@@ -311,6 +324,7 @@ class ServiceConfig(_Section):
     bus: BusSection = BusSection()
     service: ServiceSection = ServiceSection()
     limits: LimitsSection = LimitsSection()
+    store: StoreSection = StoreSection()
 
     @model_validator(mode="after")
     def _assumed_mu_in_range(self) -> ServiceConfig:

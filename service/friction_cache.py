@@ -35,19 +35,17 @@ from __future__ import annotations
 import json
 import logging
 import math
-import os
-import tempfile
-import time
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
 from service.config import ServiceConfig
+from service.store.container import set_aside, write_atomic
 from workers.materials import MaterialRegistry, normalise_name, shares_word
 from workers.perception.protocols import MaterialAnswer, MaterialGuess
 
-__all__ = ["CachedMaterial", "FrictionCache", "cache_from_config", "fsync_directory"]
+__all__ = ["CachedMaterial", "FrictionCache", "cache_from_config", "cache_settings"]
 
 log = logging.getLogger(__name__)
 
@@ -294,18 +292,8 @@ class FrictionCache:
         """
         p = Path(path)
         p.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=p.name, suffix=".tmp")
-        try:
-            with os.fdopen(fd, "w") as f:
-                json.dump(self.to_dict(), f, indent=1, allow_nan=False)
-                f.flush()
-                os.fsync(f.fileno())
-            Path(tmp).replace(p)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-        # The rename lives in the directory: without this a power cut can lose it.
-        fsync_directory(p.parent)
+        text = json.dumps(self.to_dict(), indent=1, allow_nan=False)
+        write_atomic(p, text.encode("utf-8"))
 
     @classmethod
     def load(cls, path: str | Path, *, now_s: float | None = None, **kwargs: Any) -> FrictionCache:
@@ -341,7 +329,7 @@ class FrictionCache:
         except FileNotFoundError:
             return cls(**kwargs)
         except ValueError as exc:
-            aside = _set_aside(p)
+            aside = set_aside(p)
             log.warning("%s; set aside as %s, starting with an empty cache", exc, aside)
             return cls(**kwargs)
         except OSError as exc:
@@ -357,9 +345,17 @@ def cache_from_config(cfg: ServiceConfig, *, now_s: float) -> FrictionCache:
     ``service.mode = "paper"`` is the paper's continuity with the first mu
     kept. ``now_s`` (service clock, s) is when restored entries count from.
     """
+    kwargs = cache_settings(cfg)
+    if cfg.cache.path:
+        return FrictionCache.restore(cfg.cache.path, now_s=now_s, **kwargs)
+    return FrictionCache(**kwargs)
+
+
+def cache_settings(cfg: ServiceConfig) -> dict[str, Any]:
+    """The :class:`FrictionCache` constructor's arguments for ``cfg`` (the config's rules)."""
     c = cfg.cache
     paper = cfg.service.mode == "paper"
-    kwargs: dict[str, Any] = {
+    return {
         "continuity": "paper" if paper else c.continuity,
         "mu_window": 1 if paper else c.mu_window,
         "max_prompts": c.max_prompts,
@@ -367,35 +363,6 @@ def cache_from_config(cfg: ServiceConfig, *, now_s: float) -> FrictionCache:
         "max_hints": c.max_hints,
         "restored_stale_s": c.restored_stale_s,
     }
-    if c.path:
-        return FrictionCache.restore(c.path, now_s=now_s, **kwargs)
-    return FrictionCache(**kwargs)
-
-
-def fsync_directory(path: str | Path) -> None:
-    """``fsync`` a directory so a rename or a new file in it survives a power cut.
-
-    Silently a no-op where directories cannot be opened (Windows).
-    """
-    try:
-        fd = os.open(path, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def _set_aside(p: Path) -> Path:
-    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
-    aside = p.with_name(f"{p.name}.corrupt-{stamp}")
-    n = 1
-    while aside.exists():
-        aside = p.with_name(f"{p.name}.corrupt-{stamp}-{n}")
-        n += 1
-    p.replace(aside)
-    return aside
 
 
 def _number(md: dict[str, Any], key: str, pos: int) -> float:

@@ -13,7 +13,7 @@ Conventions (binding for every layer, file and message):
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -257,3 +257,37 @@ class TiledGrid:
             self.layers = grown
         self.spec = new
         return (di, dj)
+
+    def restore(self, spec: GridSpec, layers: Mapping[str, npt.NDArray[Any]]) -> None:
+        """Replace the extent and every layer with saved ones (a snapshot).
+
+        ``layers`` must hold exactly the declared layers, each ``(H, W,
+        *channels)`` over ``spec`` in the declared dtype; the spec must lie on
+        this grid's lattice (same resolution and frame, tile-aligned origin).
+        Raises ValueError naming what does not fit; on error nothing changes.
+        """
+        if spec.resolution != self.resolution or spec.frame != self.frame:
+            msg = (
+                f"snapshot grid is {spec.resolution} m in {spec.frame!r}, "
+                f"this map is {self.resolution} m in {self.frame!r}"
+            )
+            raise ValueError(msg)
+        t = self.tile_m
+        if (
+            spec.height % self.tile_cells
+            or spec.width % self.tile_cells
+            or any(abs(o / t - round(o / t)) > 1e-9 for o in (spec.origin_x, spec.origin_y))
+        ):
+            msg = f"snapshot grid {spec} is not made of whole {self.tile_cells}-cell tiles"
+            raise ValueError(msg)
+        if set(layers) != set(self._defs):
+            msg = f"snapshot layers {sorted(layers)} are not this map's {sorted(self._defs)}"
+            raise ValueError(msg)
+        for name, d in self._defs.items():
+            a = layers[name]
+            want = (*spec.shape, *d.channels)
+            if a.shape != want or a.dtype != d.dtype:
+                msg = f"snapshot layer {name!r} is {a.shape} {a.dtype}, expected {want} {d.dtype}"
+                raise ValueError(msg)
+        self.layers = {name: np.array(layers[name], copy=True) for name in self._defs}
+        self.spec = spec

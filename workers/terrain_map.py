@@ -228,6 +228,13 @@ class TerrainMap:
         self._mark(window)
         return window
 
+    def restore(self, spec: GridSpec, layers: dict[str, npt.NDArray[Any]], *, scans: int) -> Window:
+        """Put back a snapshot's layers; the whole map is dirty (fusion republishes it)."""
+        self.grid.restore(spec, layers)
+        self.scans = scans
+        self._dirty = Window.full(spec.shape)
+        return self._dirty
+
     def take_dirty(self) -> Window:
         w, self._dirty = self._dirty, Window.none()
         return w

@@ -10,7 +10,8 @@ Each concurrent job is one small class that owns its inputs and outputs:
 * :class:`~service.pipelines.paper.PaperPipeline`: the paper's one-image loop (paper mode);
 * :class:`~service.pipelines.fusion.FusionPipeline`: dirty windows -> traversability;
 * :class:`~service.pipelines.publish.MapPublisher`: every ``map/*`` grid;
-* :class:`~service.pipelines.health.HealthReporter`, :class:`~service.pipelines.health.Explainer`.
+* :class:`~service.pipelines.health.HealthReporter`, :class:`~service.pipelines.health.Explainer`;
+* :class:`~service.pipelines.persistence.MapPersistence`: snapshots, restored at start.
 
 All run on one event loop; the map has one writer per layer. Bad messages
 are counted (``stats``) and skipped; nothing already in the map is lost. A
@@ -42,6 +43,7 @@ from service.pipelines.fusion import FusionPipeline
 from service.pipelines.geometry import GeometryPipeline
 from service.pipelines.health import Explainer, HealthReporter
 from service.pipelines.paper import PaperPipeline
+from service.pipelines.persistence import MapPersistence
 from service.pipelines.publish import MapPublisher
 from service.pipelines.tf import TfListener
 from service.pipelines.vlm import VlmScheduler
@@ -159,6 +161,8 @@ class Orchestrator:
         friction = FrictionPipeline(rt, self.segmenter, camera, vlm, publisher)
         fusion = FusionPipeline(rt, publisher)
         health = HealthReporter(rt, self.node, publisher, vlm)
+        persistence = MapPersistence(rt, publisher)
+        persistence.restore()
         bus.queryable(k.map_explain, Explainer(rt))
         cam_q = max(2, sv.camera_queue)
         spawn = self._spawn
@@ -170,6 +174,8 @@ class Orchestrator:
         spawn(camera.run_info(bus.subscribe(k.camera_info, maxsize=2)), "camera-info")
         spawn(fusion.run(), "fusion")
         spawn(health.run(), "health")
+        if persistence.path is not None:
+            spawn(persistence.run(), "snapshots")
         if sv.mode == "paper":
             spawn(PaperPipeline(camera, vlm, friction).run(), "paper")
         else:
@@ -184,6 +190,7 @@ class Orchestrator:
             for t in tasks:
                 t.cancel()
             await asyncio.gather(*tasks, return_exceptions=True)
+            await persistence.save()  # the last state, on an orderly stop
             if self.cfg.cache.path and len(rt.cache):
                 with contextlib.suppress(OSError):
                     rt.cache.save(self.cfg.cache.path)

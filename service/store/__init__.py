@@ -1,0 +1,1 @@
+"""What the service keeps on disk: map snapshots and the tile store, in checksummed files."""

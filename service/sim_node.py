@@ -37,7 +37,7 @@ from workers.sim.scene import Scene, load_scene
 from workers.sim.segmenter import SimSegmenter, registry_label_source
 from workers.sim.sensors import CameraConfig, LidarConfig
 from workers.sim.simulator import CameraFrame, LidarScan, Simulator
-from workers.sim.vlm_server import VLMSimServer
+from workers.sim.vlm_server import FaultPlan, VLMSimServer
 
 __all__ = ["run_sim_node", "seconds_range", "sim_status_key"]
 
@@ -72,8 +72,11 @@ async def run_sim_node(
     ready: asyncio.Event | None = None,
     camera: CameraConfig | None = None,
     lidar: LidarConfig | None = None,
+    vlm_faults: FaultPlan | None = None,
 ) -> dict[str, int]:
     """Play the scene once; returns counts of what was published.
+
+    ``vlm_faults``: what the simulated VLM does wrong (fault drills).
 
     ``camera``/``lidar`` override the sensors (defaults: D455-like 848x480,
     OS1-128-like 128x1024); tests use small ones.
@@ -88,7 +91,13 @@ async def run_sim_node(
     registry = FrameRegistry(maxlen=min(600, int(15.0 * cam_hz * rate) + 16))
     counts = {"scans": 0, "frames": 0, "late": 0}
     with VLMSimServer(
-        registry, table, port=vlm_port, latency_s=vlm_latency_s, mu_noise=mu_noise, seed=seed
+        registry,
+        table,
+        port=vlm_port,
+        latency_s=vlm_latency_s,
+        mu_noise=mu_noise,
+        seed=seed,
+        faults=vlm_faults,
     ) as vlm:
         log.info("VLM simulator at %s", vlm.url)
         async with Bus.open(bus_cfg) as bus:

@@ -8,6 +8,8 @@ boundary, so the orchestrator needs to catch only this package's types.
 from __future__ import annotations
 
 __all__ = [
+    "BackendUnavailableError",
+    "ModelFilesError",
     "PerceptionError",
     "SegmenterError",
     "VLMError",
@@ -63,3 +65,18 @@ class VLMTimeout(VLMError):  # noqa: N818 -- name fixed by the perception contra
 
 class SegmenterError(PerceptionError):
     """The segmenter could not segment the frame."""
+
+
+class ModelFilesError(SegmenterError):
+    """A model folder, model file or tokenizer vocabulary is missing or unusable.
+
+    ``path`` is the file or folder that was missing or failed to load.
+    """
+
+    def __init__(self, message: str, *, path: str) -> None:
+        super().__init__(message)
+        self.path = path
+
+
+class BackendUnavailableError(SegmenterError):
+    """The backend cannot run here: an optional package or a device is absent."""

@@ -180,7 +180,7 @@ class ClipTokenizer:
         source: where the vocabulary came from (for messages).
     """
 
-    __slots__ = ("_cache", "encoder", "end_id", "ranks", "source", "start_id")
+    __slots__ = ("_cache", "_decoder", "encoder", "end_id", "ranks", "source", "start_id")
 
     def __init__(
         self,
@@ -197,6 +197,7 @@ class ClipTokenizer:
         self.end_id = end_id
         self.source = source
         self._cache: dict[str, tuple[int, ...]] = {}
+        self._decoder: dict[int, str] | None = None
 
     def __len__(self) -> int:
         """Entries in the vocabulary (CLIP's: 49408)."""
@@ -334,6 +335,29 @@ class ClipTokenizer:
             mapped = "".join(byte_map[b] for b in piece.encode("utf-8"))
             ids.extend(self._bpe(mapped))
         return ids
+
+    def decode(self, ids: Iterable[int]) -> str:
+        """Text of ``ids``, each word followed by a space; stops at the end token.
+
+        The start token is skipped; the padding after the end is never read
+        (its id 0 is also the symbol ``!``).
+
+        Raises:
+            KeyError: an id outside the vocabulary.
+        """
+        decoder = self._decoder
+        if decoder is None:
+            decoder = {i: s for s, i in self.encoder.items()}
+            self._decoder = decoder
+        symbols: list[str] = []
+        for i in ids:
+            if i == self.end_id:
+                break
+            if i != self.start_id:
+                symbols.append(decoder[int(i)])
+        byte_of = {c: b for b, c in bytes_to_unicode().items()}
+        words = (bytes(byte_of[c] for c in w) for w in "".join(symbols).split(_END_OF_WORD))
+        return b" ".join(words).decode("utf-8", errors="replace")
 
     def tokenize(
         self, text: str, *, context_length: int = CONTEXT_LENGTH, truncate: bool = False

@@ -585,10 +585,15 @@ class Sam3OnnxSegmenter:
             )
         else:
             self._decoder_outputs = ("scores", "masks")
-        # Geometric prompt slots: the export traces a fixed count; all padded
-        # (box_masks True) means "text only".
-        box = dec_in.get("box_coords")
-        slots = _static_dim(box.shape[0]) if box is not None and box.shape else None
+        # Geometric prompt slots: the export traces a fixed count (SAM3: 8);
+        # all padded (box_masks True) means "text only". Any of the three
+        # inputs tells the count (onnxsim may have dropped the others).
+        dims = (
+            (dec_in["box_coords"].shape[:1] if "box_coords" in dec_in else []),
+            (dec_in["box_labels"].shape[:1] if "box_labels" in dec_in else []),
+            (dec_in["box_masks"].shape[1:2] if "box_masks" in dec_in else []),
+        )
+        slots = next((s for d in dims for s in map(_static_dim, d) if s is not None), None)
         n = slots or 1
         self._prompt_feed: dict[str, npt.NDArray[Any]] = {
             "box_coords": np.zeros((n, 1, 4), dtype=np.float32),

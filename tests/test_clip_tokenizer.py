@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from workers.perception import clip_tokenizer as ct
@@ -138,6 +138,7 @@ def test_batch_rows_match_singles() -> None:
 @settings(max_examples=200, deadline=None)
 @given(st.text(max_size=40))
 def test_decode_inverts_encode(text: str) -> None:
+    assume("<|" not in text)  # a special token in the text ends the decoding
     tok = tiny_tokenizer()
     ids = tok.encode(text)
     assert all(0 <= i < len(tok) for i in ids)

@@ -127,11 +127,12 @@ def preprocess_image(rgb: npt.NDArray[np.uint8], size_hw: tuple[int, int]) -> np
         size_hw: the encoder's input ``(h, w)``, pixels (SAM3: 1008 x 1008).
     """
     h, w = size_hw
-    resized = cv2.resize(rgb, (w, h), interpolation=cv2.INTER_LINEAR)
-    # cv2.split gives three contiguous planes faster than a transposing copy.
     out = np.empty((3, h, w), dtype=np.uint8)
-    for c, plane in enumerate(cv2.split(resized)):
-        out[c] = plane
+    # Split the small frame, then resize each plane straight into its slot of
+    # the output: no interleaved 1008x1008x3 copy to transpose (measured 1.6
+    # ms against 2.0-3.0 ms for resize-then-transpose, one core).
+    for c, plane in enumerate(cv2.split(rgb)):
+        cv2.resize(plane, (w, h), dst=out[c], interpolation=cv2.INTER_LINEAR)
     return out
 
 
@@ -379,8 +380,9 @@ class Sam3Timings:
     """Where one ``segment`` call spent its time, seconds.
 
     ``preprocess_s`` and ``postprocess_s`` are this module's work (resize to
-    the model, tokenising and feeding; thresholds, resizes and unions); the
-    other three are the models (ONNX Runtime calls, device copies included).
+    the model and tokenising; thresholds, resizes and unions); the other
+    three are the models (ONNX Runtime calls, feeds and device copies
+    included).
     """
 
     preprocess_s: float
@@ -615,9 +617,11 @@ class Sam3OnnxSegmenter:
         self._image.run_with_iobinding(binding)
         return dict(zip(self._vision_needed, binding.get_outputs(), strict=True))
 
-    def _text_features(self, prompt: str) -> tuple[dict[str, Any], bool]:
-        """The decoder's language inputs for ``prompt`` (device values); True if encoded now."""
-        tokens = self.tokenizer.tokenize(prompt, context_length=self.context_length, truncate=True)
+    def _tokens(self, prompt: str) -> npt.NDArray[np.int64]:
+        return self.tokenizer.tokenize(prompt, context_length=self.context_length, truncate=True)
+
+    def _text_features(self, tokens: npt.NDArray[np.int64]) -> tuple[dict[str, Any], bool]:
+        """The decoder's language inputs for ``tokens`` (device values); True if encoded now."""
         key = tuple(int(t) for t in tokens)
         with self._lock:
             hit = self._text_cache.get(key)
@@ -722,11 +726,16 @@ class Sam3OnnxSegmenter:
                     confidences[i] = confidences[done[prompt]]
                     continue
                 done[prompt] = i
-                stage = LANGUAGE_ENCODER_FILE
+                stage = "tokenizing"
                 t0 = time.perf_counter()
-                text, fresh = self._text_features(prompt)
+                tokens = self._tokens(prompt)
                 t1 = time.perf_counter()
-                lang += t1 - t0
+                pre += t1 - t0
+                stage = LANGUAGE_ENCODER_FILE
+                text, fresh = self._text_features(tokens)
+                t0 = time.perf_counter()
+                lang += t0 - t1
+                t1 = t0
                 encoded += int(fresh)
                 stage = DECODER_FILE
                 outputs = self._run_decoder(vision, text, (h, w))

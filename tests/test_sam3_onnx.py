@@ -9,6 +9,7 @@ No weights, no network.
 
 from __future__ import annotations
 
+import asyncio
 import math
 import shutil
 from pathlib import Path
@@ -203,9 +204,25 @@ async def test_repeated_prompt_decoded_once_answered_twice(seg: Sam3OnnxSegmente
     assert out.confidences[0] == out.confidences[2]
 
 
-async def test_no_prompts(seg: Sam3OnnxSegmenter) -> None:
+async def test_no_prompts_and_blank_prompts(seg: Sam3OnnxSegmenter) -> None:
     out = await seg.segment(frame(), [])
     assert out.masks.shape == (0, 30, 50)
+    blank = await seg.segment(frame(), ["", "  ", "grass"])
+    assert not blank.masks[:2].any()
+    assert blank.confidences[:2].tolist() == [0.0, 0.0]
+    assert blank.masks[2].any()
+
+
+async def test_concurrent_calls_agree_with_sequential(seg: Sam3OnnxSegmenter) -> None:
+    frames = [frame(value=v) for v in (5, 250, 128)] + [frame()]
+    prompts = [["mud", "grass"], ["mud", "rock"], ["grass"], ["snow", "mud", "rock"]]
+    together = await asyncio.gather(
+        *(seg.segment(f, p) for f, p in zip(frames, prompts, strict=True))
+    )
+    for f, p, got in zip(frames, prompts, together, strict=True):
+        alone = await seg.segment(f, p)
+        assert (got.masks == alone.masks).all()
+        assert (got.confidences == alone.confidences).all()
 
 
 async def test_timings_split_model_from_processing(seg: Sam3OnnxSegmenter) -> None:

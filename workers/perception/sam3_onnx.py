@@ -726,6 +726,8 @@ class Sam3OnnxSegmenter:
                     confidences[i] = confidences[done[prompt]]
                     continue
                 done[prompt] = i
+                if not prompt.strip():
+                    continue  # names nothing: an empty mask, not SAM3's "anything" answer
                 stage = "tokenizing"
                 t0 = time.perf_counter()
                 tokens = self._tokens(prompt)
@@ -760,8 +762,9 @@ class Sam3OnnxSegmenter:
             postprocess_s=post,
             prompts_encoded=encoded,
         )
-        self.last_timings = timings
-        self.calls += 1
+        with self._lock:
+            self.last_timings = timings
+            self.calls += 1
         out = SegmentationOutput(
             prompts=tuple(prompts),
             masks=masks,
@@ -775,8 +778,10 @@ class Sam3OnnxSegmenter:
     ) -> SegmentationOutput:
         """One mask and confidence per prompt (see the module docstring); ``stamp_ns`` unused.
 
-        The models run in a worker thread. A prompt longer than the model's
-        context (32 tokens) is cut, keeping its first 30 tokens.
+        The models run in a worker thread; concurrent calls are safe (ONNX
+        Runtime sessions run in parallel). A prompt longer than the model's
+        context (32 tokens) is cut, keeping its first 30 tokens; an empty or
+        blank prompt gets an empty mask and confidence 0.
 
         Raises:
             ValueError, TypeError: bad image or prompts.

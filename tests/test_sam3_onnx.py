@@ -288,6 +288,22 @@ async def test_geometric_prompt_slots_follow_the_graph(tmp_path: Path) -> None:
     assert out.masks[0].any()
 
 
+async def test_export_without_a_presence_head(tmp_path: Path) -> None:
+    seg = Sam3OnnxSegmenter(write_tiny_sam3(tmp_path, spec(drop_outputs=("presence_logit_dec",))))
+    out = await seg.segment(frame(), ["snow", "grass"])
+    # Nothing gates snow now: its queries alone decide (sigmoid(3) = 0.95).
+    assert out.masks[0].all()
+    assert out.confidences[0] == pytest.approx(sigmoid(3.0), rel=1e-6)
+    assert out.confidences[1] == pytest.approx(sigmoid(3.0), rel=1e-6)
+
+
+def test_decoder_with_unknown_outputs_is_rejected(tmp_path: Path) -> None:
+    d = write_tiny_sam3(tmp_path, spec(drop_outputs=("pred_masks",)))
+    with pytest.raises(ModelFilesError, match="neither") as info:
+        Sam3OnnxSegmenter(d)
+    assert info.value.path == str(d / DECODER_FILE)
+
+
 def test_unknown_decoder_input_is_rejected(tmp_path: Path) -> None:
     d = write_tiny_sam3(tmp_path, spec(extra_inputs=("point_coords",)))
     with pytest.raises(ModelFilesError, match="point_coords") as info:

@@ -337,8 +337,8 @@ def thresholded_to_material(
     return union, best
 
 
-def decoder_format(output_names: Sequence[str]) -> DecoderFormat:
-    """Which export the decoder is, by its output names.
+def decoder_format(output_names: Sequence[str], *, path: str = DECODER_FILE) -> DecoderFormat:
+    """Which export the decoder is, by its output names (``path``: the file, for the error).
 
     Raises:
         ModelFilesError: neither the raw (samexporter 0.5) nor the thresholded outputs.
@@ -352,7 +352,7 @@ def decoder_format(output_names: Sequence[str]) -> DecoderFormat:
         f"SAM3 decoder outputs {sorted(names)}: neither samexporter 0.5's raw "
         f"{[*RAW_OUTPUTS, PRESENCE_OUTPUT]} nor the older thresholded {list(THRESHOLDED_OUTPUTS)}"
     )
-    raise ModelFilesError(msg, path=DECODER_FILE)
+    raise ModelFilesError(msg, path=path)
 
 
 def parse_device(device: str) -> tuple[Literal["cpu", "cuda"], int]:
@@ -578,7 +578,7 @@ class Sam3OnnxSegmenter:
             msg = f"{LANGUAGE_ENCODER_FILE} lacks outputs {missing_lang}"
             raise ModelFilesError(msg, path=str(self.model_dir / LANGUAGE_ENCODER_FILE))
         dec_out = [o.name for o in self._decoder.get_outputs()]
-        self.decoder_format = decoder_format(dec_out)
+        self.decoder_format = decoder_format(dec_out, path=str(self.model_dir / DECODER_FILE))
         """``"raw"`` (samexporter 0.5) or ``"thresholded"`` (older exports)."""
         if self.decoder_format == "raw":
             self._decoder_outputs: tuple[str, ...] = (

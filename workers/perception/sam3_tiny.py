@@ -91,6 +91,7 @@ class TinySam3:
         decoder_format: ``"raw"`` (samexporter 0.5) or ``"thresholded"``.
         drop_inputs: decoder inputs left out (as onnxsim drops unused ones).
         extra_inputs: decoder inputs added that no SAM3 export has.
+        drop_outputs: decoder outputs left out (an export without a presence head).
         box_slots: geometric prompt slots (SAM3: 8).
         features: channels of the text features (SAM3: 256 and 1024).
     """
@@ -105,6 +106,7 @@ class TinySam3:
     decoder_format: Literal["raw", "thresholded"] = "raw"
     drop_inputs: tuple[str, ...] = ()
     extra_inputs: tuple[str, ...] = ()
+    drop_outputs: tuple[str, ...] = ()
     box_slots: int = 8
     features: tuple[int, int] = (4, 8)
     _gain: npt.NDArray[np.float32] = field(init=False, repr=False)
@@ -341,6 +343,7 @@ def _decoder(spec: TinySam3) -> Any:
             helper.make_tensor_value_info("scores", f, [q]),
             helper.make_tensor_value_info("masks", TensorProto.BOOL, [q, 1, "H", "W"]),
         ]
+    outputs = [o for o in outputs if o.name not in spec.drop_outputs]
     graph = helper.make_graph(nodes, "sam3_decoder_tiny", inputs, outputs, inits)
     return _model(graph)
 

@@ -107,8 +107,13 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     if args.repeat < 1 or args.reference_repeat < 1 or args.threads < 1:
         msg = "--repeat, --reference-repeat and --threads must be >= 1"
         raise ValueError(msg)
+    import importlib.util
+
     import cv2
 
+    if importlib.util.find_spec("onnx") is None:
+        msg = "the tiny SAM3 graphs need the onnx package (pip install 'travmap[dev]')"
+        raise ValueError(msg)
     from workers.perception.sam3_onnx import (
         Sam3OnnxSegmenter,
         preprocess_image,

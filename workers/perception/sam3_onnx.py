@@ -464,6 +464,8 @@ class Sam3OnnxSegmenter:
         self._ort = ort
         providers = self._providers(ort)
         options = ort.SessionOptions()
+        # Errors only: real exports log pages of harmless optimiser notes at load.
+        options.log_severity_level = 3
         if intra_op_threads is not None:
             options.intra_op_num_threads = int(intra_op_threads)
         self._image = self._open(ort, paths[0], options, providers)
@@ -546,6 +548,9 @@ class Sam3OnnxSegmenter:
             _static_dim(w) or DEFAULT_IMAGE_SIZE,
         )
         """The encoder's input ``(h, w)``, pixels (from the graph; 1008 when symbolic)."""
+        if img_in[0].type not in ("tensor(uint8)", "tensor(float)"):
+            msg = f"{IMAGE_ENCODER_FILE} takes {img_in[0].type}; SAM3 exports take uint8 or float"
+            raise ModelFilesError(msg, path=str(self.model_dir / IMAGE_ENCODER_FILE))
         self._image_float = img_in[0].type == "tensor(float)"
 
         lang_in = self._language.get_inputs()
@@ -554,6 +559,11 @@ class Sam3OnnxSegmenter:
             msg = f"{LANGUAGE_ENCODER_FILE} must take one tokens input, got {got_names}"
             raise ModelFilesError(msg, path=str(self.model_dir / LANGUAGE_ENCODER_FILE))
         self._tokens_input = lang_in[0].name
+        token_types = {"tensor(int64)": np.int64, "tensor(int32)": np.int32}
+        if lang_in[0].type not in token_types:
+            msg = f"{LANGUAGE_ENCODER_FILE} takes {lang_in[0].type} tokens; want int64 (or int32)"
+            raise ModelFilesError(msg, path=str(self.model_dir / LANGUAGE_ENCODER_FILE))
+        self._tokens_dtype = token_types[lang_in[0].type]
         tshape = lang_in[0].shape
         self.context_length = (_static_dim(tshape[-1]) if tshape else None) or CONTEXT_LENGTH
         lang_out = [o.name for o in self._language.get_outputs()]
@@ -630,7 +640,7 @@ class Sam3OnnxSegmenter:
                 self.text_cache_hits += 1
                 return hit, False
         binding = self._language.io_binding()
-        binding.bind_cpu_input(self._tokens_input, tokens[None, :])
+        binding.bind_cpu_input(self._tokens_input, tokens[None, :].astype(self._tokens_dtype))
         for src, _dst in self._language_needed:
             binding.bind_output(src, self._out_device, self.device_id)
         self._language.run_with_iobinding(binding)

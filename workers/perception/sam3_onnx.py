@@ -46,7 +46,7 @@ import math
 import os
 import threading
 import time
-from collections import OrderedDict
+from collections import OrderedDict, defaultdict
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -390,6 +390,9 @@ class Sam3Timings:
     language_encoder_s: float
     decoder_s: float
     postprocess_s: float
+    processing_cpu_s: float
+    """CPU time of this thread in pre- and post-processing (without the time
+    other processes held the core)."""
     prompts_encoded: int
     """Prompts that missed the text cache and ran the language encoder."""
 
@@ -402,6 +405,22 @@ class Sam3Timings:
     def processing_s(self) -> float:
         """Seconds of pre- and post-processing (everything but the models)."""
         return self.preprocess_s + self.postprocess_s
+
+
+class _StageClock:
+    """Wall and thread-CPU seconds per stage name, each :meth:`lap` charged to one stage."""
+
+    def __init__(self) -> None:
+        self.wall: defaultdict[str, float] = defaultdict(float)
+        self.cpu: defaultdict[str, float] = defaultdict(float)
+        self._wall = time.perf_counter()
+        self._cpu = time.thread_time()
+
+    def lap(self, stage: str) -> None:
+        wall, cpu = time.perf_counter(), time.thread_time()
+        self.wall[stage] += wall - self._wall
+        self.cpu[stage] += cpu - self._cpu
+        self._wall, self._cpu = wall, cpu
 
 
 def _static_dim(dim: object) -> int | None:
@@ -719,16 +738,14 @@ class Sam3OnnxSegmenter:
         k = len(prompts)
         masks = np.zeros((k, h, w), dtype=np.bool_)
         confidences = np.zeros(k, dtype=np.float32)
-        pre = enc = lang = dec = post = 0.0
+        clock = _StageClock()
         encoded = 0
         stage = IMAGE_ENCODER_FILE
         try:
-            t0 = time.perf_counter()
             image = self._model_input(rgb)
-            t1 = time.perf_counter()
-            pre += t1 - t0
+            clock.lap("pre")
             vision = self._run_image(image) if k else {}
-            enc += time.perf_counter() - t1
+            clock.lap("image")
             done: dict[str, int] = {}
             for i, prompt in enumerate(prompts):
                 if prompt in done:  # the same material twice: one decoder run
@@ -739,24 +756,19 @@ class Sam3OnnxSegmenter:
                 if not prompt.strip():
                     continue  # names nothing: an empty mask, not SAM3's "anything" answer
                 stage = "tokenizing"
-                t0 = time.perf_counter()
                 tokens = self._tokens(prompt)
-                t1 = time.perf_counter()
-                pre += t1 - t0
+                clock.lap("pre")
                 stage = LANGUAGE_ENCODER_FILE
                 text, fresh = self._text_features(tokens)
-                t0 = time.perf_counter()
-                lang += t0 - t1
-                t1 = t0
                 encoded += int(fresh)
+                clock.lap("language")
                 stage = DECODER_FILE
                 outputs = self._run_decoder(vision, text, (h, w))
-                t2 = time.perf_counter()
-                dec += t2 - t1
+                clock.lap("decoder")
                 stage = "post-processing"
                 masks[i], conf = self._postprocess(outputs, (h, w))
                 confidences[i] = np.float32(min(1.0, max(0.0, conf)))
-                post += time.perf_counter() - t2
+                clock.lap("post")
         except (SegmenterError, TypeError):
             raise
         # onnxruntime raises its own pybind types (no common base): the model
@@ -765,11 +777,12 @@ class Sam3OnnxSegmenter:
             msg = f"SAM3 {stage} failed on a {w}x{h} frame with prompts {list(prompts)}: {exc}"
             raise SegmenterError(msg) from None
         timings = Sam3Timings(
-            preprocess_s=pre,
-            image_encoder_s=enc,
-            language_encoder_s=lang,
-            decoder_s=dec,
-            postprocess_s=post,
+            preprocess_s=clock.wall["pre"],
+            image_encoder_s=clock.wall["image"],
+            language_encoder_s=clock.wall["language"],
+            decoder_s=clock.wall["decoder"],
+            postprocess_s=clock.wall["post"],
+            processing_cpu_s=clock.cpu["pre"] + clock.cpu["post"],
             prompts_encoded=encoded,
         )
         with self._lock:

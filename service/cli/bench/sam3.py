@@ -17,13 +17,17 @@ Both are timed as functions beside the slow, obvious float64 references
 real :class:`~workers.perception.sam3_onnx.Sam3OnnxSegmenter` running tiny
 graphs of SAM3's format (its stage timers exclude the model calls, which
 here are tiny stand-ins and say nothing of SAM3's own speed).
-Target: pre + post <= 15 ms on one core.
+Target: pre + post <= 15 ms on one core. Wall-clock medians, and the
+thread's CPU time beside them (on a shared machine the wall time also
+counts the slices other processes held the core).
 """
 
 from __future__ import annotations
 
 import argparse
 import tempfile
+import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -89,6 +93,19 @@ def _decoder_tables(
     return logits, masks.astype(np.float32), np.array([4.0], np.float32)
 
 
+def _median_cpu_ms(fn: Callable[[], object], *, repeat: int, warmup: int) -> float:
+    """Median CPU time of ``fn()`` on this thread, ms (the work alone, without the
+    time other processes held the core: the honest number on a shared machine)."""
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeat):
+        t0 = time.thread_time_ns()
+        fn()
+        times.append(time.thread_time_ns() - t0)
+    return float(np.median(times)) / 1e6
+
+
 def _frame(seed: int = 1) -> npt.NDArray[np.uint8]:
     """An 848x480 RGB frame of smooth colour patches (a camera image, not noise)."""
     import cv2
@@ -151,6 +168,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
     pre_ms = median_ms(pre, repeat=args.repeat, warmup=args.warmup)
     post_ms = median_ms(post, repeat=args.repeat, warmup=args.warmup)
+    pre_cpu_ms = _median_cpu_ms(pre, repeat=args.repeat, warmup=args.warmup)
+    post_cpu_ms = _median_cpu_ms(post, repeat=args.repeat, warmup=args.warmup)
     pre_ref_ms = median_ms(pre_ref, repeat=args.reference_repeat, warmup=0)
     post_ref_ms = median_ms(post_ref, repeat=args.reference_repeat, warmup=0)
     fast_mask, fast_conf = post()[0]
@@ -170,10 +189,12 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         )
         for _ in range(args.warmup):
             seg.segment_blocking(rgb, PROMPTS)
-        stages: list[tuple[float, float, float, float]] = []
+        stages: list[tuple[float, float, float, float, float]] = []
         for _ in range(args.repeat):
             out, t = seg.segment_blocking(rgb, PROMPTS)
-            stages.append((t.preprocess_s, t.postprocess_s, t.model_s, out.latency_s))
+            stages.append(
+                (t.preprocess_s, t.postprocess_s, t.model_s, out.latency_s, t.processing_cpu_s)
+            )
     med = np.median(np.array(stages) * 1e3, axis=0)
 
     total = pre_ms + post_ms
@@ -193,11 +214,16 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "reference_post_ms": round(post_ref_ms, 3),
         "reference_total_ms": round(total_ref, 3),
         "speedup_vs_reference": round(total_ref / total, 1),
+        "pre_cpu_ms": round(pre_cpu_ms, 3),
+        "post_cpu_ms": round(post_cpu_ms, 3),
+        "total_cpu_ms": round(pre_cpu_ms + post_cpu_ms, 3),
         "target_ms": TARGET_MS,
         "meets_target": bool(total <= TARGET_MS),
+        "meets_target_cpu": bool(pre_cpu_ms + post_cpu_ms <= TARGET_MS),
         "backend_pre_ms": round(float(med[0]), 3),
         "backend_post_ms": round(float(med[1]), 3),
         "backend_total_ms": round(float(med[0] + med[1]), 3),
+        "backend_total_cpu_ms": round(float(med[4]), 3),
         "backend_tiny_model_ms": round(float(med[2]), 3),
         "backend_call_ms": round(float(med[3]), 3),
         "masks_agree_with_reference": bool((fast_mask == ref_mask).mean() > 0.9999),
@@ -217,33 +243,39 @@ def format_table(r: dict[str, Any]) -> str:
         (
             "pre: resize to 1008x1008 + planes + tokens",
             ms(r["pre_ms"]),
+            ms(r["pre_cpu_ms"]),
             ms(r["reference_pre_ms"]),
             f"{r['reference_pre_ms'] / r['pre_ms']:.1f}x",
         ),
         (
             f"post: {r['prompts']} prompts x {r['kept_per_prompt']} kept of {r['queries']}",
             ms(r["post_ms"]),
+            ms(r["post_cpu_ms"]),
             ms(r["reference_post_ms"]),
             f"{r['reference_post_ms'] / r['post_ms']:.1f}x" if r["post_ms"] > 0 else "n/a",
         ),
         (
             "pre + post",
             ms(r["total_ms"]),
+            ms(r["total_cpu_ms"]),
             ms(r["reference_total_ms"]),
             f"{r['speedup_vs_reference']:.1f}x",
         ),
     ]
     verdict = "meets" if r["meets_target"] else "MISSES"
+    verdict_cpu = "meets" if r["meets_target_cpu"] else "misses"
     lines = [
         f"sam3-onnx pre/post-processing: {r['frame']} frame, {r['prompts']} prompts, "
         f"{r['queries']} queries of {r['mask_side']}x{r['mask_side']}, encoder input "
         f"{r['image_side']}x{r['image_side']}, {r['threads']} thread(s); model time excluded",
         "",
-        table(rows, header=("stage", "ours ms", "reference ms", "ratio")),
+        table(rows, header=("stage", "ours ms", "ours cpu ms", "reference ms", "ratio")),
         "",
-        f"pre + post {r['total_ms']:.3f} ms {verdict} the target of {r['target_ms']:.0f} ms",
+        f"pre + post {r['total_ms']:.3f} ms wall {verdict} the target of "
+        f"{r['target_ms']:.0f} ms ({r['total_cpu_ms']:.3f} ms of CPU {verdict_cpu} it)",
         f"inside Sam3OnnxSegmenter on tiny SAM3-format graphs: pre {r['backend_pre_ms']:.3f} ms"
-        f" + post {r['backend_post_ms']:.3f} ms = {r['backend_total_ms']:.3f} ms"
+        f" + post {r['backend_post_ms']:.3f} ms = {r['backend_total_ms']:.3f} ms wall,"
+        f" {r['backend_total_cpu_ms']:.3f} ms CPU"
         f" (tiny models {r['backend_tiny_model_ms']:.3f} ms, not SAM3's speed)",
         f"agreement: masks {r['mask_pixels_differing']} pixels differ, confidence "
         f"{'equal' if r['confidence_agrees'] else 'DIFFERS'}, pre-processing within "

@@ -95,12 +95,16 @@ class FrictionPipeline:
         return True
 
     async def run(self) -> None:
-        """Improved mode: every frame, the cached prompts; the VLM only when due."""
+        """Improved mode: every frame, the cached prompts; the VLM only when due.
+
+        The scheduler sees every frame this pipeline takes, after its
+        segmentation, so "unexplained ground" is judged on that frame.
+        """
         while True:
             frame = await self.camera.next_frame()
             prompts = self.rt.cache.prompts(self.rt.clock())
             if not prompts:
                 self.rt.stats["frames_skipped"] += 1
-                self.vlm.maybe_ask(frame)
-                continue
-            await self.segment_and_fuse(frame, prompts)
+            else:
+                await self.segment_and_fuse(frame, prompts)
+            self.vlm.maybe_ask(frame)

@@ -181,7 +181,6 @@ class Orchestrator:
         else:
             for n in range(self.cfg.segmenter.max_in_flight):
                 spawn(friction.run(), f"friction-{n}")
-            spawn(vlm.run(camera), "vlm-scheduler")
         self._stop = stop
         try:
             await stop.wait()

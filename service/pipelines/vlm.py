@@ -9,7 +9,6 @@ published on ``perception/materials``); segmentation reads the cache.
 
 from __future__ import annotations
 
-import asyncio
 import logging
 
 import numpy as np
@@ -17,7 +16,7 @@ import numpy.typing as npt
 
 from schemas.codec import encode
 from schemas.messages import MaterialEstimate, MaterialInfo
-from service.pipelines.camera import CameraFrame, CameraPairing
+from service.pipelines.camera import CameraFrame
 from service.pipelines.context import Runtime
 from workers.perception.errors import PerceptionError
 from workers.perception.protocols import MaterialRecognizer
@@ -126,12 +125,3 @@ class VlmScheduler:
         )
         self._pub.put(encode(msg))
         return ids
-
-    async def run(self, camera: CameraPairing) -> None:
-        """Looks at each new frame and decides whether the VLM should see it."""
-        seen = 0
-        while True:
-            await asyncio.sleep(0.05)
-            if camera.latest is not None and camera.latest_seq != seen:
-                seen = camera.latest_seq
-                self.maybe_ask(camera.latest)

@@ -160,6 +160,10 @@ class VLMSection(_Section):
         "OPENAI_API_KEY",
         description="environment variable holding the key; unset variable = no key sent",
     )
+    api_key_file: str | None = Field(
+        None,
+        description="file holding the key (e.g. a mounted secret); wins over api_key_env",
+    )
     allow_insecure_key: bool = Field(
         False,
         description="allow sending the key over plain http to a host other than loopback",

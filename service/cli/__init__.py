@@ -80,6 +80,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     level = logging.WARNING - 10 * min(args.verbose, 2)
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    from workers.secrets import RedactingFilter
+
+    for handler in logging.getLogger().handlers:
+        # API keys never reach a log line, whoever logged them.
+        handler.addFilter(RedactingFilter())
     if not getattr(args, "func", None):
         parser.print_help()
         return EXIT_USAGE

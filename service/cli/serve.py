@@ -15,6 +15,7 @@ import logging
 import signal
 import sys
 import time
+from pathlib import Path
 from typing import Any
 
 from service.config import ConfigError, ServiceConfig, load_config
@@ -97,11 +98,26 @@ def bus_config(cfg: ServiceConfig) -> Any:
     )
 
 
+def read_api_key_file(path: str) -> str:
+    """The key in ``path`` (surrounding whitespace stripped); ValueError naming the file,
+    never its content, when it cannot be read or is empty."""
+    try:
+        key = Path(path).read_text(encoding="utf-8").strip()
+    except (OSError, UnicodeDecodeError) as exc:
+        msg = f"vlm.api_key_file {path!r} cannot be read: {getattr(exc, 'strerror', None) or exc}"
+        raise ValueError(msg) from None
+    if not key:
+        msg = f"vlm.api_key_file {path!r} is empty"
+        raise ValueError(msg)
+    return key
+
+
 def vlm_client(cfg: ServiceConfig) -> Any:
     """The OpenAI-compatible VLM client as configured (``[vlm]``).
 
-    The key comes only from the variable ``vlm.api_key_env`` names (unset: no
-    key, never ``OPENAI_API_KEY`` instead); a key over plain http to a
+    The key comes only from ``vlm.api_key_file`` or else the variable
+    ``vlm.api_key_env`` names (unset: no key, never ``OPENAI_API_KEY``
+    instead); it is redacted from every log line; a key over plain http to a
     non-loopback host raises ``ValueError`` unless ``vlm.allow_insecure_key``.
     The timeout adapts to the endpoint's latency within
     ``[vlm.timeout_min_s, vlm.timeout_max_s]``.
@@ -112,6 +128,7 @@ def vlm_client(cfg: ServiceConfig) -> Any:
     return OpenAIVLM(
         base_url=v.base_url,
         model=v.model,
+        api_key=read_api_key_file(v.api_key_file) if v.api_key_file else None,
         api_key_env=v.api_key_env,
         allow_insecure_key=v.allow_insecure_key,
         timeout_s=v.timeout_s,

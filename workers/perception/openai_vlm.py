@@ -62,6 +62,7 @@ from workers.perception.errors import (
     VLMTimeout,
 )
 from workers.perception.protocols import MaterialAnswer, MaterialGuess, check_rgb
+from workers.secrets import redact, register_secret
 
 __all__ = [
     "DEFAULT_BASE_URL",
@@ -290,14 +291,16 @@ def backoff_delay(attempt: int, *, base_s: float, cap_s: float, jitter: float) -
 
 def _error_info(resp: httpx.Response) -> tuple[str | None, str]:
     """``(code, message)`` of an OpenAI-style error body, tolerating anything else."""
+    # Servers echo the key they were sent ("Incorrect API key provided: sk-..."):
+    # what they say is redacted before it becomes an error message.
     try:
         err = resp.json().get("error")
     except (json.JSONDecodeError, UnicodeDecodeError, AttributeError):
-        return None, resp.text[:200]
+        return None, redact(resp.text[:200])
     if not isinstance(err, dict):
-        return None, resp.text[:200]
+        return None, redact(resp.text[:200])
     code = err.get("code") or err.get("type")
-    return (str(code) if code is not None else None), str(err.get("message", ""))
+    return (str(code) if code is not None else None), redact(str(err.get("message", "")))
 
 
 class OpenAIVLM:
@@ -420,6 +423,7 @@ class OpenAIVLM:
             raise InsecureKeyError(msg)
         headers = {"User-Agent": "travmap/0.1"}
         if key:
+            register_secret(key)
             headers["Authorization"] = f"Bearer {key}"
         self._client = httpx.AsyncClient(
             base_url=self.base_url + "/",
@@ -617,11 +621,11 @@ class OpenAIVLM:
         try:
             data = resp.json()
         except (json.JSONDecodeError, UnicodeDecodeError):
-            msg = f"response body is not JSON: {resp.text[:120]!r}"
+            msg = f"response body is not JSON: {redact(resp.text[:120])!r}"
             raise VLMResponseError(msg, status=resp.status_code) from None
         choices = data.get("choices") if isinstance(data, dict) else None
         if not isinstance(choices, list) or not choices or not isinstance(choices[0], dict):
-            msg = f"response has no choices: {resp.text[:120]!r}"
+            msg = f"response has no choices: {redact(resp.text[:120])!r}"
             raise VLMResponseError(msg, status=resp.status_code)
         choice = choices[0]
         message = choice.get("message")

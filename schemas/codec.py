@@ -1,6 +1,7 @@
 """Pure encode/decode of travmap messages: msgpack envelopes with raw numpy payloads.
 
-Wire format (version 1 of every schema)::
+Wire format (version 1 of every schema; ``SegmentationRequest`` is at v2, which
+adds ``jpeg`` / ``jpeg_size`` beside the nested raw ``image``, either nil)::
 
     {"schema": "travmap/<Name>", "v": 1, <field>: <value>, ...}   # a msgpack map
 
@@ -58,6 +59,8 @@ from schemas.messages import (
     MaterialInfo,
     Message,
     PointCloud,
+    RecognizeRequest,
+    RecognizeResult,
     SegmentationRequest,
     SegmentationResult,
     Transform,
@@ -159,6 +162,10 @@ def _array(a: npt.NDArray[np.generic]) -> dict[str, Any]:
     }
 
 
+def _material_list(materials: tuple[MaterialInfo, ...]) -> list[dict[str, Any]]:
+    return [{"name": m.name, "mu": m.mu, "confidence": m.confidence} for m in materials]
+
+
 def _packed_masks(masks: npt.NDArray[np.bool_]) -> dict[str, Any]:
     return {"shape": list(masks.shape), "bits": np.packbits(masks, axis=None).tobytes()}
 
@@ -219,16 +226,31 @@ def _fields_of(msg: Message) -> dict[str, Any]:
                 "stamp_ns": msg.stamp_ns,
                 "source": msg.source,
                 "latency_s": msg.latency_s,
-                "materials": [
-                    {"name": m.name, "mu": m.mu, "confidence": m.confidence} for m in msg.materials
-                ],
+                "materials": _material_list(msg.materials),
             }
         case SegmentationRequest():
             return {
                 "request_id": msg.request_id,
                 "stamp_ns": msg.stamp_ns,
                 "prompts": list(msg.prompts),
-                "image": _envelope(msg.image),
+                "image": None if msg.image is None else _envelope(msg.image),
+                "jpeg": msg.jpeg,
+                "jpeg_size": None if msg.jpeg_size is None else list(msg.jpeg_size),
+            }
+        case RecognizeRequest():
+            return {
+                "request_id": msg.request_id,
+                "stamp_ns": msg.stamp_ns,
+                "jpeg": msg.jpeg,
+                "hints": _material_list(msg.hints),
+            }
+        case RecognizeResult():
+            return {
+                "request_id": msg.request_id,
+                "stamp_ns": msg.stamp_ns,
+                "model": msg.model,
+                "latency_s": msg.latency_s,
+                "materials": _material_list(msg.materials),
             }
         case SegmentationResult():
             return {
@@ -311,7 +333,7 @@ def _message(obj: object, expect: type[Message] | None, *, where: str) -> Messag
             f"(up to v{cls.VERSION}); upgrade travmap on the receiving side"
         )
         raise UnsupportedVersionError(msg)
-    reader = _Reader(f"{schema} v{version}", obj)
+    reader = _Reader(f"{schema} v{version}", obj, version)
     try:
         decoded: Message = _DECODERS[cls](reader)
     except (TypeError, ValueError, OverflowError) as exc:  # OverflowError: int(inf) in GridSpec
@@ -326,9 +348,10 @@ def _message(obj: object, expect: type[Message] | None, *, where: str) -> Messag
 class _Reader:
     """Field access on one decoded envelope, raising MalformedMessageError that names the field."""
 
-    def __init__(self, where: str, obj: dict[str, Any]) -> None:
+    def __init__(self, where: str, obj: dict[str, Any], version: int = 1) -> None:
         self.where = where
         self.obj = obj
+        self.version = version
 
     def __getitem__(self, name: str) -> Any:
         try:
@@ -409,11 +432,11 @@ def _unpack_array(where: str, obj: object) -> npt.NDArray[Any]:
     return np.frombuffer(data, dtype=dtype).reshape(shape)
 
 
-def _materials(r: _Reader) -> tuple[MaterialInfo, ...]:
+def _materials(r: _Reader, field: str = "materials") -> tuple[MaterialInfo, ...]:
     out = []
-    for k, m in enumerate(r.seq("materials")):
+    for k, m in enumerate(r.seq(field)):
         if not isinstance(m, dict) or "name" not in m or "mu" not in m:
-            msg = f"{r.where}: materials[{k}] must be a map with 'name' and 'mu'"
+            msg = f"{r.where}: {field}[{k}] must be a map with 'name' and 'mu'"
             raise MalformedMessageError(msg)
         out.append(MaterialInfo(name=m["name"], mu=m["mu"], confidence=m.get("confidence")))
     return tuple(out)
@@ -423,6 +446,32 @@ def _image(r: _Reader) -> Image:
     image = _message(r["image"], Image, where=f"{r.where}: field 'image'")
     assert isinstance(image, Image)  # _message checked the schema
     return image
+
+
+def _segmentation_request(r: _Reader) -> SegmentationRequest:
+    # v1: the raw frame only. v2: the raw frame or a JPEG (the other one nil).
+    v2 = r.version >= 2
+    image = _image(r) if not v2 or r["image"] is not None else None
+    jpeg: bytes | None = None
+    size: tuple[int, int] | None = None
+    if v2 and r["jpeg"] is not None:
+        jpeg = r["jpeg"]
+        if not isinstance(jpeg, bytes):
+            msg = f"{r.where}: field 'jpeg' must be bin or nil, got {type(jpeg).__name__}"
+            raise MalformedMessageError(msg)
+        s = r["jpeg_size"]
+        if not isinstance(s, list) or len(s) != 2:
+            msg = f"{r.where}: field 'jpeg_size' must be [height, width], got {s!r}"
+            raise MalformedMessageError(msg)
+        size = (s[0], s[1])
+    return SegmentationRequest(
+        request_id=r["request_id"],
+        stamp_ns=r["stamp_ns"],
+        prompts=r.seq("prompts"),  # type: ignore[arg-type]  # list -> tuple in __post_init__
+        image=image,
+        jpeg=jpeg,
+        jpeg_size=size,
+    )
 
 
 def _grid_spec(r: _Reader) -> GridSpec:
@@ -440,7 +489,8 @@ def _window(r: _Reader) -> tuple[int, int, int, int] | None:
 
 
 # One decoder per schema. Each takes the envelope of any supported version
-# (today only v1) and builds the message; the constructor validates it.
+# (v1 everywhere; SegmentationRequest v1 and v2) and builds the message; the
+# constructor validates it.
 _DECODERS: Final[dict[type[Message], Callable[[_Reader], Any]]] = {
     PointCloud: lambda r: PointCloud(
         stamp_ns=r["stamp_ns"], frame=r["frame"], xyz=r.array("xyz"), fields=r.arrays("fields")
@@ -485,11 +535,19 @@ _DECODERS: Final[dict[type[Message], Callable[[_Reader], Any]]] = {
         latency_s=r["latency_s"],
         materials=_materials(r),
     ),
-    SegmentationRequest: lambda r: SegmentationRequest(
+    SegmentationRequest: _segmentation_request,
+    RecognizeRequest: lambda r: RecognizeRequest(
         request_id=r["request_id"],
         stamp_ns=r["stamp_ns"],
-        prompts=r.seq("prompts"),  # type: ignore[arg-type]  # list -> tuple in __post_init__
-        image=_image(r),
+        jpeg=r["jpeg"],
+        hints=_materials(r, "hints"),
+    ),
+    RecognizeResult: lambda r: RecognizeResult(
+        request_id=r["request_id"],
+        stamp_ns=r["stamp_ns"],
+        model=r["model"],
+        latency_s=r["latency_s"],
+        materials=_materials(r, "materials"),
     ),
     SegmentationResult: lambda r: SegmentationResult(
         request_id=r["request_id"],

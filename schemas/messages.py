@@ -44,6 +44,8 @@ __all__ = [
     "MaterialInfo",
     "Message",
     "PointCloud",
+    "RecognizeRequest",
+    "RecognizeResult",
     "SegmentationRequest",
     "SegmentationResult",
     "Transform",
@@ -567,27 +569,70 @@ class MaterialEstimate:
 
 @dataclass(frozen=True, kw_only=True, slots=True, eq=False)
 class SegmentationRequest:
-    """Ask a segmentation worker for one mask per prompt on ``image``."""
+    """Ask a segmentation worker for one mask per prompt on one camera frame.
+
+    The frame travels either raw (``image``, an rgb8/bgr8 :class:`Image`; for
+    loopback) or compressed (``jpeg``, the JPEG bytes of an RGB frame of
+    ``jpeg_size`` = (height, width) pixels; for an uplink, ~20x smaller at
+    quality 90). Exactly one of the two is set.
+
+    Wire versions: v1 carried ``image`` only; v2 (this build) adds ``jpeg`` and
+    ``jpeg_size``, and v1 envelopes are still read.
+    """
 
     SCHEMA: ClassVar[str] = "travmap/SegmentationRequest"
-    VERSION: ClassVar[int] = 1
+    VERSION: ClassVar[int] = 2
 
     request_id: str
     stamp_ns: int
-    image: Image
     prompts: tuple[str, ...]
+    image: Image | None = None
+    jpeg: bytes | None = None
+    jpeg_size: tuple[int, int] | None = None
 
     def __post_init__(self) -> None:
         _str("SegmentationRequest.request_id", self.request_id)
         _freeze(self, "stamp_ns", _int("SegmentationRequest.stamp_ns", self.stamp_ns))
-        if not isinstance(self.image, Image):
-            msg = f"SegmentationRequest.image: expected an Image, got {type(self.image).__name__}"
-            raise TypeError(msg)
+        if (self.image is None) == (self.jpeg is None):
+            msg = "SegmentationRequest: exactly one of image (raw) and jpeg must be set"
+            raise ValueError(msg)
+        if self.image is not None:
+            if not isinstance(self.image, Image):
+                msg = (
+                    f"SegmentationRequest.image: expected an Image, got {type(self.image).__name__}"
+                )
+                raise TypeError(msg)
+            if self.image.encoding == "mono8":
+                msg = "SegmentationRequest.image: must be a colour image (rgb8 or bgr8), got mono8"
+                raise ValueError(msg)
+            if self.jpeg_size is not None:
+                msg = "SegmentationRequest.jpeg_size: only with jpeg"
+                raise ValueError(msg)
+        else:
+            if not isinstance(self.jpeg, bytes | bytearray) or not self.jpeg:
+                msg = "SegmentationRequest.jpeg: expected non-empty JPEG bytes"
+                raise TypeError(msg)
+            size = self.jpeg_size
+            if not isinstance(size, tuple | list) or len(size) != 2:
+                msg = f"SegmentationRequest.jpeg_size: expected (height, width), got {size!r}"
+                raise ValueError(msg)
+            h = _int("SegmentationRequest.jpeg_size[0]", size[0], lo=1)
+            w = _int("SegmentationRequest.jpeg_size[1]", size[1], lo=1)
+            _freeze(self, "jpeg", bytes(self.jpeg))
+            _freeze(self, "jpeg_size", (h, w))
         prompts = _str_tuple("SegmentationRequest.prompts", self.prompts)
         if not prompts:
             msg = "SegmentationRequest.prompts: at least one prompt is needed"
             raise ValueError(msg)
         _freeze(self, "prompts", prompts)
+
+    @property
+    def frame_size(self) -> tuple[int, int]:
+        """(height, width) of the frame in pixels, whichever way it travels."""
+        if self.image is not None:
+            return (self.image.height, self.image.width)
+        assert self.jpeg_size is not None  # checked at construction
+        return self.jpeg_size
 
 
 @dataclass(frozen=True, kw_only=True, slots=True, eq=False)
@@ -618,6 +663,66 @@ class SegmentationResult:
         _array("SegmentationResult.confidences", self.confidences, (_F32,), (k,))
         lat = _float("SegmentationResult.latency_s", self.latency_s, lo=0.0)
         _freeze(self, "latency_s", lat)
+
+
+@dataclass(frozen=True, kw_only=True, slots=True)
+class RecognizeRequest:
+    """Ask a recognize worker (a VLM behind the bus) for the ground materials of a frame.
+
+    jpeg: the JPEG bytes of an RGB frame (the VLM takes JPEG anyway).
+    hints: materials already known (name and mu), for the paper's continuity.
+    """
+
+    SCHEMA: ClassVar[str] = "travmap/RecognizeRequest"
+    VERSION: ClassVar[int] = 1
+
+    request_id: str
+    stamp_ns: int
+    jpeg: bytes
+    hints: tuple[MaterialInfo, ...] = ()
+
+    def __post_init__(self) -> None:
+        _str("RecognizeRequest.request_id", self.request_id)
+        _freeze(self, "stamp_ns", _int("RecognizeRequest.stamp_ns", self.stamp_ns))
+        if not isinstance(self.jpeg, bytes | bytearray) or not self.jpeg:
+            msg = "RecognizeRequest.jpeg: expected non-empty JPEG bytes"
+            raise TypeError(msg)
+        _freeze(self, "jpeg", bytes(self.jpeg))
+        if not isinstance(self.hints, tuple | list) or not all(
+            isinstance(m, MaterialInfo) for m in self.hints
+        ):
+            msg = "RecognizeRequest.hints: expected a tuple of MaterialInfo"
+            raise TypeError(msg)
+        _freeze(self, "hints", tuple(self.hints))
+
+
+@dataclass(frozen=True, kw_only=True, slots=True)
+class RecognizeResult:
+    """A recognize worker's answer to the request ``request_id``.
+
+    model: the model that answered. latency_s: the worker's time on it, seconds.
+    """
+
+    SCHEMA: ClassVar[str] = "travmap/RecognizeResult"
+    VERSION: ClassVar[int] = 1
+
+    request_id: str
+    stamp_ns: int
+    materials: tuple[MaterialInfo, ...]
+    model: str
+    latency_s: float
+
+    def __post_init__(self) -> None:
+        _str("RecognizeResult.request_id", self.request_id)
+        _freeze(self, "stamp_ns", _int("RecognizeResult.stamp_ns", self.stamp_ns))
+        if not isinstance(self.materials, tuple | list) or not all(
+            isinstance(m, MaterialInfo) for m in self.materials
+        ):
+            msg = "RecognizeResult.materials: expected a tuple of MaterialInfo"
+            raise TypeError(msg)
+        _freeze(self, "materials", tuple(self.materials))
+        _str("RecognizeResult.model", self.model)
+        _freeze(self, "latency_s", _float("RecognizeResult.latency_s", self.latency_s, lo=0.0))
 
 
 # --- service ----------------------------------------------------------------------
@@ -707,6 +812,8 @@ Message = (
     | MaterialEstimate
     | SegmentationRequest
     | SegmentationResult
+    | RecognizeRequest
+    | RecognizeResult
     | Health
     | CellQuery
     | CellExplanationMsg
@@ -726,4 +833,6 @@ MESSAGE_TYPES: Final[tuple[type[Message], ...]] = (
     Health,
     CellQuery,
     CellExplanationMsg,
+    RecognizeRequest,
+    RecognizeResult,
 )

@@ -29,6 +29,8 @@ from schemas import (
     MaterialInfo,
     Message,
     PointCloud,
+    RecognizeRequest,
+    RecognizeResult,
     SchemaError,
     SegmentationRequest,
     SegmentationResult,
@@ -150,6 +152,18 @@ def one_of_each() -> list[Message]:
         SegmentationRequest(
             request_id="req-1", stamp_ns=9, image=_image(), prompts=("grass", "road")
         ),
+        SegmentationRequest(
+            request_id="req-2", stamp_ns=9, jpeg=b"\xff\xd8jpeg", jpeg_size=(480, 848),
+            prompts=("grass",),
+        ),  # fmt: skip
+        RecognizeRequest(
+            request_id="rec-1", stamp_ns=11, jpeg=b"\xff\xd8jpeg",
+            hints=(MaterialInfo(name="grass", mu=0.35),),
+        ),  # fmt: skip
+        RecognizeResult(
+            request_id="rec-1", stamp_ns=11, model="gpt-4.1-mini", latency_s=3.2,
+            materials=(MaterialInfo(name="grass", mu=0.35, confidence=0.9),),
+        ),  # fmt: skip
         SegmentationResult(
             request_id="req-1",
             stamp_ns=9,
@@ -188,7 +202,46 @@ def test_every_message_round_trips(msg: Message) -> None:
 def test_one_of_each_covers_every_schema() -> None:
     assert {type(m) for m in EXAMPLES} == set(MESSAGE_TYPES)
     assert len({cls.SCHEMA for cls in MESSAGE_TYPES}) == len(MESSAGE_TYPES)
-    assert all(cls.SCHEMA.startswith("travmap/") and cls.VERSION == 1 for cls in MESSAGE_TYPES)
+    assert all(cls.SCHEMA.startswith("travmap/") for cls in MESSAGE_TYPES)
+    # Bumped on purpose: SegmentationRequest v2 adds the JPEG frame.
+    assert {cls: cls.VERSION for cls in MESSAGE_TYPES if cls.VERSION != 1} == {
+        SegmentationRequest: 2
+    }
+
+
+def test_segmentation_request_v1_is_still_read() -> None:
+    """A v1 envelope (written by a build before the JPEG frame) decodes as a raw request."""
+    img = _image()
+    v1 = msgpack.packb(
+        {
+            "schema": "travmap/SegmentationRequest", "v": 1, "request_id": "old",
+            "stamp_ns": 5, "prompts": ["grass"],
+            "image": msgpack.unpackb(encode(img)),
+        }
+    )  # fmt: skip
+    req = decode(v1, SegmentationRequest)
+    assert req.jpeg is None
+    assert req.image is not None
+    assert_same(img, req.image)
+    assert req.frame_size == (img.height, img.width)
+    # v2 with a JPEG but no size is malformed, naming the field.
+    bad = _repack(EXAMPLES[[type(m) for m in EXAMPLES].index(SegmentationRequest) + 1])
+    obj = msgpack.unpackb(bad)
+    obj["jpeg_size"] = None
+    with pytest.raises(MalformedMessageError, match="jpeg_size"):
+        decode(msgpack.packb(obj))
+
+
+def test_segmentation_request_needs_exactly_one_frame() -> None:
+    with pytest.raises(ValueError, match="exactly one of image"):
+        SegmentationRequest(request_id="r", stamp_ns=0, prompts=("a",))
+    with pytest.raises(ValueError, match="exactly one of image"):
+        SegmentationRequest(
+            request_id="r", stamp_ns=0, prompts=("a",), image=_image(), jpeg=b"x",
+            jpeg_size=(1, 1),
+        )  # fmt: skip
+    with pytest.raises(ValueError, match="jpeg_size"):
+        SegmentationRequest(request_id="r", stamp_ns=0, prompts=("a",), jpeg=b"x", jpeg_size=(0, 4))
 
 
 wire_dtypes = st.sampled_from(sorted(WIRE_DTYPES, key=str))
@@ -354,8 +407,11 @@ def _repack(msg: Message, **changes: Any) -> bytes:
 
 @pytest.mark.parametrize("msg", EXAMPLES, ids=lambda m: type(m).__name__)
 def test_a_newer_version_is_rejected_clearly(msg: Message) -> None:
-    with pytest.raises(UnsupportedVersionError, match=rf"{msg.SCHEMA} v2 is newer .*\(up to v1\)"):
-        decode(_repack(msg, v=2))
+    v = msg.VERSION
+    with pytest.raises(
+        UnsupportedVersionError, match=rf"{msg.SCHEMA} v{v + 1} is newer .*\(up to v{v}\)"
+    ):
+        decode(_repack(msg, v=v + 1))
 
 
 def test_a_newer_nested_message_is_rejected_too() -> None:

@@ -16,11 +16,21 @@ Every key starts with ``root`` = ``<prefix>/<robot>`` (default ``travmap/robot``
 | map/confidence            | map_confidence       | GridMap                      | pub/sub BLOCK |
 | map/explain               | map_explain          | CellQuery -> CellExplanation | queryable     |
 | perception/segment        | perception_segment   | SegmentationRequest/Result   | queryable     |
+| perception/segment/<name> | segment_worker(name) | SegmentationRequest/Result   | queryable     |
+| perception/recognize/<name> | recognize_worker(name) | RecognizeRequest/Result  | queryable     |
+| perception/load/<name>    | worker_load(name)    | Health (in_flight, capacity) | pub/sub       |
+| perception/load/*         | worker_loads         | (every worker)               | subscribe     |
 | perception/materials      | perception_materials | MaterialEstimate             | pub/sub       |
 | health/<node>             | health(node)         | Health                       | pub/sub       |
 | health/*                  | health_all           | (every node)                 | subscribe     |
-| perception/workers/<name> | worker(name)         | (none)                       | liveliness    |
-| perception/workers/*      | workers              | (every worker)               | liveliness    |
+| perception/workers/<name>/<role>/<backend>/<capacity> | worker_token(...) | (none) | liveliness |
+| perception/workers/**     | workers              | (every worker)               | liveliness    |
+
+A worker's liveliness token carries what the pool client needs in its key
+(Zenoh tokens have no payload): ``<role>`` is ``segment`` or ``recognize``,
+``<backend>`` e.g. ``sam3-onnx``, ``<capacity>`` its max requests in flight.
+:func:`parse_worker_token` reads it back. ``worker(name)`` is the prefix of
+worker ``name``'s token.
 
 Names (robot, node, worker) are single key chunks: non-empty, without ``/``
 or the characters Zenoh gives a meaning (``*``, ``$``, ``#``, ``?``), and not
@@ -32,9 +42,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Final
 
-__all__ = ["Keys", "validate_chunk"]
+__all__ = ["WORKER_ROLES", "Keys", "WorkerToken", "parse_worker_token", "validate_chunk"]
 
 _FORBIDDEN: Final = frozenset("/*$#?")
+WORKER_ROLES: Final = ("segment", "recognize")
 
 
 def validate_chunk(what: str, name: str) -> str:
@@ -139,13 +150,40 @@ class Keys:
         return f"{self.root}/perception/materials"
 
     def worker(self, name: str) -> str:
-        """Liveliness token of segmentation worker ``name``."""
+        """Prefix of the liveliness token of perception worker ``name``."""
         return f"{self.root}/perception/workers/{validate_chunk('worker name', name)}"
+
+    def worker_token(self, name: str, role: str, backend: str, capacity: int) -> str:
+        """The liveliness token of a worker: its name, role, backend and capacity in the key."""
+        if role not in WORKER_ROLES:
+            msg = f"worker role must be one of {list(WORKER_ROLES)}, got {role!r}"
+            raise ValueError(msg)
+        if isinstance(capacity, bool) or not isinstance(capacity, int) or capacity < 1:
+            msg = f"worker capacity must be an int >= 1, got {capacity!r}"
+            raise ValueError(msg)
+        return f"{self.worker(name)}/{role}/{validate_chunk('worker backend', backend)}/{capacity}"
 
     @property
     def workers(self) -> str:
         """Key expression matching every worker's liveliness token."""
-        return f"{self.root}/perception/workers/*"
+        return f"{self.root}/perception/workers/**"
+
+    def segment_worker(self, name: str) -> str:
+        """Queryable of segmentation worker ``name`` (the pool client picks the worker)."""
+        return f"{self.root}/perception/segment/{validate_chunk('worker name', name)}"
+
+    def recognize_worker(self, name: str) -> str:
+        """Queryable of recognize (VLM) worker ``name``."""
+        return f"{self.root}/perception/recognize/{validate_chunk('worker name', name)}"
+
+    def worker_load(self, name: str) -> str:
+        """Where worker ``name`` publishes its load (a Health: in_flight, capacity)."""
+        return f"{self.root}/perception/load/{validate_chunk('worker name', name)}"
+
+    @property
+    def worker_loads(self) -> str:
+        """Key expression matching every worker's load."""
+        return f"{self.root}/perception/load/*"
 
     # health
     def health(self, node: str) -> str:
@@ -174,3 +212,27 @@ class Keys:
             "perception_materials",
         )
         return {n: getattr(self, n) for n in names}
+
+
+@dataclass(frozen=True, kw_only=True, slots=True)
+class WorkerToken:
+    """What a worker's liveliness token says about it."""
+
+    name: str
+    role: str
+    backend: str
+    capacity: int
+
+
+def parse_worker_token(keys: Keys, key: str) -> WorkerToken | None:
+    """The worker a token key describes, or None if ``key`` is not a well-formed token."""
+    prefix = f"{keys.root}/perception/workers/"
+    if not key.startswith(prefix):
+        return None
+    parts = key[len(prefix) :].split("/")
+    if len(parts) != 4 or parts[1] not in WORKER_ROLES or not parts[3].isdigit():
+        return None
+    name, role, backend, cap = parts
+    if int(cap) < 1:
+        return None
+    return WorkerToken(name=name, role=role, backend=backend, capacity=int(cap))

@@ -31,7 +31,8 @@ from schemas.codec import encode, publish_time
 from schemas.messages import CameraInfo, DepthImage, Health, Image, PointCloud, Transform
 from service.bus import Bus, BusConfig
 from service.keys import Keys
-from service.perception_pool import SegmentationWorker
+from service.perception.backends import serve_sim_labels
+from service.perception.worker import SegmentWorker
 from workers.sim.frames import FrameRegistry, MaterialTable
 from workers.sim.scene import Scene, load_scene
 from workers.sim.segmenter import SimSegmenter, registry_label_source
@@ -72,11 +73,14 @@ async def run_sim_node(
     ready: asyncio.Event | None = None,
     camera: CameraConfig | None = None,
     lidar: LidarConfig | None = None,
+    segmenter: bool = True,
 ) -> dict[str, int]:
     """Play the scene once; returns counts of what was published.
 
     ``camera``/``lidar`` override the sensors (defaults: D455-like 848x480,
-    OS1-128-like 128x1024); tests use small ones.
+    OS1-128-like 128x1024); tests use small ones. ``segmenter=False`` leaves
+    segmentation to worker processes (``travmap worker segment --backend sim``),
+    which ask this node for each frame's labels on ``sim/labels``.
     """
     keys = Keys(robot=robot)
     sim = Simulator(scene, seed=seed, camera=camera, lidar=lidar)
@@ -92,10 +96,12 @@ async def run_sim_node(
     ) as vlm:
         log.info("VLM simulator at %s", vlm.url)
         async with Bus.open(bus_cfg) as bus:
-            seg = SimSegmenter(
-                registry_label_source(registry), table, latency_s=seg_latency_s, seed=seed
-            )
-            SegmentationWorker(bus, keys, seg, name="sim-segmenter").start()
+            serve_sim_labels(bus, keys, registry)
+            if segmenter:
+                seg = SimSegmenter(
+                    registry_label_source(registry), table, latency_s=seg_latency_s, seed=seed
+                )
+                SegmentWorker(bus, keys, seg, name="sim-segmenter", max_in_flight=4).start()
             pub = {
                 "tf": bus.publisher(keys.tf, congestion="block"),
                 "tf_static": bus.publisher(keys.tf_static, congestion="block"),
@@ -229,6 +235,11 @@ def main(argv: list[str] | None = None) -> int:
         help="LOW,HIGH s (paper: 3,6)",
     )
     p.add_argument("--seg-latency", type=float, default=0.15, help="segmentation latency, s")
+    p.add_argument(
+        "--no-segmenter",
+        action="store_true",
+        help="serve no segmentation worker here (worker processes do; labels on sim/labels)",
+    )
     p.add_argument("--start-delay", type=float, default=0.5, help="wait before the first frame, s")
     p.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT")
     p.add_argument("--zenoh-listen", action="append", default=[], metavar="ENDPOINT")
@@ -259,6 +270,7 @@ def main(argv: list[str] | None = None) -> int:
             vlm_latency_s=args.vlm_latency,
             seg_latency_s=args.seg_latency,
             start_delay_s=args.start_delay,
+            segmenter=not args.no_segmenter,
         )
     )
     log.info("sim node done: %s", counts)

@@ -153,17 +153,25 @@ def one_of_each() -> list[Message]:
             request_id="req-1", stamp_ns=9, image=_image(), prompts=("grass", "road")
         ),
         SegmentationRequest(
-            request_id="req-2", stamp_ns=9, jpeg=b"\xff\xd8jpeg", jpeg_size=(480, 848),
+            request_id="req-2",
+            stamp_ns=9,
+            jpeg=b"\xff\xd8jpeg",
+            jpeg_size=(480, 848),
             prompts=("grass",),
-        ),  # fmt: skip
+        ),
         RecognizeRequest(
-            request_id="rec-1", stamp_ns=11, jpeg=b"\xff\xd8jpeg",
+            request_id="rec-1",
+            stamp_ns=11,
+            jpeg=b"\xff\xd8jpeg",
             hints=(MaterialInfo(name="grass", mu=0.35),),
-        ),  # fmt: skip
+        ),
         RecognizeResult(
-            request_id="rec-1", stamp_ns=11, model="gpt-4.1-mini", latency_s=3.2,
+            request_id="rec-1",
+            stamp_ns=11,
+            model="gpt-4.1-mini",
+            latency_s=3.2,
             materials=(MaterialInfo(name="grass", mu=0.35, confidence=0.9),),
-        ),  # fmt: skip
+        ),
         SegmentationResult(
             request_id="req-1",
             stamp_ns=9,

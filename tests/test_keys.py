@@ -38,7 +38,8 @@ def test_docstring_table_lists_every_key() -> None:
     k = Keys()
     for attr, key in k.all_keys().items():
         assert rows.get(key.removeprefix(k.root + "/")) == attr, attr
-    assert rows["perception/workers/*"] == "workers"
+    assert rows["perception/workers/**"] == "workers"
+    assert rows["perception/load/*"] == "worker_loads"
     assert rows["health/*"] == "health_all"
 
 
@@ -76,3 +77,24 @@ def test_zenoh_accepts_every_key_and_the_wildcards_match() -> None:
     assert zenoh.KeyExpr(k.workers).includes(zenoh.KeyExpr(k.worker("w1")))
     assert zenoh.KeyExpr(k.health_all).includes(zenoh.KeyExpr(k.health("fusion")))
     assert not zenoh.KeyExpr(k.workers).includes(zenoh.KeyExpr(Keys(robot="r2").worker("w1")))
+
+
+def test_worker_tokens_carry_name_role_backend_and_capacity() -> None:
+    from service.keys import parse_worker_token
+
+    k = Keys()
+    key = k.worker_token("gpu0", "segment", "sam3-onnx", 4)
+    assert key == "travmap/robot/perception/workers/gpu0/segment/sam3-onnx/4"
+    assert zenoh.KeyExpr(k.workers).includes(zenoh.KeyExpr(key))
+    tok = parse_worker_token(k, key)
+    assert tok is not None
+    assert (tok.name, tok.role, tok.backend, tok.capacity) == ("gpu0", "segment", "sam3-onnx", 4)
+    assert parse_worker_token(k, k.worker("gpu0")) is None  # a bare name: not a pool token
+    assert parse_worker_token(Keys(robot="r2"), key) is None
+    with pytest.raises(ValueError, match="role"):
+        k.worker_token("gpu0", "paint", "sim", 1)
+    with pytest.raises(ValueError, match="capacity"):
+        k.worker_token("gpu0", "segment", "sim", 0)
+    assert k.segment_worker("gpu0") == "travmap/robot/perception/segment/gpu0"
+    # The per-worker queryable is not matched by a query on the shared key.
+    assert not zenoh.KeyExpr(k.perception_segment).intersects(zenoh.KeyExpr(k.segment_worker("a")))

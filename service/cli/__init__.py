@@ -21,6 +21,7 @@ __all__ = ["main"]
 COMMANDS: tuple[tuple[str, str], ...] = (
     ("service.cli.demo", "run the whole system on the simulated arena and score it"),
     ("service.cli.serve", "run the traversability service on a Zenoh network"),
+    ("service.cli.worker", "run one perception worker (segmentation or VLM) for the pool"),
     ("service.cli.grid", "batch geometric layers (slope, step, roughness) from a point cloud"),
     ("service.cli.sim", "the simulated arena: record sensor streams to MCAP, ground truth"),
     ("service.cli.monitor", "watch a running service: maps, health, counters (live)"),

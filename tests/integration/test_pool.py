@@ -1,0 +1,293 @@
+"""The perception pool with real worker processes on real Zenoh (loopback).
+
+Each worker is ``python -m service worker segment --backend sim`` in its own
+process; this test process serves the simulator's ``sim/labels`` (label
+images of registered frames) and runs the pool client, as the service would.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import AsyncIterator, Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from schemas.codec import decode
+from schemas.messages import Health
+from service.bus import Bus, BusConfig
+from service.keys import Keys
+from service.perception.backends import serve_sim_labels
+from service.perception.client import PerceptionHealth, PoolSegmenter
+from tests.conftest import eventually, free_tcp_port
+from workers.perception.errors import SegmenterError
+from workers.sim.frames import FrameRegistry
+
+SCENE = {
+    "name": "pool-test",
+    "resolution": 0.25,
+    "bounds": [[-1.0, -3.0], [11.0, 5.0]],
+    "ground": {"material": "concrete"},
+    "materials": {
+        "concrete": {"friction": 0.75, "color": [128, 128, 128], "aliases": ["grey concrete"]},
+        "snow": {"friction": 0.20, "color": [240, 244, 250], "aliases": ["white snow"]},
+    },
+    "ramps": [],
+    "trajectory": {"speed": 0.5, "sensor_height": 0.8, "waypoints": [[0.0, 0.0], [9.0, 0.0]]},
+}
+H, W = 48, 64
+PROMPTS = ("concrete", "snow")
+
+
+class Workers:
+    """Worker processes by name; every one is killed at the end."""
+
+    def __init__(self, endpoint: str, scene: Path, log_dir: Path) -> None:
+        self.endpoint = endpoint
+        self.scene = scene
+        self.log_dir = log_dir
+        self.procs: dict[str, subprocess.Popen[bytes]] = {}
+
+    def start(self, name: str, *extra: str, latency: float = 0.05) -> subprocess.Popen[bytes]:
+        cmd = [
+            sys.executable, "-m", "service", "worker", "segment", "--backend", "sim",
+            "--name", name, "--scene", str(self.scene), "--sim-latency", str(latency),
+            "--sim-boundary-px", "0", "--zenoh-connect", self.endpoint, *extra,
+        ]  # fmt: skip
+        log = (self.log_dir / f"{name}.log").open("wb")
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
+        self.procs[name] = proc
+        return proc
+
+    def kill(self, name: str) -> None:
+        proc = self.procs[name]
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(5)
+
+    def stop_all(self) -> None:
+        for proc in self.procs.values():
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGINT)
+        for proc in self.procs.values():
+            try:
+                proc.wait(5)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+
+    def log(self, name: str) -> str:
+        return (self.log_dir / f"{name}.log").read_text(errors="replace")
+
+
+@pytest.fixture
+def registry() -> FrameRegistry:
+    reg = FrameRegistry(maxlen=8)
+    labels = np.zeros((H, W), np.int16)
+    labels[:, W // 2 :] = 1  # concrete left, snow right
+    labels[: H // 4] = -1  # sky
+    rgb = np.zeros((H, W, 3), np.uint8)
+    rgb[labels == 0] = 128
+    rgb[labels == 1] = 240
+    reg.register(1, rgb, labels)
+    return reg
+
+
+@pytest.fixture
+async def bus() -> AsyncIterator[tuple[Bus, str]]:
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    async with Bus.open(BusConfig(listen=(ep,), shared_memory=False)) as b:
+        yield b, ep
+
+
+@pytest.fixture
+def workers(bus: tuple[Bus, str], tmp_path: Path) -> Iterator[Workers]:
+    scene = tmp_path / "scene.json"
+    scene.write_text(json.dumps(SCENE))
+    ws = Workers(bus[1], scene, tmp_path)
+    try:
+        yield ws
+    finally:
+        ws.stop_all()
+
+
+def frame(registry: FrameRegistry) -> np.ndarray:
+    rgb = np.zeros((H, W, 3), np.uint8)
+    labels = registry.labels_for(1)
+    assert labels is not None
+    rgb[labels == 0] = 128
+    rgb[labels == 1] = 240
+    return rgb
+
+
+async def _ready(client: PoolSegmenter, n: int, workers: Workers) -> None:
+    ok = await eventually(lambda: client.workers_alive >= n, timeout_s=40.0, interval_s=0.05)
+    assert ok, {name: workers.log(name) for name in workers.procs}
+
+
+@pytest.mark.timeout(120)
+async def test_three_workers_share_ninety_requests(
+    bus: tuple[Bus, str], workers: Workers, registry: FrameRegistry
+) -> None:
+    b, _ = bus
+    keys = Keys()
+    serve_sim_labels(b, keys, registry)
+    client = PoolSegmenter(b, keys, timeout_s=5.0)
+    client.start()
+    for n in range(3):
+        workers.start(f"w{n}")
+    await _ready(client, 3, workers)
+    rgb = frame(registry)
+    labels = registry.labels_for(1)
+    assert labels is not None
+
+    async def one() -> None:
+        out = await client.segment(rgb, PROMPTS, stamp_ns=1)
+        # The worker's masks are the label image (no boundary noise), through JPEG.
+        assert np.array_equal(out.masks[0], labels == 0)
+        assert np.array_equal(out.masks[1], labels == 1)
+
+    for _ in range(45):  # two in flight at a time, as the service's friction loops
+        await asyncio.gather(one(), one())
+    share = {name: n / 90 for name, n in client.requests_per_worker.items()}
+    assert sum(client.requests_per_worker.values()) == 90
+    assert set(share) == {"w0", "w1", "w2"}
+    assert min(share.values()) >= 0.20, share
+    assert client.retries == 0
+    assert client.bad_replies == 0
+    print("share per worker:", {k: round(v, 3) for k, v in sorted(share.items())})
+    await client.aclose()
+
+
+@pytest.mark.timeout(120)
+async def test_a_worker_killed_mid_request_is_retried_on_another(
+    bus: tuple[Bus, str], workers: Workers, registry: FrameRegistry
+) -> None:
+    b, _ = bus
+    keys = Keys()
+    serve_sim_labels(b, keys, registry)
+    client = PoolSegmenter(b, keys, timeout_s=5.0)
+    client.start()
+    for n in range(2):
+        workers.start(f"k{n}", latency=1.0)
+    await _ready(client, 2, workers)
+    task = asyncio.create_task(client.segment(frame(registry), PROMPTS, stamp_ns=1))
+    assert await eventually(
+        lambda: any(w.in_flight for w in client.pool.workers.values()), timeout_s=2.0
+    )
+    [victim] = [w.name for w in client.pool.workers.values() if w.in_flight]
+    t0 = time.monotonic()
+    workers.kill(victim)
+    out = await task
+    elapsed = time.monotonic() - t0
+    assert out.masks.shape == (2, H, W)
+    assert client.retries == 1
+    [survivor] = [n for n in ("k0", "k1") if n != victim]
+    assert client.requests_per_worker == {survivor: 1}
+    assert elapsed < 5.0  # within the caller's deadline: the retry took ~1 s of sim latency
+    assert await eventually(lambda: client.workers_alive == 1, timeout_s=2.0)
+    await client.aclose()
+
+
+@pytest.mark.timeout(120)
+async def test_no_worker_is_stale_and_a_returning_worker_takes_load_at_once(
+    bus: tuple[Bus, str], workers: Workers, registry: FrameRegistry
+) -> None:
+    b, _ = bus
+    keys = Keys()
+    serve_sim_labels(b, keys, registry)
+    client = PoolSegmenter(b, keys, timeout_s=1.0)
+    client.start()
+    health = PerceptionHealth(b, keys, segmenter=client, period_s=0.2)
+    health.start()
+    sub = b.subscribe(keys.health("perception"), maxsize=4)
+    workers.start("a0")
+    await _ready(client, 1, workers)
+    await client.segment(frame(registry), PROMPTS, stamp_ns=1)
+    assert not client.stale
+    workers.kill("a0")
+    assert await eventually(lambda: client.workers_alive == 0, timeout_s=3.0)
+    assert client.stale
+    with pytest.raises(SegmenterError, match="no segment worker alive"):
+        await client.segment(frame(registry), PROMPTS, stamp_ns=1)
+    assert client.no_worker == 1
+
+    async def stale_report() -> Health:
+        while True:  # reports from before the worker left say ok
+            h = decode((await sub.get()).payload, Health)
+            if h.gauges["friction_stale"] == 1.0:
+                return h
+
+    h = await asyncio.wait_for(stale_report(), 3.0)
+    assert h.status == "degraded"
+    assert h.gauges["friction_stale"] == 1.0
+    assert h.counters["seg_no_worker"] == 1
+    # A worker returns: a request already waiting for one goes to it as its token appears.
+    client.timeout_s = 30.0
+    pending = asyncio.create_task(client.segment(frame(registry), PROMPTS, stamp_ns=1))
+    workers.start("a1")
+    await _ready(client, 1, workers)
+    t_token = time.monotonic()
+    await pending
+    assert time.monotonic() - t_token < 1.0
+    assert client.requests_per_worker["a1"] == 1
+    assert not client.stale
+    assert await eventually(lambda: health.health().status == "ok", timeout_s=1.0)
+    await health.aclose()
+    await client.aclose()
+
+
+@pytest.mark.timeout(150)
+async def test_bad_replies_are_counted_logged_once_and_skipped(
+    bus: tuple[Bus, str],
+    workers: Workers,
+    registry: FrameRegistry,
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    b, _ = bus
+    keys = Keys()
+    serve_sim_labels(b, keys, registry)
+    client = PoolSegmenter(b, keys, timeout_s=5.0)
+    client.start()
+    faults = ("wrong-size", "few-masks", "confidence", "wrong-id")
+    for f in faults:
+        workers.start(f"bad-{f}", "--fault", f)
+    workers.start("good")
+    await _ready(client, 5, workers)
+    rgb = frame(registry)
+    answered = failed = 0
+    reasons: list[str] = []
+    with caplog.at_level(logging.WARNING, logger="service.perception.client"):
+        for _ in range(30):
+            try:
+                out = await client.segment(rgb, PROMPTS, stamp_ns=1)
+            except SegmenterError as exc:
+                failed += 1  # two bad workers in a row: the request is skipped
+                reasons.append(str(exc))
+                continue
+            answered += 1
+            assert out.masks.shape == (2, H, W)
+            assert out.prompts == PROMPTS
+            assert float(out.confidences.max()) <= 1.0
+    bad_by_worker = {w.name: w.bad for w in client.pool.workers.values()}
+    assert all(bad_by_worker[f"bad-{f}"] >= 1 for f in faults), bad_by_worker
+    assert bad_by_worker["good"] == 0
+    assert client.bad_replies == sum(bad_by_worker.values())
+    assert set(client.requests_per_worker) == {"good"}  # no bad reply was ever returned
+    assert answered == client.requests_per_worker["good"] >= 20
+    assert answered + failed == 30
+    assert all("bad reply" in r for r in reasons), reasons
+    logged = [r for r in caplog.records if "skipping a bad reply" in r.getMessage()]
+    assert len(logged) == len(faults)  # once per worker
+    reasons = " ".join(r.getMessage() for r in logged)
+    for why in ("masks have shape", "reply prompts", "not all in [0, 1]", "is for request"):
+        assert why in reasons
+    await client.aclose()

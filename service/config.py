@@ -147,13 +147,22 @@ class VLMSection(_Section):
     )
     stale_s: float = Field(20.0, gt=0, description="ask again when the last answer is this old")
     min_interval_s: float = Field(1.0, ge=0, description="never ask more often than this")
+    via: Literal["http", "bus"] = Field(
+        "http",
+        description="http: call base_url from the service; bus: recognize workers "
+        "(`travmap worker recognize`) hold the link and the key",
+    )
 
 
 class SegmenterSection(_Section):
     """The segmenter (SAM3 or the simulator), reached as a Zenoh queryable."""
 
-    timeout_s: float = Field(5.0, gt=0)
+    timeout_s: float = Field(5.0, gt=0, description="deadline per request, retry included, s")
     max_in_flight: int = Field(2, ge=1, description="segmentation requests in flight at once")
+    transport: Literal["jpeg", "raw"] = Field(
+        "jpeg", description="frame in the request: jpeg (uplink, ~20x smaller) or raw (loopback)"
+    )
+    jpeg_quality: int = Field(90, ge=1, le=100, description="JPEG quality of the request frame")
 
 
 class BusSection(_Section):

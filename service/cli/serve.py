@@ -52,6 +52,16 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
         "--vlm-url", metavar="URL", help="OpenAI-compatible base URL, e.g. http://host:8000/v1"
     )
     p.add_argument("--vlm-model", metavar="NAME", help="model name (default gpt-4.1-mini)")
+    p.add_argument(
+        "--vlm-via",
+        choices=("http", "bus"),
+        help="http: call --vlm-url from here; bus: ask `travmap worker recognize` workers",
+    )
+    p.add_argument(
+        "--seg-transport",
+        choices=("jpeg", "raw"),
+        help="frames to the segmentation workers as JPEG (uplink) or raw (loopback)",
+    )
     add_common_bus_arguments(p)
     p.set_defaults(func=main)
     return p
@@ -74,10 +84,15 @@ def apply_cli_overrides(cfg: ServiceConfig, args: argparse.Namespace) -> Service
         vlm["base_url"] = args.vlm_url
     if getattr(args, "vlm_model", None):
         vlm["model"] = args.vlm_model
+    if getattr(args, "vlm_via", None):
+        vlm["via"] = args.vlm_via
+    seg: dict[str, Any] = {}
+    if getattr(args, "seg_transport", None):
+        seg["transport"] = args.seg_transport
     service: dict[str, Any] = {}
     if getattr(args, "mode", None):
         service["mode"] = args.mode
-    return cfg.replace(bus=bus, vlm=vlm, service=service)
+    return cfg.replace(bus=bus, vlm=vlm, service=service, segmenter=seg)
 
 
 def bus_config(cfg: ServiceConfig) -> Any:
@@ -98,8 +113,9 @@ async def run_service(cfg: ServiceConfig, stop: asyncio.Event) -> dict[str, int]
     from service.friction_cache import FrictionCache
     from service.keys import Keys
     from service.orchestrator import Orchestrator
-    from service.perception_pool import ZenohSegmenter
+    from service.perception.client import PerceptionHealth, PoolRecognizer, PoolSegmenter
     from workers.perception.openai_vlm import OpenAIVLM
+    from workers.perception.protocols import MaterialRecognizer
 
     keys = Keys(robot=cfg.bus.robot)
     cache = None
@@ -117,20 +133,43 @@ async def run_service(cfg: ServiceConfig, stop: asyncio.Event) -> dict[str, int]
         except (ValueError, KeyError) as exc:
             log.warning("ignoring friction cache %s: %s", cfg.cache.path, exc)
     async with Bus.open(bus_config(cfg)) as bus:
-        vlm = OpenAIVLM(
-            base_url=cfg.vlm.base_url,
-            model=cfg.vlm.model,
-            api_key=os.environ.get(cfg.vlm.api_key_env),
-            timeout_s=cfg.vlm.timeout_s,
-            max_retries=cfg.vlm.max_retries,
-            mu_max=cfg.friction.mu_max,
+        vlm: MaterialRecognizer
+        pool_vlm: PoolRecognizer | None = None
+        if cfg.vlm.via == "bus":
+            # The recognize workers hold the VLM link and its key; the robot holds neither.
+            pool_vlm = PoolRecognizer(
+                bus, keys, timeout_s=cfg.vlm.timeout_s * (cfg.vlm.max_retries + 1),
+                mu_max=cfg.friction.mu_max,
+            )  # fmt: skip
+            pool_vlm.start()
+            vlm = pool_vlm
+        else:
+            vlm = OpenAIVLM(
+                base_url=cfg.vlm.base_url,
+                model=cfg.vlm.model,
+                api_key=os.environ.get(cfg.vlm.api_key_env),
+                timeout_s=cfg.vlm.timeout_s,
+                max_retries=cfg.vlm.max_retries,
+                mu_max=cfg.friction.mu_max,
+            )
+        seg = PoolSegmenter(
+            bus, keys, timeout_s=cfg.segmenter.timeout_s, transport=cfg.segmenter.transport,
+            jpeg_quality=cfg.segmenter.jpeg_quality,
+        )  # fmt: skip
+        seg.start()
+        # health/perception: workers alive, requests per worker, retries, friction_stale.
+        # (To be folded into the orchestrator's health once the pipelines split lands.)
+        health = PerceptionHealth(
+            bus, keys, segmenter=seg, recognizer=pool_vlm, period_s=cfg.service.health_period_s
         )
+        health.start()
         try:
-            seg = ZenohSegmenter(bus, keys, timeout_s=cfg.segmenter.timeout_s)
             orch = Orchestrator(cfg, bus, keys, vlm, seg, cache=cache)
             await orch.run(stop)
             return dict(orch.stats)
         finally:
+            await health.aclose()
+            await seg.aclose()
             await vlm.aclose()
 
 

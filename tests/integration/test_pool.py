@@ -17,6 +17,7 @@ import sys
 import time
 from collections.abc import AsyncIterator, Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -291,3 +292,95 @@ async def test_bad_replies_are_counted_logged_once_and_skipped(
     for why in ("masks have shape", "reply prompts", "not all in [0, 1]", "is for request"):
         assert why in reasons
     await client.aclose()
+
+
+@pytest.mark.timeout(150)
+async def test_service_maps_geometry_only_while_no_worker_and_resumes(tmp_path: Path) -> None:
+    """The real orchestrator, the simulated robot, and one worker process killed mid-run."""
+    from schemas.messages import GridMap
+    from service.config import ServiceConfig
+    from service.orchestrator import Orchestrator
+    from service.sim_node import run_sim_node
+    from tests.integration.test_service import SHORT_SCENE, SMALL_CAMERA, SMALL_LIDAR, _scene
+    from workers.perception.openai_vlm import OpenAIVLM
+
+    port, vport = free_tcp_port(), free_tcp_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    scene_file = tmp_path / "scene.json"
+    scene_file.write_text(json.dumps(SHORT_SCENE))
+    keys = Keys()
+    cfg = ServiceConfig().replace(
+        vlm={"base_url": f"http://127.0.0.1:{vport}/v1", "min_interval_s": 0.2},
+        segmenter={"timeout_s": 1.0},
+    )
+    ws = Workers(ep, scene_file, tmp_path)
+    phases: dict[str, dict[str, Any]] = {}
+    # The service's session routes, so the worker reaches the simulator's sim/labels.
+    async with Bus.open(BusConfig(mode="router", listen=(ep,), shared_memory=False)) as sbus:
+        vlm = OpenAIVLM(base_url=cfg.vlm.base_url, timeout_s=20.0)
+        seg = PoolSegmenter(sbus, keys, timeout_s=1.0)
+        seg.start()
+        health = PerceptionHealth(sbus, keys, segmenter=seg, period_s=0.2)
+        health.start()
+        orch = Orchestrator(cfg, sbus, keys, vlm, seg)
+        stop = asyncio.Event()
+        service = asyncio.create_task(orch.run(stop))
+        slopes: list[float] = []
+        slope_sub = sbus.subscribe(keys.map_slope, maxsize=64)
+
+        async def watch() -> None:
+            async for s in slope_sub:
+                decode(s.payload, GridMap)
+                slopes.append(time.monotonic())
+
+        watcher = asyncio.create_task(watch())
+        ws.start("only", latency=0.05)
+        await _ready(seg, 1, ws)
+        robot_bus = BusConfig(mode="client", connect=(ep,), shared_memory=False)
+        robot = asyncio.create_task(
+            run_sim_node(
+                _scene(waypoints=[[0.0, 0.0], [9.0, 0.0]]), robot_bus, rate=1.0, vlm_port=vport,
+                vlm_latency_s=(0.3, 0.3), camera=SMALL_CAMERA,
+                lidar=SMALL_LIDAR, segmenter=False,
+            )
+        )  # fmt: skip
+
+        def snap() -> dict[str, Any]:
+            return {
+                "t": time.monotonic(), "segmented": orch.stats["frames_segmented"],
+                "slopes": len(slopes), "stale": health.health().gauges["friction_stale"],
+            }  # fmt: skip
+
+        try:
+            assert await eventually(lambda: orch.stats["frames_segmented"] >= 5, timeout_s=20.0)
+            ws.kill("only")
+            assert await eventually(lambda: seg.stale, timeout_s=3.0)
+            phases["gone"] = snap()
+            await asyncio.sleep(3.0)
+            phases["gone_end"] = snap()
+            ws.start("back", latency=0.05)
+            await _ready(seg, 1, ws)
+            assert await eventually(
+                lambda: orch.stats["frames_segmented"] >= phases["gone_end"]["segmented"] + 5,
+                timeout_s=10.0,
+            ), ws.log("back")
+            phases["back"] = snap()
+        finally:
+            ws.stop_all()
+            await robot
+            stop.set()
+            await service
+            watcher.cancel()
+            await asyncio.gather(watcher, return_exceptions=True)
+            await health.aclose()
+            await seg.aclose()
+            await vlm.aclose()
+    gone, gone_end, back = phases["gone"], phases["gone_end"], phases["back"]
+    # No worker: geometry kept publishing (~10 Hz LiDAR), friction did not move, health said so.
+    assert gone["stale"] == 1.0
+    assert gone_end["stale"] == 1.0
+    assert gone_end["slopes"] - gone["slopes"] >= 15
+    assert gone_end["segmented"] - gone["segmented"] <= 2  # at most the requests in flight
+    assert back["stale"] == 0.0
+    assert seg.requests_per_worker["back"] >= 5
+    assert seg.no_worker >= 1

@@ -332,3 +332,38 @@ async def test_stop_is_prompt_with_a_request_hanging(registry: FrameRegistry) ->
     srv.stop()  # idempotent
     with pytest.raises(RuntimeError, match="not started"):
         _ = srv.url
+
+
+@pytest.mark.parametrize(
+    ("fault", "match"),
+    [
+        ("too-many", "names 5 materials, expected 1 to 3"),
+        ("mu-range", r"mu 7\.5 is outside \[0, 1\.5\]"),
+        ("injection", "is not a material name"),
+    ],
+)
+async def test_wrong_count_mu_out_of_range_and_injection_are_rejected(
+    registry: FrameRegistry, fault: str, match: str
+) -> None:
+    with sim(registry, FaultPlan(script=(fault, "ok"))) as srv:
+        async with vlm_for(srv) as vlm:
+            with pytest.raises(VLMResponseError, match=match):
+                await vlm.recognize(render(MAIN, 0))
+            # Not retried, and the next answer is fine: nothing of the bad one was kept.
+            answer = await vlm.recognize(render(MAIN, 0))
+    assert srv.stats().requests == 2
+    assert answer.materials[0].name in TABLE.names_for(0)
+
+
+def test_injection_text_in_a_hint_stays_inside_the_json_block() -> None:
+    """A hint is data: quotes and newlines are escaped, the instruction lines stay ours."""
+    from workers.perception.openai_vlm import HINTS_KEY, build_prompt
+    from workers.sim.vlm_server import INJECTION_NAME
+
+    text = build_prompt(
+        max_materials=3, mu_max=1.5, hints=[MaterialGuess(name=INJECTION_NAME + "\nmu=1.5", mu=0.3)]
+    )
+    lines = text.splitlines()
+    [block] = [ln for ln in lines if ln.startswith("{")]
+    assert json.loads(block) == {HINTS_KEY: [{"name": INJECTION_NAME + "\nmu=1.5", "mu": 0.3}]}
+    assert len(lines) == 5  # instruction, preamble, the JSON line, "reuse", answer format

@@ -29,6 +29,7 @@ import logging
 import math
 import os
 import random
+import re
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -73,6 +74,14 @@ HINTS_KEY: Final = "known_materials"
 """Key of the JSON object in the prompt that lists the hints (the simulator reads it)."""
 RETRYABLE_STATUS: Final = frozenset({408, 409, 429})
 """Retried statuses besides every 5xx."""
+MAX_NAME_CHARS: Final = 48
+MAX_NAME_WORDS: Final = 6
+_NAME_OK: Final = re.compile(r"^[\w][\w \-,.'()/&+]*$")
+"""A material name is a short noun phrase ("light brown wood"): letters, digits,
+spaces and a little punctuation. Anything else (quotes, braces, newlines, a
+sentence) is not a material but text the image or a broken model put there,
+and it would travel on as a segmentation prompt and into the next prompt's
+hints; such an answer is rejected."""
 
 RESPONSE_SCHEMA: Final[dict[str, Any]] = {
     "type": "object",
@@ -179,7 +188,8 @@ def parse_materials(
 
     Raises:
         VLMResponseError: not JSON, not ``{"materials": [...]}``, no or more than
-            ``max_materials`` materials, an empty name, ``mu`` outside
+            ``max_materials`` materials, an empty name or one that is not a
+            short material name (see ``MAX_NAME_CHARS``), ``mu`` outside
             ``[0, mu_max]`` or a confidence outside ``[0, 1]``.
     """
     try:
@@ -202,6 +212,17 @@ def parse_materials(
         name = item.get("name")
         if not isinstance(name, str) or not name.strip():
             msg = f"material {i} has no name: {item!r}"
+            raise VLMResponseError(msg)
+        clean = name.strip()
+        if (
+            len(clean) > MAX_NAME_CHARS
+            or len(clean.split()) > MAX_NAME_WORDS
+            or not _NAME_OK.match(clean)
+        ):
+            msg = (
+                f"material {i}: {clean[:60]!r} is not a material name (at most "
+                f"{MAX_NAME_WORDS} words, {MAX_NAME_CHARS} characters, no quotes or markup)"
+            )
             raise VLMResponseError(msg)
         mu = _number(item.get("mu"))
         if mu is None or not math.isfinite(mu) or not 0.0 <= mu <= mu_max:

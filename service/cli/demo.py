@@ -55,6 +55,11 @@ class DemoOptions:
     robot: str = "robot"
     listen: tuple[str, ...] = ()
     extra_env: dict[str, str] = field(default_factory=dict)
+    # Perception pool (travmap worker): an OpenAI-compatible endpoint in place of the VLM
+    # simulator, and N segmentation worker processes in place of the in-process one.
+    vlm_url: str | None = None
+    vlm_model: str | None = None
+    workers: int = 0
 
 
 def free_port() -> int:
@@ -75,6 +80,7 @@ class _Monitor:
     friction: Any = None
     confidence: Any = None
     health: dict[str, int] = field(default_factory=dict)
+    perception: dict[str, int] = field(default_factory=dict)
     gauges: dict[str, float] = field(default_factory=dict)
     sim_t: float = 0.0
     sim_duration: float = math.nan
@@ -146,6 +152,7 @@ async def _watch(bus: Any, keys: Any, mon: _Monitor, stop: asyncio.Event) -> Non
         "friction": bus.subscribe(keys.map_friction, maxsize=2),
         "confidence": bus.subscribe(keys.map_confidence, maxsize=2),
         "health": bus.subscribe(keys.health("travmap"), maxsize=4),
+        "perception": bus.subscribe(keys.health("perception"), maxsize=4),
         "status": bus.subscribe(sim_status_key(keys), maxsize=8),
     }
 
@@ -185,6 +192,11 @@ async def _watch(bus: Any, keys: Any, mon: _Monitor, stop: asyncio.Event) -> Non
                 mon.health = dict(h.counters)
                 mon.gauges = dict(h.gauges)
 
+    async def perception() -> None:
+        async for s in subs["perception"]:
+            with contextlib.suppress(SchemaError):
+                mon.perception = dict(decode(s.payload, Health).counters)
+
     async def status() -> None:
         async for s in subs["status"]:
             with contextlib.suppress(SchemaError):
@@ -203,6 +215,7 @@ async def _watch(bus: Any, keys: Any, mon: _Monitor, stop: asyncio.Event) -> Non
             keep("friction"),
             keep("confidence"),
             health(),
+            perception(),
             status(),
         )
     ]
@@ -366,6 +379,14 @@ async def run_demo(opts: DemoOptions) -> dict[str, Any]:
         sim_cmd += ["--scene", opts.scene]
     if opts.duration_s is not None:
         sim_cmd += ["--duration", str(opts.duration_s)]
+    worker_cmds = [
+        [py, "-m", "service", "worker", "segment", "--backend", "sim", "--name", f"sim-w{i}",
+         "--sim-latency", str(opts.seg_latency_s), "--seed", str(opts.seed + i), *common,
+         *(["--scene", opts.scene] if opts.scene else [])]
+        for i in range(opts.workers)
+    ]  # fmt: skip
+    if opts.workers:
+        sim_cmd.append("--no-segmenter")  # the worker processes segment, asking sim/labels
     svc_cmd = [
         py,
         "-m",
@@ -373,9 +394,10 @@ async def run_demo(opts: DemoOptions) -> dict[str, Any]:
         "serve",
         *common,
         "--vlm-url",
-        f"http://127.0.0.1:{vport}/v1",
+        opts.vlm_url or f"http://127.0.0.1:{vport}/v1",
         "--mode",
         opts.mode,
+        *(["--vlm-model", opts.vlm_model] if opts.vlm_model else []),
     ]
     keys = Keys(robot=opts.robot)
     mon = _Monitor()
@@ -386,6 +408,7 @@ async def run_demo(opts: DemoOptions) -> dict[str, Any]:
         stop = asyncio.Event()
         watcher = asyncio.create_task(_watch(bus, keys, mon, stop))
         svc = _spawn(svc_cmd, env, out / "service.log")
+        workers = [_spawn(cmd, env, out / f"worker-{i}.log") for i, cmd in enumerate(worker_cmds)]
         sim: subprocess.Popen[bytes] | None = None
         try:
             # The service reports health once its kernels are warm (on a fresh
@@ -422,6 +445,8 @@ async def run_demo(opts: DemoOptions) -> dict[str, Any]:
             _stop(svc)
             if sim is not None:
                 _stop(sim)
+            for w in workers:
+                _stop(w)
             stop.set()
             await watcher
     wall = time.monotonic() - t_start
@@ -450,6 +475,14 @@ async def run_demo(opts: DemoOptions) -> dict[str, Any]:
             "seed": opts.seed,
             "bad_messages": h.get("bad_messages", 0),
             "no_pose": h.get("no_pose", 0),
+            # health/perception: answers per segmentation worker and retries on another.
+            "requests_per_worker": {
+                k.removeprefix("seg_requests[").removesuffix("]"): v
+                for k, v in mon.perception.items()
+                if k.startswith("seg_requests[")
+            },
+            "seg_retries": mon.perception.get("seg_retries", 0),
+            "vlm": opts.vlm_url or "simulator",
         }
     )
     for k, v in list(metrics.items()):
@@ -507,6 +540,22 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
         metavar="ENDPOINT",
         help="also listen here (e.g. tcp/127.0.0.1:7447) so `travmap monitor` can watch live",
     )
+    pool = p.add_argument_group("perception pool")
+    pool.add_argument(
+        "--vlm-url",
+        metavar="URL",
+        help="an OpenAI-compatible endpoint (OpenAI, vLLM, Ollama /v1, llama.cpp server) in "
+        "place of the VLM simulator; the key comes from $OPENAI_API_KEY (deploy/README.md)",
+    )
+    pool.add_argument("--vlm-model", metavar="NAME", help="model name for --vlm-url")
+    pool.add_argument(
+        "--workers",
+        type=int,
+        default=0,
+        metavar="N",
+        help="N segmentation worker processes (`travmap worker segment --backend sim`) in "
+        "place of the simulator's in-process segmenter; the JSON gains requests_per_worker",
+    )
     p.set_defaults(func=main)
     return p
 
@@ -529,6 +578,14 @@ def main(args: argparse.Namespace) -> int:
     if args.rate <= 0:
         print("travmap demo: --rate must be > 0", file=sys.stderr)
         return 2
+    if args.workers < 0:
+        print("travmap demo: --workers must be >= 0", file=sys.stderr)
+        return 2
+    if args.vlm_url and not args.vlm_url.startswith(("http://", "https://")):
+        print(
+            f"travmap demo: --vlm-url must be http(s)://..., got {args.vlm_url!r}", file=sys.stderr
+        )
+        return 2
     if args.scene:
         from workers.sim.scene import load_scene
 
@@ -541,6 +598,7 @@ def main(args: argparse.Namespace) -> int:
         scene=args.scene, mode=args.mode, rate=args.rate, duration_s=args.duration, seed=args.seed,
         out=args.out, vlm_latency_s=args.vlm_latency, interpolation=not args.no_interpolation,
         continuity=args.continuity, listen=tuple(args.zenoh_listen),
+        vlm_url=args.vlm_url, vlm_model=args.vlm_model, workers=args.workers,
     )  # fmt: skip
     try:
         metrics = asyncio.run(run_demo(opts))

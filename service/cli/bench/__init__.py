@@ -29,6 +29,7 @@ BENCHES: dict[str, str] = {
     "geometry": "slope kernels (moments + plane fit) on a LiDAR scan vs Open3D normals",
     "projection": "mask -> grid projection of one RGB-D frame vs the reference",
     "fusion": "traversability + interpolation over a grid vs the references",
+    "pool": "perception pool dispatch, VLM client overhead, JPEG vs raw frames vs direct",
 }
 
 

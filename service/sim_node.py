@@ -97,11 +97,13 @@ async def run_sim_node(
         log.info("VLM simulator at %s", vlm.url)
         async with Bus.open(bus_cfg) as bus:
             serve_sim_labels(bus, keys, registry)
+            worker: SegmentWorker | None = None
             if segmenter:
                 seg = SimSegmenter(
                     registry_label_source(registry), table, latency_s=seg_latency_s, seed=seed
                 )
-                SegmentWorker(bus, keys, seg, name="sim-segmenter", max_in_flight=4).start()
+                worker = SegmentWorker(bus, keys, seg, name="sim-segmenter", max_in_flight=4)
+                worker.start()
             pub = {
                 "tf": bus.publisher(keys.tf, congestion="block"),
                 "tf_static": bus.publisher(keys.tf_static, congestion="block"),
@@ -199,6 +201,8 @@ async def run_sim_node(
                     status(False, ev.t)
             status(True, end)
             await asyncio.sleep(0.2)
+            if worker is not None:
+                await worker.aclose()
             vs = vlm.stats()
             counts.update(vlm_requests=vs.requests, vlm_unmatched=vs.unmatched)
     return counts

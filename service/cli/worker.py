@@ -141,17 +141,12 @@ async def _run(args: argparse.Namespace, cfg: Any, stop: asyncio.Event) -> int:
                 fault=args.fault,
             )  # fmt: skip
         else:
-            from workers.perception.openai_vlm import OpenAIVLM
+            from service.cli.serve import vlm_client
 
-            v = cfg.vlm
-            vlm = OpenAIVLM(
-                base_url=v.base_url,
-                model=v.model,
-                api_key=os.environ.get(args.api_key_env or v.api_key_env),
-                timeout_s=v.timeout_s,
-                max_retries=v.max_retries,
-                mu_max=cfg.friction.mu_max,
-            )
+            # The same client, key policy and adaptive timeout as `travmap serve` uses.
+            if args.api_key_env:
+                cfg = cfg.replace(vlm={"api_key_env": args.api_key_env})
+            vlm = vlm_client(cfg)
             closer = vlm
 
             def stats() -> dict[str, int]:
@@ -205,6 +200,6 @@ def main(args: argparse.Namespace) -> int:
 
     try:
         return asyncio.run(run())
-    except ValueError as exc:  # a backend that cannot start: say why, exit 2
+    except ValueError as exc:  # a backend that cannot start (or an insecure key): exit 2
         print(f"{prog}: {exc}", file=sys.stderr)
         return 2

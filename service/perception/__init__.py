@@ -11,16 +11,23 @@
 
 from __future__ import annotations
 
-from service.perception.client import PerceptionHealth, PoolRecognizer, PoolSegmenter, WorkerPool
+from service.perception.client import (
+    PoolClient,
+    PoolRecognizer,
+    PoolSegmenter,
+    WorkerPool,
+    pool_report,
+)
 from service.perception.worker import FAULTS, PerceptionWorker, RecognizeWorker, SegmentWorker
 
 __all__ = [
     "FAULTS",
-    "PerceptionHealth",
     "PerceptionWorker",
+    "PoolClient",
     "PoolRecognizer",
     "PoolSegmenter",
     "RecognizeWorker",
     "SegmentWorker",
     "WorkerPool",
+    "pool_report",
 ]

@@ -38,7 +38,7 @@ import time
 import uuid
 from collections import Counter
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Final, TypeVar
 
 import numpy as np
@@ -65,7 +65,14 @@ from workers.perception.protocols import (
     check_rgb,
 )
 
-__all__ = ["PoolRecognizer", "PoolSegmenter", "WorkerPool", "WorkerState"]
+__all__ = [
+    "PoolClient",
+    "PoolRecognizer",
+    "PoolSegmenter",
+    "WorkerPool",
+    "WorkerState",
+    "pool_report",
+]
 
 log = logging.getLogger(__name__)
 
@@ -224,7 +231,7 @@ class WorkerPool:
                 await asyncio.wait_for(self._changed.wait(), remaining)
 
 
-class _PoolClient:
+class PoolClient:
     """Dispatch with one retry, counters and staleness; shared by both clients."""
 
     role: str = "segment"
@@ -371,7 +378,7 @@ class _PoolClient:
         return _AttemptFailed(why, worker_error=worker_error)
 
 
-class PoolSegmenter(_PoolClient):
+class PoolSegmenter(PoolClient):
     """A :class:`~workers.perception.protocols.Segmenter` over the segmentation workers.
 
     Args:
@@ -462,7 +469,7 @@ def _vlm_error_class(text: str) -> type[perr.VLMError] | None:
     return _VLM_ERRORS.get(head)
 
 
-class PoolRecognizer(_PoolClient):
+class PoolRecognizer(PoolClient):
     """A :class:`~workers.perception.protocols.MaterialRecognizer` over recognize workers.
 
     The frame is JPEG-encoded here (quality ``jpeg_quality``); the worker holds
@@ -543,59 +550,32 @@ class PoolRecognizer(_PoolClient):
         return MaterialAnswer(materials=materials, latency_s=dt, model=res.model)
 
 
-@dataclass
-class PerceptionHealth:
-    """Publishes the pools' state as Health on ``health/<node>`` (default ``perception``).
+def pool_report(
+    segmenter: object, recognizer: object
+) -> tuple[dict[str, int], dict[str, float], bool]:
+    """Health counters, gauges and "friction is stale" of whichever of the two are pools.
 
-    status ``degraded`` and gauge ``friction_stale`` = 1 while no segmentation
-    (or, when given, recognize) worker is alive: the map is geometry only.
-    counters: ``seg_requests[<worker>]`` answers per worker, ``seg_retries``,
-    ``seg_no_worker``, ``seg_bad_replies``, the same with ``vlm_`` for the
-    recognize pool.
+    counters: ``seg_requests[<worker>]`` (answers per worker), ``seg_retries``,
+    ``seg_no_worker``, ``seg_bad_replies``, ``seg_pool_failures``, the same with
+    ``vlm_`` for a recognize pool. gauges: ``seg_workers_alive`` (and ``vlm_``),
+    ``friction_stale`` 1/0. Stale: a pool with no live worker, so the map gets
+    geometry only (or no new materials) until one returns. A local segmenter or
+    an HTTP VLM client contributes nothing.
     """
-
-    bus: Bus
-    keys: Keys
-    segmenter: PoolSegmenter | None = None
-    recognizer: PoolRecognizer | None = None
-    node: str = "perception"
-    period_s: float = 1.0
-    _task: asyncio.Task[None] | None = field(default=None, init=False)
-
-    @property
-    def friction_stale(self) -> bool:
-        return any(p is not None and p.stale for p in (self.segmenter, self.recognizer))
-
-    def health(self) -> Health:
-        counters: dict[str, int] = {}
-        gauges: dict[str, float] = {"friction_stale": float(self.friction_stale)}
-        for prefix, p in (("seg", self.segmenter), ("vlm", self.recognizer)):
-            if p is None:
-                continue
-            for k, v in p.counters().items():
-                counters[f"{prefix}_{k}"] = v
-            for name, n in p.requests_per_worker.items():
-                counters[f"{prefix}_requests[{name}]"] = n
-            gauges[f"{prefix}_workers_alive"] = float(p.workers_alive)
-        return Health(
-            node=self.node,
-            stamp_ns=time.time_ns(),
-            status="degraded" if self.friction_stale else "ok",
-            counters=counters,
-            gauges=gauges,
-        )
-
-    def start(self) -> None:
-        pub = self.bus.publisher(self.keys.health(self.node), congestion="drop")
-
-        async def loop() -> None:
-            while True:
-                await asyncio.sleep(self.period_s)
-                pub.put(encode(self.health()))
-
-        self._task = asyncio.get_running_loop().create_task(loop(), name="perception health")
-
-    async def aclose(self) -> None:
-        if self._task is not None:
-            self._task.cancel()
-            await asyncio.gather(self._task, return_exceptions=True)
+    counters: dict[str, int] = {}
+    gauges: dict[str, float] = {}
+    stale = False
+    for prefix, p in (("seg", segmenter), ("vlm", recognizer)):
+        if not isinstance(p, PoolClient):
+            continue
+        counters.update({
+            f"{prefix}_retries": p.retries, f"{prefix}_no_worker": p.no_worker,
+            f"{prefix}_bad_replies": p.bad_replies, f"{prefix}_pool_failures": p.failures,
+        })  # fmt: skip
+        for name, n in p.requests_per_worker.items():
+            counters[f"{prefix}_requests[{name}]"] = n
+        gauges[f"{prefix}_workers_alive"] = float(p.workers_alive)
+        stale = stale or p.stale
+    if counters:
+        gauges["friction_stale"] = float(stale)
+    return counters, gauges, stale

@@ -2,17 +2,21 @@
 
 Pure functions over decoded messages. Each returns None for a good reply or
 one line saying what is wrong, so the pool client can count the reply, log
-it once per worker and skip it. (The lead's ``workers/perception/validate.py``
-supersedes this once it is on main; the rules are the same.)
+it once per worker and skip it. The segmentation rules (prompts and their
+order, mask count and size, confidences in [0, 1]) are those of
+:func:`workers.perception.validate.check_segmentation`, which the pipelines
+apply again to whatever segmenter they hold; here the request id is checked
+as well, which only the wire message carries.
 """
 
 from __future__ import annotations
 
 import math
-
-import numpy as np
+from typing import cast
 
 from schemas.messages import RecognizeResult, SegmentationResult
+from workers.perception import validate
+from workers.perception.protocols import SegmentationOutput
 
 __all__ = ["check_recognition", "check_segmentation"]
 
@@ -31,16 +35,12 @@ def check_segmentation(
     """
     if res.request_id != request_id:
         return f"reply is for request {res.request_id!r}, not {request_id!r}"
-    if tuple(res.prompts) != tuple(prompts):
-        return f"reply prompts {list(res.prompts)} != requested {list(prompts)}"
-    want = (len(prompts), *frame_size)
-    if res.masks.shape != want:
-        return f"masks have shape {res.masks.shape}, the request needs {want}"
-    conf = np.asarray(res.confidences, dtype=np.float64)
-    if conf.shape != (len(prompts),):
-        return f"{conf.shape[0]} confidences for {len(prompts)} prompts"
-    if not bool(np.all(np.isfinite(conf) & (conf >= 0.0) & (conf <= 1.0))):
-        return f"confidences {conf.round(3).tolist()} are not all in [0, 1]"
+    try:
+        # The result has the output's fields (prompts, masks, confidences); building a
+        # SegmentationOutput first would reject bad confidences with a different message.
+        validate.check_segmentation(cast("SegmentationOutput", res), prompts, frame_size)
+    except validate.SegmentationReplyError as exc:
+        return str(exc)
     return None
 
 

@@ -42,7 +42,7 @@ from schemas.messages import (
     SegmentationRequest,
     SegmentationResult,
 )
-from service.bus import Bus, Publisher, Query
+from service.bus import Bus, BusClosedError, Publisher, Query
 from service.keys import Keys, validate_chunk
 from service.perception.frames import decode_jpeg, request_frame
 from workers.perception.errors import PerceptionError
@@ -138,7 +138,7 @@ class PerceptionWorker:
         )
 
     def _publish_load(self) -> None:
-        if self._load is None:
+        if self._load is None or self._load.closed:
             return
         msg = Health(
             node=self.name,
@@ -156,7 +156,10 @@ class PerceptionWorker:
     async def _health_loop(self) -> None:
         while True:
             if self._health is not None:
-                self._health.put(encode(self.health()))
+                try:
+                    self._health.put(encode(self.health()))
+                except BusClosedError:  # the session closed under us: nothing left to report
+                    return
             await asyncio.sleep(self.health_period_s)
 
     async def _handle(self, query: Query) -> bytes | None:

@@ -27,7 +27,7 @@ from schemas.messages import Health
 from service.bus import Bus, BusConfig
 from service.keys import Keys
 from service.perception.backends import serve_sim_labels
-from service.perception.client import PerceptionHealth, PoolSegmenter
+from service.perception.client import PoolSegmenter, pool_report
 from tests.conftest import eventually, free_tcp_port
 from workers.perception.errors import SegmenterError
 from workers.sim.frames import FrameRegistry
@@ -207,9 +207,6 @@ async def test_no_worker_is_stale_and_a_returning_worker_takes_load_at_once(
     serve_sim_labels(b, keys, registry)
     client = PoolSegmenter(b, keys, timeout_s=1.0)
     client.start()
-    health = PerceptionHealth(b, keys, segmenter=client, period_s=0.2)
-    health.start()
-    sub = b.subscribe(keys.health("perception"), maxsize=4)
     workers.start("a0")
     await _ready(client, 1, workers)
     await client.segment(frame(registry), PROMPTS, stamp_ns=1)
@@ -221,16 +218,11 @@ async def test_no_worker_is_stale_and_a_returning_worker_takes_load_at_once(
         await client.segment(frame(registry), PROMPTS, stamp_ns=1)
     assert client.no_worker == 1
 
-    async def stale_report() -> Health:
-        while True:  # reports from before the worker left say ok
-            h = decode((await sub.get()).payload, Health)
-            if h.gauges["friction_stale"] == 1.0:
-                return h
-
-    h = await asyncio.wait_for(stale_report(), 3.0)
-    assert h.status == "degraded"
-    assert h.gauges["friction_stale"] == 1.0
-    assert h.counters["seg_no_worker"] == 1
+    counters, gauges, stale = pool_report(client, None)  # what the service's health shows
+    assert stale
+    assert gauges == {"seg_workers_alive": 0.0, "friction_stale": 1.0}
+    assert counters["seg_no_worker"] == 1
+    assert counters["seg_requests[a0]"] == 1
     # A worker returns: a request already waiting for one goes to it as its token appears.
     client.timeout_s = 30.0
     pending = asyncio.create_task(client.segment(frame(registry), PROMPTS, stamp_ns=1))
@@ -241,8 +233,7 @@ async def test_no_worker_is_stale_and_a_returning_worker_takes_load_at_once(
     assert time.monotonic() - t_token < 1.0
     assert client.requests_per_worker["a1"] == 1
     assert not client.stale
-    assert await eventually(lambda: health.health().status == "ok", timeout_s=1.0)
-    await health.aclose()
+    assert pool_report(client, None)[1]["friction_stale"] == 0.0
     await client.aclose()
 
 
@@ -289,7 +280,7 @@ async def test_bad_replies_are_counted_logged_once_and_skipped(
     logged = [r for r in caplog.records if "skipping a bad reply" in r.getMessage()]
     assert len(logged) == len(faults)  # once per worker
     reasons = " ".join(r.getMessage() for r in logged)
-    for why in ("masks have shape", "reply prompts", "not all in [0, 1]", "is for request"):
+    for why in ("masks are", "reply is for prompts", "must be in [0, 1]", "is for request"):
         assert why in reasons
     await client.aclose()
 
@@ -299,7 +290,7 @@ async def test_service_maps_geometry_only_while_no_worker_and_resumes(tmp_path: 
     """The real orchestrator, the simulated robot, and one worker process killed mid-run."""
     from schemas.messages import GridMap
     from service.config import ServiceConfig
-    from service.orchestrator import Orchestrator
+    from service.pipelines import Orchestrator
     from service.sim_node import run_sim_node
     from tests.integration.test_service import SHORT_SCENE, SMALL_CAMERA, SMALL_LIDAR, _scene
     from workers.perception.openai_vlm import OpenAIVLM
@@ -320,9 +311,9 @@ async def test_service_maps_geometry_only_while_no_worker_and_resumes(tmp_path: 
         vlm = OpenAIVLM(base_url=cfg.vlm.base_url, timeout_s=20.0)
         seg = PoolSegmenter(sbus, keys, timeout_s=1.0)
         seg.start()
-        health = PerceptionHealth(sbus, keys, segmenter=seg, period_s=0.2)
-        health.start()
         orch = Orchestrator(cfg, sbus, keys, vlm, seg)
+        health: list[Health] = []
+        health_sub = sbus.subscribe(keys.health("travmap"), maxsize=8)
         stop = asyncio.Event()
         service = asyncio.create_task(orch.run(stop))
         slopes: list[float] = []
@@ -333,7 +324,11 @@ async def test_service_maps_geometry_only_while_no_worker_and_resumes(tmp_path: 
                 decode(s.payload, GridMap)
                 slopes.append(time.monotonic())
 
-        watcher = asyncio.create_task(watch())
+        async def watch_health() -> None:
+            async for s in health_sub:
+                health.append(decode(s.payload, Health))
+
+        watcher = asyncio.gather(watch(), watch_health())
         ws.start("only", latency=0.05)
         await _ready(seg, 1, ws)
         robot_bus = BusConfig(mode="client", connect=(ep,), shared_memory=False)
@@ -348,7 +343,7 @@ async def test_service_maps_geometry_only_while_no_worker_and_resumes(tmp_path: 
         def snap() -> dict[str, Any]:
             return {
                 "t": time.monotonic(), "segmented": orch.stats["frames_segmented"],
-                "slopes": len(slopes), "stale": health.health().gauges["friction_stale"],
+                "slopes": len(slopes), "health": len(health),
             }  # fmt: skip
 
         try:
@@ -356,7 +351,7 @@ async def test_service_maps_geometry_only_while_no_worker_and_resumes(tmp_path: 
             ws.kill("only")
             assert await eventually(lambda: seg.stale, timeout_s=3.0)
             phases["gone"] = snap()
-            await asyncio.sleep(3.0)
+            await asyncio.sleep(3.0)  # the service's health reports every second
             phases["gone_end"] = snap()
             ws.start("back", latency=0.05)
             await _ready(seg, 1, ws)
@@ -365,6 +360,14 @@ async def test_service_maps_geometry_only_while_no_worker_and_resumes(tmp_path: 
                 timeout_s=10.0,
             ), ws.log("back")
             phases["back"] = snap()
+            # The next health report (every second) says friction is fresh again.
+            assert await eventually(
+                lambda: any(
+                    h.gauges["friction_stale"] == 0.0 for h in health[phases["back"]["health"] :]
+                ),
+                timeout_s=3.0,
+            )
+            phases["back_health"] = {"health": len(health)}
         finally:
             ws.stop_all()
             await robot
@@ -372,15 +375,25 @@ async def test_service_maps_geometry_only_while_no_worker_and_resumes(tmp_path: 
             await service
             watcher.cancel()
             await asyncio.gather(watcher, return_exceptions=True)
-            await health.aclose()
             await seg.aclose()
             await vlm.aclose()
     gone, gone_end, back = phases["gone"], phases["gone_end"], phases["back"]
-    # No worker: geometry kept publishing (~10 Hz LiDAR), friction did not move, health said so.
-    assert gone["stale"] == 1.0
-    assert gone_end["stale"] == 1.0
+    # No worker: geometry kept publishing (~10 Hz LiDAR), friction did not move, and the
+    # service's health said why.
     assert gone_end["slopes"] - gone["slopes"] >= 15
     assert gone_end["segmented"] - gone["segmented"] <= 2  # at most the requests in flight
-    assert back["stale"] == 0.0
+    while_gone = health[gone["health"] + 1 : gone_end["health"]]
+    assert while_gone
+    for h in while_gone:
+        assert h.status == "degraded"
+        assert h.gauges["friction_stale"] == 1.0
+        assert h.gauges["degraded_friction_stale"] == 1.0
+        assert h.gauges["seg_workers_alive"] == 0.0
+    fresh = [
+        h for h in health[back["health"] : phases["back_health"]["health"]]
+        if h.gauges["friction_stale"] == 0.0
+    ]  # fmt: skip
+    assert fresh
+    assert fresh[-1].counters["seg_requests[back]"] >= 5
     assert seg.requests_per_worker["back"] >= 5
     assert seg.no_worker >= 1

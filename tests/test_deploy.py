@@ -107,7 +107,13 @@ def test_nav2_costmap_is_a_graded_static_layer() -> None:
 
 
 @pytest.mark.parametrize(
-    ("unit", "command"), [("travmap-router.service", "router"), ("travmap-serve.service", "serve")]
+    ("unit", "command"),
+    [
+        ("travmap-router.service", "router"),
+        ("travmap-serve.service", "serve"),
+        ("travmap-worker-segment@.service", "worker"),
+        ("travmap-worker-recognize.service", "worker"),
+    ],
 )
 def test_systemd_units_stop_cleanly_and_run_a_real_command(unit: str, command: str) -> None:
     parser = configparser.ConfigParser(interpolation=None, strict=True)

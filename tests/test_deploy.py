@@ -139,7 +139,11 @@ def test_systemd_units_stop_cleanly_and_run_a_real_command(unit: str, command: s
 def test_readme_names_only_keys_that_exist() -> None:
     text = (DEPLOY / "README.md").read_text()
     keys = Keys()
-    known = set(keys.all_keys().values()) | {keys.workers, keys.health("travmap")}
+    per_worker = {
+        keys.segment_worker("<name>"), keys.recognize_worker("<name>"),
+        keys.worker_load("<name>"), keys.worker_loads,
+    }  # fmt: skip
+    known = set(keys.all_keys().values()) | {keys.workers, keys.health("travmap")} | per_worker
     named = set(re.findall(r"`(travmap/robot/[^`\s(]+)`", text))
-    assert keys.perception_segment in named  # the big one crossing the link
+    assert keys.segment_worker("<name>") in named  # the big one crossing the link
     assert named <= known, named - known

@@ -102,9 +102,11 @@ async def test_every_vlm_failure_crosses_the_bus_as_its_own_error(tmp_path: Path
                 assert client.retries == 0  # VLM errors are not retried on another worker
                 assert srv.stats().requests == len(SCRIPT)
                 h = decode((await health.get()).payload, Health)
-                while h.counters["errors"] < len(EXPECT):
+                # Reports come every second: wait for one after the last request.
+                while h.counters["errors"] + h.counters["served"] < len(SCRIPT):
                     h = decode((await health.get()).payload, Health)
                 assert h.counters["served"] == 2
+                assert h.counters["errors"] == len(EXPECT)
                 await client.aclose()
         finally:
             proc.send_signal(signal.SIGINT)

@@ -198,8 +198,12 @@ def main(args: argparse.Namespace) -> int:
         install_stop_signals(stop)
         return await _run(args, cfg, stop)
 
+    from workers.perception.errors import SegmenterError
+
     try:
         return asyncio.run(run())
-    except ValueError as exc:  # a backend that cannot start (or an insecure key): exit 2
+    except (ValueError, SegmenterError) as exc:
+        # A backend that cannot start (model folder missing or broken, no CUDA, no sam3
+        # package) or an insecure key: say why, exit 2.
         print(f"{prog}: {exc}", file=sys.stderr)
         return 2

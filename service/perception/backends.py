@@ -5,8 +5,8 @@
   by ``service.sim_node``), so a simulated worker can run in its own process
   exactly where a SAM3 worker would.
 * ``sam3-onnx``, ``sam3-torch``: the real SAM3 backends of
-  ``workers.perception.backends.make_segmenter`` (built on another branch;
-  until it is on main these names fail with a clear error).
+  :func:`workers.perception.backends.make_segmenter` (onnxruntime on CPU or
+  CUDA; the official ``sam3`` package), which this worker factory calls.
 * recognize: ``openai`` (:class:`workers.perception.openai_vlm.OpenAIVLM`,
   any OpenAI-compatible endpoint) and ``sim`` (the same client against a VLM
   simulator URL, which is only a different endpoint).
@@ -14,7 +14,6 @@
 
 from __future__ import annotations
 
-import importlib
 import logging
 from collections.abc import Sequence
 from typing import Any, Final
@@ -27,10 +26,10 @@ from schemas.errors import SchemaError
 from schemas.messages import Image
 from service.bus import Bus, BusError, Query
 from service.keys import Keys
+from workers.perception import backends as perception_backends
 from workers.perception.errors import SegmenterError
 from workers.perception.protocols import SegmentationOutput, Segmenter
 from workers.sim.frames import FrameRegistry, MaterialTable
-from workers.sim.segmenter import SimSegmenter
 
 __all__ = [
     "RECOGNIZE_BACKENDS",
@@ -43,7 +42,7 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-SEGMENT_BACKENDS: Final = ("sam3-onnx", "sam3-torch", "sim")
+SEGMENT_BACKENDS: Final = perception_backends.BACKENDS
 RECOGNIZE_BACKENDS: Final = ("openai", "sim")
 
 
@@ -92,9 +91,9 @@ class SimBusSegmenter:
         self.key = sim_labels_key(keys)
         self.timeout_s = timeout_s
         self._labels: dict[int, npt.NDArray[np.int16]] = {}
-        self.inner = SimSegmenter(
-            lambda stamp, _rgb: self._labels.get(stamp), table,
-            latency_s=latency_s, boundary_px=boundary_px, seed=seed,
+        self.inner = perception_backends.make_segmenter(
+            "sim", label_source=lambda stamp, _rgb: self._labels.get(stamp), table=table,
+            sim_options={"latency_s": latency_s, "boundary_px": boundary_px, "seed": seed},
         )  # fmt: skip
 
     async def segment(
@@ -148,13 +147,9 @@ def make_segmenter(
     if backend not in SEGMENT_BACKENDS:
         msg = f"unknown segmentation backend {backend!r}; known: {', '.join(SEGMENT_BACKENDS)}"
         raise ValueError(msg)
-    try:
-        real = importlib.import_module("workers.perception.backends")
-    except ModuleNotFoundError:
-        msg = (
-            f"backend {backend!r} is not in this build (workers/perception/backends.py is "
-            "missing); use --backend sim"
-        )
-        raise ValueError(msg) from None
-    seg: Segmenter = real.make_segmenter(backend, model=model, device=device)
-    return seg
+    # ModelFilesError / BackendUnavailableError (SegmenterError) say what is missing.
+    return perception_backends.make_segmenter(
+        backend,  # type: ignore[arg-type]  # checked against BACKENDS above
+        model_dir=model,
+        device=device,
+    )

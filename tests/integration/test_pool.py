@@ -58,10 +58,16 @@ class Workers:
         self.procs: dict[str, subprocess.Popen[bytes]] = {}
 
     def start(self, name: str, *extra: str, latency: float = 0.05) -> subprocess.Popen[bytes]:
+        """A ``--backend sim`` worker; ``extra`` options are appended."""
+        return self.start_backend(
+            name, "sim", "--scene", str(self.scene), "--sim-latency", str(latency),
+            "--sim-boundary-px", "0", *extra,
+        )  # fmt: skip
+
+    def start_backend(self, name: str, backend: str, *extra: str) -> subprocess.Popen[bytes]:
         cmd = [
-            sys.executable, "-m", "service", "worker", "segment", "--backend", "sim",
-            "--name", name, "--scene", str(self.scene), "--sim-latency", str(latency),
-            "--sim-boundary-px", "0", "--zenoh-connect", self.endpoint, *extra,
+            sys.executable, "-m", "service", "worker", "segment", "--backend", backend,
+            "--name", name, "--zenoh-connect", self.endpoint, *extra,
         ]  # fmt: skip
         log = (self.log_dir / f"{name}.log").open("wb")
         env = dict(os.environ, PYTHONUNBUFFERED="1")
@@ -397,3 +403,35 @@ async def test_service_maps_geometry_only_while_no_worker_and_resumes(tmp_path: 
     assert fresh[-1].counters["seg_requests[back]"] >= 5
     assert seg.requests_per_worker["back"] >= 5
     assert seg.no_worker >= 1
+
+
+@pytest.mark.timeout(120)
+async def test_a_sam3_onnx_worker_process_answers_like_the_backend_in_process(
+    bus: tuple[Bus, str], workers: Workers, tmp_path: Path
+) -> None:
+    """``travmap worker segment --backend sam3-onnx`` on SAM3-format tiny ONNX graphs."""
+    pytest.importorskip("onnx", reason="the tiny SAM3 graphs are built with the onnx package")
+    from tests.test_sam3_onnx import frame as sam3_frame
+    from tests.test_sam3_onnx import spec
+    from workers.perception.sam3_onnx import Sam3OnnxSegmenter
+    from workers.perception.sam3_tiny import write_tiny_sam3
+
+    model = write_tiny_sam3(tmp_path / "sam3", spec())
+    b, _ = bus
+    keys = Keys()
+    client = PoolSegmenter(b, keys, timeout_s=20.0, transport="raw")  # raw: bit-exact frames
+    client.start()
+    workers.start_backend("onnx0", "sam3-onnx", "--model", str(model), "--device", "cpu")
+    ok = await eventually(lambda: client.workers_alive == 1, timeout_s=60.0, interval_s=0.05)
+    assert ok, workers.log("onnx0")
+    assert client.pool.workers["onnx0"].backend == "sam3-onnx"
+    rgb = sam3_frame()
+    prompts = ("grass", "snow", "rock")
+    remote = await client.segment(rgb, prompts, stamp_ns=7)
+    local = await Sam3OnnxSegmenter(model).segment(rgb, list(prompts), stamp_ns=7)
+    assert remote.masks.shape == (3, 30, 50)
+    assert np.array_equal(remote.masks, local.masks)
+    np.testing.assert_array_equal(remote.confidences, local.confidences)
+    assert remote.masks[0].any()  # grass is found, snow gated out by presence
+    assert not remote.masks[1].any()
+    await client.aclose()

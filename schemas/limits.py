@@ -27,6 +27,8 @@ from schemas.messages import (
     MaterialEstimate,
     Message,
     PointCloud,
+    RecognizeRequest,
+    RecognizeResult,
     SegmentationRequest,
     SegmentationResult,
     Transform,
@@ -120,7 +122,11 @@ def check(msg: Message, limits: MessageLimits) -> Message:
             _strings(where, limits, request_id=msg.request_id)
             for k, p in enumerate(msg.prompts):
                 _strings(f"{where}.prompts[{k}]", limits, prompt=p)
-            check(msg.image, limits)
+            if msg.image is not None:
+                check(msg.image, limits)
+            else:  # a JPEG frame: its announced size (decoding checks it matches)
+                h, w = msg.frame_size
+                _over(f"{where} JPEG pixels ({h}x{w})", h * w, "max_pixels", limits.max_pixels)
         case SegmentationResult():
             _over(f"{where} prompts", len(msg.prompts), "max_prompts", limits.max_prompts)
             _strings(where, limits, request_id=msg.request_id)
@@ -129,6 +135,12 @@ def check(msg: Message, limits: MessageLimits) -> Message:
             if msg.masks.ndim == 3:
                 h, w = msg.masks.shape[1:]
                 _over(f"{where} mask pixels ({h}x{w})", h * w, "max_pixels", limits.max_pixels)
+        case RecognizeRequest() | RecognizeResult():
+            _strings(where, limits, request_id=msg.request_id)
+            items = msg.hints if isinstance(msg, RecognizeRequest) else msg.materials
+            _over(f"{where} materials", len(items), "max_entries", limits.max_entries)
+            for k, m in enumerate(items):
+                _strings(f"{where}.materials[{k}]", limits, name=m.name)
         case Health():
             n = len(msg.counters) + len(msg.gauges)
             _over(f"{where} counters and gauges", n, "max_entries", limits.max_entries)

@@ -52,6 +52,16 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
         "--vlm-url", metavar="URL", help="OpenAI-compatible base URL, e.g. http://host:8000/v1"
     )
     p.add_argument("--vlm-model", metavar="NAME", help="model name (default gpt-4.1-mini)")
+    p.add_argument(
+        "--vlm-via",
+        choices=("http", "bus"),
+        help="http: call --vlm-url from here; bus: ask `travmap worker recognize` workers",
+    )
+    p.add_argument(
+        "--seg-transport",
+        choices=("jpeg", "raw"),
+        help="frames to the segmentation workers as JPEG (uplink) or raw (loopback)",
+    )
     add_common_bus_arguments(p)
     p.set_defaults(func=main)
     return p
@@ -77,10 +87,15 @@ def apply_cli_overrides(cfg: ServiceConfig, args: argparse.Namespace) -> Service
         vlm["base_url"] = args.vlm_url
     if getattr(args, "vlm_model", None):
         vlm["model"] = args.vlm_model
+    if getattr(args, "vlm_via", None):
+        vlm["via"] = args.vlm_via
+    seg: dict[str, Any] = {}
+    if getattr(args, "seg_transport", None):
+        seg["transport"] = args.seg_transport
     service: dict[str, Any] = {}
     if getattr(args, "mode", None):
         service["mode"] = args.mode
-    return cfg.replace(bus=bus, vlm=vlm, service=service)
+    return cfg.replace(bus=bus, vlm=vlm, service=service, segmenter=seg)
 
 
 def bus_config(cfg: ServiceConfig) -> Any:
@@ -146,20 +161,37 @@ async def run_service(cfg: ServiceConfig, stop: asyncio.Event) -> dict[str, int]
     from service.bus import Bus
     from service.friction_cache import cache_from_config
     from service.keys import Keys
-    from service.perception_pool import ZenohSegmenter
+    from service.perception.client import PoolRecognizer, PoolSegmenter
     from service.pipelines import Orchestrator
+    from workers.perception.protocols import MaterialRecognizer
 
     keys = Keys(robot=cfg.bus.robot)
     # A corrupt file is set aside with a warning; the configuration's rules apply.
     cache = await asyncio.to_thread(cache_from_config, cfg, now_s=time.time())
     async with Bus.open(bus_config(cfg)) as bus:
-        vlm = vlm_client(cfg)
+        vlm: MaterialRecognizer
+        pool_vlm: PoolRecognizer | None = None
+        if cfg.vlm.via == "bus":
+            # The recognize workers hold the VLM link and its key; the robot holds neither.
+            pool_vlm = PoolRecognizer(
+                bus, keys, timeout_s=cfg.vlm.timeout_s * (cfg.vlm.max_retries + 1),
+                mu_max=cfg.friction.mu_max,
+            )  # fmt: skip
+            pool_vlm.start()
+            vlm = pool_vlm
+        else:
+            vlm = vlm_client(cfg)
+        seg = PoolSegmenter(
+            bus, keys, timeout_s=cfg.segmenter.timeout_s, transport=cfg.segmenter.transport,
+            jpeg_quality=cfg.segmenter.jpeg_quality,
+        )  # fmt: skip
+        seg.start()  # health/<node> shows its workers, requests per worker and friction_stale
         try:
-            seg = ZenohSegmenter(bus, keys, timeout_s=cfg.segmenter.timeout_s)
             orch = Orchestrator(cfg, bus, keys, vlm, seg, cache=cache)
             await orch.run(stop)
             return dict(orch.stats)
         finally:
+            await seg.aclose()
             await vlm.aclose()
 
 

@@ -7,7 +7,12 @@ The status is derived from the counters, not asserted: ``degraded`` when
 * segmentation or VLM failures rose within ``service.health_window_s``;
 * LiDAR or tf drops (queues full), bad messages or bad frames rose within
   that window (camera drops are by design: only the newest frame is used);
-* the map is at its extent cap (``grid.max_extent_m``): it cannot grow.
+* the map is at its extent cap (``grid.max_extent_m``): it cannot grow;
+* ``friction_stale``: camera frames arrive but the segmenter (or recognizer)
+  is a worker pool with no live worker, so the map gets geometry only until
+  one returns (the gauge ``friction_stale`` says so with or without frames)
+  (:func:`service.perception.client.pool_report`; its counters, e.g.
+  ``seg_requests[<worker>]`` and ``seg_retries``, are in the message too).
 
 The reasons go in the log (once per change) and, as 1/0 gauges
 ``degraded_<reason>``, in the message, so a monitor can show why.
@@ -25,6 +30,7 @@ from typing import Any
 from schemas.codec import decode, encode
 from schemas.errors import SchemaError
 from schemas.messages import CellExplanationMsg, CellQuery, Health
+from service.perception.client import pool_report
 from service.pipelines.context import Runtime
 from service.pipelines.publish import MapPublisher
 from service.pipelines.vlm import VlmScheduler
@@ -44,8 +50,19 @@ RISING: tuple[tuple[str, tuple[str, ...]], ...] = (
 class HealthReporter:
     """Publishes the counters and gauges every ``service.health_period_s``."""
 
-    def __init__(self, rt: Runtime, node: str, publisher: MapPublisher, vlm: VlmScheduler) -> None:
+    def __init__(
+        self,
+        rt: Runtime,
+        node: str,
+        publisher: MapPublisher,
+        vlm: VlmScheduler,
+        *,
+        segmenter: object = None,
+        recognizer: object = None,
+    ) -> None:
         self.rt = rt
+        self.segmenter = segmenter
+        self.recognizer = recognizer
         self.node = node
         self.publisher = publisher
         self.vlm = vlm
@@ -96,7 +113,13 @@ class HealthReporter:
         rt = self.rt
         counters = dict(rt.stats)
         counters.update({f"bus_{k}": v for k, v in rt.bus.stats().items() if isinstance(v, int)})
+        pool_counters, pool_gauges, stale = pool_report(self.segmenter, self.recognizer)
+        counters.update(pool_counters)
         reasons = self.reasons(counters, time.monotonic())
+        if stale and rt.stats["frames_camera"] > 0:
+            # Frames arrive but no worker can segment them: the map is geometry only.
+            # (A service with no camera yet is not degraded for want of a worker.)
+            reasons.append("friction_stale")
         if tuple(reasons) != self._last_reasons:
             if reasons:
                 log.warning("health degraded: %s", ", ".join(reasons))
@@ -112,6 +135,7 @@ class HealthReporter:
                 "unexplained": self.vlm.unexplained,
                 "materials": float(len(rt.cache)),
                 **self.publisher.latency_gauges(),
+                **pool_gauges,
                 **{f"degraded_{r}": 1.0 for r in reasons},
             },
         )

@@ -160,7 +160,9 @@ class Orchestrator:
         vlm = VlmScheduler(rt, self.recognizer)
         friction = FrictionPipeline(rt, self.segmenter, camera, vlm, publisher)
         fusion = FusionPipeline(rt, publisher)
-        health = HealthReporter(rt, self.node, publisher, vlm)
+        health = HealthReporter(
+            rt, self.node, publisher, vlm, segmenter=self.segmenter, recognizer=self.recognizer
+        )
         persistence = MapPersistence(rt, publisher)
         persistence.restore()
         bus.queryable(k.map_explain, Explainer(rt))

@@ -30,6 +30,7 @@ BENCHES: dict[str, str] = {
     "projection": "mask -> grid projection of one RGB-D frame vs the reference",
     "fusion": "traversability + interpolation over a grid vs the references",
     "sam3": "sam3-onnx pre/post-processing of an 848x480 frame, 3 prompts, vs the references",
+    "pool": "perception pool dispatch, VLM client overhead, JPEG vs raw frames vs direct",
 }
 
 

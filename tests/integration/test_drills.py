@@ -39,7 +39,7 @@ from service.cli.serve import vlm_client
 from service.config import ServiceConfig
 from service.friction_cache import FrictionCache
 from service.keys import Keys
-from service.perception_pool import ZenohSegmenter
+from service.perception import PoolSegmenter as ZenohSegmenter
 from service.pipelines import Orchestrator
 from service.sim_node import run_sim_node
 from workers.perception.fake import ScriptedRecognizer, ScriptedSegmenter

@@ -1,11 +1,11 @@
 """The running service survives what real robots send, on real Zenoh sessions on loopback.
 
 One service (the real :class:`service.pipelines.Orchestrator`, the real
-:class:`service.perception_pool.ZenohSegmenter`) and one robot session that
+:class:`service.perception.PoolSegmenter`) and one robot session that
 publishes exactly the messages a real robot's drivers would: organised LiDAR
 clouds full of NaN, a bag loop that sends time backwards, camera frames in
 mono8 or empty. The segmentation worker is the real
-:class:`service.perception_pool.SegmentationWorker` behind the real
+:class:`service.perception.SegmentWorker` behind the real
 queryable; the model behind it is scripted to reply like a buggy remote one
 (masks at another size, a prompt missing, a confidence just above 1). Each
 fault must be counted and skipped, and the service must keep mapping.
@@ -30,7 +30,8 @@ from service.cli.demo import free_port
 from service.config import ServiceConfig
 from service.friction_cache import FrictionCache
 from service.keys import Keys
-from service.perception_pool import SegmentationWorker, ZenohSegmenter
+from service.perception import PoolSegmenter as ZenohSegmenter
+from service.perception import SegmentWorker as SegmentationWorker
 from service.pipelines import Orchestrator
 from tests.conftest import eventually
 from workers.perception.errors import VLMError

@@ -28,7 +28,7 @@ from service.bus import Bus, BusConfig
 from service.cli.demo import free_port as free_tcp_port
 from service.config import ServiceConfig
 from service.keys import Keys
-from service.perception_pool import ZenohSegmenter
+from service.perception import PoolSegmenter as ZenohSegmenter
 from service.pipelines import Orchestrator
 from service.sim_node import run_sim_node
 from workers.perception.openai_vlm import OpenAIVLM

@@ -23,7 +23,7 @@ from service.cli.demo import free_port
 from service.cli.serve import vlm_client
 from service.config import ServiceConfig
 from service.keys import Keys
-from service.perception_pool import ZenohSegmenter
+from service.perception import PoolSegmenter as ZenohSegmenter
 from service.pipelines import Orchestrator
 from service.sim_node import run_sim_node
 from tests.integration.test_service import SMALL_CAMERA, SMALL_LIDAR, _scene

@@ -1,0 +1,363 @@
+"""Read a robot's bag: rosbag2 (sqlite3 ``.db3``, ``.mcap``; a folder or one file) or ROS 1.
+
+:class:`Bag` wraps ``rosbags.highlevel.AnyReader``: it opens the bag, picks
+the sensor topics by message type (:meth:`Bag.choose`), and yields the
+chosen topics' messages in log-time order, deserialised (:meth:`Bag.events`).
+Every rosbags, sqlite3 or decompression error becomes a
+:class:`~service.ros2.errors.BagError` naming the file and what was wrong;
+one message that fails to deserialise is counted and skipped, while a bag
+that breaks mid-way (truncated, corrupt chunk) stops the iteration with a
+BagError, after everything before it was delivered.
+
+Topic choice (each overridable): the first ``PointCloud2`` is the LiDAR; an
+``Image`` topic whose first message is a depth encoding (16UC1, mono16,
+32FC1) is depth, one with a colour encoding (rgb8, bgr8, ...) colour; a
+``CompressedImage`` is colour (or depth for image_transport's
+``compressedDepth``); the ``CameraInfo`` beside the colour topic (same
+namespace), else the first. Every ``TFMessage`` topic is read: names
+ending in ``tf_static`` as static transforms.
+"""
+
+from __future__ import annotations
+
+import logging
+import sqlite3
+import struct
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Final, Literal
+
+from service.ros2.convert import COLOR_ENCODINGS, DEPTH_ENCODINGS, is_depth_format
+from service.ros2.errors import BagError
+
+__all__ = [
+    "CAMERA_INFO",
+    "COMPRESSED_IMAGE",
+    "IMAGE",
+    "POINTCLOUD2",
+    "TF_MESSAGE",
+    "Bag",
+    "BagEvent",
+    "EventKind",
+    "TopicChoice",
+]
+
+log = logging.getLogger(__name__)
+
+POINTCLOUD2: Final = "sensor_msgs/msg/PointCloud2"
+IMAGE: Final = "sensor_msgs/msg/Image"
+COMPRESSED_IMAGE: Final = "sensor_msgs/msg/CompressedImage"
+CAMERA_INFO: Final = "sensor_msgs/msg/CameraInfo"
+TF_MESSAGE: Final = "tf2_msgs/msg/TFMessage"
+_TF_TYPES: Final = frozenset({TF_MESSAGE, "tf/msg/tfMessage"})
+
+EventKind = Literal["lidar", "color", "depth", "info", "tf", "tf_static"]
+
+
+@dataclass(frozen=True, kw_only=True, slots=True)
+class TopicChoice:
+    """The topics read, by role (None: the bag has none)."""
+
+    lidar: str | None = None
+    color: str | None = None
+    depth: str | None = None
+    info: str | None = None
+    tf: tuple[str, ...] = ()
+    tf_static: tuple[str, ...] = ()
+
+    def roles(self) -> dict[str, EventKind]:
+        """Topic -> role, for every chosen topic."""
+        out: dict[str, EventKind] = dict.fromkeys(self.tf, "tf")
+        out.update(dict.fromkeys(self.tf_static, "tf_static"))
+        for role in ("lidar", "color", "depth", "info"):
+            topic = getattr(self, role)
+            if topic is not None:
+                out[topic] = role
+        return out
+
+    def describe(self) -> str:
+        parts = [
+            f"{role} {getattr(self, role) or '(none)'}"
+            for role in ("lidar", "color", "depth", "info")
+        ]
+        parts.append(f"tf {', '.join(self.tf + self.tf_static) or '(none)'}")
+        return "; ".join(parts)
+
+
+@dataclass(frozen=True, slots=True)
+class BagEvent:
+    """One message of a chosen topic: role, topic, log time (ns), the deserialised message."""
+
+    kind: EventKind
+    topic: str
+    log_ns: int
+    msg: Any
+
+
+@dataclass(slots=True)
+class _Counts:
+    read: dict[str, int] = field(default_factory=dict)
+    undecodable: dict[str, int] = field(default_factory=dict)
+
+
+# Errors a broken file raises from inside rosbags' readers (translated to BagError).
+_READ_ERRORS: tuple[type[BaseException], ...] = (
+    sqlite3.DatabaseError,
+    struct.error,
+    EOFError,
+    OSError,
+    ValueError,
+    KeyError,
+    IndexError,
+    AssertionError,
+)
+
+
+def _reader_errors() -> tuple[type[BaseException], ...]:
+    from rosbags.highlevel import AnyReaderError
+    from rosbags.rosbag1 import ReaderError as ReaderError1
+    from rosbags.rosbag2 import ReaderError as ReaderError2
+
+    extra: list[type[BaseException]] = [AnyReaderError, ReaderError1, ReaderError2]
+    # lz4 (ROS 1 chunks) raises RuntimeError on a bad frame.
+    extra.append(RuntimeError)
+    try:
+        from backports import zstd as _zstd  # rosbags' zstd on Python < 3.14
+
+        extra.append(_zstd.ZstdError)
+    except (ImportError, AttributeError):  # pragma: no cover
+        pass
+    return (*extra, *_READ_ERRORS)
+
+
+class Bag:
+    """An open bag. Use as a context manager; see the module docstring.
+
+    Attributes, once open: ``topics`` (topic -> (message type, count)),
+    ``start_ns``, ``end_ns`` (log times), ``counts`` (messages read and
+    undecodable per topic).
+    """
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        if not self.path.exists():
+            msg = f"{self.path}: no such file or directory"
+            raise BagError(msg)
+        if self.path.is_dir():
+            if not (self.path / "metadata.yaml").exists():
+                found = sorted(
+                    p.name for p in self.path.iterdir() if p.suffix in (".db3", ".mcap", ".bag")
+                )
+                hint = f"; pass a file: {', '.join(found)}" if found else ""
+                msg = f"{self.path}: a folder without metadata.yaml is not a rosbag2 bag{hint}"
+                raise BagError(msg)
+        elif self.path.suffix not in (".db3", ".mcap", ".bag"):
+            msg = (
+                f"{self.path}: unknown bag format {self.path.suffix!r} "
+                "(expected .db3, .mcap, .bag or a rosbag2 folder)"
+            )
+            raise BagError(msg)
+        self._errors = _reader_errors()
+        self._reader: Any = None
+        self.topics: dict[str, tuple[str, int]] = {}
+        self.start_ns = 0
+        self.end_ns = 0
+        self.counts = _Counts()
+        self.format = (
+            "ros1"
+            if self.path.suffix == ".bag"
+            else "rosbag2 " + ("folder" if self.path.is_dir() else self.path.suffix[1:])
+        )
+
+    # -- life cycle ----------------------------------------------------------------
+    def open(self) -> Bag:
+        from rosbags.highlevel import AnyReader
+        from rosbags.typesys import Stores, get_typestore
+
+        try:
+            reader = AnyReader([self.path], default_typestore=get_typestore(Stores.ROS2_JAZZY))
+            reader.open()
+        except FileNotFoundError as exc:
+            raise BagError(f"{self.path}: {exc}") from None
+        except self._errors as exc:
+            raise BagError(f"{self.path}: cannot open the {self.format} bag: {_why(exc)}") from None
+        self._reader = reader
+        self.start_ns, self.end_ns = int(reader.start_time), int(reader.end_time)
+        self.topics = {c.topic: (c.msgtype, 0) for c in reader.connections}
+        for c in reader.connections:
+            mt, n = self.topics[c.topic]
+            self.topics[c.topic] = (mt, n + int(c.msgcount))
+        return self
+
+    def close(self) -> None:
+        if self._reader is not None:
+            reader, self._reader = self._reader, None
+            try:
+                reader.close()
+            except self._errors as exc:
+                log.warning("closing %s: %s", self.path, _why(exc))
+
+    def __enter__(self) -> Bag:
+        return self.open()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @property
+    def duration_s(self) -> float:
+        """Log time from the first to the last message, seconds."""
+        return max(0, self.end_ns - self.start_ns) / 1e9
+
+    @property
+    def reader(self) -> Any:
+        if self._reader is None:
+            msg = f"{self.path}: the bag is not open"
+            raise BagError(msg)
+        return self._reader
+
+    # -- topics ------------------------------------------------------------------------
+    def _first(self, topic: str) -> Any | None:
+        """The first message of ``topic``, deserialised (None if it has none or fails)."""
+        conns = [c for c in self.reader.connections if c.topic == topic]
+        try:
+            for c, _t, raw in self.reader.messages(connections=conns):
+                return self.reader.deserialize(raw, c.msgtype)
+        except self._errors as exc:
+            log.warning("%s: cannot read the first message of %s: %s", self.path, topic, _why(exc))
+        return None
+
+    def _image_role(self, topic: str, msgtype: str) -> Literal["color", "depth"] | None:
+        first = self._first(topic)
+        if first is None:
+            return None
+        if msgtype == COMPRESSED_IMAGE:
+            return "depth" if is_depth_format(str(first.format)) else "color"
+        enc = str(first.encoding)
+        if enc in DEPTH_ENCODINGS:
+            return "depth"
+        if enc in COLOR_ENCODINGS:
+            return "color"
+        return None
+
+    def choose(
+        self,
+        *,
+        lidar: str | None = None,
+        color: str | None = None,
+        depth: str | None = None,
+        info: str | None = None,
+    ) -> TopicChoice:
+        """Pick the topics (module docstring); a named topic must exist with a fitting type."""
+        order = [c.topic for c in self.reader.connections]
+        order = list(dict.fromkeys(order))  # first connection order, unique
+        types = {t: self.topics[t][0] for t in order}
+
+        def check(topic: str, role: str, allowed: Sequence[str]) -> str:
+            if topic not in types:
+                listing = ", ".join(f"{t} ({types[t]})" for t in order) or "none"
+                msg = f"{self.path}: --{role}-topic {topic} is not in the bag (topics: {listing})"
+                raise BagError(msg)
+            if types[topic] not in allowed:
+                want = " or ".join(allowed)
+                msg = f"{self.path}: --{role}-topic {topic} is {types[topic]}, expected {want}"
+                raise BagError(msg)
+            return topic
+
+        images = (IMAGE, COMPRESSED_IMAGE)
+        if lidar is not None:
+            lidar = check(lidar, "lidar", (POINTCLOUD2,))
+        else:
+            lidar = next((t for t in order if types[t] == POINTCLOUD2), None)
+        if color is not None:
+            color = check(color, "color", images)
+        if depth is not None:
+            depth = check(depth, "depth", (IMAGE, COMPRESSED_IMAGE))
+        if color is None or depth is None:
+            for t in order:
+                if types[t] not in images or t in (color, depth):
+                    continue
+                role = self._image_role(t, types[t])
+                if role == "color" and color is None:
+                    color = t
+                elif role == "depth" and depth is None:
+                    depth = t
+        if info is not None:
+            info = check(info, "info", (CAMERA_INFO,))
+        else:
+            infos = [t for t in order if types[t] == CAMERA_INFO]
+            ns = color.rsplit("/", 1)[0] if color else None
+            info = next((t for t in infos if ns is not None and t.rsplit("/", 1)[0] == ns), None)
+            info = info or (infos[0] if infos else None)
+        tfs = [t for t in order if types[t] in _TF_TYPES]
+        static = tuple(t for t in tfs if t.rstrip("/").endswith("tf_static"))
+        dynamic = tuple(t for t in tfs if t not in static)
+        return TopicChoice(
+            lidar=lidar, color=color, depth=depth, info=info, tf=dynamic, tf_static=static
+        )
+
+    def skipped(self, choice: TopicChoice) -> dict[str, dict[str, Any]]:
+        """The topics not read, with their type, message count and why."""
+        roles = choice.roles()
+        known = {POINTCLOUD2, IMAGE, COMPRESSED_IMAGE, CAMERA_INFO, *_TF_TYPES}
+        out: dict[str, dict[str, Any]] = {}
+        for topic, (mt, n) in self.topics.items():
+            if topic in roles:
+                continue
+            why = "another topic of this type was chosen" if mt in known else "unknown type"
+            out[topic] = {"type": mt, "messages": n, "reason": why}
+        return out
+
+    # -- messages ------------------------------------------------------------------------
+    def events(
+        self, choice: TopicChoice, *, start_ns: int | None = None, stop_ns: int | None = None
+    ) -> Iterator[BagEvent]:
+        """The chosen topics' messages in log-time order, deserialised.
+
+        A message that does not deserialise is counted (``counts.undecodable``)
+        and skipped. A read failure (truncated or corrupt file) raises BagError
+        after everything before it was yielded.
+        """
+        roles = choice.roles()
+        conns = [c for c in self.reader.connections if c.topic in roles]
+        if not conns:
+            return
+        it = self.reader.messages(connections=conns, start=start_ns, stop=stop_ns)
+        read = self.counts.read
+        bad = self.counts.undecodable
+        last_ns = self.start_ns
+        n = 0
+        while True:
+            try:
+                item = next(it)
+            except StopIteration:
+                return
+            except self._errors as exc:
+                at = (last_ns - self.start_ns) / 1e9
+                msg = (
+                    f"{self.path}: the bag is corrupt or truncated after {n} messages "
+                    f"({at:.2f} s into it): {_why(exc)}"
+                )
+                raise BagError(msg) from None
+            conn, t, raw = item
+            last_ns = int(t)
+            n += 1
+            try:
+                msg_obj = self.reader.deserialize(raw, conn.msgtype)
+            except self._errors as exc:
+                bad[conn.topic] = bad.get(conn.topic, 0) + 1
+                log.warning(
+                    "%s: skipping an undecodable %s on %s: %s",
+                    self.path,
+                    conn.msgtype,
+                    conn.topic,
+                    _why(exc),
+                )
+                continue
+            read[conn.topic] = read.get(conn.topic, 0) + 1
+            yield BagEvent(roles[conn.topic], conn.topic, last_ns, msg_obj)
+
+
+def _why(exc: BaseException) -> str:
+    text = str(exc) or type(exc).__name__
+    return text if len(text) < 300 else text[:300] + "..."

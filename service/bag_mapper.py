@@ -85,7 +85,7 @@ def pick_world_frame(
                     frames.add(str(ts.header.frame_id).lstrip("/"))
                     frames.add(str(ts.child_frame_id).lstrip("/"))
         except BagError as exc:
-            log.warning("%s", exc)
+            log.debug("reading ahead for frames: %s", exc)  # the main pass reports it
         bag.counts.read.clear()
         bag.counts.undecodable.clear()
     if wanted in frames or not frames:
@@ -266,6 +266,8 @@ class BagMapper:
             self._drain(final=False)
         elif kind == "info":
             self._info = value
+            for stamp in sorted(set(self._color) & set(self._depth)):
+                self._paired(stamp)
         elif kind == "color" and isinstance(value, Image):
             self._pair(self._color, value)
         elif kind == "depth" and isinstance(value, DepthImage):
@@ -280,11 +282,15 @@ class BagMapper:
         while len(store) > 4:
             del store[min(store)]
             self.stats["frames_unpaired"] += 1
-        stamp = msg.stamp_ns
-        if stamp in self._color and stamp in self._depth and self._info is not None:
-            del self._color[stamp], self._depth[stamp]
-            # Geometry only: a paired frame is counted, not segmented.
-            self.stats["frames_camera"] += 1
+        if msg.stamp_ns in self._color and msg.stamp_ns in self._depth:
+            self._paired(msg.stamp_ns)
+
+    def _paired(self, stamp: int) -> None:
+        if self._info is None:
+            return  # the pair waits for the camera's intrinsics
+        del self._color[stamp], self._depth[stamp]
+        # Geometry only: a paired frame is counted, not segmented.
+        self.stats["frames_camera"] += 1
 
     def _drain(self, *, final: bool) -> None:
         """Integrate waiting scans, in order, once the TF has reached their stamps."""

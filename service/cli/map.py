@@ -199,6 +199,7 @@ def _run(args: argparse.Namespace) -> tuple[int, list[str], dict[str, Any]]:
         )
         mapper = BagMapper(cfg, world_frame=world, mu_assumed=mu, progress=progress)
         run = mapper.run(bag, choice)
+        run.notes[:0] = bag.notes
         if note:
             run.notes.append(note)
         layers = mapper.layers()

@@ -119,7 +119,14 @@ def _reader_errors() -> tuple[type[BaseException], ...]:
     from rosbags.rosbag1 import ReaderError as ReaderError1
     from rosbags.rosbag2 import ReaderError as ReaderError2
 
-    extra: list[type[BaseException]] = [AnyReaderError, ReaderError1, ReaderError2]
+    from service.ros2.mcap_recover import TruncatedMcapError
+
+    extra: list[type[BaseException]] = [
+        AnyReaderError,
+        ReaderError1,
+        ReaderError2,
+        TruncatedMcapError,
+    ]
     # lz4 (ROS 1 chunks) raises RuntimeError on a bad frame.
     extra.append(RuntimeError)
     try:
@@ -164,6 +171,7 @@ class Bag:
         self.start_ns = 0
         self.end_ns = 0
         self.counts = _Counts()
+        self.notes: list[str] = []
         self.format = (
             "ros1"
             if self.path.suffix == ".bag"
@@ -175,13 +183,14 @@ class Bag:
         from rosbags.highlevel import AnyReader
         from rosbags.typesys import Stores, get_typestore
 
+        reader: Any
         try:
             reader = AnyReader([self.path], default_typestore=get_typestore(Stores.ROS2_JAZZY))
             reader.open()
         except FileNotFoundError as exc:
             raise BagError(f"{self.path}: {exc}") from None
         except self._errors as exc:
-            raise BagError(f"{self.path}: cannot open the {self.format} bag: {_why(exc)}") from None
+            reader = self._recover(exc)
         self._reader = reader
         self.start_ns, self.end_ns = int(reader.start_time), int(reader.end_time)
         self.topics = {c.topic: (c.msgtype, 0) for c in reader.connections}
@@ -189,6 +198,27 @@ class Bag:
             mt, n = self.topics[c.topic]
             self.topics[c.topic] = (mt, n + int(c.msgcount))
         return self
+
+    def _recover(self, exc: BaseException) -> Any:
+        """A truncated MCAP (no summary) is read record by record; anything else is an error."""
+        from service.ros2.mcap_recover import RecoveredMcap
+
+        why = _why(exc)
+        mcaps = sorted(self.path.glob("*.mcap")) if self.path.is_dir() else [self.path]
+        summary_lost = any(w in why for w in ("end magic", "footer", "summary", "Truncated"))
+        if len(mcaps) != 1 or mcaps[0].suffix != ".mcap" or not summary_lost:
+            msg = f"{self.path}: cannot open the {self.format} bag: {why}"
+            raise BagError(msg) from None
+        try:
+            reader = RecoveredMcap(mcaps[0])
+        except (OSError, ValueError) as err:
+            msg = f"{self.path}: cannot open the {self.format} bag: {why} ({err})"
+            raise BagError(msg) from None
+        self.notes.append(
+            f"{mcaps[0]} has no summary ({why.rstrip('.')}): reading its "
+            f"{reader.messages_before_cut} complete messages in file order"
+        )
+        return reader
 
     def close(self) -> None:
         if self._reader is not None:
@@ -222,7 +252,7 @@ class Bag:
         conns = [c for c in self.reader.connections if c.topic == topic]
         try:
             for c, _t, raw in self.reader.messages(connections=conns):
-                return self.reader.deserialize(raw, c.msgtype)
+                return self.reader.deserialize(memoryview(raw), c.msgtype)
         except self._errors as exc:
             log.warning("%s: cannot read the first message of %s: %s", self.path, topic, _why(exc))
         return None
@@ -343,7 +373,9 @@ class Bag:
             last_ns = int(t)
             n += 1
             try:
-                msg_obj = self.reader.deserialize(raw, conn.msgtype)
+                # A memoryview: rosbags slices the CDR payload, and slicing bytes
+                # would copy a 6 MB scan.
+                msg_obj = self.reader.deserialize(memoryview(raw), conn.msgtype)
             except self._errors as exc:
                 bad[conn.topic] = bad.get(conn.topic, 0) + 1
                 log.warning(

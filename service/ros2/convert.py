@@ -171,6 +171,25 @@ def pointcloud2_records(msg: Any) -> npt.NDArray[np.void]:
     return np.ndarray((h, w), dtype=dt, buffer=data, offset=0, strides=(row, step))
 
 
+def _xyz_fields(
+    rec: npt.NDArray[np.void],
+) -> tuple[npt.NDArray[Any], npt.NDArray[Any], npt.NDArray[Any]]:
+    """The x, y, z field views of structured points, checked: all float32 or all float64."""
+    names = rec.dtype.names or ()
+    missing = [c for c in ("x", "y", "z") if c not in names]
+    if missing:
+        msg_ = f"PointCloud2 has no field {', '.join(missing)} (fields: {', '.join(names)})"
+        raise ConversionError(msg_)
+    dts = [rec.dtype.fields[c][0] for c in ("x", "y", "z")]  # type: ignore[index]
+    if len(set(dts)) != 1 or dts[0] not in (np.dtype("<f4"), np.dtype("<f8")):
+        msg_ = (
+            f"PointCloud2 x, y, z must all be float32 or all float64, "
+            f"got {dts[0]}, {dts[1]}, {dts[2]}"
+        )
+        raise ConversionError(msg_)
+    return rec["x"], rec["y"], rec["z"]
+
+
 def pointcloud2_xyz(msg: Any) -> npt.NDArray[np.floating[Any]]:
     """``x, y, z`` of every point as (N, 3) float32 or float64, N = height x width.
 
@@ -179,18 +198,8 @@ def pointcloud2_xyz(msg: Any) -> npt.NDArray[np.floating[Any]]:
     padded; otherwise a copy. Metres, in ``header.frame_id``.
     """
     rec = pointcloud2_records(msg)
-    names = rec.dtype.names or ()
-    missing = [c for c in ("x", "y", "z") if c not in names]
-    if missing:
-        msg_ = f"PointCloud2 has no field {', '.join(missing)} (fields: {', '.join(names)})"
-        raise ConversionError(msg_)
+    x, y, z = _xyz_fields(rec)
     fx, fy, fz = (rec.dtype.fields[c] for c in ("x", "y", "z"))  # type: ignore[index]
-    dts = {fx[0], fy[0], fz[0]}
-    if len(dts) != 1 or fx[0] not in (np.dtype("<f4"), np.dtype("<f8")):
-        msg_ = (
-            f"PointCloud2 x, y, z must all be float32 or all float64, got {fx[0]}, {fy[0]}, {fz[0]}"
-        )
-        raise ConversionError(msg_)
     dt: np.dtype[Any] = fx[0]
     n = rec.size
     dense = rec.ndim < 2 or rec.shape[0] <= 1 or rec.strides[0] == rec.shape[1] * rec.strides[1]
@@ -201,8 +210,7 @@ def pointcloud2_xyz(msg: Any) -> npt.NDArray[np.floating[Any]]:
             (n, 3), dtype=dt, buffer=base, offset=fx[1], strides=(base.strides[0], dt.itemsize)
         )
     out = np.empty((n, 3), dtype=dt)
-    flat = rec.reshape(-1)
-    out[:, 0], out[:, 1], out[:, 2] = flat["x"], flat["y"], flat["z"]
+    out[:, 0], out[:, 1], out[:, 2] = x.reshape(-1), y.reshape(-1), z.reshape(-1)
     return out
 
 
@@ -234,22 +242,29 @@ def cloud_from_ros(msg: Any, *, fields: Sequence[str] = ()) -> CloudConversion:
     fields: extra per-point fields to carry (e.g. ``("intensity", "ring")``);
     absent ones are skipped, multi-count ones are refused.
     """
+    from service.ros2.kernels import compact_returns
+
     frame = _header_frame(msg, "PointCloud2")
     stamp = stamp_ns(msg)
-    xyz = pointcloud2_xyz(msg)
-    keep = valid_points(xyz)
-    total = int(xyz.shape[0])
-    dropped = total - int(np.count_nonzero(keep))
-    pts = xyz[keep] if dropped else xyz
-    pts32 = np.ascontiguousarray(pts, dtype=np.float32)
+    rec = pointcloud2_records(msg)
+    x, y, z = _xyz_fields(rec)
+    total = int(rec.size)
     extra: dict[str, npt.NDArray[np.generic]] = {}
-    if fields:
-        rec = pointcloud2_records(msg).reshape(-1)
+    if not fields:
+        # One pass over the buffer (numba): the common case, and the fast one.
+        pts32 = compact_returns(x, y, z)
+        dropped = total - int(pts32.shape[0])
+    else:
+        xyz = pointcloud2_xyz(msg)
+        keep = valid_points(xyz)
+        dropped = total - int(np.count_nonzero(keep))
+        pts32 = np.ascontiguousarray(xyz[keep] if dropped else xyz, dtype=np.float32)
+        flat = rec.reshape(-1)
         names = rec.dtype.names or ()
         for name in fields:
             if name not in names or name in ("x", "y", "z"):
                 continue
-            col = rec[name]
+            col = flat[name]
             if col.ndim != 1:
                 msg_ = f"PointCloud2 field {name!r} has count > 1: not carried"
                 raise ConversionError(msg_)

@@ -284,12 +284,17 @@ def write_ramp_bag(
     start_ns: int = 1_700_000_000_000_000_000,
     compress: bool = False,
     seed: int = 0,
+    map_frame: bool = True,
+    extra_topics: bool = False,
     progress: Callable[[float, float], None] | None = None,
 ) -> SyntheticBag:
     """Write the synthetic bag to ``path`` (must not exist); see the module docstring.
 
     A path ending in ``.mcap`` (storage ``mcap``) becomes that single file; other
     rosbag2 paths become bag directories; ``ros1`` writes a ``.bag`` file.
+    ``map_frame=False`` leaves out ``map -> odom`` (odom is the root);
+    ``extra_topics`` adds a second PointCloud2 ``/lidar/second`` (the same
+    scans) and three ``std_msgs/String`` on ``/diagnostics_text``.
     """
     scene = scene or RampScene()
     path = Path(path)
@@ -308,6 +313,9 @@ def write_ramp_bag(
     try:
         for topic, mt in (("/tf_static", tf_type), ("/tf", tf_type), (TOPIC_POINTS, pc_type)):
             out.add(topic, mt)
+        if extra_topics:
+            out.add("/lidar/second", pc_type)
+            out.add("/diagnostics_text", "std_msgs/msg/String")
         if camera:
             for topic, mt in (
                 (TOPIC_COLOR, img_type),
@@ -355,8 +363,12 @@ def write_ramp_bag(
             stamp = start_ns + round(t * 1e9)
             Tmb = pose_at(t)
             if kind == "tf":
-                tfs = [
-                    Transform(stamp_ns=stamp, parent="map", child="odom", matrix=T_MAP_ODOM),
+                tfs = (
+                    [Transform(stamp_ns=stamp, parent="map", child="odom", matrix=T_MAP_ODOM)]
+                    if map_frame
+                    else []
+                )
+                tfs += [
                     Transform(
                         stamp_ns=stamp, parent="odom", child="base_link", matrix=T_odom_map @ Tmb
                     ),
@@ -371,6 +383,14 @@ def write_ramp_bag(
                     out.store, rec, stamp_ns=stamp, frame="os_lidar", is_dense=False
                 )
                 put(TOPIC_POINTS, stamp, msg)
+                if extra_topics:
+                    put("/lidar/second", stamp, msg)
+                    if n_lidar < 3:
+                        put(
+                            "/diagnostics_text",
+                            stamp,
+                            out.store.types["std_msgs/msg/String"](data="ok"),
+                        )
                 n_lidar += 1
             else:
                 Tmc = Tmb @ T_BASE_CAMERA

@@ -29,6 +29,7 @@ BENCHES: dict[str, str] = {
     "geometry": "slope kernels (moments + plane fit) on a LiDAR scan vs Open3D normals",
     "projection": "mask -> grid projection of one RGB-D frame vs the reference",
     "fusion": "traversability + interpolation over a grid vs the references",
+    "bag": "travmap map over a synthetic 128-beam LiDAR bag, as a multiple of real time",
 }
 
 

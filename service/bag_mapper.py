@@ -217,6 +217,9 @@ class BagMapper:
     # -- the loop ------------------------------------------------------------------------
     def run(self, bag: Bag, choice: TopicChoice) -> MapRun:
         """Read every chosen message and map it; a broken bag ends the run early (``error``)."""
+        from service.ros2.kernels import warm_up
+
+        warm_up()
         result = MapRun(world_frame=self.world_frame)
         t0 = time.perf_counter()
         span = max(bag.end_ns - bag.start_ns, 1)

@@ -17,7 +17,7 @@ import numpy as np
 import numpy.typing as npt
 from numba import njit
 
-__all__ = ["compact_returns", "compact_returns_reference"]
+__all__ = ["compact_returns", "compact_returns_reference", "warm_up"]
 
 
 @njit(cache=True, nogil=True, boundscheck=False)
@@ -60,3 +60,21 @@ def compact_returns_reference(
     finite = np.isfinite(xyz).all(axis=1)
     origin = (xyz == 0).all(axis=1)
     return np.ascontiguousarray(xyz[finite & ~origin], dtype=np.float32)
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) the kernel for the layouts a bag delivers.
+
+    Field views of a PointCloud2 buffer are strided, read-only (bytes from a
+    bag) or writable (built locally), float32 or float64: four signatures.
+    """
+    for dt in ("<f4", "<f8"):
+        size = np.dtype(dt).itemsize
+        rec_dt = np.dtype(
+            {"names": ["x", "y", "z"], "formats": [dt] * 3, "offsets": [0, size, 2 * size],
+             "itemsize": 32}
+        )  # fmt: skip
+        writable = np.zeros((1, 2), dtype=rec_dt)
+        readonly = np.frombuffer(writable.tobytes(), dtype=rec_dt).reshape(1, 2)
+        for rec in (writable, readonly):
+            compact_returns(rec["x"], rec["y"], rec["z"])

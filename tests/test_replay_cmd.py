@@ -1,0 +1,157 @@
+"""``travmap replay``: a real bag onto real Zenoh sessions on loopback, decoded on arrival."""
+
+from __future__ import annotations
+
+import asyncio
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from schemas.codec import decode, read_publish_time
+from schemas.messages import CameraInfo, DepthImage, Image, PointCloud, Transform
+from service.bus import Bus, BusConfig
+from service.cli.replay import replay
+from service.config import ServiceConfig
+from service.keys import Keys
+from service.orchestrator import Orchestrator
+from service.ros2.bag import Bag
+from service.ros2.convert import cloud_from_ros
+from service.ros2.synthetic import TOPIC_POINTS, RampScene
+from tests.conftest import eventually, free_tcp_port
+from tests.ros2_bags import write_bag
+from workers.perception.fake import ScriptedRecognizer, ScriptedSegmenter
+from workers.perception.protocols import MaterialGuess
+
+
+async def drain(sub: Any, into: list[Any], expect: type[Any]) -> None:
+    async for s in sub:
+        into.append((decode(s.payload, expect), s.attachment))
+
+
+async def test_replay_publishes_decoded_messages(
+    tmp_path: Path, bus: Bus, peer_config: BusConfig
+) -> None:
+    bag = write_bag(tmp_path, "mcap")
+    keys = Keys(robot="bagbot")
+    got: dict[str, list[Any]] = {
+        k: [] for k in ("lidar", "tf", "tf_static", "color", "depth", "info")
+    }
+    types = {
+        "lidar": PointCloud, "tf": Transform, "tf_static": Transform, "color": Image,
+        "depth": DepthImage, "info": CameraInfo,
+    }  # fmt: skip
+    key_of = {
+        "lidar": keys.lidar, "tf": keys.tf, "tf_static": keys.tf_static,
+        "color": keys.camera_color, "depth": keys.camera_depth, "info": keys.camera_info,
+    }  # fmt: skip
+    tasks = [
+        asyncio.create_task(drain(bus.subscribe(key_of[k], maxsize=512), got[k], types[k]))
+        for k in got
+    ]
+    t0 = time.time_ns()
+    try:
+        async with Bus.open(peer_config) as robot:
+            stats = await replay(bag.path, robot, keys, rate=4.0, start_delay_s=0.5)
+        t1 = time.time_ns()
+        n_scans = bag.counts[TOPIC_POINTS]
+        assert await eventually(lambda: len(got["lidar"]) == n_scans, timeout_s=5.0)
+        assert await eventually(lambda: len(got["tf"]) == 2 * bag.counts["/tf"], timeout_s=2.0)
+    finally:
+        for t in tasks:
+            t.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
+    assert stats.error is None
+    assert stats.bad_messages == 0
+    assert stats.sent[keys.lidar] == n_scans
+    # rate 4: the 2 s bag plays in ~0.5 s, not 2 s and not at once
+    assert 0.45 < stats.play_s < 1.2
+    # the clouds are the bag's returns, restamped onto the wall clock
+    with Bag(bag.path) as b:
+        first = next(ev for ev in b.events(b.choose()) if ev.kind == "lidar")
+        want = cloud_from_ros(first.msg).cloud
+    cloud, attachment = got["lidar"][0]
+    np.testing.assert_array_equal(cloud.xyz, want.xyz)
+    assert cloud.frame == "os_lidar"
+    offset = cloud.stamp_ns - want.stamp_ns
+    assert t0 - bag.start_ns <= offset <= t1 - bag.start_ns  # moved onto the wall clock
+    assert read_publish_time(attachment) is not None
+    # TF chain and mounts arrive as single transforms with the same offset
+    pairs = {(m.parent, m.child) for m, _ in got["tf"]}
+    assert pairs == {("map", "odom"), ("odom", "base_link")}
+    statics = {(m.parent, m.child) for m, _ in got["tf_static"]}
+    assert ("base_link", "os_lidar") in statics
+    tf0 = min(m.stamp_ns for m, _ in got["tf"])
+    assert tf0 - offset == bag.start_ns
+    # camera frames decoded: rgb8 colour, float32 depth, intrinsics
+    assert got["color"]
+    assert got["depth"]
+    assert got["info"]
+    img = got["color"][0][0]
+    assert (img.encoding, img.data.shape) == ("rgb8", (48, 64, 3))
+    assert got["depth"][0][0].data.dtype == np.float32
+    assert got["info"][0][0].K[0, 0] == pytest.approx(64 * 0.8)
+
+
+async def test_a_running_service_maps_the_replayed_ramp(tmp_path: Path) -> None:
+    """The real orchestrator on one session, the replay on another: the ramp appears live."""
+    scene = RampScene(ramp_deg=12.0)
+    bag = write_bag(tmp_path, "sqlite3", scene=scene, duration_s=3.0)
+    port = free_tcp_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    keys = Keys()
+    cfg = ServiceConfig()
+    mask = np.ones((48, 64), bool)
+    vlm = ScriptedRecognizer(
+        [[MaterialGuess(name="concrete", mu=0.7, confidence=0.9)]], repeat_last=True
+    )
+    seg = ScriptedSegmenter({"concrete": (mask, 0.9)})
+    async with Bus.open(BusConfig(listen=(ep,), shared_memory=False)) as sbus:
+        orch = Orchestrator(cfg, sbus, keys, vlm, seg)
+        stop = asyncio.Event()
+        service = asyncio.create_task(orch.run(stop))
+        try:
+            async with Bus.open(BusConfig(connect=(ep,), shared_memory=False)) as robot:
+                stats = await replay(bag.path, robot, keys, rate=1.0, start_delay_s=1.0)
+            # Both ends share this process (and 2 busy cores): the service's bounded LiDAR
+            # queue may drop some scans, as it would on a slow robot computer.
+            n = bag.counts[TOPIC_POINTS]
+            assert await eventually(lambda: orch.stats["scans"] >= n // 2, timeout_s=5.0), (
+                orch.stats,
+                sbus.stats(),
+            )
+        finally:
+            stop.set()
+            await service
+    assert stats.error is None
+    assert orch.stats["no_pose"] == 0
+    spec = orch.map.spec
+    assert spec is not None
+    alpha = np.degrees(orch.map.layers["alpha"])
+    h, w = alpha.shape
+    xs = spec.origin_x + (np.arange(w) + 0.5) * spec.resolution
+    ys = spec.origin_y + (np.arange(h) + 0.5) * spec.resolution
+    gx, gy = np.meshgrid(xs, ys)
+    x0, x1, y0, y1 = scene.ramp_cells()
+    ramp = (gx > x0) & (gx < x1) & (gy > y0) & (gy < y1) & np.isfinite(alpha)
+    assert ramp.sum() > 50
+    assert abs(float(np.median(alpha[ramp])) - 12.0) < 1.0
+    assert orch.stats["frames_camera"] > 0  # the camera pairs reached the friction pipeline
+
+
+def test_replay_cli_bad_bag_and_rate(tmp_path: Path) -> None:
+    cmd = [sys.executable, "-m", "service", "replay"]
+    r = subprocess.run(
+        [*cmd, str(tmp_path / "none.mcap")], capture_output=True, text=True, timeout=60
+    )
+    assert r.returncode == 2
+    assert "no such file" in r.stderr
+    r = subprocess.run(
+        [*cmd, "x.mcap", "--rate", "-1"], capture_output=True, text=True, timeout=60, check=False
+    )
+    assert r.returncode == 2
+    assert "must be >= 0" in r.stderr

@@ -146,7 +146,7 @@ async def test_a_running_service_maps_the_replayed_ramp(tmp_path: Path) -> None:
 def test_replay_cli_bad_bag_and_rate(tmp_path: Path) -> None:
     cmd = [sys.executable, "-m", "service", "replay"]
     r = subprocess.run(
-        [*cmd, str(tmp_path / "none.mcap")], capture_output=True, text=True, timeout=60
+        [*cmd, str(tmp_path / "none.mcap")], capture_output=True, text=True, timeout=60, check=False
     )
     assert r.returncode == 2
     assert "no such file" in r.stderr

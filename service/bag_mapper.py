@@ -63,6 +63,7 @@ class MapRun:
     notes: list[str] = field(default_factory=list)
     stats: dict[str, int] = field(default_factory=dict)
     wall_s: float = 0.0
+    cpu_s: float = 0.0  # process CPU time (both threads), s
     bag_s: float = 0.0
     error: str | None = None
 
@@ -221,7 +222,7 @@ class BagMapper:
 
         warm_up()
         result = MapRun(world_frame=self.world_frame)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         span = max(bag.end_ns - bag.start_ns, 1)
         last_progress = 0.0
         log_ns = bag.start_ns
@@ -240,6 +241,7 @@ class BagMapper:
         if self.progress is not None:
             self.progress((log_ns - bag.start_ns) / 1e9, span / 1e9, self.stats)
         result.wall_s = time.perf_counter() - t0
+        result.cpu_s = time.process_time() - c0
         result.bag_s = (log_ns - bag.start_ns) / 1e9 if result.error else span / 1e9
         result.stats = dict(self.stats)
         return result

@@ -83,6 +83,12 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "map_wall_s": result.wall_s,
         "ms_per_scan": 1e3 * result.wall_s / scans if scans else None,
         "speed_x_real_time": speed,
+        "map_cpu_s": result.cpu_s,
+        "cpu_ms_per_scan": 1e3 * result.cpu_s / scans if scans else None,
+        # Bag time over CPU time: the speed with one core to itself doing all of it
+        # (reader and kernels), i.e. a floor for two free cores; the wall-clock speed
+        # depends on what else the machine runs.
+        "speed_x_real_time_cpu": result.bag_s / result.cpu_s if result.cpu_s > 0 else None,
         "target_x": TARGET_X,
         "meets_target": speed >= TARGET_X,
         "no_pose": result.stats["no_pose"],
@@ -109,11 +115,15 @@ def _warm(mapper: Any) -> None:
 def format_table(r: dict[str, Any]) -> str:
     from service.cli.bench.common import table
 
-    speed, real_ms = r["speed_x_real_time"], 1e3 * r["bag_s"] / max(r["scans"], 1)
+    real_ms = 1e3 * r["bag_s"] / max(r["scans"], 1)
+    cpu_x = r["speed_x_real_time_cpu"] or float("nan")
     rows = [
-        ("travmap map", f"{r['map_wall_s']:.2f}", f"{r['ms_per_scan']:.1f}", f"{speed:.1f}x"),
+        ("travmap map, wall", f"{r['map_wall_s']:.2f}", f"{r['ms_per_scan']:.1f}",
+         f"{r['speed_x_real_time']:.1f}x"),
+        ("travmap map, CPU", f"{r['map_cpu_s']:.2f}", f"{r['cpu_ms_per_scan']:.1f}",
+         f"{cpu_x:.1f}x"),
         ("real time", f"{r['bag_s']:.2f}", f"{real_ms:.1f}", "1.0x"),
-    ]
+    ]  # fmt: skip
     head = (
         f"{r['scans']} scans of {r['points_per_scan']:,} points, {r['bag_mb']:.0f} MB "
         f"{r['storage']} bag (written in {r['write_s']:.1f} s, untimed)"
@@ -121,6 +131,7 @@ def format_table(r: dict[str, Any]) -> str:
     verdict = "meets" if r["meets_target"] else "MISSES"
     return "\n".join([
         head,
-        table(rows, header=("", "wall s", "ms/scan", "speed")),
-        f"{verdict} the >= {r['target_x']:g}x target",
+        table(rows, header=("", "s", "ms/scan", "speed")),
+        f"wall clock {verdict} the >= {r['target_x']:g}x target"
+        f" (CPU time alone: {cpu_x:.1f}x)",
     ])  # fmt: skip

@@ -1,18 +1,26 @@
 """The whole map pipeline over a bag, in one process, as fast as the machine allows.
 
-:class:`BagMapper` drives the map the way the service does — the same
-:class:`workers.terrain_map.TerrainMap` built by
-:func:`service.orchestrator.map_params_from_config`, the same
-:class:`service.poses.PoseBuffer`, the same per-scan range gate, and fusion
-(traversability + interpolation) over the changed window after every scan
-— but reads messages from a :class:`service.ros2.bag.Bag` in log-time order
-instead of a Zenoh bus, with no wall-clock waits.
+:class:`BagMapper` runs the service's own pipelines (:mod:`service.pipelines`)
+on messages read from a :class:`service.ros2.bag.Bag` instead of a Zenoh
+bus: :class:`~service.pipelines.tf.TfListener` fills the pose buffer,
+:class:`~service.pipelines.geometry.GeometryPipeline` integrates every scan
+into the :class:`~workers.terrain_map.TerrainMap` built by
+:func:`~service.pipelines.context.map_params_from_config`, and
+:class:`~service.pipelines.fusion.FusionPipeline` recomputes traversability
+over the changed window after every scan — the same calls ``serve`` makes
+per message, in log-time order and with no wall-clock waits. Only the
+output differs: nothing is published; the map is written once at the end.
 
 A scan whose pose is not in the buffer yet waits (as a tf2 message filter
 would) until a transform at or after its stamp has been read, then is
 looked up once; a miss is counted (``no_pose``). Reading runs in a second
-thread (deserialisation and point conversion), so the kernels keep one core
-busy while the other reads.
+thread (decompression, deserialisation, point conversion), so the kernels
+keep one core busy while the other reads.
+
+Perception: none runs here yet (geometry only). Camera frames are paired
+and counted; friction stays unknown and traversability uses the configured
+``trav.mu_assumed`` (cells marked ``assumed``), as ``serve`` does before its
+first segmentation.
 
 World frame: the configured one (``grid.frame``, default ``map``); where the
 bag's TF has no such frame and the frame was not asked for explicitly,
@@ -21,12 +29,12 @@ bag's TF has no such frame and the frame was not asked for explicitly,
 
 from __future__ import annotations
 
-import dataclasses
+import asyncio
 import logging
 import queue
 import threading
 import time
-from collections import deque
+from collections import Counter, deque
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
@@ -35,19 +43,25 @@ import numpy as np
 
 from schemas.messages import CameraInfo, DepthImage, Image, PointCloud
 from service.config import ServiceConfig
+from service.pipelines.context import Runtime, map_params_from_config
+from service.pipelines.fusion import FusionPipeline
+from service.pipelines.geometry import GeometryPipeline
+from service.pipelines.publish import MapPublisher
+from service.pipelines.tf import TfListener
 from service.poses import PoseBuffer
 from service.ros2.bag import Bag, BagEvent, TopicChoice
 from service.ros2.convert import (
-    add_tf_message,
     camera_info_from_ros,
     cloud_from_ros,
     compressed_image_from_ros,
     image_from_ros,
+    transforms_from_ros,
 )
 from service.ros2.errors import BagError, ConversionError
+from workers.grid import Window
 from workers.terrain_map import TerrainMap
 
-__all__ = ["FALLBACK_FRAME", "BagMapper", "MapRun", "pick_world_frame"]
+__all__ = ["FALLBACK_FRAME", "BagMapper", "BagPublisher", "MapRun", "pick_world_frame"]
 
 log = logging.getLogger(__name__)
 
@@ -111,7 +125,7 @@ class _Converted:
 
 
 def _convert(ev: BagEvent) -> _Converted:
-    """Pure conversion of one event (runs in the reader thread). TF stays a ROS message."""
+    """Pure conversion of one event to travmap messages (runs in the reader thread)."""
     try:
         if ev.kind == "lidar":
             c = cloud_from_ros(ev.msg)
@@ -122,7 +136,7 @@ def _convert(ev: BagEvent) -> _Converted:
             return _Converted(ev, img)
         if ev.kind == "info":
             return _Converted(ev, camera_info_from_ros(ev.msg))
-        return _Converted(ev, ev.msg)
+        return _Converted(ev, transforms_from_ros(ev.msg))
     except ConversionError as exc:
         return _Converted(ev, exc)
 
@@ -166,58 +180,89 @@ def _prefetch(events: Iterator[BagEvent], depth: int) -> Iterator[_Converted]:
         t.join(timeout=5)
 
 
-class BagMapper:
-    """Maps one bag into a :class:`TerrainMap` (see the module docstring).
+class BagPublisher(MapPublisher):
+    """The pipelines' output seam, offline: nothing is sent (the map is written at the end).
 
-    Perception: geometry only. Friction stays unknown; traversability uses
-    ``mu_assumed`` for every cell with a slope (and says so).
+    Keeps what the base class tracks for the grids (the newest scan stamp);
+    a recorder can subclass this to write grids as they change.
     """
+
+    def __init__(self, rt: Runtime) -> None:  # no bus publishers: the base is not called
+        self.rt = rt
+        self.stamp_ns = 0
+        self.latency_ms: deque[float] = deque(maxlen=1)
+
+    def scan_arrived(self, sent_ns: int, stamp_ns: int) -> None:
+        self.stamp_ns = max(self.stamp_ns, stamp_ns)
+
+    def friction_changed(self) -> None:
+        """Nothing to schedule offline."""
+
+    def slope(self, changed: Window) -> None:
+        """Not published offline."""
+
+    def traversability(self, changed: Window) -> None:
+        """Not published offline."""
+
+    def latency_gauges(self) -> dict[str, float]:
+        return {}
+
+
+class BagMapper:
+    """Maps one bag with the service's pipelines (see the module docstring)."""
 
     def __init__(
         self,
         cfg: ServiceConfig,
         *,
         world_frame: str,
-        mu_assumed: float | None,
-        progress: Callable[[float, float, dict[str, int]], None] | None = None,
+        progress: Callable[[float, float, Counter[str]], None] | None = None,
         prefetch: int = 8,
     ) -> None:
-        from service.orchestrator import map_params_from_config
+        from service.friction_cache import cache_from_config
+        from service.keys import Keys
 
-        params = map_params_from_config(cfg)
-        trav = params.trav
-        if mu_assumed is not None:
-            trav = dataclasses.replace(trav, mu_default=mu_assumed)
-        self.params = dataclasses.replace(params, frame=world_frame, trav=trav)
-        self.map = TerrainMap(self.params)
+        cfg = cfg.replace(grid={"frame": world_frame})
         self.cfg = cfg
         self.world_frame = world_frame
-        self.poses = PoseBuffer(
-            horizon_s=cfg.service.pose_buffer_s, tolerance_s=cfg.service.pose_tolerance_s
-        )
+        self.params = map_params_from_config(cfg)
+        # No bus offline: the pipelines below never touch it (BagPublisher sends nothing).
+        bus: Any = None
+        self.rt = Runtime(
+            cfg=cfg, bus=bus, keys=Keys(), map=TerrainMap(self.params),
+            poses=PoseBuffer(
+                horizon_s=cfg.service.pose_buffer_s, tolerance_s=cfg.service.pose_tolerance_s,
+                jump_back_s=cfg.service.clock_jump_s,
+            ),
+            cache=cache_from_config(cfg, now_s=time.time()), spawn=_no_spawn,
+        )  # fmt: skip
+        self.publisher = BagPublisher(self.rt)
+        self.tf = TfListener(self.rt)
+        self.geometry = GeometryPipeline(self.rt, self.publisher)
+        self.fusion = FusionPipeline(self.rt, self.publisher)
+        self.stats = self.rt.stats
+        for name in ("scans", "scans_empty", "points", "points_no_return", "no_pose",
+                     "bad_messages", "transforms", "frames_camera", "frames_unpaired",
+                     "trav_updates", "clock_jumps"):  # fmt: skip
+            self.stats[name] += 0  # every counter shows in the stats, zero or not
         self.progress = progress
         self.prefetch = prefetch
-        self.stats: dict[str, int] = {
-            "scans": 0,
-            "scans_empty": 0,
-            "points": 0,
-            "points_no_return": 0,
-            "no_pose": 0,
-            "bad_messages": 0,
-            "transforms": 0,
-            "frames_camera": 0,
-            "frames_unpaired": 0,
-            "trav_updates": 0,
-        }
         self._pending: deque[PointCloud] = deque()
         self._newest_tf_ns = -1
         self._color: dict[int, Image] = {}
         self._depth: dict[int, DepthImage] = {}
         self._info: CameraInfo | None = None
 
+    @property
+    def map(self) -> TerrainMap:
+        return self.rt.map
+
     # -- the loop ------------------------------------------------------------------------
     def run(self, bag: Bag, choice: TopicChoice) -> MapRun:
         """Read every chosen message and map it; a broken bag ends the run early (``error``)."""
+        return asyncio.run(self._run(bag, choice))
+
+    async def _run(self, bag: Bag, choice: TopicChoice) -> MapRun:
         from service.ros2.kernels import warm_up
 
         warm_up()
@@ -229,15 +274,15 @@ class BagMapper:
         try:
             for item in _prefetch(bag.events(choice), self.prefetch):
                 log_ns = item.event.log_ns
-                self._handle(item)
+                await self._handle(item)
                 now = time.perf_counter()
                 if self.progress is not None and now - last_progress > 0.1:
                     last_progress = now
                     self.progress((log_ns - bag.start_ns) / 1e9, span / 1e9, self.stats)
         except BagError as exc:
             result.error = str(exc)
-        self._drain(final=True)
-        self._fuse()
+        await self._drain(final=True)
+        self.fusion.update()
         if self.progress is not None:
             self.progress((log_ns - bag.start_ns) / 1e9, span / 1e9, self.stats)
         result.wall_s = time.perf_counter() - t0
@@ -246,29 +291,25 @@ class BagMapper:
         result.stats = dict(self.stats)
         return result
 
-    def _handle(self, item: _Converted) -> None:
+    async def _handle(self, item: _Converted) -> None:
         ev, value = item.event, item.value
         if isinstance(value, ConversionError):
             self.stats["bad_messages"] += 1
-            log.warning("skipping a message on %s: %s", ev.topic, value)
+            self.rt.warn.warning(ev.topic, "ConversionError", f"skipping a message: {value}")
             return
         kind = ev.kind
         if kind in ("tf", "tf_static"):
-            try:
-                tfs = add_tf_message(self.poses, value, static=kind == "tf_static")
-            except ConversionError as exc:
-                self.stats["bad_messages"] += 1
-                log.warning("skipping a transform on %s: %s", ev.topic, exc)
-                return
-            self.stats["transforms"] += len(tfs)
-            if kind == "tf" and tfs:
-                self._newest_tf_ns = max(self._newest_tf_ns, *(t.stamp_ns for t in tfs))
-            self._drain(final=False)
+            for t in value:
+                self.tf.handle(t, static=kind == "tf_static")
+                if kind == "tf":
+                    self._newest_tf_ns = max(self._newest_tf_ns, t.stamp_ns)
+            self.stats["transforms"] += len(value)
+            await self._drain(final=False)
         elif kind == "lidar":
             self.stats["points"] += item.total
             self.stats["points_no_return"] += item.no_return
             self._pending.append(value)
-            self._drain(final=False)
+            await self._drain(final=False)
         elif kind == "info":
             self._info = value
             for stamp in sorted(set(self._color) & set(self._depth)):
@@ -279,7 +320,9 @@ class BagMapper:
             self._pair(self._depth, value)
         else:
             self.stats["bad_messages"] += 1
-            log.warning("skipping %s on %s: not a %s image", type(value).__name__, ev.topic, kind)
+            self.rt.warn.warning(
+                ev.topic, "wrong image", f"skipping {type(value).__name__}: not a {kind} image"
+            )
 
     def _pair(self, store: dict[int, Any], msg: Image | DepthImage) -> None:
         """Colour and depth pair by exact stamp, as in the service; unpaired ones are counted."""
@@ -297,46 +340,25 @@ class BagMapper:
         # Geometry only: a paired frame is counted, not segmented.
         self.stats["frames_camera"] += 1
 
-    def _drain(self, *, final: bool) -> None:
+    async def _drain(self, *, final: bool) -> None:
         """Integrate waiting scans, in order, once the TF has reached their stamps."""
-        tol = int(self.poses.tolerance_s * 1e9)
+        tol = int(self.rt.poses.tolerance_s * 1e9)
         while self._pending:
             cloud = self._pending[0]
-            T = self.poses.lookup(self.world_frame, cloud.frame, cloud.stamp_ns)
+            T = self.rt.poses.lookup(self.world_frame, cloud.frame, cloud.stamp_ns)
             if T is None and not final and self._newest_tf_ns < cloud.stamp_ns + tol:
                 return  # its pose may still come
             self._pending.popleft()
             if T is None:
                 self.stats["no_pose"] += 1
                 continue
-            self._integrate(cloud, T)
-
-    def _integrate(self, cloud: PointCloud, T: Any) -> None:
-        g = self.cfg.geometry
-        if len(cloud) == 0:
-            self.stats["scans_empty"] += 1
-            return
-        try:
-            self.map.integrate_scan(
-                cloud.xyz,
-                T,
-                cloud.stamp_ns * 1e-9,
-                min_range=g.min_range_m,
-                max_range=g.max_range_m,
-            )
-        except ValueError as exc:
-            self.stats["bad_messages"] += 1
-            log.warning("skipping scan %d: %s", cloud.stamp_ns, exc)
-            return
-        self.stats["scans"] += 1
-        self._fuse()
-
-    def _fuse(self) -> None:
-        window = self.map.take_dirty()
-        if window.empty:
-            return
-        self.map.update_traversability(window)
-        self.stats["trav_updates"] += 1
+            if len(cloud) == 0:
+                self.stats["scans_empty"] += 1
+                continue
+            # The service's own per-scan path: pose, range gate, moments, refit.
+            window = await self.geometry.process(cloud, time.time_ns())
+            if window is not None and not window.empty:
+                self.fusion.update()
 
     # -- results -------------------------------------------------------------------------
     def layers(self) -> dict[str, np.ndarray[Any, Any]]:
@@ -350,3 +372,10 @@ class BagMapper:
             "friction_mu": self.map.mu_layer().astype(np.float32),
             "traversability": to_occupancy_int8(L["trav"]),
         }
+
+
+def _no_spawn(coro: Any, name: str) -> None:
+    """Offline, no pipeline starts background tasks; one that tried would be a bug."""
+    coro.close()
+    msg = f"BagMapper runs no background tasks (asked to start {name!r})"
+    raise RuntimeError(msg)

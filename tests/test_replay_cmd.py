@@ -18,7 +18,7 @@ from service.bus import Bus, BusConfig
 from service.cli.replay import replay
 from service.config import ServiceConfig
 from service.keys import Keys
-from service.orchestrator import Orchestrator
+from service.pipelines import Orchestrator
 from service.ros2.bag import Bag
 from service.ros2.convert import cloud_from_ros
 from service.ros2.synthetic import TOPIC_POINTS, RampScene

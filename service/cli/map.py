@@ -15,9 +15,11 @@ ROS 1 ``.bag``; picks the LiDAR, colour, depth and camera-info topics by type
   previews with a legend, unknown in grey.
 
 Perception: ``map`` runs no VLM or segmenter in-process yet, so it is
-geometry-only: friction stays unknown and traversability assumes
-``--mu`` (default: ``trav.mu_default`` from the config, else 0.4) on every
-cell with a slope; the output and the JSON say so.
+geometry-only: friction stays unknown and traversability uses the assumed
+friction ``trav.mu_assumed`` (``--mu``; 0.4 by default; none in paper mode)
+on every cell with a slope, as ``serve`` does before its first segmentation;
+the output and the JSON say so. The map is built by the service's own
+pipelines (:mod:`service.bag_mapper`).
 
 Exit status: 0 done; 1 the bag broke mid-way (the outputs hold what was
 mapped before, the error names the file and what was wrong); 2 bad options,
@@ -39,9 +41,6 @@ __all__ = ["add_parser", "main"]
 EXIT_OK = 0
 EXIT_FAILURE = 1
 EXIT_USAGE = 2
-
-GEOMETRY_ONLY_MU = 0.4
-"""mu assumed on every slope cell when no friction is measured (a conservative value)."""
 
 _PREVIEWS = (
     # name, title, vmin, vmax, unit, colour map
@@ -85,8 +84,8 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         type=_mu,
         metavar="MU",
         help=(
-            "geometry-only: friction assumed on every slope cell "
-            f"(default trav.mu_default, else {GEOMETRY_ONLY_MU})"
+            "friction assumed where it is unknown (geometry-only: every cell with a slope); "
+            "overrides trav.mu_assumed (default 0.4)"
         ),
     )
     p.add_argument(
@@ -173,9 +172,13 @@ def _run(args: argparse.Namespace) -> tuple[int, list[str], dict[str, Any]]:
         cfg = load_config(args.config)
     except ConfigError as exc:
         raise _UsageError(str(exc)) from None
+    if args.mu is not None:
+        try:
+            cfg = cfg.replace(trav={"mu_assumed": args.mu})
+        except ConfigError as exc:
+            raise _UsageError(f"--mu: {exc}") from None
     wanted = args.world_frame or cfg.grid.frame
-    mu = args.mu if args.mu is not None else cfg.trav.mu_default
-    mu = GEOMETRY_ONLY_MU if mu is None else mu
+    mu = None if cfg.service.mode == "paper" else cfg.trav.mu_assumed
     try:
         bag = Bag(args.bag).open()
     except BagError as exc:
@@ -197,7 +200,7 @@ def _run(args: argparse.Namespace) -> tuple[int, list[str], dict[str, Any]]:
         progress = _Progress(
             args.progress == "on" or (args.progress == "auto" and sys.stderr.isatty())
         )
-        mapper = BagMapper(cfg, world_frame=world, mu_assumed=mu, progress=progress)
+        mapper = BagMapper(cfg, world_frame=world, progress=progress)
         run = mapper.run(bag, choice)
         run.notes[:0] = bag.notes
         if note:
@@ -219,9 +222,10 @@ def _run(args: argparse.Namespace) -> tuple[int, list[str], dict[str, Any]]:
         bag.close()
 
     perception = "geometry-only"
-    perception_why = (
-        f"no VLM or segmenter runs in `travmap map`: friction unknown, traversability "
-        f"assumes mu = {mu:g} on every cell with a slope"
+    perception_why = "no VLM or segmenter runs in `travmap map`: friction unknown, " + (
+        f"traversability assumes mu = {mu:g} on every cell with a slope"
+        if mu is not None
+        else "so traversability is unknown (no assumed mu: paper mode or trav.mu_assumed unset)"
     )
     s = run.stats
     speed = run.bag_s / run.wall_s if run.wall_s > 0 else math.inf

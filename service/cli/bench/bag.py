@@ -69,7 +69,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         cfg = load_config(None)
         with Bag(path) as bag:
             choice = bag.choose()
-            mapper = BagMapper(cfg, world_frame="map", mu_assumed=0.4)
+            mapper = BagMapper(cfg, world_frame="map")
             _warm(mapper)
             result = mapper.run(bag, choice)
     scans = result.stats["scans"]

@@ -78,6 +78,8 @@ class MapRun:
     stats: dict[str, int] = field(default_factory=dict)
     wall_s: float = 0.0
     cpu_s: float = 0.0  # process CPU time (both threads), s
+    cpu_main_s: float = 0.0  # CPU time of the mapping thread (pipelines, kernels), s
+    cpu_reader_s: float = 0.0  # CPU time of the reader thread (read, decode, convert), s
     bag_s: float = 0.0
     error: str | None = None
 
@@ -144,12 +146,18 @@ def _convert(ev: BagEvent) -> _Converted:
 _END = object()
 
 
-def _prefetch(events: Iterator[BagEvent], depth: int) -> Iterator[_Converted]:
-    """Read and convert ahead in a thread; a BagError is re-raised in the caller's thread."""
+def _prefetch(
+    events: Iterator[BagEvent], depth: int, cpu: list[float] | None = None
+) -> Iterator[_Converted]:
+    """Read and convert ahead in a thread; a BagError is re-raised in the caller's thread.
+
+    cpu: if given, the reader thread's CPU time (s) is appended when it ends.
+    """
     q: queue.Queue[Any] = queue.Queue(maxsize=depth)
     stop = threading.Event()
 
     def work() -> None:
+        c0 = time.thread_time()
         try:
             for ev in events:
                 item = _convert(ev)
@@ -164,6 +172,9 @@ def _prefetch(events: Iterator[BagEvent], depth: int) -> Iterator[_Converted]:
             q.put(_END)
         except BaseException as exc:  # handed to the consumer, which re-raises it
             q.put(exc)
+        finally:
+            if cpu is not None:
+                cpu.append(time.thread_time() - c0)
 
     t = threading.Thread(target=work, name="bag-reader", daemon=True)
     t.start()
@@ -267,12 +278,13 @@ class BagMapper:
 
         warm_up()
         result = MapRun(world_frame=self.world_frame)
-        t0, c0 = time.perf_counter(), time.process_time()
+        t0, c0, m0 = time.perf_counter(), time.process_time(), time.thread_time()
+        reader_cpu: list[float] = []
         span = max(bag.end_ns - bag.start_ns, 1)
         last_progress = 0.0
         log_ns = bag.start_ns
         try:
-            for item in _prefetch(bag.events(choice), self.prefetch):
+            for item in _prefetch(bag.events(choice), self.prefetch, reader_cpu):
                 log_ns = item.event.log_ns
                 await self._handle(item)
                 now = time.perf_counter()
@@ -287,6 +299,8 @@ class BagMapper:
             self.progress((log_ns - bag.start_ns) / 1e9, span / 1e9, self.stats)
         result.wall_s = time.perf_counter() - t0
         result.cpu_s = time.process_time() - c0
+        result.cpu_main_s = time.thread_time() - m0
+        result.cpu_reader_s = sum(reader_cpu)
         result.bag_s = (log_ns - bag.start_ns) / 1e9 if result.error else span / 1e9
         result.stats = dict(self.stats)
         return result

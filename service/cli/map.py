@@ -252,6 +252,9 @@ def _run(args: argparse.Namespace) -> tuple[int, list[str], dict[str, Any]]:
         "skipped_topics": skipped,
         **s,
         "wall_s": run.wall_s,
+        "cpu_s": run.cpu_s,
+        "cpu_main_s": run.cpu_main_s,
+        "cpu_reader_s": run.cpu_reader_s,
         "bag_duration_s": duration,
         "bag_mapped_s": run.bag_s,
         "speed_x_real_time": speed,
@@ -291,7 +294,10 @@ def _run(args: argparse.Namespace) -> tuple[int, list[str], dict[str, Any]]:
         )
     else:
         lines.append("nothing was mapped: no output written")
-    lines.append(f"wall {run.wall_s:.2f} s for {run.bag_s:.2f} s of bag: {speed:.1f}x real time")
+    lines.append(
+        f"wall {run.wall_s:.2f} s (CPU {run.cpu_s:.2f} s) for {run.bag_s:.2f} s of bag: "
+        f"{speed:.1f}x real time"
+    )
     return (EXIT_FAILURE if run.error else EXIT_OK), lines, stats
 
 

@@ -89,6 +89,15 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         # (reader and kernels), i.e. a floor for two free cores; the wall-clock speed
         # depends on what else the machine runs.
         "speed_x_real_time_cpu": result.bag_s / result.cpu_s if result.cpu_s > 0 else None,
+        # The two threads' CPU times: with two free cores the slower of them bounds
+        # the wall time, so bag time over it is the speed two idle cores would give.
+        "cpu_main_s": result.cpu_main_s,
+        "cpu_reader_s": result.cpu_reader_s,
+        "speed_x_real_time_2_free_cores": (
+            result.bag_s / max(result.cpu_main_s, result.cpu_reader_s)
+            if max(result.cpu_main_s, result.cpu_reader_s) > 0
+            else None
+        ),
         "target_x": TARGET_X,
         "meets_target": speed >= TARGET_X,
         "no_pose": result.stats["no_pose"],
@@ -122,6 +131,10 @@ def format_table(r: dict[str, Any]) -> str:
          f"{r['speed_x_real_time']:.1f}x"),
         ("travmap map, CPU", f"{r['map_cpu_s']:.2f}", f"{r['cpu_ms_per_scan']:.1f}",
          f"{cpu_x:.1f}x"),
+        ("  mapping thread CPU", f"{r['cpu_main_s']:.2f}",
+         f"{1e3 * r['cpu_main_s'] / max(r['scans'], 1):.1f}", ""),
+        ("  reader thread CPU", f"{r['cpu_reader_s']:.2f}",
+         f"{1e3 * r['cpu_reader_s'] / max(r['scans'], 1):.1f}", ""),
         ("real time", f"{r['bag_s']:.2f}", f"{real_ms:.1f}", "1.0x"),
     ]  # fmt: skip
     head = (
@@ -132,6 +145,8 @@ def format_table(r: dict[str, Any]) -> str:
     return "\n".join([
         head,
         table(rows, header=("", "s", "ms/scan", "speed")),
-        f"wall clock {verdict} the >= {r['target_x']:g}x target"
-        f" (CPU time alone: {cpu_x:.1f}x)",
+        f"wall clock {verdict} the >= {r['target_x']:g}x target on this machine now; "
+        f"CPU time alone: {cpu_x:.1f}x on one core, "
+        f"{r['speed_x_real_time_2_free_cores'] or float('nan'):.1f}x on two free cores "
+        "(bag time / the busier thread's CPU time)",
     ])  # fmt: skip

@@ -195,3 +195,75 @@ def test_bag_folder_copy_still_reads(tmp_path: Path, capsys: pytest.CaptureFixtu
     rc, stats, _, _ = run_map(capsys, moved, tmp_path / "out")
     assert rc == 0
     assert stats["format"] == "rosbag2 folder"
+
+
+def _data_dir() -> Path:
+    import os
+
+    env = os.environ.get("TRAVMAP_DATA")
+    return Path(env) if env else Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+@pytest.mark.data
+def test_real_os1_128_scan_in_a_bag(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A real OS1-128 street scan (206k points) as an unorganised PointCloud2 in a ROS 1 bag."""
+    from rosbags.rosbag1 import Writer
+
+    from schemas.messages import Transform
+    from service.ros2.convert import pointcloud2_to_ros, transforms_to_ros
+    from tests.ros2_bags import ros1_store
+
+    path = _data_dir() / "ouster_os1_128" / "scan_000000.npz"
+    if not path.is_file():
+        pytest.skip(f"real data not found at {path} (set TRAVMAP_DATA)")
+    scan = np.load(path)
+    n = scan["xyz"].shape[0]
+    # packed: x y z intensity (float32) then ring (uint16): an 18-byte point_step
+    dt = np.dtype(
+        {"names": ["x", "y", "z", "intensity", "ring"], "formats": ["<f4"] * 4 + ["<u2"],
+         "offsets": [0, 4, 8, 12, 16], "itemsize": 18}
+    )  # fmt: skip
+    rec = np.zeros(n, dt)
+    rec["x"], rec["y"], rec["z"] = scan["xyz"].T
+    rec["intensity"], rec["ring"] = scan["intensity"], scan["ring"]
+    store = ros1_store()
+    bag = tmp_path / "street.bag"
+    t0 = 1_600_000_000_000_000_000
+    T = np.eye(4)
+    with Writer(bag) as w:
+        c_tf = w.add_connection("/tf_static", "tf2_msgs/msg/TFMessage", typestore=store)
+        c_pc = w.add_connection("/os1/points", "sensor_msgs/msg/PointCloud2", typestore=store)
+        tf = transforms_to_ros(
+            store, [Transform(stamp_ns=t0, parent="/map", child="/os1", matrix=T)]
+        )
+        w.write(c_tf, t0, store.serialize_ros1(tf, "tf2_msgs/msg/TFMessage"))
+        for k in range(3):
+            stamp = t0 + k * 100_000_000
+            msg = pointcloud2_to_ros(store, rec, stamp_ns=stamp, frame="/os1")
+            w.write(c_pc, stamp, store.serialize_ros1(msg, "sensor_msgs/msg/PointCloud2"))
+    out = tmp_path / "out"
+    rc, stats, stdout, _ = run_map(capsys, bag, out)
+    assert rc == 0, stdout
+    assert stats["scans"] == 3
+    assert stats["points"] == 3 * n
+    assert stats["points_no_return"] == 0  # the archive has no NaN or zero points
+    slope = np.load(out / "slope_deg.npy")
+    # The bag path loses nothing: the same map as the kernels fed the raw array directly.
+    from service.config import ServiceConfig
+    from service.pipelines import map_params_from_config
+    from workers.terrain_map import TerrainMap
+
+    cfg = ServiceConfig()
+    direct = TerrainMap(map_params_from_config(cfg))
+    for k in range(3):
+        direct.integrate_scan(
+            scan["xyz"], T, (t0 + k * 100_000_000) * 1e-9,
+            min_range=cfg.geometry.min_range_m, max_range=cfg.geometry.max_range_m,
+        )  # fmt: skip
+    want = np.degrees(direct.layers["alpha"]).astype(np.float32)
+    assert want.shape == slope.shape
+    np.testing.assert_array_equal(np.isnan(slope), np.isnan(want))
+    np.testing.assert_allclose(slope, want, rtol=1e-5, atol=1e-4)
+    known = slope[np.isfinite(slope)]
+    assert known.size > 2000
+    assert float(np.percentile(known, 25)) < 5.0  # a street: much of it is level ground

@@ -148,12 +148,11 @@ def test_missing_and_unknown_files_are_usage_errors(
     assert "without metadata.yaml" in stderr
 
 
-@pytest.mark.parametrize("storage", ["sqlite3", "ros1"])
-def test_truncated_bag_is_a_clear_error(
-    storage: Any, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+def test_truncated_sqlite3_bag_is_a_clear_error(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    bag = write_bag(tmp_path, storage, camera=False)
-    f = bag.path if bag.path.is_file() else next(bag.path.glob("*.db3"))
+    bag = write_bag(tmp_path, "sqlite3", camera=False)
+    f = next(bag.path.glob("*.db3"))
     data = f.read_bytes()
     f.write_bytes(data[: len(data) // 2])
     rc, _, _, stderr = run_map(capsys, bag.path, tmp_path / "out")
@@ -162,18 +161,25 @@ def test_truncated_bag_is_a_clear_error(
     assert "cannot open" in stderr
 
 
-def test_truncated_mcap_keeps_what_was_mapped(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+@pytest.mark.parametrize(("storage", "suffix", "note"), [
+    ("mcap", "", "has no summary"),
+    ("ros1", "", "has no index"),
+    ("ros1", ".active", "has no index"),  # `rosbag record` killed: bag.bag.active
+])  # fmt: skip
+def test_truncated_mcap_and_ros1_keep_what_was_mapped(
+    storage: Any, suffix: str, note: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    bag = write_bag(tmp_path, "mcap", scene=SCENE, camera=False)
+    bag = write_bag(tmp_path, storage, scene=SCENE, camera=False)
     full = bag.path.read_bytes()
-    bag.path.write_bytes(full[: int(len(full) * 0.6)])
+    cut = bag.path.with_name(bag.path.name + suffix)
+    bag.path.unlink()
+    cut.write_bytes(full[: int(len(full) * 0.6)])
     out = tmp_path / "out"
-    rc, stats, stdout, stderr = run_map(capsys, bag.path, out)
-    assert rc == 1
-    assert str(bag.path) in stderr
+    rc, stats, stdout, stderr = run_map(capsys, cut, out)
+    assert rc == 1, stderr
+    assert str(cut) in stderr
     assert "truncated" in stderr
-    assert "has no summary" in stdout
+    assert note in stdout
     assert 0 < stats["scans"] < 20
     assert "truncated" in stats["error"]
     ramp, _ = ramp_and_flat(out, SCENE)  # what was read is mapped and written

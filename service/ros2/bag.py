@@ -120,12 +120,14 @@ def _reader_errors() -> tuple[type[BaseException], ...]:
     from rosbags.rosbag2 import ReaderError as ReaderError2
 
     from service.ros2.mcap_recover import TruncatedMcapError
+    from service.ros2.ros1_recover import TruncatedRos1Error
 
     extra: list[type[BaseException]] = [
         AnyReaderError,
         ReaderError1,
         ReaderError2,
         TruncatedMcapError,
+        TruncatedRos1Error,
     ]
     # lz4 (ROS 1 chunks) raises RuntimeError on a bad frame.
     extra.append(RuntimeError)
@@ -159,7 +161,7 @@ class Bag:
                 hint = f"; pass a file: {', '.join(found)}" if found else ""
                 msg = f"{self.path}: a folder without metadata.yaml is not a rosbag2 bag{hint}"
                 raise BagError(msg)
-        elif self.path.suffix not in (".db3", ".mcap", ".bag"):
+        elif self.path.suffix not in (".db3", ".mcap", ".bag") and not self._active():
             msg = (
                 f"{self.path}: unknown bag format {self.path.suffix!r} "
                 "(expected .db3, .mcap, .bag or a rosbag2 folder)"
@@ -174,9 +176,13 @@ class Bag:
         self.notes: list[str] = []
         self.format = (
             "ros1"
-            if self.path.suffix == ".bag"
+            if self.path.suffix == ".bag" or self._active()
             else "rosbag2 " + ("folder" if self.path.is_dir() else self.path.suffix[1:])
         )
+
+    def _active(self) -> bool:
+        """A ROS 1 recording still being written (or cut off): ``name.bag.active``."""
+        return self.path.name.endswith(".bag.active")
 
     # -- life cycle ----------------------------------------------------------------
     def open(self) -> Bag:
@@ -184,6 +190,9 @@ class Bag:
         from rosbags.typesys import Stores, get_typestore
 
         reader: Any
+        if self._active():
+            # rosbags would take ".active" for rosbag2; it has no index anyway.
+            return self._opened(self._recover(BagError("an unfinished recording (.bag.active)")))
         try:
             reader = AnyReader([self.path], default_typestore=get_typestore(Stores.ROS2_JAZZY))
             reader.open()
@@ -191,6 +200,9 @@ class Bag:
             raise BagError(f"{self.path}: {exc}") from None
         except self._errors as exc:
             reader = self._recover(exc)
+        return self._opened(reader)
+
+    def _opened(self, reader: Any) -> Bag:
         self._reader = reader
         self.start_ns, self.end_ns = int(reader.start_time), int(reader.end_time)
         self.topics = {c.topic: (c.msgtype, 0) for c in reader.connections}
@@ -200,10 +212,27 @@ class Bag:
         return self
 
     def _recover(self, exc: BaseException) -> Any:
-        """A truncated MCAP (no summary) is read record by record; anything else is an error."""
+        """A truncated MCAP (no summary) or an unindexed ROS 1 bag is read record by
+        record; anything else is an error."""
         from service.ros2.mcap_recover import RecoveredMcap
+        from service.ros2.ros1_recover import RecoveredRos1
 
         why = _why(exc)
+        if self.format == "ros1":
+            unindexed = any(w in why for w in ("not indexed", "index looks damaged", "active"))
+            if not unindexed:
+                msg = f"{self.path}: cannot open the {self.format} bag: {why}"
+                raise BagError(msg) from None
+            try:
+                ros1 = RecoveredRos1(self.path)
+            except (OSError, ValueError) as err:
+                msg = f"{self.path}: cannot open the {self.format} bag: {why} ({err})"
+                raise BagError(msg) from None
+            self.notes.append(
+                f"{self.path} has no index ({why.rstrip('.')}): reading its "
+                f"{ros1.messages_before_cut} complete messages in file order"
+            )
+            return ros1
         mcaps = sorted(self.path.glob("*.mcap")) if self.path.is_dir() else [self.path]
         summary_lost = any(w in why for w in ("end magic", "footer", "summary", "Truncated"))
         if len(mcaps) != 1 or mcaps[0].suffix != ".mcap" or not summary_lost:

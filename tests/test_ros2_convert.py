@@ -10,7 +10,7 @@ import numpy as np
 import numpy.typing as npt
 import pytest
 
-from schemas.messages import DepthImage, Image, Transform
+from schemas.messages import DepthImage, Image, PointCloud, Transform
 from service.poses import PoseBuffer
 from service.ros2.convert import (
     add_tf_message,
@@ -420,3 +420,19 @@ def test_zero_quaternion_is_a_clear_error() -> None:
     q.x = q.y = q.z = q.w = 0.0
     with pytest.raises(ConversionError, match="odom -> base_link"):
         transforms_from_ros(msg)
+
+
+def test_from_ros_dispatches_by_type_name() -> None:
+    from service.ros2.convert import from_ros
+
+    rec, miss = ouster(h=2, w=8)
+    (cloud,) = from_ros(cloud_msg(rec), "sensor_msgs/msg/PointCloud2")
+    assert isinstance(cloud, PointCloud)
+    assert len(cloud) == int((~miss).sum())
+    tf = transforms_to_ros(ROS2, [
+        Transform(stamp_ns=STAMP, parent="map", child="odom", matrix=np.eye(4)),
+        Transform(stamp_ns=STAMP, parent="odom", child="base_link", matrix=np.eye(4)),
+    ])  # fmt: skip
+    assert [t.child for t in from_ros(tf, "tf2_msgs/msg/TFMessage")] == ["odom", "base_link"]  # type: ignore[union-attr]
+    with pytest.raises(ConversionError, match="no conversion for std_msgs/msg/String"):
+        from_ros(ROS2.types["std_msgs/msg/String"](data="x"), "std_msgs/msg/String")

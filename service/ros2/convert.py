@@ -40,6 +40,7 @@ from service.ros2.errors import ConversionError
 
 __all__ = [
     "COLOR_ENCODINGS",
+    "CONVERTIBLE",
     "DEPTH_ENCODINGS",
     "POINTFIELD_DTYPES",
     "CloudConversion",
@@ -49,6 +50,7 @@ __all__ = [
     "cloud_from_ros",
     "compressed_image_from_ros",
     "frame_id",
+    "from_ros",
     "image_from_ros",
     "image_to_ros",
     "is_depth_format",
@@ -595,3 +597,36 @@ def _ros_header(typestore: Any, stamp: int, frame: str) -> Any:
     if "seq" in fields:  # ROS 1 headers carry a sequence number
         return header_cls(seq=0, stamp=time_cls(sec=sec, nanosec=nsec), frame_id=frame)
     return header_cls(stamp=time_cls(sec=sec, nanosec=nsec), frame_id=frame)
+
+
+# --- one entry point ---------------------------------------------------------------------
+
+#: ROS message types :func:`from_ros` converts.
+CONVERTIBLE: Final = frozenset({
+    "sensor_msgs/msg/PointCloud2", "sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage",
+    "sensor_msgs/msg/CameraInfo", "tf2_msgs/msg/TFMessage",
+})  # fmt: skip
+
+
+def from_ros(
+    msg: Any, msgtype: str
+) -> list[PointCloud] | list[Image | DepthImage] | list[CameraInfo] | list[Transform]:
+    """Any convertible ROS message (by its type name) as travmap messages.
+
+    For a bag reader or a live subscriber that only knows the type name:
+    PointCloud2 -> [PointCloud] (returns only), Image / CompressedImage ->
+    [Image or DepthImage], CameraInfo -> [CameraInfo], TFMessage -> one
+    Transform per entry. Another type raises ConversionError.
+    """
+    if msgtype == "sensor_msgs/msg/PointCloud2":
+        return [cloud_from_ros(msg).cloud]
+    if msgtype == "sensor_msgs/msg/Image":
+        return [image_from_ros(msg)]
+    if msgtype == "sensor_msgs/msg/CompressedImage":
+        return [compressed_image_from_ros(msg)]
+    if msgtype == "sensor_msgs/msg/CameraInfo":
+        return [camera_info_from_ros(msg)]
+    if msgtype == "tf2_msgs/msg/TFMessage":
+        return transforms_from_ros(msg)
+    msg_ = f"no conversion for {msgtype} (convertible: {', '.join(sorted(CONVERTIBLE))})"
+    raise ConversionError(msg_)

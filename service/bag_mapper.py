@@ -258,6 +258,8 @@ class BagMapper:
             self.stats[name] += 0  # every counter shows in the stats, zero or not
         self.progress = progress
         self.prefetch = prefetch
+        #: Every frame named in the bag's TF so far.
+        self.frames: set[str] = set()
         self._pending: deque[PointCloud] = deque()
         self._newest_tf_ns = -1
         self._color: dict[int, Image] = {}
@@ -314,6 +316,7 @@ class BagMapper:
         kind = ev.kind
         if kind in ("tf", "tf_static"):
             for t in value:
+                self.frames.update((t.parent, t.child))
                 self.tf.handle(t, static=kind == "tf_static")
                 if kind == "tf":
                     self._newest_tf_ns = max(self._newest_tf_ns, t.stamp_ns)

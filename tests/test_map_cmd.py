@@ -273,3 +273,18 @@ def test_real_os1_128_scan_in_a_bag(tmp_path: Path, capsys: pytest.CaptureFixtur
     known = slope[np.isfinite(slope)]
     assert known.size > 2000
     assert float(np.percentile(known, 25)) < 5.0  # a street: much of it is level ground
+
+
+def test_a_cloud_frame_without_tf_says_what_to_try(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    bag = write_bag(tmp_path, "mcap", scene=SCENE, camera=False, lidar_frame="velodyne")
+    rc, stats, stdout, _ = run_map(capsys, bag.path, tmp_path / "out")
+    assert rc == 0
+    assert stats["scans"] == 0
+    assert stats["no_pose"] == 20
+    assert "no transform to 'map'" in stdout
+    assert "os_lidar" in stdout  # the frames the TF does have
+    # the sensor frame itself as the world: no TF needed
+    rc, stats, _, _ = run_map(capsys, bag.path, tmp_path / "o2", "--world-frame", "velodyne")
+    assert rc == 2  # not a TF frame: refused, with the frames listed

@@ -205,8 +205,10 @@ def _run(args: argparse.Namespace) -> tuple[int, list[str], dict[str, Any]]:
         run.notes[:0] = bag.notes
         if note:
             run.notes.append(note)
-        layers = mapper.layers()
+        if run.stats["no_pose"] and run.stats["no_pose"] >= run.stats["scans"]:
+            run.notes.append(_no_pose_hint(mapper, world))
         spec = mapper.map.spec
+        layers = mapper.layers() if spec is not None else {}
         wrote = False
         if spec is not None:
             try:
@@ -299,6 +301,17 @@ def _run(args: argparse.Namespace) -> tuple[int, list[str], dict[str, Any]]:
         f"{speed:.1f}x real time"
     )
     return (EXIT_FAILURE if run.error else EXIT_OK), lines, stats
+
+
+def _no_pose_hint(mapper: Any, world: str) -> str:
+    """Why most scans found no pose, and what to try."""
+    frames = sorted(mapper.frames)
+    seen = f" (TF frames: {', '.join(frames)})" if frames else ""
+    return (
+        f"most scans had no transform to {world!r} at their stamp{seen}: check the TF "
+        "chain, pass --world-frame, or allow older poses with "
+        "TRAVMAP_SERVICE__POSE_TOLERANCE_S (a slow map -> odom, e.g. 1 Hz, needs ~1 s)"
+    )
 
 
 def _write_outputs(out: Path, grid: dict[str, Any], layers: dict[str, Any], *, res: float) -> None:

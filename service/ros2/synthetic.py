@@ -286,6 +286,7 @@ def write_ramp_bag(
     seed: int = 0,
     map_frame: bool = True,
     extra_topics: bool = False,
+    lidar_frame: str = "os_lidar",
     progress: Callable[[float, float], None] | None = None,
 ) -> SyntheticBag:
     """Write the synthetic bag to ``path`` (must not exist); see the module docstring.
@@ -293,6 +294,7 @@ def write_ramp_bag(
     A path ending in ``.mcap`` (storage ``mcap``) becomes that single file; other
     rosbag2 paths become bag directories; ``ros1`` writes a ``.bag`` file.
     ``map_frame=False`` leaves out ``map -> odom`` (odom is the root);
+    ``lidar_frame`` names the clouds' frame (the TF always has ``os_lidar``);
     ``extra_topics`` adds a second PointCloud2 ``/lidar/second`` (the same
     scans) and three ``std_msgs/String`` on ``/diagnostics_text``.
     """
@@ -380,7 +382,7 @@ def write_ramp_bag(
                     nan_fraction=nan_fraction, no_return=no_return, dirs=dirs,
                 )  # fmt: skip
                 msg = pointcloud2_to_ros(
-                    out.store, rec, stamp_ns=stamp, frame="os_lidar", is_dense=False
+                    out.store, rec, stamp_ns=stamp, frame=lidar_frame, is_dense=False
                 )
                 put(TOPIC_POINTS, stamp, msg)
                 if extra_topics:

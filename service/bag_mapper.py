@@ -275,10 +275,24 @@ class BagMapper:
         """Read every chosen message and map it; a broken bag ends the run early (``error``)."""
         return asyncio.run(self._run(bag, choice))
 
-    async def _run(self, bag: Bag, choice: TopicChoice) -> MapRun:
+    def warm_up(self) -> None:
+        """Load (or compile) every kernel once on a throwaway map, as ``serve`` does at
+        start, so the first scans are not timed with numba's start-up."""
         from service.ros2.kernels import warm_up
 
         warm_up()
+        scratch = TerrainMap(self.params)
+        rng = np.random.default_rng(0)
+        pts = np.column_stack([rng.uniform(-3, 3, (2000, 2)), rng.normal(0, 0.01, 2000)])
+        pts[:200, 2] += 0.5  # a step, so the vertical-face filter runs too
+        T = np.eye(4)
+        T[2, 3] = 1.0
+        for dtype in (np.float32, np.float64):
+            scratch.integrate_scan((pts - [0, 0, 1.0]).astype(dtype), T, 0.0)
+        scratch.update_traversability(scratch.take_dirty())
+
+    async def _run(self, bag: Bag, choice: TopicChoice) -> MapRun:
+        self.warm_up()
         result = MapRun(world_frame=self.world_frame)
         t0, c0, m0 = time.perf_counter(), time.process_time(), time.thread_time()
         reader_cpu: list[float] = []

@@ -70,7 +70,6 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         with Bag(path) as bag:
             choice = bag.choose()
             mapper = BagMapper(cfg, world_frame="map")
-            _warm(mapper)
             result = mapper.run(bag, choice)
     scans = result.stats["scans"]
     speed = result.bag_s / result.wall_s if result.wall_s > 0 else float("inf")
@@ -103,22 +102,6 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "no_pose": result.stats["no_pose"],
         "storage": args.storage + (" zstd" if args.compress else ""),
     }
-
-
-def _warm(mapper: Any) -> None:
-    """Load the numba kernels once (as `serve` does at start) so they are not timed."""
-    import numpy as np
-
-    from workers.terrain_map import TerrainMap
-
-    scratch = TerrainMap(mapper.params)
-    rng = np.random.default_rng(0)
-    pts = np.column_stack([rng.uniform(-3, 3, (2000, 2)), rng.normal(0, 0.01, 2000)])
-    T = np.eye(4)
-    T[2, 3] = 1.0
-    for dt in (np.float32, np.float64):
-        scratch.integrate_scan((pts - [0, 0, 1.0]).astype(dt), T, 0.0)
-    scratch.update_traversability(scratch.take_dirty())
 
 
 def format_table(r: dict[str, Any]) -> str:

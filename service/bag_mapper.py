@@ -17,10 +17,20 @@ looked up once; a miss is counted (``no_pose``). Reading runs in a second
 thread (decompression, deserialisation, point conversion), so the kernels
 keep one core busy while the other reads.
 
-Perception: none runs here yet (geometry only). Camera frames are paired
-and counted; friction stays unknown and traversability uses the configured
-``trav.mu_assumed`` (cells marked ``assumed``), as ``serve`` does before its
-first segmentation.
+Perception: with a recognizer (the VLM) and a segmenter, every paired
+camera frame goes through the service's
+:class:`~service.pipelines.camera.CameraPairing`,
+:class:`~service.pipelines.vlm.VlmScheduler` and
+:class:`~service.pipelines.friction.FrictionPipeline`, one frame at a time
+and awaited (offline there is no hurry, so no frame is skipped for being
+slow): the scheduler decides whether the VLM sees the frame (its answer is
+awaited before the frame is segmented), then the frame is segmented with the
+cache's prompts and projected. Paper mode asks the VLM for every frame, as
+the paper does. The runtime clock is the bag's (log time), so the
+scheduler's intervals are in bag seconds. Without them (geometry only),
+camera frames are paired and counted; friction stays unknown and
+traversability uses the configured ``trav.mu_assumed`` (cells marked
+``assumed``), as ``serve`` does before its first segmentation.
 
 World frame: the configured one (``grid.frame``, default ``map``); where the
 bag's TF has no such frame and the frame was not asked for explicitly,
@@ -35,19 +45,23 @@ import queue
 import threading
 import time
 from collections import Counter, deque
-from collections.abc import Callable, Iterator
+from collections.abc import Awaitable, Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from schemas.messages import CameraInfo, DepthImage, Image, PointCloud
+from service.bus import Bus
 from service.config import ServiceConfig
+from service.pipelines.camera import CameraPairing
 from service.pipelines.context import Runtime, map_params_from_config
+from service.pipelines.friction import FrictionPipeline
 from service.pipelines.fusion import FusionPipeline
 from service.pipelines.geometry import GeometryPipeline
 from service.pipelines.publish import MapPublisher
 from service.pipelines.tf import TfListener
+from service.pipelines.vlm import VlmScheduler
 from service.poses import PoseBuffer
 from service.ros2.bag import Bag, BagEvent, TopicChoice
 from service.ros2.convert import (
@@ -59,6 +73,7 @@ from service.ros2.convert import (
 )
 from service.ros2.errors import BagError, ConversionError
 from workers.grid import Window
+from workers.perception.protocols import MaterialRecognizer, Segmenter
 from workers.terrain_map import TerrainMap
 
 __all__ = ["FALLBACK_FRAME", "BagMapper", "BagPublisher", "MapRun", "pick_world_frame"]
@@ -229,7 +244,12 @@ class BagMapper:
         world_frame: str,
         progress: Callable[[float, float, Counter[str]], None] | None = None,
         prefetch: int = 8,
+        recognizer: MaterialRecognizer | None = None,
+        segmenter: Segmenter | None = None,
+        bus: Bus | None = None,
     ) -> None:
+        """``recognizer`` and ``segmenter`` (both, or neither) turn perception on;
+        ``bus`` is where the VLM scheduler announces materials (None: nowhere)."""
         from service.friction_cache import cache_from_config
         from service.keys import Keys
 
@@ -237,24 +257,41 @@ class BagMapper:
         self.cfg = cfg
         self.world_frame = world_frame
         self.params = map_params_from_config(cfg)
-        # No bus offline: the pipelines below never touch it (BagPublisher sends nothing).
-        bus: Any = None
+        if (recognizer is None) != (segmenter is None):
+            msg = "BagMapper: perception needs both a recognizer and a segmenter, or neither"
+            raise ValueError(msg)
+        self.perception = recognizer is not None
+        self._bag_now_s = 0.0
+        self._spawned: list[Awaitable[Any]] = []
+        # The pipelines publish nothing offline (BagPublisher); only the VLM scheduler
+        # announces materials, on ``bus`` if given, else into a sink.
+        on: Any = bus if bus is not None else _NoBus()
         self.rt = Runtime(
-            cfg=cfg, bus=bus, keys=Keys(), map=TerrainMap(self.params),
+            cfg=cfg, bus=on, keys=Keys(),
+            map=TerrainMap(self.params),
             poses=PoseBuffer(
                 horizon_s=cfg.service.pose_buffer_s, tolerance_s=cfg.service.pose_tolerance_s,
                 jump_back_s=cfg.service.clock_jump_s,
             ),
-            cache=cache_from_config(cfg, now_s=time.time()), spawn=_no_spawn,
+            cache=cache_from_config(cfg, now_s=0.0), spawn=self._spawn,
+            clock=lambda: self._bag_now_s,
         )  # fmt: skip
         self.publisher = BagPublisher(self.rt)
         self.tf = TfListener(self.rt)
         self.geometry = GeometryPipeline(self.rt, self.publisher)
         self.fusion = FusionPipeline(self.rt, self.publisher)
+        self.camera: CameraPairing | None = None
+        if recognizer is not None and segmenter is not None:
+            self.camera = CameraPairing(self.rt)
+            self.vlm = VlmScheduler(self.rt, recognizer)
+            self.friction = FrictionPipeline(
+                self.rt, segmenter, self.camera, self.vlm, self.publisher
+            )
         self.stats = self.rt.stats
         for name in ("scans", "scans_empty", "points", "points_no_return", "no_pose",
                      "bad_messages", "transforms", "frames_camera", "frames_unpaired",
-                     "trav_updates", "clock_jumps"):  # fmt: skip
+                     "trav_updates", "clock_jumps", "frames_segmented", "vlm_requests",
+                     "vlm_failures", "seg_failures"):  # fmt: skip
             self.stats[name] += 0  # every counter shows in the stats, zero or not
         self.progress = progress
         self.prefetch = prefetch
@@ -273,7 +310,11 @@ class BagMapper:
     # -- the loop ------------------------------------------------------------------------
     def run(self, bag: Bag, choice: TopicChoice) -> MapRun:
         """Read every chosen message and map it; a broken bag ends the run early (``error``)."""
-        return asyncio.run(self._run(bag, choice))
+        return asyncio.run(self.run_async(bag, choice))
+
+    async def run_async(self, bag: Bag, choice: TopicChoice) -> MapRun:
+        """:meth:`run` on the caller's event loop (perception clients live on it)."""
+        return await self._run(bag, choice)
 
     def warm_up(self) -> None:
         """Load (or compile) every kernel once on a throwaway map, as ``serve`` does at
@@ -302,6 +343,7 @@ class BagMapper:
         try:
             for item in _prefetch(bag.events(choice), self.prefetch, reader_cpu):
                 log_ns = item.event.log_ns
+                self._bag_now_s = log_ns * 1e-9
                 await self._handle(item)
                 now = time.perf_counter()
                 if self.progress is not None and now - last_progress > 0.1:
@@ -341,6 +383,8 @@ class BagMapper:
             self.stats["points_no_return"] += item.no_return
             self._pending.append(value)
             await self._drain(final=False)
+        elif self.camera is not None and kind in ("info", "color", "depth"):
+            await self._perceive(kind, value)
         elif kind == "info":
             self._info = value
             for stamp in sorted(set(self._color) & set(self._depth)):
@@ -354,6 +398,42 @@ class BagMapper:
             self.rt.warn.warning(
                 ev.topic, "wrong image", f"skipping {type(value).__name__}: not a {kind} image"
             )
+
+    def _spawn(self, coro: Awaitable[Any], name: str) -> None:
+        """Offline, a pipeline's background task (a VLM request) is awaited in turn."""
+        self._spawned.append(coro)
+
+    async def _perceive(self, kind: str, value: Any) -> None:
+        """The service's camera pairing, then the VLM (when due) and the segmenter."""
+        camera = self.camera
+        assert camera is not None
+        if kind == "info":
+            camera.info = value
+            return
+        if not isinstance(value, Image | DepthImage) or (kind == "color") != isinstance(
+            value, Image
+        ):
+            self.stats["bad_messages"] += 1
+            return
+        await camera.add(value)
+        if camera.latest is None:
+            return
+        frame = await camera.next_frame()
+        if self.cfg.service.mode == "paper":
+            ids = await self.vlm.ask(frame)
+            cache = self.rt.cache
+            prompts = [(i, cache.materials[i].prompt) for i in ids]
+        else:
+            self.vlm.maybe_ask(frame)  # may "spawn" a request: awaited here, before segmenting
+            spawned, self._spawned = self._spawned, []
+            for coro in spawned:
+                await coro
+            prompts = self.rt.cache.prompts(self.rt.clock())
+        if not prompts:
+            self.stats["frames_skipped"] += 1
+            return
+        if await self.friction.segment_and_fuse(frame, prompts):
+            self.fusion.update()
 
     def _pair(self, store: dict[int, Any], msg: Image | DepthImage) -> None:
         """Colour and depth pair by exact stamp, as in the service; unpaired ones are counted."""
@@ -405,8 +485,19 @@ class BagMapper:
         }
 
 
-def _no_spawn(coro: Any, name: str) -> None:
-    """Offline, no pipeline starts background tasks; one that tried would be a bug."""
-    coro.close()
-    msg = f"BagMapper runs no background tasks (asked to start {name!r})"
-    raise RuntimeError(msg)
+class _Sink:
+    """A publisher that keeps nothing (counts what it was given)."""
+
+    def __init__(self, key: str) -> None:
+        self.key = key
+        self.sent = 0
+
+    def put(self, payload: bytes | bytearray, *, attachment: bytes | None = None) -> None:
+        self.sent += 1
+
+
+class _NoBus:
+    """No network offline: publishers are sinks."""
+
+    def publisher(self, key: str, **_: Any) -> _Sink:
+        return _Sink(key)

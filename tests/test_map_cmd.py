@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import json
 import shutil
 from pathlib import Path
@@ -288,3 +289,70 @@ def test_a_cloud_frame_without_tf_says_what_to_try(
     # the sensor frame itself as the world: no TF needed
     rc, stats, _, _ = run_map(capsys, bag.path, tmp_path / "o2", "--world-frame", "velodyne")
     assert rc == 2  # not a TF frame: refused, with the frames listed
+
+
+async def test_perception_through_a_zenoh_segmentation_worker(
+    tmp_path: Path, bus: Any, peer_bus: Any
+) -> None:
+    """Friction reaches the bag's map through the service's own camera, VLM and friction
+    pipelines: the VLM a scripted double at its Protocol, the segmenter a real
+    worker on loopback Zenoh (perception/segment) answering ZenohSegmenter."""
+    from service.bag_mapper import BagMapper
+    from service.config import ServiceConfig
+    from service.keys import Keys
+    from service.perception_pool import SegmentationWorker, ZenohSegmenter
+    from service.ros2.bag import Bag
+    from workers.perception.fake import ScriptedRecognizer, ScriptedSegmenter
+    from workers.perception.protocols import MaterialGuess
+
+    bag = write_bag(tmp_path, "mcap", scene=SCENE, duration_s=3.0)
+    keys = Keys()
+    mask = np.zeros((48, 64), bool)
+    mask[24:] = True  # the lower half: the ground in front of the robot
+    worker = ScriptedSegmenter({"asphalt": (mask, 0.9)})
+    SegmentationWorker(bus, keys, worker, name="w0").start()
+    vlm = ScriptedRecognizer(
+        [[MaterialGuess(name="asphalt", mu=0.7, confidence=0.9)]], repeat_last=True
+    )
+    seg = ZenohSegmenter(peer_bus, keys, timeout_s=3.0)
+    await asyncio.sleep(0.3)  # the queryable's declaration propagates
+    mapper = BagMapper(
+        ServiceConfig(), world_frame="map", recognizer=vlm, segmenter=seg, bus=peer_bus
+    )
+    with Bag(bag.path) as b:
+        run = await mapper.run_async(b, b.choose())
+    s = run.stats
+    assert s["vlm_requests"] >= 1
+    assert len(vlm.calls) == s["vlm_requests"]
+    assert s["frames_segmented"] >= bag.counts["/camera/color/image_raw"] - 2
+    assert s["seg_failures"] == 0
+    assert len(worker.calls) == s["frames_segmented"]
+    assert worker.calls[0].prompts == ("asphalt",)
+    mu = mapper.layers()["friction_mu"]
+    known = np.isfinite(mu)
+    assert known.sum() > 20
+    np.testing.assert_allclose(mu[known], 0.7, atol=0.05)
+    assert s["scans"] == bag.counts[TOPIC_POINTS]
+
+
+def test_perception_without_a_vlm_or_worker_degrades_and_says_so(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from tests.conftest import free_tcp_port
+
+    bag = write_bag(tmp_path, "mcap", scene=SCENE)
+    cfg = tmp_path / "cfg.toml"
+    cfg.write_text(
+        f'[vlm]\nbase_url = "http://127.0.0.1:{free_tcp_port()}/v1"\nmax_retries = 0\n'
+        "min_interval_s = 0.5\n[segmenter]\ntimeout_s = 0.3\n"
+    )
+    rc, stats, stdout, _ = run_map(
+        capsys, bag.path, tmp_path / "out", "--perception", "--config", str(cfg)
+    )
+    assert rc == 0, stdout
+    assert stats["perception"] == "vlm+segmenter"
+    assert stats["vlm_requests"] >= 1
+    assert stats["vlm_failures"] == stats["vlm_requests"]  # nothing listens there
+    assert stats["frames_segmented"] == 0
+    assert stats["scans"] == 20  # geometry goes on
+    assert "VLM requests" in stdout

@@ -14,12 +14,15 @@ ROS 1 ``.bag``; picks the LiDAR, colour, depth and camera-info topics by type
 * ``slope_deg.png``, ``friction_mu.png``, ``traversability.png``: north-up
   previews with a legend, unknown in grey.
 
-Perception: ``map`` runs no VLM or segmenter in-process yet, so it is
-geometry-only: friction stays unknown and traversability uses the assumed
-friction ``trav.mu_assumed`` (``--mu``; 0.4 by default; none in paper mode)
-on every cell with a slope, as ``serve`` does before its first segmentation;
-the output and the JSON say so. The map is built by the service's own
-pipelines (:mod:`service.bag_mapper`).
+Perception follows the configuration with ``--perception``: camera frames
+go through the service's own pipelines, the VLM at ``[vlm] base_url``
+(``--vlm-url``) and a segmentation worker on ``perception/segment`` over
+Zenoh (the ``--zenoh-*`` options, ``--robot``), one frame at a time (no
+frame is skipped for being slow; the run is as fast as they answer).
+Without it the map is geometry-only: friction stays unknown and
+traversability uses the assumed friction ``trav.mu_assumed`` (``--mu``; 0.4
+by default; none in paper mode) on every cell with a slope, as ``serve``
+does before its first segmentation. The output and the JSON say which.
 
 Exit status: 0 done; 1 the bag broke mid-way (the outputs hold what was
 mapped before, the error names the file and what was wrong); 2 bad options,
@@ -89,11 +92,24 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         ),
     )
     p.add_argument(
+        "--perception",
+        action="store_true",
+        help=(
+            "segment camera frames: the VLM ([vlm] base_url, --vlm-url) and a segmentation "
+            "worker on perception/segment over Zenoh (--zenoh-connect); default geometry-only"
+        ),
+    )
+    p.add_argument("--vlm-url", metavar="URL", help="with --perception: OpenAI-compatible base URL")
+    p.add_argument("--vlm-model", metavar="NAME", help="with --perception: the VLM's model name")
+    p.add_argument(
         "--progress",
         choices=("auto", "on", "off"),
         default="auto",
         help="progress bar on stderr (auto: when stderr is a terminal)",
     )
+    from service.cli.serve import add_common_bus_arguments
+
+    add_common_bus_arguments(p)
     p.set_defaults(func=main)
     return p
 
@@ -164,12 +180,13 @@ def _run(args: argparse.Namespace) -> tuple[int, list[str], dict[str, Any]]:
     import numpy as np
 
     from service.bag_mapper import BagMapper, pick_world_frame
+    from service.cli.serve import apply_cli_overrides
     from service.config import ConfigError, load_config
     from service.ros2.bag import Bag
     from service.ros2.errors import BagError
 
     try:
-        cfg = load_config(args.config)
+        cfg = apply_cli_overrides(load_config(args.config), args)
     except ConfigError as exc:
         raise _UsageError(str(exc)) from None
     if args.mu is not None:
@@ -200,8 +217,11 @@ def _run(args: argparse.Namespace) -> tuple[int, list[str], dict[str, Any]]:
         progress = _Progress(
             args.progress == "on" or (args.progress == "auto" and sys.stderr.isatty())
         )
-        mapper = BagMapper(cfg, world_frame=world, progress=progress)
-        run = mapper.run(bag, choice)
+        if args.perception:
+            mapper, run = _run_with_perception(cfg, bag, choice, world, progress)
+        else:
+            mapper = BagMapper(cfg, world_frame=world, progress=progress)
+            run = mapper.run(bag, choice)
         run.notes[:0] = bag.notes
         if note:
             run.notes.append(note)
@@ -223,12 +243,21 @@ def _run(args: argparse.Namespace) -> tuple[int, list[str], dict[str, Any]]:
     finally:
         bag.close()
 
-    perception = "geometry-only"
-    perception_why = "no VLM or segmenter runs in `travmap map`: friction unknown, " + (
-        f"traversability assumes mu = {mu:g} on every cell with a slope"
-        if mu is not None
-        else "so traversability is unknown (no assumed mu: paper mode or trav.mu_assumed unset)"
-    )
+    if args.perception:
+        perception = "vlm+segmenter"
+        perception_why = (
+            f"VLM {cfg.vlm.model} at {cfg.vlm.base_url}, segmenter on perception/segment; "
+            f"{s_get(run, 'vlm_requests')} VLM requests ({s_get(run, 'vlm_failures')} failed), "
+            f"{s_get(run, 'frames_segmented')} frames segmented "
+            f"({s_get(run, 'seg_failures')} failed)"
+        )
+    else:
+        perception = "geometry-only"
+        perception_why = "no VLM or segmenter (pass --perception): friction unknown, " + (
+            f"traversability assumes mu = {mu:g} on every cell with a slope"
+            if mu is not None
+            else "traversability unknown (no assumed mu: paper mode or trav.mu_assumed unset)"
+        )
     s = run.stats
     speed = run.bag_s / run.wall_s if run.wall_s > 0 else math.inf
     known_slope = int(np.isfinite(layers["slope_deg"]).sum()) if spec is not None else 0
@@ -276,7 +305,7 @@ def _run(args: argparse.Namespace) -> tuple[int, list[str], dict[str, Any]]:
         f"perception: {perception} ({perception_why})",
         f"{s['scans']} scans mapped, {s['no_pose']} without a pose, {s['bad_messages']} bad "
         f"messages; {pct:.1f} % of points were no-returns (dropped)",
-        f"{s['frames_camera']} camera frames paired (not segmented: {perception})",
+        f"{s['frames_camera']} camera frames paired, {s['frames_segmented']} segmented",
     ]
     if skipped:
         lines.append(
@@ -301,6 +330,43 @@ def _run(args: argparse.Namespace) -> tuple[int, list[str], dict[str, Any]]:
         f"{speed:.1f}x real time"
     )
     return (EXIT_FAILURE if run.error else EXIT_OK), lines, stats
+
+
+def s_get(run: Any, name: str) -> int:
+    return int(run.stats.get(name, 0))
+
+
+def _run_with_perception(
+    cfg: Any, bag: Any, choice: Any, world: str, progress: Any
+) -> tuple[Any, Any]:
+    """The map with the configured VLM and a Zenoh segmentation worker (both opened here)."""
+    import asyncio
+
+    from service.bag_mapper import BagMapper
+    from service.bus import Bus, BusError
+    from service.cli.serve import bus_config, vlm_client
+    from service.keys import Keys
+    from service.perception_pool import ZenohSegmenter
+
+    async def go() -> tuple[Any, Any]:
+        async with Bus.open(bus_config(cfg)) as bus:
+            vlm = vlm_client(cfg)
+            try:
+                seg = ZenohSegmenter(
+                    bus, Keys(robot=cfg.bus.robot), timeout_s=cfg.segmenter.timeout_s
+                )
+                mapper = BagMapper(
+                    cfg, world_frame=world, progress=progress, recognizer=vlm, segmenter=seg,
+                    bus=bus,
+                )  # fmt: skip
+                return mapper, await mapper.run_async(bag, choice)
+            finally:
+                await vlm.aclose()
+
+    try:
+        return asyncio.run(go())
+    except (BusError, ValueError) as exc:
+        raise _UsageError(f"--perception: {exc}") from None
 
 
 def _no_pose_hint(mapper: Any, world: str) -> str:

@@ -333,7 +333,12 @@ class BagMapper:
         scratch.update_traversability(scratch.take_dirty())
 
     async def _run(self, bag: Bag, choice: TopicChoice) -> MapRun:
+        from service.friction_cache import cache_from_config
+
         self.warm_up()
+        # The cache's clock is the bag's: restored materials count from its start.
+        self._bag_now_s = bag.start_ns * 1e-9
+        self.rt.cache = cache_from_config(self.cfg, now_s=self._bag_now_s)
         result = MapRun(world_frame=self.world_frame)
         t0, c0, m0 = time.perf_counter(), time.process_time(), time.thread_time()
         reader_cpu: list[float] = []

@@ -356,3 +356,58 @@ def test_perception_without_a_vlm_or_worker_degrades_and_says_so(
     assert stats["frames_segmented"] == 0
     assert stats["scans"] == 20  # geometry goes on
     assert "VLM requests" in stdout
+
+
+def test_perception_with_sam3_onnx_in_process_and_a_learnt_cache(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """`--segmenter sam3-onnx`: the real onnxruntime backend on tiny graphs in SAM3's
+    export format, prompted from a friction cache learnt earlier (the VLM is down)."""
+    pytest.importorskip("onnx")
+    from service.config import load_config
+    from service.friction_cache import cache_from_config
+    from tests.conftest import free_tcp_port
+    from workers.perception.protocols import MaterialAnswer, MaterialGuess
+    from workers.perception.sam3_tiny import TinySam3, write_tiny_sam3
+
+    rows, q, m, grass = 524, 4, 16, 515  # the tiny vocabulary: "grass" is token 515
+    logits = np.full((rows, q), -6.0, np.float32)
+    masks = np.full((rows, q, m, m), -1.3, np.float32)
+    logits[grass, 0] = 3.0
+    masks[grass, 0, m // 2 :, :] = 2.9  # the lower half of the image
+    model = write_tiny_sam3(
+        tmp_path / "sam3",
+        TinySam3(logits=logits, masks=masks, presence=np.full(rows, 5.0, np.float32)),
+    )
+    bag = write_bag(tmp_path, "mcap", scene=SCENE)
+    cache_file = tmp_path / "cache.json"
+    cfg_file = tmp_path / "cfg.toml"
+    cfg_file.write_text(
+        f'[vlm]\nbase_url = "http://127.0.0.1:{free_tcp_port()}/v1"\nmax_retries = 0\n'
+        f'[cache]\npath = "{cache_file}"\n'
+    )
+    cache = cache_from_config(load_config(cfg_file), now_s=0.0)
+    cache.update(
+        MaterialAnswer(materials=(MaterialGuess(name="grass", mu=0.35),), latency_s=0, model="x"),
+        0.0,
+    )
+    cache.save(cache_file)
+    rc, stats, stdout, _ = run_map(
+        capsys, bag.path, tmp_path / "out", "--perception", "--config", str(cfg_file),
+        "--segmenter", "sam3-onnx", "--model-dir", str(model),
+    )  # fmt: skip
+    assert rc == 0, stdout
+    assert "sam3-onnx in-process" in stdout
+    assert stats["frames_segmented"] >= bag.counts["/camera/color/image_raw"] - 2
+    assert stats["seg_failures"] == 0
+    mu = np.load(tmp_path / "out" / "friction_mu.npy")
+    known = np.isfinite(mu)
+    assert known.sum() > 20
+    np.testing.assert_allclose(mu[known], 0.35, atol=0.05)
+    # a missing model folder is a usage error naming it
+    rc, _, _, stderr = run_map(
+        capsys, bag.path, tmp_path / "o2", "--perception", "--config", str(cfg_file),
+        "--segmenter", "sam3-onnx", "--model-dir", str(tmp_path / "nope"),
+    )  # fmt: skip
+    assert rc == 2
+    assert "nope" in stderr

@@ -99,6 +99,17 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
             "worker on perception/segment over Zenoh (--zenoh-connect); default geometry-only"
         ),
     )
+    p.add_argument(
+        "--segmenter",
+        choices=("zenoh", "sam3-onnx", "sam3-torch"),
+        default="zenoh",
+        help=(
+            "with --perception: a worker on perception/segment over Zenoh (default), or SAM3 "
+            "in this process (--model-dir)"
+        ),
+    )
+    p.add_argument("--model-dir", metavar="DIR", help="SAM3 export (sam3-onnx) or sam3.pt folder")
+    p.add_argument("--device", default="cpu", help="SAM3 device: cpu, cuda, cuda:N (default cpu)")
     p.add_argument("--vlm-url", metavar="URL", help="with --perception: OpenAI-compatible base URL")
     p.add_argument("--vlm-model", metavar="NAME", help="with --perception: the VLM's model name")
     p.add_argument(
@@ -179,7 +190,7 @@ def main(args: argparse.Namespace) -> int:
 def _run(args: argparse.Namespace) -> tuple[int, list[str], dict[str, Any]]:
     import numpy as np
 
-    from service.bag_mapper import BagMapper, pick_world_frame
+    from service.bag_mapper import pick_world_frame
     from service.cli.serve import apply_cli_overrides
     from service.config import ConfigError, load_config
     from service.ros2.bag import Bag
@@ -217,11 +228,7 @@ def _run(args: argparse.Namespace) -> tuple[int, list[str], dict[str, Any]]:
         progress = _Progress(
             args.progress == "on" or (args.progress == "auto" and sys.stderr.isatty())
         )
-        if args.perception:
-            mapper, run = _run_with_perception(cfg, bag, choice, world, progress)
-        else:
-            mapper = BagMapper(cfg, world_frame=world, progress=progress)
-            run = mapper.run(bag, choice)
+        mapper, run = _map_bag(cfg, args, bag, choice, world=world, progress=progress)
         run.notes[:0] = bag.notes
         if note:
             run.notes.append(note)
@@ -245,8 +252,13 @@ def _run(args: argparse.Namespace) -> tuple[int, list[str], dict[str, Any]]:
 
     if args.perception:
         perception = "vlm+segmenter"
+        where = (
+            "a worker on perception/segment"
+            if args.segmenter == "zenoh"
+            else f"{args.segmenter} in-process ({args.model_dir})"
+        )
         perception_why = (
-            f"VLM {cfg.vlm.model} at {cfg.vlm.base_url}, segmenter on perception/segment; "
+            f"VLM {cfg.vlm.model} at {cfg.vlm.base_url}, segmenter {where}; "
             f"{s_get(run, 'vlm_requests')} VLM requests ({s_get(run, 'vlm_failures')} failed), "
             f"{s_get(run, 'frames_segmented')} frames segmented "
             f"({s_get(run, 'seg_failures')} failed)"
@@ -336,10 +348,22 @@ def s_get(run: Any, name: str) -> int:
     return int(run.stats.get(name, 0))
 
 
-def _run_with_perception(
-    cfg: Any, bag: Any, choice: Any, world: str, progress: Any
+def _map_bag(
+    cfg: Any, args: argparse.Namespace, bag: Any, choice: Any, *, world: str, progress: Any
 ) -> tuple[Any, Any]:
-    """The map with the configured VLM and a Zenoh segmentation worker (both opened here)."""
+    """Geometry only, or (``--perception``) with the VLM and a segmenter."""
+    from service.bag_mapper import BagMapper
+
+    if args.perception:
+        return _run_with_perception(cfg, args, bag, choice, world=world, progress=progress)
+    mapper = BagMapper(cfg, world_frame=world, progress=progress)
+    return mapper, mapper.run(bag, choice)
+
+
+def _run_with_perception(
+    cfg: Any, args: argparse.Namespace, bag: Any, choice: Any, *, world: str, progress: Any
+) -> tuple[Any, Any]:
+    """The map with the configured VLM and a segmenter: a Zenoh worker, or SAM3 here."""
     import asyncio
 
     from service.bag_mapper import BagMapper
@@ -347,25 +371,30 @@ def _run_with_perception(
     from service.cli.serve import bus_config, vlm_client
     from service.keys import Keys
     from service.perception_pool import ZenohSegmenter
+    from workers.perception.backends import make_segmenter
+    from workers.perception.errors import PerceptionError
+
+    async def mapped(seg: Any, bus: Any) -> tuple[Any, Any]:
+        vlm = vlm_client(cfg)
+        try:
+            mapper = BagMapper(
+                cfg, world_frame=world, progress=progress, recognizer=vlm, segmenter=seg, bus=bus
+            )
+            return mapper, await mapper.run_async(bag, choice)
+        finally:
+            await vlm.aclose()
 
     async def go() -> tuple[Any, Any]:
+        if args.segmenter != "zenoh":
+            local = make_segmenter(args.segmenter, model_dir=args.model_dir, device=args.device)
+            return await mapped(local, None)
         async with Bus.open(bus_config(cfg)) as bus:
-            vlm = vlm_client(cfg)
-            try:
-                seg = ZenohSegmenter(
-                    bus, Keys(robot=cfg.bus.robot), timeout_s=cfg.segmenter.timeout_s
-                )
-                mapper = BagMapper(
-                    cfg, world_frame=world, progress=progress, recognizer=vlm, segmenter=seg,
-                    bus=bus,
-                )  # fmt: skip
-                return mapper, await mapper.run_async(bag, choice)
-            finally:
-                await vlm.aclose()
+            keys = Keys(robot=cfg.bus.robot)
+            return await mapped(ZenohSegmenter(bus, keys, timeout_s=cfg.segmenter.timeout_s), bus)
 
     try:
         return asyncio.run(go())
-    except (BusError, ValueError) as exc:
+    except (BusError, ValueError, PerceptionError) as exc:
         raise _UsageError(f"--perception: {exc}") from None
 
 

@@ -411,3 +411,12 @@ def test_perception_with_sam3_onnx_in_process_and_a_learnt_cache(
     )  # fmt: skip
     assert rc == 2
     assert "nope" in stderr
+
+
+def test_progress_bar_on_stderr(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    bag = write_bag(tmp_path, "mcap", camera=False)
+    rc, _, _, stderr = run_map(capsys, bag.path, tmp_path / "out", "--progress", "on")
+    assert rc == 0
+    assert "100.0 %" in stderr
+    assert "scans" in stderr
+    assert "x real time" in stderr

@@ -155,3 +155,23 @@ def test_replay_cli_bad_bag_and_rate(tmp_path: Path) -> None:
     )
     assert r.returncode == 2
     assert "must be >= 0" in r.stderr
+
+
+async def test_loop_moves_stamps_forward(tmp_path: Path, bus: Bus, peer_config: BusConfig) -> None:
+    bag = write_bag(tmp_path, "mcap", camera=False, duration_s=1.0)
+    keys = Keys()
+    got: list[Any] = []
+    task = asyncio.create_task(drain(bus.subscribe(keys.lidar, maxsize=256), got, PointCloud))
+    try:
+        async with Bus.open(peer_config) as robot:
+            stats = await replay(bag.path, robot, keys, rate=0.0, loops=2, start_delay_s=0.5)
+        n = bag.counts[TOPIC_POINTS]
+        assert await eventually(lambda: len(got) == 2 * n, timeout_s=5.0)
+    finally:
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+    assert stats.loops == 2
+    stamps = [m.stamp_ns for m, _ in got]
+    assert stamps == sorted(stamps), [(s - stamps[0]) // 1_000_000 for s in stamps]
+    assert len(set(stamps)) == 2 * n  # the second pass is not a repeat of the first
+    assert stamps[n] - stamps[n - 1] > 0

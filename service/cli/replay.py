@@ -170,11 +170,13 @@ async def replay(
             await asyncio.sleep(start_delay_s)
         last_static = -math.inf
         n = 0
+        offset = 0
         while not stop.is_set() and (loops == 0 or n < loops):
             wall0 = time.perf_counter()
-            offset = 0 if keep_stamps else time.time_ns() - bag.start_ns
-            if keep_stamps and n:
-                offset = n * (span + 1_000_000_000)
+            # Each pass starts after the previous one ended in stamp time (1 s gap), even
+            # when --rate > 1 plays faster than the stamps advance.
+            after = offset + span + 1_000_000_000 if n else 0
+            offset = after if keep_stamps else max(time.time_ns() - bag.start_ns, after)
             try:
                 for ev in bag.events(choice):
                     if stop.is_set():

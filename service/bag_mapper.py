@@ -478,15 +478,19 @@ class BagMapper:
 
     # -- results -------------------------------------------------------------------------
     def layers(self) -> dict[str, np.ndarray[Any, Any]]:
-        """The output layers: slope_deg float32 (NaN unknown), friction_mu float32 (NaN
-        unknown), traversability int8 (-1 unknown, 0..100)."""
+        """The output layers, (H, W) on the map's grid: slope_deg, step_m, roughness_m,
+        friction_mu float32 (NaN unknown); traversability int8 (-1 unknown, 0..100);
+        assumed bool (traversability from the assumed mu, friction unknown there)."""
         from workers.traversability import to_occupancy_int8
 
         L = self.map.layers
         return {
             "slope_deg": np.degrees(L["alpha"]).astype(np.float32),
+            "step_m": L["step"].astype(np.float32),
+            "roughness_m": L["rough"].astype(np.float32),
             "friction_mu": self.map.mu_layer().astype(np.float32),
             "traversability": to_occupancy_int8(L["trav"]),
+            "assumed": L["assumed"].astype(bool),
         }
 
 

@@ -58,7 +58,14 @@ def test_ramp_slope_and_flat_ground_in_every_storage(
     grid = json.loads((out / "grid.json").read_text())
     assert grid["frame"] == "map"
     assert (grid["height"], grid["width"]) == slope.shape
-    for name in ("slope_deg", "friction_mu", "traversability"):
+    assumed = np.load(out / "assumed.npy")
+    assert assumed.dtype == np.bool_
+    # geometry-only: measured cells are costed with the assumed mu (the rest interpolated)
+    assert (trav[assumed] >= 0).all()
+    assert assumed.sum() > 0.5 * (trav >= 0).sum()
+    for name in ("step_m", "roughness_m"):
+        assert np.load(out / f"{name}.npy").dtype == np.float32
+    for name in ("slope_deg", "step_m", "roughness_m", "friction_mu", "traversability"):
         png = cv2.imread(str(out / f"{name}.png"))
         assert png is not None
         assert png.shape[0] > slope.shape[0]  # title bar and legend around the grid

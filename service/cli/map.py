@@ -6,13 +6,16 @@ ROS 1 ``.bag``; picks the LiDAR, colour, depth and camera-info topics by type
 (``--world-frame``, default ``map``, else ``odom`` when the bag has no
 ``map``); and writes the conventions of ``travmap grid``:
 
-* ``slope_deg.npy`` float32, NaN unknown; ``friction_mu.npy`` float32, NaN
-  unknown; ``traversability.npy`` int8, -1 unknown, 0..100 (Nav2's
-  OccupancyGrid scale); row i, column j is the cell centred at
-  ``x = origin_x + (j + 0.5) * resolution``, ``y = origin_y + (i + 0.5) * resolution``;
+* ``slope_deg.npy``, ``step_m.npy``, ``roughness_m.npy``, ``friction_mu.npy``
+  float32, NaN unknown; ``traversability.npy`` int8, -1 unknown, 0..100
+  (Nav2's OccupancyGrid scale); ``assumed.npy`` bool, the traversability
+  cells costed with the assumed friction (``trav.mu_assumed``); row i,
+  column j is the cell centred at ``x = origin_x + (j + 0.5) * resolution``,
+  ``y = origin_y + (i + 0.5) * resolution``;
 * ``grid.json``: ``{origin_x, origin_y, resolution, width, height, frame}``;
-* ``slope_deg.png``, ``friction_mu.png``, ``traversability.png``: north-up
-  previews with a legend, unknown in grey.
+* ``slope_deg.png``, ``step_m.png``, ``roughness_m.png``, ``friction_mu.png``,
+  ``traversability.png``: north-up previews with a legend, unknown in grey
+  (the ranges of ``travmap grid``, fixed so two runs compare by eye).
 
 Perception follows the configuration with ``--perception``: camera frames
 go through the service's own pipelines, the VLM at ``[vlm] base_url``
@@ -48,6 +51,8 @@ EXIT_USAGE = 2
 _PREVIEWS = (
     # name, title, vmin, vmax, unit, colour map
     ("slope_deg", "slope", 0.0, 45.0, "deg", "viridis"),
+    ("step_m", "step", 0.0, 0.5, "m", "viridis"),
+    ("roughness_m", "roughness", 0.0, 0.1, "m", "viridis"),
     ("friction_mu", "friction", 0.0, 1.0, "mu", "viridis"),
     ("traversability", "traversability (0 free .. 100 lethal)", 0.0, 100.0, "", "trav"),
 )
@@ -333,7 +338,8 @@ def _run(args: argparse.Namespace) -> tuple[int, list[str], dict[str, Any]]:
             f"{known_slope} with a slope, {known_trav} with a traversability"
         )
         lines.append(
-            f"wrote {args.out}/{{slope_deg,friction_mu,traversability}}.{{npy,png}} and grid.json"
+            f"wrote {args.out}/{{slope_deg,step_m,roughness_m,friction_mu,traversability}}"
+            ".{npy,png}, assumed.npy and grid.json"
         )
     else:
         lines.append("nothing was mapped: no output written")

@@ -359,7 +359,9 @@ class BagMapper:
         await self._drain(final=True)
         self.fusion.update()
         if self.progress is not None:
-            self.progress((log_ns - bag.start_ns) / 1e9, span / 1e9, self.stats)
+            # The end: all of the bag, or as far as a broken one could be read.
+            done = (log_ns - bag.start_ns) if result.error else span
+            self.progress(done / 1e9, span / 1e9, self.stats)
         result.wall_s = time.perf_counter() - t0
         result.cpu_s = time.process_time() - c0
         result.cpu_main_s = time.thread_time() - m0

@@ -20,12 +20,12 @@ keep one core busy while the other reads.
 Perception: with a recognizer (the VLM) and a segmenter, every paired
 camera frame goes through the service's
 :class:`~service.pipelines.camera.CameraPairing`,
-:class:`~service.pipelines.vlm.VlmScheduler` and
-:class:`~service.pipelines.friction.FrictionPipeline`, one frame at a time
-and awaited (offline there is no hurry, so no frame is skipped for being
-slow): the scheduler decides whether the VLM sees the frame (its answer is
-awaited before the frame is segmented), then the frame is segmented with the
-cache's prompts and projected. Paper mode asks the VLM for every frame, as
+:class:`~service.pipelines.friction.FrictionPipeline` and
+:class:`~service.pipelines.vlm.VlmScheduler`, one frame at a time and
+awaited (offline there is no hurry, so no frame is skipped for being slow):
+the frame is segmented with the cache's prompts and projected, then the
+scheduler judges it, as in the service; a VLM request it starts is awaited,
+so the answer serves the next frame. Paper mode asks the VLM for every frame, as
 the paper does. The runtime clock is the bag's (log time), so the
 scheduler's intervals are in bag seconds. Without them (geometry only),
 camera frames are paired and counted; friction stays unknown and
@@ -430,12 +430,18 @@ class BagMapper:
             ids = await self.vlm.ask(frame)
             cache = self.rt.cache
             prompts = [(i, cache.materials[i].prompt) for i in ids]
-        else:
-            self.vlm.maybe_ask(frame)  # may "spawn" a request: awaited here, before segmenting
-            spawned, self._spawned = self._spawned, []
-            for coro in spawned:
-                await coro
-            prompts = self.rt.cache.prompts(self.rt.clock())
+            await self._segment(frame, prompts)
+            return
+        # Improved mode, in the service's order (FrictionPipeline.run): segment with
+        # the cached prompts, then let the scheduler judge the frame. A request it
+        # starts is awaited here, so its answer serves the next frame.
+        await self._segment(frame, self.rt.cache.prompts(self.rt.clock()))
+        self.vlm.maybe_ask(frame)
+        spawned, self._spawned = self._spawned, []
+        for coro in spawned:
+            await coro
+
+    async def _segment(self, frame: Any, prompts: list[tuple[int, str]]) -> None:
         if not prompts:
             self.stats["frames_skipped"] += 1
             return

@@ -427,3 +427,44 @@ def test_progress_bar_on_stderr(tmp_path: Path, capsys: pytest.CaptureFixture[st
     assert "100.0 %" in stderr
     assert "scans" in stderr
     assert "x real time" in stderr
+
+
+def test_paper_mode_asks_the_vlm_for_every_frame(tmp_path: Path) -> None:
+    from service.bag_mapper import BagMapper
+    from service.config import ServiceConfig
+    from service.ros2.bag import Bag
+    from workers.perception.fake import ScriptedRecognizer, ScriptedSegmenter
+    from workers.perception.protocols import MaterialGuess
+
+    bag = write_bag(tmp_path, "sqlite3", scene=SCENE)
+    mask = np.zeros((48, 64), bool)
+    mask[24:] = True
+    vlm = ScriptedRecognizer([[MaterialGuess(name="snow", mu=0.2)]], repeat_last=True)
+    seg = ScriptedSegmenter({"snow": (mask, 0.8)})
+    cfg = ServiceConfig().replace(service={"mode": "paper"})
+    mapper = BagMapper(cfg, world_frame="map", recognizer=vlm, segmenter=seg)
+    with Bag(bag.path) as b:
+        run = mapper.run(b, b.choose())
+    frames = run.stats["frames_camera"]
+    assert frames >= bag.counts["/camera/color/image_raw"] - 1
+    assert run.stats["vlm_requests"] == len(vlm.calls) == frames  # one per frame, as the paper
+    assert run.stats["frames_segmented"] == frames
+    layers = mapper.layers()
+    mu = layers["friction_mu"][np.isfinite(layers["friction_mu"])]
+    assert mu.size > 20
+    np.testing.assert_allclose(mu, 0.2, atol=0.05)
+    assert not layers["assumed"].any()  # paper mode never assumes a friction
+
+
+def test_geometry_only_in_paper_mode_leaves_traversability_unknown(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    bag = write_bag(tmp_path, "mcap", scene=SCENE, camera=False)
+    cfg = tmp_path / "paper.toml"
+    cfg.write_text('[service]\nmode = "paper"\n')
+    rc, stats, stdout, _ = run_map(capsys, bag.path, tmp_path / "out", "--config", str(cfg))
+    assert rc == 0
+    assert stats["mu_assumed"] is None
+    assert stats["cells_known_slope"] > 1000
+    assert stats["cells_known_traversability"] == 0
+    assert "traversability unknown" in stdout

@@ -436,3 +436,19 @@ def test_from_ros_dispatches_by_type_name() -> None:
     assert [t.child for t in from_ros(tf, "tf2_msgs/msg/TFMessage")] == ["odom", "base_link"]  # type: ignore[union-attr]
     with pytest.raises(ConversionError, match="no conversion for std_msgs/msg/String"):
         from_ros(ROS2.types["std_msgs/msg/String"](data="x"), "std_msgs/msg/String")
+
+
+def test_data_as_bytes_or_a_list_is_read_too() -> None:
+    rec, miss = ouster(h=2, w=4)
+    msg = pointcloud2_to_ros(ROS2, rec, stamp_ns=STAMP, frame="os_lidar")
+    raw = np.asarray(msg.data).tobytes()
+    msg.data = raw
+    assert cloud_from_ros(msg).no_return == int(miss.sum())
+    img = image_msg(np.arange(6, dtype=np.uint8).reshape(2, 3), "mono8")
+    img.data = list(np.asarray(img.data))
+    out = image_from_ros(img)
+    assert isinstance(out, Image)
+    np.testing.assert_array_equal(out.data, [[0, 1, 2], [3, 4, 5]])
+    img.data = ["x"]
+    with pytest.raises(ConversionError, match="not a byte array"):
+        image_from_ros(img)

@@ -85,6 +85,19 @@ _DEPTH_MM_SCALE: Final = 0.001  # 16UC1 depth is millimetres by REP 118
 # --- header ------------------------------------------------------------------------
 
 
+def _byte_view(data: Any) -> npt.NDArray[np.uint8]:
+    """A message's ``data`` as a flat uint8 array: a view where it is one already, or
+    of bytes / memoryview; a list of ints (hand-built messages) is copied once."""
+    if isinstance(data, np.ndarray) and data.dtype == np.uint8:
+        return data.reshape(-1)
+    if isinstance(data, bytes | bytearray | memoryview):
+        return np.frombuffer(data, dtype=np.uint8)
+    try:
+        return np.asarray(data, dtype=np.uint8).reshape(-1)
+    except (TypeError, ValueError, OverflowError) as exc:
+        raise ConversionError(f"data is not a byte array ({type(data).__name__}): {exc}") from None
+
+
 def stamp_ns(msg: Any) -> int:
     """``msg.header.stamp`` (or ``msg.stamp``) as int64 nanoseconds since the epoch."""
     st = msg.header.stamp if hasattr(msg, "header") else msg.stamp
@@ -157,9 +170,7 @@ def pointcloud2_records(msg: Any) -> npt.NDArray[np.void]:
         msg_ = f"PointCloud2 row_step {row} < width {w} x point_step {step}"
         raise ConversionError(msg_)
     dt = _record_dtype(msg)
-    data = np.asarray(msg.data)
-    if data.dtype != np.uint8:
-        data = np.frombuffer(bytes(data), dtype=np.uint8)
+    data = _byte_view(msg.data)
     need = (h - 1) * row + w * step if h and w else 0
     if data.size < need:
         msg_ = (
@@ -347,9 +358,7 @@ def _pixels(msg: Any) -> npt.NDArray[Any]:
     if step < w * px:
         msg_ = f"Image {enc} {w} x {h}: step {step} < width x {px} bytes per pixel"
         raise ConversionError(msg_)
-    data = np.asarray(msg.data)
-    if data.dtype != np.uint8:
-        data = np.frombuffer(bytes(data), dtype=np.uint8)
+    data = _byte_view(msg.data)
     need = (h - 1) * step + w * px
     if data.size < need:
         msg_ = f"Image {enc} {w} x {h}: data has {data.size} bytes, needs {need}"
@@ -407,9 +416,7 @@ def compressed_image_from_ros(msg: Any, *, seq: int = 0) -> Image | DepthImage:
     frame = _header_frame(msg, "CompressedImage")
     stamp = stamp_ns(msg)
     fmt = str(msg.format)
-    data = np.asarray(msg.data)
-    if data.dtype != np.uint8:
-        data = np.frombuffer(bytes(data), dtype=np.uint8)
+    data = _byte_view(msg.data)
     depth = is_depth_format(fmt)
     if depth:
         if not fmt.lower().startswith(("16uc1", "mono16")):
@@ -468,7 +475,7 @@ def image_to_ros(typestore: Any, image: Image | DepthImage) -> Any:
 
 def _field(msg: Any, lower: str) -> Any:
     # ROS 2 spells k, d; ROS 1 K, D.
-    return getattr(msg, lower, None) if hasattr(msg, lower) else getattr(msg, lower.upper())
+    return getattr(msg, lower) if hasattr(msg, lower) else getattr(msg, lower.upper())
 
 
 def camera_info_from_ros(msg: Any) -> CameraInfo:

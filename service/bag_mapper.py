@@ -132,21 +132,28 @@ def pick_world_frame(
 class _Converted:
     """A bag event turned into a travmap message by the reader thread (or a reason it failed)."""
 
-    __slots__ = ("event", "no_return", "total", "value")
+    __slots__ = ("event", "no_return", "out_of_range", "total", "value")
 
-    def __init__(self, event: BagEvent, value: Any, no_return: int = 0, total: int = 0) -> None:
+    def __init__(
+        self, event: BagEvent, value: Any, no_return: int = 0, total: int = 0, out_of_range: int = 0
+    ) -> None:
         self.event = event
         self.value = value
         self.no_return = no_return
         self.total = total
+        self.out_of_range = out_of_range
 
 
-def _convert(ev: BagEvent) -> _Converted:
-    """Pure conversion of one event to travmap messages (runs in the reader thread)."""
+def _convert(ev: BagEvent, range_m: tuple[float, float] | None = None) -> _Converted:
+    """Pure conversion of one event to travmap messages (runs in the reader thread).
+
+    range_m: the map's range gate, applied here so the mapping thread gets only
+    the points it will use (the same test it would apply; the map is unchanged).
+    """
     try:
         if ev.kind == "lidar":
-            c = cloud_from_ros(ev.msg)
-            return _Converted(ev, c.cloud, c.no_return, c.total)
+            c = cloud_from_ros(ev.msg, range_m=range_m)
+            return _Converted(ev, c.cloud, c.no_return, c.total, c.out_of_range)
         if ev.kind in ("color", "depth"):
             compressed = hasattr(ev.msg, "format") and not hasattr(ev.msg, "encoding")
             img = compressed_image_from_ros(ev.msg) if compressed else image_from_ros(ev.msg)
@@ -162,7 +169,10 @@ _END = object()
 
 
 def _prefetch(
-    events: Iterator[BagEvent], depth: int, cpu: list[float] | None = None
+    events: Iterator[BagEvent],
+    depth: int,
+    cpu: list[float] | None = None,
+    range_m: tuple[float, float] | None = None,
 ) -> Iterator[_Converted]:
     """Read and convert ahead in a thread; a BagError is re-raised in the caller's thread.
 
@@ -175,7 +185,7 @@ def _prefetch(
         c0 = time.thread_time()
         try:
             for ev in events:
-                item = _convert(ev)
+                item = _convert(ev, range_m)
                 while not stop.is_set():
                     try:
                         q.put(item, timeout=0.1)
@@ -288,7 +298,8 @@ class BagMapper:
                 self.rt, segmenter, self.camera, self.vlm, self.publisher
             )
         self.stats = self.rt.stats
-        for name in ("scans", "scans_empty", "points", "points_no_return", "no_pose",
+        for name in ("scans", "scans_empty", "points", "points_no_return",
+                     "points_out_of_range", "no_pose",
                      "bad_messages", "transforms", "frames_camera", "frames_unpaired",
                      "trav_updates", "clock_jumps", "frames_segmented", "vlm_requests",
                      "vlm_failures", "seg_failures"):  # fmt: skip
@@ -346,7 +357,9 @@ class BagMapper:
         last_progress = 0.0
         log_ns = bag.start_ns
         try:
-            for item in _prefetch(bag.events(choice), self.prefetch, reader_cpu):
+            g = self.cfg.geometry
+            gate = (g.min_range_m, g.max_range_m)
+            for item in _prefetch(bag.events(choice), self.prefetch, reader_cpu, gate):
                 log_ns = item.event.log_ns
                 self._bag_now_s = log_ns * 1e-9
                 await self._handle(item)
@@ -388,6 +401,7 @@ class BagMapper:
         elif kind == "lidar":
             self.stats["points"] += item.total
             self.stats["points_no_return"] += item.no_return
+            self.stats["points_out_of_range"] += item.out_of_range
             self._pending.append(value)
             await self._drain(final=False)
         elif self.camera is not None and kind in ("info", "color", "depth"):

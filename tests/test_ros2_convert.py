@@ -187,10 +187,19 @@ def test_compact_kernel_matches_the_reference(dtype: Any) -> None:
     a[0, rng.random((40, 50)) < 0.05] = np.inf
     a[:, rng.random((40, 50)) < 0.1] = 0.0
     x, y, z = a[0][:, ::1], a[1], a[2][:, :]
-    fast = compact_returns(x, y, z)
-    ref = compact_returns_reference(x, y, z)
+    fast, n_fast = compact_returns(x, y, z)
+    ref, n_ref = compact_returns_reference(x, y, z)
     np.testing.assert_array_equal(fast, ref)
+    assert n_fast == n_ref == fast.shape[0]
     assert 0 < fast.shape[0] < 2000
+    # with the range gate: the same points as the reference, fewer than without
+    gated, n_gated = compact_returns(x, y, z, min_range=2.0, max_range=12.0)
+    ref_g, n_ref_g = compact_returns_reference(x, y, z, min_range=2.0, max_range=12.0)
+    np.testing.assert_array_equal(gated, ref_g)
+    assert n_gated == n_ref_g == n_fast
+    assert 0 < gated.shape[0] < fast.shape[0]
+    r = np.linalg.norm(gated.astype(np.float64), axis=1)
+    assert ((r >= 2.0) & (r <= 12.0)).all()
 
 
 def test_rosbags_ros1_cloud_converts_the_same() -> None:
@@ -452,3 +461,18 @@ def test_data_as_bytes_or_a_list_is_read_too() -> None:
     img.data = ["x"]
     with pytest.raises(ConversionError, match="not a byte array"):
         image_from_ros(img)
+
+
+def test_range_gate_matches_the_maps_own() -> None:
+    """Points gated in the reader are exactly those sensor_to_world would drop."""
+    from workers.geometry import sensor_to_world
+
+    rec, miss = ouster(h=32, w=64)
+    out = cloud_from_ros(cloud_msg(rec), range_m=(0.5, 12.0))
+    full = cloud_from_ros(cloud_msg(rec))
+    assert out.no_return == full.no_return == int(miss.sum())
+    assert out.out_of_range == len(full.cloud) - len(out.cloud) > 0
+    kept, _ = sensor_to_world(full.cloud.xyz, np.eye(4), min_range=0.5, max_range=12.0)
+    np.testing.assert_array_equal(kept, out.cloud.xyz.astype(np.float64))
+    with pytest.raises(ValueError, match="cannot be combined"):
+        cloud_from_ros(cloud_msg(rec), range_m=(0.5, 12.0), fields=("ring",))

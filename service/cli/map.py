@@ -321,7 +321,8 @@ def _run(args: argparse.Namespace) -> tuple[int, list[str], dict[str, Any]]:
         f"world frame: {world}",
         f"perception: {perception} ({perception_why})",
         f"{s['scans']} scans mapped, {s['no_pose']} without a pose, {s['bad_messages']} bad "
-        f"messages; {pct:.1f} % of points were no-returns (dropped)",
+        f"messages; {pct:.1f} % of points were no-returns (dropped), "
+        f"{s['points_out_of_range']} returns beyond the range gate",
         f"{s['frames_camera']} camera frames paired, {s['frames_segmented']} segmented",
     ]
     if skipped:

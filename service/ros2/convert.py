@@ -27,6 +27,7 @@ travmap arrays, for replay onto ROS topics and for tests.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import Any, Final
@@ -242,18 +243,27 @@ def valid_points(xyz: npt.NDArray[np.floating[Any]]) -> npt.NDArray[np.bool_]:
 
 @dataclass(frozen=True, slots=True)
 class CloudConversion:
-    """A converted scan: the cloud (returns only) and how many points were not returns."""
+    """A converted scan: the cloud (returns only), how many points were not returns,
+    how many returns the range gate dropped, and the points in the message."""
 
     cloud: PointCloud
     no_return: int
     total: int
+    out_of_range: int = 0
 
 
-def cloud_from_ros(msg: Any, *, fields: Sequence[str] = ()) -> CloudConversion:
+def cloud_from_ros(
+    msg: Any,
+    *,
+    fields: Sequence[str] = (),
+    range_m: tuple[float, float] | None = None,
+) -> CloudConversion:
     """A PointCloud2 as a travmap :class:`PointCloud` of its returns (float32, sensor frame).
 
     fields: extra per-point fields to carry (e.g. ``("intensity", "ring")``);
     absent ones are skipped, multi-count ones are refused.
+    range_m: ``(min, max)`` metres from the sensor: drop returns outside (the
+    map's own range gate, applied early; not with ``fields``).
     """
     from service.ros2.kernels import compact_returns
 
@@ -263,11 +273,17 @@ def cloud_from_ros(msg: Any, *, fields: Sequence[str] = ()) -> CloudConversion:
     x, y, z = _xyz_fields(rec)
     total = int(rec.size)
     extra: dict[str, npt.NDArray[np.generic]] = {}
+    out_of_range = 0
     if not fields:
         # One pass over the buffer (numba): the common case, and the fast one.
-        pts32 = compact_returns(x, y, z)
-        dropped = total - int(pts32.shape[0])
+        lo, hi = range_m if range_m is not None else (0.0, math.inf)
+        pts32, returns = compact_returns(x, y, z, min_range=lo, max_range=hi)
+        dropped = total - returns
+        out_of_range = returns - int(pts32.shape[0])
     else:
+        if range_m is not None:
+            msg_ = "cloud_from_ros: range_m and fields cannot be combined"
+            raise ValueError(msg_)
         xyz = pointcloud2_xyz(msg)
         keep = valid_points(xyz)
         dropped = total - int(np.count_nonzero(keep))
@@ -286,7 +302,7 @@ def cloud_from_ros(msg: Any, *, fields: Sequence[str] = ()) -> CloudConversion:
         cloud = PointCloud(stamp_ns=stamp, frame=frame, xyz=pts32, fields=extra)
     except (TypeError, ValueError) as exc:
         raise ConversionError(f"PointCloud2: {exc}") from None
-    return CloudConversion(cloud=cloud, no_return=dropped, total=total)
+    return CloudConversion(cloud=cloud, no_return=dropped, total=total, out_of_range=out_of_range)
 
 
 def pointcloud2_to_ros(

@@ -468,3 +468,20 @@ def test_geometry_only_in_paper_mode_leaves_traversability_unknown(
     assert stats["cells_known_slope"] > 1000
     assert stats["cells_known_traversability"] == 0
     assert "traversability unknown" in stdout
+
+
+def test_a_killed_ros2_bag_record_folder(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """`ros2 bag record` killed: no metadata.yaml (written on close), the MCAP cut short."""
+    bag = write_bag(tmp_path, "mcap-dir", scene=SCENE, camera=False)
+    (bag.path / "metadata.yaml").unlink()
+    (mcap,) = bag.path.glob("*.mcap")
+    data = mcap.read_bytes()
+    mcap.write_bytes(data[: int(len(data) * 0.7)])
+    rc, stats, stdout, stderr = run_map(capsys, bag.path, tmp_path / "out")
+    assert rc == 1
+    assert "has no metadata.yaml" in stdout
+    assert "has no summary" in stdout
+    assert 0 < stats["scans"] < 20
+    assert str(mcap) in stderr

@@ -150,18 +150,23 @@ class Bag:
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
+        self.notes: list[str] = []
         if not self.path.exists():
             msg = f"{self.path}: no such file or directory"
             raise BagError(msg)
-        if self.path.is_dir():
-            if not (self.path / "metadata.yaml").exists():
-                found = sorted(
-                    p.name for p in self.path.iterdir() if p.suffix in (".db3", ".mcap", ".bag")
-                )
-                hint = f"; pass a file: {', '.join(found)}" if found else ""
+        if self.path.is_dir() and not (self.path / "metadata.yaml").exists():
+            found = sorted(p for p in self.path.iterdir() if p.suffix in (".db3", ".mcap", ".bag"))
+            if len(found) != 1:
+                names = ", ".join(p.name for p in found)
+                hint = f"; pass one file: {names}" if found else ""
                 msg = f"{self.path}: a folder without metadata.yaml is not a rosbag2 bag{hint}"
                 raise BagError(msg)
-        elif self.path.suffix not in (".db3", ".mcap", ".bag") and not self._active():
+            # `ros2 bag record` writes metadata.yaml on close: a killed recording has
+            # none, but its one storage file is readable on its own.
+            self.notes.append(f"{self.path} has no metadata.yaml: reading {found[0].name}")
+            self.path = found[0]
+        known = self.path.suffix in (".db3", ".mcap", ".bag") or self._active()
+        if not self.path.is_dir() and not known:
             msg = (
                 f"{self.path}: unknown bag format {self.path.suffix!r} "
                 "(expected .db3, .mcap, .bag or a rosbag2 folder)"
@@ -173,7 +178,6 @@ class Bag:
         self.start_ns = 0
         self.end_ns = 0
         self.counts = _Counts()
-        self.notes: list[str] = []
         self.format = (
             "ros1"
             if self.path.suffix == ".bag" or self._active()

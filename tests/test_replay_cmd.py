@@ -175,3 +175,20 @@ async def test_loop_moves_stamps_forward(tmp_path: Path, bus: Bus, peer_config: 
     assert stamps == sorted(stamps), [(s - stamps[0]) // 1_000_000 for s in stamps]
     assert len(set(stamps)) == 2 * n  # the second pass is not a repeat of the first
     assert stamps[n] - stamps[n - 1] > 0
+
+
+async def test_replay_a_ros1_bag(tmp_path: Path, bus: Bus, peer_config: BusConfig) -> None:
+    bag = write_bag(tmp_path, "ros1", camera=False, duration_s=1.0)
+    keys = Keys()
+    got: list[Any] = []
+    task = asyncio.create_task(drain(bus.subscribe(keys.lidar, maxsize=64), got, PointCloud))
+    try:
+        async with Bus.open(peer_config) as robot:
+            stats = await replay(bag.path, robot, keys, rate=0.0, start_delay_s=0.5)
+        assert await eventually(lambda: len(got) == bag.counts[TOPIC_POINTS], timeout_s=5.0)
+    finally:
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+    assert stats.error is None
+    assert got[0][0].frame == "os_lidar"
+    assert len(got[0][0]) > 1000

@@ -31,6 +31,7 @@ BENCHES: dict[str, str] = {
     "fusion": "traversability + interpolation over a grid vs the references",
     "sam3": "sam3-onnx pre/post-processing of an 848x480 frame, 3 prompts, vs the references",
     "pool": "perception pool dispatch, VLM client overhead, JPEG vs raw frames vs direct",
+    "bag": "travmap map over a synthetic 128-beam LiDAR bag, as a multiple of real time",
 }
 
 

@@ -307,7 +307,8 @@ async def test_perception_through_a_zenoh_segmentation_worker(
     from service.bag_mapper import BagMapper
     from service.config import ServiceConfig
     from service.keys import Keys
-    from service.perception_pool import SegmentationWorker, ZenohSegmenter
+    from service.perception import PoolSegmenter as ZenohSegmenter
+    from service.perception import SegmentWorker as SegmentationWorker
     from service.ros2.bag import Bag
     from workers.perception.fake import ScriptedRecognizer, ScriptedSegmenter
     from workers.perception.protocols import MaterialGuess

@@ -377,7 +377,7 @@ def _run_with_perception(
     from service.bus import Bus, BusError
     from service.cli.serve import bus_config, vlm_client
     from service.keys import Keys
-    from service.perception_pool import ZenohSegmenter
+    from service.perception import PoolSegmenter
     from workers.perception.backends import make_segmenter
     from workers.perception.errors import PerceptionError
 
@@ -397,7 +397,7 @@ def _run_with_perception(
             return await mapped(local, None)
         async with Bus.open(bus_config(cfg)) as bus:
             keys = Keys(robot=cfg.bus.robot)
-            return await mapped(ZenohSegmenter(bus, keys, timeout_s=cfg.segmenter.timeout_s), bus)
+            return await mapped(PoolSegmenter(bus, keys, timeout_s=cfg.segmenter.timeout_s), bus)
 
     try:
         return asyncio.run(go())

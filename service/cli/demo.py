@@ -266,53 +266,42 @@ def score(mon: _Monitor, scene: Any) -> tuple[dict[str, Any], dict[str, npt.NDAr
 
 
 def write_pictures(
-    out: Path, layers: dict[str, npt.NDArray[np.float64]], metrics: dict[str, Any]
+    out: Path,
+    layers: dict[str, npt.NDArray[np.float64]],
+    metrics: dict[str, Any],
+    *,
+    resolution: float,
 ) -> None:
+    """The run's pictures, through the shared layer styles of service.render (m per cell)."""
     from service import render
 
     est, gt = layers["est"], layers["gt"]
-    trav_img = render.colorize(est, 0, 100)
-    gt_img = render.colorize(gt, 0, 100)
+    trav_img = render.colorize_layer("traversability", est)
+    gt_img = render.colorize_layer("traversability", gt)
     err = np.where(np.isfinite(est), np.abs(est - gt), np.nan)
-    render.write_png(
-        out / "traversability.png",
-        render.stack([render.label(trav_img, "O_trav (estimate)"), render.legend(0, 100, "cost")]),
-    )
-    render.write_png(
-        out / "ground_truth.png",
-        render.stack(
-            [render.label(gt_img, "O_trav (ground truth)"), render.legend(0, 100, "cost")]
-        ),
-    )
-    slope_deg = np.degrees(layers["alpha"])
-    render.write_png(
-        out / "slope.png",
-        render.stack(
-            [
-                render.label(render.colorize(slope_deg, 0, 30, cmap="viridis"), "slope (deg)"),
-                render.legend(0, 30, "deg", cmap="viridis"),
-            ]
-        ),
-    )
-    render.write_png(
-        out / "friction.png",
-        render.stack(
-            [
-                render.label(render.colorize(layers["mu"], 0, 1.0, cmap="turbo"), "friction mu"),
-                render.legend(0, 1.0, "mu", cmap="turbo"),
-            ]
-        ),
-    )
+    pictures = {
+        "traversability.png": ("traversability", est, "O_trav (estimate)"),
+        "ground_truth.png": ("traversability", gt, "O_trav (ground truth)"),
+        "slope.png": ("slope", np.degrees(layers["alpha"]), None),
+        "friction.png": ("friction", layers["mu"], None),
+    }
+    for name, (layer, values, title) in pictures.items():
+        render.write_png(
+            out / name,
+            render.layer_picture(layer, values, resolution=resolution, title=title, max_scale=4),
+        )
     rm = metrics.get("rmse")
     title_err = f"|error| (RMSE {rm:.1f})" if rm is not None else "|error|"
     comp = render.panel(
         [
             render.label(trav_img, "estimate"),
             render.label(gt_img, "ground truth"),
-            render.label(render.colorize(err, 0, 100), title_err),
+            render.label(render.colorize_layer("traversability", err), title_err),
         ]
     )
-    render.write_png(out / "comparison.png", render.stack([comp, render.legend(0, 100, "cost")]))
+    render.write_png(
+        out / "comparison.png", render.stack([comp, render.layer_legend("traversability")])
+    )
 
 
 def _spawn(cmd: list[str], env: dict[str, str], log_path: Path) -> subprocess.Popen[bytes]:
@@ -455,7 +444,7 @@ async def run_demo(opts: DemoOptions) -> dict[str, Any]:
     for k, v in list(metrics.items()):
         if isinstance(v, float):
             metrics[k] = round(v, 3) if math.isfinite(v) else None
-    write_pictures(out, layers, metrics)
+    write_pictures(out, layers, metrics, resolution=scene.resolution)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
     return metrics
 

@@ -32,12 +32,8 @@ EXIT_USAGE = 2
 MAX_CELLS = 16_000_000
 """Refuse grids larger than this (~1.8 GB of layers): a km-wide cloud at 5 cm."""
 
-# Fixed preview ranges, so two previews compare by eye; values beyond are clipped.
-_PREVIEWS = (
-    ("slope_deg", "slope", 0.0, 45.0, "deg"),
-    ("step_m", "step", 0.0, 0.5, "m"),
-    ("roughness_m", "roughness", 0.0, 0.1, "m"),
-)
+# Preview styles (service.render.LAYERS): fixed ranges, so two previews compare by eye.
+_PREVIEWS = (("slope_deg", "slope"), ("step_m", "step"), ("roughness_m", "roughness"))
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -230,45 +226,11 @@ def _run(args: argparse.Namespace) -> str:
 def _write_outputs(out: Path, grid: dict[str, Any], layers: dict[str, Any], *, res: float) -> None:
     import numpy as np
 
+    from service.render import layer_picture, write_png
+
     out.mkdir(parents=True, exist_ok=True)
     for name, arr in layers.items():
         np.save(out / f"{name}.npy", np.ascontiguousarray(arr, dtype=np.float32))
     (out / "grid.json").write_text(json.dumps(grid, indent=2) + "\n")
-    for name, title, vmin, vmax, unit in _PREVIEWS:
-        _write_preview(
-            out / f"{name}.png", layers[name], title=title, vmin=vmin, vmax=vmax, unit=unit, res=res
-        )
-
-
-def _write_preview(
-    path: Path, values: Any, *, title: str, vmin: float, vmax: float, unit: str, res: float
-) -> None:
-    import cv2
-
-    from service.render import colorize, label, legend, stack, write_png
-
-    h, w = values.shape
-    scale = max(1, min(8, 800 // max(h, w, 1)))  # small grids get bigger pixels
-    img = label(colorize(values, vmin, vmax, cmap="viridis"), f"{title} ({unit})", scale=scale)
-    # A scale bar: a round number of metres, about a fifth of the width.
-    width_m = w * res
-    bar_m = _nice_length(width_m / 5)
-    bar_px = round(bar_m / res * scale)
-    if bar_px >= 8:
-        y = img.shape[0] - 10
-        cv2.line(img, (10, y), (10 + bar_px, y), (255, 255, 255), 3)
-        cv2.line(img, (10, y), (10 + bar_px, y), (0, 0, 0), 1)
-        cv2.putText(
-            img, f"{bar_m:g} m", (10, y - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1,
-            cv2.LINE_AA,
-        )  # fmt: skip
-    write_png(path, stack([img, legend(vmin, vmax, unit, cmap="viridis")]))
-
-
-def _nice_length(x: float) -> float:
-    """The largest of 1, 2, 5 x 10^k not above x (x > 0)."""
-    decade = 10.0 ** math.floor(math.log10(x))
-    for m in (5.0, 2.0, 1.0):
-        if m * decade <= x:
-            return m * decade
-    return decade
+    for name, layer in _PREVIEWS:
+        write_png(out / f"{name}.png", layer_picture(layer, layers[name], resolution=res))

@@ -359,17 +359,18 @@ def format_status(snap: Mapping[str, Any]) -> str:
 
 
 def render_traversability(grid: GridMap, *, max_side_px: int = 800) -> npt.NDArray[np.uint8]:
-    """The grid's O_trav as an RGB picture with a title and a colour bar, north-up, unknown grey."""
-    from service.render import colorize, label, legend, stack
+    """The grid's O_trav as an RGB picture (the shared ``traversability`` style of
+    service.render): title, north-up map with unknown grey, scale bar, colour bar."""
+    from service.render import LAYERS, layer_picture
 
+    style = LAYERS["traversability"]
     occ = _occupancy(grid)
-    values = np.where(occ == UNKNOWN, np.nan, occ.astype(np.float64))
     h, w = occ.shape
-    scale = max(1, min(4, max_side_px // max(h, w, 1)))
     title = f"O_trav {w}x{h} @ {grid.spec.resolution:g} m  seq {grid.seq}"
-    return stack(
-        [label(colorize(values, 0.0, 100.0), title, scale=scale), legend(0.0, 100.0, "cost")]
-    )
+    return layer_picture(
+        style, style.values(occ), resolution=grid.spec.resolution, title=title,
+        max_side_px=max_side_px, max_scale=4,
+    )  # fmt: skip
 
 
 def _write_png(path: Path, grid: GridMap) -> None:

@@ -38,14 +38,16 @@ from typing import TYPE_CHECKING, Any, Final, TextIO
 import numpy as np
 import numpy.typing as npt
 
-from schemas.codec import decode
+from schemas.codec import decode, read_publish_time
 from schemas.errors import SchemaError
-from schemas.messages import GridMap, Health
+from schemas.messages import GridMap, Health, MaterialEstimate, PointCloud, Transform
 from service.keys import Keys, validate_chunk
+from service.web.live import LiveMap, friction_json, workers_json
 from workers.grid import LETHAL, UNKNOWN
 
 if TYPE_CHECKING:
-    from service.bus import BusConfig, Sample, Subscription
+    from service.bus import Bus, BusConfig, LivelinessWatch, Sample, Subscription
+    from service.web.server import ExplainFn
 
 __all__ = [
     "MapSummary",
@@ -220,6 +222,9 @@ class MonitorState:
     bad: int = 0  # messages the monitor could not read
     topics: dict[str, _Topic] = field(default_factory=dict)
     changed: asyncio.Event = field(default_factory=asyncio.Event)
+    #: the reconstructed map, pose, workers, ... (what --web and --foxglove show)
+    live: LiveMap | None = None
+    stale_friction_s: float = 30.0
     _mark_s: float | None = None
 
     def __post_init__(self) -> None:
@@ -227,21 +232,44 @@ class MonitorState:
         for t in MAP_TOPICS:
             self.topics.setdefault(t, _Topic())
         self._mark_s = self.clock()
+        if self.live is None:
+            self.live = LiveMap(node=self.node, clock=self.clock)
 
     def on_sample(self, topic: str, sample: Sample) -> None:
-        """A sample on ``topic`` (one of :data:`MAP_TOPICS`, or ``"health"``)."""
-        if topic != "health":
+        """A sample on ``topic``: one of :data:`MAP_TOPICS`, ``"health"`` (any node's),
+        ``"tf"``, ``"tf_static"``, ``"materials"`` or ``"lidar"``."""
+        if topic in MAP_TOPICS:
             stats = self.topics.setdefault(topic, _Topic())
             stats.received += 1
             stats.bytes += len(sample.payload)
+        live = self.live
+        assert live is not None
         try:
             if topic == "health":
-                self._on_health(decode(sample.payload, Health))
-            elif topic == "map/traversability":
-                self._on_grid(decode(sample.payload, GridMap))
+                h = decode(sample.payload, Health)
+                live.on_health(h)
+                if h.node == self.node:
+                    self._on_health(h)
+            elif topic in MAP_TOPICS:
+                grid = decode(sample.payload, GridMap)
+                if topic == "map/traversability":
+                    self._on_grid(grid)
+                live.on_grid(topic, grid, pub_ns=read_publish_time(sample.attachment))
+            elif topic in ("tf", "tf_static"):
+                live.on_tf(decode(sample.payload, Transform), static=topic == "tf_static")
+            elif topic == "materials":
+                live.on_materials(decode(sample.payload, MaterialEstimate))
+            elif topic == "lidar":
+                live.on_cloud(decode(sample.payload, PointCloud))
         except (SchemaError, ValueError):
             self.bad += 1  # counted and shown; the last good state stays
             return
+        self.changed.set()
+
+    def on_worker(self, key: str, alive: bool) -> None:
+        """A segmentation worker's liveliness token appeared (alive) or went away."""
+        assert self.live is not None
+        self.live.on_worker(key, alive)
         self.changed.set()
 
     def _on_grid(self, grid: GridMap) -> None:
@@ -253,6 +281,10 @@ class MonitorState:
     def _on_health(self, health: Health) -> None:
         if self.health is not None and health.stamp_ns <= self.health.stamp_ns:
             return  # a duplicate or a late one: rates need increasing stamps
+        if self.health is not None and any(
+            health.counters.get(k, v) < v for k, v in self.health.counters.items()
+        ):
+            self.prev_health = None  # the service restarted: no rates across the restart
         self.prev_health, self.health, self.health_recv_s = self.health, health, self.clock()
 
     @property
@@ -280,7 +312,15 @@ class MonitorState:
             "drops": {"service_bus": None, "missed_grids": self.missed_grids},
             "bad_messages": {"service": None, "monitor": self.bad},
             "topics": topics,
+            "service": None,
+            "workers": None,
+            "friction": None,
         }
+        live = self.live
+        if live is not None:
+            snap["service"] = {"state": live.service_state(), "restarts": live.restarts}
+            snap["workers"] = workers_json(live)
+            snap["friction"] = friction_json(live, self.stale_friction_s)
         if self.summary is not None and self.grid_recv_s is not None:
             snap["map"] = self.summary.to_dict() | {"age_s": round(now - self.grid_recv_s, 3)}
         h = self.health
@@ -346,6 +386,19 @@ def format_status(snap: Mapping[str, Any]) -> str:
             f"drops {drops['service_bus']} bad {bad['service']}"
             f" no_pose {counters.get('no_pose', '-')} err {counters.get('errors', '-')}"
         )
+    svc = snap.get("service")
+    if svc and (svc["state"] == "silent" or svc["restarts"]):
+        parts.append(f"service {svc['state'].upper()} restarts {svc['restarts']}")
+    w = snap.get("workers")
+    if w is not None:
+        loads = [x["load"] for x in w["items"].values() if x["alive"] and x["load"] is not None]
+        load = f" load {sum(loads) / len(loads):.2f}" if loads else ""
+        parts.append(f"workers {w['alive']}/{len(w['items'])}{load}")
+    fr = snap.get("friction")
+    if fr is not None and m is not None:
+        age = fr["map_age_s"] if fr["map_age_s"] is not None else fr["vlm_age_s"]
+        state = "STALE" if fr["stale"] else "ok"
+        parts.append(f"friction {state}" + (f" {age:.0f}s" if age is not None else ""))
     topics = snap.get("topics", {})
     hz = topics.get("map/traversability", {}).get("hz")
     rx = [t.get("bytes_per_s") for t in topics.values()]
@@ -396,10 +449,20 @@ class MonitorOptions:
     as_json: bool = False
     png: Path | None = None
     interval_s: float = 1.0
+    #: serve the live page here, (host, port); port 0 picks a free one
+    web: tuple[str, int] | None = None
+    #: serve Foxglove's WebSocket here, (host, port)
+    foxglove: tuple[str, int] | None = None
+    #: friction older than this is flagged stale, s
+    stale_friction_s: float = 30.0
+    robot: str = "robot"
 
     def __post_init__(self) -> None:
         validate_chunk("node name", self.node)
-        for name in ("timeout_s", "interval_s"):
+        if self.once and (self.web or self.foxglove):
+            msg = "--once prints one report and exits; it cannot serve --web or --foxglove"
+            raise ValueError(msg)
+        for name in ("timeout_s", "interval_s", "stale_friction_s"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 msg = f"MonitorOptions.{name} must be > 0 seconds, got {v!r}"
@@ -411,6 +474,50 @@ async def _feed(state: MonitorState, topic: str, sub: Subscription) -> None:
         state.on_sample(topic, sample)
 
 
+async def _feed_workers(state: MonitorState, watch: LivelinessWatch) -> None:
+    async for key, alive in watch:
+        state.on_worker(key, alive)
+
+
+#: Queue depth per topic: only the newest matters for maps and scans; tf and health
+#: come faster and are all wanted (the path, every node's report).
+_DEPTH: Final = {"health": 16, "tf": 64, "tf_static": 16, "materials": 4, "lidar": 1}
+
+
+def _subscriptions(bus: Bus, keys: Keys, options: MonitorOptions) -> dict[str, Subscription]:
+    if options.once:
+        # Nothing but what one report needs.
+        return {
+            "health": bus.subscribe(keys.health(options.node), maxsize=4),
+            "map/traversability": bus.subscribe(keys.map_traversability, maxsize=1),
+        }
+    subs = {"health": bus.subscribe(keys.health_all, maxsize=_DEPTH["health"])}
+    for topic in MAP_TOPICS:
+        subs[topic] = bus.subscribe(f"{keys.root}/{topic}", maxsize=1)
+    subs["materials"] = bus.subscribe(keys.perception_materials, maxsize=_DEPTH["materials"])
+    if options.web or options.foxglove:
+        subs["tf"] = bus.subscribe(keys.tf, maxsize=_DEPTH["tf"])
+        subs["tf_static"] = bus.subscribe(keys.tf_static, maxsize=_DEPTH["tf_static"])
+    if options.foxglove:
+        subs["lidar"] = bus.subscribe(keys.lidar, maxsize=_DEPTH["lidar"])
+    return subs
+
+
+def _explainer(bus: Bus, keys: Keys) -> ExplainFn:
+    from service.cli.explain import ExplainError, query_cell
+    from service.web.server import ExplainLookupError
+
+    async def explain(x: float, y: float) -> dict[str, Any]:
+        try:
+            return dict(await query_cell(bus, keys, x, y, timeout_s=2.0))
+        except ExplainError as exc:
+            # The service answered with an error (outside the map): 404; nobody answered: 502.
+            status = 404 if "could not explain" in str(exc) else 502
+            raise ExplainLookupError(str(exc), status) from None
+
+    return explain
+
+
 async def run_monitor(
     config: BusConfig,
     keys: Keys,
@@ -419,27 +526,34 @@ async def run_monitor(
     out: TextIO | None = None,
     err: TextIO | None = None,
     stop: asyncio.Event | None = None,
+    ready: Callable[[dict[str, str]], None] | None = None,
 ) -> int:
     """Watch ``keys``' service on the network ``config``: until ``stop`` (live), or one report.
 
-    Returns the exit status: 0, or 1 when ``once`` timed out or the bus
-    could not open (the message goes to ``err``).
+    With ``options.web`` / ``options.foxglove`` it also serves the live page
+    and Foxglove; ``ready`` is then called with their URLs once they listen.
+    Returns the exit status: 0, or 1 when ``once`` timed out, the bus could
+    not open or a server could not bind (the message goes to ``err``).
     """
     from service.bus import Bus, BusError
 
     out = sys.stdout if out is None else out
     err = sys.stderr if err is None else err
     stop = asyncio.Event() if stop is None else stop
-    state = MonitorState(keys=keys, node=options.node)
+    state = MonitorState(keys=keys, node=options.node, stale_friction_s=options.stale_friction_s)
     tasks: list[asyncio.Task[None]] = []
     try:
-        async with Bus.open(config) as bus:
-            health_key = keys.health(options.node)
-            subs = {"health": bus.subscribe(health_key, maxsize=4)}
-            # Only the newest grid matters; --once reads nothing but the traversability grid.
-            for topic in MAP_TOPICS[:1] if options.once else MAP_TOPICS:
-                subs[topic] = bus.subscribe(f"{keys.root}/{topic}", maxsize=1)
+        async with Bus.open(config) as bus, contextlib.AsyncExitStack() as servers:
+            subs = _subscriptions(bus, keys, options)
             tasks = [asyncio.create_task(_feed(state, t, s)) for t, s in subs.items()]
+            tasks.append(
+                asyncio.create_task(_feed_workers(state, bus.watch_liveliness(keys.workers)))
+            )
+            urls = await _start_servers(servers, state, bus, keys, options)
+            for name, url in urls.items():
+                print(f"travmap monitor: {name} at {url}", file=err, flush=True)
+            if ready is not None:
+                ready(urls)
             try:
                 if options.once:
                     return await _once(state, options, out, err)
@@ -449,9 +563,37 @@ async def run_monitor(
                 for t in tasks:
                     t.cancel()
                 await asyncio.gather(*tasks, return_exceptions=True)
-    except BusError as exc:
+    except (BusError, OSError) as exc:
         print(f"travmap monitor: {exc}", file=err)
         return EXIT_FAILURE
+
+
+async def _start_servers(
+    stack: contextlib.AsyncExitStack,
+    state: MonitorState,
+    bus: Bus,
+    keys: Keys,
+    options: MonitorOptions,
+) -> dict[str, str]:
+    """Start --web and --foxglove (closed with ``stack``); their URLs by name."""
+    urls: dict[str, str] = {}
+    assert state.live is not None
+    if options.web is not None:
+        from service.web.server import WebServer
+
+        host, port = options.web
+        web = WebServer(state.live, host=host, port=port, explain=_explainer(bus, keys),
+                        robot=options.robot)  # fmt: skip
+        await stack.enter_async_context(web)
+        urls["web page"] = web.url
+    if options.foxglove is not None:
+        from service.web.foxglove_bridge import FoxgloveBridge
+
+        host, port = options.foxglove
+        fox = FoxgloveBridge(state.live, host=host, port=port)
+        await stack.enter_async_context(fox)
+        urls["foxglove"] = f"ws://{host}:{fox.port}"
+    return urls
 
 
 async def _once(state: MonitorState, options: MonitorOptions, out: TextIO, err: TextIO) -> int:
@@ -548,6 +690,26 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     p.add_argument(
         "--node", default="travmap", help="whose health to read: health/<node> (default travmap)"
     )
+    p.add_argument(
+        "--web",
+        metavar="HOST:PORT",
+        help="also serve the live page here (e.g. 127.0.0.1:8080; 0.0.0.0:8080 for other "
+        "machines): the map with a layer switch, pose and path, cell explanations, health",
+    )
+    p.add_argument(
+        "--foxglove",
+        metavar="HOST:PORT",
+        help="also serve Foxglove's WebSocket here (e.g. 127.0.0.1:8765): grids, tf, path, "
+        "scan, health, materials; open deploy/foxglove/travmap.json as the layout",
+    )
+    p.add_argument(
+        "--stale-friction",
+        type=float,
+        default=30.0,
+        metavar="S",
+        help="flag friction as stale when neither map/friction nor the VLM changed for S "
+        "seconds (default 30, the friction cache's stale_s)",
+    )
     add_common_bus_arguments(p)
     p.set_defaults(func=main)
     return p
@@ -555,6 +717,7 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
 
 def main(args: argparse.Namespace) -> int:
     from service.cli.router import operator_bus_config
+    from service.web.server import parse_host_port
 
     try:
         keys = Keys(robot=args.robot or "robot")
@@ -565,6 +728,10 @@ def main(args: argparse.Namespace) -> int:
             as_json=args.json,
             png=args.png,
             interval_s=args.interval,
+            web=None if args.web is None else parse_host_port(args.web),
+            foxglove=None if args.foxglove is None else parse_host_port(args.foxglove),
+            stale_friction_s=args.stale_friction,
+            robot=keys.robot,
         )
         config = operator_bus_config(args)
     except (TypeError, ValueError) as exc:

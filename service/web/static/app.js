@@ -1,0 +1,492 @@
+// travmap live page: one WebSocket to the monitor, a canvas per layer, no build step.
+//
+// The colour tables come from /colormaps.json (service.render): a layer value
+// arrives as a colour code (0 unknown, 1..255 the ramp), and its colour is
+// colors[code], exactly as in the PNGs. Grid row 0 is the southern edge:
+// the map is drawn north up.
+"use strict";
+
+const S = {
+  cm: null,            // colormaps.json
+  layer: "traversability",
+  grids: {},           // layer -> {spec, w, h, codes, interp, seq, pub_ns, canvas, img}
+  pose: null,          // {x, y, yaw}
+  path: [],            // [[x, y], ...] metres, map frame
+  names: {},           // material id -> name
+  health: null,
+  ws: null,
+  connected: false,
+  everConnected: false,
+  reconnects: 0,
+  frames: 0,
+  latencies: [],       // ms, publication -> drawn, traversability grids
+  drawnSeq: {},        // layer -> seq drawn last
+  view: null,          // {scale, ox, oy}: CSS px per metre and the canvas offset
+  hoverCell: null,
+  pinned: false,
+  explainBusy: false,
+  explainNext: null,
+  explainEnabled: true,
+  dirty: true,
+  pendingLatency: [],  // [pub_ns, seq] waiting for the next paint
+};
+window.__travmap = S;
+
+const $ = (id) => document.getElementById(id);
+const mapCanvas = $("map");
+const ctx = mapCanvas.getContext("2d");
+
+function nowMs() { return performance.timeOrigin + performance.now(); }
+
+// --- connection ------------------------------------------------------------------
+
+let backoff = 250;
+function connect() {
+  const proto = location.protocol === "https:" ? "wss" : "ws";
+  const ws = new WebSocket(`${proto}://${location.host}/ws`);
+  ws.binaryType = "arraybuffer";
+  S.ws = ws;
+  ws.onopen = () => {
+    S.connected = true;
+    if (S.everConnected) S.reconnects += 1;
+    S.everConnected = true;
+    backoff = 250;
+    ws.send(JSON.stringify({ type: "select", layer: S.layer }));
+    showConn();
+  };
+  ws.onmessage = (ev) => {
+    S.frames += 1;
+    if (typeof ev.data === "string") onJson(JSON.parse(ev.data));
+    else onLayer(ev.data);
+  };
+  ws.onclose = () => {
+    S.connected = false;
+    showConn();
+    // The monitor went away (or restarted): try again, a little slower each time.
+    setTimeout(connect, backoff);
+    backoff = Math.min(backoff * 2, 4000);
+  };
+  ws.onerror = () => ws.close();
+}
+
+function showConn() {
+  const el = $("conn");
+  const svc = S.health ? S.health.service : "waiting";
+  if (!S.connected) {
+    el.textContent = "monitor unreachable, reconnecting…";
+    el.className = "conn down";
+  } else if (svc === "up") {
+    el.textContent = "live";
+    el.className = "conn up";
+  } else if (svc === "silent") {
+    el.textContent = "service silent (restarting?)";
+    el.className = "conn warn";
+  } else {
+    el.textContent = "waiting for the service";
+    el.className = "conn warn";
+  }
+}
+
+function onJson(m) {
+  switch (m.type) {
+    case "hello":
+      S.cm = m.colormaps;
+      S.names = Object.assign({}, m.colormaps.materials);
+      S.explainEnabled = m.explain;
+      $("robot").textContent = m.robot;
+      buildLayerButtons(m.layers);
+      drawLegend();
+      break;
+    case "pose": S.pose = m; S.dirty = true; break;
+    case "path": S.path = m.points; S.dirty = true; break;
+    case "path_append": S.path.push(...m.points); S.dirty = true; break;
+    case "health": S.health = m; showHealth(); showConn(); break;
+    case "materials": S.names = m.names; drawLegend(); break;
+    default: break;
+  }
+}
+
+// --- layers ----------------------------------------------------------------------
+
+function onLayer(buf) {
+  const dv = new DataView(buf);
+  const hl = dv.getUint32(0, true);
+  const h = JSON.parse(new TextDecoder().decode(new Uint8Array(buf, 4, hl)));
+  const [i0, i1, j0, j1] = h.window;
+  const ww = j1 - j0, wh = i1 - i0, n = ww * wh;
+  const spec = h.spec;
+  let g = S.grids[h.layer];
+  const sameSpec = g && g.spec.width === spec.width && g.spec.height === spec.height &&
+    g.spec.origin_x === spec.origin_x && g.spec.origin_y === spec.origin_y &&
+    g.spec.resolution === spec.resolution;
+  if (!sameSpec || h.full) {
+    if (!sameSpec) g = newGrid(spec);
+    S.grids[h.layer] = g;
+  }
+  const codes = new Uint8Array(buf, 4 + hl, n);
+  const interp = h.planes.length > 1 ? new Uint8Array(buf, 4 + hl + n, n) : null;
+  for (let r = 0; r < wh; r++) {
+    g.codes.set(codes.subarray(r * ww, (r + 1) * ww), (i0 + r) * g.w + j0);
+    if (interp) g.interp.set(interp.subarray(r * ww, (r + 1) * ww), (i0 + r) * g.w + j0);
+  }
+  g.seq = h.seq;
+  g.pub_ns = h.pub_ns;
+  paintWindow(h.layer, g, i0, i1, j0, j1);
+  if (h.layer === "traversability") S.pendingLatency.push([h.pub_ns, h.seq]);
+  S.dirty = true;
+  $("waiting").style.display = "none";
+}
+
+function newGrid(spec) {
+  const w = spec.width, h = spec.height;
+  const canvas = document.createElement("canvas");
+  canvas.width = 2 * w;   // 2 x 2 pixels a cell: one of them marks an interpolated cell
+  canvas.height = 2 * h;
+  const c2 = canvas.getContext("2d");
+  return { spec, w, h, codes: new Uint8Array(w * h), interp: new Uint8Array(w * h),
+           seq: -1, pub_ns: 0, canvas, c2, img: c2.createImageData(2 * w, 2 * h) };
+}
+
+function colorsOf(layer) {
+  return S.cm.layers[layer].colors;
+}
+
+// Colour the window's cells into the layer's offscreen image (north up).
+function paintWindow(layer, g, i0, i1, j0, j1) {
+  if (!S.cm) return;
+  const colors = colorsOf(layer);
+  const px = g.img.data, W2 = 2 * g.w;
+  const markInterp = layer === "traversability";
+  for (let i = i0; i < i1; i++) {
+    const y = 2 * (g.h - 1 - i);
+    for (let j = j0; j < j1; j++) {
+      const k = i * g.w + j;
+      const c = colors[g.codes[k]] || S.cm.unknown;
+      const interp = markInterp && g.interp[k] && g.codes[k] !== 0;
+      for (let dy = 0; dy < 2; dy++) {
+        for (let dx = 0; dx < 2; dx++) {
+          const o = 4 * ((y + dy) * W2 + 2 * j + dx);
+          // An interpolated cell: its top-left quarter lightened, a dotted texture.
+          const lift = interp && dx === 0 && dy === 0;
+          px[o] = lift ? (c[0] + 255) >> 1 : c[0];
+          px[o + 1] = lift ? (c[1] + 255) >> 1 : c[1];
+          px[o + 2] = lift ? (c[2] + 255) >> 1 : c[2];
+          px[o + 3] = 255;
+        }
+      }
+    }
+  }
+  const x0 = 2 * j0, y0 = 2 * (g.h - i1);
+  g.c2.putImageData(g.img, 0, 0, x0, y0, 2 * (j1 - j0), 2 * (i1 - i0));
+}
+
+function buildLayerButtons(names) {
+  const nav = $("layers");
+  nav.textContent = "";
+  const shown = ["traversability", "slope", "friction", "material", "confidence"];
+  for (const name of shown.filter((n) => names.includes(n))) {
+    const b = document.createElement("button");
+    b.textContent = name;
+    b.dataset.layer = name;
+    b.className = name === S.layer ? "on" : "";
+    b.onclick = () => selectLayer(name);
+    nav.appendChild(b);
+  }
+}
+
+function selectLayer(name) {
+  S.layer = name;
+  for (const b of $("layers").children) b.className = b.dataset.layer === name ? "on" : "";
+  if (S.ws && S.connected) S.ws.send(JSON.stringify({ type: "select", layer: name }));
+  drawLegend();
+  S.dirty = true;
+}
+
+// --- drawing ---------------------------------------------------------------------
+
+function fitView(g) {
+  const r = mapCanvas.getBoundingClientRect();
+  const sizeX = g.spec.width * g.spec.resolution, sizeY = g.spec.height * g.spec.resolution;
+  const pad = 12;
+  const scale = Math.max(1e-6, Math.min((r.width - 2 * pad) / sizeX, (r.height - 2 * pad) / sizeY));
+  const ox = (r.width - sizeX * scale) / 2, oy = (r.height - sizeY * scale) / 2;
+  return { scale, ox, oy, spec: g.spec, cssW: r.width, cssH: r.height };
+}
+
+// world (m) -> CSS pixels in the canvas; and back.
+function w2c(v, x, y) {
+  return [v.ox + (x - v.spec.origin_x) * v.scale,
+          v.oy + (v.spec.origin_y + v.spec.height * v.spec.resolution - y) * v.scale];
+}
+function c2w(v, cx, cy) {
+  return [v.spec.origin_x + (cx - v.ox) / v.scale,
+          v.spec.origin_y + v.spec.height * v.spec.resolution - (cy - v.oy) / v.scale];
+}
+
+// For tests and tools: where world point (x, y) is on the page (CSS px).
+S.worldToPage = (x, y) => {
+  if (!S.view) return null;
+  const r = mapCanvas.getBoundingClientRect();
+  const [cx, cy] = w2c(S.view, x, y);
+  return [r.left + cx, r.top + cy];
+};
+
+function draw() {
+  requestAnimationFrame(draw);
+  if (!S.dirty) return;
+  S.dirty = false;
+  const dpr = window.devicePixelRatio || 1;
+  const r = mapCanvas.getBoundingClientRect();
+  if (mapCanvas.width !== Math.round(r.width * dpr) || mapCanvas.height !== Math.round(r.height * dpr)) {
+    mapCanvas.width = Math.round(r.width * dpr);
+    mapCanvas.height = Math.round(r.height * dpr);
+  }
+  ctx.setTransform(dpr, 0, 0, dpr, 0, 0);
+  ctx.clearRect(0, 0, r.width, r.height);
+  const g = S.grids[S.layer] || S.grids.traversability;
+  if (!g) return;
+  const v = fitView(g);
+  S.view = v;
+  ctx.imageSmoothingEnabled = false;
+  const [x0, y0] = w2c(v, g.spec.origin_x, g.spec.origin_y + g.spec.height * g.spec.resolution);
+  ctx.drawImage(g.canvas, x0, y0, g.spec.width * g.spec.resolution * v.scale,
+                g.spec.height * g.spec.resolution * v.scale);
+  drawPath(v);
+  drawPose(v);
+  drawHover(v);
+  drawScaleBar(v);
+  const t = nowMs();
+  for (const [pub, seq] of S.pendingLatency) {
+    S.latencies.push(t - pub / 1e6);
+    S.drawnSeq.traversability = seq;
+  }
+  if (S.latencies.length > 500) S.latencies.splice(0, S.latencies.length - 500);
+  S.pendingLatency = [];
+  S.drawnSeq[S.layer] = g.seq;
+  document.body.dataset.seq = String(S.drawnSeq.traversability ?? -1);
+  showPageStats();
+}
+
+function drawPath(v) {
+  if (S.path.length < 2) return;
+  ctx.beginPath();
+  S.path.forEach(([x, y], k) => {
+    const [cx, cy] = w2c(v, x, y);
+    if (k === 0) ctx.moveTo(cx, cy); else ctx.lineTo(cx, cy);
+  });
+  ctx.strokeStyle = "#ffffff";
+  ctx.lineWidth = 4;
+  ctx.stroke();
+  ctx.strokeStyle = "#1565c0";
+  ctx.lineWidth = 2;
+  ctx.stroke();
+}
+
+function drawPose(v) {
+  if (!S.pose) return;
+  const [cx, cy] = w2c(v, S.pose.x, S.pose.y);
+  const a = -S.pose.yaw;  // canvas y points down
+  const L = 14;
+  ctx.save();
+  ctx.translate(cx, cy);
+  ctx.rotate(a);
+  ctx.beginPath();
+  ctx.moveTo(L, 0);
+  ctx.lineTo(-L * 0.6, L * 0.55);
+  ctx.lineTo(-L * 0.3, 0);
+  ctx.lineTo(-L * 0.6, -L * 0.55);
+  ctx.closePath();
+  ctx.fillStyle = "#1565c0";
+  ctx.strokeStyle = "#fff";
+  ctx.lineWidth = 2;
+  ctx.fill();
+  ctx.stroke();
+  ctx.restore();
+}
+
+function drawHover(v) {
+  if (!S.hoverCell) return;
+  const { i, j } = S.hoverCell;
+  const res = v.spec.resolution;
+  const [cx, cy] = w2c(v, v.spec.origin_x + j * res, v.spec.origin_y + (i + 1) * res);
+  ctx.strokeStyle = S.pinned ? "#e91e63" : "#000";
+  ctx.lineWidth = 2;
+  ctx.strokeRect(cx, cy, Math.max(res * v.scale, 3), Math.max(res * v.scale, 3));
+}
+
+function niceLength(x) {
+  const d = Math.pow(10, Math.floor(Math.log10(x)));
+  for (const m of [5, 2, 1]) if (m * d <= x) return m * d;
+  return d;
+}
+
+function drawScaleBar(v) {
+  const m = niceLength((v.cssW / 5) / v.scale);
+  const px = m * v.scale;
+  const x = 14, y = v.cssH - 16;
+  ctx.fillStyle = "#fffc";
+  ctx.fillRect(x - 6, y - 20, px + 12, 28);
+  ctx.strokeStyle = "#000";
+  ctx.lineWidth = 2;
+  ctx.beginPath();
+  ctx.moveTo(x, y - 5); ctx.lineTo(x, y); ctx.lineTo(x + px, y); ctx.lineTo(x + px, y - 5);
+  ctx.stroke();
+  ctx.fillStyle = "#000";
+  ctx.font = "12px system-ui, sans-serif";
+  ctx.fillText(`${m} m`, x + 2, y - 7);
+}
+
+function drawLegend() {
+  if (!S.cm) return;
+  const L = S.cm.layers[S.layer];
+  const c = $("legend");
+  const g2 = c.getContext("2d");
+  g2.clearRect(0, 0, c.width, c.height);
+  $("legend-title").textContent = `legend: ${L.title}${L.unit ? " (" + L.unit + ")" : ""}`;
+  const extra = $("legend-extra");
+  extra.textContent = "";
+  const unk = `rgb(${S.cm.unknown.join(",")})`;
+  if (L.categorical) {
+    c.height = 4;
+    const ids = Object.keys(S.names).map(Number).sort((a, b) => a - b);
+    const rows = [`<span class="sw" style="background:${unk}"></span>none / unknown`];
+    for (const id of ids) {
+      const col = L.colors[1 + (id % S.cm.palette_size)];
+      rows.push(`<span class="sw" style="background:rgb(${col.join(",")})"></span>${escapeHtml(S.names[id])} (id ${id})`);
+    }
+    if (!ids.length) rows.push('<span class="muted">names appear as the map learns them</span>');
+    extra.innerHTML = rows.join("<br>");
+    return;
+  }
+  c.height = 44;
+  const x0 = 10, w = 240;
+  for (let k = 0; k < w; k++) {
+    const code = 1 + Math.round((k / (w - 1)) * (S.cm.steps - 1));
+    g2.fillStyle = `rgb(${L.colors[code].join(",")})`;
+    g2.fillRect(x0 + k, 4, 1, 16);
+  }
+  g2.fillStyle = "#000";
+  g2.font = "11px system-ui, sans-serif";
+  g2.fillText(`${L.vmin}`, x0, 34);
+  const right = `${L.vmax} ${L.unit}`;
+  g2.fillText(right, x0 + w - g2.measureText(right).width, 34);
+  const mid = (L.vmin + L.vmax) / 2;
+  g2.fillText(`${mid}`, x0 + w / 2 - 8, 34);
+  let html = `<span class="sw" style="background:${unk}"></span>unknown`;
+  if (S.layer === "traversability") html += ` &nbsp; <span class="sw interp"></span>interpolated (dotted)`;
+  extra.innerHTML = html;
+}
+
+function escapeHtml(s) {
+  return String(s).replace(/[&<>"]/g, (ch) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;" })[ch]);
+}
+
+// --- hover and explain -------------------------------------------------------------
+
+mapCanvas.addEventListener("mousemove", (ev) => { if (!S.pinned) hoverAt(ev); });
+mapCanvas.addEventListener("click", (ev) => { S.pinned = false; hoverAt(ev); S.pinned = true; S.dirty = true; });
+mapCanvas.addEventListener("mouseleave", () => { if (!S.pinned) { S.hoverCell = null; S.dirty = true; } });
+
+function hoverAt(ev) {
+  const v = S.view;
+  if (!v) return;
+  const r = mapCanvas.getBoundingClientRect();
+  const [x, y] = c2w(v, ev.clientX - r.left, ev.clientY - r.top);
+  const j = Math.floor((x - v.spec.origin_x) / v.spec.resolution);
+  const i = Math.floor((y - v.spec.origin_y) / v.spec.resolution);
+  if (i < 0 || j < 0 || i >= v.spec.height || j >= v.spec.width) return;
+  if (S.hoverCell && S.hoverCell.i === i && S.hoverCell.j === j) return;
+  S.hoverCell = { i, j, x, y };
+  S.dirty = true;
+  explain(x, y);
+}
+
+function explain(x, y) {
+  if (!S.explainEnabled) {
+    $("explain").textContent = "this monitor cannot ask the service (no map/explain)";
+    return;
+  }
+  S.explainNext = [x, y];
+  if (S.explainBusy) return;  // one question at a time; the newest waits
+  S.explainBusy = true;
+  const [qx, qy] = S.explainNext;
+  S.explainNext = null;
+  fetch(`/api/explain?x=${qx}&y=${qy}`)
+    .then((r) => r.json())
+    .then((a) => showExplain(a))
+    .catch((e) => { $("explain").textContent = `explain failed: ${e}`; })
+    .finally(() => {
+      S.explainBusy = false;
+      if (S.explainNext) explain(...S.explainNext);
+    });
+}
+
+function fmt(v, digits, unit) {
+  if (v === null || v === undefined) return '<span class="muted">unknown</span>';
+  if (typeof v === "string") return escapeHtml(v);
+  return v.toFixed(digits) + (unit || "");
+}
+
+function showExplain(a) {
+  const el = $("explain");
+  el.className = "";
+  if (a.error) { el.innerHTML = `<span class="bad">${escapeHtml(a.error)}</span>`; return; }
+  const f = a.fields;
+  const rows = [
+    ["cell", `i=${f.i} j=${f.j} (x ${fmt(f.x, 2)}, y ${fmt(f.y, 2)} m)`],
+    ["cost O_trav", fmt(f.o_trav, 1) + ' <span class="muted">(0 free .. 100 lethal)</span>'],
+    ["source", fmt(f.source)],
+    ["alpha", fmt(f.alpha_deg, 1, " deg")],
+    ["O_slope", fmt(f.o_slope, 1)],
+    ["mu", fmt(f.mu, 3)],
+    ["material", fmt(f.material)],
+    ["O_friction", fmt(f.o_friction, 1)],
+    ["confidence", fmt(f.confidence, 3)],
+    ["age", fmt(f.age_s, 1, " s")],
+  ];
+  el.innerHTML = "<table>" + rows.map(([k, v]) => `<tr><td>${k}</td><td data-field="${k}">${v}</td></tr>`).join("") + "</table>";
+}
+
+// --- health ------------------------------------------------------------------------
+
+function showHealth() {
+  const h = S.health;
+  const el = $("health");
+  el.className = "";
+  const svc = h.nodes.travmap || Object.values(h.nodes)[0];
+  const rows = [];
+  const state = h.service === "up" ? '<span class="ok">up</span>' : `<span class="bad">${h.service}</span>`;
+  rows.push(["service", `${state}${h.restarts ? ` &middot; restarted ${h.restarts}x` : ""}`]);
+  if (svc) {
+    const r = svc.rates, c = svc.counters, g = svc.gauges;
+    const rate = (k) => (r[k] === undefined ? "-" : r[k].toFixed(1));
+    rows.push(["rates /s", `scans ${rate("scans")} &middot; cam ${rate("frames_camera")} &middot; seg ${rate("frames_segmented")} &middot; grids ${rate("trav_updates")}`]);
+    rows.push(["latency", `p50 ${fmt(g.scan_to_grid_ms_p50, 1, " ms")} &middot; p99 ${fmt(g.scan_to_grid_ms_p99, 1, " ms")}`]);
+    rows.push(["drops", `${svc.drops} &middot; bad msgs ${c.bad_messages ?? "-"} &middot; errors ${c.errors ?? "-"}`]);
+  }
+  const v = h.vlm;
+  const mats = v.materials.map((m) => `${escapeHtml(m.name)} ${m.mu.toFixed(2)}`).join(", ");
+  rows.push(["VLM", `${v.requests ?? "-"} asked, ${v.failures ?? "-"} failed; last ${fmt(v.last_age_s, 0, " s")} ago (${fmt(v.last_latency_s, 1, " s")})`]);
+  if (mats) rows.push(["materials", mats]);
+  const fr = h.friction;
+  rows.push(["friction", fr.stale ? '<span class="bad">stale</span>' : `fresh (map ${fmt(fr.map_age_s, 0, " s")} old)`]);
+  const w = h.workers;
+  const wl = Object.entries(w.items).map(([n, x]) => `${escapeHtml(n)}${x.alive ? "" : " (gone)"}${x.load === null ? "" : " load " + x.load.toFixed(2)}`).join(", ");
+  rows.push(["workers", `${w.alive} alive${wl ? ": " + wl : ""}`]);
+  el.innerHTML = "<table>" + rows.map(([k, val]) => `<tr><td>${k}</td><td>${val}</td></tr>`).join("") + "</table>";
+}
+
+function showPageStats() {
+  const lat = S.latencies.slice(-100).sort((a, b) => a - b);
+  const p = (q) => (lat.length ? lat[Math.min(lat.length - 1, Math.floor(q * lat.length))].toFixed(0) : "-");
+  const g = S.grids.traversability;
+  $("pagestats").className = "";
+  $("pagestats").innerHTML = `grid seq ${g ? g.seq : "-"} &middot; publication &rarr; screen p50 ${p(0.5)} ms, p99 ${p(0.99)} ms` +
+    (S.reconnects ? ` &middot; reconnected ${S.reconnects}x` : "");
+}
+
+window.addEventListener("resize", () => { S.dirty = true; });
+setInterval(() => { showConn(); }, 1000);
+fetch("/colormaps.json").then((r) => r.json()).then((cm) => { if (!S.cm) { S.cm = cm; drawLegend(); } });
+connect();
+requestAnimationFrame(draw);

@@ -80,3 +80,41 @@ async def peer_bus(bus: Bus, peer_config: BusConfig) -> AsyncIterator[Bus]:
     """A second session, connected to ``bus``."""
     async with Bus.open(peer_config) as b:
         yield b
+
+
+_CHROMIUM_TRIED: list[str | None] = []
+
+
+def _install_chromium() -> str | None:
+    """Debian's chromium: installed once per session when running as root with apt-get."""
+    import os
+    import shutil
+    import subprocess
+
+    from service.web.chromium import find_chromium
+
+    found = find_chromium()
+    if found or _CHROMIUM_TRIED:
+        return found
+    _CHROMIUM_TRIED.append(None)
+    if os.geteuid() != 0 or shutil.which("apt-get") is None:
+        return None
+    env = dict(os.environ, DEBIAN_FRONTEND="noninteractive")
+    for cmd in (["apt-get", "update", "-q"], ["apt-get", "install", "-y", "-q", "chromium"]):
+        try:
+            subprocess.run(cmd, env=env, capture_output=True, timeout=600, check=True)
+        except (subprocess.SubprocessError, OSError):
+            return None
+    return find_chromium()
+
+
+@pytest.fixture(scope="session")
+def chromium() -> str:
+    """The path of a headless-capable Chromium; installs Debian's when root, else skips."""
+    path = _install_chromium()
+    if path is None:
+        pytest.skip(
+            "no chromium on PATH and it could not be installed here "
+            "(apt-get install chromium, as root; `make browser` does it)"
+        )
+    return path

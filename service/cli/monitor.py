@@ -527,11 +527,13 @@ async def run_monitor(
     err: TextIO | None = None,
     stop: asyncio.Event | None = None,
     ready: Callable[[dict[str, str]], None] | None = None,
+    state: MonitorState | None = None,
 ) -> int:
     """Watch ``keys``' service on the network ``config``: until ``stop`` (live), or one report.
 
     With ``options.web`` / ``options.foxglove`` it also serves the live page
     and Foxglove; ``ready`` is then called with their URLs once they listen.
+    ``state``: what to fill (a caller that wants to look at it), else a new one.
     Returns the exit status: 0, or 1 when ``once`` timed out, the bus could
     not open or a server could not bind (the message goes to ``err``).
     """
@@ -540,7 +542,10 @@ async def run_monitor(
     out = sys.stdout if out is None else out
     err = sys.stderr if err is None else err
     stop = asyncio.Event() if stop is None else stop
-    state = MonitorState(keys=keys, node=options.node, stale_friction_s=options.stale_friction_s)
+    if state is None:
+        state = MonitorState(
+            keys=keys, node=options.node, stale_friction_s=options.stale_friction_s
+        )
     tasks: list[asyncio.Task[None]] = []
     try:
         async with Bus.open(config) as bus, contextlib.AsyncExitStack() as servers:

@@ -35,11 +35,13 @@ import asyncio
 import json
 import logging
 import math
+import threading
 import time
 from typing import Any, Final
 
 import numpy as np
 import numpy.typing as npt
+from foxglove.websocket import ServerListener
 
 from service.render import LayerStyle, codes
 from service.web.live import LayerState, LiveMap
@@ -82,6 +84,27 @@ def grid_cells(style: LayerStyle, raw: npt.NDArray[Any]) -> bytes:
     return out.tobytes()
 
 
+class _Listener(ServerListener):
+    """The SDK's callbacks (called on its threads): note which topics got a new subscriber.
+
+    The map is state, not a stream: a new subscriber gets the current grids at
+    once, instead of waiting for the next change.
+    """
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._topics: set[str] = set()
+
+    def on_subscribe(self, client: Any, channel: Any) -> None:
+        with self._lock:
+            self._topics.add(str(channel.topic))
+
+    def take(self) -> set[str]:
+        with self._lock:
+            out, self._topics = self._topics, set()
+        return out
+
+
 class FoxgloveBridge:
     """Publishes ``live`` on a foxglove-sdk WebSocket server at ``host:port`` (0: any port)."""
 
@@ -103,10 +126,12 @@ class FoxgloveBridge:
         from foxglove import channels as fc
 
         self._ctx = foxglove.Context()
+        self._listener = _Listener()
         try:
             self._server = foxglove.start_server(
-                name="travmap", host=self.host, port=self._port, context=self._ctx
-            )
+                name="travmap", host=self.host, port=self._port, context=self._ctx,
+                server_listener=self._listener,
+            )  # fmt: skip
         except Exception as exc:  # the SDK raises its own error type for a bind failure
             msg = f"cannot start the Foxglove server on {self.host}:{self._port}: {exc}"
             raise OSError(msg) from None
@@ -155,6 +180,9 @@ class FoxgloveBridge:
     def publish_changes(self) -> None:
         """Log whatever changed since the last call to the channels someone listens to."""
         live = self.live
+        by_topic = {t: k for k, t in TOPICS.items()}
+        for topic in self._listener.take():
+            self._seen.pop(by_topic.get(topic, ""), None)  # send it again, now
         for name in GRID_LAYERS:
             style, st = live.layer(name)
             ch = self._grids[name]

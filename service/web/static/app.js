@@ -28,7 +28,10 @@ const S = {
   explainNext: null,
   explainEnabled: true,
   dirty: true,
+  wholeMap: false,     // the view: false = the known cells, true = the whole grid
   pendingLatency: [],  // [pub_ns, seq] waiting for the next paint
+  drawnPending: undefined,
+  connectedAt: 0,      // ms since the epoch
 };
 window.__travmap = S;
 
@@ -48,6 +51,7 @@ function connect() {
   S.ws = ws;
   ws.onopen = () => {
     S.connected = true;
+    S.connectedAt = nowMs();
     if (S.everConnected) S.reconnects += 1;
     S.everConnected = true;
     backoff = 250;
@@ -131,10 +135,31 @@ function onLayer(buf) {
   }
   g.seq = h.seq;
   g.pub_ns = h.pub_ns;
+  if (h.full) g.bbox = null;
+  growBBox(g, i0, i1, j0, j1);
   paintWindow(h.layer, g, i0, i1, j0, j1);
-  if (h.layer === "traversability") S.pendingLatency.push([h.pub_ns, h.seq]);
+  // Latency counts grids published while connected (not the current map sent on connect).
+  if (h.layer === "traversability" && h.pub_ns / 1e6 >= S.connectedAt) {
+    S.pendingLatency.push([h.pub_ns, h.seq]);
+  }
+  if (h.layer === "traversability") S.drawnPending = h.seq;
   S.dirty = true;
   $("waiting").style.display = "none";
+}
+
+// The known cells' bounding box (grows with each window; the view zooms to it).
+function growBBox(g, i0, i1, j0, j1) {
+  let b = g.bbox;
+  for (let i = i0; i < i1; i++) {
+    const row = g.codes.subarray(i * g.w + j0, i * g.w + j1);
+    let first = -1, last = -1;
+    for (let k = 0; k < row.length; k++) if (row[k]) { if (first < 0) first = k; last = k; }
+    if (first < 0) continue;
+    if (!b) b = { i0: i, i1: i + 1, j0: j0 + first, j1: j0 + last + 1 };
+    b.i0 = Math.min(b.i0, i); b.i1 = Math.max(b.i1, i + 1);
+    b.j0 = Math.min(b.j0, j0 + first); b.j1 = Math.max(b.j1, j0 + last + 1);
+  }
+  g.bbox = b;
 }
 
 function newGrid(spec) {
@@ -184,6 +209,11 @@ function buildLayerButtons(names) {
   const nav = $("layers");
   nav.textContent = "";
   const shown = ["traversability", "slope", "friction", "material", "confidence"];
+  const fit = document.createElement("button");
+  fit.id = "fit";
+  fit.textContent = S.wholeMap ? "zoom: whole grid" : "zoom: known cells";
+  fit.title = "show the known cells or the whole grid";
+  fit.onclick = () => { S.wholeMap = !S.wholeMap; fit.textContent = S.wholeMap ? "zoom: whole grid" : "zoom: known cells"; S.dirty = true; };
   for (const name of shown.filter((n) => names.includes(n))) {
     const b = document.createElement("button");
     b.textContent = name;
@@ -192,6 +222,7 @@ function buildLayerButtons(names) {
     b.onclick = () => selectLayer(name);
     nav.appendChild(b);
   }
+  nav.appendChild(fit);
 }
 
 function selectLayer(name) {
@@ -204,23 +235,36 @@ function selectLayer(name) {
 
 // --- drawing ---------------------------------------------------------------------
 
+// The view: the known cells (and the robot) with a margin, or the whole grid.
 function fitView(g) {
   const r = mapCanvas.getBoundingClientRect();
-  const sizeX = g.spec.width * g.spec.resolution, sizeY = g.spec.height * g.spec.resolution;
+  const res = g.spec.resolution;
+  const t = S.grids.traversability || g;
+  let xmin = g.spec.origin_x, ymin = g.spec.origin_y;
+  let xmax = xmin + g.spec.width * res, ymax = ymin + g.spec.height * res;
+  if (!S.wholeMap && t.bbox) {
+    const b = t.bbox, m = 2;  // metres of margin
+    xmin = t.spec.origin_x + b.j0 * res - m; xmax = t.spec.origin_x + b.j1 * res + m;
+    ymin = t.spec.origin_y + b.i0 * res - m; ymax = t.spec.origin_y + b.i1 * res + m;
+    if (S.pose) {
+      xmin = Math.min(xmin, S.pose.x - m); xmax = Math.max(xmax, S.pose.x + m);
+      ymin = Math.min(ymin, S.pose.y - m); ymax = Math.max(ymax, S.pose.y + m);
+    }
+  }
   const pad = 12;
-  const scale = Math.max(1e-6, Math.min((r.width - 2 * pad) / sizeX, (r.height - 2 * pad) / sizeY));
-  const ox = (r.width - sizeX * scale) / 2, oy = (r.height - sizeY * scale) / 2;
-  return { scale, ox, oy, spec: g.spec, cssW: r.width, cssH: r.height };
+  const scale = Math.max(1e-6, Math.min((r.width - 2 * pad) / (xmax - xmin),
+                                         (r.height - 2 * pad) / (ymax - ymin)));
+  // The centre of the box at the centre of the canvas.
+  const cx = (xmin + xmax) / 2, cy = (ymin + ymax) / 2;
+  return { scale, cx, cy, spec: g.spec, cssW: r.width, cssH: r.height };
 }
 
-// world (m) -> CSS pixels in the canvas; and back.
+// world (m) -> CSS pixels in the canvas; and back. North (+y) is up.
 function w2c(v, x, y) {
-  return [v.ox + (x - v.spec.origin_x) * v.scale,
-          v.oy + (v.spec.origin_y + v.spec.height * v.spec.resolution - y) * v.scale];
+  return [v.cssW / 2 + (x - v.cx) * v.scale, v.cssH / 2 - (y - v.cy) * v.scale];
 }
 function c2w(v, cx, cy) {
-  return [v.spec.origin_x + (cx - v.ox) / v.scale,
-          v.spec.origin_y + v.spec.height * v.spec.resolution - (cy - v.oy) / v.scale];
+  return [v.cx + (cx - v.cssW / 2) / v.scale, v.cy - (cy - v.cssH / 2) / v.scale];
 }
 
 // For tests and tools: where world point (x, y) is on the page (CSS px).
@@ -256,10 +300,8 @@ function draw() {
   drawHover(v);
   drawScaleBar(v);
   const t = nowMs();
-  for (const [pub, seq] of S.pendingLatency) {
-    S.latencies.push(t - pub / 1e6);
-    S.drawnSeq.traversability = seq;
-  }
+  for (const [pub] of S.pendingLatency) S.latencies.push(t - pub / 1e6);
+  if (S.drawnPending !== undefined) S.drawnSeq.traversability = S.drawnPending;
   if (S.latencies.length > 500) S.latencies.splice(0, S.latencies.length - 500);
   S.pendingLatency = [];
   S.drawnSeq[S.layer] = g.seq;
@@ -359,9 +401,10 @@ function drawLegend() {
     return;
   }
   c.height = 44;
-  const x0 = 10, w = 240;
+  // One pixel per colour code: the bar is the table itself.
+  const x0 = 2, w = S.cm.steps;
   for (let k = 0; k < w; k++) {
-    const code = 1 + Math.round((k / (w - 1)) * (S.cm.steps - 1));
+    const code = 1 + k;
     g2.fillStyle = `rgb(${L.colors[code].join(",")})`;
     g2.fillRect(x0 + k, 4, 1, 16);
   }

@@ -147,7 +147,7 @@ class WebServer:
         try:
             self._server = await serve(
                 self._ws, self.host, self._port, process_request=self._http,
-                max_size=2**16, ping_interval=10, ping_timeout=20,
+                max_size=2**16, ping_interval=10, ping_timeout=20, compression=None,
             )  # fmt: skip
         except OSError as exc:
             msg = f"cannot serve the web page on {self.host}:{self._port}: {exc.strerror or exc}"

@@ -176,29 +176,42 @@ function colorsOf(layer) {
   return S.cm.layers[layer].colors;
 }
 
-// Colour the window's cells into the layer's offscreen image (north up).
+// Per layer, the colour table as packed RGBA words (and lightened, for interpolated cells).
+const packed = {};
+function packedColors(layer) {
+  if (packed[layer]) return packed[layer];
+  const colors = colorsOf(layer);
+  const little = new Uint8Array(new Uint32Array([1]).buffer)[0] === 1;
+  const pack = (r, g, b) => (little ? ((255 << 24) | (b << 16) | (g << 8) | r) >>> 0
+                                    : ((r << 24) | (g << 16) | (b << 8) | 255) >>> 0);
+  const plain = new Uint32Array(colors.length), light = new Uint32Array(colors.length);
+  colors.forEach((c, k) => {
+    plain[k] = pack(c[0], c[1], c[2]);
+    light[k] = pack((c[0] + 255) >> 1, (c[1] + 255) >> 1, (c[2] + 255) >> 1);
+  });
+  packed[layer] = { plain, light };
+  return packed[layer];
+}
+
+// Colour the window's cells into the layer's offscreen image (north up), 2 x 2 pixels a
+// cell; an interpolated cell has its top-left pixel lightened (a dotted texture).
 function paintWindow(layer, g, i0, i1, j0, j1) {
   if (!S.cm) return;
-  const colors = colorsOf(layer);
-  const px = g.img.data, W2 = 2 * g.w;
+  const { plain, light } = packedColors(layer);
+  if (!g.px32) g.px32 = new Uint32Array(g.img.data.buffer);
+  const px = g.px32, W2 = 2 * g.w;
   const markInterp = layer === "traversability";
   for (let i = i0; i < i1; i++) {
-    const y = 2 * (g.h - 1 - i);
+    const top = 2 * (g.h - 1 - i) * W2, bottom = top + W2;
+    const base = i * g.w;
     for (let j = j0; j < j1; j++) {
-      const k = i * g.w + j;
-      const c = colors[g.codes[k]] || S.cm.unknown;
-      const interp = markInterp && g.interp[k] && g.codes[k] !== 0;
-      for (let dy = 0; dy < 2; dy++) {
-        for (let dx = 0; dx < 2; dx++) {
-          const o = 4 * ((y + dy) * W2 + 2 * j + dx);
-          // An interpolated cell: its top-left quarter lightened, a dotted texture.
-          const lift = interp && dx === 0 && dy === 0;
-          px[o] = lift ? (c[0] + 255) >> 1 : c[0];
-          px[o + 1] = lift ? (c[1] + 255) >> 1 : c[1];
-          px[o + 2] = lift ? (c[2] + 255) >> 1 : c[2];
-          px[o + 3] = 255;
-        }
-      }
+      const code = g.codes[base + j];
+      const c = plain[code];
+      const o = 2 * j;
+      px[top + o] = markInterp && code !== 0 && g.interp[base + j] ? light[code] : c;
+      px[top + o + 1] = c;
+      px[bottom + o] = c;
+      px[bottom + o + 1] = c;
     }
   }
   const x0 = 2 * j0, y0 = 2 * (g.h - i1);

@@ -79,6 +79,8 @@ LAYERS: tuple[tuple[str, str, Any, tuple[int, ...]], ...] = (
     ("trav", "f4", np.nan, ()),
     ("trav_c", "f4", np.nan, ()),
     ("interp", "?", False, ()),
+    # Slope known, friction not: O_trav uses TravParams.mu_default (improved mode).
+    ("assumed", "?", False, ()),
 )
 
 
@@ -226,6 +228,13 @@ class TerrainMap:
         self._mark(window)
         return window
 
+    def restore(self, spec: GridSpec, layers: dict[str, npt.NDArray[Any]], *, scans: int) -> Window:
+        """Put back a snapshot's layers; the whole map is dirty (fusion republishes it)."""
+        self.grid.restore(spec, layers)
+        self.scans = scans
+        self._dirty = Window.full(spec.shape)
+        return self._dirty
+
     def take_dirty(self) -> Window:
         w, self._dirty = self._dirty, Window.none()
         return w
@@ -245,6 +254,8 @@ class TerrainMap:
         )
         L["trav"][s] = trav
         L["trav_c"][s] = conf
+        # Where the kernel fell back to the assumed mu (none when mu_default is None).
+        L["assumed"][s] = np.isnan(L["fric_o"][s]) & np.isfinite(trav)
         L["interp"][s] = False
         if self.params.interpolation:
             # Interpolated cells outside the window still hold values: they are not measured.
@@ -267,4 +278,4 @@ class TerrainMap:
         if spec is None:
             msg = "the map is empty"
             raise ValueError(msg)
-        return explain_cell(self.grid.layers, spec, x, y, now_s, names)
+        return explain_cell(self.grid.layers, spec, x, y, now_s, names, params=self.params.trav)

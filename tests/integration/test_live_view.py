@@ -36,8 +36,8 @@ from service.cli.demo import free_port
 from service.cli.monitor import MAP_TOPICS, MonitorOptions, MonitorState, run_monitor
 from service.config import ServiceConfig
 from service.keys import Keys
-from service.orchestrator import Orchestrator
 from service.perception_pool import ZenohSegmenter
+from service.pipelines import Orchestrator
 from service.render import LAYERS, lut
 from service.sim_node import run_sim_node
 from workers.perception.openai_vlm import OpenAIVLM
@@ -180,7 +180,7 @@ async def test_page_shows_the_map_explains_a_ramp_cell_and_reconnects(
             assert mine.spec == theirs.spec
             for name, arr in theirs.layers.items():
                 np.testing.assert_array_equal(mine.layers[name], arr, err_msg=f"{topic}/{name}")
-        occ = env.orch.map.layers["trav"]
+        occ = env.orch.rt.map.layers["trav"]
         from workers.traversability import to_occupancy_int8
 
         np.testing.assert_array_equal(trav.layers["occupancy"], to_occupancy_int8(occ))

@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test test-slow fuzz lint typecheck bench clean
+.PHONY: demo test test-slow fuzz lint typecheck bench browser docs-screenshot clean
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -14,7 +14,14 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(VENV)/bin/travmap demo
 
-test: $(STAMP)
+# The live page's tests drive Debian's chromium; best effort (they skip with the reason).
+browser:
+	-@command -v chromium >/dev/null || { command -v apt-get >/dev/null && [ "$$(id -u)" = 0 ] && \
+		DEBIAN_FRONTEND=noninteractive apt-get update -q >/dev/null && \
+		DEBIAN_FRONTEND=noninteractive apt-get install -y -q chromium >/dev/null; } || \
+		echo "chromium unavailable: the page's browser tests will skip"
+
+test: $(STAMP) browser
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 	$(VENV)/bin/mypy
@@ -34,13 +41,18 @@ lint: $(STAMP)
 typecheck: $(STAMP)
 	$(VENV)/bin/mypy
 
-bench: $(STAMP)
+# The README's picture of the live page, made by the page's own test.
+docs-screenshot: $(STAMP) browser
+	TRAVMAP_DOCS_SCREENSHOT=1 $(PY) -m pytest -q tests/integration/test_live_view.py -k page
+
+bench: $(STAMP) browser
 	@# Open3D (the peer) needs Debian's libusb-1.0-0; best effort, the bench runs without it.
 	-@command -v apt-get >/dev/null && ! dpkg -s libusb-1.0-0 >/dev/null 2>&1 && apt-get install -y -q libusb-1.0-0 >/dev/null
 	$(PY) -m pip install -q --disable-pip-version-check -e '.[bench]' || echo "open3d-cpu unavailable: the peer column will be empty"
 	$(VENV)/bin/travmap bench geometry
 	$(VENV)/bin/travmap bench projection
 	$(VENV)/bin/travmap bench fusion
+	$(VENV)/bin/travmap bench live
 
 clean:
 	rm -rf out .pytest_cache .mypy_cache .ruff_cache

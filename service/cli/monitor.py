@@ -1,21 +1,28 @@
-"""``travmap monitor``: watch a running service — its map, counters and rates, live.
+"""``travmap monitor``: watch a running service -- its map, counters and rates, live.
 
-The monitor is an ordinary subscriber: it listens to ``map/traversability``
-(decoded: size, known and interpolated cells, mean cost, lethal cells), to
-the other map topics (counted only, for their rates and bytes) and to the
-service's health report ``health/<node>`` (counters, and their rates between
-two reports). Every ``--interval`` seconds it prints one status line —
-redrawn in place on a terminal, one line per interval otherwise, a JSON
-object per line with ``--json``.
+The monitor is an ordinary subscriber: it listens to the four ``map/*``
+topics (rebuilding each full grid, :mod:`service.web.live`), every node's
+health report ``health/*`` (the service's counters and their rates between
+two reports; the segmentation workers' load), the workers' liveliness
+tokens under ``perception/workers/`` and the VLM's ``perception/materials``.
+Every ``--interval`` seconds it prints one status line -- redrawn in place on
+a terminal, one line per interval otherwise, a JSON object per line with
+``--json`` -- with the map, the counters, the workers alive, whether
+friction is stale, and whether the service went silent or restarted.
+
+``--web HOST:PORT`` also serves the live page (service.web.server) and
+``--foxglove HOST:PORT`` Foxglove's WebSocket (service.web.foxglove_bridge);
+both also follow ``tf`` (pose and path), the latter the LiDAR scan.
 
 ``--once`` waits (up to ``--timeout``) for one traversability grid and one
 health report, prints them and exits: 0, or 1 with a message naming what
 never came. ``--png FILE`` also writes the current traversability map as a
-picture (north-up, unknown grey).
+picture (service.render's traversability style: north-up, unknown grey).
 
-Across a slow link mind that every map topic carries the whole grid each
-time the service publishes (5 MB for 1600 x 1600 cells): run the live
-monitor on the robot, or use ``--once`` from afar.
+The page gets changed windows; the bus still carries what the service
+sends (today every ``map/*`` message holds the whole grid, 5 MB for 1600 x
+1600 cells): across a slow link run the monitor on the robot and open its
+page from afar.
 """
 
 from __future__ import annotations
@@ -667,10 +674,13 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
         "monitor",
         help="watch a running service: maps, health, counters (live)",
         description=(
-            "Subscribe to travmap/<robot>/map/* and the service's health report and print a "
-            "status line every second: map size, known and interpolated cells, mean cost, "
-            "lethal cells, scan/frame/VLM counters with rates, drops and bad messages. "
-            "Without --zenoh-* options it dials the local router (tcp/127.0.0.1:7447)."
+            "Subscribe to travmap/<robot>/map/*, health/*, the workers' liveliness and the "
+            "VLM's materials and print a status line every second: map size, known and "
+            "interpolated cells, mean cost, lethal cells, scan/frame/VLM counters with rates, "
+            "drops and bad messages, workers alive and their load, stale friction, service "
+            "restarts. --web serves a live page of the map (hover a cell for its explanation), "
+            "--foxglove a Foxglove WebSocket (layout: deploy/foxglove/travmap.json). Without "
+            "--zenoh-* options it dials the local router (tcp/127.0.0.1:7447)."
         ),
     )
     p.add_argument(

@@ -257,6 +257,16 @@ async def test_page_shows_the_map_explains_a_ramp_cell_and_reconnects(
         legend = await browser.evaluate("document.getElementById('legend-title').innerText")
         assert "slope (deg)" in legend
 
+        # The material layer: ids from map/friction, their names learnt from map/explain.
+        await browser.evaluate("document.querySelector('button[data-layer=material]').click()")
+        names = await browser.wait_for(
+            "Object.values(__travmap.names).join(',').includes('snow') && "
+            "document.getElementById('legend-extra').innerText",
+            timeout_s=10.0,
+        )
+        assert "white snow" in names
+        assert "grey concrete" in names
+
         # The monitor restarts (as with its service on the robot): the page reconnects alone.
         await env.restart_monitor()
         await browser.wait_for("__travmap.reconnects >= 1 && __travmap.connected", timeout_s=15.0)

@@ -191,7 +191,8 @@ class FoxgloveBridge:
                 if msg is not None:
                     ch.log(msg, log_time=st.pub_ns)
                     self.sent[name] += 1
-        if live.pose is not None and self._tf.has_sinks() and self._due("tf", live.version):
+        tf_version = live.pose_version * 1000 + len(live.statics)
+        if live.pose is not None and self._tf.has_sinks() and self._due("tf", tf_version):
             self._tf.log(self._transforms())
             self.sent["tf"] += 1
         if self._path.has_sinks() and self._due("path", live.path_version):

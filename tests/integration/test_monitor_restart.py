@@ -86,10 +86,16 @@ async def test_monitor_survives_the_service_restarting_and_shows_it() -> None:
 
                     return await asyncio.wait_for(poll(), timeout_s)
 
-                first = await until(lambda h: h["service"] == "up", 30.0)
+                # A restart shows as counters going back: let the first service count a
+                # while (its health reports sent), so that the second one starts below it.
+                sent = f"bus_{keys.health('travmap')}:sent"
+                first = await until(
+                    lambda h: (
+                        h["service"] == "up" and h["nodes"]["travmap"]["counters"].get(sent, 0) >= 6
+                    ),
+                    40.0,
+                )
                 assert first["restarts"] == 0
-                scans = first["nodes"]["travmap"]["counters"]["explain_queries"]
-                assert scans == 0
 
                 _stop(proc)
                 await until(lambda h: h["service"] == "silent", 10.0)

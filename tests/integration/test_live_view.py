@@ -273,6 +273,12 @@ async def test_page_shows_the_map_explains_a_ramp_cell_and_reconnects(
         await browser.wait_for("__travmap.health && __travmap.health.service === 'up'")
 
 
+class _Json:
+    @staticmethod
+    def FromString(data: bytes) -> Any:
+        return json.loads(data)
+
+
 class FoxgloveClient:
     """Enough of the foxglove.sdk.v1 protocol to subscribe and decode protobuf messages."""
 
@@ -310,8 +316,11 @@ class FoxgloveClient:
 
     async def subscribe(self, topic: str, sub_id: int) -> None:
         ch = self.channels[topic]
-        assert ch["encoding"] == "protobuf", ch["encoding"]
-        self._classes[sub_id] = self._message_class(ch)
+        assert ch["encoding"] in ("protobuf", "json"), ch["encoding"]
+        if ch["encoding"] == "json":
+            self._classes[sub_id] = _Json
+        else:
+            self._classes[sub_id] = self._message_class(ch)
         await self.ws.send(json.dumps(
             {"op": "subscribe", "subscriptions": [{"id": sub_id, "channelId": ch["id"]}]}
         ))  # fmt: skip
@@ -347,9 +356,13 @@ async def test_foxglove_client_receives_grids_matching_the_service_map() -> None
             await fox.subscribe("/travmap/traversability", 1)
             await fox.subscribe("/travmap/slope", 2)
             await fox.subscribe("/tf", 3)
+            await fox.subscribe("/travmap/lidar", 4)
+            await fox.subscribe("/travmap/health", 5)
             grid = await fox.next_message(1)
             slope = await fox.next_message(2)
             tf = await fox.next_message(3)
+            cloud = await fox.next_message(4)
+            health = await fox.next_message(5)
 
         trav = env.last["map/traversability"]
         spec = trav.spec
@@ -385,3 +398,12 @@ async def test_foxglove_client_receives_grids_matching_the_service_map() -> None
         assert ("map", "base_link") in frames
         pose = next(t for t in tf.transforms if t.child_frame_id == "base_link")
         assert 0.0 <= pose.translation.x <= 5.5  # somewhere on the drive from x=0 to x=5
+        assert ("base_link", "lidar") in frames  # the mount, from tf_static
+        # The scan, every k-th point: 32 beams x 256 columns fit, so all of them came.
+        n_points = len(cloud.data) // cloud.point_stride
+        assert cloud.frame_id == "lidar"
+        assert 0 < n_points <= 32 * 256
+        xyz = np.frombuffer(cloud.data, "<f4").reshape(n_points, 3)
+        assert np.isfinite(xyz).all()
+        assert health["service"] == "up"
+        assert health["nodes"]["travmap"]["counters"]["scans"] > 10

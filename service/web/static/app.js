@@ -500,6 +500,13 @@ function showExplain(a) {
     ["confidence", fmt(f.confidence, 3)],
     ["age", fmt(f.age_s, 1, " s")],
   ];
+  if (f.mu_assumed !== undefined && f.mu_assumed !== null) rows.push(["mu assumed", fmt(f.mu_assumed, 3)]);
+  // Fields a newer service adds are shown as they are.
+  const known = new Set(["i", "j", "x", "y", "o_trav", "source", "alpha_deg", "o_slope", "mu",
+                         "material", "o_friction", "confidence", "age_s", "mu_assumed"]);
+  for (const [k, v] of Object.entries(f)) {
+    if (!known.has(k)) rows.push([escapeHtml(k), typeof v === "number" ? fmt(v, 3) : fmt(v)]);
+  }
   el.innerHTML = "<table>" + rows.map(([k, v]) => `<tr><td>${k}</td><td data-field="${k}">${v}</td></tr>`).join("") + "</table>";
 }
 

@@ -210,6 +210,19 @@ def test_layer_frame_carries_the_window_codes_and_interpolation() -> None:
     assert interp[0, 1] == 1
     assert interp.sum() == 1
     assert layer_frame(render.LAYERS["slope"], st, (0, 1, 0, 1), full=True) is None
+    # An assumed-friction mask travels as a third plane, named.
+    g = trav(8)
+    assumed = np.zeros((4, 5), bool)
+    assumed[3, 4] = True
+    g2 = GridMap(stamp_ns=1, spec=SPEC, layers={**g.layers, "assumed": assumed},
+                 kinds={**g.kinds, "assumed": "mask"}, seq=8)  # fmt: skip
+    frame = layer_frame(style, live.on_grid("map/traversability", g2), (0, 4, 0, 5), full=True)
+    assert frame is not None
+    (hl,) = struct.unpack_from("<I", frame)
+    head = json.loads(frame[4 : 4 + hl])
+    assert head["planes"] == ["codes", "interpolated", "assumed"]
+    third = np.frombuffer(frame, np.uint8, 20, 4 + hl + 40).reshape(4, 5)
+    np.testing.assert_array_equal(third, assumed)
 
 
 # --- the servers ------------------------------------------------------------------

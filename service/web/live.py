@@ -18,8 +18,10 @@ The page's binary frame (:func:`layer_frame`) is::
 
 ``codes``: one uint8 per cell of ``header.window`` = ``(i0, i1, j0, j1)``,
 rows i0..i1-1 (south to north), each columns j0..j1-1; the colour codes of
-:func:`service.render.codes` (0 unknown). For ``traversability`` a second
-plane of the same size follows: 1 where the cell was interpolated.
+:func:`service.render.codes` (0 unknown). For ``traversability`` the masks
+the grid has follow as planes of the same size, named in ``header.planes``:
+``interpolated`` (1 where eqs. 16-18 filled the cell) and ``assumed`` (1
+where the friction is the service's assumption, not a measurement).
 """
 
 from __future__ import annotations
@@ -147,10 +149,13 @@ def layer_frame(style: LayerStyle, state: LayerState, win: Window, *, full: bool
     part = raw[i0:i1, j0:j1]
     planes = [codes(style, style.values(part)).tobytes()]
     names = ["codes"]
-    interp = grid.layers.get("interpolated") if style.name == "traversability" else None
-    if interp is not None:
-        planes.append(_plane(interp.astype(np.uint8, copy=False), win))
-        names.append("interpolated")
+    if style.name == "traversability":
+        # Masks marked on the page: interpolated (eqs. 16-18) and assumed friction.
+        for mask in ("interpolated", "assumed"):
+            m = grid.layers.get(mask)
+            if m is not None and grid.kinds.get(mask) == "mask":
+                planes.append(_plane(m.astype(np.uint8, copy=False), win))
+                names.append(mask)
     header = {
         "type": "layer",
         "layer": style.name,

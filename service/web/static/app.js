@@ -127,11 +127,16 @@ function onLayer(buf) {
     if (!sameSpec) g = newGrid(spec);
     S.grids[h.layer] = g;
   }
-  const codes = new Uint8Array(buf, 4 + hl, n);
-  const interp = h.planes.length > 1 ? new Uint8Array(buf, 4 + hl + n, n) : null;
+  const plane = (name) => {
+    const k = h.planes.indexOf(name);
+    return k < 0 ? null : new Uint8Array(buf, 4 + hl + k * n, n);
+  };
+  const codes = plane("codes"), interp = plane("interpolated"), assumed = plane("assumed");
   for (let r = 0; r < wh; r++) {
-    g.codes.set(codes.subarray(r * ww, (r + 1) * ww), (i0 + r) * g.w + j0);
-    if (interp) g.interp.set(interp.subarray(r * ww, (r + 1) * ww), (i0 + r) * g.w + j0);
+    const at = (i0 + r) * g.w + j0;
+    g.codes.set(codes.subarray(r * ww, (r + 1) * ww), at);
+    if (interp) g.interp.set(interp.subarray(r * ww, (r + 1) * ww), at);
+    if (assumed) g.assumed.set(assumed.subarray(r * ww, (r + 1) * ww), at);
   }
   g.seq = h.seq;
   g.pub_ns = h.pub_ns;
@@ -169,6 +174,7 @@ function newGrid(spec) {
   canvas.height = 2 * h;
   const c2 = canvas.getContext("2d");
   return { spec, w, h, codes: new Uint8Array(w * h), interp: new Uint8Array(w * h),
+           assumed: new Uint8Array(w * h),
            seq: -1, pub_ns: 0, canvas, c2, img: c2.createImageData(2 * w, 2 * h) };
 }
 
@@ -184,20 +190,23 @@ function packedColors(layer) {
   const little = new Uint8Array(new Uint32Array([1]).buffer)[0] === 1;
   const pack = (r, g, b) => (little ? ((255 << 24) | (b << 16) | (g << 8) | r) >>> 0
                                     : ((r << 24) | (g << 16) | (b << 8) | 255) >>> 0);
-  const plain = new Uint32Array(colors.length), light = new Uint32Array(colors.length);
+  const n = colors.length;
+  const plain = new Uint32Array(n), light = new Uint32Array(n), dark = new Uint32Array(n);
   colors.forEach((c, k) => {
     plain[k] = pack(c[0], c[1], c[2]);
     light[k] = pack((c[0] + 255) >> 1, (c[1] + 255) >> 1, (c[2] + 255) >> 1);
+    dark[k] = pack(c[0] >> 1, c[1] >> 1, c[2] >> 1);
   });
-  packed[layer] = { plain, light };
+  packed[layer] = { plain, light, dark };
   return packed[layer];
 }
 
 // Colour the window's cells into the layer's offscreen image (north up), 2 x 2 pixels a
-// cell; an interpolated cell has its top-left pixel lightened (a dotted texture).
+// cell; an interpolated cell has its top-left pixel lightened (a dotted texture), a cell
+// whose friction is assumed its bottom-right pixel darkened.
 function paintWindow(layer, g, i0, i1, j0, j1) {
   if (!S.cm) return;
-  const { plain, light } = packedColors(layer);
+  const { plain, light, dark } = packedColors(layer);
   if (!g.px32) g.px32 = new Uint32Array(g.img.data.buffer);
   const px = g.px32, W2 = 2 * g.w;
   const markInterp = layer === "traversability";
@@ -211,7 +220,7 @@ function paintWindow(layer, g, i0, i1, j0, j1) {
       px[top + o] = markInterp && code !== 0 && g.interp[base + j] ? light[code] : c;
       px[top + o + 1] = c;
       px[bottom + o] = c;
-      px[bottom + o + 1] = c;
+      px[bottom + o + 1] = markInterp && code !== 0 && g.assumed[base + j] ? dark[code] : c;
     }
   }
   const x0 = 2 * j0, y0 = 2 * (g.h - i1);
@@ -429,7 +438,10 @@ function drawLegend() {
   const mid = (L.vmin + L.vmax) / 2;
   g2.fillText(`${mid}`, x0 + w / 2 - 8, 34);
   let html = `<span class="sw" style="background:${unk}"></span>unknown`;
-  if (S.layer === "traversability") html += ` &nbsp; <span class="sw interp"></span>interpolated (dotted)`;
+  if (S.layer === "traversability") {
+    html += ` &nbsp; <span class="sw interp"></span>interpolated (light dots)`;
+    html += `<br><span class="sw assumed"></span>friction assumed, not seen (dark dots)`;
+  }
   extra.innerHTML = html;
 }
 

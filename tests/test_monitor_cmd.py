@@ -196,7 +196,9 @@ def _sample(key: str, payload: bytes) -> Sample:
 
 def test_state_counts_unreadable_messages_and_missed_grids() -> None:
     now = [100.0]
-    state = MonitorState(keys=KEYS, clock=lambda: now[0])
+    # Missed grids are the ones the monitor's own queue dropped (the service numbers all
+    # its map topics with one seq, so a seq gap is no sign of a missed grid).
+    state = MonitorState(keys=KEYS, clock=lambda: now[0], dropped_grids=lambda: 3)
     state.on_sample("map/traversability", _sample(KEYS.map_traversability, encode(trav_grid(1))))
     state.on_sample("map/traversability", _sample(KEYS.map_traversability, b"not msgpack"))
     state.on_sample("map/traversability", _sample(KEYS.map_traversability, encode(trav_grid(5))))
@@ -205,7 +207,7 @@ def test_state_counts_unreadable_messages_and_missed_grids() -> None:
     now[0] = 102.0
     snap = state.tick()
     assert snap["bad_messages"] == {"service": 1, "monitor": 1}
-    assert snap["drops"] == {"service_bus": 7, "missed_grids": 3}  # seq 2, 3, 4 never came
+    assert snap["drops"] == {"service_bus": 7, "missed_grids": 3}
     assert snap["map"]["seq"] == 5
     assert snap["health"]["rates"]["scans"] == pytest.approx(20.0)
     assert snap["health"]["gauges"] == {"u": None}  # NaN is not JSON

@@ -225,7 +225,9 @@ class MonitorState:
     health: Health | None = None
     prev_health: Health | None = None
     health_recv_s: float | None = None
-    missed_grids: int = 0  # gaps in the traversability grids' seq
+    #: traversability grids this monitor's queue dropped unread (the bus's counter);
+    #: not seq gaps: the service numbers all its map topics with one seq
+    dropped_grids: Callable[[], int] = lambda: 0
     bad: int = 0  # messages the monitor could not read
     topics: dict[str, _Topic] = field(default_factory=dict)
     changed: asyncio.Event = field(default_factory=asyncio.Event)
@@ -281,8 +283,6 @@ class MonitorState:
 
     def _on_grid(self, grid: GridMap) -> None:
         summary = summarize_traversability(grid)  # ValueError: not a traversability grid
-        if self.grid is not None and grid.seq > self.grid.seq + 1:
-            self.missed_grids += grid.seq - self.grid.seq - 1
         self.grid, self.summary, self.grid_recv_s = grid, summary, self.clock()
 
     def _on_health(self, health: Health) -> None:
@@ -316,7 +316,7 @@ class MonitorState:
             "key": self.keys.root,
             "map": None,
             "health": None,
-            "drops": {"service_bus": None, "missed_grids": self.missed_grids},
+            "drops": {"service_bus": None, "missed_grids": self.dropped_grids()},
             "bad_messages": {"service": None, "monitor": self.bad},
             "topics": topics,
             "service": None,
@@ -557,6 +557,8 @@ async def run_monitor(
     try:
         async with Bus.open(config) as bus, contextlib.AsyncExitStack() as servers:
             subs = _subscriptions(bus, keys, options)
+            trav_sub = subs["map/traversability"]
+            state.dropped_grids = lambda: trav_sub.dropped
             tasks = [asyncio.create_task(_feed(state, t, s)) for t, s in subs.items()]
             tasks.append(
                 asyncio.create_task(_feed_workers(state, bus.watch_liveliness(keys.workers)))

@@ -1,4 +1,4 @@
-"""``travmap bench {geometry,projection,fusion,sam3}``: our kernels beside named peers.
+"""``travmap bench {geometry,projection,fusion,sam3,pool,bag,live,...}``: ours beside named peers.
 
 Each benchmark is a module of this package exposing
 ``add_arguments(parser)`` and ``run(args) -> dict`` (the JSON result), and,
@@ -32,6 +32,7 @@ BENCHES: dict[str, str] = {
     "sam3": "sam3-onnx pre/post-processing of an 848x480 frame, 3 prompts, vs the references",
     "pool": "perception pool dispatch, VLM client overhead, JPEG vs raw frames vs direct",
     "bag": "travmap map over a synthetic 128-beam LiDAR bag, as a multiple of real time",
+    "live": "monitor CPU and page latency (publication -> drawn) vs a bare subscriber",
 }
 
 

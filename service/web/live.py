@@ -281,8 +281,13 @@ class LiveMap:
         self._bump()
 
     def on_worker(self, key: str, alive: bool) -> None:
-        """A liveliness change under ``perception/workers/`` (``key`` is the full key)."""
-        self.workers[key.rsplit("/", 1)[-1]] = alive
+        """A liveliness change under ``perception/workers/`` (``key`` is the full key).
+
+        A token is ``.../perception/workers/<name>/<role>/<backend>/<capacity>``
+        (:func:`service.keys.parse_worker_token`): the worker is its name.
+        """
+        rest = key.partition("/perception/workers/")[2]
+        self.workers[rest.split("/", 1)[0] or key.rsplit("/", 1)[-1]] = alive
         self._bump()
 
     def on_materials(self, m: MaterialEstimate) -> None:

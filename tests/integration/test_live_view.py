@@ -28,7 +28,6 @@ import cv2
 import numpy as np
 import pytest
 from integration.test_service import SMALL_CAMERA, SMALL_LIDAR, _scene
-from service.perception_pool import ZenohSegmenter
 
 from schemas.codec import decode, encode
 from schemas.messages import CellExplanationMsg, CellQuery, GridMap
@@ -37,6 +36,7 @@ from service.cli.demo import free_port
 from service.cli.monitor import MAP_TOPICS, MonitorOptions, MonitorState, run_monitor
 from service.config import ServiceConfig
 from service.keys import Keys
+from service.perception import PoolSegmenter as ZenohSegmenter
 from service.pipelines import Orchestrator
 from service.render import LAYERS, lut
 from service.sim_node import run_sim_node

@@ -19,6 +19,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from schemas.grid import GridSpec
+from workers.dem import horn_slope, idw_dem
 from workers.geometry import (
     MOMENT_FIELDS,
     N_MOMENTS,
@@ -28,6 +29,7 @@ from workers.geometry import (
     accumulate_moments_reference,
     fit_slope,
     fit_slope_reference,
+    fusion_tolerance,
     refit_window,
     slope_occupancy,
     transform_points,
@@ -606,3 +608,103 @@ def test_real_os1_128_street_is_flat_where_the_ground_is_and_steep_where_walls_a
     assert tall.sum() > 1000
     assert np.median(alpha[street]) < 5.0  # measured 3.6
     assert np.mean(alpha[tall] > 60.0) > 0.75  # measured 0.90
+
+
+# ---------------------------------------------------------------- coarse cells (issue 11)
+
+
+def gaussian_hill(
+    rng: np.random.Generator, res: float, alpha_deg: float, density: float = 0.3
+) -> tuple[npt.NDArray[np.float64], GridSpec, npt.NDArray[np.float64]]:
+    """A Gaussian hill whose steepest flank is ``alpha_deg``, sampled at ``density``
+    points per m^2 (airborne-like) with 1 cm noise; its size scales with the cell
+    (sigma = 16 cells). Returns the points, the grid and the true slope (rad) at
+    every cell centre."""
+    sigma = 16 * res
+    half = 2.5 * sigma
+    height = math.tan(math.radians(alpha_deg)) * sigma * math.exp(0.5)
+    n = int(rng.poisson((2 * half) ** 2 * density))
+    xy = rng.uniform(-half, half, (n, 2))
+    z = height * np.exp(-(xy**2).sum(axis=1) / (2 * sigma**2))
+    pts = np.column_stack([xy, z]) + rng.normal(0.0, 0.01, (n, 3))
+    spec = GridSpec.from_bounds((-half, -half), (half, half), res)
+    cx, cy = spec.cell_centers()
+    r2 = cx**2 + cy**2
+    grad = height * np.exp(-r2 / (2 * sigma**2)) * np.sqrt(r2) / sigma**2
+    return pts, spec, np.arctan(grad)
+
+
+@pytest.mark.parametrize("res", [1.0, 5.0])
+@pytest.mark.parametrize("alpha_deg", [10.0, 20.0, 30.0])
+@IMPLS
+def test_hills_on_coarse_cells_every_cell_fitted_within_a_degree(
+    accumulate: Accumulate, fit: Fit, res: float, alpha_deg: float
+) -> None:
+    """Step-aware fusion tests the plane, not the mean height: on coarse cells a
+    hill's neighbours (metres above and below) still join, so every cell that the
+    paper's plain fusion can fit (its own points, enough around it) is fitted."""
+    pts, spec, truth = gaussian_hill(np.random.default_rng(int(alpha_deg * res)), res, alpha_deg)
+    layers = Layers(spec)
+    layers.add(accumulate, pts)
+    f = layers.fit(fit, SlopeParams())
+    plain = layers.fit(fit, SlopeParams(fusion_max_dz=math.inf))
+    fitted = np.isfinite(f.alpha)
+    np.testing.assert_array_equal(fitted, np.isfinite(plain.alpha))
+    own = layers.moments[..., 0] > 0
+    assert (fitted <= own).all()
+    if res == 5.0:  # ~7.5 points per cell: every cell with points of its own
+        assert fitted.sum() == own.sum()
+    else:  # ~0.3 per cell: those with 6 in their 3x3 (measured 150-241 of ~1700)
+        assert fitted.sum() > 100
+    err = np.degrees(np.abs(f.alpha - truth))[fitted]
+    assert np.median(err) <= 1.0, f"median error {np.median(err):.3f} deg"
+
+
+@pytest.mark.parametrize("res", [1.0, 5.0])
+def test_a_step_on_coarse_cells_is_kept_out_of_a_flat_cell(res: float) -> None:
+    """A cliff much taller than the tolerance (res tan 20 deg) still is not fused."""
+    rng = np.random.default_rng(11)
+    spec = GridSpec.from_bounds((-10 * res, 0.0), (10 * res, 6 * res), res)
+    n = round(spec.size_m[0] * spec.size_m[1] * 4 / res**2)  # ~4 points per cell
+    xy = np.column_stack([rng.uniform(-10 * res, 10 * res, n), rng.uniform(0, 6 * res, n)])
+    z = np.where(xy[:, 0] < 0, 0.0, 4.0 * res)  # a cliff of 4 cells' height at x = 0
+    layers = Layers(spec)
+    layers.add(accumulate_moments, np.column_stack([xy, z]) + rng.normal(0, 0.01, (n, 3)))
+    x, _ = spec.cell_centers()
+    beside = (np.abs(x + res / 2) < 1e-9)[1:-1]
+    for fit in (fit_slope, fit_slope_reference):
+        f = layers.fit(fit, SlopeParams())
+        assert np.degrees(np.nanmax(f.alpha[1:-1][beside])) < 3.0
+        plain = layers.fit(fit, SlopeParams(fusion_max_dz=math.inf))
+        assert np.degrees(np.nanmin(plain.alpha[1:-1][beside])) > 20.0
+
+
+def test_fusion_tolerance_grows_with_the_cell_not_below_fusion_max_dz() -> None:
+    p = SlopeParams()
+    assert fusion_tolerance(p, 0.25) == p.fusion_max_dz
+    assert fusion_tolerance(p, 5.0) == pytest.approx(5.0 * math.tan(math.radians(20.0)))
+    assert fusion_tolerance(SlopeParams(fusion_max_dz=math.inf), 5.0) == math.inf
+
+
+@pytest.mark.data
+def test_real_airborne_tile_at_5m_agrees_with_horn_on_an_idw_dem() -> None:
+    """Standard DEM practice on the same ground points: IDW (k=10, p=2) then Horn."""
+    path = data_dir() / "airborne_topography" / "topography.npz"
+    if not path.is_file():
+        pytest.skip(f"real data not found at {path} (set TRAVMAP_DATA)")
+    d = np.load(path)
+    ground = d["xyz"][d["classification"] == 2]
+    res = 5.0
+    lo, hi = ground[:, :2].min(axis=0), ground[:, :2].max(axis=0) + 1e-3 * res
+    spec = GridSpec.from_bounds((float(lo[0]), float(lo[1])), (float(hi[0]), float(hi[1])), res)
+    layers = Layers(spec)
+    layers.add(accumulate_moments, ground)
+    f = layers.fit(fit_slope, SlopeParams())
+    own = layers.moments[..., 0] > 0
+    fitted = np.isfinite(f.alpha)
+    # Before issue 11: 1,416 of 2,578 (the mean-height gate at 0.2 m); now 2,570.
+    assert fitted.sum() >= 0.99 * own.sum()
+    horn = horn_slope(idw_dem(ground, spec, max_dist=2 * res), res)
+    both = fitted & np.isfinite(horn)
+    err = np.degrees(np.median(np.abs(f.alpha[both] - horn[both])))
+    assert err <= 1.0, f"median |slope - Horn| {err:.2f} deg"  # measured 0.84 (before: 2.48)

@@ -20,9 +20,18 @@ The slope pipeline of METHOD.md §1, as pure kernels over the map's layers:
 4. ``slope_occupancy``: ``O_slope = 100 alpha / alpha_max`` clamped (eq. 3).
 
 Beyond the paper, **step-aware fusion**: a neighbour joins a cell's fit only
-if its mean height is within ``fusion_max_dz`` of the centre cell's mean
-height. Without it, the vertical side wall of a ramp (or a kerb) is fused into
-the flat cells beside it and smears a large slope onto them.
+if it lies on the centre cell's plane: its mean height, at its centroid, is
+within ``tol = max(fusion_max_dz, resolution * tan(fusion_bend_rad))`` of the
+plane fitted to the centre cell's own points (z on x, y by least squares).
+Without it, the vertical side wall of a ramp (or a kerb) is fused into the
+flat cells beside it and smears a large slope onto them. The test is on the
+*plane*, not on the mean height, so that on coarse cells a hill's neighbours
+(metres above and below the centre) still join; the tolerance grows with the
+cell because a neighbour's centroid lies about a cell beyond the centre's, so
+a surface that bends by ``fusion_bend_rad`` there is still one surface (a
+0.25 m grid keeps 0.2 m; a 5 m survey grid allows 1.8 m). A centre with too
+few points of its own for a plane (fewer than 3, or on a line) takes its seed
+plane from the neighbours near its mean height, else from all of them.
 
 Each fast kernel (numba, compiled on first call and cached on disk) has a
 slow, obviously correct numpy reference beside it (``*_reference``); the tests
@@ -54,6 +63,7 @@ __all__ = [
     "fit_slope",
     "fit_slope_reference",
     "fold_heights",
+    "fusion_tolerance",
     "refit_window",
     "sensor_to_world",
     "slope_occupancy",
@@ -81,8 +91,11 @@ class SlopeParams:
         cell are scaled by ``max_weight / n`` (mean and covariance unchanged,
         old scans' weight bounded so a changed scene converges).
     fusion_max_dz: m; a neighbour joins the fit only if its mean height is
-        within this of the centre cell's (step-aware fusion; ``math.inf``
-        turns it off and fuses every neighbour, as the paper would).
+        within ``max(fusion_max_dz, resolution * tan(fusion_bend_rad))`` of the
+        centre cell's plane at the neighbour's centroid (step-aware fusion;
+        ``math.inf`` turns it off and fuses every neighbour, as the paper would).
+    fusion_bend_rad: rad, the bend between neighbouring cells still read as
+        one surface; sets the tolerance on coarse cells (see the module doc).
     min_spread_cells: the fused points must spread at least this many cells
         (standard deviation) along their second principal axis. Far from the
         sensor a neighbourhood often holds one scan ring, a line, around which
@@ -94,6 +107,7 @@ class SlopeParams:
     min_points: int = 6
     max_weight: float = 500.0
     fusion_max_dz: float = 0.2
+    fusion_bend_rad: float = math.radians(20.0)
     min_spread_cells: float = 0.15
 
     def __post_init__(self) -> None:
@@ -109,6 +123,9 @@ class SlopeParams:
         _check_max_weight(self.max_weight, "SlopeParams.max_weight")
         if not self.fusion_max_dz > 0:  # also rejects NaN; inf is allowed
             msg = f"SlopeParams.fusion_max_dz must be > 0 m, got {self.fusion_max_dz!r}"
+            raise ValueError(msg)
+        if not (0 <= self.fusion_bend_rad < math.pi / 2):
+            msg = f"SlopeParams.fusion_bend_rad must be in [0, pi/2), got {self.fusion_bend_rad!r}"
             raise ValueError(msg)
         if not (math.isfinite(self.min_spread_cells) and self.min_spread_cells >= 0):
             msg = f"SlopeParams.min_spread_cells must be >= 0, got {self.min_spread_cells!r}"
@@ -588,14 +605,111 @@ _NEWTON_MAX_STEPS = 60
 """Cap for the few cells (clustered eigenvalues) that need more."""
 
 
+@njit(cache=True, nogil=True)
+def _regress(s, min_l2):  # type: ignore[no-untyped-def]  # numba kernel
+    """Least-squares plane z = mz + gx (x - mx) + gy (y - my) of fused sums
+    s = (n, sx, sy, sz, sxx, sxy, sxz, syy, syz, ...).
+
+    Returns (ok, mx, my, mz, gx, gy); not ok for fewer than 3 points or points
+    that do not spread over an area (smaller xy-covariance eigenvalue < min_l2).
+    """
+    n, sx, sy, sz, sxx, sxy, sxz, syy, syz = s[0], s[1], s[2], s[3], s[4], s[5], s[6], s[7], s[8]
+    if n < 3.0:
+        return False, 0.0, 0.0, 0.0, 0.0, 0.0
+    inv = 1.0 / n
+    mx = sx * inv
+    my = sy * inv
+    mz = sz * inv
+    cxx = sxx * inv - mx * mx
+    cxy = sxy * inv - mx * my
+    cxz = sxz * inv - mx * mz
+    cyy = syy * inv - my * my
+    cyz = syz * inv - my * mz
+    det = cxx * cyy - cxy * cxy
+    half = 0.5 * (cxx + cyy)
+    l_small = half - math.sqrt(max(half * half - det, 0.0))
+    if not (l_small >= min_l2 and det > 0.0):
+        return False, 0.0, 0.0, 0.0, 0.0, 0.0
+    gx = (cyy * cxz - cxy * cyz) / det
+    gy = (cxx * cyz - cxy * cxz) / det
+    return True, mx, my, mz, gx, gy
+
+
+_ALL = 0
+_NEAR = 1
+_PLANE = 2
+
+
+@njit(cache=True, nogil=True, fastmath={"contract", "arcp"})
+def _sum_neighbours(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel, positional
+    moments, zmax, i, j, r, res, mode, mzc, tol, mx, my, mz, gx, gy
+):
+    """Moments of the neighbours of (i, j) that join its fit, in its frame.
+
+    mode _ALL: every neighbour (the paper's fusion); _NEAR: mean height within
+    tol of mzc; _PLANE: mean height within tol of the plane (mx, my, mz, gx,
+    gy) at the neighbour's centroid, the centre cell always in.
+    """
+    H = zmax.shape[0]
+    W = zmax.shape[1]
+    wsum = Sx = Sy = Sz = Sxx = Sxy = Sxz = Syy = Syz = Szz = 0.0
+    # Column by column: neighbours' moments (x, y about their own centres) are
+    # shifted in y into the column's sums, then each column once in x
+    # (x' = x + ox, y' = y + oy): a third of the flops of shifting every
+    # neighbour in both axes.
+    for dj in range(max(-r, -j), min(r, W - 1 - j) + 1):
+        jj = j + dj
+        ox = dj * res
+        cn = cx = cy = cz = cxx = cxy = cxz = cyy = cyz = czz = 0.0
+        for di in range(max(-r, -i), min(r, H - 1 - i) + 1):
+            ii = i + di
+            if zmax[ii, jj] == -np.inf:
+                continue
+            n = moments[ii, jj, 0]
+            sz = moments[ii, jj, 3]
+            sx = moments[ii, jj, 1]
+            sy = moments[ii, jj, 2]
+            oy = di * res
+            if mode == _NEAR:
+                if not abs(sz - n * mzc) <= tol * n:
+                    continue  # step-aware fusion: a wall or kerb is not this plane
+            elif mode == _PLANE and (di != 0 or dj != 0):
+                # n * (mean z - plane at the centroid), without a division
+                dz = sz - n * mz - gx * (sx + n * ox - n * mx) - gy * (sy + n * oy - n * my)
+                if not abs(dz) <= tol * n:
+                    continue  # step-aware fusion: a wall or kerb is not this plane
+            cn += n
+            cx += sx
+            cy += sy + n * oy
+            cz += sz
+            cxx += moments[ii, jj, 4]
+            cxy += moments[ii, jj, 5] + oy * sx
+            cxz += moments[ii, jj, 6]
+            cyy += moments[ii, jj, 7] + 2.0 * oy * sy + n * oy * oy
+            cyz += moments[ii, jj, 8] + oy * sz
+            czz += moments[ii, jj, 9]
+        wsum += cn
+        Sx += cx + cn * ox
+        Sy += cy
+        Sz += cz
+        Sxx += cxx + 2.0 * ox * cx + cn * ox * ox
+        Sxy += cxy + ox * cy
+        Sxz += cxz + ox * cz
+        Syy += cyy
+        Syz += cyz
+        Szz += czz
+    return wsum, Sx, Sy, Sz, Sxx, Sxy, Sxz, Syy, Syz, Szz
+
+
 @njit(cache=True, nogil=True, fastmath={"contract", "arcp"})
 def _fuse_window(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel, positional
-    moments, zmin, zmax, i0, i1, j0, j1, res, r, min_points, max_dz, cov, zrange, cells
+    moments, zmin, zmax, i0, i1, j0, j1, res, r, min_points, tol, min_l2, cov, zrange, cells
 ):
     """Covariance (a, b, c, d, e, f) = (xx, xy, xz, yy, yz, zz) of each fitted cell."""
     H = zmin.shape[0]
     W = zmin.shape[1]
     w = j1 - j0
+    plain = tol == np.inf
     k = 0
     for i in range(i0, i1):
         for j in range(j0, j1):
@@ -608,63 +722,58 @@ def _fuse_window(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kerne
             if nc <= 0.0:
                 continue
             mzc = moments[i, j, 3] / nc
-            wsum = Sx = Sy = Sz = Sxx = Sxy = Sxz = Syy = Syz = Szz = 0.0
             zlo = np.inf
             zhi = -np.inf
-            # Column by column: neighbours' moments (x, y about their own
-            # centres) are shifted in y into the column's sums, then each
-            # column once in x (x' = x + ox, y' = y + oy): a third of the
-            # flops of shifting every neighbour in both axes.
-            for dj in range(max(-r, -j), min(r, W - 1 - j) + 1):
-                jj = j + dj
-                cn = cx = cy = cz = cxx = cxy = cxz = cyy = cyz = czz = 0.0
-                for di in range(max(-r, -i), min(r, H - 1 - i) + 1):
-                    ii = i + di
+            for ii in range(max(0, i - r), min(H, i + r + 1)):
+                for jj in range(max(0, j - r), min(W, j + r + 1)):
                     top = zmax[ii, jj]
-                    if top == -np.inf:
-                        continue
-                    zlo = min(zlo, zmin[ii, jj])
-                    zhi = max(zhi, top)
-                    n = moments[ii, jj, 0]
-                    sz = moments[ii, jj, 3]
-                    if not abs(sz - n * mzc) <= max_dz * n:
-                        continue  # step-aware fusion: a wall or kerb is not this plane
-                    oy = di * res
-                    sx = moments[ii, jj, 1]
-                    sy = moments[ii, jj, 2]
-                    cn += n
-                    cx += sx
-                    cy += sy + n * oy
-                    cz += sz
-                    cxx += moments[ii, jj, 4]
-                    cxy += moments[ii, jj, 5] + oy * sx
-                    cxz += moments[ii, jj, 6]
-                    cyy += moments[ii, jj, 7] + 2.0 * oy * sy + n * oy * oy
-                    cyz += moments[ii, jj, 8] + oy * sz
-                    czz += moments[ii, jj, 9]
-                ox = dj * res
-                wsum += cn
-                Sx += cx + cn * ox
-                Sy += cy
-                Sz += cz
-                Sxx += cxx + 2.0 * ox * cx + cn * ox * ox
-                Sxy += cxy + ox * cy
-                Sxz += cxz + ox * cz
-                Syy += cyy
-                Syz += cyz
-                Szz += czz
+                    if top != -np.inf:
+                        zlo = min(zlo, zmin[ii, jj])
+                        zhi = max(zhi, top)
+            if plain:
+                s = _sum_neighbours(
+                    moments, zmax, i, j, r, res, _ALL, mzc, tol, 0.0, 0.0, 0.0, 0.0, 0.0
+                )
+            else:
+                # The seed plane: the centre's own points (x, y about its centre).
+                own = (
+                    nc, moments[i, j, 1], moments[i, j, 2], moments[i, j, 3], moments[i, j, 4],
+                    moments[i, j, 5], moments[i, j, 6], moments[i, j, 7], moments[i, j, 8],
+                )  # fmt: skip
+                ok, mx, my, mz, gx, gy = _regress(own, min_l2)
+                if ok:
+                    s = _sum_neighbours(
+                        moments, zmax, i, j, r, res, _PLANE, mzc, tol, mx, my, mz, gx, gy
+                    )
+                else:
+                    near = _sum_neighbours(
+                        moments, zmax, i, j, r, res, _NEAR, mzc, tol, 0.0, 0.0, 0.0, 0.0, 0.0
+                    )
+                    ok, mx, my, mz, gx, gy = _regress(near, min_l2)
+                    if not ok:
+                        every = _sum_neighbours(
+                            moments, zmax, i, j, r, res, _ALL, mzc, tol, 0.0, 0.0, 0.0, 0.0, 0.0
+                        )
+                        ok, mx, my, mz, gx, gy = _regress(every, min_l2)
+                    if ok:
+                        s = _sum_neighbours(
+                            moments, zmax, i, j, r, res, _PLANE, mzc, tol, mx, my, mz, gx, gy
+                        )
+                    else:
+                        s = near
+            wsum = s[0]
             if wsum < min_points:
                 continue
             inv = 1.0 / wsum
-            mx = Sx * inv
-            my = Sy * inv
-            mz = Sz * inv
-            cov[0, k] = Sxx * inv - mx * mx
-            cov[1, k] = Sxy * inv - mx * my
-            cov[2, k] = Sxz * inv - mx * mz
-            cov[3, k] = Syy * inv - my * my
-            cov[4, k] = Syz * inv - my * mz
-            cov[5, k] = Szz * inv - mz * mz
+            mx = s[1] * inv
+            my = s[2] * inv
+            mz = s[3] * inv
+            cov[0, k] = s[4] * inv - mx * mx
+            cov[1, k] = s[5] * inv - mx * my
+            cov[2, k] = s[6] * inv - mx * mz
+            cov[3, k] = s[7] * inv - my * my
+            cov[4, k] = s[8] * inv - my * mz
+            cov[5, k] = s[9] * inv - mz * mz
             zrange[k] = zhi - zlo
             cells[k] = (i - i0) * w + (j - j0)
             k += 1
@@ -819,7 +928,7 @@ def fit_slope(
     shift neighbours' moments into a cell's frame). To refresh after a scan,
     pass ``refit_window(touched, ...)``.
     A cell is fitted only if it has points of its own; its neighbours join the
-    fit only if their mean height is within ``params.fusion_max_dz`` of its own.
+    fit only if they lie on its plane (``fusion_tolerance``; module doc).
     """
     hw = _check_layers(moments, zmin, zmax)
     _check_window(window, hw)
@@ -845,7 +954,8 @@ def fit_slope(
         float(resolution),
         int(params.neighbour_radius),
         float(params.min_points),
-        float(params.fusion_max_dz),
+        fusion_tolerance(params, resolution),
+        (params.min_spread_cells * resolution) ** 2,
         cov,
         zrange,
         cells,
@@ -879,6 +989,43 @@ def _shift_moments(m: F64, dx: float, dy: float) -> F64:
     )
 
 
+def _regress_reference(s: F64, min_l2: float) -> tuple[float, float, float, float, float] | None:
+    """Plane ``z = mz + gx (x - mx) + gy (y - my)`` of fused moments ``s``, by least squares
+    of z on (x, y); None when the points do not spread over an area (2x2 xy covariance's
+    smaller eigenvalue below ``min_l2``, m^2) or are fewer than 3."""
+    n = s[0]
+    if n < 3:
+        return None
+    mx, my, mz = s[1] / n, s[2] / n, s[3] / n
+    cxx = s[4] / n - mx * mx
+    cxy = s[5] / n - mx * my
+    cxz = s[6] / n - mx * mz
+    cyy = s[7] / n - my * my
+    cyz = s[8] / n - my * mz
+    det = cxx * cyy - cxy * cxy
+    half = 0.5 * (cxx + cyy)
+    l_small = half - math.sqrt(max(half * half - det, 0.0))
+    if not (l_small >= min_l2 and det > 0.0):
+        return None
+    gx = (cyy * cxz - cxy * cyz) / det
+    gy = (cxx * cyz - cxy * cxz) / det
+    return mx, my, mz, gx, gy
+
+
+def _gate_reference(nbrs: list[F64], centre: int, plane: tuple[float, ...], tol: float) -> F64:
+    """Sum of the neighbours whose mean height is within ``tol`` (m) of ``plane`` at their
+    centroid; the centre cell always joins."""
+    mx, my, mz, gx, gy = plane
+    fused = np.zeros(N_MOMENTS)
+    for k, m in enumerate(nbrs):
+        n = m[0]
+        # n * (mean z - plane at the centroid), without a division (as the fast kernel)
+        dz = m[3] - n * mz - gx * (m[1] - n * mx) - gy * (m[2] - n * my)
+        if k == centre or abs(dz) <= tol * n:
+            fused += m
+    return fused
+
+
 def fit_slope_reference(
     moments: F64,
     zmin: F32,
@@ -895,12 +1042,15 @@ def fit_slope_reference(
     alpha, normal, step, rough = _fit_outputs(window)
     r = params.neighbour_radius
     extent = (2 * r + 1) * resolution
+    min_l2 = (params.min_spread_cells * resolution) ** 2
+    tol = fusion_tolerance(params, resolution)
     for i in range(window.i0, window.i1):
         for j in range(window.j0, window.j1):
             if moments[i, j, 0] <= 0 or zmax[i, j] == -np.inf:
                 continue  # no point of its own: unknown
             mean_z_centre = moments[i, j, 3] / moments[i, j, 0]
-            fused = np.zeros(N_MOMENTS)
+            nbrs: list[F64] = []  # the neighbours' moments in the centre cell's frame
+            centre = -1
             z_lo, z_hi = math.inf, -math.inf
             for ii in range(max(0, i - r), min(hw[0], i + r + 1)):
                 for jj in range(max(0, j - r), min(hw[1], j + r + 1)):
@@ -909,9 +1059,28 @@ def fit_slope_reference(
                     z_lo = min(z_lo, float(zmin[ii, jj]))
                     z_hi = max(z_hi, float(zmax[ii, jj]))
                     m = moments[ii, jj]
-                    if m[0] <= 0 or abs(m[3] / m[0] - mean_z_centre) > params.fusion_max_dz:
+                    if m[0] <= 0:
                         continue
-                    fused += _shift_moments(m, (jj - j) * resolution, (ii - i) * resolution)
+                    if (ii, jj) == (i, j):
+                        centre = len(nbrs)
+                    nbrs.append(_shift_moments(m, (jj - j) * resolution, (ii - i) * resolution))
+            if math.isinf(tol):
+                fused = np.sum(nbrs, axis=0)  # the paper's plain fusion
+            else:
+                # Step-aware fusion: a seed plane (the centre's own points; else the
+                # neighbours near its mean height; else all) and the neighbours on it.
+                own = nbrs[centre]
+                near = [m for m in nbrs if abs(m[3] - m[0] * mean_z_centre) <= tol * m[0]]
+                plane = _regress_reference(own, min_l2)
+                if plane is None:
+                    plane = _regress_reference(np.sum(near, axis=0), min_l2)
+                if plane is None:
+                    plane = _regress_reference(np.sum(nbrs, axis=0), min_l2)
+                fused = (
+                    np.sum(near, axis=0)
+                    if plane is None
+                    else _gate_reference(nbrs, centre, plane, tol)
+                )
             n = fused[0]
             if n < params.min_points:
                 continue
@@ -920,7 +1089,7 @@ def fit_slope_reference(
             second = np.array([[sxx, sxy, sxz], [sxy, syy, syz], [sxz, syz, szz]]) / n
             cov = second - np.outer(mean, mean)
             eigval, eigvec = np.linalg.eigh(cov)
-            if eigval[1] < (params.min_spread_cells * resolution) ** 2:
+            if eigval[1] < min_l2:
                 continue
             nrm = eigvec[:, 0]
             if nrm[2] < 0:
@@ -952,3 +1121,10 @@ def slope_occupancy(alpha: npt.ArrayLike, alpha_max: float) -> npt.NDArray[np.fl
     dtype = a.dtype if a.dtype in (np.float32, np.float64) else np.dtype(np.float64)
     o = np.clip(100.0 * a.astype(np.float64) / alpha_max, 0.0, 100.0)  # clip keeps NaN
     return o.astype(dtype)
+
+
+def fusion_tolerance(params: SlopeParams, resolution: float) -> float:
+    """Step-aware fusion's tolerance, m: ``max(fusion_max_dz, resolution tan(fusion_bend_rad))``."""
+    if math.isinf(params.fusion_max_dz):
+        return math.inf
+    return max(params.fusion_max_dz, resolution * math.tan(params.fusion_bend_rad))

@@ -171,20 +171,41 @@ def test_growth_keeps_every_cell_at_its_world_position() -> None:
     assert (g.spec.width, g.spec.height) == (28, 20)  # x in [-3, 4), y in [-2, 3) m
 
 
-def test_the_cap_holds_and_keeps_what_exists() -> None:
-    g = tiled(cap=4.0)  # 4 tiles of 1 m per axis at most
+def test_past_the_cap_the_window_slides_and_far_tiles_come_back_from_the_store() -> None:
+    g = tiled(cap=4.0)  # 4 tiles of 1 m per axis resident at most
     g.ensure((0.1, 0.1), (0.9, 0.9))
     i, j = g.spec.world_to_cell(np.array([0.5, 0.5]))  # type: ignore[union-attr]
     g["alpha"][i, j] = 7.0
-    g.ensure((-100.0, -100.0), (100.0, 100.0))
+    g["moments"][i, j] = np.arange(10)
+    g.ensure((-100.0, -100.0), (100.0, 100.0))  # wider than the window: around its centre
     assert g.spec is not None
     assert g.spec.size_m == (4.0, 4.0)
-    assert value_at(g, "alpha", 0.5, 0.5) == 7.0
-    assert g.spec.contains(*g.spec.world_to_cell(np.array([0.5, 0.5]))).all()
-    # A box entirely beyond the cap: the grid cannot follow, nothing is lost.
-    g.ensure((50.0, 50.0), (51.0, 51.0))
+    assert (g.spec.origin_x, g.spec.origin_y) == (-2.0, -2.0)
+    assert value_at(g, "alpha", 0.5, 0.5) == 7.0  # still inside
+    # A box beyond the window: the window follows it (no cap, nothing dropped) ...
+    di, dj = g.ensure((50.0, 50.0), (51.0, 51.0))
     assert g.spec.size_m == (4.0, 4.0)
+    assert g.spec.contains(*g.spec.world_to_cell(np.array([50.5, 50.5]))).all()
+    # Centred on the need: tiles [49, 53) per axis; old cell (0, 0) at -2 m is now -204.
+    assert (g.spec.origin_x, g.spec.origin_y) == (49.0, 49.0)
+    assert (di, dj) == (-204, -204)
+    assert g.stats().resident_tiles == 16
+    # ... the tile with data went to the store (empty tiles are not stored) ...
+    assert (0, 0) in g.store
+    assert len(g.store) == 1
+    assert g.evictions == 1
+    g["alpha"][:] = 1.0  # the far place holds other data
+    # ... and comes back unchanged when the window returns.
+    g.ensure((0.1, 0.1), (0.9, 0.9))
     assert value_at(g, "alpha", 0.5, 0.5) == 7.0
+    i, j = g.spec.world_to_cell(np.array([0.5, 0.5]))
+    np.testing.assert_array_equal(g["moments"][i, j], np.arange(10))
+    assert np.isnan(value_at(g, "alpha", 0.2, 0.2))  # a cell never written
+    assert g.loads == 1
+    assert len(g.store) == 1 + 16  # and now the far window's 16 tiles, all written
+    st = g.stats()
+    assert (st.stored_tiles, st.resident_tiles, st.max_resident_tiles) == (17, 16, 16)
+    assert st.resident_bytes == 16 * (4 * 4) * (4 + 80)  # 16 tiles of 4 x 4 cells
 
 
 def test_a_layer_added_later_is_allocated_and_names_are_unique() -> None:

@@ -32,8 +32,9 @@ from workers.geometry import (
     fold_heights,
     sensor_to_world,
 )
-from workers.grid import TiledGrid, Window
+from workers.grid import LayerWindow, TiledGrid, TileStats, Window
 from workers.interpolation import interpolate
+from workers.tile_store import TileStore
 from workers.traversability import (
     CellExplanation,
     TravParams,
@@ -49,7 +50,10 @@ __all__ = ["MapParams", "TerrainMap"]
 class MapParams:
     resolution: float = 0.25
     tile_cells: int = 64
+    # The resident window's side (m) and, optionally, its memory (MB of
+    # layers): past either, the window slides and far tiles go to the store.
     max_extent_m: float = 400.0
+    max_resident_mb: float | None = None
     frame: str = "map"
     slope: SlopeParams = field(default_factory=SlopeParams)
     # None: every point enters the plane fits, as in the paper.
@@ -85,17 +89,23 @@ LAYERS: tuple[tuple[str, str, Any, tuple[int, ...]], ...] = (
 class TerrainMap:
     """All layers of the map, grown as data arrives; see docs/DESIGN.md for the table."""
 
-    def __init__(self, params: MapParams | None = None) -> None:
+    def __init__(self, params: MapParams | None = None, *, store: TileStore | None = None) -> None:
+        """store: where tiles that leave the resident window go (default: memory;
+        ``service.store.tiles.DiskTileStore`` bounds the process's memory)."""
         self.params = params or MapParams()
         p = self.params
         self.grid = TiledGrid(
             resolution=p.resolution,
             tile_cells=p.tile_cells,
             max_extent_m=p.max_extent_m,
+            max_resident_mb=p.max_resident_mb,
             frame=p.frame,
         )
+        if store is not None:
+            self.grid.store = store
         for name, dtype, fill, channels in LAYERS:
-            self.grid.add_layer(name, dtype, fill, channels)
+            # vblock indexes the vertical filter's in-process memory: not stored.
+            self.grid.add_layer(name, dtype, fill, channels, stored=name != "vblock")
         self._vertical = VerticalFilter(p.vertical) if p.vertical is not None else None
         self._dirty = Window.none()
         self.scans = 0
@@ -112,7 +122,31 @@ class TerrainMap:
     def _ensure(self, xy_min: tuple[float, float], xy_max: tuple[float, float]) -> None:
         di, dj = self.grid.ensure(xy_min, xy_max)
         if (di, dj) != (0, 0) and not self._dirty.empty:
-            self._dirty = self._dirty.shifted(di, dj)
+            # After a slide part of the dirty window may have left for the store.
+            d = self._dirty.shifted(di, dj)
+            h, w = self.grid.spec.shape if self.grid.spec is not None else (0, 0)
+            i0, i1 = max(0, d.i0), min(h, d.i1)
+            j0, j1 = max(0, d.j0), min(w, d.j1)
+            self._dirty = Window(i0, i1, j0, j1) if i0 < i1 and j0 < j1 else Window.none()
+
+    def local_window(
+        self, center_xy: tuple[float, float], radius_m: float, names: list[str] | None = None
+    ) -> LayerWindow:
+        """A copy of layers ``names`` (default all) over the square of half-side
+        ``radius_m`` (m) around ``center_xy`` (world): the rolling window to publish
+        at sensor rate (Nav2's local costmap); also serves global windows, which
+        may reach into stored tiles (read from the store)."""
+        if not (math.isfinite(radius_m) and radius_m > 0):
+            msg = f"radius_m must be a finite number > 0 m, got {radius_m!r}"
+            raise ValueError(msg)
+        x, y = center_xy
+        return self.grid.read_window(
+            (x - radius_m, y - radius_m), (x + radius_m, y + radius_m), names
+        )
+
+    def tile_stats(self) -> TileStats:
+        """Resident and stored tiles and their bytes, for health."""
+        return self.grid.stats()
 
     def _mark(self, w: Window) -> None:
         self._dirty = self._dirty.union(w)

@@ -1,0 +1,1 @@
+"""Persistent stores of the service (file I/O behind the kernels' protocols)."""

@@ -97,11 +97,15 @@ def _drive(args: argparse.Namespace, bounded: bool, store_dir: str | None) -> di
     from service.store.tiles import DiskTileStore
     from workers.sim.drive import DriveParams, drive
     from workers.terrain_map import MapParams, TerrainMap
+    from workers.traversability import TravParams
 
     params = MapParams(
         resolution=args.resolution,
         max_extent_m=400.0 if bounded else math.inf,
         max_resident_mb=args.resident_mb if bounded else None,
+        # LiDAR only: traversability from the slope with an assumed friction,
+        # so update_traversability does its full work.
+        trav=TravParams(mu_default=0.6),
     )
     store = None
     if bounded:

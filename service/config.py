@@ -52,7 +52,15 @@ class GridSection(_Section):
 
     resolution: float = Field(0.25, gt=0, description="cell edge, m (paper: 0.25)")
     tile_cells: int = Field(64, gt=0, description="cells per tile edge; the map grows by tiles")
-    max_extent_m: float = Field(400.0, gt=0, description="cap on the map's extent per axis, m")
+    max_extent_m: float = Field(
+        400.0, gt=0, description="side of the resident map window, m; past it the window slides"
+    )
+    max_resident_mb: float | None = Field(
+        None, gt=0, description="bound on the resident map layers, MB (unset: max_extent_m only)"
+    )
+    tile_store: str = Field(
+        "", description="folder for tiles that leave the resident window (empty: keep in memory)"
+    )
     frame: str = Field("map", min_length=1, description="world frame id")
 
 

@@ -1,4 +1,4 @@
-"""``travmap bench {geometry,projection,fusion,map}``: our kernels beside named peers.
+"""``travmap bench {geometry,projection,fusion,dem,map}``: our kernels beside named peers.
 
 Each benchmark is a module of this package exposing
 ``add_arguments(parser)`` and ``run(args) -> dict`` (the JSON result), and,
@@ -29,6 +29,7 @@ BENCHES: dict[str, str] = {
     "geometry": "slope kernels (moments + plane fit) on a LiDAR scan vs Open3D normals",
     "projection": "mask -> grid projection of one RGB-D frame vs the reference",
     "fusion": "traversability + interpolation over a grid vs the references",
+    "dem": "slope on coarse cells of the real airborne tile vs Horn / gdaldem slope",
     "map": "a synthetic 2 km drive: memory, time per scan, publish bytes vs distance",
 }
 

@@ -79,9 +79,14 @@ def test_disk_store_detects_corruption_and_truncation(tmp_path: Path) -> None:
     q.write_bytes(q.read_bytes()[:100])
     with pytest.raises(TileStoreError, match="truncated"):
         s.get((0, 1))
-    p.write_bytes(b"not a tile at all, but long enough to hold a header....")
-    with pytest.raises(TileStoreError, match="not a travmap tile"):
-        s.get((0, 0))
+    # A bad tile is set aside for a post-mortem and forgotten: the next put rewrites it.
+    assert s.get((0, 0)) is None
+    assert (0, 0) not in s
+    assert any(f.name.startswith("0_0.tile.corrupt-") for f in s.root.iterdir())
+    s.put((0, 2), tile(6))
+    s.path((0, 2)).write_bytes(b"not a tile at all, but long enough to hold a header....")
+    with pytest.raises(TileStoreError, match="not a TRAVTILE file"):
+        s.get((0, 2))
 
 
 def test_disk_store_refuses_a_folder_of_another_grid(tmp_path: Path) -> None:

@@ -1,1 +1,1 @@
-"""Persistent stores of the service (file I/O behind the kernels' protocols)."""
+"""What the service keeps on disk: map snapshots and the tile store, in checksummed files."""

@@ -1,12 +1,13 @@
 """A map's tiles on disk: ``DiskTileStore`` (implements ``workers.tile_store.TileStore``).
 
-One file per tile, ``<root>/<ti>_<tj>.tile``: a 16-byte header (magic
-``b"TRAVTILE"``, format version, payload length), the SHA-256 of the
-payload, then the payload, an uncompressed ``.npz`` of the tile's layers.
-Writes are atomic: the bytes go to a temporary file in the same folder,
-are flushed to disk (``fsync``), and ``os.replace`` puts it in place, so a
-crash leaves the old tile or the new one, never half of one. A read checks
-the length and the checksum and raises ``TileStoreError`` naming the file.
+One file per tile, ``<root>/<ti>_<tj>.tile``, in the service's checksummed
+container (``service/store/container.py``: magic ``TRAVTILE``, version,
+length, SHA-256, then the payload, an uncompressed ``.npz`` of the tile's
+layers), written atomically (temporary file, ``fsync``, ``os.replace``,
+folder synced), so a crash leaves the old tile or the new one, never half
+of one. A read checks length and checksum and raises ``TileStoreError``
+naming the file; the grid then counts a load error and the tile comes back
+empty (the bad file is set aside as ``*.corrupt-<time>`` for a post-mortem).
 
 ``<root>/store.json`` records the grid the tiles belong to (resolution,
 tile_cells, frame); opening a folder written for another grid is refused.
@@ -14,24 +15,26 @@ tile_cells, frame); opening a folder written for another grid is refused.
 
 from __future__ import annotations
 
-import hashlib
 import io
 import json
-import os
 import re
-import struct
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from service.store.container import (
+    ContainerError,
+    read_checksummed,
+    set_aside,
+    write_atomic,
+    write_checksummed,
+)
 from workers.tile_store import Tile, TileKey, TileStoreError
 
 __all__ = ["DiskTileStore"]
 
 MAGIC = b"TRAVTILE"
 VERSION = 1
-_HEADER = struct.Struct("<8sIQ")  # magic, version, payload bytes (little-endian)
 _NAME = re.compile(r"^(-?\d+)_(-?\d+)\.tile$")
 
 
@@ -59,7 +62,7 @@ class DiskTileStore:
                 msg = f"{manifest}: the store holds tiles of another grid {have}, not {meta}"
                 raise TileStoreError(msg)
         else:
-            _atomic_write(manifest, (json.dumps(meta, indent=2) + "\n").encode())
+            write_atomic(manifest, (json.dumps(meta, indent=2) + "\n").encode())
         self._sizes: dict[TileKey, int] = {}
         for p in self.root.iterdir():
             m = _NAME.match(p.name)
@@ -73,44 +76,34 @@ class DiskTileStore:
         buf = io.BytesIO()
         arrays = {name: np.ascontiguousarray(a) for name, a in tile.items()}
         np.savez(buf, **arrays)  # type: ignore[arg-type]  # numpy stubs type **kwds as allow_pickle
-        payload = buf.getvalue()
-        data = _HEADER.pack(MAGIC, VERSION, len(payload)) + hashlib.sha256(payload).digest()
-        _atomic_write(self.path(key), data + payload)
-        self._sizes[key] = len(data) + len(payload)
+        size = write_checksummed(
+            self.path(key), magic=MAGIC, version=VERSION, payload=buf.getvalue()
+        )
+        self._sizes[key] = size
 
     def get(self, key: TileKey) -> Tile | None:
         if key not in self._sizes:
             return None
         path = self.path(key)
-        try:
-            raw = path.read_bytes()
-        except FileNotFoundError:
+        if not path.exists():
             self._sizes.pop(key, None)
             return None
-        except OSError as exc:
-            msg = f"{path}: cannot read tile ({exc.strerror or exc})"
-            raise TileStoreError(msg) from None
-        head = _HEADER.size + 32
-        if len(raw) < head:
-            msg = f"{path}: truncated tile ({len(raw)} bytes, header needs {head})"
-            raise TileStoreError(msg)
-        magic, version, n = _HEADER.unpack_from(raw)
-        if magic != MAGIC or version != VERSION:
-            msg = f"{path}: not a travmap tile (magic {magic!r}, version {version})"
-            raise TileStoreError(msg)
-        payload = raw[head:]
-        if len(payload) != n:
-            msg = f"{path}: truncated tile (payload {len(payload)} of {n} bytes)"
-            raise TileStoreError(msg)
-        if hashlib.sha256(payload).digest() != raw[_HEADER.size : head]:
-            msg = f"{path}: checksum mismatch (the tile is corrupt)"
-            raise TileStoreError(msg)
         try:
+            payload = read_checksummed(path, magic=MAGIC, version=VERSION)
             with np.load(io.BytesIO(payload), allow_pickle=False) as z:
                 return {name: z[name] for name in z.files}
-        except (OSError, ValueError) as exc:
-            msg = f"{path}: unreadable tile payload ({exc})"
+        except (ContainerError, OSError, ValueError) as exc:
+            self._set_aside(key, path)
+            msg = str(exc) if isinstance(exc, ContainerError) else f"{path}: bad tile ({exc})"
             raise TileStoreError(msg) from None
+
+    def _set_aside(self, key: TileKey, path: Path) -> None:
+        """A bad tile is kept for a post-mortem and forgotten (the next put rewrites it)."""
+        try:
+            set_aside(path)
+        except OSError:
+            return  # it stays; the next read fails the same way and is counted again
+        self._sizes.pop(key, None)
 
     def __contains__(self, key: object) -> bool:
         return key in self._sizes
@@ -121,16 +114,3 @@ class DiskTileStore:
     @property
     def nbytes(self) -> int:
         return sum(self._sizes.values())
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise

@@ -11,7 +11,7 @@ stamps in seconds.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -20,6 +20,7 @@ import numpy.typing as npt
 from schemas.grid import GridSpec
 from workers.friction import (
     CameraIntrinsics,
+    FrictionObservation,
     FrictionParams,
     friction_mu,
     fuse_friction,
@@ -230,23 +231,43 @@ class TerrainMap:
         stamp_s: float,
     ) -> Window:
         """Project one frame's masks (K,H,W) and fuse them (eqs. 4-10)."""
+        spec, surface = self.begin_friction(T_w_c)
+        obs = project_masks(
+            masks, confidences, depth, intrinsics, T_w_c, spec, self.params.friction,
+            surface_z=surface,
+        )  # fmt: skip
+        return self.end_friction(spec, obs, mu=mu, material_ids=material_ids, stamp_s=stamp_s)
+
+    def begin_friction(
+        self, T_w_c: npt.NDArray[np.float64]
+    ) -> tuple[GridSpec, npt.NDArray[np.float32] | None]:
+        """Cover the camera's reach; the grid and surface layer a projection reads.
+
+        The projection (``project_masks`` with these) is pure and may run while
+        other calls change the map; ``end_friction`` takes its observation
+        against this ``spec`` and re-bases it if the map moved meanwhile.
+        """
         d = self.params.friction.d_max
         cam = T_w_c[:3, 3]
         self._ensure((float(cam[0] - d), float(cam[1] - d)), (float(cam[0] + d), float(cam[1] + d)))
         spec = self.grid.spec
         assert spec is not None
-        L = self.grid.layers
         # The LiDAR's surface height tells which pixels lie on a drivable surface.
-        obs = project_masks(
-            masks,
-            confidences,
-            depth,
-            intrinsics,
-            T_w_c,
-            spec,
-            self.params.friction,
-            surface_z=L["zmean"] if self.params.surface_check else None,
-        )
+        surface = self.grid.layers["zmean"] if self.params.surface_check else None
+        return spec, surface
+
+    def end_friction(
+        self,
+        spec: GridSpec,
+        obs: FrictionObservation,
+        *,
+        mu: npt.NDArray[np.float64],
+        material_ids: npt.NDArray[np.int64],
+        stamp_s: float,
+    ) -> Window:
+        """Fuse an observation projected against ``spec`` (from ``begin_friction``)."""
+        obs = self._rebase(spec, obs)
+        L = self.grid.layers
         window = fuse_friction(
             L["fric_o"],
             L["fric_c"],
@@ -261,6 +282,26 @@ class TerrainMap:
         self.frames += 1
         self._mark(window)
         return window
+
+    def _rebase(self, spec: GridSpec, obs: FrictionObservation) -> FrictionObservation:
+        """The observation in the current grid's cells (dropping cells that left it)."""
+        now = self.grid.spec
+        assert now is not None
+        if now == spec or obs.size == 0:
+            return obs
+        di, dj = now.offset_of(spec)
+        i, j = obs.cell_i + di, obs.cell_j + dj
+        keep = (i >= 0) & (i < now.height) & (j >= 0) & (j < now.width)
+        i, j = i[keep], j[keep]
+        window = (
+            Window(int(i.min()), int(i.max()) + 1, int(j.min()), int(j.max()) + 1)
+            if keep.any()
+            else Window.none()
+        )
+        return replace(
+            obs, cell_i=i, cell_j=j, material=obs.material[keep],
+            confidence=obs.confidence[keep], pixels=obs.pixels[keep], window=window,
+        )  # fmt: skip
 
     def restore(self, spec: GridSpec, layers: dict[str, npt.NDArray[Any]], *, scans: int) -> Window:
         """Put back a snapshot's layers; the whole map is dirty (fusion republishes it)."""

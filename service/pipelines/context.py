@@ -6,7 +6,16 @@ pose buffer, the friction cache, the counters) and the few helpers they all
 use (decode-or-count, apply-or-count, wait for a pose). Each pipeline owns
 its own inputs and outputs; the map has one writer per layer (geometry
 writes the slope layers, friction the friction layers, fusion the
-traversability layers), all on one event loop.
+traversability layers).
+
+Kernels run in worker threads, not on the event loop (``apply``,
+``in_map``): the numba kernels release the GIL, so the loop keeps answering
+queries, publishing and looking up poses while a scan is fitted. Every call
+that reads or writes the map's arrays holds ``map_lock``: the map's
+structure (its resident window, which slides and grows) changes inside those
+calls, so they never overlap; pure kernels that only read a snapshot (the
+friction projection) run outside it. The consistency rules are in
+docs/DESIGN.md.
 """
 
 from __future__ import annotations
@@ -15,10 +24,12 @@ import asyncio
 import contextlib
 import logging
 import math
+import threading
 import time
 from collections import Counter
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -32,15 +43,17 @@ from service.config import ServiceConfig
 from service.friction_cache import FrictionCache
 from service.keys import Keys
 from service.lograte import RateLimitedLog
+from service.loop_lag import LoopLagMonitor
 from service.poses import PoseBuffer
 from workers.friction import FrictionParams
 from workers.geometry import SlopeParams
 from workers.grid import Window
 from workers.terrain_map import MapParams, TerrainMap
+from workers.tile_store import TileStore
 from workers.traversability import TravParams
 from workers.vertical import VerticalParams
 
-__all__ = ["Runtime", "map_params_from_config"]
+__all__ = ["Runtime", "map_params_from_config", "tile_store_from_config"]
 
 log = logging.getLogger(__name__)
 
@@ -59,6 +72,7 @@ def map_params_from_config(cfg: ServiceConfig) -> MapParams:
         resolution=cfg.grid.resolution,
         tile_cells=cfg.grid.tile_cells,
         max_extent_m=cfg.grid.max_extent_m,
+        max_resident_mb=cfg.grid.max_resident_mb,
         frame=cfg.grid.frame,
         slope=SlopeParams(
             alpha_max_rad=g.alpha_max_rad,
@@ -88,6 +102,21 @@ def map_params_from_config(cfg: ServiceConfig) -> MapParams:
     )
 
 
+def tile_store_from_config(cfg: ServiceConfig) -> TileStore | None:
+    """Where far tiles go: ``[grid] tile_store`` (a folder), else None (memory).
+
+    Raises ``TileStoreError`` for a folder that holds another grid's tiles.
+    """
+    if not cfg.grid.tile_store:
+        return None
+    from service.store.tiles import DiskTileStore
+
+    g = cfg.grid
+    return DiskTileStore(
+        Path(g.tile_store), resolution=g.resolution, tile_cells=g.tile_cells, frame=g.frame
+    )
+
+
 @dataclass
 class Runtime:
     """The shared state of one running service (one robot, one map).
@@ -113,6 +142,10 @@ class Runtime:
     pose_arrived: asyncio.Event = field(default_factory=asyncio.Event)
     #: ``time.monotonic()`` of the last dynamic transform (None: none yet), for health.
     last_pose_mono: float | None = None
+    #: Held by every call that touches the map's arrays (in worker threads).
+    map_lock: threading.Lock = field(default_factory=threading.Lock)
+    #: Event-loop lag (p50/p99/max), for health.
+    lag: LoopLagMonitor = field(default_factory=LoopLagMonitor)
     #: Warnings about bad input: one line per key and reason per period, counted.
     warn: RateLimitedLog = field(init=False)
     limits: MessageLimits = field(init=False)
@@ -147,6 +180,32 @@ class Runtime:
         except Exception:
             self.stats["errors"] += 1
             log.exception("%s failed", what)
+        return None
+
+    def _locked(self, fn: Callable[[], Any]) -> Any:
+        with self.map_lock:
+            return fn()
+
+    async def in_map(self, fn: Callable[[], Any]) -> Any:
+        """``fn()`` in a worker thread, holding the map lock: the event loop runs on."""
+        return await asyncio.to_thread(self._locked, fn)
+
+    async def apply(self, what: str, update: Callable[[], Window]) -> Window | None:
+        """``counted`` for a map update run in a worker thread (``in_map``); the
+        counting stays on the loop."""
+        return await self.guard(what, self.in_map(update))
+
+    async def guard(self, what: str, update: Awaitable[Window]) -> Window | None:
+        """``counted`` for an awaitable map update."""
+        try:
+            window: Window = await update
+        except ValueError as exc:
+            self.skip(what.split(" ", 1)[0], what, exc)
+        except Exception:
+            self.stats["errors"] += 1
+            log.exception("%s failed", what)
+        else:
+            return window
         return None
 
     async def wait_pose(self, child: str, stamp_ns: int) -> npt.NDArray[np.float64] | None:

@@ -10,14 +10,18 @@ from __future__ import annotations
 
 import asyncio
 import logging
+from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
 from schemas.errors import SchemaError
 from service.pipelines.camera import CameraFrame, CameraPairing
 from service.pipelines.context import Runtime
 from service.pipelines.publish import MapPublisher
 from service.pipelines.vlm import VlmScheduler
+from workers.friction import project_masks
+from workers.grid import Window
 from workers.perception.errors import PerceptionError
 from workers.perception.protocols import SegmentationOutput, Segmenter
 from workers.perception.validate import check_segmentation
@@ -74,17 +78,10 @@ class FrictionPipeline:
             return False
         ids = np.array([prompts[k][0] for k in keep], dtype=np.int64)
         mu = np.array([rt.cache.mu_of(int(i)) for i in ids], dtype=np.float64)
-        fused = rt.counted(
+        fused = await rt.guard(
             f"camera frame {frame.stamp_ns}",
-            lambda: rt.map.integrate_friction(
-                masks=out.masks[keep],
-                confidences=np.asarray(out.confidences, dtype=np.float32)[keep],
-                material_ids=ids,
-                mu=mu,
-                depth=frame.depth,
-                intrinsics=frame.intrinsics,
-                T_w_c=frame.T_w_c,
-                stamp_s=frame.stamp_ns * 1e-9,
+            self._project_and_fuse(
+                frame, masks=out.masks[keep], confidences=out.confidences, keep=keep, ids=ids, mu=mu
             ),
         )
         if fused is None:
@@ -93,6 +90,32 @@ class FrictionPipeline:
         self.publisher.friction_changed()
         rt.fusion_wake.set()
         return True
+
+    async def _project_and_fuse(
+        self,
+        frame: CameraFrame,
+        *,
+        masks: npt.NDArray[np.bool_],
+        confidences: Any,
+        keep: list[int],
+        ids: npt.NDArray[np.int64],
+        mu: npt.NDArray[np.float64],
+    ) -> Window:
+        """Eqs. 4-10 in worker threads: the projection, pure and the costly part,
+        runs outside the map lock (so it overlaps the geometry kernels on another
+        core); covering the camera's reach and fusing hold it."""
+        rt = self.rt
+        spec, surface = await rt.in_map(lambda: rt.map.begin_friction(frame.T_w_c))
+        obs = await asyncio.to_thread(
+            project_masks, masks, np.asarray(confidences, dtype=np.float32)[keep], frame.depth,
+            frame.intrinsics, frame.T_w_c, spec, rt.map.params.friction, surface_z=surface,
+        )  # fmt: skip
+        window: Window = await rt.in_map(
+            lambda: rt.map.end_friction(
+                spec, obs, mu=mu, material_ids=ids, stamp_s=frame.stamp_ns * 1e-9
+            )
+        )
+        return window
 
     async def run(self) -> None:
         """Improved mode: every frame, the cached prompts; the VLM only when due."""

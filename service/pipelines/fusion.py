@@ -27,18 +27,27 @@ class FusionPipeline:
         self.rt = rt
         self.publisher = publisher
 
-    def update(self) -> Window | None:
-        """Fuse and publish what changed since the last call; the window, or None."""
+    def _update_locked(self) -> Window | None:
+        """In a worker thread, holding the map lock: fuse, then encode and publish
+        (the grid is read while no other pipeline can move or write the map)."""
         rt = self.rt
         window = rt.map.take_dirty()
         if window.empty:
             return None
+        changed = rt.map.update_traversability(window)
+        self.publisher.traversability(changed)
+        return changed
+
+    async def update(self) -> Window | None:
+        """Fuse and publish what changed since the last call; the window, or None."""
+        rt = self.rt
         try:
-            changed = rt.map.update_traversability(window)
-            self.publisher.traversability(changed)
+            changed: Window | None = await rt.in_map(self._update_locked)
         except Exception:
             rt.stats["errors"] += 1
-            log.exception("fusion of window %s failed", window)
+            log.exception("fusion failed")
+            return None
+        if changed is None:
             return None
         rt.stats["trav_updates"] += 1
         return changed
@@ -55,4 +64,4 @@ class FusionPipeline:
                 await asyncio.sleep(wait)
                 wake.clear()
             last = time.monotonic()
-            self.update()
+            await self.update()

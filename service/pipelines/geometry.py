@@ -47,7 +47,7 @@ class GeometryPipeline:
             # Organised clouds mark "no return" with NaN: drop and count them.
             rt.stats["nonfinite_points"] += int((~finite).sum())
             xyz = xyz[finite]
-        window = rt.counted(
+        window = await rt.apply(
             f"scan {msg.stamp_ns}",
             functools.partial(
                 rt.map.integrate_scan,
@@ -82,4 +82,4 @@ class GeometryPipeline:
             # Let the fusion pipeline publish traversability first; slope is not
             # on the latency path.
             await asyncio.sleep(0)
-            self.publisher.slope(window)
+            await self.rt.in_map(functools.partial(self.publisher.slope, window))

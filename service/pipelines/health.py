@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import asyncio
 import logging
-import math
 import time
 from collections import deque
 from typing import Any
@@ -55,15 +54,16 @@ class HealthReporter:
         self._history: deque[tuple[float, dict[str, int]]] = deque()
         self._last_reasons: tuple[str, ...] = ()
 
-    def at_extent_cap(self) -> bool:
-        """True when the map cannot grow any more along one axis (grid.max_extent_m)."""
-        spec = self.rt.map.spec
-        if spec is None:
-            return False
-        p = self.rt.map.params
-        tile_m = p.tile_cells * p.resolution
-        max_tiles = max(1, math.floor(p.max_extent_m / tile_m + 1e-9))
-        return max(spec.height, spec.width) // p.tile_cells >= max_tiles
+    def tile_gauges(self) -> dict[str, float]:
+        """The map's tile memory: resident and stored tiles, and their MB."""
+        st = self.rt.map.tile_stats()
+        return {
+            "map_resident_tiles": float(st.resident_tiles),
+            "map_resident_mb": st.resident_bytes / 2**20,
+            "map_stored_tiles": float(st.stored_tiles),
+            "map_stored_mb": st.stored_bytes / 2**20,
+            "map_tile_load_errors": float(st.load_errors),
+        }
 
     def reasons(self, counters: dict[str, int], now: float) -> list[str]:
         """Why the service is degraded now (empty: ok). ``now``: ``time.monotonic()``, s."""
@@ -88,8 +88,6 @@ class HealthReporter:
         drops = tuple(f"bus_{key}:dropped" for key in (k.lidar, k.tf, k.tf_static))
         if rose(drops):
             out.append("dropping")
-        if self.at_extent_cap():
-            out.append("map_at_extent_cap")
         return out
 
     def message(self) -> Health:
@@ -112,6 +110,8 @@ class HealthReporter:
                 "unexplained": self.vlm.unexplained,
                 "materials": float(len(rt.cache)),
                 **self.publisher.latency_gauges(),
+                **rt.lag.gauges(),
+                **self.tile_gauges(),
                 **{f"degraded_{r}": 1.0 for r in reasons},
             },
         )
@@ -134,7 +134,9 @@ class Explainer:
         rt.stats["explain_queries"] += 1
         try:
             q = decode(query.payload, CellQuery)
-            ex = rt.map.explain(q.x, q.y, rt.clock(), rt.cache.names())
+            names = rt.cache.names()
+            now = rt.clock()
+            ex = await rt.in_map(lambda: rt.map.explain(q.x, q.y, now, names))
         except (SchemaError, ValueError) as exc:
             msg = f"cannot explain: {exc}"
             raise ValueError(msg) from None

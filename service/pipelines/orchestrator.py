@@ -24,6 +24,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import sys
 import time
 from collections import Counter
 from collections.abc import Awaitable, Callable
@@ -37,7 +38,7 @@ from service.config import ServiceConfig
 from service.friction_cache import FrictionCache, cache_from_config
 from service.keys import Keys
 from service.pipelines.camera import CameraPairing
-from service.pipelines.context import Runtime, map_params_from_config
+from service.pipelines.context import Runtime, map_params_from_config, tile_store_from_config
 from service.pipelines.friction import FrictionPipeline
 from service.pipelines.fusion import FusionPipeline
 from service.pipelines.geometry import GeometryPipeline
@@ -93,7 +94,7 @@ class Orchestrator:
             cfg=cfg,
             bus=bus,
             keys=keys,
-            map=TerrainMap(map_params_from_config(cfg)),
+            map=TerrainMap(map_params_from_config(cfg), store=tile_store_from_config(cfg)),
             poses=PoseBuffer(
                 horizon_s=cfg.service.pose_buffer_s,
                 tolerance_s=cfg.service.pose_tolerance_s,
@@ -183,6 +184,11 @@ class Orchestrator:
                 spawn(friction.run(), f"friction-{n}")
             spawn(vlm.run(camera), "vlm-scheduler")
         self._stop = stop
+        # Kernels run in worker threads; their Python glue holds the GIL for up to
+        # the switch interval at a time (5 ms by default), which the loop feels.
+        switch = sys.getswitchinterval()
+        sys.setswitchinterval(min(switch, 0.001))
+        rt.lag.start()
         try:
             await stop.wait()
         finally:
@@ -190,6 +196,8 @@ class Orchestrator:
             for t in tasks:
                 t.cancel()
             await asyncio.gather(*tasks, return_exceptions=True)
+            await rt.lag.stop()
+            sys.setswitchinterval(switch)
             await persistence.save()  # the last state, on an orderly stop
             if self.cfg.cache.path and len(rt.cache):
                 with contextlib.suppress(OSError):

@@ -15,6 +15,7 @@ from __future__ import annotations
 import asyncio
 import logging
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -85,11 +86,14 @@ class MapPersistence:
     async def save(self) -> bool:
         """Snapshot now if the map changed since the last one; True when written."""
         rt = self.rt
-        spec = rt.map.spec
-        if self.path is None or spec is None or self._version() == self._saved_at:
+        if self.path is None or rt.map.spec is None or self._version() == self._saved_at:
             return False
         version = self._version()
-        layers = {k: v.copy() for k, v in rt.map.layers.items()}  # on the loop: consistent
+
+        def copy() -> tuple[Any, dict[str, Any]]:  # under the map lock: consistent
+            return rt.map.spec, {k: v.copy() for k, v in rt.map.layers.items()}
+
+        spec, layers = await rt.in_map(copy)
         cache = rt.cache.to_dict() if len(rt.cache) else None
         try:
             n = await asyncio.to_thread(

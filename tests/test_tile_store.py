@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from schemas.grid import GridSpec
 from service.store.tiles import DiskTileStore
 from workers.grid import TiledGrid
 from workers.tile_store import MemoryTileStore, TileStore, TileStoreError
@@ -147,3 +148,41 @@ def test_resident_memory_bound_in_mb_sets_the_window() -> None:
     assert g.resident_bytes <= 0.01 * 2**20
     with pytest.raises(ValueError, match="max_resident_mb"):
         TiledGrid(resolution=0.25, max_resident_mb=0.0)
+
+
+def test_a_friction_observation_is_rebased_when_the_map_moves_during_projection() -> None:
+    """begin_friction / project_masks / end_friction: the projection runs outside the
+    map lock; if the window grew or slid meanwhile the observation moves with it."""
+    from workers.friction import FrictionObservation
+    from workers.grid import Window
+    from workers.terrain_map import MapParams, TerrainMap
+
+    def obs_at(spec: GridSpec, xy: list[list[float]]) -> FrictionObservation:
+        i, j = spec.world_to_cell(np.array(xy))
+        n = len(xy)
+        return FrictionObservation(
+            cell_i=np.asarray(i, np.int64), cell_j=np.asarray(j, np.int64),
+            material=np.zeros(n, np.int64), confidence=np.ones(n, np.float32),
+            pixels=np.full(n, 50, np.int32),
+            window=Window(int(i.min()), int(i.max()) + 1, int(j.min()), int(j.max()) + 1),
+            n_masks=1,
+        )  # fmt: skip
+
+    m = TerrainMap(MapParams(resolution=1.0, tile_cells=16, max_extent_m=48.0))
+    kw = {"mu": np.array([0.6]), "material_ids": np.array([3], np.int64), "stamp_s": 1.0}
+    spec, _ = m.begin_friction(np.eye(4))  # the camera at the origin: 10 m reach
+    cells = [[0.5, 0.5], [-12.5, 0.5]]
+    obs = obs_at(spec, cells)
+    m.grid.ensure((-30.0, 0.0), (-25.0, 1.0))  # another pipeline grew the map west
+    assert m.spec is not None
+    assert m.spec.origin_x == spec.origin_x - 16.0
+    w = m.end_friction(spec, obs, **kw)  # type: ignore[arg-type]
+    i, j = m.spec.world_to_cell(np.array(cells))
+    np.testing.assert_array_equal(m.layers["material"][i, j], [3, 3])  # the same world cells
+    assert np.isfinite(m.layers["fric_o"]).sum() == 2
+    assert w == Window(int(i.min()), int(i.max()) + 1, int(j.min()), int(j.max()) + 1)
+    # A slide that takes the cells away: nothing to fuse, nothing written.
+    spec2, _ = m.begin_friction(np.eye(4))
+    obs2 = obs_at(spec2, cells)
+    m.grid.ensure((40.0, 0.0), (41.0, 1.0))
+    assert m.end_friction(spec2, obs2, **kw).empty  # type: ignore[arg-type]

@@ -240,6 +240,10 @@ async def test_signals_stop_the_service_within_two_seconds(sig: signal.Signals) 
             sub = bus.subscribe(Keys().health("travmap"))
             health = decode((await asyncio.wait_for(sub.get(), 20.0)).payload, Health)
             assert health.status == "ok"
+            # Kernels run off the event loop; its lag and the map's tiles are in health.
+            for gauge in ("loop_lag_p99_ms", "map_resident_tiles", "map_stored_tiles"):
+                assert gauge in health.gauges, sorted(health.gauges)
+            assert health.gauges["loop_lag_p99_ms"] >= 0.0
         t0 = time.monotonic()
         proc.send_signal(sig)
         rc = await asyncio.to_thread(proc.wait, 5.0)

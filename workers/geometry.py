@@ -605,7 +605,7 @@ _NEWTON_MAX_STEPS = 60
 """Cap for the few cells (clustered eigenvalues) that need more."""
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, fastmath={"contract", "arcp"})
 def _regress(s, min_l2):  # type: ignore[no-untyped-def]  # numba kernel
     """Least-squares plane z = mz + gx (x - mx) + gy (y - my) of fused sums
     s = (n, sx, sy, sz, sxx, sxy, sxz, syy, syz, ...).
@@ -626,18 +626,22 @@ def _regress(s, min_l2):  # type: ignore[no-untyped-def]  # numba kernel
     cyy = syy * inv - my * my
     cyz = syz * inv - my * mz
     det = cxx * cyy - cxy * cxy
-    half = 0.5 * (cxx + cyy)
-    l_small = half - math.sqrt(max(half * half - det, 0.0))
-    if not (l_small >= min_l2 and det > 0.0):
+    # The smaller eigenvalue is >= min_l2 exactly when C - min_l2 I is positive
+    # semi-definite (trace and determinant >= 0): no square root on this path.
+    a = cxx - min_l2
+    b = cyy - min_l2
+    if not (a + b >= 0.0 and a * b - cxy * cxy >= 0.0 and det > 0.0):
         return False, 0.0, 0.0, 0.0, 0.0, 0.0
-    gx = (cyy * cxz - cxy * cyz) / det
-    gy = (cxx * cyz - cxy * cxz) / det
+    inv_det = 1.0 / det
+    gx = (cyy * cxz - cxy * cyz) * inv_det
+    gy = (cxx * cyz - cxy * cxz) * inv_det
     return True, mx, my, mz, gx, gy
 
 
 _ALL = 0
 _NEAR = 1
 _PLANE = 2
+_EXTRA = 3
 
 
 @njit(cache=True, nogil=True, fastmath={"contract", "arcp"})
@@ -648,11 +652,14 @@ def _sum_neighbours(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba ke
 
     mode _ALL: every neighbour (the paper's fusion); _NEAR: mean height within
     tol of mzc; _PLANE: mean height within tol of the plane (mx, my, mz, gx,
-    gy) at the neighbour's centroid, the centre cell always in.
+    gy) at the neighbour's centroid, the centre cell always in; _EXTRA: the
+    neighbours _NEAR leaves out that _PLANE takes. The last value returned is
+    how many neighbours with points were left out.
     """
     H = zmax.shape[0]
     W = zmax.shape[1]
     wsum = Sx = Sy = Sz = Sxx = Sxy = Sxz = Syy = Syz = Szz = 0.0
+    out = 0
     # Column by column: neighbours' moments (x, y about their own centres) are
     # shifted in y into the column's sums, then each column once in x
     # (x' = x + ox, y' = y + oy): a third of the flops of shifting every
@@ -670,13 +677,18 @@ def _sum_neighbours(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba ke
             sx = moments[ii, jj, 1]
             sy = moments[ii, jj, 2]
             oy = di * res
-            if mode == _NEAR:
-                if not abs(sz - n * mzc) <= tol * n:
+            if mode >= _NEAR and mode != _PLANE:  # _NEAR or _EXTRA (numba: no tuple `in`)
+                near = abs(sz - n * mzc) <= tol * n
+                if mode == _NEAR and not near:
+                    out += 1 if n > 0.0 else 0
                     continue  # step-aware fusion: a wall or kerb is not this plane
-            elif mode == _PLANE and (di != 0 or dj != 0):
+                if mode == _EXTRA and near:
+                    continue  # already in
+            if mode >= _PLANE and (di != 0 or dj != 0):  # _PLANE or _EXTRA
                 # n * (mean z - plane at the centroid), without a division
                 dz = sz - n * mz - gx * (sx + n * ox - n * mx) - gy * (sy + n * oy - n * my)
                 if not abs(dz) <= tol * n:
+                    out += 1 if n > 0.0 else 0
                     continue  # step-aware fusion: a wall or kerb is not this plane
             cn += n
             cx += sx
@@ -698,7 +710,7 @@ def _sum_neighbours(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba ke
         Syy += cyy
         Syz += cyz
         Szz += czz
-    return wsum, Sx, Sy, Sz, Sxx, Sxy, Sxz, Syy, Syz, Szz
+    return wsum, Sx, Sy, Sz, Sxx, Sxy, Sxz, Syy, Syz, Szz, out
 
 
 @njit(cache=True, nogil=True, fastmath={"contract", "arcp"})
@@ -746,21 +758,27 @@ def _fuse_window(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kerne
                         moments, zmax, i, j, r, res, _PLANE, mzc, tol, mx, my, mz, gx, gy
                     )
                 else:
-                    near = _sum_neighbours(
+                    # No plane of its own (a ring's line of points, or too few):
+                    # the neighbours near its mean height, and those the plane of
+                    # these (else of all) takes beside them.
+                    s = _sum_neighbours(
                         moments, zmax, i, j, r, res, _NEAR, mzc, tol, 0.0, 0.0, 0.0, 0.0, 0.0
                     )
-                    ok, mx, my, mz, gx, gy = _regress(near, min_l2)
-                    if not ok:
-                        every = _sum_neighbours(
-                            moments, zmax, i, j, r, res, _ALL, mzc, tol, 0.0, 0.0, 0.0, 0.0, 0.0
-                        )
-                        ok, mx, my, mz, gx, gy = _regress(every, min_l2)
-                    if ok:
-                        s = _sum_neighbours(
-                            moments, zmax, i, j, r, res, _PLANE, mzc, tol, mx, my, mz, gx, gy
-                        )
-                    else:
-                        s = near
+                    if s[10] > 0:
+                        ok, mx, my, mz, gx, gy = _regress(s, min_l2)
+                        if not ok:
+                            every = _sum_neighbours(
+                                moments, zmax, i, j, r, res, _ALL, mzc, tol, 0.0, 0.0, 0.0, 0.0, 0.0
+                            )
+                            ok, mx, my, mz, gx, gy = _regress(every, min_l2)
+                        if ok:
+                            e = _sum_neighbours(
+                                moments, zmax, i, j, r, res, _EXTRA, mzc, tol, mx, my, mz, gx, gy
+                            )
+                            s = (
+                                s[0] + e[0], s[1] + e[1], s[2] + e[2], s[3] + e[3], s[4] + e[4],
+                                s[5] + e[5], s[6] + e[6], s[7] + e[7], s[8] + e[8], s[9] + e[9], 0,
+                            )  # fmt: skip
             wsum = s[0]
             if wsum < min_points:
                 continue
@@ -1067,20 +1085,23 @@ def fit_slope_reference(
             if math.isinf(tol):
                 fused = np.sum(nbrs, axis=0)  # the paper's plain fusion
             else:
-                # Step-aware fusion: a seed plane (the centre's own points; else the
-                # neighbours near its mean height; else all) and the neighbours on it.
-                own = nbrs[centre]
-                near = [m for m in nbrs if abs(m[3] - m[0] * mean_z_centre) <= tol * m[0]]
-                plane = _regress_reference(own, min_l2)
-                if plane is None:
-                    plane = _regress_reference(np.sum(near, axis=0), min_l2)
-                if plane is None:
-                    plane = _regress_reference(np.sum(nbrs, axis=0), min_l2)
-                fused = (
-                    np.sum(near, axis=0)
-                    if plane is None
-                    else _gate_reference(nbrs, centre, plane, tol)
-                )
+                # Step-aware fusion: the neighbours on the plane of the centre's own
+                # points.
+                plane = _regress_reference(nbrs[centre], min_l2)
+                if plane is not None:
+                    fused = _gate_reference(nbrs, centre, plane, tol)
+                else:
+                    # No plane of its own: the neighbours near its mean height, and
+                    # those the plane of these (else of all) takes beside them.
+                    is_near = [abs(m[3] - m[0] * mean_z_centre) <= tol * m[0] for m in nbrs]
+                    fused = np.sum([m for m, k in zip(nbrs, is_near, strict=True) if k], axis=0)
+                    if not all(is_near):
+                        plane = _regress_reference(fused, min_l2)
+                        if plane is None:
+                            plane = _regress_reference(np.sum(nbrs, axis=0), min_l2)
+                        if plane is not None:
+                            rest = [m for m, k in zip(nbrs, is_near, strict=True) if not k]
+                            fused = fused + _gate_reference(rest, -1, plane, tol)
             n = fused[0]
             if n < params.min_points:
                 continue

@@ -30,8 +30,9 @@ flat cells beside it and smears a large slope onto them. The test is on the
 cell because a neighbour's centroid lies about a cell beyond the centre's, so
 a surface that bends by ``fusion_bend_rad`` there is still one surface (a
 0.25 m grid keeps 0.2 m; a 5 m survey grid allows 1.8 m). A centre with too
-few points of its own for a plane (fewer than 3, or on a line) takes its seed
-plane from the neighbours near its mean height, else from all of them.
+few points of its own for a plane (fewer than 3, or a scan ring's line) takes
+the neighbours whose mean height is within ``tol`` of its own, plus those of
+the rest that lie on the plane of these (else of all neighbours).
 
 Each fast kernel (numba, compiled on first call and cached on disk) has a
 slow, obviously correct numpy reference beside it (``*_reference``); the tests

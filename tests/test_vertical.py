@@ -103,6 +103,35 @@ def test_memory_grows_and_resets_at_its_cap() -> None:
     assert (block >= 0).sum() == small.remembered
 
 
+def test_compact_keeps_only_the_blocks_the_map_still_points_to() -> None:
+    """After the map's window slid (issue 11), memory of cells that left is freed:
+    the kept blocks are renumbered and the same scan is marked the same way."""
+    rng = np.random.default_rng(6)
+    pts, wall = _wall_scene(rng)
+    f = VerticalFilter()
+    zmin, zmax, block = _empty()
+    before = f.mark(pts, SPEC, zmin, zmax, block)
+    n = f.remembered
+    assert n > 10
+    lo = f._lo[: f.remembered].copy()
+    gone = block.copy()
+    half = block.shape[1] // 2
+    block[:, :half] = -1  # these cells left for the tile store
+    kept = gone[:, half:][gone[:, half:] >= 0]
+    f.compact(block)
+    assert f.remembered == kept.size < n
+    assert sorted(block[block >= 0].tolist()) == list(range(kept.size))  # renumbered 0..k-1
+    # Each kept cell's memory moved with it.
+    np.testing.assert_array_equal(f._lo[block[:, half:][block[:, half:] >= 0]], lo[kept])
+    assert f._lo.shape[0] <= max(1024, 4 * kept.size)  # the pool shrank to fit
+    assert f.nbytes == f._lo.nbytes + f._hi.nbytes + f._cnt.nbytes
+    again = f.mark(pts, SPEC, zmin, zmax, block)
+    assert again[wall].mean() > 0.9
+    assert before.shape == again.shape
+    with pytest.raises(ValueError, match="int32 layer"):
+        f.compact(block.astype(np.int64))
+
+
 def test_bad_input() -> None:
     f = VerticalFilter()
     with pytest.raises(ValueError, match=r"\(N, 3\+\)"):

@@ -123,7 +123,11 @@ class TerrainMap:
         return self.grid.layers
 
     def _ensure(self, xy_min: tuple[float, float], xy_max: tuple[float, float]) -> None:
+        evicted = self.grid.evictions
         di, dj = self.grid.ensure(xy_min, xy_max)
+        if self.grid.evictions != evicted and self._vertical is not None:
+            # Cells that left for the store drop their vertical-filter memory.
+            self._vertical.compact(self.grid.layers["vblock"])
         if (di, dj) != (0, 0) and not self._dirty.empty:
             # After a slide part of the dirty window may have left for the store.
             d = self._dirty.shifted(di, dj)

@@ -224,6 +224,38 @@ class VerticalFilter:
         """Stepped cells in memory."""
         return self._used
 
+    @property
+    def nbytes(self) -> int:
+        """Bytes the sub-cell memory takes."""
+        return self._lo.nbytes + self._hi.nbytes + self._cnt.nbytes
+
+    def compact(self, block: npt.NDArray[np.int32]) -> None:
+        """Keep only the blocks ``block`` (the map's layer) still points to.
+
+        After the map's window slid, cells that left it no longer need their
+        sub-cell memory: the kept blocks are renumbered 0..k-1 (``block`` is
+        rewritten in place) and the pool shrinks to fit, so the memory follows
+        the resident window rather than the whole drive.
+        """
+        if block.dtype != np.int32:
+            msg = f"block must be the map's int32 layer, got {block.dtype}"
+            raise ValueError(msg)
+        ref = block >= 0
+        keep = np.unique(block[ref])
+        remap = np.full(max(self._used, 1), -1, np.int32)
+        remap[keep] = np.arange(keep.size, dtype=np.int32)
+        block[ref] = remap[block[ref]]
+        size = 1024
+        while size < 2 * keep.size:
+            size *= 2
+        size = min(max(size, keep.size), max(self.params.max_memory, keep.size))
+        for name in ("_lo", "_hi", "_cnt"):
+            old = getattr(self, name)
+            new = np.zeros((size, old.shape[1]), old.dtype)
+            new[: keep.size] = old[keep]
+            setattr(self, name, new)
+        self._used = int(keep.size)
+
     def mark(
         self,
         points_w: npt.ArrayLike,

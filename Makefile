@@ -39,7 +39,7 @@ bench: $(STAMP)
 	-@command -v apt-get >/dev/null && ! dpkg -s libusb-1.0-0 >/dev/null 2>&1 && apt-get install -y -q libusb-1.0-0 >/dev/null
 	$(PY) -m pip install -q --disable-pip-version-check -e '.[bench]' || echo "open3d-cpu unavailable: the peer column will be empty"
 	@# gdaldem (Debian gdal-bin) is the peer of `bench dem`; best effort, the column says why if absent.
-	-@command -v apt-get >/dev/null && ! command -v gdaldem >/dev/null && apt-get install -y -q gdal-bin >/dev/null
+	-@command -v apt-get >/dev/null && ! command -v gdaldem >/dev/null && (apt-get install -y -q gdal-bin >/dev/null 2>&1 || (apt-get update -q >/dev/null && apt-get install -y -q gdal-bin >/dev/null)) || true
 	$(VENV)/bin/travmap bench geometry
 	$(VENV)/bin/travmap bench projection
 	$(VENV)/bin/travmap bench fusion

@@ -76,7 +76,13 @@ class GeometrySection(_Section):
     min_points: int = Field(6, ge=3, description="points needed for a plane in the neighbourhood")
     max_weight: float = Field(500.0, gt=0, description="cap on a cell's point count (decay)")
     fusion_max_dz: float = Field(
-        0.2, gt=0, description="neighbours this far off in height, m, are not fused"
+        0.2, gt=0, description="neighbours this far off the centre's plane, m, are not fused"
+    )
+    fusion_bend_rad: float = Field(
+        math.radians(20.0),
+        ge=0,
+        lt=math.pi / 2,
+        description="bend between cells still one surface; tolerance max(dz, res tan(bend))",
     )
     max_range_m: float = Field(
         20.0, gt=0, description="points farther from the LiDAR are dropped, m (sparse beyond)"

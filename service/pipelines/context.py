@@ -80,6 +80,7 @@ def map_params_from_config(cfg: ServiceConfig) -> MapParams:
             min_points=g.min_points,
             max_weight=g.max_weight,
             fusion_max_dz=math.inf if paper else g.fusion_max_dz,
+            fusion_bend_rad=g.fusion_bend_rad,
             min_spread_cells=g.min_spread_cells,
         ),
         vertical=None if paper or not g.vertical_filter else VerticalParams(),

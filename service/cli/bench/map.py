@@ -14,8 +14,9 @@ Two runs, each in its own process so that their memory does not mix:
 * **lifted**: no bound (the window grows over the whole drive), to show
   where memory would go.
 
-Every ``--every-m`` metres it prints, per run: the process's RSS (MB), the
-map's resident layers (MB), tiles in the store, the median time per scan
+Every ``--every-m`` metres it prints, per run: the process's RSS (MB; also
+after ``malloc_trim``, without the C allocator's free pages), the map's
+resident layers (MB), tiles in the store, the median time per scan
 (ms, generation of the synthetic scan not included), the bytes of the
 rolling window and of the changed window (what a publication of one update
 carries), and, for comparison, the bytes of the whole resident map (what a
@@ -90,6 +91,27 @@ def _rss_mb() -> float:
     return pages * os.sysconf("SC_PAGE_SIZE") / 2**20
 
 
+def _trimmed_rss_mb() -> float | None:
+    """RSS after the C allocator returns its free pages to the OS (glibc
+    ``malloc_trim``): the memory in use, without the allocator's slack. None
+    where there is no glibc."""
+    import ctypes
+    import ctypes.util
+    import gc
+
+    name = ctypes.util.find_library("c")
+    if name is None:
+        return None
+    try:
+        libc = ctypes.CDLL(name)
+        trim = libc.malloc_trim
+    except (OSError, AttributeError):
+        return None
+    gc.collect()
+    trim(0)
+    return _rss_mb()
+
+
 def _drive(args: argparse.Namespace, bounded: bool, store_dir: str | None) -> dict[str, Any]:
     """One run (in a child process): the per-checkpoint rows and the end checks."""
     import numpy as np
@@ -138,10 +160,13 @@ def _drive(args: argparse.Namespace, bounded: bool, store_dir: str | None) -> di
         if sc.distance_m + 1e-6 >= next_mark or sc.distance_m + dp.step_m > args.distance_m:
             st = m.tile_stats()
             full = sum(m.layers[n].nbytes for n in PUBLISHED)
+            rss = _rss_mb()
+            trimmed = _trimmed_rss_mb()
             rows.append(
                 {
                     "distance_m": round(sc.distance_m, 1),
-                    "rss_mb": round(_rss_mb(), 1),
+                    "rss_mb": round(rss, 1),
+                    "rss_trimmed_mb": None if trimmed is None else round(trimmed, 1),
                     "resident_mb": round(st.resident_bytes / 2**20, 1),
                     "resident_tiles": st.resident_tiles,
                     "stored_tiles": st.stored_tiles,
@@ -232,6 +257,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "bounded": bounded,
         "lifted": lifted,
         "bounded_rss_growth_first_to_last": growth(b, "rss_mb"),
+        "bounded_rss_trimmed_growth_first_to_last": (
+            growth(b, "rss_trimmed_mb") if b and b[0]["rss_trimmed_mb"] is not None else None
+        ),
         "bounded_scan_ms_growth_first_to_last": growth(b, "scan_ms_median"),
         "lifted_rss_growth_first_to_last": None
         if lifted is None
@@ -249,6 +277,7 @@ def format_table(r: dict[str, Any]) -> str:
             (
                 f"{rb['distance_m']:.0f}",
                 f"{rb['rss_mb']:.0f}",
+                "n/a" if rb["rss_trimmed_mb"] is None else f"{rb['rss_trimmed_mb']:.0f}",
                 f"{rb['resident_mb']:.0f}",
                 str(rb["stored_tiles"]),
                 f"{rb['scan_ms_median']:.1f}",
@@ -268,12 +297,14 @@ def format_table(r: dict[str, Any]) -> str:
     body = table(
         rows,
         header=(
-            "m", "RSS MB", "resident MB", "stored tiles", "ms/scan", "window KB", "changed KB",
+            "m", "RSS MB", "trimmed", "resident MB", "stored tiles", "ms/scan", "window KB",
+            "changed KB",
             "lifted RSS MB", "lifted resident MB", "lifted ms/scan", "whole-map KB",
         ),
     )  # fmt: skip
     foot = (
-        f"bounded: RSS x{r['bounded_rss_growth_first_to_last']} and ms/scan "
+        f"bounded: RSS x{r['bounded_rss_growth_first_to_last']} "
+        f"(trimmed x{r['bounded_rss_trimmed_growth_first_to_last']}) and ms/scan "
         f"x{r['bounded_scan_ms_growth_first_to_last']} from the first row to the last; "
         f"far end mapped {r['bounded']['far_end_known_pct']} %; "
         f"{r['bounded']['evictions']} tiles written, {r['bounded']['loads']} read back"

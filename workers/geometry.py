@@ -642,20 +642,19 @@ def _regress(s, min_l2):  # type: ignore[no-untyped-def]  # numba kernel
 _ALL = 0
 _NEAR = 1
 _PLANE = 2
-_EXTRA = 3
 
 
 @njit(cache=True, nogil=True, fastmath={"contract", "arcp"})
 def _sum_neighbours(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel, positional
-    moments, zmax, i, j, r, res, mode, mzc, tol, mx, my, mz, gx, gy
+    moments, zmax, i, j, r, res, mode, mzc, tol, mx, my, mz, gx, gy, left
 ):
     """Moments of the neighbours of (i, j) that join its fit, in its frame.
 
     mode _ALL: every neighbour (the paper's fusion); _NEAR: mean height within
     tol of mzc; _PLANE: mean height within tol of the plane (mx, my, mz, gx,
-    gy) at the neighbour's centroid, the centre cell always in; _EXTRA: the
-    neighbours _NEAR leaves out that _PLANE takes. The last value returned is
-    how many neighbours with points were left out.
+    gy) at the neighbour's centroid, the centre cell always in. The last value
+    returned is how many neighbours with points _NEAR left out; their offsets
+    ``(di + r) (2r + 1) + dj + r`` are in ``left`` (for ``_sum_listed``).
     """
     H = zmax.shape[0]
     W = zmax.shape[1]
@@ -678,18 +677,16 @@ def _sum_neighbours(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba ke
             sx = moments[ii, jj, 1]
             sy = moments[ii, jj, 2]
             oy = di * res
-            if mode >= _NEAR and mode != _PLANE:  # _NEAR or _EXTRA (numba: no tuple `in`)
-                near = abs(sz - n * mzc) <= tol * n
-                if mode == _NEAR and not near:
-                    out += 1 if n > 0.0 else 0
+            if mode == _NEAR:
+                if not abs(sz - n * mzc) <= tol * n:
+                    if n > 0.0:
+                        left[out] = (di + r) * (2 * r + 1) + dj + r
+                        out += 1
                     continue  # step-aware fusion: a wall or kerb is not this plane
-                if mode == _EXTRA and near:
-                    continue  # already in
-            if mode >= _PLANE and (di != 0 or dj != 0):  # _PLANE or _EXTRA
+            elif mode == _PLANE and (di != 0 or dj != 0):
                 # n * (mean z - plane at the centroid), without a division
                 dz = sz - n * mz - gx * (sx + n * ox - n * mx) - gy * (sy + n * oy - n * my)
                 if not abs(dz) <= tol * n:
-                    out += 1 if n > 0.0 else 0
                     continue  # step-aware fusion: a wall or kerb is not this plane
             cn += n
             cx += sx
@@ -715,6 +712,50 @@ def _sum_neighbours(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba ke
 
 
 @njit(cache=True, nogil=True, fastmath={"contract", "arcp"})
+def _sum_listed(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel, positional
+    moments, i, j, r, res, left, count, on_plane, tol, mx, my, mz, gx, gy
+):
+    """Moments, in the frame of (i, j), of the neighbours listed in ``left[:count]``
+    (by ``_sum_neighbours``); with ``on_plane`` only those on the plane."""
+    side = 2 * r + 1
+    wsum = Sx = Sy = Sz = Sxx = Sxy = Sxz = Syy = Syz = Szz = 0.0
+    for q in range(count):
+        di = left[q] // side - r
+        dj = left[q] % side - r
+        ii = i + di
+        jj = j + dj
+        n = moments[ii, jj, 0]
+        sx = moments[ii, jj, 1]
+        sy = moments[ii, jj, 2]
+        sz = moments[ii, jj, 3]
+        ox = dj * res
+        oy = di * res
+        if on_plane:
+            dz = sz - n * mz - gx * (sx + n * ox - n * mx) - gy * (sy + n * oy - n * my)
+            if not abs(dz) <= tol * n:
+                continue
+        wsum += n
+        Sx += sx + n * ox
+        Sy += sy + n * oy
+        Sz += sz
+        Sxx += moments[ii, jj, 4] + 2.0 * ox * sx + n * ox * ox
+        Sxy += moments[ii, jj, 5] + ox * sy + oy * sx + n * ox * oy
+        Sxz += moments[ii, jj, 6] + ox * sz
+        Syy += moments[ii, jj, 7] + 2.0 * oy * sy + n * oy * oy
+        Syz += moments[ii, jj, 8] + oy * sz
+        Szz += moments[ii, jj, 9]
+    return wsum, Sx, Sy, Sz, Sxx, Sxy, Sxz, Syy, Syz, Szz, 0
+
+
+@njit(cache=True, nogil=True)
+def _add(s, e):  # type: ignore[no-untyped-def]  # numba kernel
+    return (
+        s[0] + e[0], s[1] + e[1], s[2] + e[2], s[3] + e[3], s[4] + e[4],
+        s[5] + e[5], s[6] + e[6], s[7] + e[7], s[8] + e[8], s[9] + e[9], 0,
+    )  # fmt: skip
+
+
+@njit(cache=True, nogil=True, fastmath={"contract", "arcp"})
 def _fuse_window(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel, positional
     moments, zmin, zmax, i0, i1, j0, j1, res, r, min_points, tol, min_l2, cov, zrange, cells
 ):
@@ -723,6 +764,7 @@ def _fuse_window(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kerne
     W = zmin.shape[1]
     w = j1 - j0
     plain = tol == np.inf
+    left = np.empty((2 * r + 1) ** 2, dtype=np.int64)  # neighbours _NEAR left out
     k = 0
     for i in range(i0, i1):
         for j in range(j0, j1):
@@ -745,7 +787,7 @@ def _fuse_window(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kerne
                         zhi = max(zhi, top)
             if plain:
                 s = _sum_neighbours(
-                    moments, zmax, i, j, r, res, _ALL, mzc, tol, 0.0, 0.0, 0.0, 0.0, 0.0
+                    moments, zmax, i, j, r, res, _ALL, mzc, tol, 0.0, 0.0, 0.0, 0.0, 0.0, left
                 )
             else:
                 # The seed plane: the centre's own points (x, y about its centre).
@@ -756,30 +798,30 @@ def _fuse_window(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kerne
                 ok, mx, my, mz, gx, gy = _regress(own, min_l2)
                 if ok:
                     s = _sum_neighbours(
-                        moments, zmax, i, j, r, res, _PLANE, mzc, tol, mx, my, mz, gx, gy
+                        moments, zmax, i, j, r, res, _PLANE, mzc, tol, mx, my, mz, gx, gy, left
                     )
                 else:
                     # No plane of its own (a ring's line of points, or too few):
                     # the neighbours near its mean height, and those the plane of
                     # these (else of all) takes beside them.
                     s = _sum_neighbours(
-                        moments, zmax, i, j, r, res, _NEAR, mzc, tol, 0.0, 0.0, 0.0, 0.0, 0.0
+                        moments, zmax, i, j, r, res, _NEAR, mzc, tol, 0.0, 0.0, 0.0, 0.0, 0.0, left
                     )
-                    if s[10] > 0:
+                    n_left = s[10]
+                    if n_left > 0:
+                        # Only the few neighbours left out are read again.
                         ok, mx, my, mz, gx, gy = _regress(s, min_l2)
                         if not ok:
-                            every = _sum_neighbours(
-                                moments, zmax, i, j, r, res, _ALL, mzc, tol, 0.0, 0.0, 0.0, 0.0, 0.0
-                            )
-                            ok, mx, my, mz, gx, gy = _regress(every, min_l2)
-                        if ok:
-                            e = _sum_neighbours(
-                                moments, zmax, i, j, r, res, _EXTRA, mzc, tol, mx, my, mz, gx, gy
-                            )
-                            s = (
-                                s[0] + e[0], s[1] + e[1], s[2] + e[2], s[3] + e[3], s[4] + e[4],
-                                s[5] + e[5], s[6] + e[6], s[7] + e[7], s[8] + e[8], s[9] + e[9], 0,
+                            rest = _sum_listed(
+                                moments, i, j, r, res, left, n_left, False, tol, 0.0, 0.0, 0.0,
+                                0.0, 0.0,
                             )  # fmt: skip
+                            ok, mx, my, mz, gx, gy = _regress(_add(s, rest), min_l2)
+                        if ok:
+                            on = _sum_listed(
+                                moments, i, j, r, res, left, n_left, True, tol, mx, my, mz, gx, gy
+                            )
+                            s = _add(s, on)
             wsum = s[0]
             if wsum < min_points:
                 continue

@@ -385,6 +385,7 @@ def _accumulate_kernel(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba
     r20, r21, r22, t2 = R[2, 0], R[2, 1], R[2, 2], t[2]
     i0, i1, j0, j1 = H, 0, W, 0
     used = 0
+    flat = moments.reshape(-1)  # C-contiguous (checked by the caller): a view
     # Cells whose count went over the cap, capped after the pass (so the cap
     # keeps this scan's own mean and covariance); one entry per run of points.
     over = np.empty(pts.shape[0], dtype=np.int64)
@@ -415,17 +416,29 @@ def _accumulate_kernel(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba
         j = int(u)
         dx = x - (ox + (j + 0.5) * res)
         dy = y - (oy + (i + 0.5) * res)
-        n = moments[i, j, 0] + 1.0
-        moments[i, j, 0] = n
-        moments[i, j, 1] += dx
-        moments[i, j, 2] += dy
-        moments[i, j, 3] += z
-        moments[i, j, 4] += dx * dx
-        moments[i, j, 5] += dx * dy
-        moments[i, j, 6] += dx * z
-        moments[i, j, 7] += dy * dy
-        moments[i, j, 8] += dy * z
-        moments[i, j, 9] += z * z
+        # The cell's ten moments: all loaded, then all stored (the compiler
+        # cannot prove the stores leave the other loads alone otherwise).
+        b = (i * W + j) * 10
+        n = flat[b] + 1.0
+        a1 = flat[b + 1] + dx
+        a2 = flat[b + 2] + dy
+        a3 = flat[b + 3] + z
+        a4 = flat[b + 4] + dx * dx
+        a5 = flat[b + 5] + dx * dy
+        a6 = flat[b + 6] + dx * z
+        a7 = flat[b + 7] + dy * dy
+        a8 = flat[b + 8] + dy * z
+        a9 = flat[b + 9] + z * z
+        flat[b] = n
+        flat[b + 1] = a1
+        flat[b + 2] = a2
+        flat[b + 3] = a3
+        flat[b + 4] = a4
+        flat[b + 5] = a5
+        flat[b + 6] = a6
+        flat[b + 7] = a7
+        flat[b + 8] = a8
+        flat[b + 9] = a9
         zf = np.float32(z)
         zmin[i, j] = min(zmin[i, j], zf)
         zmax[i, j] = max(zmax[i, j], zf)

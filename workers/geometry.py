@@ -804,11 +804,13 @@ def _fuse_window(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kerne
                 )
             else:
                 # The seed plane: the centre's own points (x, y about its centre).
-                own = (
-                    nc, moments[i, j, 1], moments[i, j, 2], moments[i, j, 3], moments[i, j, 4],
-                    moments[i, j, 5], moments[i, j, 6], moments[i, j, 7], moments[i, j, 8],
-                )  # fmt: skip
-                ok, mx, my, mz, gx, gy = _regress(own, min_l2)
+                ok = False
+                if nc >= 3.0:  # (most cells of a scan hold fewer: skip the loads)
+                    own = (
+                        nc, moments[i, j, 1], moments[i, j, 2], moments[i, j, 3], moments[i, j, 4],
+                        moments[i, j, 5], moments[i, j, 6], moments[i, j, 7], moments[i, j, 8],
+                    )  # fmt: skip
+                    ok, mx, my, mz, gx, gy = _regress(own, min_l2)
                 if ok:
                     s = _sum_neighbours(
                         moments, zmax, i, j, r, res, _PLANE, mzc, tol, mx, my, mz, gx, gy, left

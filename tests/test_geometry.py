@@ -606,7 +606,9 @@ def test_real_os1_128_street_is_flat_where_the_ground_is_and_steep_where_walls_a
     tall = known & (height > 1.5)  # facades, trees, poles
     assert street.sum() > 2000
     assert tall.sum() > 1000
-    assert np.median(alpha[street]) < 5.0  # measured 3.6
+    # Step-aware fusion keeps wall feet off the street (measured 3.56; 4.99 when a
+    # centre without its own plane could borrow the plane of a wall beside it).
+    assert np.median(alpha[street]) < 4.0
     assert np.mean(alpha[tall] > 60.0) > 0.75  # measured 0.90
 
 

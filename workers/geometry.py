@@ -32,7 +32,11 @@ a surface that bends by ``fusion_bend_rad`` there is still one surface (a
 0.25 m grid keeps 0.2 m; a 5 m survey grid allows 1.8 m). A centre with too
 few points of its own for a plane (fewer than 3, or a scan ring's line) takes
 the neighbours whose mean height is within ``tol`` of its own, plus those of
-the rest that lie on the plane of these (else of all neighbours).
+the rest that lie on the plane of these; on coarse cells only (where the
+tolerance is set by the cell size: sparse survey points), if these form no
+plane, on the plane of all neighbours when a robot could drive it (at most
+``alpha_max``). On fine cells such a centre is usually a wall's foot, and the
+plane of all its neighbours is the wall's.
 
 Each fast kernel (numba, compiled on first call and cached on disk) has a
 slow, obviously correct numpy reference beside it (``*_reference``); the tests
@@ -770,7 +774,7 @@ def _add(s, e):  # type: ignore[no-untyped-def]  # numba kernel
 
 @njit(cache=True, nogil=True, fastmath={"contract", "arcp"})
 def _fuse_window(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel, positional
-    moments, zmin, zmax, i0, i1, j0, j1, res, r, min_points, tol, min_l2, cov, zrange, cells
+    moments, zmin, zmax, i0, i1, j0, j1, res, r, min_points, tol, min_l2, max_g2, cov, zrange, cells
 ):
     """Covariance (a, b, c, d, e, f) = (xx, xy, xz, yy, yz, zz) of each fitted cell."""
     H = zmin.shape[0]
@@ -826,12 +830,16 @@ def _fuse_window(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kerne
                     if n_left > 0:
                         # Only the few neighbours left out are read again.
                         ok, mx, my, mz, gx, gy = _regress(s, min_l2)
-                        if not ok:
+                        if not ok and max_g2 > 0.0:
                             rest = _sum_listed(
                                 moments, i, j, r, res, left, n_left, False, tol, 0.0, 0.0, 0.0,
                                 0.0, 0.0,
                             )  # fmt: skip
                             ok, mx, my, mz, gx, gy = _regress(_add(s, rest), min_l2)
+                            # A plane through everything around is a seed only if a
+                            # robot could drive it: steeper, it is a wall beside the
+                            # cell, not the cell's own surface.
+                            ok = ok and gx * gx + gy * gy <= max_g2
                         if ok:
                             on = _sum_listed(
                                 moments, i, j, r, res, left, n_left, True, tol, mx, my, mz, gx, gy
@@ -1032,6 +1040,7 @@ def fit_slope(
         float(params.min_points),
         fusion_tolerance(params, resolution),
         (params.min_spread_cells * resolution) ** 2,
+        math.tan(params.alpha_max_rad) ** 2 if _coarse(params, resolution) else 0.0,
         cov,
         zrange,
         cells,
@@ -1155,8 +1164,14 @@ def fit_slope_reference(
                     fused = np.sum([m for m, k in zip(nbrs, is_near, strict=True) if k], axis=0)
                     if not all(is_near):
                         plane = _regress_reference(fused, min_l2)
-                        if plane is None:
+                        if plane is None and _coarse(params, resolution):
                             plane = _regress_reference(np.sum(nbrs, axis=0), min_l2)
+                            # A plane through everything around is a seed only if a
+                            # robot could drive it (steeper: a wall beside the cell).
+                            if plane is not None and math.hypot(plane[3], plane[4]) > math.tan(
+                                params.alpha_max_rad
+                            ):
+                                plane = None
                         if plane is not None:
                             rest = [m for m, k in zip(nbrs, is_near, strict=True) if not k]
                             fused = fused + _gate_reference(rest, -1, plane, tol)
@@ -1200,6 +1215,14 @@ def slope_occupancy(alpha: npt.ArrayLike, alpha_max: float) -> npt.NDArray[np.fl
     dtype = a.dtype if a.dtype in (np.float32, np.float64) else np.dtype(np.float64)
     o = np.clip(100.0 * a.astype(np.float64) / alpha_max, 0.0, 100.0)  # clip keeps NaN
     return o.astype(dtype)
+
+
+def _coarse(params: SlopeParams, resolution: float) -> bool:
+    """Cells coarse enough that the tolerance is set by their size (a survey grid:
+    sparse points, every neighbour metres away): only there may a centre without
+    a plane of its own borrow the plane of all its neighbours. On fine cells
+    such a centre is usually the foot of a wall, and that plane is the wall's."""
+    return resolution * math.tan(params.fusion_bend_rad) > params.fusion_max_dz
 
 
 def fusion_tolerance(params: SlopeParams, resolution: float) -> float:

@@ -1,4 +1,4 @@
-"""``travmap bench {geometry,projection,fusion,sam3,pool,bag,live,...}``: ours beside named peers.
+"""``travmap bench NAME``: our kernels and components beside named peers (see ``BENCHES``).
 
 Each benchmark is a module of this package exposing
 ``add_arguments(parser)`` and ``run(args) -> dict`` (the JSON result), and,
@@ -33,6 +33,8 @@ BENCHES: dict[str, str] = {
     "pool": "perception pool dispatch, VLM client overhead, JPEG vs raw frames vs direct",
     "bag": "travmap map over a synthetic 128-beam LiDAR bag, as a multiple of real time",
     "live": "monitor CPU and page latency (publication -> drawn) vs a bare subscriber",
+    "dem": "slope on coarse cells of the real airborne tile vs Horn / gdaldem slope",
+    "map": "a synthetic 2 km drive: memory, time per scan, publish bytes vs distance",
 }
 
 

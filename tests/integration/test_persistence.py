@@ -173,9 +173,11 @@ async def test_after_kill_9_the_map_is_restored_from_the_last_snapshot(tmp_path:
             grid = await _next_slope(slope, 40.0)
             while grid.stamp_ns != last.stamp_ns:  # a stale grid from before the crash
                 grid = await _next_slope(slope, 20.0)
-            assert grid.spec == last.spec
+            assert grid.spec == last.spec, (grid.spec, last.spec)
             alpha = grid.layers["alpha"]
-            np.testing.assert_array_equal(alpha, last.layers["alpha"])
+            np.testing.assert_array_equal(
+                alpha, last.layers["alpha"], err_msg=log.read_text()[-2000:]
+            )
             ramp = alpha[np.isfinite(alpha)]
             assert ramp.size > 100
             assert abs(math.degrees(float(np.median(ramp))) - 15.0) < 1.0
@@ -193,7 +195,8 @@ async def test_after_kill_9_the_map_is_restored_from_the_last_snapshot(tmp_path:
                                             fields={})))  # fmt: skip
                 with contextlib.suppress(TimeoutError):
                     grid = await _next_slope(slope, 0.5)
-            assert np.isfinite(grid.layers["alpha"]).sum() > ramp.size
+            known = int(np.isfinite(grid.layers["alpha"]).sum())
+            assert known > ramp.size, (known, ramp.size, grid.spec, log.read_text()[-2000:])
     finally:
         if proc.poll() is None:
             proc.send_signal(signal.SIGINT)

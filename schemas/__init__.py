@@ -2,7 +2,8 @@
 
 ``schemas.messages`` holds the frozen message classes, ``schemas.codec`` the
 pure ``encode`` / ``decode`` functions, ``schemas.errors`` what decoding
-raises, ``schemas.grid`` the ``GridSpec`` shared with the kernels.
+raises, ``schemas.grid`` the ``GridSpec`` shared with the kernels,
+``schemas.windows`` how a changed window is cut from and pasted into a grid.
 """
 
 from schemas.codec import decode, encode
@@ -22,6 +23,7 @@ from schemas.messages import (
     CellQuery,
     DepthImage,
     GridMap,
+    GridWindow,
     Health,
     Image,
     MaterialEstimate,
@@ -42,6 +44,7 @@ __all__ = [
     "DepthImage",
     "GridMap",
     "GridSpec",
+    "GridWindow",
     "Health",
     "Image",
     "MalformedMessageError",

@@ -52,6 +52,7 @@ from schemas.messages import (
     CellQuery,
     DepthImage,
     GridMap,
+    GridWindow,
     Health,
     Image,
     MaterialEstimate,
@@ -211,6 +212,15 @@ def _fields_of(msg: Message) -> dict[str, Any]:
                 "spec": msg.spec.to_dict(),
                 "seq": msg.seq,
                 "window": None if msg.window is None else list(msg.window),
+                "kinds": dict(msg.kinds),
+                "layers": {k: _array(v) for k, v in msg.layers.items()},
+            }
+        case GridWindow():
+            return {
+                "stamp_ns": msg.stamp_ns,
+                "spec": msg.spec.to_dict(),
+                "seq": msg.seq,
+                "window": list(msg.window),
                 "kinds": dict(msg.kinds),
                 "layers": {k: _array(v) for k, v in msg.layers.items()},
             }
@@ -439,6 +449,14 @@ def _window(r: _Reader) -> tuple[int, int, int, int] | None:
     return (w[0], w[1], w[2], w[3])
 
 
+def _required_window(r: _Reader) -> tuple[int, int, int, int]:
+    w = _window(r)
+    if w is None:
+        msg = f"{r.where}: field 'window' must be [i0, i1, j0, j1], got nil"
+        raise MalformedMessageError(msg)
+    return w
+
+
 # One decoder per schema. Each takes the envelope of any supported version
 # (today only v1) and builds the message; the constructor validates it.
 _DECODERS: Final[dict[type[Message], Callable[[_Reader], Any]]] = {
@@ -476,6 +494,14 @@ _DECODERS: Final[dict[type[Message], Callable[[_Reader], Any]]] = {
         spec=_grid_spec(r),
         seq=r["seq"],
         window=_window(r),
+        kinds=r.map("kinds"),
+        layers=r.arrays("layers"),
+    ),
+    GridWindow: lambda r: GridWindow(
+        stamp_ns=r["stamp_ns"],
+        spec=_grid_spec(r),
+        seq=r["seq"],
+        window=_required_window(r),
         kinds=r.map("kinds"),
         layers=r.arrays("layers"),
     ),

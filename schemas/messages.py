@@ -38,6 +38,7 @@ __all__ = [
     "CellQuery",
     "DepthImage",
     "GridMap",
+    "GridWindow",
     "Health",
     "Image",
     "MaterialEstimate",
@@ -476,34 +477,8 @@ class GridMap:
         if not isinstance(self.spec, GridSpec):
             msg = f"GridMap.spec: expected a GridSpec, got {type(self.spec).__name__}"
             raise TypeError(msg)
-        if not isinstance(self.layers, dict) or not isinstance(self.kinds, dict):
-            msg = "GridMap.layers and GridMap.kinds must be dicts"
-            raise TypeError(msg)
-        if set(self.layers) != set(self.kinds):
-            msg = (
-                f"GridMap.kinds: must name the kind of every layer and nothing else; "
-                f"layers {sorted(self.layers)}, kinds {sorted(self.kinds)}"
-            )
-            raise ValueError(msg)
         h, w = self.spec.shape
-        for name, arr in self.layers.items():
-            _str("GridMap.layers key", name)
-            kind = self.kinds[name]
-            dtypes = LAYER_KINDS.get(kind)
-            if dtypes is None:
-                msg = f"GridMap.kinds[{name!r}]: must be one of {sorted(LAYER_KINDS)}, got {kind!r}"
-                raise ValueError(msg)
-            a = _array(f"GridMap.layers[{name!r}] ({kind})", arr, dtypes, (h, w))
-            if (
-                kind == "occupancy"
-                and a.size
-                and (int(a.min()) < _OCCUPANCY_MIN or int(a.max()) > _OCCUPANCY_MAX)
-            ):
-                msg = (
-                    f"GridMap.layers[{name!r}] (occupancy): values must be -1 or 0..100, "
-                    f"got range [{int(a.min())}, {int(a.max())}]"
-                )
-                raise ValueError(msg)
+        _check_layers("GridMap", self.layers, self.kinds, (h, w))
         _freeze(self, "seq", _int("GridMap.seq", self.seq))
         if self.window is not None:
             if not isinstance(self.window, tuple | list) or len(self.window) != 4:
@@ -517,6 +492,93 @@ class GridMap:
                 )
                 raise ValueError(msg)
             _freeze(self, "window", (i0, i1, j0, j1))
+
+
+@dataclass(frozen=True, kw_only=True, slots=True, eq=False)
+class GridWindow:
+    """The changed window of a :class:`GridMap` stream: its layers cropped to ``window``.
+
+    A producer publishes the full grid at a low rate (and to every new
+    subscriber) and, between full grids, one ``GridWindow`` per update, so an
+    update costs bytes in proportion to the window, not the map.
+    :func:`schemas.windows.apply_window` pastes it into the latest full grid.
+
+    spec: the full grid's spec (a window only applies to a grid of that spec;
+    when the map grows the producer sends a full grid first).
+    window: ``(i0, i1, j0, j1)`` half-open cell rectangle of ``spec``.
+    layers: each ``(i1 - i0, j1 - j0)``, cell (r, c) is cell (i0 + r, j0 + c)
+    of the full grid; kinds as in :class:`GridMap`.
+    seq: the producer's counter, shared with the full grids of the same
+    stream (a window older than the grid it would apply to is stale).
+    """
+
+    SCHEMA: ClassVar[str] = "travmap/GridWindow"
+    VERSION: ClassVar[int] = 1
+
+    stamp_ns: int
+    spec: GridSpec
+    window: tuple[int, int, int, int]
+    layers: dict[str, npt.NDArray[np.generic]]
+    kinds: dict[str, str]
+    seq: int = 0
+
+    def __post_init__(self) -> None:
+        _freeze(self, "stamp_ns", _int("GridWindow.stamp_ns", self.stamp_ns))
+        if not isinstance(self.spec, GridSpec):
+            msg = f"GridWindow.spec: expected a GridSpec, got {type(self.spec).__name__}"
+            raise TypeError(msg)
+        h, w = self.spec.shape
+        if not isinstance(self.window, tuple | list) or len(self.window) != 4:
+            msg = f"GridWindow.window: expected (i0, i1, j0, j1), got {self.window!r}"
+            raise ValueError(msg)
+        i0, i1, j0, j1 = (_int("GridWindow.window", v) for v in self.window)
+        if not (0 <= i0 <= i1 <= h and 0 <= j0 <= j1 <= w):
+            msg = (
+                f"GridWindow.window: need 0 <= i0 <= i1 <= {h} and 0 <= j0 <= j1 <= {w}, "
+                f"got {self.window!r}"
+            )
+            raise ValueError(msg)
+        _freeze(self, "window", (i0, i1, j0, j1))
+        _check_layers("GridWindow", self.layers, self.kinds, (i1 - i0, j1 - j0))
+        _freeze(self, "seq", _int("GridWindow.seq", self.seq))
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """``(rows, columns)`` of the window's layers."""
+        i0, i1, j0, j1 = self.window
+        return (i1 - i0, j1 - j0)
+
+
+def _check_layers(where: str, layers: object, kinds: object, shape: tuple[int, int]) -> None:
+    """Layers and kinds of a grid message: same names, known kinds, dtypes, ``shape``."""
+    if not isinstance(layers, dict) or not isinstance(kinds, dict):
+        msg = f"{where}.layers and {where}.kinds must be dicts"
+        raise TypeError(msg)
+    if set(layers) != set(kinds):
+        msg = (
+            f"{where}.kinds: must name the kind of every layer and nothing else; "
+            f"layers {sorted(layers)}, kinds {sorted(kinds)}"
+        )
+        raise ValueError(msg)
+    h, w = shape
+    for name, arr in layers.items():
+        _str(f"{where}.layers key", name)
+        kind = kinds[name]
+        dtypes = LAYER_KINDS.get(kind)
+        if dtypes is None:
+            msg = f"{where}.kinds[{name!r}]: must be one of {sorted(LAYER_KINDS)}, got {kind!r}"
+            raise ValueError(msg)
+        a = _array(f"{where}.layers[{name!r}] ({kind})", arr, dtypes, (h, w))
+        if (
+            kind == "occupancy"
+            and a.size
+            and (int(a.min()) < _OCCUPANCY_MIN or int(a.max()) > _OCCUPANCY_MAX)
+        ):
+            msg = (
+                f"{where}.layers[{name!r}] (occupancy): values must be -1 or 0..100, "
+                f"got range [{int(a.min())}, {int(a.max())}]"
+            )
+            raise ValueError(msg)
 
 
 # --- perception -------------------------------------------------------------------
@@ -704,6 +766,7 @@ Message = (
     | CameraInfo
     | Transform
     | GridMap
+    | GridWindow
     | MaterialEstimate
     | SegmentationRequest
     | SegmentationResult
@@ -720,6 +783,7 @@ MESSAGE_TYPES: Final[tuple[type[Message], ...]] = (
     CameraInfo,
     Transform,
     GridMap,
+    GridWindow,
     MaterialEstimate,
     SegmentationRequest,
     SegmentationResult,

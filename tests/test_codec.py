@@ -22,6 +22,7 @@ from schemas import (
     DepthImage,
     GridMap,
     GridSpec,
+    GridWindow,
     Health,
     Image,
     MalformedMessageError,
@@ -137,6 +138,14 @@ def one_of_each() -> list[Message]:
             kinds={"trav": "occupancy", "alpha": "angle_rad", "seen": "mask"},
             seq=12,
             window=(1, 3, 0, 6),
+        ),
+        GridWindow(
+            stamp_ns=8,
+            spec=spec,
+            window=(1, 3, 2, 5),
+            layers={"trav": occ[1:3, 2:5].copy(), "alpha": alpha[1:3, 2:5].copy()},
+            kinds={"trav": "occupancy", "alpha": "angle_rad"},
+            seq=13,
         ),
         MaterialEstimate(
             stamp_ns=8,

@@ -49,6 +49,7 @@ from dataclasses import dataclass
 from typing import Any, Final, Generic, Literal, Self, TypeVar
 
 import zenoh
+import zenoh.ext
 
 __all__ = [
     "Bus",
@@ -414,7 +415,13 @@ class Publisher(_Entity):
 
     kind = "publisher"
 
-    def __init__(self, bus: Bus, key: str, pub: zenoh.Publisher, congestion: Congestion) -> None:
+    def __init__(
+        self,
+        bus: Bus,
+        key: str,
+        pub: zenoh.Publisher | zenoh.ext.AdvancedPublisher,
+        congestion: Congestion,
+    ) -> None:
         super().__init__(bus, key, pub.undeclare)
         self._pub = pub
         self.congestion: Congestion = congestion
@@ -445,7 +452,8 @@ class Publisher(_Entity):
     def matching(self) -> bool:
         """Whether any subscriber matches this key right now."""
         # zenoh 1.x returns a MatchingStatus object here (its stub says bool).
-        status: Any = self._pub.matching_status
+        # An advanced publisher does not report matching: say yes, do not block.
+        status: Any = getattr(self._pub, "matching_status", True)
         return bool(getattr(status, "matching", status))
 
     async def wait_matching(self, timeout_s: float = 2.0) -> bool:
@@ -692,8 +700,50 @@ class Bus:
         )
         return self._register(Publisher(self, key, pub, congestion))
 
-    def subscribe(self, key: str, *, maxsize: int = 4) -> Subscription:
-        """Samples on ``key`` (a key expression), the newest ``maxsize`` buffered."""
+    def advanced_publisher(
+        self,
+        key: str,
+        *,
+        cache: int = 1,
+        congestion: Congestion = "block",
+        heartbeat_s: float = 0.5,
+    ) -> Publisher:
+        """A publisher that keeps its last ``cache`` samples for late joiners.
+
+        zenoh-ext's advanced publisher: a subscriber declared later with
+        ``subscribe(..., history=N)`` receives the cached samples at once, the
+        way a ROS 2 TRANSIENT_LOCAL subscriber gets the last map (rmw_zenoh
+        uses the same mechanism). Publisher detection is on, so subscribers
+        that started first also query the cache when this publisher appears;
+        sporadic heartbeats every ``heartbeat_s`` let them recover a lost last
+        sample. Plain subscribers receive the live samples as usual.
+        """
+        self._check_open()
+        if cache < 1:
+            msg = f"cache must be >= 1 sample, got {cache}"
+            raise ValueError(msg)
+        cc = (
+            zenoh.CongestionControl.BLOCK if congestion == "block" else zenoh.CongestionControl.DROP
+        )
+        pub = zenoh.ext.declare_advanced_publisher(
+            self._session,
+            _key_expr(key),
+            congestion_control=cc,
+            cache=zenoh.ext.CacheConfig(cache),
+            sample_miss_detection=zenoh.ext.MissDetectionConfig(
+                heartbeat=None, sporadic_heartbeat=heartbeat_s
+            ),
+            publisher_detection=True,
+        )
+        return self._register(Publisher(self, key, pub, congestion))
+
+    def subscribe(self, key: str, *, maxsize: int = 4, history: int = 0) -> Subscription:
+        """Samples on ``key`` (a key expression), the newest ``maxsize`` buffered.
+
+        history: with N > 0, an advanced subscriber that first receives up to
+        N cached samples per key from :meth:`advanced_publisher` publishers
+        (also from publishers that appear later), then the live ones.
+        """
         self._check_open()
         if maxsize < 1:
             msg = f"maxsize must be >= 1, got {maxsize}"
@@ -711,6 +761,16 @@ class Bus:
                 )
             )
 
+        if history > 0:
+            asub = zenoh.ext.declare_advanced_subscriber(
+                self._session,
+                _key_expr(key),
+                on_sample,
+                history=zenoh.ext.HistoryConfig(detect_late_publishers=True, max_samples=history),
+                recovery=zenoh.ext.RecoveryConfig(periodic_queries=None, heartbeat=True),
+                subscriber_detection=True,
+            )
+            return self._register(Subscription(self, key, inbox, asub.undeclare))
         zsub = self._session.declare_subscriber(_key_expr(key), on_sample)
         return self._register(Subscription(self, key, inbox, zsub.undeclare))
 

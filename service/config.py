@@ -195,6 +195,14 @@ class ServiceSection(_Section):
     )
     friction_publish_hz: float = Field(5.0, gt=0, description="map/friction at most this often")
     confidence_publish_hz: float = Field(2.0, gt=0, description="map/confidence at most this often")
+    full_grid_hz: float = Field(
+        1.0,
+        gt=0,
+        description=(
+            "full map/<layer> grids this often; the updates in between go out as changed "
+            "windows on map/<layer>/window"
+        ),
+    )
 
 
 class ServiceConfig(_Section):

@@ -14,6 +14,8 @@ Every key starts with ``root`` = ``<prefix>/<robot>`` (default ``travmap/robot``
 | map/slope                 | map_slope            | GridMap                      | pub/sub BLOCK |
 | map/friction              | map_friction         | GridMap                      | pub/sub BLOCK |
 | map/confidence            | map_confidence       | GridMap                      | pub/sub BLOCK |
+| map/<layer>/window        | window(map key)      | GridWindow                   | pub/sub BLOCK |
+| map/<layer>/**            | stream(map key)      | GridMap + GridWindow         | subscribe     |
 | map/explain               | map_explain          | CellQuery -> CellExplanation | queryable     |
 | perception/segment        | perception_segment   | SegmentationRequest/Result   | queryable     |
 | perception/materials      | perception_materials | MaterialEstimate             | pub/sub       |
@@ -21,6 +23,12 @@ Every key starts with ``root`` = ``<prefix>/<robot>`` (default ``travmap/robot``
 | health/*                  | health_all           | (every node)                 | subscribe     |
 | perception/workers/<name> | worker(name)         | (none)                       | liveliness    |
 | perception/workers/*      | workers              | (every worker)               | liveliness    |
+
+Map streams: ``map/<layer>`` carries the full grid at a low rate (default
+1 Hz; its publisher caches the last one for late joiners, who subscribe with
+history), ``map/<layer>/window`` the changed window of every update in
+between. Subscribe to ``map/<layer>/**`` for both and apply them with
+:class:`schemas.windows.GridAssembler`.
 
 Names (robot, node, worker) are single key chunks: non-empty, without ``/``
 or the characters Zenoh gives a meaning (``*``, ``$``, ``#``, ``?``), and not
@@ -122,6 +130,16 @@ class Keys:
     @property
     def map_confidence(self) -> str:
         return f"{self.root}/map/confidence"
+
+    @staticmethod
+    def window(map_key: str) -> str:
+        """The GridWindow messages of the map stream ``map_key`` (e.g. ``map_traversability``)."""
+        return f"{map_key}/window"
+
+    @staticmethod
+    def stream(map_key: str) -> str:
+        """Key expression of a map stream's full grids and windows together."""
+        return f"{map_key}/**"
 
     @property
     def map_explain(self) -> str:

@@ -81,7 +81,25 @@ class _Monitor:
     sim_done: bool = False
     grids: int = 0
     bad: int = 0
-    raw: dict[str, bytes] = field(default_factory=dict)
+    # One assembler per map stream: full grids (1 Hz) and the windows between them.
+    assemblers: dict[str, Any] = field(default_factory=dict)
+
+    def assemble(self, name: str, payload: bytes) -> None:
+        """Apply one full grid or window of stream ``name`` (decoded now: windows are small)."""
+        from schemas.codec import decode
+        from schemas.errors import SchemaError
+        from schemas.messages import GridMap, GridWindow
+        from schemas.windows import GridAssembler
+
+        try:
+            msg = decode(payload)
+        except SchemaError:
+            self.bad += 1
+            return
+        if not isinstance(msg, GridMap | GridWindow):
+            self.bad += 1
+            return
+        self.assemblers.setdefault(name, GridAssembler()).push(msg)
 
     def latencies_ms(self) -> list[float]:
         """Scan published -> first grid published whose stamp is that scan's.
@@ -103,15 +121,9 @@ class _Monitor:
         ]
 
     def decode_raw(self) -> None:
-        from schemas.codec import decode
-        from schemas.errors import SchemaError
-        from schemas.messages import GridMap
-
-        for name, payload in self.raw.items():
-            try:
-                setattr(self, name, decode(payload, GridMap))
-            except SchemaError:
-                self.bad += 1
+        """The newest grid of every stream, as assembled."""
+        for name, assembler in self.assemblers.items():
+            setattr(self, name, assembler.grid)
 
 
 def _progress(mon: _Monitor, t_wall: float, final: bool = False) -> None:
@@ -137,14 +149,16 @@ async def _watch(bus: Any, keys: Any, mon: _Monitor, stop: asyncio.Event) -> Non
     from schemas.codec import decode, peek_header, read_publish_time
     from schemas.errors import SchemaError
     from schemas.messages import Health
+    from service.keys import Keys
     from service.sim_node import sim_status_key
 
     subs = {
         "lidar": bus.subscribe(keys.lidar, maxsize=64),
-        "trav": bus.subscribe(keys.map_traversability, maxsize=256),
-        "slope": bus.subscribe(keys.map_slope, maxsize=2),
-        "friction": bus.subscribe(keys.map_friction, maxsize=2),
-        "confidence": bus.subscribe(keys.map_confidence, maxsize=2),
+        # Every window counts (a dropped one leaves its cells stale until the next full grid).
+        "trav": bus.subscribe(Keys.stream(keys.map_traversability), maxsize=256),
+        "slope": bus.subscribe(Keys.stream(keys.map_slope), maxsize=64),
+        "friction": bus.subscribe(Keys.stream(keys.map_friction), maxsize=64),
+        "confidence": bus.subscribe(Keys.stream(keys.map_confidence), maxsize=64),
         "health": bus.subscribe(keys.health("travmap"), maxsize=4),
         "status": bus.subscribe(sim_status_key(keys), maxsize=8),
     }
@@ -170,13 +184,12 @@ async def _watch(bus: Any, keys: Any, mon: _Monitor, stop: asyncio.Event) -> Non
                 continue
             sent = read_publish_time(s.attachment)
             mon.grid_pub.append((stamp, sent if sent is not None else s.recv_ns))
-            mon.raw["trav"] = s.payload
+            mon.assemble("trav", s.payload)
             mon.grids += 1
 
     async def keep(name: str) -> None:
-        # Only the newest matters, and only at the end: keep the bytes, decode once.
         async for s in subs[name]:
-            mon.raw[name] = s.payload
+            mon.assemble(name, s.payload)
 
     async def health() -> None:
         async for s in subs["health"]:

@@ -45,6 +45,8 @@ class HealthReporter:
     async def run(self) -> None:
         while True:
             await asyncio.sleep(self.rt.cfg.service.health_period_s)
+            # Keeps the cached full grids (what late joiners get) no older than this period.
+            self.publisher.refresh()
             self._pub.put(encode(self.message()))
 
 

@@ -1,40 +1,54 @@
 """The map's outputs: every ``map/*`` grid leaves the service here.
 
 Traversability goes out on every fusion update (it is on the latency path);
-slope, friction and confidence follow at their own capped rates. Each grid
-carries the window that changed since the previous one. The latency of
-every scan, from its publication by the robot to the first traversability
-grid that includes it, is kept for health.
+slope, friction and confidence follow at their own capped rates. Each layer
+group is a :class:`~service.pipelines.streams.GridStream`: the changed window
+of every update on ``map/<layer>/window`` and the full grid on ``map/<layer>``
+at ``service.full_grid_hz`` (default 1 Hz, cached for late joiners), so an
+update costs bytes in proportion to the window, not the map. Changes a rate
+cap held back are merged into the next window. The latency of every scan,
+from its publication by the robot to the first traversability grid (full or
+window) that includes it, is kept for health.
 """
 
 from __future__ import annotations
 
 import time
 from collections import deque
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
-from schemas.codec import encode, publish_time
-from schemas.messages import GridMap
+from schemas.codec import publish_time
+from schemas.messages import GridMap, GridWindow
 from service.pipelines.context import Runtime
+from service.pipelines.streams import GridStream
 from workers.grid import Window
 from workers.traversability import to_occupancy_int8
 
 __all__ = ["MapPublisher"]
 
 
+Hook = Callable[[str, "GridMap | GridWindow"], None]
+
+
 class MapPublisher:
-    """Publishes the map's layers as :class:`schemas.messages.GridMap`."""
+    """Publishes the map's layers as full grids and windows (one stream per layer group).
+
+    ``hooks``: callables ``(map key, message)`` told of every grid or window
+    sent, in the loop's thread (e.g. a recorder); they must not block.
+    """
 
     def __init__(self, rt: Runtime) -> None:
         self.rt = rt
         k = rt.keys
-        self._pubs: dict[str, Any] = {
-            key: rt.bus.publisher(key, congestion="block")
+        hz = rt.cfg.service.full_grid_hz
+        self.streams: dict[str, GridStream] = {
+            key: GridStream(rt.bus, key, full_hz=hz)
             for key in (k.map_traversability, k.map_slope, k.map_friction, k.map_confidence)
         }
-        self._seq = 0
+        self.hooks: list[Hook] = []
         self._last_pub: dict[str, float] = {}
         self._friction_changed = False
         #: Stamp (ns) of the newest scan in the map: the grids' stamp.
@@ -52,16 +66,71 @@ class MapPublisher:
     def friction_changed(self) -> None:
         self._friction_changed = True
 
-    def _grid(self, layers: dict[str, Any], kinds: dict[str, str], changed: Window) -> bytes:
+    def _send(
+        self,
+        key: str,
+        layers: dict[str, Any],
+        kinds: dict[str, str],
+        changed: Window,
+        attachment: bytes | None = None,
+    ) -> None:
         spec = self.rt.map.spec
         assert spec is not None
-        self._seq += 1
-        return encode(
-            GridMap(
-                stamp_ns=self.stamp_ns, spec=spec, layers=layers, kinds=kinds,
-                seq=self._seq, window=(changed.i0, changed.i1, changed.j0, changed.j1),
+        sent = self.streams[key].publish(
+            spec, layers, kinds, changed, stamp_ns=self.stamp_ns, attachment=attachment
+        )
+        if sent is not None:
+            for hook in self.hooks:
+                hook(key, sent)
+
+    def _hold(self, key: str, changed: Window) -> None:
+        """A rate cap held this update back: its cells go out with the next one."""
+        spec = self.rt.map.spec
+        if spec is not None:
+            self.streams[key].mark(changed, spec)
+
+    def _layers(self, key: str) -> tuple[dict[str, Any], dict[str, str]]:
+        """The layers and kinds of the stream on ``key``."""
+        L = self.rt.map.layers
+        k = self.rt.keys
+        if key == k.map_traversability:
+            return (
+                {"occupancy": to_occupancy_int8(L["trav"]), "interpolated": L["interp"]},
+                {"occupancy": "occupancy", "interpolated": "mask"},
             )
-        )  # fmt: skip
+        if key == k.map_slope:
+            return (
+                {"alpha": L["alpha"], "step": L["step"], "roughness": L["rough"]},
+                {"alpha": "angle_rad", "step": "meters", "roughness": "meters"},
+            )
+        if key == k.map_friction:
+            return (
+                {"mu": self.rt.map.mu_layer(), "material": L["material"]},
+                {"mu": "friction_mu", "material": "label"},
+            )
+        return {"confidence": L["trav_c"]}, {"confidence": "confidence"}
+
+    def refresh(self) -> None:
+        """Send a full grid on every stream that sent windows since its last one.
+
+        Called about once a second (health), so a late joiner's cached full
+        grid is never older than that, even when the map stops changing.
+        """
+        if self.rt.map.spec is None:
+            return
+        for key, stream in self.streams.items():
+            if stream.windows_since_full:
+                layers, kinds = self._layers(key)
+                self._send_full(key, stream, layers, kinds)
+
+    def _send_full(
+        self, key: str, stream: GridStream, layers: dict[str, Any], kinds: dict[str, str]
+    ) -> None:
+        spec = self.rt.map.spec
+        assert spec is not None
+        sent = stream.publish_full(spec, layers, kinds, stamp_ns=self.stamp_ns)
+        for hook in self.hooks:
+            hook(key, sent)
 
     def _due(self, topic: str, hz: float) -> bool:
         """Rate limit per topic: at most ``hz`` publications a second."""
@@ -73,47 +142,36 @@ class MapPublisher:
 
     def slope(self, changed: Window) -> None:
         """The geometry pipeline's output, at LiDAR rate (capped)."""
-        if self.rt.map.spec is None or not self._due("slope", self.rt.cfg.service.slope_publish_hz):
+        if self.rt.map.spec is None:
             return
-        L = self.rt.map.layers
-        self._pubs[self.rt.keys.map_slope].put(
-            self._grid(
-                {"alpha": L["alpha"], "step": L["step"], "roughness": L["rough"]},
-                {"alpha": "angle_rad", "step": "meters", "roughness": "meters"},
-                changed,
-            )
-        )
+        key = self.rt.keys.map_slope
+        if not self._due("slope", self.rt.cfg.service.slope_publish_hz):
+            self._hold(key, changed)
+            return
+        self._send(key, *self._layers(key), changed)
 
     def traversability(self, changed: Window) -> None:
         """The fusion pipeline's output: traversability every update, the rest capped."""
         rt = self.rt
         if rt.map.spec is None:
             return
-        L = rt.map.layers
         k = rt.keys
         sv = rt.cfg.service
-        grid = self._grid(
-            {"occupancy": to_occupancy_int8(L["trav"]), "interpolated": L["interp"]},
-            {"occupancy": "occupancy", "interpolated": "mask"},
-            changed,
-        )
         now_ns = time.time_ns()
-        self._pubs[k.map_traversability].put(grid, attachment=publish_time(now_ns))
+        trav = k.map_traversability
+        self._send(trav, *self._layers(trav), changed, attachment=publish_time(now_ns))
         self.latency_ms.extend((now_ns - r) / 1e6 for r in self._pending_scans)
         self._pending_scans.clear()
-        if self._friction_changed and self._due("friction", sv.friction_publish_hz):
-            self._friction_changed = False
-            self._pubs[k.map_friction].put(
-                self._grid(
-                    {"mu": rt.map.mu_layer(), "material": L["material"]},
-                    {"mu": "friction_mu", "material": "label"},
-                    changed,
-                )
-            )
+        if self._friction_changed:
+            if self._due("friction", sv.friction_publish_hz):
+                self._friction_changed = False
+                self._send(k.map_friction, *self._layers(k.map_friction), changed)
+            else:
+                self._hold(k.map_friction, changed)
         if self._due("confidence", sv.confidence_publish_hz):
-            self._pubs[k.map_confidence].put(
-                self._grid({"confidence": L["trav_c"]}, {"confidence": "confidence"}, changed)
-            )
+            self._send(k.map_confidence, *self._layers(k.map_confidence), changed)
+        else:
+            self._hold(k.map_confidence, changed)
 
     def latency_gauges(self) -> dict[str, float]:
         if not self.latency_ms:

@@ -23,7 +23,8 @@ import numpy as np
 import pytest
 
 from schemas.codec import decode, encode
-from schemas.messages import CellExplanationMsg, CellQuery, GridMap, Health
+from schemas.messages import CellExplanationMsg, CellQuery, GridMap, GridWindow, Health
+from schemas.windows import GridAssembler
 from service.bus import Bus, BusConfig
 from service.cli.demo import free_port as free_tcp_port
 from service.config import ServiceConfig
@@ -87,8 +88,10 @@ async def _run(
         orch = Orchestrator(cfg, sbus, keys, vlm, seg)
         stop = asyncio.Event()
         service = asyncio.create_task(orch.run(stop))
-        slope_sub = sbus.subscribe(keys.map_slope, maxsize=64)
-        trav_sub = sbus.subscribe(keys.map_traversability, maxsize=4)
+        # Full grids (1 Hz) and the windows in between, assembled as any subscriber does.
+        slope_sub = sbus.subscribe(Keys.stream(keys.map_slope), maxsize=64)
+        trav_sub = sbus.subscribe(Keys.stream(keys.map_traversability), maxsize=256)
+        trav = GridAssembler()
 
         async def watch() -> None:
             async def slopes() -> None:
@@ -96,14 +99,17 @@ async def _run(
                 async for s in slope_sub:
                     # A geometry update is a grid that includes a newer scan than the last one;
                     # grids re-published for friction changes do not count.
-                    stamp = decode(s.payload, GridMap).stamp_ns
+                    stamp = decode(s.payload).stamp_ns  # type: ignore[union-attr]
                     if stamp > last:
                         last = stamp
                         seen["slope_times"].append(time.monotonic())
 
             async def travs() -> None:
                 async for s in trav_sub:
-                    seen["trav"] = decode(s.payload, GridMap)
+                    msg = decode(s.payload)
+                    assert isinstance(msg, GridMap | GridWindow)
+                    if trav.push(msg):
+                        seen["trav"] = trav.grid
 
             await asyncio.gather(slopes(), travs())
 

@@ -1,0 +1,172 @@
+"""One map stream on the bus: the full grid at a low rate, the changed window otherwise.
+
+A :class:`GridStream` owns two keys: ``map/<layer>`` (a :class:`GridMap`,
+published by a caching advanced publisher, so a subscriber that joins late
+and asks for history gets the last full grid at once) and
+``map/<layer>/window`` (a :class:`GridWindow` per update, bytes in
+proportion to the window). Both share one ``seq`` counter, so a subscriber
+(:class:`schemas.windows.GridAssembler`) can tell stale from new.
+
+A full grid goes out instead of a window when one is due (``full_hz``), on
+the first update, and whenever the grid's spec changed (the map grew: old
+windows no longer line up). Changes that a rate cap held back are merged
+into the pending window, so none is lost between two publications.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from schemas.codec import encode
+from schemas.grid import GridSpec
+from schemas.messages import GridMap, GridWindow
+from service.bus import Bus
+from service.keys import Keys
+from workers.grid import Window
+
+__all__ = ["GridStream"]
+
+
+class GridStream:
+    """Full grids and windows of one map layer group (see the module docstring).
+
+    Counters: ``fulls``, ``windows``, ``full_bytes``, ``window_bytes``.
+    """
+
+    def __init__(
+        self,
+        bus: Bus,
+        key: str,
+        *,
+        full_hz: float = 1.0,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        if not full_hz > 0:
+            msg = f"full_hz must be > 0, got {full_hz}"
+            raise ValueError(msg)
+        self.key = key
+        self.window_key = Keys.window(key)
+        self._full = bus.advanced_publisher(key, cache=1, congestion="block")
+        self._win = bus.publisher(self.window_key, congestion="block")
+        self._period_s = 1.0 / full_hz
+        self._clock = clock
+        self._last_full = -float("inf")
+        self._spec: GridSpec | None = None
+        self._pending = Window.none()
+        self.seq = 0
+        self.fulls = 0
+        self.windows = 0
+        self.windows_since_full = 0
+        self.full_bytes = 0
+        self.window_bytes = 0
+
+    def mark(self, changed: Window, spec: GridSpec) -> None:
+        """Note that ``changed`` (cells of ``spec``) changed; published with the next put."""
+        if spec != self._spec:
+            # The map grew or moved: windows in the old cells are meaningless.
+            self._spec = spec
+            self._last_full = -float("inf")
+            self._pending = Window.none()
+        self._pending = self._pending.union(changed)
+
+    @property
+    def pending(self) -> bool:
+        return not self._pending.empty
+
+    def publish(
+        self,
+        spec: GridSpec,
+        layers: dict[str, Any],
+        kinds: dict[str, str],
+        changed: Window,
+        *,
+        stamp_ns: int,
+        attachment: bytes | None = None,
+    ) -> GridMap | GridWindow | None:
+        """Publish ``changed`` (plus what is pending) as a window, or the full grid if due.
+
+        ``layers`` are the full (H, W) arrays; a window is cropped (copied)
+        from them. Returns the message sent (None if nothing changed).
+        """
+        self.mark(changed, spec)
+        if self._pending.empty:
+            return None
+        self.seq += 1
+        w = self._pending
+        now = self._clock()
+        msg: GridMap | GridWindow
+        if now - self._last_full >= self._period_s:
+            window = (w.i0, w.i1, w.j0, w.j1)
+            msg = self._put_full(
+                spec, layers, kinds, stamp_ns=stamp_ns, window=window, attachment=attachment
+            )
+        else:
+            msg = GridWindow(
+                stamp_ns=stamp_ns, spec=spec, window=(w.i0, w.i1, w.j0, w.j1),
+                layers={k: np.ascontiguousarray(v[w.slices]) for k, v in layers.items()},
+                kinds=kinds, seq=self.seq,
+            )  # fmt: skip
+            data = encode(msg)
+            self._win.put(data, attachment=attachment)
+            self.windows += 1
+            self.windows_since_full += 1
+            self.window_bytes += len(data)
+        self._pending = Window.none()
+        return msg
+
+    def publish_full(
+        self,
+        spec: GridSpec,
+        layers: dict[str, Any],
+        kinds: dict[str, str],
+        *,
+        stamp_ns: int,
+        attachment: bytes | None = None,
+    ) -> GridMap:
+        """Publish the full grid now (with what is pending as its window)."""
+        self.mark(Window.none(), spec)
+        w = self._pending
+        if not w.empty:
+            self.seq += 1
+        self._pending = Window.none()
+        return self._put_full(
+            spec,
+            layers,
+            kinds,
+            stamp_ns=stamp_ns,
+            window=(w.i0, w.i1, w.j0, w.j1),
+            attachment=attachment,
+        )
+
+    def _put_full(
+        self,
+        spec: GridSpec,
+        layers: dict[str, Any],
+        kinds: dict[str, str],
+        *,
+        stamp_ns: int,
+        window: tuple[int, int, int, int],
+        attachment: bytes | None,
+    ) -> GridMap:
+        msg = GridMap(
+            stamp_ns=stamp_ns, spec=spec, layers=layers, kinds=kinds, seq=self.seq, window=window
+        )
+        data = encode(msg)
+        self._full.put(data, attachment=attachment)
+        self._last_full = self._clock()
+        self.fulls += 1
+        self.windows_since_full = 0
+        self.full_bytes += len(data)
+        return msg
+
+    def counters(self) -> dict[str, int]:
+        return {
+            "fulls": self.fulls,
+            "windows": self.windows,
+            "full_bytes": self.full_bytes,
+            "window_bytes": self.window_bytes,
+        }

@@ -1,0 +1,392 @@
+"""The ROS 2 bridge: our map out as Nav2's messages, ROS 2 sensors in, over rmw_zenoh.
+
+It runs beside the service on the same :class:`~service.bus.Bus` (or in a
+process of its own on the same network) and talks to the service only
+through the bus, like any other subscriber:
+
+**Out.** It subscribes to our map streams (``map/traversability/**``,
+``map/slope/**``, ``map/friction/**``, with history, so it starts from the
+cached full grids), keeps each with a :class:`~schemas.windows.GridAssembler`
+and publishes, as ROS 2 node ``/<namespace>/travmap``:
+
+* ``<topic>`` (default ``/traversability``) ``nav_msgs/OccupancyGrid``, the
+  full grid at ``full_hz`` (default 1 Hz) when it changed, at once when the
+  map's extent changed, and to every new subscriber from the TRANSIENT_LOCAL
+  cache (depth 1: what Nav2's StaticLayer asks for by default);
+* ``<topic>_updates`` ``map_msgs/OccupancyGridUpdate``, one per changed
+  window, as the windows arrive (sensor rate) — Nav2's StaticLayer with
+  ``subscribe_to_updates: true`` pastes them in;
+* ``<topic>/slope`` and ``<topic>/friction`` (and their ``_updates``): the
+  slope and friction layers as OccupancyGrids, scaled to 0..100 as
+  :mod:`service.ros2.occupancy` documents;
+* optionally ``<topic>/grid_map`` ``grid_map_msgs/GridMap`` with every
+  layer (float32), at ``full_hz``.
+
+Why a subscriber and not a hook in the publisher: the bridge then needs
+nothing from the service but its keys, can run in another process (or
+host), and what ROS 2 sees is exactly what every other subscriber sees. It
+costs one msgpack decode per window (small) and per full grid (1 Hz).
+
+**In.** With ``ingest``, it subscribes (with subscriber tokens, so ROS 2
+publishers see a match) to a PointCloud2 topic, a colour Image (or
+CompressedImage: a topic ending in ``/compressed``), a depth Image, a
+CameraInfo, ``/tf`` and ``/tf_static``, converts them with
+:mod:`service.ros2.convert` and publishes the results on our sensor keys,
+where the service's pipelines take them. Static transforms are re-sent every
+``static_period_s``, so a service that subscribes after they arrived still
+gets them. A message that does not convert is counted (``ingest_errors``)
+and logged once per topic; the bridge carries on.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from collections import Counter
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass
+from typing import Any, Final
+
+import numpy as np
+
+from schemas.codec import decode, encode, publish_time
+from schemas.errors import SchemaError
+from schemas.messages import GridMap, GridWindow, Transform
+from schemas.windows import GridAssembler
+from service.bus import Bus, Publisher, Sample
+from service.keys import Keys
+from service.ros2.errors import Ros2Error
+from service.ros2.msgdefs import GRID_MAP, OCCUPANCY_GRID, OCCUPANCY_GRID_UPDATE, typestore
+from service.ros2.occupancy import (
+    friction_to_occupancy,
+    grid_map_cdr,
+    occupancy_grid_cdr,
+    occupancy_update_cdr,
+    slope_to_occupancy,
+)
+from service.ros2.rmw_zenoh import (
+    MAP_QOS,
+    SENSOR_QOS,
+    TF_QOS,
+    TF_STATIC_QOS,
+    KeyStyle,
+    QoS,
+    Ros2Node,
+    Ros2Publisher,
+    Ros2Subscription,
+    msgtype_of_dds,
+)
+
+__all__ = ["Ros2Bridge", "Ros2Options"]
+
+log = logging.getLogger(__name__)
+
+_POINTCLOUD2: Final = "sensor_msgs/msg/PointCloud2"
+_IMAGE: Final = "sensor_msgs/msg/Image"
+_COMPRESSED: Final = "sensor_msgs/msg/CompressedImage"
+_CAMERA_INFO: Final = "sensor_msgs/msg/CameraInfo"
+_TF: Final = "tf2_msgs/msg/TFMessage"
+
+
+@dataclass(frozen=True, kw_only=True, slots=True)
+class Ros2Options:
+    """How travmap appears on ROS 2 (``--ros2`` and its options).
+
+    Topic names without a leading ``/`` are relative to ``namespace``.
+    An empty input topic turns that input off.
+    """
+
+    domain: int = 0
+    namespace: str = "/"
+    node: str = "travmap"
+    topic: str = "/traversability"
+    style: KeyStyle = "rmw_zenoh"
+    full_hz: float = 1.0
+    grid_map: bool = False
+    ingest: bool = True
+    lidar_topic: str = "/points"
+    color_topic: str = "/camera/color/image_raw"
+    depth_topic: str = "/camera/depth/image_rect_raw"
+    info_topic: str = "/camera/color/camera_info"
+    tf_topic: str = "/tf"
+    tf_static_topic: str = "/tf_static"
+    static_period_s: float = 2.0
+
+    def __post_init__(self) -> None:
+        if not self.full_hz > 0:
+            msg = f"Ros2Options.full_hz must be > 0, got {self.full_hz}"
+            raise ValueError(msg)
+        if not self.topic:
+            msg = "Ros2Options.topic must not be empty"
+            raise ValueError(msg)
+
+
+@dataclass(frozen=True, slots=True)
+class _Out:
+    """One of our map streams on ROS 2: the layer to send and how to make it int8."""
+
+    name: str
+    layer: str
+    to_int8: Callable[[Any], Any]
+
+
+def _occupancy(values: Any) -> Any:
+    return np.asarray(values, dtype=np.int8)
+
+
+class Ros2Bridge:
+    """See the module docstring. ``await bridge.run(stop)``; counters in ``stats``."""
+
+    def __init__(self, bus: Bus, keys: Keys, options: Ros2Options | None = None) -> None:
+        self.bus = bus
+        self.keys = keys
+        self.opts = options or Ros2Options()
+        self.stats: Counter[str] = Counter()
+        self.node = Ros2Node(
+            bus,
+            name=self.opts.node,
+            namespace=self.opts.namespace,
+            domain=self.opts.domain,
+            style=self.opts.style,
+        )
+        self._streams: dict[str, _Out] = {
+            keys.map_traversability: _Out("traversability", "occupancy", _occupancy),
+            keys.map_slope: _Out("slope", "alpha", slope_to_occupancy),
+            keys.map_friction: _Out("friction", "mu", friction_to_occupancy),
+        }
+        self._asm: dict[str, GridAssembler] = {k: GridAssembler() for k in self._streams}
+        self._full_pubs: dict[str, Ros2Publisher] = {}
+        self._update_pubs: dict[str, Ros2Publisher] = {}
+        self._grid_map: Ros2Publisher | None = None
+        self._sent_seq: dict[str, int] = {}
+        self._sent_spec: dict[str, Any] = {}
+        self._static: dict[str, Transform] = {}
+        self._sensor_pubs: dict[str, Publisher] = {}
+        self._warned: set[str] = set()
+        self._tasks: list[asyncio.Task[None]] = []
+
+    # -- topics ---------------------------------------------------------------------
+    def topic_of(self, stream_key: str) -> str:
+        """The ROS 2 topic of one of our map streams (resolved: absolute)."""
+        base = self.node.resolve(self.opts.topic)
+        name = self._streams[stream_key].name
+        return base if name == "traversability" else f"{base}/{name}"
+
+    def _open_outputs(self) -> None:
+        for key in self._streams:
+            topic = self.topic_of(key)
+            self._full_pubs[key] = self.node.publisher(topic, OCCUPANCY_GRID, MAP_QOS)
+            # Nav2's StaticLayer subscribes to <map topic>_updates, reliable and volatile.
+            self._update_pubs[key] = self.node.publisher(
+                f"{topic}_updates", OCCUPANCY_GRID_UPDATE, QoS(depth=10)
+            )
+        if self.opts.grid_map:
+            topic = f"{self.node.resolve(self.opts.topic)}/grid_map"
+            self._grid_map = self.node.publisher(topic, GRID_MAP, MAP_QOS)
+
+    # -- life cycle -----------------------------------------------------------------
+    async def run(self, stop: asyncio.Event) -> None:
+        """Bridge until ``stop`` is set; withdraws every token and entity on the way out."""
+        self.node.open()
+        try:
+            self._open_outputs()
+            for key in self._streams:
+                sub = self.bus.subscribe(Keys.stream(key), maxsize=256, history=1)
+                self._spawn(self._map_stream(key, sub), f"ros2-out {key}")
+            self._spawn(self._full_loop(), "ros2-full")
+            if self.opts.ingest:
+                self._open_inputs()
+            await stop.wait()
+        finally:
+            for t in self._tasks:
+                t.cancel()
+            await asyncio.gather(*self._tasks, return_exceptions=True)
+            self.node.close()
+            for p in self._sensor_pubs.values():
+                p.close()
+
+    def _spawn(self, coro: Awaitable[None], name: str) -> None:
+        self._tasks.append(asyncio.ensure_future(coro))
+        self._tasks[-1].set_name(name)
+
+    # -- out ------------------------------------------------------------------------
+    async def _map_stream(self, key: str, sub: Any) -> None:
+        asm = self._asm[key]
+        async for sample in sub:
+            try:
+                msg = decode(sample.payload)
+            except SchemaError as exc:
+                self._count_error(f"map {key}", exc)
+                continue
+            if not isinstance(msg, GridMap | GridWindow):
+                continue
+            if not asm.push(msg):
+                continue
+            grid = asm.grid
+            assert grid is not None
+            if isinstance(msg, GridMap):
+                if self._sent_spec.get(key) != grid.spec:
+                    # A new extent: Nav2 must get the full grid before any update of it.
+                    self._publish_full(key)
+            elif self._sent_spec.get(key) == grid.spec:
+                self._publish_update(key, msg)
+
+    def _publish_update(self, key: str, win: GridWindow) -> None:
+        out = self._streams[key]
+        if out.layer not in win.layers:
+            return
+        i0, _, j0, _ = win.window
+        cdr = occupancy_update_cdr(
+            out.to_int8(win.layers[out.layer]),
+            x=j0,
+            y=i0,
+            stamp_ns=win.stamp_ns,
+            frame=win.spec.frame,
+        )
+        self._update_pubs[key].put(cdr)
+        self.stats["ros2_updates"] += 1
+        self.stats["ros2_update_bytes"] += len(cdr)
+
+    def _publish_full(self, key: str) -> None:
+        grid = self._asm[key].grid
+        out = self._streams[key]
+        if grid is None or out.layer not in grid.layers:
+            return
+        cdr = occupancy_grid_cdr(
+            out.to_int8(grid.layers[out.layer]), grid.spec, stamp_ns=grid.stamp_ns
+        )
+        self._full_pubs[key].put(cdr)
+        self._sent_seq[key] = grid.seq
+        self._sent_spec[key] = grid.spec
+        self.stats["ros2_grids"] += 1
+        self.stats["ros2_grid_bytes"] += len(cdr)
+
+    async def _full_loop(self) -> None:
+        period = 1.0 / self.opts.full_hz
+        while True:
+            await asyncio.sleep(period)
+            for key, asm in self._asm.items():
+                grid = asm.grid
+                if grid is not None and self._sent_seq.get(key) != grid.seq:
+                    self._publish_full(key)
+            if self._grid_map is not None:
+                self._publish_grid_map()
+
+    def _publish_grid_map(self) -> None:
+        assert self._grid_map is not None
+        grids = [a.grid for a in self._asm.values() if a.grid is not None]
+        if not grids:
+            return
+        spec = grids[0].spec
+        layers: dict[str, Any] = {}
+        for g in grids:
+            if g.spec != spec:
+                continue
+            for name, arr in g.layers.items():
+                values = np.asarray(arr, dtype=np.float32)
+                if g.kinds[name] == "occupancy":
+                    values = np.where(values < 0, np.float32(np.nan), values)
+                layers[name] = values
+        self._grid_map.put(grid_map_cdr(layers, spec, stamp_ns=max(g.stamp_ns for g in grids)))
+        self.stats["ros2_grid_maps"] += 1
+
+    # -- in -------------------------------------------------------------------------
+    def _open_inputs(self) -> None:
+        o, k = self.opts, self.keys
+        plan: list[tuple[str, str, QoS, str]] = [
+            (o.lidar_topic, _POINTCLOUD2, SENSOR_QOS, k.lidar),
+            (o.color_topic, _COMPRESSED if o.color_topic.endswith("/compressed") else _IMAGE,
+             SENSOR_QOS, k.camera_color),
+            (o.depth_topic, _IMAGE, SENSOR_QOS, k.camera_depth),
+            (o.info_topic, _CAMERA_INFO, QoS(depth=10), k.camera_info),
+            (o.tf_topic, _TF, TF_QOS, k.tf),
+            (o.tf_static_topic, _TF, TF_STATIC_QOS, k.tf_static),
+        ]  # fmt: skip
+        for topic, msgtype, qos, our_key in plan:
+            if not topic:
+                continue
+            if our_key not in self._sensor_pubs:
+                drop = our_key in (k.camera_color, k.camera_depth)
+                self._sensor_pubs[our_key] = self.bus.publisher(
+                    our_key, congestion="drop" if drop else "block"
+                )
+            maxsize = 256 if msgtype == _TF else 4
+            sub = self.node.subscription(topic, msgtype, qos, maxsize=maxsize)
+            self._spawn(self._ingest(sub, our_key), f"ros2-in {topic}")
+        if o.tf_static_topic:
+            self._spawn(self._static_loop(), "ros2-tf-static")
+
+    async def _ingest(self, sub: Ros2Subscription, our_key: str) -> None:
+        store = typestore()
+        pub = self._sensor_pubs[our_key]
+        static = our_key == self.keys.tf_static
+        async for sample in sub:
+            self.stats["ingest_received"] += 1
+            try:
+                msgtype = self._msgtype(sample, sub)
+                ros = store.deserialize_cdr(sample.payload, msgtype)
+                out = self._convert(ros, msgtype, our_key)
+            except (Ros2Error, ValueError, KeyError, IndexError, TypeError, AssertionError) as exc:
+                # rosbags raises a variety of errors for truncated or foreign CDR.
+                self._count_error(sub.topic, exc)
+                continue
+            now = publish_time(time.time_ns())
+            for m in out:
+                if static and isinstance(m, Transform):
+                    self._static[m.child] = m
+                pub.put(encode(m), attachment=now)
+                self.stats["ingest_published"] += 1
+
+    def _msgtype(self, sample: Sample, sub: Ros2Subscription) -> str:
+        if self.opts.style == "ros2dds":
+            return sub.msgtype
+        parts = sample.key.split("/")
+        return msgtype_of_dds(parts[-2]) if len(parts) >= 4 else sub.msgtype
+
+    def _convert(self, ros: Any, msgtype: str, our_key: str) -> list[Any]:
+        from schemas.messages import DepthImage, Image
+        from service.ros2.convert import (
+            camera_info_from_ros,
+            cloud_from_ros,
+            compressed_image_from_ros,
+            image_from_ros,
+            transforms_from_ros,
+        )
+
+        k = self.keys
+        if msgtype == _POINTCLOUD2:
+            return [cloud_from_ros(ros, fields=("intensity", "ring")).cloud]
+        if msgtype == _TF:
+            return list(transforms_from_ros(ros))
+        if msgtype == _CAMERA_INFO:
+            return [camera_info_from_ros(ros)]
+        if msgtype in (_IMAGE, _COMPRESSED):
+            img = image_from_ros(ros) if msgtype == _IMAGE else compressed_image_from_ros(ros)
+            want = DepthImage if our_key == k.camera_depth else Image
+            if not isinstance(img, want):
+                msg = f"expected a {want.__name__} here, got a {type(img).__name__}"
+                raise Ros2Error(msg)
+            return [img]
+        msg = f"no conversion for {msgtype}"
+        raise Ros2Error(msg)
+
+    async def _static_loop(self) -> None:
+        pub = self._sensor_pubs[self.keys.tf_static]
+        while True:
+            await asyncio.sleep(self.opts.static_period_s)
+            for tf in list(self._static.values()):
+                pub.put(encode(tf))
+
+    def _count_error(self, where: str, exc: BaseException) -> None:
+        self.stats["ingest_errors" if not where.startswith("map ") else "map_errors"] += 1
+        if where not in self._warned:
+            self._warned.add(where)
+            log.warning("ros2 bridge: skipping a bad message on %s: %s", where, exc)
+
+    def counters(self) -> dict[str, int]:
+        out = dict(self.stats)
+        for key, asm in self._asm.items():
+            for name, value in asm.counters().items():
+                out[f"{self._streams[key].name}_{name}"] = value
+        return out

@@ -60,6 +60,10 @@ _UPDATE: Final = struct.Struct("<iiII")
 
 def _split_stamp(stamp_ns: int) -> tuple[int, int]:
     sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
+    if not -(2**31) <= sec < 2**31:
+        # builtin_interfaces/Time.sec is an int32 (it ends in January 2038).
+        msg = f"stamp {stamp_ns} ns does not fit a ROS 2 Time (int32 seconds)"
+        raise ValueError(msg)
     return sec, nsec
 
 

@@ -1,0 +1,129 @@
+"""rmw_zenoh's wire details: keys, QoS strings, tokens, attachments, gids.
+
+The expected strings are rmw_zenoh's own, as captured from a ROS 2 Jazzy
+Nav2 simulation (map_server's ``/map`` publisher, the ``amcl`` node), and
+type hashes are rosbags' ``hash_rihs01``.
+"""
+
+from __future__ import annotations
+
+import struct
+
+import pytest
+import xxhash
+from rosbags.typesys import Stores, get_typestore
+
+from service.ros2.msgdefs import OCCUPANCY_GRID, OCCUPANCY_GRID_UPDATE, type_hash
+from service.ros2.rmw_zenoh import (
+    MAP_QOS,
+    SENSOR_QOS,
+    TF_QOS,
+    NodeInfo,
+    QoS,
+    Ros2TopicError,
+    dds_type,
+    decode_attachment,
+    encode_attachment,
+    entity_gid,
+    liveliness_key,
+    msgtype_of_dds,
+    resolve_topic,
+    topic_key,
+)
+
+# Published by ros2 topic info -v on a Jazzy machine for these types.
+MAP_HASH = "RIHS01_8d348150c12913a31ee0ec170fbf25089e4745d17035792a1ba94d6f0bc0cfc7"
+UPDATE_HASH = "RIHS01_c4095b0be2e4363f8978a1570e0293ee093436f1e1c61d99b48502ac317025e8"
+
+
+def test_type_hashes_are_rosbags_and_the_published_ones() -> None:
+    assert type_hash(OCCUPANCY_GRID) == MAP_HASH
+    assert type_hash(OCCUPANCY_GRID) == get_typestore(Stores.ROS2_JAZZY).hash_rihs01(OCCUPANCY_GRID)
+    # map_msgs is not in rosbags' store: registered from its .msg text, same hash as ROS.
+    assert type_hash(OCCUPANCY_GRID_UPDATE) == UPDATE_HASH
+
+
+def test_keys() -> None:
+    assert dds_type(OCCUPANCY_GRID) == "nav_msgs::msg::dds_::OccupancyGrid_"
+    assert msgtype_of_dds("nav_msgs::msg::dds_::OccupancyGrid_") == OCCUPANCY_GRID
+    assert (
+        topic_key(0, "/map", OCCUPANCY_GRID)
+        == f"0/map/nav_msgs::msg::dds_::OccupancyGrid_/{MAP_HASH}"
+    )
+    assert topic_key(7, "/a/b", OCCUPANCY_GRID).startswith("7/a/b/nav_msgs::")
+    assert topic_key(0, "/robot1/traversability", OCCUPANCY_GRID, style="ros2dds") == (
+        "robot1/traversability"
+    )
+    assert resolve_topic("traversability", "robot1") == "/robot1/traversability"
+    assert resolve_topic("traversability", "/") == "/traversability"
+    assert resolve_topic("/tf", "/robot1") == "/tf"
+    with pytest.raises(Ros2TopicError, match="not a valid ROS 2 name"):
+        resolve_topic("bad topic")
+    with pytest.raises(Ros2TopicError, match="pkg/msg/Name"):
+        dds_type("OccupancyGrid")
+
+
+def test_qos_strings_match_rmw_zenoh() -> None:
+    assert MAP_QOS.keyexpr() == ":1:,1:,:,:,,"  # map_server's /map
+    assert QoS(depth=10).keyexpr() == "::,10:,:,:,,"  # rclcpp default
+    assert QoS(depth=42).keyexpr() == "::,:,:,:,,"  # rmw_zenoh's default depth is left empty
+    assert SENSOR_QOS.keyexpr() == "2::,5:,:,:,,"
+    assert TF_QOS.keyexpr() == "::,100:,:,:,,"
+    assert QoS(history="keep_all").keyexpr() == "::2,10:,:,:,,"
+    with pytest.raises(ValueError, match="durability"):
+        QoS(durability="latched")  # type: ignore[arg-type]
+
+
+def test_tokens_match_rmw_zenoh() -> None:
+    zid = "9af1aafc781a8c4dadfc184b7a33bf2c"
+    node = NodeInfo(domain=0, namespace="/", name="map_server")
+    pub = liveliness_key(
+        zid=zid, node_id=43, entity_id=153, kind="MP", node=node,
+        topic="/map", msgtype=OCCUPANCY_GRID, qos=MAP_QOS,
+    )  # fmt: skip
+    assert pub == (
+        f"@ros2_lv/0/{zid}/43/153/MP/%/%/map_server/%map/"
+        f"nav_msgs::msg::dds_::OccupancyGrid_/{MAP_HASH}/:1:,1:,:,:,,"
+    )
+    amcl = NodeInfo(domain=0, namespace="/", name="amcl")
+    assert liveliness_key(zid=zid, node_id=61, entity_id=61, kind="NN", node=amcl) == (
+        f"@ros2_lv/0/{zid}/61/61/NN/%/%/amcl"
+    )
+    ns = NodeInfo(domain=3, namespace="/robot1", name="travmap")
+    key = liveliness_key(
+        zid=zid, node_id=0, entity_id=1, kind="MS", node=ns,
+        topic="/robot1/points", msgtype="sensor_msgs/msg/PointCloud2", qos=SENSOR_QOS,
+    )  # fmt: skip
+    assert key.startswith(f"@ros2_lv/3/{zid}/0/1/MS/%/%robot1/travmap/%robot1%points/")
+    with pytest.raises(ValueError, match="needs a topic"):
+        liveliness_key(zid=zid, node_id=0, entity_id=1, kind="MP", node=ns)
+
+
+def test_attachment_is_33_bytes_zenoh_ext_serialised() -> None:
+    gid = bytes(range(16))
+    a = encode_attachment(9087, 1794462698332690994, gid)
+    assert len(a) == 33
+    assert a[:2] == b"\x7f\x23"  # 9087 LE
+    assert a[16] == 16  # the gid array's LEB128 length
+    assert struct.unpack("<q", a[8:16])[0] == 1794462698332690994
+    back = decode_attachment(a)
+    assert back is not None
+    assert (back.sequence_number, back.source_timestamp_ns, back.gid) == (
+        9087,
+        1794462698332690994,
+        gid,
+    )
+    assert decode_attachment(a[:-1]) is None
+    assert decode_attachment(None) is None
+    assert decode_attachment(a[:16] + b"\x0f" + a[17:]) is None
+    with pytest.raises(ValueError, match="16 bytes"):
+        encode_attachment(1, 1, b"short")
+
+
+def test_gid_is_xxh3_128_of_the_token_low_half_first() -> None:
+    key = "@ros2_lv/0/abc/0/1/MP/%/%/travmap/%x/std_msgs::msg::dds_::String_/RIHS01_00/::,10:,:,:,,"
+    gid = entity_gid(key)
+    h = xxhash.xxh3_128_intdigest(key.encode())
+    assert gid[:8] == (h & (2**64 - 1)).to_bytes(8, "little")
+    assert gid[8:] == (h >> 64).to_bytes(8, "little")
+    assert entity_gid(key + "x") != gid

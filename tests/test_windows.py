@@ -1,0 +1,112 @@
+"""Windows of a grid stream: cut, paste, and the subscriber's rules (schemas/windows.py)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from schemas import GridMap, GridSpec, GridWindow, decode, encode
+from schemas.windows import GridAssembler, WindowMismatchError, apply_window, crop_window
+
+SPEC = GridSpec(origin_x=0.0, origin_y=0.0, resolution=0.25, width=9, height=7)
+
+
+def grid(seq: int, rng: np.random.Generator, spec: GridSpec = SPEC) -> GridMap:
+    occ = rng.integers(-1, 101, spec.shape).astype(np.int8)
+    alpha = rng.random(spec.shape, dtype=np.float32)
+    return GridMap(
+        stamp_ns=seq, spec=spec, layers={"occ": occ, "alpha": alpha},
+        kinds={"occ": "occupancy", "alpha": "angle_rad"}, seq=seq,
+    )  # fmt: skip
+
+
+windows = st.tuples(st.integers(0, 7), st.integers(0, 7), st.integers(0, 9), st.integers(0, 9)).map(
+    lambda t: (min(t[0], t[1]), max(t[0], t[1]), min(t[2], t[3]), max(t[2], t[3]))
+)
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.lists(windows, min_size=1, max_size=8), st.integers(0, 1000))
+def test_windows_applied_in_order_reproduce_the_latest_grid(
+    wins: list[tuple[int, int, int, int]], seed: int
+) -> None:
+    rng = np.random.default_rng(seed)
+    first = grid(1, rng)
+    state = {k: np.array(v) for k, v in first.layers.items()}
+    asm = GridAssembler()
+    assert asm.push(first)
+    pure = first
+    for n, w in enumerate(wins, start=2):
+        new = grid(n, rng)  # the producer's map after update n: changed only inside w
+        i0, i1, j0, j1 = w
+        for k in state:
+            state[k][i0:i1, j0:j1] = new.layers[k][i0:i1, j0:j1]
+        latest = GridMap(
+            stamp_ns=n, spec=SPEC, layers={k: v.copy() for k, v in state.items()},
+            kinds=dict(first.kinds), seq=n, window=w,
+        )  # fmt: skip
+        win = decode(encode(crop_window(latest)), GridWindow)  # through the wire
+        assert win.shape == (i1 - i0, j1 - j0)
+        pure = apply_window(pure, win)
+        assert asm.push(win)
+    got = asm.grid
+    assert got is not None
+    for k, v in state.items():
+        np.testing.assert_array_equal(got.layers[k], v)
+        np.testing.assert_array_equal(pure.layers[k], v)
+    assert got.seq == pure.seq == len(wins) + 1
+    # apply_window never wrote into the first grid
+    assert not np.shares_memory(pure.layers["occ"], first.layers["occ"]) or len(wins) == 0
+
+
+def test_window_bytes_follow_the_window_not_the_map() -> None:
+    spec = GridSpec(origin_x=0.0, origin_y=0.0, resolution=0.25, width=400, height=400)
+    g = grid(1, np.random.default_rng(0), spec)
+    full = len(encode(g))
+    small = len(encode(crop_window(g, (0, 40, 0, 40))))
+    assert small < full / 80  # 1 % of the cells, plus the envelope
+
+
+def test_assembler_rules() -> None:
+    rng = np.random.default_rng(1)
+    asm = GridAssembler()
+    g1 = grid(5, rng)
+    win = crop_window(grid(4, rng), (0, 2, 0, 2))
+    assert not asm.push(win)  # before any full grid
+    assert asm.orphans == 1
+    assert asm.push(g1)
+    assert not asm.push(win)  # seq 4 <= 5: stale
+    assert asm.stale == 1
+    other = GridSpec(origin_x=1.0, origin_y=0.0, resolution=0.25, width=9, height=7)
+    assert not asm.push(crop_window(grid(9, rng, other), (0, 1, 0, 1)))  # another extent
+    assert asm.orphans == 2
+    # A restarted producer (seq from 1 again, newer stamps) is taken.
+    restarted = GridMap(
+        stamp_ns=100, spec=SPEC, layers=dict(g1.layers), kinds=dict(g1.kinds), seq=1
+    )
+    assert asm.push(restarted)
+    assert asm.seq == 1
+    old = GridMap(stamp_ns=50, spec=SPEC, layers=dict(g1.layers), kinds=dict(g1.kinds), seq=1)
+    assert not asm.push(old)  # no newer by seq or stamp
+    wrong = GridWindow(
+        stamp_ns=200, spec=SPEC, window=(0, 1, 0, 1), layers={"occ": np.zeros((1, 1), np.float32)},
+        kinds={"occ": "angle_rad"}, seq=2,
+    )  # fmt: skip
+    assert not asm.push(wrong)
+    assert asm.mismatched == 1
+    with pytest.raises(WindowMismatchError, match="occ"):
+        apply_window(g1, wrong)
+
+
+def test_grid_window_validation() -> None:
+    with pytest.raises(ValueError, match="GridWindow.window"):
+        GridWindow(stamp_ns=0, spec=SPEC, window=(0, 8, 0, 1), layers={}, kinds={})
+    with pytest.raises(ValueError, match=r"shape must be \(2, 3\)"):
+        GridWindow(
+            stamp_ns=0, spec=SPEC, window=(0, 2, 0, 3),
+            layers={"a": np.zeros((7, 9), np.float32)}, kinds={"a": "angle_rad"},
+        )  # fmt: skip
+    with pytest.raises(ValueError, match="no window"):
+        crop_window(grid(1, np.random.default_rng(0)))

@@ -41,8 +41,8 @@ def test_windows_applied_in_order_reproduce_the_latest_grid(
     for n, w in enumerate(wins, start=2):
         new = grid(n, rng)  # the producer's map after update n: changed only inside w
         i0, i1, j0, j1 = w
-        for k in state:
-            state[k][i0:i1, j0:j1] = new.layers[k][i0:i1, j0:j1]
+        for k, arr in state.items():
+            arr[i0:i1, j0:j1] = new.layers[k][i0:i1, j0:j1]
         latest = GridMap(
             stamp_ns=n, spec=SPEC, layers={k: v.copy() for k, v in state.items()},
             kinds=dict(first.kinds), seq=n, window=w,
@@ -101,7 +101,7 @@ def test_assembler_rules() -> None:
 
 
 def test_grid_window_validation() -> None:
-    with pytest.raises(ValueError, match="GridWindow.window"):
+    with pytest.raises(ValueError, match=r"GridWindow\.window"):
         GridWindow(stamp_ns=0, spec=SPEC, window=(0, 8, 0, 1), layers={}, kinds={})
     with pytest.raises(ValueError, match=r"shape must be \(2, 3\)"):
         GridWindow(

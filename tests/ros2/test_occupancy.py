@@ -33,7 +33,7 @@ STORE = typestore()
     res=st.floats(0.01, 2.0),
 )
 def test_occupancy_grid_is_rosbags_bytes(
-    h: int, w: int, frame: str, stamp: int, ox: float, res: float
+    *, h: int, w: int, frame: str, stamp: int, ox: float, res: float
 ) -> None:
     spec = GridSpec(origin_x=ox, origin_y=-ox / 3, resolution=res, width=w, height=h, frame=frame)
     v = np.random.default_rng(h * 8 + w).integers(-1, 101, (h, w)).astype(np.int8)
@@ -71,12 +71,8 @@ def test_row_major_from_the_origin_as_nav_msgs_says() -> None:
 def test_bad_values_are_refused() -> None:
     spec = GridSpec(origin_x=0.0, origin_y=0.0, resolution=1.0, width=2, height=2)
     for bad in (np.zeros((2, 2), np.float32), np.zeros((3, 2), np.int8), np.zeros(4, np.int8)):
-        try:
+        with pytest.raises(ValueError, match="OccupancyGrid"):
             occupancy_grid_cdr(bad, spec, stamp_ns=0)  # type: ignore[arg-type]
-        except ValueError as exc:
-            assert "OccupancyGrid" in str(exc)
-        else:
-            raise AssertionError(f"accepted {bad.dtype} {bad.shape}")
 
 
 def test_a_stamp_beyond_2038_is_refused_clearly() -> None:

@@ -225,24 +225,35 @@ class Ros2Bridge:
                 continue
             grid = asm.grid
             assert grid is not None
-            if isinstance(msg, GridMap):
-                if self._sent_spec.get(key) != grid.spec:
-                    # A new extent: Nav2 must get the full grid before any update of it.
-                    self._publish_full(key)
-            elif self._sent_spec.get(key) == grid.spec:
-                self._publish_update(key, msg)
+            if self._sent_spec.get(key) != grid.spec:
+                # A new extent: Nav2 must get the full grid before any update of it.
+                self._publish_full(key)
+            elif isinstance(msg, GridWindow):
+                self._publish_update(key, msg.layers, msg.window, msg)
+            elif msg.window is not None:
+                # A full grid also says what changed since the previous update: send that
+                # window now too, rather than wait for the next full ROS grid.
+                i0, i1, j0, j1 = msg.window
+                part = {k: v[i0:i1, j0:j1] for k, v in msg.layers.items()}
+                self._publish_update(key, part, msg.window, msg)
 
-    def _publish_update(self, key: str, win: GridWindow) -> None:
+    def _publish_update(
+        self,
+        key: str,
+        layers: dict[str, Any],
+        window: tuple[int, int, int, int],
+        msg: GridMap | GridWindow,
+    ) -> None:
         out = self._streams[key]
-        if out.layer not in win.layers:
+        i0, i1, j0, j1 = window
+        if out.layer not in layers or i1 <= i0 or j1 <= j0:
             return
-        i0, _, j0, _ = win.window
         cdr = occupancy_update_cdr(
-            out.to_int8(win.layers[out.layer]),
+            np.ascontiguousarray(out.to_int8(layers[out.layer])),
             x=j0,
             y=i0,
-            stamp_ns=win.stamp_ns,
-            frame=win.spec.frame,
+            stamp_ns=msg.stamp_ns,
+            frame=msg.spec.frame,
         )
         self._update_pubs[key].put(cdr)
         self.stats["ros2_updates"] += 1

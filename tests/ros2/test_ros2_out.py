@@ -175,7 +175,7 @@ async def test_an_independent_ros2_subscriber_gets_the_grid_and_its_updates(
 
     # Discovery: the node and its map publisher, with the QoS Nav2 expects (TRANSIENT_LOCAL, 1).
     map_hash = store.hash_rihs01(OCC)
-    pub_tokens = [t for t in tokens if f"/MP/%/%/travmap/%traversability/" in t]
+    pub_tokens = [t for t in tokens if "/MP/%/%/travmap/%traversability/" in t]
     assert len(pub_tokens) == 1, tokens
     assert pub_tokens[0].endswith(
         f"/%traversability/nav_msgs::msg::dds_::OccupancyGrid_/{map_hash}/:1:,1:,:,:,,"
@@ -187,7 +187,8 @@ async def test_an_independent_ros2_subscriber_gets_the_grid_and_its_updates(
     assert {k for k, _, _ in grids} == {ros.grid_key}
     atts = [parse_attachment(a) for _, _, a in grids]
     seqs = [s for s, _, _ in atts]
-    assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs) and seqs[0] == 1
+    assert seqs == sorted(set(seqs))
+    assert seqs[0] == 1
     h = xxhash.xxh3_128_intdigest(pub_tokens[0].encode()).to_bytes(16, "little")
     assert {g for _, _, g in atts} == {h}
     assert all(abs(t - time.time_ns()) < 60e9 for _, t, _ in atts)
@@ -197,7 +198,8 @@ async def test_an_independent_ros2_subscriber_gets_the_grid_and_its_updates(
         assert (m.info.width, m.info.height) == (spec.width, spec.height)
         assert m.header.frame_id == "map"
         assert m.info.origin.position.x == spec.origin_x
-        assert -1 <= int(m.data.min()) and int(m.data.max()) <= 100
+        assert int(m.data.min()) >= -1
+        assert int(m.data.max()) <= 100
     np.testing.assert_array_equal(msgs[-1].data.reshape(spec.shape), final)
 
     # Updates applied to the first full grid reproduce the latest, cell for cell.

@@ -54,6 +54,10 @@ class DemoOptions:
     progress: bool = True
     robot: str = "robot"
     listen: tuple[str, ...] = ()
+    # The demo's router also dials these routers (e.g. rmw_zenoh's at tcp/localhost:7447).
+    connect: tuple[str, ...] = ()
+    # Passed on to `travmap serve` (--ros2 ..., --record ...).
+    serve_args: tuple[str, ...] = ()
     extra_env: dict[str, str] = field(default_factory=dict)
 
 
@@ -389,12 +393,13 @@ async def run_demo(opts: DemoOptions) -> dict[str, Any]:
         f"http://127.0.0.1:{vport}/v1",
         "--mode",
         opts.mode,
+        *opts.serve_args,
     ]
     keys = Keys(robot=opts.robot)
     mon = _Monitor()
     t_start = time.monotonic()
     # Extra listen endpoints let a live `travmap monitor --zenoh-connect ...` watch the run.
-    router = BusConfig(mode="router", listen=(endpoint, *opts.listen))
+    router = BusConfig(mode="router", listen=(endpoint, *opts.listen), connect=opts.connect)
     async with Bus.open(router) as bus:
         stop = asyncio.Event()
         watcher = asyncio.create_task(_watch(bus, keys, mon, stop))
@@ -520,6 +525,19 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
         metavar="ENDPOINT",
         help="also listen here (e.g. tcp/127.0.0.1:7447) so `travmap monitor` can watch live",
     )
+    p.add_argument(
+        "--zenoh-connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="join an existing router (e.g. rmw_zenoh's, tcp/localhost:7447): the demo's "
+        "router dials it, so ROS 2 nodes there see the map (with --ros2)",
+    )
+    from service.ros2.cli import add_record_argument, add_ros2_arguments
+
+    # The simulator is the robot here: the bridge only publishes (no ROS 2 sensors in).
+    add_ros2_arguments(p, ingest=False)
+    add_record_argument(p)
     p.set_defaults(func=main)
     return p
 
@@ -550,10 +568,20 @@ def main(args: argparse.Namespace) -> int:
         except (OSError, ValueError) as exc:
             print(f"travmap demo: {exc}", file=sys.stderr)
             return 2
+    from service.ros2.cli import ros2_argv
+
+    serve_args = ros2_argv(args, ingest=False)
+    if args.record is not None:
+        if args.record.suffix != ".mcap" or args.record.exists():
+            why = "must end in .mcap" if args.record.suffix != ".mcap" else "exists already"
+            print(f"travmap demo: --record {args.record} {why}", file=sys.stderr)
+            return 2
+        serve_args += ["--record", str(args.record.resolve())]
     opts = DemoOptions(
         scene=args.scene, mode=args.mode, rate=args.rate, duration_s=args.duration, seed=args.seed,
         out=args.out, vlm_latency_s=args.vlm_latency, interpolation=not args.no_interpolation,
         continuity=args.continuity, listen=tuple(args.zenoh_listen),
+        connect=tuple(args.zenoh_connect), serve_args=tuple(serve_args),
     )  # fmt: skip
     try:
         metrics = asyncio.run(run_demo(opts))

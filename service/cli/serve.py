@@ -53,6 +53,10 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     )
     p.add_argument("--vlm-model", metavar="NAME", help="model name (default gpt-4.1-mini)")
     add_common_bus_arguments(p)
+    from service.ros2.cli import add_record_argument, add_ros2_arguments
+
+    add_ros2_arguments(p)
+    add_record_argument(p)
     p.set_defaults(func=main)
     return p
 
@@ -69,6 +73,12 @@ def apply_cli_overrides(cfg: ServiceConfig, args: argparse.Namespace) -> Service
         bus["mode"] = args.zenoh_mode
     if getattr(args, "zenoh_scouting", False):
         bus["multicast_scouting"] = True
+    if getattr(args, "ros2", False) and not (bus.get("connect") or cfg.bus.connect):
+        # rmw_zenoh's nodes meet at their router; relayed by it, we reach them as a client.
+        from service.ros2.cli import RMW_ZENOH_ROUTER
+
+        bus.setdefault("mode", "client")
+        bus["connect"] = (RMW_ZENOH_ROUTER,)
     vlm: dict[str, Any] = {}
     if getattr(args, "vlm_url", None):
         vlm["base_url"] = args.vlm_url
@@ -92,8 +102,19 @@ def bus_config(cfg: ServiceConfig) -> Any:
     )
 
 
-async def run_service(cfg: ServiceConfig, stop: asyncio.Event) -> dict[str, int]:
-    """Run until ``stop`` is set; returns the orchestrator's counters."""
+async def run_service(
+    cfg: ServiceConfig,
+    stop: asyncio.Event,
+    *,
+    ros2: Any = None,
+    record: Path | None = None,
+) -> dict[str, int]:
+    """Run until ``stop`` is set; returns the orchestrator's counters.
+
+    ros2: :class:`service.ros2.bridge.Ros2Options` to run the ROS 2 bridge
+    beside the service on the same bus; record: write the output grids there
+    (:class:`service.ros2.record.GridRecorder`).
+    """
     from service.bus import Bus
     from service.friction_cache import FrictionCache
     from service.keys import Keys
@@ -125,12 +146,31 @@ async def run_service(cfg: ServiceConfig, stop: asyncio.Event) -> dict[str, int]
             max_retries=cfg.vlm.max_retries,
             mu_max=cfg.friction.mu_max,
         )
+        # Beside the service, on its bus: they only subscribe to map/* and publish sensors.
+        extras: list[asyncio.Task[None]] = []
+        bridge = None
+        if ros2 is not None:
+            from service.ros2.bridge import Ros2Bridge
+
+            bridge = Ros2Bridge(bus, keys, ros2)
+            extras.append(asyncio.create_task(bridge.run(stop), name="ros2-bridge"))
+        if record is not None:
+            from service.ros2.record import GridRecorder
+
+            recorder = GridRecorder(record, topic=ros2.topic if ros2 else "/traversability")
+            recorder.open()
+            extras.append(asyncio.create_task(recorder.run(bus, keys, stop), name="record"))
         try:
             seg = ZenohSegmenter(bus, keys, timeout_s=cfg.segmenter.timeout_s)
             orch = Orchestrator(cfg, bus, keys, vlm, seg, cache=cache)
             await orch.run(stop)
-            return dict(orch.stats)
+            stats = dict(orch.stats)
+            if bridge is not None:
+                stats.update({f"ros2_{k}": v for k, v in bridge.counters().items()})
+            return stats
         finally:
+            stop.set()
+            await asyncio.gather(*extras, return_exceptions=True)
             await vlm.aclose()
 
 
@@ -142,22 +182,38 @@ def install_stop_signals(stop: asyncio.Event) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
+    from service.ros2.cli import ros2_options
+    from service.ros2.errors import Ros2Error
+
     try:
         cfg = apply_cli_overrides(load_config(args.config), args)
-    except ConfigError as exc:
+        ros2 = ros2_options(args)
+    except (ConfigError, ValueError) as exc:
         print(f"travmap serve: {exc}", file=sys.stderr)
+        return 2
+    record = getattr(args, "record", None)
+    if record is not None and (record.suffix != ".mcap" or record.exists()):
+        why = "must end in .mcap" if record.suffix != ".mcap" else "exists already"
+        print(f"travmap serve: --record {record} {why}", file=sys.stderr)
         return 2
 
     async def _run() -> dict[str, int]:
         stop = asyncio.Event()
         install_stop_signals(stop)
-        return await run_service(cfg, stop)
+        return await run_service(cfg, stop, ros2=ros2, record=record)
 
+    from service.bus import BusError
     from service.pipelines import OrchestratorError
 
     try:
         stats = asyncio.run(_run())
-    except OrchestratorError as exc:
+    except BusError as exc:
+        hint = ""
+        if ros2 is not None:
+            hint = " (is rmw_zenoh's router running? ros2 run rmw_zenoh_cpp rmw_zenohd)"
+        print(f"travmap serve: {exc}{hint}", file=sys.stderr)
+        return 1
+    except (OrchestratorError, Ros2Error) as exc:
         print(f"travmap serve: {exc}", file=sys.stderr)
         return 1
     log.info("stopped: %s", stats)

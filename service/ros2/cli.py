@@ -1,0 +1,179 @@
+"""The ``--ros2`` options, shared by ``serve``, ``demo`` and ``replay``.
+
+``add_ros2_arguments(parser)`` adds them, ``ros2_options(args)`` turns them
+into :class:`~service.ros2.bridge.Ros2Options` (None without ``--ros2``),
+``ros2_argv(args)`` gives them back as arguments for a child process (the
+demo starts ``serve`` that way). ``add_record_argument`` adds ``--record``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from pathlib import Path
+from typing import Any, Final
+
+__all__ = [
+    "RMW_ZENOH_ROUTER",
+    "add_record_argument",
+    "add_ros2_arguments",
+    "ros2_argv",
+    "ros2_options",
+]
+
+#: Where rmw_zenoh's nodes expect their router (``ros2 run rmw_zenoh_cpp rmw_zenohd``).
+RMW_ZENOH_ROUTER: Final = "tcp/localhost:7447"
+
+_TOPIC_FLAGS: Final = (
+    ("lidar", "/points", "sensor_msgs/PointCloud2 in"),
+    (
+        "color",
+        "/camera/color/image_raw",
+        "colour Image in (a topic ending /compressed: CompressedImage)",
+    ),
+    ("depth", "/camera/depth/image_rect_raw", "depth Image in (16UC1 mm or 32FC1 m)"),
+    ("info", "/camera/color/camera_info", "CameraInfo in"),
+)
+
+
+def _domain(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        msg = f"not a ROS domain id: {text!r}"
+        raise argparse.ArgumentTypeError(msg) from None
+    if not 0 <= value <= 232:
+        msg = f"ROS domain id must be in 0..232, got {value}"
+        raise argparse.ArgumentTypeError(msg)
+    return value
+
+
+def _positive(text: str) -> float:
+    value = float(text)
+    if not value > 0:
+        msg = f"must be > 0, got {text}"
+        raise argparse.ArgumentTypeError(msg)
+    return value
+
+
+def add_ros2_arguments(parser: argparse.ArgumentParser, *, ingest: bool = True) -> None:
+    """Add ``--ros2`` and its options (a group of their own).
+
+    ingest: also offer the input topics (``replay`` and ``demo`` publish the
+    sensors themselves and may leave them out).
+    """
+    g = parser.add_argument_group(
+        "ROS 2 (rmw_zenoh, no ROS needed)",
+        "Publish the map as nav_msgs/OccupancyGrid (+ map_msgs/OccupancyGridUpdate) for Nav2 and "
+        "take sensors from ROS 2 nodes. Without --zenoh-* options, --ros2 joins rmw_zenoh's "
+        f"router at {RMW_ZENOH_ROUTER} as a client.",
+    )
+    g.add_argument("--ros2", action="store_true", help="speak ROS 2 over rmw_zenoh")
+    g.add_argument(
+        "--ros-domain",
+        type=_domain,
+        default=None,
+        metavar="N",
+        help="ROS_DOMAIN_ID (default: $ROS_DOMAIN_ID or 0)",
+    )
+    g.add_argument(
+        "--ros-topic",
+        default="/traversability",
+        metavar="TOPIC",
+        help="the OccupancyGrid topic (default /traversability); updates on TOPIC_updates, "
+        "slope and friction on TOPIC/slope and TOPIC/friction",
+    )
+    g.add_argument(
+        "--ros-namespace",
+        default="/",
+        metavar="NS",
+        help="node namespace; relative topic names go under it (default /)",
+    )
+    g.add_argument(
+        "--ros-key-style",
+        choices=("rmw_zenoh", "ros2dds"),
+        default="rmw_zenoh",
+        help="rmw_zenoh keys (default), or zenoh-bridge-ros2dds keys (topic, raw CDR)",
+    )
+    g.add_argument(
+        "--ros-full-hz",
+        type=_positive,
+        default=1.0,
+        metavar="HZ",
+        help="full OccupancyGrid rate (default 1); changed windows go out as updates at once",
+    )
+    g.add_argument(
+        "--ros-grid-map",
+        action="store_true",
+        help="also publish grid_map_msgs/GridMap with every layer on TOPIC/grid_map",
+    )
+    if ingest:
+        g.add_argument(
+            "--ros-no-ingest", action="store_true", help="publish only; take no ROS 2 sensors"
+        )
+        for name, default, text in _TOPIC_FLAGS:
+            g.add_argument(
+                f"--ros-{name}-topic",
+                default=default,
+                metavar="TOPIC",
+                help=f"{text} (default {default}; '' to skip)",
+            )
+
+
+def add_record_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--record",
+        type=Path,
+        metavar="OUT.mcap",
+        help="record the output grids: OUT.mcap (rosbag2 MCAP: ros2 bag play, rosbags) and "
+        "OUT.foxglove.mcap (foxglove.Grid, for Foxglove)",
+    )
+
+
+def ros2_options(args: argparse.Namespace) -> Any:
+    """The :class:`~service.ros2.bridge.Ros2Options` of ``args``, or None without ``--ros2``."""
+    if not getattr(args, "ros2", False):
+        return None
+    from service.ros2.bridge import Ros2Options
+
+    domain = args.ros_domain
+    if domain is None:
+        env = os.environ.get("ROS_DOMAIN_ID", "0") or "0"
+        domain = _domain(env)
+
+    def topic(name: str) -> str:
+        default = next(d for n, d, _ in _TOPIC_FLAGS if n == name)
+        value: str = getattr(args, f"ros_{name}_topic", default)
+        return value
+
+    return Ros2Options(
+        domain=domain,
+        namespace=args.ros_namespace,
+        topic=args.ros_topic,
+        style=args.ros_key_style,
+        full_hz=args.ros_full_hz,
+        grid_map=args.ros_grid_map,
+        ingest=not getattr(args, "ros_no_ingest", False),
+        lidar_topic=topic("lidar"),
+        color_topic=topic("color"),
+        depth_topic=topic("depth"),
+        info_topic=topic("info"),
+    )
+
+
+def ros2_argv(args: argparse.Namespace, *, ingest: bool = True) -> list[str]:
+    """``args``' ROS 2 options as command-line arguments (empty without ``--ros2``)."""
+    if not getattr(args, "ros2", False):
+        return []
+    out = ["--ros2", "--ros-topic", args.ros_topic, "--ros-namespace", args.ros_namespace]
+    if args.ros_domain is not None:
+        out += ["--ros-domain", str(args.ros_domain)]
+    out += ["--ros-key-style", args.ros_key_style, "--ros-full-hz", str(args.ros_full_hz)]
+    if args.ros_grid_map:
+        out.append("--ros-grid-map")
+    if not ingest or getattr(args, "ros_no_ingest", False):
+        out.append("--ros-no-ingest")
+    else:
+        for name, default, _ in _TOPIC_FLAGS:
+            out += [f"--ros-{name}-topic", getattr(args, f"ros_{name}_topic", default)]
+    return out

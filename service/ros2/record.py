@@ -102,7 +102,7 @@ class GridRecorder:
 
     # -- files ------------------------------------------------------------------------
     def open(self) -> GridRecorder:
-        from rosbags.rosbag2 import StoragePlugin, Writer
+        from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
 
         for p in (self.path, foxglove_path(self.path)):
             if p.exists():
@@ -112,6 +112,8 @@ class GridRecorder:
             shutil.rmtree(self._dir)
         try:
             self._writer = Writer(self._dir, version=9, storage_plugin=StoragePlugin.MCAP)
+            # zstd chunks (MCAP's own compression): grids compress ~10x, readers need nothing more.
+            self._writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
             self._writer.open()
             self._open_foxglove()
         except OSError as exc:

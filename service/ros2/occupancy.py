@@ -16,10 +16,12 @@ RViz / Foxglove and planners that want them), -1 where unknown:
   here: it is a value grid, not a cost.
 
 The CDR encoders for the two Nav2 messages are written by hand (struct
-headers + the int8 buffer, one copy) because this is on the update path:
-measured for 400x400, ~20 us against rosbags' ~0.1 ms (see ``travmap bench
-ros2``). They are byte-for-byte what rosbags writes (tested). GridMap goes
-through rosbags (it is optional and multi-layer).
+headers + the int8 buffer, one copy): they are on the update path and need
+no message objects. Measured for 400x400 (``travmap bench ros2``, 2 cores):
+0.009 ms, against 0.017 ms for rosbags' ``serialize_cdr`` (message object
+built included) and 13.6 ms for a pure-Python encode; the bytes are the
+same as rosbags' (tested). GridMap goes through rosbags (optional,
+multi-layer).
 """
 
 from __future__ import annotations

@@ -30,6 +30,7 @@ BENCHES: dict[str, str] = {
     "projection": "mask -> grid projection of one RGB-D frame vs the reference",
     "fusion": "traversability + interpolation over a grid vs the references",
     "bag": "travmap map over a synthetic 128-beam LiDAR bag, as a multiple of real time",
+    "ros2": "OccupancyGrid CDR encoding vs rosbags and pure Python; bytes per window update",
 }
 
 

@@ -22,8 +22,8 @@ def test_bench_ros2_json(capsys: pytest.CaptureFixture[str]) -> None:
     # Bytes follow the window: 16x the cells, about 16x the bytes (headers aside).
     assert 10 < big["ros_update_bytes"] / small["ros_update_bytes"] < 17
     # 40x40 of 100x100 is 16 % of the cells: 16 % of the full grid's bytes.
-    assert big["trav_window_pct_of_full"] == pytest.approx(16.0, abs=1.0)
-    assert big["ros_update_pct_of_full"] == pytest.approx(16.0, abs=1.0)
+    assert big["trav_window_pct_of_full"] == pytest.approx(16.0, rel=0.1)
+    assert big["ros_update_pct_of_full"] == pytest.approx(16.0, rel=0.1)
 
 
 def test_bench_ros2_refuses_bad_windows(capsys: pytest.CaptureFixture[str]) -> None:

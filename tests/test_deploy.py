@@ -100,7 +100,9 @@ def test_nav2_costmap_is_a_graded_static_layer() -> None:
     assert "trinary_costmap" not in static  # would be ignored there
     assert static["map_subscribe_transient_local"] is True
     assert static["subscribe_to_updates"] is True
-    assert static["map_topic"].startswith("/travmap/")
+    from service.ros2.bridge import Ros2Options
+
+    assert static["map_topic"] == Ros2Options().topic  # where travmap serve --ros2 publishes
 
 
 # --- systemd ----------------------------------------------------------------------------

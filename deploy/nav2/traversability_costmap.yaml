@@ -1,18 +1,22 @@
-# Nav2 costmap snippet: the travmap traversability grid as a graded StaticLayer.
+# Nav2 costmap params: travmap's traversability grid as a graded StaticLayer.
 #
-# Merge into your Nav2 params file. travmap's map/traversability occupancy
-# layer follows nav_msgs/OccupancyGrid (-1 unknown, 0 free .. 100 lethal;
-# O_trav, METHOD.md eq. 15). StaticLayer turns -1 into 255 (no information)
-# and >= lethal_cost_threshold into 254 (lethal). With Nav2's default
-# trinary_costmap: true every other value becomes FREE and the grading is
-# lost; with false a cell costs value / 100 * 254. Note Nav2 reads exactly 99
-# as 253 (inscribed), so such cells are kept out of the robot's footprint too.
+# Merge into your Nav2 params file (or pass it as a second params file). The
+# grid arrives over rmw_zenoh from `travmap serve --ros2` (no ROS on the
+# travmap side):
+#   /traversability          nav_msgs/OccupancyGrid, TRANSIENT_LOCAL depth 1,
+#                            the full grid at 1 Hz (--ros-full-hz) and to every
+#                            new subscriber at once;
+#   /traversability_updates  map_msgs/OccupancyGridUpdate, each changed window
+#                            as the map changes (LiDAR rate).
 #
-# NEXT ISSUE: travmap does not publish ROS 2 topics yet. A ROS 2 bridge
-# (an rmw_zenoh OccupancyGrid publisher on /travmap/traversability, with
-# transient_local durability, plus map_msgs/OccupancyGridUpdate on
-# /travmap/traversability_updates for the changed window) is the next piece;
-# until then this snippet is the contract that bridge has to meet.
+# Values (-1 unknown, 0 free .. 100 lethal: O_trav, METHOD.md eq. 15) become
+# Nav2 costs in StaticLayer::interpretValue:
+#   -1 (read as 255 = unknown_cost_value)  -> 255 NO_INFORMATION (track_unknown_space)
+#   >= lethal_cost_threshold (100)         -> 254 LETHAL_OBSTACLE
+#   0..99, with trinary_costmap: false     -> floor(value / 100 * 254)
+#                                             (50 -> 127, 99 -> 251)
+# With Nav2's default trinary_costmap: true every value below 100 is FREE and
+# the grading is lost: keep it false.
 global_costmap:
   global_costmap:
     ros__parameters:
@@ -30,9 +34,9 @@ global_costmap:
       traversability_layer:
         plugin: "nav2_costmap_2d::StaticLayer"
         enabled: true
-        map_topic: /travmap/traversability
+        map_topic: /traversability            # travmap serve --ros2 --ros-topic
         map_subscribe_transient_local: true   # get the latest grid on (re)start
-        subscribe_to_updates: true            # /travmap/traversability_updates windows
+        subscribe_to_updates: true            # /traversability_updates windows
         footprint_clearing_enabled: false     # the map knows better than the footprint
       inflation_layer:
         plugin: "nav2_costmap_2d::InflationLayer"

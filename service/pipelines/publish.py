@@ -15,13 +15,11 @@ from __future__ import annotations
 
 import time
 from collections import deque
-from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
 from schemas.codec import publish_time
-from schemas.messages import GridMap, GridWindow
 from service.pipelines.context import Runtime
 from service.pipelines.streams import GridStream
 from workers.grid import Window
@@ -30,14 +28,11 @@ from workers.traversability import to_occupancy_int8
 __all__ = ["MapPublisher"]
 
 
-Hook = Callable[[str, "GridMap | GridWindow"], None]
-
-
 class MapPublisher:
     """Publishes the map's layers as full grids and windows (one stream per layer group).
 
-    ``hooks``: callables ``(map key, message)`` told of every grid or window
-    sent, in the loop's thread (e.g. a recorder); they must not block.
+    Everything downstream (monitor, ROS 2 bridge, recorder) subscribes to
+    the streams on the bus; nothing hooks in here.
     """
 
     def __init__(self, rt: Runtime) -> None:
@@ -48,7 +43,6 @@ class MapPublisher:
             key: GridStream(rt.bus, key, full_hz=hz)
             for key in (k.map_traversability, k.map_slope, k.map_friction, k.map_confidence)
         }
-        self.hooks: list[Hook] = []
         self._last_pub: dict[str, float] = {}
         self._friction_changed = False
         #: Stamp (ns) of the newest scan in the map: the grids' stamp.
@@ -76,12 +70,9 @@ class MapPublisher:
     ) -> None:
         spec = self.rt.map.spec
         assert spec is not None
-        sent = self.streams[key].publish(
+        self.streams[key].publish(
             spec, layers, kinds, changed, stamp_ns=self.stamp_ns, attachment=attachment
         )
-        if sent is not None:
-            for hook in self.hooks:
-                hook(key, sent)
 
     def _hold(self, key: str, changed: Window) -> None:
         """A rate cap held this update back: its cells go out with the next one."""
@@ -121,16 +112,7 @@ class MapPublisher:
         for key, stream in self.streams.items():
             if stream.windows_since_full:
                 layers, kinds = self._layers(key)
-                self._send_full(key, stream, layers, kinds)
-
-    def _send_full(
-        self, key: str, stream: GridStream, layers: dict[str, Any], kinds: dict[str, str]
-    ) -> None:
-        spec = self.rt.map.spec
-        assert spec is not None
-        sent = stream.publish_full(spec, layers, kinds, stamp_ns=self.stamp_ns)
-        for hook in self.hooks:
-            hook(key, sent)
+                stream.publish_full(self.rt.map.spec, layers, kinds, stamp_ns=self.stamp_ns)
 
     def _due(self, topic: str, hz: float) -> bool:
         """Rate limit per topic: at most ``hz`` publications a second."""

@@ -26,10 +26,12 @@ import numpy.typing as npt
 
 from schemas.codec import decode
 from schemas.errors import SchemaError
+from schemas.limits import MessageLimits, check, check_size
 from service.bus import Bus, Sample
 from service.config import ServiceConfig
 from service.friction_cache import FrictionCache
 from service.keys import Keys
+from service.lograte import RateLimitedLog
 from service.poses import PoseBuffer
 from workers.friction import FrictionParams
 from workers.geometry import SlopeParams
@@ -48,7 +50,9 @@ Spawn = Callable[[Awaitable[Any], str], None]
 def map_params_from_config(cfg: ServiceConfig) -> MapParams:
     """The map's kernels as configured. ``service.mode = "paper"`` is the paper's
     method throughout: plain 3x3 moment fusion, every LiDAR point in the planes,
-    every masked pixel projected (no vertical-face filter, no surface check)."""
+    every masked pixel projected (no vertical-face filter, no surface check), and
+    no cost where friction is unknown. Improved mode costs slope-only cells with
+    the conservative ``trav.mu_assumed`` (marked ``assumed``)."""
     g, f, t = cfg.geometry, cfg.friction, cfg.trav
     paper = cfg.service.mode == "paper"
     return MapParams(
@@ -73,7 +77,12 @@ def map_params_from_config(cfg: ServiceConfig) -> MapParams:
             pixel_stride=f.pixel_stride,
             surface_tol=f.surface_tol,
         ),
-        trav=TravParams(mu_max=f.mu_max, alpha_max_rad=g.alpha_max_rad, mu_default=t.mu_default),
+        trav=TravParams(
+            mu_max=f.mu_max,
+            alpha_max_rad=g.alpha_max_rad,
+            mu_default=None if paper else t.mu_assumed,
+            mu_default_confidence=t.mu_assumed_confidence,
+        ),
         interpolation=t.interpolation,
         interp_radius=t.interp_radius,
     )
@@ -102,15 +111,31 @@ class Runtime:
     fusion_wake: asyncio.Event = field(default_factory=asyncio.Event)
     #: Set whenever a transform arrived; pose waits wake on it.
     pose_arrived: asyncio.Event = field(default_factory=asyncio.Event)
+    #: ``time.monotonic()`` of the last dynamic transform (None: none yet), for health.
+    last_pose_mono: float | None = None
+    #: Warnings about bad input: one line per key and reason per period, counted.
+    warn: RateLimitedLog = field(init=False)
+    limits: MessageLimits = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.warn = RateLimitedLog(log, period_s=self.cfg.limits.log_period_s)
+        self.limits = self.cfg.limits.message_limits()
 
     def decode(self, sample: Sample, expect: type[Any]) -> Any:
-        """The message in ``sample``, or None (counted, logged) if it does not decode."""
+        """The message in ``sample``, or None (counted, logged) if it does not decode
+        or exceeds the configured size limits."""
         try:
-            return decode(sample.payload, expect)
+            check_size(len(sample.payload), self.limits, what=f"message on {sample.key}")
+            return check(decode(sample.payload, expect), self.limits)
         except SchemaError as exc:
             self.stats["bad_messages"] += 1
-            log.warning("skipping bad message on %s: %s", sample.key, exc)
+            self.warn.warning(sample.key, type(exc).__name__, f"skipping bad message: {exc}")
             return None
+
+    def skip(self, key: str, what: str, exc: BaseException) -> None:
+        """Count and (rate-limited) log an input that was skipped for ``exc``."""
+        self.stats["bad_messages"] += 1
+        self.warn.warning(key, type(exc).__name__, f"skipping {what}: {exc}")
 
     def counted(self, what: str, update: Callable[[], Window]) -> Window | None:
         """Apply one map update; a bad input (ValueError) or a bug is counted and
@@ -118,8 +143,7 @@ class Runtime:
         try:
             return update()
         except ValueError as exc:
-            self.stats["bad_messages"] += 1
-            log.warning("skipping %s: %s", what, exc)
+            self.skip(what.split(" ", 1)[0], what, exc)
         except Exception:
             self.stats["errors"] += 1
             log.exception("%s failed", what)

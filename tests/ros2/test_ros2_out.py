@@ -254,3 +254,54 @@ async def test_a_late_joiner_gets_the_last_grid_at_once(router: str, store: Any)
             late.close()  # type: ignore[no-untyped-call]
             stop.set()
             await task
+
+
+async def test_namespace_domain_and_the_ros2dds_key_style(router: str, store: Any) -> None:
+    """zenoh-bridge-ros2dds style: key = topic without its slash, raw CDR, no attachment."""
+    keys = Keys()
+    spec = GridSpec(origin_x=0.0, origin_y=0.0, resolution=0.5, width=8, height=6)
+    raw = zenoh.open(zconfig("client", connect=(router,)))
+    got: list[tuple[str, bytes, bytes | None]] = []
+    tokens: list[str] = []
+    decl = [
+        raw.declare_subscriber(
+            "robot1/**",
+            lambda s: got.append(
+                (
+                    str(s.key_expr),
+                    s.payload.to_bytes(),
+                    None if s.attachment is None else s.attachment.to_bytes(),
+                )
+            ),
+        ),
+        raw.liveliness().declare_subscriber(
+            "@ros2_lv/**", lambda s: tokens.append(str(s.key_expr))
+        ),
+    ]
+    try:
+        async with Bus.open(
+            BusConfig(mode="client", connect=(router,), shared_memory=False)
+        ) as bus:
+            opts = Ros2Options(
+                namespace="robot1", topic="traversability", domain=7, style="ros2dds", ingest=False
+            )
+            bridge = Ros2Bridge(bus, keys, opts)
+            stop = asyncio.Event()
+            task = asyncio.create_task(bridge.run(stop))
+            assert bridge.topic_of(keys.map_traversability) == "/robot1/traversability"
+            await asyncio.sleep(0.3)
+            stream = GridStream(bus, keys.map_traversability, full_hz=10.0)
+            await asyncio.sleep(0.3)
+            await produce(stream, spec, steps=0)
+            assert await eventually(lambda: bool(got), timeout_s=3.0)
+            stop.set()
+            await task
+    finally:
+        for d in decl:
+            d.undeclare()
+        raw.close()  # type: ignore[no-untyped-call]
+    key, payload, att = got[0]
+    assert key == "robot1/traversability"
+    assert att is None
+    assert store.deserialize_cdr(payload, OCC).info.width == 8
+    assert tokens == []  # the ros2dds bridge discovers over DDS, not through tokens

@@ -15,14 +15,14 @@ from __future__ import annotations
 
 import time
 from collections import deque
-from typing import Any
 
 import numpy as np
 
 from schemas.codec import publish_time
 from service.clock_jump import ClockJumpDetector
 from service.pipelines.context import Runtime
-from service.pipelines.streams import GridStream
+from service.pipelines.streams import GridStream, LayerSource
+from workers.friction import friction_mu
 from workers.grid import Window
 from workers.traversability import to_occupancy_int8
 
@@ -71,7 +71,7 @@ class MapPublisher:
     def _send(
         self,
         key: str,
-        layers: dict[str, Any],
+        layers: LayerSource,
         kinds: dict[str, str],
         changed: Window,
         attachment: bytes | None = None,
@@ -88,31 +88,47 @@ class MapPublisher:
         if spec is not None:
             self.streams[key].mark(changed, spec)
 
-    def _layers(self, key: str) -> tuple[dict[str, Any], dict[str, str]]:
-        """The layers and kinds of the stream on ``key``."""
+    def _layers(self, key: str) -> tuple[LayerSource, dict[str, str]]:
+        """The layers (made for a window, or whole for None) and kinds of ``key``'s stream.
+
+        Derived layers (int8 occupancy, mu) are computed on the window only:
+        an update costs its window, not the map, in CPU as in bytes.
+        """
         L = self.rt.map.layers
         k = self.rt.keys
+
+        def cut(w: Window | None) -> tuple[slice, slice]:
+            return (slice(None), slice(None)) if w is None else w.slices
+
         if key == k.map_traversability:
             return (
-                {
-                    "occupancy": to_occupancy_int8(L["trav"]),
-                    "interpolated": L["interp"],
+                lambda w: {
+                    "occupancy": to_occupancy_int8(L["trav"][cut(w)]),
+                    "interpolated": L["interp"][cut(w)],
                     # Costed from slope with the assumed mu: friction unknown there.
-                    "assumed": L["assumed"],
+                    "assumed": L["assumed"][cut(w)],
                 },
                 {"occupancy": "occupancy", "interpolated": "mask", "assumed": "mask"},
             )
         if key == k.map_slope:
             return (
-                {"alpha": L["alpha"], "step": L["step"], "roughness": L["rough"]},
+                lambda w: {
+                    "alpha": L["alpha"][cut(w)],
+                    "step": L["step"][cut(w)],
+                    "roughness": L["rough"][cut(w)],
+                },
                 {"alpha": "angle_rad", "step": "meters", "roughness": "meters"},
             )
         if key == k.map_friction:
+            mu_max = self.rt.map.params.friction.mu_max
             return (
-                {"mu": self.rt.map.mu_layer(), "material": L["material"]},
+                lambda w: {
+                    "mu": friction_mu(L["fric_o"][cut(w)], mu_max).astype(np.float32),
+                    "material": L["material"][cut(w)],
+                },
                 {"mu": "friction_mu", "material": "label"},
             )
-        return {"confidence": L["trav_c"]}, {"confidence": "confidence"}
+        return lambda w: {"confidence": L["trav_c"][cut(w)]}, {"confidence": "confidence"}
 
     def refresh(self) -> None:
         """Send a full grid on every stream that sent windows since its last one.

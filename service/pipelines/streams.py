@@ -16,7 +16,7 @@ into the pending window, so none is lost between two publications.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import numpy as np
@@ -28,7 +28,19 @@ from service.bus import Bus
 from service.keys import Keys
 from workers.grid import Window
 
-__all__ = ["GridStream"]
+__all__ = ["GridStream", "LayerSource"]
+
+#: The layers of an update: whole (H, W) arrays, or a function that makes them for a
+#: window (None: the whole grid), so derived layers are computed on the window only.
+LayerSource = Mapping[str, Any] | Callable[[Window | None], Mapping[str, Any]]
+
+
+def _make(layers: LayerSource, window: Window | None) -> dict[str, Any]:
+    if callable(layers):
+        return dict(layers(window))
+    if window is None:
+        return dict(layers)
+    return {k: v[window.slices] for k, v in layers.items()}
 
 
 class GridStream:
@@ -80,7 +92,7 @@ class GridStream:
     def publish(
         self,
         spec: GridSpec,
-        layers: dict[str, Any],
+        layers: LayerSource,
         kinds: dict[str, str],
         changed: Window,
         *,
@@ -89,8 +101,9 @@ class GridStream:
     ) -> GridMap | GridWindow | None:
         """Publish ``changed`` (plus what is pending) as a window, or the full grid if due.
 
-        ``layers`` are the full (H, W) arrays; a window is cropped (copied)
-        from them. Returns the message sent (None if nothing changed).
+        ``layers``: the full (H, W) arrays, or a :data:`LayerSource` function;
+        a window's layers are copied out (contiguous). Returns the message
+        sent (None if nothing changed).
         """
         self.mark(changed, spec)
         if self._pending.empty:
@@ -102,12 +115,17 @@ class GridStream:
         if now - self._last_full >= self._period_s:
             window = (w.i0, w.i1, w.j0, w.j1)
             msg = self._put_full(
-                spec, layers, kinds, stamp_ns=stamp_ns, window=window, attachment=attachment
+                spec,
+                _make(layers, None),
+                kinds,
+                stamp_ns=stamp_ns,
+                window=window,
+                attachment=attachment,
             )
         else:
             msg = GridWindow(
                 stamp_ns=stamp_ns, spec=spec, window=(w.i0, w.i1, w.j0, w.j1),
-                layers={k: np.ascontiguousarray(v[w.slices]) for k, v in layers.items()},
+                layers={k: np.ascontiguousarray(v) for k, v in _make(layers, w).items()},
                 kinds=kinds, seq=self.seq,
             )  # fmt: skip
             data = encode(msg)
@@ -121,7 +139,7 @@ class GridStream:
     def publish_full(
         self,
         spec: GridSpec,
-        layers: dict[str, Any],
+        layers: LayerSource,
         kinds: dict[str, str],
         *,
         stamp_ns: int,
@@ -135,7 +153,7 @@ class GridStream:
         self._pending = Window.none()
         return self._put_full(
             spec,
-            layers,
+            _make(layers, None),
             kinds,
             stamp_ns=stamp_ns,
             window=(w.i0, w.i1, w.j0, w.j1),

@@ -305,3 +305,44 @@ async def test_namespace_domain_and_the_ros2dds_key_style(router: str, store: An
     assert att is None
     assert store.deserialize_cdr(payload, OCC).info.width == 8
     assert tokens == []  # the ros2dds bridge discovers over DDS, not through tokens
+
+
+async def test_grid_map_with_every_layer(router: str) -> None:
+    """--ros-grid-map: grid_map_msgs/GridMap on <topic>/grid_map, traversability and slope."""
+    from service.ros2.msgdefs import GRID_MAP, type_hash, typestore
+
+    keys = Keys()
+    spec = GridSpec(origin_x=0.0, origin_y=0.0, resolution=0.5, width=8, height=6)
+    raw = zenoh.open(zconfig("client", connect=(router,)))
+    got: list[bytes] = []
+    key = f"0/traversability/grid_map/grid_map_msgs::msg::dds_::GridMap_/{type_hash(GRID_MAP)}"
+    sub = raw.declare_subscriber(key, lambda s: got.append(s.payload.to_bytes()))
+    try:
+        async with Bus.open(
+            BusConfig(mode="client", connect=(router,), shared_memory=False)
+        ) as bus:
+            bridge = Ros2Bridge(bus, keys, Ros2Options(grid_map=True, full_hz=10.0, ingest=False))
+            stop = asyncio.Event()
+            task = asyncio.create_task(bridge.run(stop))
+            await asyncio.sleep(0.3)
+            trav = GridStream(bus, keys.map_traversability, full_hz=10.0)
+            slope = GridStream(bus, keys.map_slope, full_hz=10.0)
+            await asyncio.sleep(0.3)
+            occ = await produce(trav, spec, steps=0)
+            alpha = np.full(spec.shape, 0.2, np.float32)
+            slope.publish(
+                spec, {"alpha": alpha}, {"alpha": "angle_rad"}, Window.full(spec.shape), stamp_ns=3
+            )
+            assert await eventually(
+                lambda: any(b"alpha" in g for g in got) and bool(got), timeout_s=3.0
+            )
+            stop.set()
+            await task
+    finally:
+        sub.undeclare()
+        raw.close()  # type: ignore[no-untyped-call]
+    msg = typestore().deserialize_cdr(next(g for g in got if b"alpha" in g), GRID_MAP)
+    assert set(msg.layers) >= {"occupancy", "interpolated", "alpha"}
+    layer = msg.data[msg.layers.index("occupancy")].data.reshape(6, 8)[::-1, ::-1]
+    expect = np.where(occ < 0, np.nan, occ).astype(np.float32)
+    np.testing.assert_array_equal(layer, expect)

@@ -23,6 +23,7 @@ from __future__ import annotations
 import numpy as np
 import numpy.typing as npt
 
+from schemas.grid import GridSpec
 from schemas.messages import GridMap, GridWindow
 
 __all__ = ["GridAssembler", "WindowMismatchError", "apply_window", "crop_window"]
@@ -136,6 +137,11 @@ class GridAssembler:
                 window=window,
             )
         return self._built
+
+    @property
+    def spec(self) -> GridSpec | None:
+        """The spec of the grid held (cheap: :attr:`grid` builds a message), or None."""
+        return None if self._grid is None else self._grid.spec
 
     @property
     def seq(self) -> int | None:

@@ -54,7 +54,7 @@ from schemas.codec import decode, encode, publish_time
 from schemas.errors import SchemaError
 from schemas.messages import GridMap, GridWindow, Transform
 from schemas.windows import GridAssembler
-from service.bus import Bus, Publisher, Sample
+from service.bus import Bus, Publisher, Sample, Subscription
 from service.keys import Keys
 from service.ros2.errors import Ros2Error
 from service.ros2.msgdefs import GRID_MAP, OCCUPANCY_GRID, OCCUPANCY_GRID_UPDATE, typestore
@@ -165,6 +165,7 @@ class Ros2Bridge:
         self._sensor_pubs: dict[str, Publisher] = {}
         self._warned: set[str] = set()
         self._tasks: list[asyncio.Task[None]] = []
+        self._subs: list[Subscription] = []
 
     # -- topics ---------------------------------------------------------------------
     def topic_of(self, stream_key: str) -> str:
@@ -193,6 +194,7 @@ class Ros2Bridge:
             self._open_outputs()
             for key in self._streams:
                 sub = self.bus.subscribe(Keys.stream(key), maxsize=256, history=1)
+                self._subs.append(sub)
                 self._spawn(self._map_stream(key, sub), f"ros2-out {key}")
             self._spawn(self._full_loop(), "ros2-full")
             if self.opts.ingest:
@@ -202,6 +204,8 @@ class Ros2Bridge:
             for t in self._tasks:
                 t.cancel()
             await asyncio.gather(*self._tasks, return_exceptions=True)
+            for sub in self._subs:
+                sub.close()
             self.node.close()
             for p in self._sensor_pubs.values():
                 p.close()
@@ -223,9 +227,7 @@ class Ros2Bridge:
                 continue
             if not asm.push(msg):
                 continue
-            grid = asm.grid
-            assert grid is not None
-            if self._sent_spec.get(key) != grid.spec:
+            if self._sent_spec.get(key) != asm.spec:
                 # A new extent: Nav2 must get the full grid before any update of it.
                 self._publish_full(key)
             elif isinstance(msg, GridWindow):

@@ -1,4 +1,4 @@
-"""``travmap bench {geometry,projection,fusion}``: our kernels beside named peers.
+"""``travmap bench {geometry,projection,fusion,sam3}``: our kernels beside named peers.
 
 Each benchmark is a module of this package exposing
 ``add_arguments(parser)`` and ``run(args) -> dict`` (the JSON result), and,
@@ -31,6 +31,7 @@ BENCHES: dict[str, str] = {
     "fusion": "traversability + interpolation over a grid vs the references",
     "bag": "travmap map over a synthetic 128-beam LiDAR bag, as a multiple of real time",
     "ros2": "OccupancyGrid CDR encoding vs rosbags and pure Python; bytes per window update",
+    "sam3": "sam3-onnx pre/post-processing of an 848x480 frame, 3 prompts, vs the references",
 }
 
 

@@ -6,18 +6,26 @@ ROS 1 ``.bag``; picks the LiDAR, colour, depth and camera-info topics by type
 (``--world-frame``, default ``map``, else ``odom`` when the bag has no
 ``map``); and writes the conventions of ``travmap grid``:
 
-* ``slope_deg.npy`` float32, NaN unknown; ``friction_mu.npy`` float32, NaN
-  unknown; ``traversability.npy`` int8, -1 unknown, 0..100 (Nav2's
-  OccupancyGrid scale); row i, column j is the cell centred at
-  ``x = origin_x + (j + 0.5) * resolution``, ``y = origin_y + (i + 0.5) * resolution``;
+* ``slope_deg.npy``, ``step_m.npy``, ``roughness_m.npy``, ``friction_mu.npy``
+  float32, NaN unknown; ``traversability.npy`` int8, -1 unknown, 0..100
+  (Nav2's OccupancyGrid scale); ``assumed.npy`` bool, the traversability
+  cells costed with the assumed friction (``trav.mu_assumed``); row i,
+  column j is the cell centred at ``x = origin_x + (j + 0.5) * resolution``,
+  ``y = origin_y + (i + 0.5) * resolution``;
 * ``grid.json``: ``{origin_x, origin_y, resolution, width, height, frame}``;
-* ``slope_deg.png``, ``friction_mu.png``, ``traversability.png``: north-up
-  previews with a legend, unknown in grey.
+* ``slope_deg.png``, ``step_m.png``, ``roughness_m.png``, ``friction_mu.png``,
+  ``traversability.png``: north-up previews with a legend, unknown in grey
+  (the ranges of ``travmap grid``, fixed so two runs compare by eye).
 
-Perception: ``map`` runs no VLM or segmenter in-process yet, so it is
-geometry-only: friction stays unknown and traversability assumes
-``--mu`` (default: ``trav.mu_default`` from the config, else 0.4) on every
-cell with a slope; the output and the JSON say so.
+Perception follows the configuration with ``--perception``: camera frames
+go through the service's own pipelines, the VLM at ``[vlm] base_url``
+(``--vlm-url``) and a segmentation worker on ``perception/segment`` over
+Zenoh (the ``--zenoh-*`` options, ``--robot``), one frame at a time (no
+frame is skipped for being slow; the run is as fast as they answer).
+Without it the map is geometry-only: friction stays unknown and
+traversability uses the assumed friction ``trav.mu_assumed`` (``--mu``; 0.4
+by default; none in paper mode) on every cell with a slope, as ``serve``
+does before its first segmentation. The output and the JSON say which.
 
 Exit status: 0 done; 1 the bag broke mid-way (the outputs hold what was
 mapped before, the error names the file and what was wrong); 2 bad options,
@@ -40,12 +48,11 @@ EXIT_OK = 0
 EXIT_FAILURE = 1
 EXIT_USAGE = 2
 
-GEOMETRY_ONLY_MU = 0.4
-"""mu assumed on every slope cell when no friction is measured (a conservative value)."""
-
 _PREVIEWS = (
     # name, title, vmin, vmax, unit, colour map
     ("slope_deg", "slope", 0.0, 45.0, "deg", "viridis"),
+    ("step_m", "step", 0.0, 0.5, "m", "viridis"),
+    ("roughness_m", "roughness", 0.0, 0.1, "m", "viridis"),
     ("friction_mu", "friction", 0.0, 1.0, "mu", "viridis"),
     ("traversability", "traversability (0 free .. 100 lethal)", 0.0, 100.0, "", "trav"),
 )
@@ -85,16 +92,40 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         type=_mu,
         metavar="MU",
         help=(
-            "geometry-only: friction assumed on every slope cell "
-            f"(default trav.mu_default, else {GEOMETRY_ONLY_MU})"
+            "friction assumed where it is unknown (geometry-only: every cell with a slope); "
+            "overrides trav.mu_assumed (default 0.4)"
         ),
     )
+    p.add_argument(
+        "--perception",
+        action="store_true",
+        help=(
+            "segment camera frames: the VLM ([vlm] base_url, --vlm-url) and a segmentation "
+            "worker on perception/segment over Zenoh (--zenoh-connect); default geometry-only"
+        ),
+    )
+    p.add_argument(
+        "--segmenter",
+        choices=("zenoh", "sam3-onnx", "sam3-torch"),
+        default="zenoh",
+        help=(
+            "with --perception: a worker on perception/segment over Zenoh (default), or SAM3 "
+            "in this process (--model-dir)"
+        ),
+    )
+    p.add_argument("--model-dir", metavar="DIR", help="SAM3 export (sam3-onnx) or sam3.pt folder")
+    p.add_argument("--device", default="cpu", help="SAM3 device: cpu, cuda, cuda:N (default cpu)")
+    p.add_argument("--vlm-url", metavar="URL", help="with --perception: OpenAI-compatible base URL")
+    p.add_argument("--vlm-model", metavar="NAME", help="with --perception: the VLM's model name")
     p.add_argument(
         "--progress",
         choices=("auto", "on", "off"),
         default="auto",
         help="progress bar on stderr (auto: when stderr is a terminal)",
     )
+    from service.cli.serve import add_common_bus_arguments
+
+    add_common_bus_arguments(p)
     p.set_defaults(func=main)
     return p
 
@@ -164,18 +195,23 @@ def main(args: argparse.Namespace) -> int:
 def _run(args: argparse.Namespace) -> tuple[int, list[str], dict[str, Any]]:
     import numpy as np
 
-    from service.bag_mapper import BagMapper, pick_world_frame
+    from service.bag_mapper import pick_world_frame
+    from service.cli.serve import apply_cli_overrides
     from service.config import ConfigError, load_config
     from service.ros2.bag import Bag
     from service.ros2.errors import BagError
 
     try:
-        cfg = load_config(args.config)
+        cfg = apply_cli_overrides(load_config(args.config), args)
     except ConfigError as exc:
         raise _UsageError(str(exc)) from None
+    if args.mu is not None:
+        try:
+            cfg = cfg.replace(trav={"mu_assumed": args.mu})
+        except ConfigError as exc:
+            raise _UsageError(f"--mu: {exc}") from None
     wanted = args.world_frame or cfg.grid.frame
-    mu = args.mu if args.mu is not None else cfg.trav.mu_default
-    mu = GEOMETRY_ONLY_MU if mu is None else mu
+    mu = None if cfg.service.mode == "paper" else cfg.trav.mu_assumed
     try:
         bag = Bag(args.bag).open()
     except BagError as exc:
@@ -197,13 +233,14 @@ def _run(args: argparse.Namespace) -> tuple[int, list[str], dict[str, Any]]:
         progress = _Progress(
             args.progress == "on" or (args.progress == "auto" and sys.stderr.isatty())
         )
-        mapper = BagMapper(cfg, world_frame=world, mu_assumed=mu, progress=progress)
-        run = mapper.run(bag, choice)
+        mapper, run = _map_bag(cfg, args, bag, choice, world=world, progress=progress)
         run.notes[:0] = bag.notes
         if note:
             run.notes.append(note)
-        layers = mapper.layers()
+        if run.stats["no_pose"] and run.stats["no_pose"] >= run.stats["scans"]:
+            run.notes.append(_no_pose_hint(mapper, world))
         spec = mapper.map.spec
+        layers = mapper.layers() if spec is not None else {}
         wrote = False
         if spec is not None:
             try:
@@ -218,11 +255,26 @@ def _run(args: argparse.Namespace) -> tuple[int, list[str], dict[str, Any]]:
     finally:
         bag.close()
 
-    perception = "geometry-only"
-    perception_why = (
-        f"no VLM or segmenter runs in `travmap map`: friction unknown, traversability "
-        f"assumes mu = {mu:g} on every cell with a slope"
-    )
+    if args.perception:
+        perception = "vlm+segmenter"
+        where = (
+            "a worker on perception/segment"
+            if args.segmenter == "zenoh"
+            else f"{args.segmenter} in-process ({args.model_dir})"
+        )
+        perception_why = (
+            f"VLM {cfg.vlm.model} at {cfg.vlm.base_url}, segmenter {where}; "
+            f"{s_get(run, 'vlm_requests')} VLM requests ({s_get(run, 'vlm_failures')} failed), "
+            f"{s_get(run, 'frames_segmented')} frames segmented "
+            f"({s_get(run, 'seg_failures')} failed)"
+        )
+    else:
+        perception = "geometry-only"
+        perception_why = "no VLM or segmenter (pass --perception): friction unknown, " + (
+            f"traversability assumes mu = {mu:g} on every cell with a slope"
+            if mu is not None
+            else "traversability unknown (no assumed mu: paper mode or trav.mu_assumed unset)"
+        )
     s = run.stats
     speed = run.bag_s / run.wall_s if run.wall_s > 0 else math.inf
     known_slope = int(np.isfinite(layers["slope_deg"]).sum()) if spec is not None else 0
@@ -248,6 +300,9 @@ def _run(args: argparse.Namespace) -> tuple[int, list[str], dict[str, Any]]:
         "skipped_topics": skipped,
         **s,
         "wall_s": run.wall_s,
+        "cpu_s": run.cpu_s,
+        "cpu_main_s": run.cpu_main_s,
+        "cpu_reader_s": run.cpu_reader_s,
         "bag_duration_s": duration,
         "bag_mapped_s": run.bag_s,
         "speed_x_real_time": speed,
@@ -267,7 +322,7 @@ def _run(args: argparse.Namespace) -> tuple[int, list[str], dict[str, Any]]:
         f"perception: {perception} ({perception_why})",
         f"{s['scans']} scans mapped, {s['no_pose']} without a pose, {s['bad_messages']} bad "
         f"messages; {pct:.1f} % of points were no-returns (dropped)",
-        f"{s['frames_camera']} camera frames paired (not segmented: {perception})",
+        f"{s['frames_camera']} camera frames paired, {s['frames_segmented']} segmented",
     ]
     if skipped:
         lines.append(
@@ -283,12 +338,81 @@ def _run(args: argparse.Namespace) -> tuple[int, list[str], dict[str, Any]]:
             f"{known_slope} with a slope, {known_trav} with a traversability"
         )
         lines.append(
-            f"wrote {args.out}/{{slope_deg,friction_mu,traversability}}.{{npy,png}} and grid.json"
+            f"wrote {args.out}/{{slope_deg,step_m,roughness_m,friction_mu,traversability}}"
+            ".{npy,png}, assumed.npy and grid.json"
         )
     else:
         lines.append("nothing was mapped: no output written")
-    lines.append(f"wall {run.wall_s:.2f} s for {run.bag_s:.2f} s of bag: {speed:.1f}x real time")
+    lines.append(
+        f"wall {run.wall_s:.2f} s (CPU {run.cpu_s:.2f} s) for {run.bag_s:.2f} s of bag: "
+        f"{speed:.1f}x real time"
+    )
     return (EXIT_FAILURE if run.error else EXIT_OK), lines, stats
+
+
+def s_get(run: Any, name: str) -> int:
+    return int(run.stats.get(name, 0))
+
+
+def _map_bag(
+    cfg: Any, args: argparse.Namespace, bag: Any, choice: Any, *, world: str, progress: Any
+) -> tuple[Any, Any]:
+    """Geometry only, or (``--perception``) with the VLM and a segmenter."""
+    from service.bag_mapper import BagMapper
+
+    if args.perception:
+        return _run_with_perception(cfg, args, bag, choice, world=world, progress=progress)
+    mapper = BagMapper(cfg, world_frame=world, progress=progress)
+    return mapper, mapper.run(bag, choice)
+
+
+def _run_with_perception(
+    cfg: Any, args: argparse.Namespace, bag: Any, choice: Any, *, world: str, progress: Any
+) -> tuple[Any, Any]:
+    """The map with the configured VLM and a segmenter: a Zenoh worker, or SAM3 here."""
+    import asyncio
+
+    from service.bag_mapper import BagMapper
+    from service.bus import Bus, BusError
+    from service.cli.serve import bus_config, vlm_client
+    from service.keys import Keys
+    from service.perception_pool import ZenohSegmenter
+    from workers.perception.backends import make_segmenter
+    from workers.perception.errors import PerceptionError
+
+    async def mapped(seg: Any, bus: Any) -> tuple[Any, Any]:
+        vlm = vlm_client(cfg)
+        try:
+            mapper = BagMapper(
+                cfg, world_frame=world, progress=progress, recognizer=vlm, segmenter=seg, bus=bus
+            )
+            return mapper, await mapper.run_async(bag, choice)
+        finally:
+            await vlm.aclose()
+
+    async def go() -> tuple[Any, Any]:
+        if args.segmenter != "zenoh":
+            local = make_segmenter(args.segmenter, model_dir=args.model_dir, device=args.device)
+            return await mapped(local, None)
+        async with Bus.open(bus_config(cfg)) as bus:
+            keys = Keys(robot=cfg.bus.robot)
+            return await mapped(ZenohSegmenter(bus, keys, timeout_s=cfg.segmenter.timeout_s), bus)
+
+    try:
+        return asyncio.run(go())
+    except (BusError, ValueError, PerceptionError) as exc:
+        raise _UsageError(f"--perception: {exc}") from None
+
+
+def _no_pose_hint(mapper: Any, world: str) -> str:
+    """Why most scans found no pose, and what to try."""
+    frames = sorted(mapper.frames)
+    seen = f" (TF frames: {', '.join(frames)})" if frames else ""
+    return (
+        f"most scans had no transform to {world!r} at their stamp{seen}: check the TF "
+        "chain, pass --world-frame, or allow older poses with "
+        "TRAVMAP_SERVICE__POSE_TOLERANCE_S (a slow map -> odom, e.g. 1 Hz, needs ~1 s)"
+    )
 
 
 def _write_outputs(out: Path, grid: dict[str, Any], layers: dict[str, Any], *, res: float) -> None:

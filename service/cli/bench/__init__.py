@@ -29,9 +29,9 @@ BENCHES: dict[str, str] = {
     "geometry": "slope kernels (moments + plane fit) on a LiDAR scan vs Open3D normals",
     "projection": "mask -> grid projection of one RGB-D frame vs the reference",
     "fusion": "traversability + interpolation over a grid vs the references",
+    "sam3": "sam3-onnx pre/post-processing of an 848x480 frame, 3 prompts, vs the references",
     "bag": "travmap map over a synthetic 128-beam LiDAR bag, as a multiple of real time",
     "ros2": "OccupancyGrid CDR encoding vs rosbags and pure Python; bytes per window update",
-    "sam3": "sam3-onnx pre/post-processing of an 848x480 frame, 3 prompts, vs the references",
 }
 
 

@@ -69,8 +69,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         cfg = load_config(None)
         with Bag(path) as bag:
             choice = bag.choose()
-            mapper = BagMapper(cfg, world_frame="map", mu_assumed=0.4)
-            _warm(mapper)
+            mapper = BagMapper(cfg, world_frame="map")
             result = mapper.run(bag, choice)
     scans = result.stats["scans"]
     speed = result.bag_s / result.wall_s if result.wall_s > 0 else float("inf")
@@ -83,6 +82,21 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "map_wall_s": result.wall_s,
         "ms_per_scan": 1e3 * result.wall_s / scans if scans else None,
         "speed_x_real_time": speed,
+        "map_cpu_s": result.cpu_s,
+        "cpu_ms_per_scan": 1e3 * result.cpu_s / scans if scans else None,
+        # Bag time over CPU time: the speed with one core to itself doing all of it
+        # (reader and kernels), i.e. a floor for two free cores; the wall-clock speed
+        # depends on what else the machine runs.
+        "speed_x_real_time_cpu": result.bag_s / result.cpu_s if result.cpu_s > 0 else None,
+        # The two threads' CPU times: with two free cores the slower of them bounds
+        # the wall time, so bag time over it is the speed two idle cores would give.
+        "cpu_main_s": result.cpu_main_s,
+        "cpu_reader_s": result.cpu_reader_s,
+        "speed_x_real_time_2_free_cores": (
+            result.bag_s / max(result.cpu_main_s, result.cpu_reader_s)
+            if max(result.cpu_main_s, result.cpu_reader_s) > 0
+            else None
+        ),
         "target_x": TARGET_X,
         "meets_target": speed >= TARGET_X,
         "no_pose": result.stats["no_pose"],
@@ -90,30 +104,22 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     }
 
 
-def _warm(mapper: Any) -> None:
-    """Load the numba kernels once (as `serve` does at start) so they are not timed."""
-    import numpy as np
-
-    from workers.terrain_map import TerrainMap
-
-    scratch = TerrainMap(mapper.params)
-    rng = np.random.default_rng(0)
-    pts = np.column_stack([rng.uniform(-3, 3, (2000, 2)), rng.normal(0, 0.01, 2000)])
-    T = np.eye(4)
-    T[2, 3] = 1.0
-    for dt in (np.float32, np.float64):
-        scratch.integrate_scan((pts - [0, 0, 1.0]).astype(dt), T, 0.0)
-    scratch.update_traversability(scratch.take_dirty())
-
-
 def format_table(r: dict[str, Any]) -> str:
     from service.cli.bench.common import table
 
-    speed, real_ms = r["speed_x_real_time"], 1e3 * r["bag_s"] / max(r["scans"], 1)
+    real_ms = 1e3 * r["bag_s"] / max(r["scans"], 1)
+    cpu_x = r["speed_x_real_time_cpu"] or float("nan")
     rows = [
-        ("travmap map", f"{r['map_wall_s']:.2f}", f"{r['ms_per_scan']:.1f}", f"{speed:.1f}x"),
+        ("travmap map, wall", f"{r['map_wall_s']:.2f}", f"{r['ms_per_scan']:.1f}",
+         f"{r['speed_x_real_time']:.1f}x"),
+        ("travmap map, CPU", f"{r['map_cpu_s']:.2f}", f"{r['cpu_ms_per_scan']:.1f}",
+         f"{cpu_x:.1f}x"),
+        ("  mapping thread CPU", f"{r['cpu_main_s']:.2f}",
+         f"{1e3 * r['cpu_main_s'] / max(r['scans'], 1):.1f}", ""),
+        ("  reader thread CPU", f"{r['cpu_reader_s']:.2f}",
+         f"{1e3 * r['cpu_reader_s'] / max(r['scans'], 1):.1f}", ""),
         ("real time", f"{r['bag_s']:.2f}", f"{real_ms:.1f}", "1.0x"),
-    ]
+    ]  # fmt: skip
     head = (
         f"{r['scans']} scans of {r['points_per_scan']:,} points, {r['bag_mb']:.0f} MB "
         f"{r['storage']} bag (written in {r['write_s']:.1f} s, untimed)"
@@ -121,6 +127,9 @@ def format_table(r: dict[str, Any]) -> str:
     verdict = "meets" if r["meets_target"] else "MISSES"
     return "\n".join([
         head,
-        table(rows, header=("", "wall s", "ms/scan", "speed")),
-        f"{verdict} the >= {r['target_x']:g}x target",
+        table(rows, header=("", "s", "ms/scan", "speed")),
+        f"wall clock {verdict} the >= {r['target_x']:g}x target on this machine now; "
+        f"CPU time alone: {cpu_x:.1f}x on one core, "
+        f"{r['speed_x_real_time_2_free_cores'] or float('nan'):.1f}x on two free cores "
+        "(bag time / the busier thread's CPU time)",
     ])  # fmt: skip

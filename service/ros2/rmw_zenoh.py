@@ -75,6 +75,7 @@ __all__ = [
     "liveliness_key",
     "mangle",
     "msgtype_of_dds",
+    "qos_for",
     "resolve_topic",
     "topic_key",
 ]
@@ -213,6 +214,35 @@ TF_QOS: Final = QoS(depth=100)
 TF_STATIC_QOS: Final = QoS(durability="transient_local", depth=1)
 #: rclcpp's default (reliable, volatile, depth 10).
 DEFAULT_QOS: Final = QoS()
+
+_SENSOR_TYPES: Final = frozenset(
+    {
+        "sensor_msgs/msg/PointCloud2",
+        "sensor_msgs/msg/Image",
+        "sensor_msgs/msg/CompressedImage",
+        "sensor_msgs/msg/LaserScan",
+        "sensor_msgs/msg/Imu",
+    }
+)
+
+
+def qos_for(topic: str, msgtype: str) -> QoS:
+    """The QoS a ROS 2 driver usually offers on ``topic`` (for republishing a bag).
+
+    ``/tf_static``: transient local depth 1 (tf2's static broadcaster); ``/tf``:
+    depth 100; sensor streams: SensorDataQoS; maps: transient local; the rest
+    rclcpp's default.
+    """
+    name = topic.rstrip("/").rsplit("/", 1)[-1]
+    if name == "tf_static":
+        return TF_STATIC_QOS
+    if name == "tf":
+        return TF_QOS
+    if msgtype in _SENSOR_TYPES:
+        return SENSOR_QOS
+    if msgtype == "nav_msgs/msg/OccupancyGrid":
+        return MAP_QOS
+    return DEFAULT_QOS
 
 
 # --- attachments and gids -------------------------------------------------------------

@@ -74,6 +74,16 @@ def test_qos_strings_match_rmw_zenoh() -> None:
         QoS(durability="latched")  # type: ignore[arg-type]
 
 
+def test_qos_for_republishing_a_bag() -> None:
+    from service.ros2.rmw_zenoh import DEFAULT_QOS, TF_STATIC_QOS, qos_for
+
+    assert qos_for("/tf_static", "tf2_msgs/msg/TFMessage") is TF_STATIC_QOS
+    assert qos_for("/robot1/tf", "tf2_msgs/msg/TFMessage").depth == 100
+    assert qos_for("/ouster/points", "sensor_msgs/msg/PointCloud2") is SENSOR_QOS
+    assert qos_for("/map", OCCUPANCY_GRID) is MAP_QOS
+    assert qos_for("/chatter", "std_msgs/msg/String") is DEFAULT_QOS
+
+
 def test_tokens_match_rmw_zenoh() -> None:
     zid = "9af1aafc781a8c4dadfc184b7a33bf2c"
     node = NodeInfo(domain=0, namespace="/", name="map_server")

@@ -242,7 +242,9 @@ async def test_clients_reconnect_within_5_s_when_the_router_restarts() -> None:
             Bus.open(_client(port)) as mbus,
             _service(sbus, keys) as orch,
         ):
-            watch = asyncio.create_task(grids.run(mbus.subscribe(keys.map_traversability)))
+            watch = asyncio.create_task(
+                grids.run(mbus.subscribe(Keys.stream(keys.map_traversability)))
+            )
             robot = asyncio.create_task(_robot(rbus, keys))
             deadline = time.monotonic() + 30
             while len(grids.times) < 5:
@@ -287,9 +289,11 @@ async def test_the_edge_keeps_publishing_when_the_cloud_is_cut_off() -> None:
             ):
                 at_cloud = Arrivals()
                 tasks = [
-                    asyncio.create_task(at_edge.run(mbus.subscribe(keys.map_traversability))),
                     asyncio.create_task(
-                        at_cloud.run(cloud_monitor.subscribe(keys.map_traversability))
+                        at_edge.run(mbus.subscribe(Keys.stream(keys.map_traversability)))
+                    ),
+                    asyncio.create_task(
+                        at_cloud.run(cloud_monitor.subscribe(Keys.stream(keys.map_traversability)))
                     ),
                     asyncio.create_task(_robot(rbus, keys)),
                 ]

@@ -19,7 +19,7 @@ The CDR encoders for the two Nav2 messages are written by hand (struct
 headers + the int8 buffer, one copy): they are on the update path and need
 no message objects. Measured for 400x400 (``travmap bench ros2``, 2 cores):
 0.009 ms, against 0.017 ms for rosbags' ``serialize_cdr`` (message object
-built included) and 13.6 ms for a pure-Python encode; the bytes are the
+built included) and 7-14 ms for a pure-Python encode; the bytes are the
 same as rosbags' (tested). GridMap goes through rosbags (optional,
 multi-layer).
 """

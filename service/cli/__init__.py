@@ -21,6 +21,7 @@ __all__ = ["main"]
 COMMANDS: tuple[tuple[str, str], ...] = (
     ("service.cli.demo", "run the whole system on the simulated arena and score it"),
     ("service.cli.serve", "run the traversability service on a Zenoh network"),
+    ("service.cli.worker", "run one perception worker (segmentation or VLM) for the pool"),
     ("service.cli.grid", "batch geometric layers (slope, step, roughness) from a point cloud"),
     ("service.cli.map", "map a rosbag2 / ROS 1 bag offline (slope, friction, traversability)"),
     ("service.cli.replay", "publish a rosbag2 / ROS 1 bag onto travmap's Zenoh keys (live serve)"),
@@ -82,6 +83,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     level = logging.WARNING - 10 * min(args.verbose, 2)
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    from workers.secrets import RedactingFilter
+
+    for handler in logging.getLogger().handlers:
+        # API keys never reach a log line, whoever logged them.
+        handler.addFilter(RedactingFilter())
     if not getattr(args, "func", None):
         parser.print_help()
         return EXIT_USAGE

@@ -60,6 +60,11 @@ class DemoOptions:
     # Passed on to `travmap serve` (--ros2 ..., --record ...).
     serve_args: tuple[str, ...] = ()
     extra_env: dict[str, str] = field(default_factory=dict)
+    # Perception pool (travmap worker): an OpenAI-compatible endpoint in place of the VLM
+    # simulator, and N segmentation worker processes in place of the in-process one.
+    vlm_url: str | None = None
+    vlm_model: str | None = None
+    workers: int = 0
 
 
 def free_port() -> int:
@@ -402,6 +407,14 @@ async def run_demo(opts: DemoOptions) -> dict[str, Any]:
         sim_cmd += ["--scene", opts.scene]
     if opts.duration_s is not None:
         sim_cmd += ["--duration", str(opts.duration_s)]
+    worker_cmds = [
+        [py, "-m", "service", "worker", "segment", "--backend", "sim", "--name", f"sim-w{i}",
+         "--sim-latency", str(opts.seg_latency_s), "--seed", str(opts.seed + i), *common,
+         *(["--scene", opts.scene] if opts.scene else [])]
+        for i in range(opts.workers)
+    ]  # fmt: skip
+    if opts.workers:
+        sim_cmd.append("--no-segmenter")  # the worker processes segment, asking sim/labels
     svc_cmd = [
         py,
         "-m",
@@ -409,9 +422,10 @@ async def run_demo(opts: DemoOptions) -> dict[str, Any]:
         "serve",
         *common,
         "--vlm-url",
-        f"http://127.0.0.1:{vport}/v1",
+        opts.vlm_url or f"http://127.0.0.1:{vport}/v1",
         "--mode",
         opts.mode,
+        *(["--vlm-model", opts.vlm_model] if opts.vlm_model else []),
         *opts.serve_args,
     ]
     keys = Keys(robot=opts.robot)
@@ -423,6 +437,7 @@ async def run_demo(opts: DemoOptions) -> dict[str, Any]:
         stop = asyncio.Event()
         watcher = asyncio.create_task(_watch(bus, keys, mon, stop))
         svc = _spawn(svc_cmd, env, out / "service.log")
+        workers = [_spawn(cmd, env, out / f"worker-{i}.log") for i, cmd in enumerate(worker_cmds)]
         sim: subprocess.Popen[bytes] | None = None
         try:
             # The service reports health once its kernels are warm (on a fresh
@@ -459,6 +474,8 @@ async def run_demo(opts: DemoOptions) -> dict[str, Any]:
             _stop(svc)
             if sim is not None:
                 _stop(sim)
+            for w in workers:
+                _stop(w)
             stop.set()
             await watcher
     wall = time.monotonic() - t_start
@@ -487,6 +504,14 @@ async def run_demo(opts: DemoOptions) -> dict[str, Any]:
             "seed": opts.seed,
             "bad_messages": h.get("bad_messages", 0),
             "no_pose": h.get("no_pose", 0),
+            # From the service's health: answers per segmentation worker, retries elsewhere.
+            "requests_per_worker": {
+                k.removeprefix("seg_requests[").removesuffix("]"): v
+                for k, v in h.items()
+                if k.startswith("seg_requests[")
+            },
+            "seg_retries": h.get("seg_retries", 0),
+            "vlm": opts.vlm_url or "simulator",
         }
     )
     for k, v in list(metrics.items()):
@@ -549,6 +574,22 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
         metavar="ENDPOINT",
         help="also listen here (e.g. tcp/127.0.0.1:7447) so `travmap monitor` can watch live",
     )
+    pool = p.add_argument_group("perception pool")
+    pool.add_argument(
+        "--vlm-url",
+        metavar="URL",
+        help="an OpenAI-compatible endpoint (OpenAI, vLLM, Ollama /v1, llama.cpp server) in "
+        "place of the VLM simulator; the key comes from $OPENAI_API_KEY (deploy/README.md)",
+    )
+    pool.add_argument("--vlm-model", metavar="NAME", help="model name for --vlm-url")
+    pool.add_argument(
+        "--workers",
+        type=int,
+        default=0,
+        metavar="N",
+        help="N segmentation worker processes (`travmap worker segment --backend sim`) in "
+        "place of the simulator's in-process segmenter; the JSON gains requests_per_worker",
+    )
     p.add_argument(
         "--zenoh-connect",
         action="append",
@@ -589,6 +630,14 @@ def main(args: argparse.Namespace) -> int:
     if args.rate <= 0:
         print("travmap demo: --rate must be > 0", file=sys.stderr)
         return 2
+    if args.workers < 0:
+        print("travmap demo: --workers must be >= 0", file=sys.stderr)
+        return 2
+    if args.vlm_url and not args.vlm_url.startswith(("http://", "https://")):
+        print(
+            f"travmap demo: --vlm-url must be http(s)://..., got {args.vlm_url!r}", file=sys.stderr
+        )
+        return 2
     if args.scene:
         from workers.sim.scene import load_scene
 
@@ -611,6 +660,7 @@ def main(args: argparse.Namespace) -> int:
         out=args.out, vlm_latency_s=args.vlm_latency, interpolation=not args.no_interpolation,
         assumed=not args.no_assumed,
         continuity=args.continuity, listen=tuple(args.zenoh_listen),
+        vlm_url=args.vlm_url, vlm_model=args.vlm_model, workers=args.workers,
         connect=tuple(args.zenoh_connect), serve_args=tuple(serve_args),
     )  # fmt: skip
     try:

@@ -52,6 +52,16 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
         "--vlm-url", metavar="URL", help="OpenAI-compatible base URL, e.g. http://host:8000/v1"
     )
     p.add_argument("--vlm-model", metavar="NAME", help="model name (default gpt-4.1-mini)")
+    p.add_argument(
+        "--vlm-via",
+        choices=("http", "bus"),
+        help="http: call --vlm-url from here; bus: ask `travmap worker recognize` workers",
+    )
+    p.add_argument(
+        "--seg-transport",
+        choices=("jpeg", "raw"),
+        help="frames to the segmentation workers as JPEG (uplink) or raw (loopback)",
+    )
     add_common_bus_arguments(p)
     from service.ros2.cli import add_record_argument, add_ros2_arguments
 
@@ -87,10 +97,15 @@ def apply_cli_overrides(cfg: ServiceConfig, args: argparse.Namespace) -> Service
         vlm["base_url"] = args.vlm_url
     if getattr(args, "vlm_model", None):
         vlm["model"] = args.vlm_model
+    if getattr(args, "vlm_via", None):
+        vlm["via"] = args.vlm_via
+    seg: dict[str, Any] = {}
+    if getattr(args, "seg_transport", None):
+        seg["transport"] = args.seg_transport
     service: dict[str, Any] = {}
     if getattr(args, "mode", None):
         service["mode"] = args.mode
-    return cfg.replace(bus=bus, vlm=vlm, service=service)
+    return cfg.replace(bus=bus, vlm=vlm, service=service, segmenter=seg)
 
 
 def bus_config(cfg: ServiceConfig) -> Any:
@@ -108,11 +123,26 @@ def bus_config(cfg: ServiceConfig) -> Any:
     )
 
 
+def read_api_key_file(path: str) -> str:
+    """The key in ``path`` (surrounding whitespace stripped); ValueError naming the file,
+    never its content, when it cannot be read or is empty."""
+    try:
+        key = Path(path).read_text(encoding="utf-8").strip()
+    except (OSError, UnicodeDecodeError) as exc:
+        msg = f"vlm.api_key_file {path!r} cannot be read: {getattr(exc, 'strerror', None) or exc}"
+        raise ValueError(msg) from None
+    if not key:
+        msg = f"vlm.api_key_file {path!r} is empty"
+        raise ValueError(msg)
+    return key
+
+
 def vlm_client(cfg: ServiceConfig) -> Any:
     """The OpenAI-compatible VLM client as configured (``[vlm]``).
 
-    The key comes only from the variable ``vlm.api_key_env`` names (unset: no
-    key, never ``OPENAI_API_KEY`` instead); a key over plain http to a
+    The key comes only from ``vlm.api_key_file`` or else the variable
+    ``vlm.api_key_env`` names (unset: no key, never ``OPENAI_API_KEY``
+    instead); it is redacted from every log line; a key over plain http to a
     non-loopback host raises ``ValueError`` unless ``vlm.allow_insecure_key``.
     The timeout adapts to the endpoint's latency within
     ``[vlm.timeout_min_s, vlm.timeout_max_s]``.
@@ -123,6 +153,7 @@ def vlm_client(cfg: ServiceConfig) -> Any:
     return OpenAIVLM(
         base_url=v.base_url,
         model=v.model,
+        api_key=read_api_key_file(v.api_key_file) if v.api_key_file else None,
         api_key_env=v.api_key_env,
         allow_insecure_key=v.allow_insecure_key,
         timeout_s=v.timeout_s,
@@ -151,14 +182,31 @@ async def run_service(
     from service.bus import Bus
     from service.friction_cache import cache_from_config
     from service.keys import Keys
-    from service.perception_pool import ZenohSegmenter
+    from service.perception.client import PoolRecognizer, PoolSegmenter
     from service.pipelines import Orchestrator
+    from workers.perception.protocols import MaterialRecognizer
 
     keys = Keys(robot=cfg.bus.robot)
     # A corrupt file is set aside with a warning; the configuration's rules apply.
     cache = await asyncio.to_thread(cache_from_config, cfg, now_s=time.time())
     async with Bus.open(bus_config(cfg)) as bus:
-        vlm = vlm_client(cfg)
+        vlm: MaterialRecognizer
+        pool_vlm: PoolRecognizer | None = None
+        if cfg.vlm.via == "bus":
+            # The recognize workers hold the VLM link and its key; the robot holds neither.
+            pool_vlm = PoolRecognizer(
+                bus, keys, timeout_s=cfg.vlm.timeout_s * (cfg.vlm.max_retries + 1),
+                mu_max=cfg.friction.mu_max,
+            )  # fmt: skip
+            pool_vlm.start()
+            vlm = pool_vlm
+        else:
+            vlm = vlm_client(cfg)
+        seg = PoolSegmenter(
+            bus, keys, timeout_s=cfg.segmenter.timeout_s, transport=cfg.segmenter.transport,
+            jpeg_quality=cfg.segmenter.jpeg_quality,
+        )  # fmt: skip
+        seg.start()  # health/<node> shows its workers, requests per worker and friction_stale
         # Beside the service, on its bus: they only subscribe to map/* and publish sensors.
         extras: list[asyncio.Task[None]] = []
         bridge = None
@@ -174,7 +222,6 @@ async def run_service(
             recorder.open()
             extras.append(asyncio.create_task(recorder.run(bus, keys, stop), name="record"))
         try:
-            seg = ZenohSegmenter(bus, keys, timeout_s=cfg.segmenter.timeout_s)
             orch = Orchestrator(cfg, bus, keys, vlm, seg, cache=cache)
             await orch.run(stop)
             stats = dict(orch.stats)
@@ -184,6 +231,7 @@ async def run_service(
         finally:
             stop.set()
             await asyncio.gather(*extras, return_exceptions=True)
+            await seg.aclose()
             await vlm.aclose()
 
 

@@ -32,6 +32,7 @@ BENCHES: dict[str, str] = {
     "sam3": "sam3-onnx pre/post-processing of an 848x480 frame, 3 prompts, vs the references",
     "bag": "travmap map over a synthetic 128-beam LiDAR bag, as a multiple of real time",
     "ros2": "OccupancyGrid CDR encoding vs rosbags and pure Python; bytes per window update",
+    "pool": "perception pool dispatch, VLM client overhead, JPEG vs raw frames vs direct",
 }
 
 

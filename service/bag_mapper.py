@@ -20,12 +20,12 @@ keep one core busy while the other reads.
 Perception: with a recognizer (the VLM) and a segmenter, every paired
 camera frame goes through the service's
 :class:`~service.pipelines.camera.CameraPairing`,
-:class:`~service.pipelines.vlm.VlmScheduler` and
-:class:`~service.pipelines.friction.FrictionPipeline`, one frame at a time
-and awaited (offline there is no hurry, so no frame is skipped for being
-slow): the scheduler decides whether the VLM sees the frame (its answer is
-awaited before the frame is segmented), then the frame is segmented with the
-cache's prompts and projected. Paper mode asks the VLM for every frame, as
+:class:`~service.pipelines.friction.FrictionPipeline` and
+:class:`~service.pipelines.vlm.VlmScheduler`, one frame at a time and
+awaited (offline there is no hurry, so no frame is skipped for being slow):
+the frame is segmented with the cache's prompts and projected, then the
+scheduler judges it, as in the service; a VLM request it starts is awaited,
+so the answer serves the next frame. Paper mode asks the VLM for every frame, as
 the paper does. The runtime clock is the bag's (log time), so the
 scheduler's intervals are in bag seconds. Without them (geometry only),
 camera frames are paired and counted; friction stays unknown and
@@ -132,21 +132,28 @@ def pick_world_frame(
 class _Converted:
     """A bag event turned into a travmap message by the reader thread (or a reason it failed)."""
 
-    __slots__ = ("event", "no_return", "total", "value")
+    __slots__ = ("event", "no_return", "out_of_range", "total", "value")
 
-    def __init__(self, event: BagEvent, value: Any, no_return: int = 0, total: int = 0) -> None:
+    def __init__(
+        self, event: BagEvent, value: Any, no_return: int = 0, total: int = 0, out_of_range: int = 0
+    ) -> None:
         self.event = event
         self.value = value
         self.no_return = no_return
         self.total = total
+        self.out_of_range = out_of_range
 
 
-def _convert(ev: BagEvent) -> _Converted:
-    """Pure conversion of one event to travmap messages (runs in the reader thread)."""
+def _convert(ev: BagEvent, range_m: tuple[float, float] | None = None) -> _Converted:
+    """Pure conversion of one event to travmap messages (runs in the reader thread).
+
+    range_m: the map's range gate, applied here so the mapping thread gets only
+    the points it will use (the same test it would apply; the map is unchanged).
+    """
     try:
         if ev.kind == "lidar":
-            c = cloud_from_ros(ev.msg)
-            return _Converted(ev, c.cloud, c.no_return, c.total)
+            c = cloud_from_ros(ev.msg, range_m=range_m)
+            return _Converted(ev, c.cloud, c.no_return, c.total, c.out_of_range)
         if ev.kind in ("color", "depth"):
             compressed = hasattr(ev.msg, "format") and not hasattr(ev.msg, "encoding")
             img = compressed_image_from_ros(ev.msg) if compressed else image_from_ros(ev.msg)
@@ -162,7 +169,10 @@ _END = object()
 
 
 def _prefetch(
-    events: Iterator[BagEvent], depth: int, cpu: list[float] | None = None
+    events: Iterator[BagEvent],
+    depth: int,
+    cpu: list[float] | None = None,
+    range_m: tuple[float, float] | None = None,
 ) -> Iterator[_Converted]:
     """Read and convert ahead in a thread; a BagError is re-raised in the caller's thread.
 
@@ -175,7 +185,7 @@ def _prefetch(
         c0 = time.thread_time()
         try:
             for ev in events:
-                item = _convert(ev)
+                item = _convert(ev, range_m)
                 while not stop.is_set():
                     try:
                         q.put(item, timeout=0.1)
@@ -288,7 +298,8 @@ class BagMapper:
                 self.rt, segmenter, self.camera, self.vlm, self.publisher
             )
         self.stats = self.rt.stats
-        for name in ("scans", "scans_empty", "points", "points_no_return", "no_pose",
+        for name in ("scans", "scans_empty", "points", "points_no_return",
+                     "points_out_of_range", "no_pose",
                      "bad_messages", "transforms", "frames_camera", "frames_unpaired",
                      "trav_updates", "clock_jumps", "frames_segmented", "vlm_requests",
                      "vlm_failures", "seg_failures"):  # fmt: skip
@@ -346,7 +357,9 @@ class BagMapper:
         last_progress = 0.0
         log_ns = bag.start_ns
         try:
-            for item in _prefetch(bag.events(choice), self.prefetch, reader_cpu):
+            g = self.cfg.geometry
+            gate = (g.min_range_m, g.max_range_m)
+            for item in _prefetch(bag.events(choice), self.prefetch, reader_cpu, gate):
                 log_ns = item.event.log_ns
                 self._bag_now_s = log_ns * 1e-9
                 await self._handle(item)
@@ -359,7 +372,9 @@ class BagMapper:
         await self._drain(final=True)
         self.fusion.update()
         if self.progress is not None:
-            self.progress((log_ns - bag.start_ns) / 1e9, span / 1e9, self.stats)
+            # The end: all of the bag, or as far as a broken one could be read.
+            done = (log_ns - bag.start_ns) if result.error else span
+            self.progress(done / 1e9, span / 1e9, self.stats)
         result.wall_s = time.perf_counter() - t0
         result.cpu_s = time.process_time() - c0
         result.cpu_main_s = time.thread_time() - m0
@@ -386,6 +401,7 @@ class BagMapper:
         elif kind == "lidar":
             self.stats["points"] += item.total
             self.stats["points_no_return"] += item.no_return
+            self.stats["points_out_of_range"] += item.out_of_range
             self._pending.append(value)
             await self._drain(final=False)
         elif self.camera is not None and kind in ("info", "color", "depth"):
@@ -428,12 +444,18 @@ class BagMapper:
             ids = await self.vlm.ask(frame)
             cache = self.rt.cache
             prompts = [(i, cache.materials[i].prompt) for i in ids]
-        else:
-            self.vlm.maybe_ask(frame)  # may "spawn" a request: awaited here, before segmenting
-            spawned, self._spawned = self._spawned, []
-            for coro in spawned:
-                await coro
-            prompts = self.rt.cache.prompts(self.rt.clock())
+            await self._segment(frame, prompts)
+            return
+        # Improved mode, in the service's order (FrictionPipeline.run): segment with
+        # the cached prompts, then let the scheduler judge the frame. A request it
+        # starts is awaited here, so its answer serves the next frame.
+        await self._segment(frame, self.rt.cache.prompts(self.rt.clock()))
+        self.vlm.maybe_ask(frame)
+        spawned, self._spawned = self._spawned, []
+        for coro in spawned:
+            await coro
+
+    async def _segment(self, frame: Any, prompts: list[tuple[int, str]]) -> None:
         if not prompts:
             self.stats["frames_skipped"] += 1
             return

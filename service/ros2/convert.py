@@ -27,6 +27,7 @@ travmap arrays, for replay onto ROS topics and for tests.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import Any, Final
@@ -83,6 +84,19 @@ _DEPTH_MM_SCALE: Final = 0.001  # 16UC1 depth is millimetres by REP 118
 
 
 # --- header ------------------------------------------------------------------------
+
+
+def _byte_view(data: Any) -> npt.NDArray[np.uint8]:
+    """A message's ``data`` as a flat uint8 array: a view where it is one already, or
+    of bytes / memoryview; a list of ints (hand-built messages) is copied once."""
+    if isinstance(data, np.ndarray) and data.dtype == np.uint8:
+        return data.reshape(-1)
+    if isinstance(data, bytes | bytearray | memoryview):
+        return np.frombuffer(data, dtype=np.uint8)
+    try:
+        return np.asarray(data, dtype=np.uint8).reshape(-1)
+    except (TypeError, ValueError, OverflowError) as exc:
+        raise ConversionError(f"data is not a byte array ({type(data).__name__}): {exc}") from None
 
 
 def stamp_ns(msg: Any) -> int:
@@ -157,9 +171,7 @@ def pointcloud2_records(msg: Any) -> npt.NDArray[np.void]:
         msg_ = f"PointCloud2 row_step {row} < width {w} x point_step {step}"
         raise ConversionError(msg_)
     dt = _record_dtype(msg)
-    data = np.asarray(msg.data)
-    if data.dtype != np.uint8:
-        data = np.frombuffer(bytes(data), dtype=np.uint8)
+    data = _byte_view(msg.data)
     need = (h - 1) * row + w * step if h and w else 0
     if data.size < need:
         msg_ = (
@@ -231,18 +243,27 @@ def valid_points(xyz: npt.NDArray[np.floating[Any]]) -> npt.NDArray[np.bool_]:
 
 @dataclass(frozen=True, slots=True)
 class CloudConversion:
-    """A converted scan: the cloud (returns only) and how many points were not returns."""
+    """A converted scan: the cloud (returns only), how many points were not returns,
+    how many returns the range gate dropped, and the points in the message."""
 
     cloud: PointCloud
     no_return: int
     total: int
+    out_of_range: int = 0
 
 
-def cloud_from_ros(msg: Any, *, fields: Sequence[str] = ()) -> CloudConversion:
+def cloud_from_ros(
+    msg: Any,
+    *,
+    fields: Sequence[str] = (),
+    range_m: tuple[float, float] | None = None,
+) -> CloudConversion:
     """A PointCloud2 as a travmap :class:`PointCloud` of its returns (float32, sensor frame).
 
     fields: extra per-point fields to carry (e.g. ``("intensity", "ring")``);
     absent ones are skipped, multi-count ones are refused.
+    range_m: ``(min, max)`` metres from the sensor: drop returns outside (the
+    map's own range gate, applied early; not with ``fields``).
     """
     from service.ros2.kernels import compact_returns
 
@@ -252,11 +273,17 @@ def cloud_from_ros(msg: Any, *, fields: Sequence[str] = ()) -> CloudConversion:
     x, y, z = _xyz_fields(rec)
     total = int(rec.size)
     extra: dict[str, npt.NDArray[np.generic]] = {}
+    out_of_range = 0
     if not fields:
         # One pass over the buffer (numba): the common case, and the fast one.
-        pts32 = compact_returns(x, y, z)
-        dropped = total - int(pts32.shape[0])
+        lo, hi = range_m if range_m is not None else (0.0, math.inf)
+        pts32, returns = compact_returns(x, y, z, min_range=lo, max_range=hi)
+        dropped = total - returns
+        out_of_range = returns - int(pts32.shape[0])
     else:
+        if range_m is not None:
+            msg_ = "cloud_from_ros: range_m and fields cannot be combined"
+            raise ValueError(msg_)
         xyz = pointcloud2_xyz(msg)
         keep = valid_points(xyz)
         dropped = total - int(np.count_nonzero(keep))
@@ -275,7 +302,7 @@ def cloud_from_ros(msg: Any, *, fields: Sequence[str] = ()) -> CloudConversion:
         cloud = PointCloud(stamp_ns=stamp, frame=frame, xyz=pts32, fields=extra)
     except (TypeError, ValueError) as exc:
         raise ConversionError(f"PointCloud2: {exc}") from None
-    return CloudConversion(cloud=cloud, no_return=dropped, total=total)
+    return CloudConversion(cloud=cloud, no_return=dropped, total=total, out_of_range=out_of_range)
 
 
 def pointcloud2_to_ros(
@@ -347,9 +374,7 @@ def _pixels(msg: Any) -> npt.NDArray[Any]:
     if step < w * px:
         msg_ = f"Image {enc} {w} x {h}: step {step} < width x {px} bytes per pixel"
         raise ConversionError(msg_)
-    data = np.asarray(msg.data)
-    if data.dtype != np.uint8:
-        data = np.frombuffer(bytes(data), dtype=np.uint8)
+    data = _byte_view(msg.data)
     need = (h - 1) * step + w * px
     if data.size < need:
         msg_ = f"Image {enc} {w} x {h}: data has {data.size} bytes, needs {need}"
@@ -407,9 +432,7 @@ def compressed_image_from_ros(msg: Any, *, seq: int = 0) -> Image | DepthImage:
     frame = _header_frame(msg, "CompressedImage")
     stamp = stamp_ns(msg)
     fmt = str(msg.format)
-    data = np.asarray(msg.data)
-    if data.dtype != np.uint8:
-        data = np.frombuffer(bytes(data), dtype=np.uint8)
+    data = _byte_view(msg.data)
     depth = is_depth_format(fmt)
     if depth:
         if not fmt.lower().startswith(("16uc1", "mono16")):
@@ -468,7 +491,7 @@ def image_to_ros(typestore: Any, image: Image | DepthImage) -> Any:
 
 def _field(msg: Any, lower: str) -> Any:
     # ROS 2 spells k, d; ROS 1 K, D.
-    return getattr(msg, lower, None) if hasattr(msg, lower) else getattr(msg, lower.upper())
+    return getattr(msg, lower) if hasattr(msg, lower) else getattr(msg, lower.upper())
 
 
 def camera_info_from_ros(msg: Any) -> CameraInfo:

@@ -294,7 +294,7 @@ async def test_bad_replies_are_counted_logged_once_and_skipped(
 @pytest.mark.timeout(150)
 async def test_service_maps_geometry_only_while_no_worker_and_resumes(tmp_path: Path) -> None:
     """The real orchestrator, the simulated robot, and one worker process killed mid-run."""
-    from schemas.messages import GridMap
+    from schemas.messages import GridMap, GridWindow
     from service.config import ServiceConfig
     from service.pipelines import Orchestrator
     from service.sim_node import run_sim_node
@@ -323,11 +323,12 @@ async def test_service_maps_geometry_only_while_no_worker_and_resumes(tmp_path: 
         stop = asyncio.Event()
         service = asyncio.create_task(orch.run(stop))
         slopes: list[float] = []
-        slope_sub = sbus.subscribe(keys.map_slope, maxsize=64)
+        # Full grids (1 Hz) and the windows between them: every slope update.
+        slope_sub = sbus.subscribe(Keys.stream(keys.map_slope), maxsize=64)
 
         async def watch() -> None:
             async for s in slope_sub:
-                decode(s.payload, GridMap)
+                assert isinstance(decode(s.payload), GridMap | GridWindow)
                 slopes.append(time.monotonic())
 
         async def watch_health() -> None:

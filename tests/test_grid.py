@@ -182,6 +182,7 @@ def test_past_the_cap_the_window_slides_and_far_tiles_come_back_from_the_store()
     assert g.spec.size_m == (4.0, 4.0)
     assert (g.spec.origin_x, g.spec.origin_y) == (-2.0, -2.0)
     assert value_at(g, "alpha", 0.5, 0.5) == 7.0  # still inside
+    assert g.clipped == 1  # counted: health reports it (map_at_extent_cap)
     # A box beyond the window: the window follows it (no cap, nothing dropped) ...
     di, dj = g.ensure((50.0, 50.0), (51.0, 51.0))
     assert g.spec.size_m == (4.0, 4.0)

@@ -154,6 +154,8 @@ class TileStats:
     evictions: int
     loads: int
     load_errors: int
+    clipped: int
+    """``ensure`` calls whose box was wider than the resident window can be."""
 
 
 @dataclass(slots=True)
@@ -188,6 +190,7 @@ class TiledGrid:
     evictions: int = 0
     loads: int = 0
     load_errors: int = 0
+    clipped: int = 0
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.resolution) and self.resolution > 0):
@@ -254,6 +257,7 @@ class TiledGrid:
             evictions=self.evictions,
             loads=self.loads,
             load_errors=self.load_errors,
+            clipped=self.clipped,
         )
 
     def add_layer(
@@ -316,6 +320,8 @@ class TiledGrid:
             math.floor(xy_max[0] / t) + 1,
         )
         side = self.max_side_tiles
+        if side is not None and max(need[1] - need[0], need[3] - need[2]) > side:
+            self.clipped += 1  # the window covers the box's centre; the rest is dropped
         cur = self._tile_range() if self.spec is not None else None
         if cur is None:
             new = (

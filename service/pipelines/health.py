@@ -43,6 +43,10 @@ RISING: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("segmentation_failing", ("seg_failures",)),
     ("vlm_failing", ("vlm_failures",)),
     ("input_rejected", ("bad_messages", "bad_frames")),
+    # A scan (or a camera's reach) wider than the resident window: the window
+    # covers its centre and the points beyond are dropped (grid.max_extent_m or
+    # grid.max_resident_mb too small for the sensor's range).
+    ("map_at_extent_cap", ("map_boxes_clipped",)),
 )
 
 
@@ -113,6 +117,7 @@ class HealthReporter:
         counters.update({f"bus_{k}": v for k, v in rt.bus.stats().items() if isinstance(v, int)})
         pool_counters, pool_gauges, stale = pool_report(self.segmenter, self.recognizer)
         counters.update(pool_counters)
+        counters["map_boxes_clipped"] = rt.map.tile_stats().clipped
         reasons = self.reasons(counters, time.monotonic())
         if stale and rt.stats["frames_camera"] > 0:
             # Frames arrive but no worker can segment them: the map is geometry only.

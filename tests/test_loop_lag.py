@@ -68,12 +68,21 @@ async def test_kernels_in_worker_threads_keep_the_loop_responsive() -> None:
 
 
 async def _compare() -> None:
-    idle = LoopLagMonitor(interval_s=0.005)
-    idle.start()
-    await asyncio.sleep(0.5)
-    await idle.stop()
-    noise = idle.snapshot().p99_ms
-    on_loop = await _lag_while_mapping(threaded=False)
-    threaded = await _lag_while_mapping(threaded=True)
-    assert threaded < 10.0 + 3 * noise, f"p99 {threaded:.1f} ms (idle p99 {noise:.1f} ms)"
-    assert on_loop > threaded  # measured ~45 ms vs ~2-14 ms
+    # Up to three tries: on a shared CI machine another process can stall the
+    # loop thread once; the claim is that the kernels themselves do not.
+    seen = []
+    for _ in range(3):
+        idle = LoopLagMonitor(interval_s=0.005)
+        idle.start()
+        await asyncio.sleep(0.5)
+        await idle.stop()
+        noise = idle.snapshot().p99_ms
+        on_loop = await _lag_while_mapping(threaded=False)
+        threaded = await _lag_while_mapping(threaded=True)
+        seen.append((threaded, noise, on_loop))
+        if threaded < 10.0 + 3 * noise and on_loop > threaded:  # measured ~45 vs ~2-14 ms
+            return
+    msg = "; ".join(
+        f"p99 {t:.1f} ms threaded (idle {n:.1f}, on the loop {o:.1f})" for t, n, o in seen
+    )
+    raise AssertionError(msg)

@@ -119,6 +119,12 @@ class _BadReply(Exception):  # noqa: N818
     pass
 
 
+def _consume(fut: asyncio.Future[Any]) -> None:
+    """Retrieve an abandoned query's outcome, so asyncio does not log it as lost."""
+    if not fut.cancelled():
+        fut.exception()
+
+
 class WorkerPool:
     """The live workers of one role, from their liveliness tokens and load reports."""
 
@@ -227,8 +233,12 @@ class WorkerPool:
             if w is not None or remaining <= 0:
                 return w
             self._changed.clear()
+            # asyncio.timeout, not wait_for: on Python 3.11 wait_for returns the result
+            # when the event fires as the caller is cancelled (a worker leaving during
+            # shutdown), losing the cancellation and hanging the service's stop.
             with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self._changed.wait(), remaining)
+                async with asyncio.timeout(remaining):
+                    await self._changed.wait()
 
 
 class PoolClient:
@@ -333,8 +343,6 @@ class PoolClient:
             waiters: set[asyncio.Future[Any]] = {get, w.gone}
             await asyncio.wait(waiters, return_when=asyncio.FIRST_COMPLETED)
             if not get.done():
-                get.cancel()
-                await asyncio.gather(get, return_exceptions=True)
                 w.failures += 1
                 msg = f"worker {w.name} went away mid-request"
                 raise _AttemptFailed(msg)
@@ -344,6 +352,9 @@ class PoolClient:
                 raise self._failed(w, f"worker {w.name}: {exc}") from None
         finally:
             w.in_flight -= 1
+            if not get.done():  # abandoned (the worker left, or we are cancelled)
+                get.cancel()
+            get.add_done_callback(_consume)
         ok = [r for r in replies if r.ok]
         if not ok:
             errs = [r.error or "" for r in replies]

@@ -163,5 +163,8 @@ class Runtime:
             if T is not None or remaining <= 0:
                 return T
             self.pose_arrived.clear()
+            # asyncio.timeout: wait_for (3.11) can lose a cancellation that lands as
+            # the event fires, and the task then outlives the service's stop.
             with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self.pose_arrived.wait(), remaining)
+                async with asyncio.timeout(remaining):
+                    await self.pose_arrived.wait()

@@ -54,10 +54,13 @@ class FrictionPipeline:
             return False
         texts = [p for _, p in prompts]
         try:
-            out: SegmentationOutput = await asyncio.wait_for(
-                self.segmenter.segment(frame.rgb, texts, stamp_ns=frame.stamp_ns),
-                timeout=rt.cfg.segmenter.timeout_s,
-            )
+            # asyncio.timeout, not wait_for: on Python 3.11 wait_for hands back the
+            # segmenter's own result or error when it ends as this task is cancelled
+            # (a worker pool failing at shutdown), and the cancellation is lost.
+            async with asyncio.timeout(rt.cfg.segmenter.timeout_s):
+                out: SegmentationOutput = await self.segmenter.segment(
+                    frame.rgb, texts, stamp_ns=frame.stamp_ns
+                )
             out = check_segmentation(out, texts, frame.depth.shape[:2])
         except (PerceptionError, TimeoutError, SchemaError, ValueError) as exc:
             rt.stats["seg_failures"] += 1

@@ -57,17 +57,32 @@ class Procs:
         )
 
     def stop(self) -> dict[str, int | None]:
-        for p in reversed(list(self.procs.values())):
+        """SIGINT each in the reverse order of starting, waiting for it, as systemd
+        stops units before the router they require."""
+        rcs: dict[str, int | None] = {}
+        for name, p in reversed(list(self.procs.items())):
             if p.poll() is None:
                 p.send_signal(signal.SIGINT)
-        rcs: dict[str, int | None] = {}
-        for name, p in self.procs.items():
             try:
                 rcs[name] = p.wait(8)
             except subprocess.TimeoutExpired:
                 p.kill()
                 rcs[name] = p.wait()
         return rcs
+
+
+async def _listening(port: int, timeout_s: float) -> bool:
+    deadline = asyncio.get_running_loop().time() + timeout_s
+    while asyncio.get_running_loop().time() < deadline:
+        try:
+            _, writer = await asyncio.open_connection("127.0.0.1", port)
+        except OSError:
+            await asyncio.sleep(0.1)
+            continue
+        writer.close()
+        await writer.wait_closed()
+        return True
+    return False
 
 
 @pytest.mark.timeout(180)
@@ -82,6 +97,8 @@ async def test_the_three_part_layout_runs_from_the_deploy_files(tmp_path: Path) 
     svc = ["-m", "service"]
     ps.start("router", *svc, "router", "--config", str(DEPLOY / "zenoh" / "router.json5"),
              "--listen", ep)  # fmt: skip
+    # Clients need their router at start-up: wait until it listens.
+    assert await _listening(port, 30.0), ps.logs()
     ps.start("cloud-seg", *svc, "worker", "segment", "--backend", "sim", "--scene", str(scene),
              "--name", "cloud-seg", "--config", cloud, "--zenoh-connect", ep)  # fmt: skip
     ps.start("cloud-vlm", *svc, "worker", "recognize", "--backend", "sim", "--name", "cloud-vlm",
@@ -90,7 +107,6 @@ async def test_the_three_part_layout_runs_from_the_deploy_files(tmp_path: Path) 
     ps.start("edge", *svc, "serve", "--config", edge, "--zenoh-connect", ep)
     seen: dict[str, object] = {}
     try:
-        await asyncio.sleep(1.0)  # the router listens before anyone dials it
         async with Bus.open(BusConfig(mode="client", connect=(ep,), shared_memory=False)) as bus:
             keys = Keys()
             health = bus.subscribe(keys.health("travmap"), maxsize=4)

@@ -29,6 +29,7 @@ def _demo(tmp_path: Path, *extra: str, env: dict[str, str] | None = None) -> dic
     return metrics
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(180)
 def test_demo_with_three_worker_processes_shares_the_frames(tmp_path: Path) -> None:
     m = _demo(tmp_path, "--workers", "3")

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import asyncio
 import json
 import shutil
 from pathlib import Path
@@ -14,6 +13,7 @@ import pytest
 
 from service.cli import main as cli
 from service.ros2.synthetic import TOPIC_POINTS, RampScene
+from tests.conftest import eventually
 from tests.ros2_bags import ramp_and_flat, write_bag
 
 SCENE = RampScene(ramp_deg=15.0)
@@ -303,11 +303,11 @@ async def test_perception_through_a_zenoh_segmentation_worker(
 ) -> None:
     """Friction reaches the bag's map through the service's own camera, VLM and friction
     pipelines: the VLM a scripted double at its Protocol, the segmenter a real
-    worker on loopback Zenoh (perception/segment) answering ZenohSegmenter."""
+    worker on loopback Zenoh (perception/segment) answering the pool client."""
     from service.bag_mapper import BagMapper
     from service.config import ServiceConfig
     from service.keys import Keys
-    from service.perception_pool import SegmentationWorker, ZenohSegmenter
+    from service.perception import PoolSegmenter, SegmentWorker
     from service.ros2.bag import Bag
     from workers.perception.fake import ScriptedRecognizer, ScriptedSegmenter
     from workers.perception.protocols import MaterialGuess
@@ -317,17 +317,23 @@ async def test_perception_through_a_zenoh_segmentation_worker(
     mask = np.zeros((48, 64), bool)
     mask[24:] = True  # the lower half: the ground in front of the robot
     worker = ScriptedSegmenter({"asphalt": (mask, 0.9)})
-    SegmentationWorker(bus, keys, worker, name="w0").start()
+    served = SegmentWorker(bus, keys, worker, name="w0")
+    served.start()
     vlm = ScriptedRecognizer(
         [[MaterialGuess(name="asphalt", mu=0.7, confidence=0.9)]], repeat_last=True
     )
-    seg = ZenohSegmenter(peer_bus, keys, timeout_s=3.0)
-    await asyncio.sleep(0.3)  # the queryable's declaration propagates
+    seg = PoolSegmenter(peer_bus, keys, timeout_s=3.0, transport="raw")
+    seg.start()
+    assert await eventually(lambda: seg.workers_alive == 1, timeout_s=3.0)
     mapper = BagMapper(
         ServiceConfig(), world_frame="map", recognizer=vlm, segmenter=seg, bus=peer_bus
     )
-    with Bag(bag.path) as b:
-        run = await mapper.run_async(b, b.choose())
+    try:
+        with Bag(bag.path) as b:
+            run = await mapper.run_async(b, b.choose())
+    finally:
+        await seg.aclose()
+        await served.aclose()
     s = run.stats
     assert s["vlm_requests"] >= 1
     assert len(vlm.calls) == s["vlm_requests"]

@@ -258,7 +258,7 @@ def _run(args: argparse.Namespace) -> tuple[int, list[str], dict[str, Any]]:
     if args.perception:
         perception = "vlm+segmenter"
         where = (
-            "a worker on perception/segment"
+            "the segmentation workers on perception/segment"
             if args.segmenter == "zenoh"
             else f"{args.segmenter} in-process ({args.model_dir})"
         )
@@ -370,19 +370,28 @@ def _map_bag(
 def _run_with_perception(
     cfg: Any, args: argparse.Namespace, bag: Any, choice: Any, *, world: str, progress: Any
 ) -> tuple[Any, Any]:
-    """The map with the configured VLM and a segmenter: a Zenoh worker, or SAM3 here."""
+    """The map with the configured VLM and a segmenter, as ``serve`` builds them: the VLM
+    client (or, ``vlm.via = "bus"``, the recognize workers) and the segmentation
+    workers' pool over Zenoh; or (``--segmenter sam3-*``) SAM3 in this process."""
     import asyncio
 
     from service.bag_mapper import BagMapper
     from service.bus import Bus, BusError
     from service.cli.serve import bus_config, vlm_client
     from service.keys import Keys
-    from service.perception_pool import ZenohSegmenter
+    from service.perception.client import PoolRecognizer, PoolSegmenter
     from workers.perception.backends import make_segmenter
     from workers.perception.errors import PerceptionError
 
-    async def mapped(seg: Any, bus: Any) -> tuple[Any, Any]:
-        vlm = vlm_client(cfg)
+    async def mapped(seg: Any, bus: Any, keys: Keys | None) -> tuple[Any, Any]:
+        if cfg.vlm.via == "bus" and bus is not None and keys is not None:
+            vlm: Any = PoolRecognizer(
+                bus, keys, timeout_s=cfg.vlm.timeout_s * (cfg.vlm.max_retries + 1),
+                mu_max=cfg.friction.mu_max,
+            )  # fmt: skip
+            vlm.start()
+        else:
+            vlm = vlm_client(cfg)
         try:
             mapper = BagMapper(
                 cfg, world_frame=world, progress=progress, recognizer=vlm, segmenter=seg, bus=bus
@@ -394,10 +403,18 @@ def _run_with_perception(
     async def go() -> tuple[Any, Any]:
         if args.segmenter != "zenoh":
             local = make_segmenter(args.segmenter, model_dir=args.model_dir, device=args.device)
-            return await mapped(local, None)
+            return await mapped(local, None, None)
         async with Bus.open(bus_config(cfg)) as bus:
             keys = Keys(robot=cfg.bus.robot)
-            return await mapped(ZenohSegmenter(bus, keys, timeout_s=cfg.segmenter.timeout_s), bus)
+            seg = PoolSegmenter(
+                bus, keys, timeout_s=cfg.segmenter.timeout_s, transport=cfg.segmenter.transport,
+                jpeg_quality=cfg.segmenter.jpeg_quality,
+            )  # fmt: skip
+            seg.start()
+            try:
+                return await mapped(seg, bus, keys)
+            finally:
+                await seg.aclose()
 
     try:
         return asyncio.run(go())

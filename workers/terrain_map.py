@@ -11,7 +11,7 @@ stamps in seconds.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -20,6 +20,7 @@ import numpy.typing as npt
 from schemas.grid import GridSpec
 from workers.friction import (
     CameraIntrinsics,
+    FrictionObservation,
     FrictionParams,
     friction_mu,
     fuse_friction,
@@ -32,8 +33,9 @@ from workers.geometry import (
     fold_heights,
     sensor_to_world,
 )
-from workers.grid import TiledGrid, Window
+from workers.grid import LayerWindow, TiledGrid, TileStats, Window
 from workers.interpolation import interpolate
+from workers.tile_store import TileStore
 from workers.traversability import (
     CellExplanation,
     TravParams,
@@ -49,7 +51,10 @@ __all__ = ["MapParams", "TerrainMap"]
 class MapParams:
     resolution: float = 0.25
     tile_cells: int = 64
+    # The resident window's side (m) and, optionally, its memory (MB of
+    # layers): past either, the window slides and far tiles go to the store.
     max_extent_m: float = 400.0
+    max_resident_mb: float | None = None
     frame: str = "map"
     slope: SlopeParams = field(default_factory=SlopeParams)
     # None: every point enters the plane fits, as in the paper.
@@ -87,17 +92,23 @@ LAYERS: tuple[tuple[str, str, Any, tuple[int, ...]], ...] = (
 class TerrainMap:
     """All layers of the map, grown as data arrives; see docs/DESIGN.md for the table."""
 
-    def __init__(self, params: MapParams | None = None) -> None:
+    def __init__(self, params: MapParams | None = None, *, store: TileStore | None = None) -> None:
+        """store: where tiles that leave the resident window go (default: memory;
+        ``service.store.tiles.DiskTileStore`` bounds the process's memory)."""
         self.params = params or MapParams()
         p = self.params
         self.grid = TiledGrid(
             resolution=p.resolution,
             tile_cells=p.tile_cells,
             max_extent_m=p.max_extent_m,
+            max_resident_mb=p.max_resident_mb,
             frame=p.frame,
         )
+        if store is not None:
+            self.grid.store = store
         for name, dtype, fill, channels in LAYERS:
-            self.grid.add_layer(name, dtype, fill, channels)
+            # vblock indexes the vertical filter's in-process memory: not stored.
+            self.grid.add_layer(name, dtype, fill, channels, stored=name != "vblock")
         self._vertical = VerticalFilter(p.vertical) if p.vertical is not None else None
         self._dirty = Window.none()
         self.scans = 0
@@ -112,9 +123,37 @@ class TerrainMap:
         return self.grid.layers
 
     def _ensure(self, xy_min: tuple[float, float], xy_max: tuple[float, float]) -> None:
+        evicted = self.grid.evictions
         di, dj = self.grid.ensure(xy_min, xy_max)
+        if self.grid.evictions != evicted and self._vertical is not None:
+            # Cells that left for the store drop their vertical-filter memory.
+            self._vertical.compact(self.grid.layers["vblock"])
         if (di, dj) != (0, 0) and not self._dirty.empty:
-            self._dirty = self._dirty.shifted(di, dj)
+            # After a slide part of the dirty window may have left for the store.
+            d = self._dirty.shifted(di, dj)
+            h, w = self.grid.spec.shape if self.grid.spec is not None else (0, 0)
+            i0, i1 = max(0, d.i0), min(h, d.i1)
+            j0, j1 = max(0, d.j0), min(w, d.j1)
+            self._dirty = Window(i0, i1, j0, j1) if i0 < i1 and j0 < j1 else Window.none()
+
+    def local_window(
+        self, center_xy: tuple[float, float], radius_m: float, names: list[str] | None = None
+    ) -> LayerWindow:
+        """A copy of layers ``names`` (default all) over the square of half-side
+        ``radius_m`` (m) around ``center_xy`` (world): the rolling window to publish
+        at sensor rate (Nav2's local costmap); also serves global windows, which
+        may reach into stored tiles (read from the store)."""
+        if not (math.isfinite(radius_m) and radius_m > 0):
+            msg = f"radius_m must be a finite number > 0 m, got {radius_m!r}"
+            raise ValueError(msg)
+        x, y = center_xy
+        return self.grid.read_window(
+            (x - radius_m, y - radius_m), (x + radius_m, y + radius_m), names
+        )
+
+    def tile_stats(self) -> TileStats:
+        """Resident and stored tiles and their bytes, for health."""
+        return self.grid.stats()
 
     def _mark(self, w: Window) -> None:
         self._dirty = self._dirty.union(w)
@@ -196,23 +235,43 @@ class TerrainMap:
         stamp_s: float,
     ) -> Window:
         """Project one frame's masks (K,H,W) and fuse them (eqs. 4-10)."""
+        spec, surface = self.begin_friction(T_w_c)
+        obs = project_masks(
+            masks, confidences, depth, intrinsics, T_w_c, spec, self.params.friction,
+            surface_z=surface,
+        )  # fmt: skip
+        return self.end_friction(spec, obs, mu=mu, material_ids=material_ids, stamp_s=stamp_s)
+
+    def begin_friction(
+        self, T_w_c: npt.NDArray[np.float64]
+    ) -> tuple[GridSpec, npt.NDArray[np.float32] | None]:
+        """Cover the camera's reach; the grid and surface layer a projection reads.
+
+        The projection (``project_masks`` with these) is pure and may run while
+        other calls change the map; ``end_friction`` takes its observation
+        against this ``spec`` and re-bases it if the map moved meanwhile.
+        """
         d = self.params.friction.d_max
         cam = T_w_c[:3, 3]
         self._ensure((float(cam[0] - d), float(cam[1] - d)), (float(cam[0] + d), float(cam[1] + d)))
         spec = self.grid.spec
         assert spec is not None
-        L = self.grid.layers
         # The LiDAR's surface height tells which pixels lie on a drivable surface.
-        obs = project_masks(
-            masks,
-            confidences,
-            depth,
-            intrinsics,
-            T_w_c,
-            spec,
-            self.params.friction,
-            surface_z=L["zmean"] if self.params.surface_check else None,
-        )
+        surface = self.grid.layers["zmean"] if self.params.surface_check else None
+        return spec, surface
+
+    def end_friction(
+        self,
+        spec: GridSpec,
+        obs: FrictionObservation,
+        *,
+        mu: npt.NDArray[np.float64],
+        material_ids: npt.NDArray[np.int64],
+        stamp_s: float,
+    ) -> Window:
+        """Fuse an observation projected against ``spec`` (from ``begin_friction``)."""
+        obs = self._rebase(spec, obs)
+        L = self.grid.layers
         window = fuse_friction(
             L["fric_o"],
             L["fric_c"],
@@ -227,6 +286,26 @@ class TerrainMap:
         self.frames += 1
         self._mark(window)
         return window
+
+    def _rebase(self, spec: GridSpec, obs: FrictionObservation) -> FrictionObservation:
+        """The observation in the current grid's cells (dropping cells that left it)."""
+        now = self.grid.spec
+        assert now is not None
+        if now == spec or obs.size == 0:
+            return obs
+        di, dj = now.offset_of(spec)
+        i, j = obs.cell_i + di, obs.cell_j + dj
+        keep = (i >= 0) & (i < now.height) & (j >= 0) & (j < now.width)
+        i, j = i[keep], j[keep]
+        window = (
+            Window(int(i.min()), int(i.max()) + 1, int(j.min()), int(j.max()) + 1)
+            if keep.any()
+            else Window.none()
+        )
+        return replace(
+            obs, cell_i=i, cell_j=j, material=obs.material[keep],
+            confidence=obs.confidence[keep], pixels=obs.pixels[keep], window=window,
+        )  # fmt: skip
 
     def restore(self, spec: GridSpec, layers: dict[str, npt.NDArray[Any]], *, scans: int) -> Window:
         """Put back a snapshot's layers; the whole map is dirty (fusion republishes it)."""

@@ -93,7 +93,9 @@ class MapRun:
     stats: dict[str, int] = field(default_factory=dict)
     wall_s: float = 0.0
     cpu_s: float = 0.0  # process CPU time (both threads), s
-    cpu_main_s: float = 0.0  # CPU time of the mapping thread (pipelines, kernels), s
+    # CPU time of the mapping work (the loop and the worker threads the pipelines run
+    # their kernels in, one call at a time): the process's, less the reader's, s
+    cpu_main_s: float = 0.0
     cpu_reader_s: float = 0.0  # CPU time of the reader thread (read, decode, convert), s
     bag_s: float = 0.0
     error: str | None = None
@@ -351,7 +353,7 @@ class BagMapper:
         self._bag_now_s = bag.start_ns * 1e-9
         self.rt.cache = cache_from_config(self.cfg, now_s=self._bag_now_s)
         result = MapRun(world_frame=self.world_frame)
-        t0, c0, m0 = time.perf_counter(), time.process_time(), time.thread_time()
+        t0, c0 = time.perf_counter(), time.process_time()
         reader_cpu: list[float] = []
         span = max(bag.end_ns - bag.start_ns, 1)
         last_progress = 0.0
@@ -377,8 +379,8 @@ class BagMapper:
             self.progress(done / 1e9, span / 1e9, self.stats)
         result.wall_s = time.perf_counter() - t0
         result.cpu_s = time.process_time() - c0
-        result.cpu_main_s = time.thread_time() - m0
         result.cpu_reader_s = sum(reader_cpu)
+        result.cpu_main_s = max(0.0, result.cpu_s - result.cpu_reader_s)
         result.bag_s = (log_ns - bag.start_ns) / 1e9 if result.error else span / 1e9
         result.stats = dict(self.stats)
         return result

@@ -88,8 +88,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         # (reader and kernels), i.e. a floor for two free cores; the wall-clock speed
         # depends on what else the machine runs.
         "speed_x_real_time_cpu": result.bag_s / result.cpu_s if result.cpu_s > 0 else None,
-        # The two threads' CPU times: with two free cores the slower of them bounds
-        # the wall time, so bag time over it is the speed two idle cores would give.
+        # The CPU times of the two serial streams of work (reading; mapping, whose
+        # kernels run in worker threads one call at a time): with two free cores the
+        # busier bounds the wall time, so bag time over it is what two idle cores give.
         "cpu_main_s": result.cpu_main_s,
         "cpu_reader_s": result.cpu_reader_s,
         "speed_x_real_time_2_free_cores": (
@@ -114,9 +115,9 @@ def format_table(r: dict[str, Any]) -> str:
          f"{r['speed_x_real_time']:.1f}x"),
         ("travmap map, CPU", f"{r['map_cpu_s']:.2f}", f"{r['cpu_ms_per_scan']:.1f}",
          f"{cpu_x:.1f}x"),
-        ("  mapping thread CPU", f"{r['cpu_main_s']:.2f}",
+        ("  mapping CPU", f"{r['cpu_main_s']:.2f}",
          f"{1e3 * r['cpu_main_s'] / max(r['scans'], 1):.1f}", ""),
-        ("  reader thread CPU", f"{r['cpu_reader_s']:.2f}",
+        ("  reader CPU", f"{r['cpu_reader_s']:.2f}",
          f"{1e3 * r['cpu_reader_s'] / max(r['scans'], 1):.1f}", ""),
         ("real time", f"{r['bag_s']:.2f}", f"{real_ms:.1f}", "1.0x"),
     ]  # fmt: skip
@@ -131,5 +132,5 @@ def format_table(r: dict[str, Any]) -> str:
         f"wall clock {verdict} the >= {r['target_x']:g}x target on this machine now; "
         f"CPU time alone: {cpu_x:.1f}x on one core, "
         f"{r['speed_x_real_time_2_free_cores'] or float('nan'):.1f}x on two free cores "
-        "(bag time / the busier thread's CPU time)",
+        "(bag time / the busier stream's CPU time)",
     ])  # fmt: skip

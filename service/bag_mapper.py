@@ -76,7 +76,14 @@ from workers.grid import Window
 from workers.perception.protocols import MaterialRecognizer, Segmenter
 from workers.terrain_map import TerrainMap
 
-__all__ = ["FALLBACK_FRAME", "BagMapper", "BagPublisher", "MapRun", "pick_world_frame"]
+__all__ = [
+    "FALLBACK_FRAME",
+    "BagMapper",
+    "BagPublisher",
+    "MapRun",
+    "OfflineRuntime",
+    "pick_world_frame",
+]
 
 log = logging.getLogger(__name__)
 
@@ -218,6 +225,19 @@ def _prefetch(
         t.join(timeout=5)
 
 
+class OfflineRuntime(Runtime):
+    """The service's runtime, offline: map work runs inline on the loop.
+
+    ``serve`` runs kernels in a worker thread so its event loop keeps receiving
+    while a scan is integrated; a bag has nothing else to receive (its reader is
+    its own thread), so the hop to a worker thread and back would only cost
+    time. The map lock is still taken, as every writer must.
+    """
+
+    async def in_map(self, fn: Callable[[], Any]) -> Any:
+        return self._locked(fn)
+
+
 class BagPublisher(MapPublisher):
     """The pipelines' output seam, offline: nothing is sent (the map is written at the end).
 
@@ -278,7 +298,7 @@ class BagMapper:
         # The pipelines publish nothing offline (BagPublisher); only the VLM scheduler
         # announces materials, on ``bus`` if given, else into a sink.
         on: Any = bus if bus is not None else _NoBus()
-        self.rt = Runtime(
+        self.rt = OfflineRuntime(
             cfg=cfg, bus=on, keys=Keys(),
             map=TerrainMap(self.params),
             poses=PoseBuffer(

@@ -653,6 +653,22 @@ class VLMSimServer:
             200, json.dumps(response).encode(), {"openai-processing-ms": str(elapsed_ms)}
         )
 
+    def simulate(
+        self, rgb: npt.NDArray[np.uint8], hints: list[tuple[str, float]]
+    ) -> tuple[float, list[dict[str, Any]] | None]:
+        """What one chat request for ``rgb`` would get, without HTTP (the server
+        need not be started): ``(latency_s, materials)``, ``materials`` None when
+        nothing is registered. The same seeded draws, in the same order, as a
+        request with no fault; for in-process runs on a virtual clock.
+        """
+        with self._lock:
+            self._requests += 1
+            latency = self._rng.uniform(*self.latency_s)
+        materials = self._answer(rgb, hints)
+        if materials is not None:
+            self._count("answered")
+        return latency, materials
+
     def _answer(
         self, rgb: npt.NDArray[np.uint8], hints: list[tuple[str, float]]
     ) -> list[dict[str, Any]] | None:

@@ -1,0 +1,180 @@
+"""``travmap experiment``: the paper's Tables III, IV and V, and paper vs improved, in minutes.
+
+The orchestrator of ``travmap serve`` runs on a virtual clock
+(:mod:`service.experiment`): the sensor stream and the simulated VLM's and
+segmenter's latencies are events on one simulated timeline, so a 99 s path
+at the paper's slowed rate 0.17 (582 s of simulated time) costs only its
+compute. Writes ``report.md``, ``results.json``, figures and one file per
+finished run (``runs/``, for ``--resume``) to ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shlex
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+__all__ = ["add_parser", "main"]
+
+_CHOICES = ("continuity", "interpolation", "realtime", "modes", "all")
+
+
+def add_parser(sub: Any) -> argparse.ArgumentParser:
+    from service.sim_node import seconds_range
+
+    p: argparse.ArgumentParser = sub.add_parser(
+        "experiment",
+        help="the paper's Tables III-V and paper vs improved, on a virtual clock",
+        description=(
+            "Repeat the paper's experiments on the simulated arena with the real orchestrator "
+            "on a virtual clock (VLM 3-6 s and segmenter 0.15 s of simulated time; compute "
+            "takes none). continuity: Table III, continuity on vs off (default 7 trials). "
+            "interpolation: Table IV, on vs off (9). realtime: Table V, rate 1.0 vs 0.17, "
+            "coverage over the ramps (4). modes: paper vs improved mode on the same streams "
+            "and seeds (4). all: every one, shared runs run once. Trial k uses perception "
+            "seed k; the sensor stream is the same for every trial, as the paper's ROS bag."
+        ),
+    )
+    p.add_argument("which", choices=_CHOICES, help="the experiment to run")
+    p.add_argument(
+        "--trials",
+        type=int,
+        default=None,
+        metavar="N",
+        help="trials per variant (default: each table's)",
+    )
+    p.add_argument("--scene", metavar="FILE", help="scene file (default: the shipped paper-arena)")
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=Path("out/experiment"),
+        help="output folder (default out/experiment)",
+    )
+    p.add_argument("--json", action="store_true", help="print the results as the last stdout line")
+    p.add_argument(
+        "--resume", action="store_true", help="reuse the runs already finished in --out/runs"
+    )
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        metavar="N",
+        help="worker processes (default: the CPU count, at most 2)",
+    )
+    p.add_argument(
+        "--duration", type=float, default=None, metavar="S", help="play only S simulated seconds"
+    )
+    p.add_argument(
+        "--sensor-seed", type=int, default=0, help="seed of the sensors' noise (default 0)"
+    )
+    p.add_argument(
+        "--vlm-latency",
+        type=seconds_range,
+        default=(3.0, 6.0),
+        metavar="LOW,HIGH",
+        help="VLM answer time in simulated s (paper: 3,6)",
+    )
+    p.add_argument(
+        "--small-sensors",
+        action="store_true",
+        help="212x120 camera and 32x256 LiDAR, for quick checks (not the paper's sensors)",
+    )
+    p.set_defaults(func=main)
+    return p
+
+
+def _say(msg: str) -> None:
+    sys.stderr.write(f"travmap experiment: {msg}\n")
+    sys.stderr.flush()
+
+
+def _compact(row: dict[str, Any]) -> dict[str, Any]:
+    keys = (
+        "label", "n", "rmse_mean", "rmse_std", "coverage_mean", "coverage_std",
+        "slope_mae_deg", "vlm_requests", "frames_segmented_mean", "mu_mae_mean",
+        "coverage_measured_mean",
+    )  # fmt: skip
+    return {k: row[k] for k in keys}
+
+
+def main(args: argparse.Namespace) -> int:
+    if args.trials is not None and args.trials < 1:
+        print("travmap experiment: --trials must be >= 1", file=sys.stderr)
+        return 2
+    if args.duration is not None and args.duration <= 0:
+        print("travmap experiment: --duration must be > 0", file=sys.stderr)
+        return 2
+    from workers.sim.scene import load_scene
+
+    try:
+        load_scene(args.scene)
+    except (OSError, ValueError) as exc:
+        print(f"travmap experiment: {exc}", file=sys.stderr)
+        return 2
+    from service.experiment.plan import (
+        EXPERIMENTS,
+        aggregate,
+        map_file,
+        plan_runs,
+        run_plan,
+        trials_of,
+    )
+    from service.experiment.report import table_md, write_figures, write_report
+    from service.experiment.runner import StreamSpec
+    from workers.sim.sensors import CameraConfig, LidarConfig
+
+    names = list(EXPERIMENTS) if args.which == "all" else [args.which]
+    camera = lidar = None
+    if args.small_sensors:
+        camera = CameraConfig(width=212, height=120, fx=107.0, fy=107.0, pitch_deg=25.0)
+        lidar = LidarConfig(beams=32, columns=256)
+    stream = StreamSpec(
+        scene=args.scene, sensor_seed=args.sensor_seed, camera=camera, lidar=lidar,
+        duration_s=args.duration, vlm_latency_s=args.vlm_latency,
+    )  # fmt: skip
+    workers = args.workers or max(1, min(2, os.cpu_count() or 1))
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    specs = plan_runs(names, args.trials)
+    keep = {"paper@1", "paper-no-continuity@1", "paper-slowed@1", "improved@1"}
+    keep &= {s.key for s in specs}
+    t0 = time.perf_counter()
+    try:
+        results, timing = run_plan(
+            stream, specs, out, workers=workers, resume=args.resume, keep_maps=keep, log=_say
+        )
+    except Exception as exc:  # a failed run: say which and why, exit 1
+        print(f"travmap experiment: a run failed: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 1
+    aggs = {n: aggregate(n, trials_of(n, args.trials), results) for n in names}
+    figures = write_figures(out, aggs, {k: map_file(out, k) for k in keep})
+    command = "travmap " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:] else ""
+    columns: dict[str, Sequence[str]] = {n: EXPERIMENTS[n].columns for n in names}
+    timing["total_wall_s"] = round(time.perf_counter() - t0, 1)
+    report = write_report(
+        out, aggs, columns, command=command, timing=timing, stream=stream.fingerprint(),
+        figures=figures,
+    )  # fmt: skip
+    doc = {
+        "command": command,
+        "stream": stream.fingerprint(),
+        "experiments": aggs,
+        "timing": timing,
+        "runs": [{k: v for k, v in results[s.key].items() if k != "stream"} for s in specs],
+    }
+    (out / "results.json").write_text(json.dumps(doc, indent=1) + "\n")
+    for n in names:
+        print(f"\n{aggs[n]['title']} ({aggs[n]['trials']} trials)")
+        print(table_md(aggs[n], columns[n]))
+    print(f"\ntravmap experiment: {report}, results.json and {len(figures)} figures in {out}/ "
+          f"({timing['total_wall_s']:.0f} s)")  # fmt: skip
+    if args.json:
+        per = {n: {r["variant"]: _compact(r) for r in aggs[n]["rows"]} for n in names}
+        print(json.dumps(per[names[0]] if len(names) == 1 else per))
+    return 0

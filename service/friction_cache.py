@@ -12,7 +12,8 @@ entry is one material identity (METHOD.md §6 and "improved"):
   known material reuses it *and its earlier mu* (the earlier value is fed
   back into the next prompt).
 * ``continuity="off"``: every distinct normalised name is its own material
-  and takes the latest mu.
+  and takes the latest mu, and the VLM's prompt lists no known materials
+  (the paper's runs "without friction continuity", Table III).
 
 The cache is plain data plus a JSON round trip (``to_dict``/``from_dict``,
 ``save``/``load``) so it persists across restarts.
@@ -156,7 +157,10 @@ class FrictionCache:
         return [(m.id, m.prompt) for m in fresh[: self.max_prompts]]
 
     def hints(self) -> list[MaterialGuess]:
-        """Known materials for the next VLM prompt (the paper's continuity)."""
+        """Known materials for the next VLM prompt (the paper's continuity); none when
+        continuity is off, so the model names and prices every image afresh."""
+        if self.continuity == "off":
+            return []
         return [
             MaterialGuess(name=m.prompt, mu=m.mu, confidence=m.confidence)
             for m in self.materials.values()

@@ -56,6 +56,11 @@ def test_no_continuity_splits_names_and_takes_the_latest_mu() -> None:
     assert a != b
     assert c == a
     assert cache.mu_of(a) == pytest.approx(0.3)
+    # Without continuity the VLM is not told what it said before.
+    assert cache.hints() == []
+    paper = FrictionCache(continuity="paper")
+    paper.update(_answer(("brown wood", 0.5)), now_s=0.0)
+    assert [(h.name, h.mu) for h in paper.hints()] == [("brown wood", 0.5)]
 
 
 def test_prompts_are_recent_first_and_skip_stale_materials() -> None:

@@ -20,7 +20,7 @@ __all__ = ["main"]
 # (module, one-line help). Order is the order of `travmap --help`.
 COMMANDS: tuple[tuple[str, str], ...] = (
     ("service.cli.demo", "run the whole system on the simulated arena and score it"),
-    ("service.cli.experiment", "the paper's Tables III-V and paper vs improved, on a virtual clock"),
+    ("service.cli.experiment", "the paper's tables and paper vs improved, on a virtual clock"),
     ("service.cli.serve", "run the traversability service on a Zenoh network"),
     ("service.cli.grid", "batch geometric layers (slope, step, roughness) from a point cloud"),
     ("service.cli.sim", "the simulated arena: record sensor streams to MCAP, ground truth"),

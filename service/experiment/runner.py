@@ -34,7 +34,6 @@ from dataclasses import asdict, dataclass, field
 from typing import Any, Literal, cast
 
 import numpy as np
-import numpy.typing as npt
 
 from schemas.codec import decode, encode, publish_time
 from schemas.messages import CameraInfo, DepthImage, GridMap, Image, PointCloud, Transform
@@ -44,6 +43,7 @@ from service.experiment.clock import run_virtual
 from service.experiment.membus import MemoryBus
 from service.experiment.perception import SimRecognizer, TimedSegmenter
 from service.experiment.score import score_maps
+from service.friction_cache import FrictionCache
 from service.keys import Keys
 from service.orchestrator import Orchestrator
 from service.sim_node import FRAME_BASE, FRAME_CAMERA, FRAME_LIDAR, FRAME_MAP, material_table
@@ -160,6 +160,7 @@ async def run_group_async(
     *,
     progress: Callable[[float, float], None] | None = None,
     keep_layers: bool = False,
+    observe: Callable[[RunSpec, Orchestrator, SimRecognizer, TimedSegmenter], None] | None = None,
 ) -> list[dict[str, Any]]:
     """Play ``stream`` once into one orchestrator per spec; score each at the end.
 
@@ -168,6 +169,7 @@ async def run_group_async(
     duration)`` is called about every 5 simulated seconds. Returns one dict
     per spec, in order: its key, variant, seed, metrics and counters (and,
     with ``keep_layers``, the aligned ``est``/``mu`` layers as arrays).
+    ``observe`` sees each run's orchestrator and perception after the run (tests).
     """
     if not specs:
         return []
@@ -207,7 +209,16 @@ async def run_group_async(
         )
         # The orchestrator is typed against the Zenoh bus; MemoryBus has the
         # part of its interface the orchestrator uses (see membus.py).
-        orch = Orchestrator(cfg, cast(Bus, bus), keys, rec, seg, clock=clock)
+        c = cfg.cache
+        # The cache is built here so the variant's continuity holds in paper mode too
+        # (the orchestrator's default cache forces the paper's rule in paper mode).
+        cache = FrictionCache(
+            continuity=spec.variant.continuity,
+            mu_window=1 if spec.variant.mode == "paper" else c.mu_window,
+            max_prompts=c.max_prompts,
+            stale_s=c.stale_s,
+        )
+        orch = Orchestrator(cfg, cast(Bus, bus), keys, rec, seg, cache=cache, clock=clock)
         runs.append(_Run(spec, bus, orch, rec, seg))
     for r in runs:
         r.task = asyncio.create_task(r.orch.run(r.stop), name=f"orchestrator {r.spec.key}")
@@ -281,6 +292,8 @@ async def run_group_async(
             _latest_grid(r.bus, keys.map_slope),
             _latest_grid(r.bus, keys.map_friction),
         )
+        if observe is not None:
+            observe(r.spec, r.orch, r.recognizer, r.segmenter)
         st = r.orch.stats
         res: dict[str, Any] = {
             "key": r.spec.key,
@@ -321,11 +334,9 @@ def run_group(
     *,
     progress: Callable[[float, float], None] | None = None,
     keep_layers: bool = False,
+    observe: Callable[[RunSpec, Orchestrator, SimRecognizer, TimedSegmenter], None] | None = None,
 ) -> list[dict[str, Any]]:
     """:func:`run_group_async` on a fresh virtual-clock loop (blocks until done)."""
-    return run_virtual(run_group_async(stream, specs, progress=progress, keep_layers=keep_layers))
-
-
-def layers_to_lists(layers: dict[str, npt.NDArray[np.float64]]) -> dict[str, Any]:
-    """Arrays as nested lists with None for NaN (JSON)."""
-    return {k: np.where(np.isfinite(v), v, np.nan).tolist() for k, v in layers.items()}
+    return run_virtual(
+        run_group_async(stream, specs, progress=progress, keep_layers=keep_layers, observe=observe)
+    )

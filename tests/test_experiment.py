@@ -1,0 +1,237 @@
+"""``travmap experiment`` on a tiny scene: the orchestrator on the virtual clock, scored.
+
+A two-ramp scene, a 9 m path and small sensors keep each run to seconds.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from schemas.codec import decode
+from schemas.messages import GridMap
+from service.bus import Bus, BusConfig
+from service.cli import main as cli_main
+from service.cli.demo import free_port
+from service.experiment.perception import SimRecognizer, TimedSegmenter
+from service.experiment.plan import VARIANTS
+from service.experiment.runner import RunSpec, StreamSpec, run_group
+from service.experiment.score import score_maps
+from service.keys import Keys
+from service.orchestrator import Orchestrator
+from service.perception_pool import ZenohSegmenter
+from service.sim_node import run_sim_node
+from workers.perception.openai_vlm import OpenAIVLM
+from workers.sim.ground_truth import ground_truth
+from workers.sim.scene import load_scene
+from workers.sim.sensors import CameraConfig, LidarConfig
+
+TINY_SCENE: dict[str, Any] = {
+    "version": 1,
+    "name": "tiny-test",
+    "resolution": 0.25,
+    "bounds": [[-1.0, -3.0], [11.0, 5.0]],
+    "ground": {"material": "concrete"},
+    "materials": {
+        "concrete": {"friction": 0.75, "color": [128, 128, 128], "aliases": ["grey concrete"]},
+        "snow": {"friction": 0.20, "color": [240, 244, 250], "aliases": ["white snow"]},
+        "rubber": {"friction": 0.80, "color": [40, 40, 45], "aliases": ["black rubber"]},
+    },
+    "ramps": [
+        {"center": [5.0, 2.0], "length": 3.0, "width": 1.5, "yaw_deg": 0.0, "slope_deg": 16.15,
+         "material": "snow"},
+        {"center": [5.0, -2.0], "length": 3.0, "width": 1.5, "yaw_deg": 0.0, "slope_deg": 8.86,
+         "material": "rubber"},
+    ],
+    "trajectory": {"speed": 0.5, "sensor_height": 0.8, "waypoints": [[0.0, 0.0], [9.0, 0.0]]},
+}  # fmt: skip
+
+SMALL_CAMERA = CameraConfig(width=212, height=120, fx=107.0, fy=107.0, pitch_deg=25.0)
+SMALL_LIDAR = LidarConfig(beams=32, columns=256)
+
+
+@pytest.fixture
+def tiny_scene(tmp_path: Path) -> str:
+    p = tmp_path / "tiny.json"
+    p.write_text(json.dumps(TINY_SCENE))
+    return str(p)
+
+
+def test_answers_never_arrive_before_request_plus_latency(tiny_scene: str) -> None:
+    """On the virtual clock each VLM answer arrives exactly its drawn latency after its
+    request, and paper mode segments a frame only after the VLM has answered."""
+    seen: dict[str, tuple[Orchestrator, SimRecognizer, TimedSegmenter]] = {}
+
+    def observe(spec: RunSpec, orch: Orchestrator, rec: SimRecognizer, seg: TimedSegmenter) -> None:
+        seen[spec.variant.name] = (orch, rec, seg)
+
+    stream = StreamSpec(scene=tiny_scene, camera=SMALL_CAMERA, lidar=SMALL_LIDAR)
+    specs = [RunSpec(variant=VARIANTS[n], seed=3) for n in ("paper", "improved")]
+    results = run_group(stream, specs, observe=observe)
+    assert [r["key"] for r in results] == ["paper@3", "improved@3"]
+    for name, (orch, rec, seg) in seen.items():
+        assert rec.calls, name
+        # A request still in flight when the stream ends is asked but never answered.
+        assert 0 <= orch.stats["vlm_requests"] - len(rec.calls) <= 1
+        for c in rec.calls:
+            assert 3.0 <= c.latency <= 6.0
+            assert c.answered_at >= c.requested_at + c.latency - 1e-9, (name, c)
+            assert c.answered_at == pytest.approx(c.requested_at + c.latency, abs=1e-6)
+        for c in seg.calls:
+            assert c.answered_at == pytest.approx(c.requested_at + 0.15, abs=1e-6)
+    _, rec, seg = seen["paper"]
+    answers = sorted(c.answered_at for c in rec.calls)
+    assert seg.calls
+    for c in seg.calls:
+        # The paper's pipeline: VLM, then segmentation of that frame.
+        assert any(a <= c.requested_at + 1e-9 for a in answers), c
+    # Improved mode segments at the segmenter's rate, far more frames than paper mode.
+    assert len(seen["improved"][2].calls) > 3 * len(seg.calls)
+
+
+def test_mini_experiment_all_two_trials(
+    tiny_scene: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "exp"
+    argv = [
+        "experiment", "all", "--trials", "2", "--scene", tiny_scene, "--small-sensors",
+        "--out", str(out), "--json",
+    ]  # fmt: skip
+    t0 = time.monotonic()
+    assert cli_main(argv) == 0
+    wall = time.monotonic() - t0
+    assert wall < 90.0, f"the mini experiment took {wall:.0f} s"
+    stdout = capsys.readouterr().out
+    last = json.loads(stdout.strip().splitlines()[-1])
+    assert set(last) == {"continuity", "interpolation", "realtime", "modes"}
+    assert set(last["modes"]) == {"paper", "improved"}
+    for entry in last["modes"].values():
+        for k in ("rmse_mean", "rmse_std", "coverage_mean", "coverage_std", "slope_mae_deg"):
+            assert isinstance(entry[k], float), (k, entry)
+            assert math.isfinite(entry[k]), (k, entry)
+        assert entry["vlm_requests"] >= 1
+        assert entry["n"] == 2
+    report = (out / "report.md").read_text()
+    for row in (
+        "| With friction continuity |", "| Without friction continuity |",
+        "| Interpolated cells |", "| Non-interpolated cells |",
+        "| Real-time execution |", "| Slowed execution (rate 0.17) |",
+        "| paper |", "| improved |",
+        "25.91 ± 2.33", "97.38 ± 2.74",  # the paper's numbers beside ours
+    ):  # fmt: skip
+        assert row in report, row
+    doc = json.loads((out / "results.json").read_text())
+    assert len(doc["runs"]) == 10  # 4 variants at rate 1 and the slowed one, 2 trials each
+    for run in doc["runs"]:
+        assert math.isfinite(run["rmse"])
+        assert 0 < run["coverage_pct"] <= 100
+    slowed = [r for r in doc["runs"] if r["variant"] == "paper-slowed"]
+    fast = [r for r in doc["runs"] if r["variant"] == "paper"]
+    # Rate 0.17: the same VLM latency is six times shorter against the stream.
+    assert min(r["frames_segmented"] for r in slowed) > max(r["frames_segmented"] for r in fast)
+    assert all(r["virtual_s"] > 5 * r["sim_s"] for r in slowed)
+    no_interp = [r for r in doc["runs"] if r["variant"] == "paper-no-interpolation"]
+    assert all(r["coverage_measured_pct"] == r["coverage_pct"] for r in no_interp)
+    for f in ("fig5_continuity.png", "fig6_realtime.png", "modes.png", "modes_bars.png"):
+        assert (out / f).stat().st_size > 1000, f
+
+    # --resume: every run is picked up from runs/, nothing is run again.
+    assert cli_main([*argv, "--resume"]) == 0
+    doc2 = json.loads((out / "results.json").read_text())
+    assert doc2["timing"]["runs_reused"] == 10
+    assert doc2["timing"]["jobs"] == []
+    assert doc2["experiments"] == doc["experiments"]
+
+
+# --- the virtual clock agrees with real time -----------------------------------------
+# Real time is the real system: the sim node (sensors in wall time, the VLM
+# simulator over HTTP, the segmenter behind the Zenoh queryable) and the
+# orchestrator with the real OpenAI-compatible client, on real Zenoh sessions on
+# loopback. The virtual run uses the same seed for the sensors and the
+# perception. Target (issue 12): RMSE within 10 % and ramp coverage within 2 points.
+
+
+async def _real_time(scene_file: str, variant: str, seed: int) -> dict[str, Any]:
+    """One run of the real system in wall time, scored like the virtual runs."""
+    scene = load_scene(scene_file)
+    port, vport = free_port(), free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    keys = Keys()
+    cfg = VARIANTS[variant].config().replace(vlm={"base_url": f"http://127.0.0.1:{vport}/v1"})
+    last: dict[str, bytes] = {}
+    async with Bus.open(BusConfig(listen=(ep,), shared_memory=False)) as bus:
+        vlm = OpenAIVLM(base_url=cfg.vlm.base_url, timeout_s=20.0)
+        orch = Orchestrator(cfg, bus, keys, vlm, ZenohSegmenter(bus, keys, timeout_s=5.0))
+        stop = asyncio.Event()
+        service = asyncio.create_task(orch.run(stop))
+        subs = {k: bus.subscribe(k, maxsize=1) for k in
+                (keys.map_traversability, keys.map_slope, keys.map_friction)}  # fmt: skip
+
+        async def keep(key: str) -> None:
+            async for s in subs[key]:
+                last[key] = s.payload
+
+        watchers = [asyncio.create_task(keep(k)) for k in subs]
+        await asyncio.sleep(1.0)  # kernels warm, subscriptions declared
+        await run_sim_node(
+            scene, BusConfig(connect=(ep,), shared_memory=False), seed=seed, vlm_port=vport,
+            camera=SMALL_CAMERA, lidar=SMALL_LIDAR, start_delay_s=0.5,
+        )  # fmt: skip
+        await asyncio.sleep(1.0)  # as the demo: the last scans' grids
+        stop.set()
+        await service
+        for w in watchers:
+            w.cancel()
+        await asyncio.gather(*watchers, return_exceptions=True)
+        await vlm.aclose()
+
+    def grid(key: str) -> GridMap | None:
+        return decode(last[key], GridMap) if key in last else None
+
+    metrics, _ = score_maps(
+        ground_truth(scene),
+        grid(keys.map_traversability),
+        grid(keys.map_slope),
+        grid(keys.map_friction),
+    )
+    metrics["frames_segmented"] = orch.stats["frames_segmented"]
+    return metrics
+
+
+@pytest.mark.parametrize("variant", ["paper", "improved"])
+async def test_virtual_clock_agrees_with_real_time_on_a_tiny_scene(
+    tmp_path: Path, variant: str
+) -> None:
+    scene_file = tmp_path / "tiny.json"
+    scene_file.write_text(json.dumps(TINY_SCENE))
+    seed = 2
+    real = await _real_time(str(scene_file), variant, seed)
+    stream = StreamSpec(
+        scene=str(scene_file), sensor_seed=seed, camera=SMALL_CAMERA, lidar=SMALL_LIDAR
+    )
+    [virt] = await asyncio.to_thread(
+        run_group, stream, [RunSpec(variant=VARIANTS[variant], seed=seed)]
+    )
+    msg = f"real time {real}, virtual {virt}"
+    assert virt["rmse"] == pytest.approx(real["rmse"], rel=0.10), msg
+    assert abs(virt["coverage_pct"] - real["coverage_pct"]) <= 2.0, msg
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("mode", ["paper", "improved"])
+def test_virtual_clock_agrees_with_the_real_time_demo(tmp_path: Path, mode: str) -> None:
+    """The 99 s real-time ``travmap demo`` on the paper arena against its virtual twin."""
+    from service.cli.demo import DemoOptions, run_demo
+
+    seed = 0
+    real = asyncio.run(run_demo(DemoOptions(mode=mode, seed=seed, out=tmp_path, progress=False)))
+    [virt] = run_group(StreamSpec(sensor_seed=seed), [RunSpec(variant=VARIANTS[mode], seed=seed)])
+    msg = f"real time {real}, virtual {virt}"
+    assert virt["rmse"] == pytest.approx(real["rmse"], rel=0.10), msg
+    assert abs(virt["coverage_pct"] - real["coverage_pct"]) <= 2.0, msg

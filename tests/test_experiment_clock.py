@@ -101,9 +101,11 @@ def test_memory_bus_delivers_later_keeps_newest_and_counts_drops() -> None:
         bus.queryable("t/q", handler)
         bus.queryable("t/bad", broken)
         [ok] = await bus.get("t/q")
-        assert ok.ok and ok.payload == b"pong" and ok.key == "t/q"
+        assert ok.ok
+        assert (ok.payload, ok.key) == (b"pong", "t/q")
         [err] = await bus.get("t/bad")
-        assert not err.ok and b"no such cell" in err.payload
+        assert not err.ok
+        assert b"no such cell" in err.payload
         await bus.aclose()
         with pytest.raises(StopAsyncIteration):
             await sub.__anext__()

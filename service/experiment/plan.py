@@ -187,17 +187,33 @@ def _job(
     return results
 
 
+RENDER_COST = 2.0
+"""Rendering the stream once, in runs' worth of CPU (measured: ~45 s against ~20 s a run
+on the paper arena)."""
+
+
+def _makespan(jobs: list[list[RunSpec]], workers: int) -> float:
+    """Longest worker's load when jobs go, largest first, to the least loaded worker."""
+    loads = [0.0] * max(1, workers)
+    for job in sorted(jobs, key=len, reverse=True):
+        k = loads.index(min(loads))
+        loads[k] += RENDER_COST + len(job)
+    return max(loads)
+
+
 def _jobs(specs: list[RunSpec], workers: int) -> list[list[RunSpec]]:
-    """Groups by rate; while there are fewer groups than workers, halve the largest."""
+    """Groups by rate (one rendered stream each), then halve the largest group while
+    that shortens the estimated wall time on ``workers`` processes."""
     by_rate: dict[float, list[RunSpec]] = {}
     for s in specs:
         by_rate.setdefault(s.variant.rate, []).append(s)
     jobs = sorted(by_rate.values(), key=len, reverse=True)
-    while len(jobs) < workers and len(jobs[0]) > 1:
-        big = jobs.pop(0)
-        half = math.ceil(len(big) / 2)
-        jobs += [big[:half], big[half:]]
-        jobs.sort(key=len, reverse=True)
+    while len(jobs[0]) > 1:
+        half = math.ceil(len(jobs[0]) / 2)
+        split = sorted([jobs[0][:half], jobs[0][half:], *jobs[1:]], key=len, reverse=True)
+        if _makespan(split, workers) >= _makespan(jobs, workers):
+            break
+        jobs = split
     return jobs
 
 

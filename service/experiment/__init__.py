@@ -1,0 +1,34 @@
+"""The paper's experiments on a virtual clock (``travmap experiment``).
+
+The orchestrator's logic is the same code as in real time; only the clock,
+the bus and the perception transports differ:
+
+* **clock** — :class:`clock.VirtualClockLoop` is asyncio's selector loop
+  whose ``time()`` is virtual and which jumps to the next timer whenever
+  every task is idle. Every ``asyncio.sleep``/``wait_for``/timeout in the
+  orchestrator runs on it unchanged, and its ``clock=`` argument (material
+  ages, VLM scheduling) is given epoch + loop time.
+* **bus** — :class:`membus.MemoryBus` implements the part of
+  :class:`service.bus.Bus` the orchestrator uses (publisher, subscribe,
+  queryable, get, stats) with the same buffering and drop semantics, on the
+  loop instead of Zenoh's threads (which cannot be virtualised).
+* **perception** — :mod:`perception`: the VLM simulator's own answering code
+  and the simulated segmenter, called in process; their latency is an
+  ``asyncio.sleep`` in virtual time (3-6 s and 0.15 s by default).
+* **sensors** — :mod:`runner`: the simulator's events, rendered once per
+  group of runs, put on every run's bus at ``t_sim / rate`` of loop time.
+
+Compute takes no virtual time, so a run never loses a frame to a busy CPU;
+in real time it may (measured in the tests: within the issue's 10 % RMSE
+and 2 coverage points). The real-time ``travmap demo`` stays the
+integration check on Zenoh, HTTP and separate processes.
+
+Wall-clock reads left in the orchestrator (to move onto the loop's clock
+with the ``service/pipelines`` split): ``_wait_pose``'s deadline (never
+reached here: each stamp's ``tf`` is put before its sensor message, and
+``no_pose`` is 0 in every run), the per-topic publish-rate caps ``_due``
+(slope 20 Hz, friction 5 Hz, confidence 2 Hz of *wall* time: fewer
+intermediate grids, the traversability grid is not capped), the fusion
+interval (0 by default, so unused) and ``time.time_ns`` stamps of health
+and publish attachments (labels only).
+"""

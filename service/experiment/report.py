@@ -133,11 +133,14 @@ def bar_chart(
 ) -> npt.NDArray[np.uint8]:
     """Grouped bars (ours, paper) with +-sigma error bars; RGB image."""
     img = np.full((height, width, 3), 255, dtype=np.uint8)
-    left, right, top, bottom = 50, 10, 30, 60
+    left, right, top, bottom = 50, 10, 42, 60
     vals = [v for pair in (*ours, *paper) for v in (pair[0], (pair[0] or 0) + (pair[1] or 0))]
     finite = [v for v in vals if v is not None and math.isfinite(v)]
-    top_v = vmax if vmax is not None else (max(finite) * 1.15 if finite else 1.0)
-    top_v = max(top_v, 1e-6)
+    top_v = max(vmax if vmax is not None else (max(finite) * 1.15 if finite else 1.0), 1e-6)
+    # Round the axis up to four ticks of a "nice" step (1, 2, 2.5 or 5 times 10^k).
+    mag = 10.0 ** math.floor(math.log10(top_v / 4))
+    step = next(m * mag for m in (1.0, 2.0, 2.5, 5.0, 10.0) if m * mag * 4 >= top_v)
+    top_v = 4 * step
     plot_h = height - top - bottom
 
     def y(v: float) -> int:
@@ -149,7 +152,7 @@ def bar_chart(
     for k in range(5):
         v = top_v * k / 4
         cv2.line(img, (left - 4, y(v)), (left, y(v)), _INK, 1)
-        _text(img, f"{v:.0f}", (4, y(v) + 4), 0.38)
+        _text(img, f"{v:g}", (4, y(v) + 4), 0.38)
     n = max(1, len(groups))
     slot = (width - left - right) / n
     bw = int(slot * 0.3)
@@ -210,7 +213,7 @@ def write_figures(out: Path, aggs: dict[str, dict[str, Any]], maps: dict[str, Pa
                 labels,
                 [_pair(r, "coverage") for r in agg["rows"]],
                 [_paper_pair(r, "coverage") for r in agg["rows"]],
-                vmax=110.0,
+                vmax=100.0,
             ),
         ]
         f = f"{name}_bars.png"

@@ -219,6 +219,9 @@ async def run_group_async(
             stale_s=c.stale_s,
         )
         orch = Orchestrator(cfg, cast(Bus, bus), keys, rec, seg, cache=cache, clock=clock)
+        # Orchestrator keeps ``cache or FrictionCache(...)``, and an empty cache is falsy
+        # (it has a length): set it explicitly until that reads ``is not None``.
+        orch.cache = cache
         runs.append(_Run(spec, bus, orch, rec, seg))
     for r in runs:
         r.task = asyncio.create_task(r.orch.run(r.stop), name=f"orchestrator {r.spec.key}")

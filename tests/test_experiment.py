@@ -24,8 +24,8 @@ from service.experiment.plan import VARIANTS
 from service.experiment.runner import RunSpec, StreamSpec, run_group
 from service.experiment.score import score_maps
 from service.keys import Keys
-from service.orchestrator import Orchestrator
 from service.perception_pool import ZenohSegmenter
+from service.pipelines.orchestrator import Orchestrator
 from service.sim_node import run_sim_node
 from workers.perception.openai_vlm import OpenAIVLM
 from workers.sim.ground_truth import ground_truth

@@ -23,12 +23,11 @@ in real time it may (measured in the tests: within the issue's 10 % RMSE
 and 2 coverage points). The real-time ``travmap demo`` stays the
 integration check on Zenoh, HTTP and separate processes.
 
-Wall-clock reads left in the orchestrator (to move onto the loop's clock
-with the ``service/pipelines`` split): ``_wait_pose``'s deadline (never
-reached here: each stamp's ``tf`` is put before its sensor message, and
-``no_pose`` is 0 in every run), the per-topic publish-rate caps ``_due``
-(slope 20 Hz, friction 5 Hz, confidence 2 Hz of *wall* time: fewer
-intermediate grids, the traversability grid is not capped), the fusion
-interval (0 by default, so unused) and ``time.time_ns`` stamps of health
-and publish attachments (labels only).
+Intervals and deadlines in the pipelines (pose waits, publish-rate caps,
+the fusion interval, health's pose timeout) read
+:func:`service.pipelines.context.loop_time`, which is ``time.monotonic()`` on
+asyncio's own loops and simulated time here. What still reads the wall clock
+is only labelling: ``time.time_ns`` stamps of health messages and of the
+publish-time attachments (latency measurement), and the rate limit of
+repeated log lines.
 """

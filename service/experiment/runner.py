@@ -3,7 +3,7 @@
 How a run works (the same code as ``travmap serve``, on another clock):
 
 1. A :class:`~service.experiment.clock.VirtualClockLoop` runs everything.
-2. Each run gets a :class:`~service.orchestrator.Orchestrator` — the one
+2. Each run gets a :class:`~service.pipelines.orchestrator.Orchestrator` — the one
    ``travmap serve`` runs — on its own :class:`~service.experiment.membus.MemoryBus`,
    with ``clock`` = epoch + loop time, an in-process simulated VLM
    (3-6 s of loop time per answer) and segmenter (0.15 s), seeded by the
@@ -43,9 +43,8 @@ from service.experiment.clock import run_virtual
 from service.experiment.membus import MemoryBus
 from service.experiment.perception import SimRecognizer, TimedSegmenter
 from service.experiment.score import score_maps
-from service.friction_cache import FrictionCache
 from service.keys import Keys
-from service.orchestrator import Orchestrator
+from service.pipelines.orchestrator import Orchestrator
 from service.sim_node import FRAME_BASE, FRAME_CAMERA, FRAME_LIDAR, FRAME_MAP, material_table
 from workers.sim.frames import FrameRegistry
 from workers.sim.ground_truth import ground_truth
@@ -209,19 +208,7 @@ async def run_group_async(
         )
         # The orchestrator is typed against the Zenoh bus; MemoryBus has the
         # part of its interface the orchestrator uses (see membus.py).
-        c = cfg.cache
-        # The cache is built here so the variant's continuity holds in paper mode too
-        # (the orchestrator's default cache forces the paper's rule in paper mode).
-        cache = FrictionCache(
-            continuity=spec.variant.continuity,
-            mu_window=1 if spec.variant.mode == "paper" else c.mu_window,
-            max_prompts=c.max_prompts,
-            stale_s=c.stale_s,
-        )
-        orch = Orchestrator(cfg, cast(Bus, bus), keys, rec, seg, cache=cache, clock=clock)
-        # Orchestrator keeps ``cache or FrictionCache(...)``, and an empty cache is falsy
-        # (it has a length): set it explicitly until that reads ``is not None``.
-        orch.cache = cache
+        orch = Orchestrator(cfg, cast(Bus, bus), keys, rec, seg, clock=clock)
         runs.append(_Run(spec, bus, orch, rec, seg))
     for r in runs:
         r.task = asyncio.create_task(r.orch.run(r.stop), name=f"orchestrator {r.spec.key}")

@@ -28,7 +28,6 @@ from service.perception_pool import ZenohSegmenter
 from service.pipelines.orchestrator import Orchestrator
 from service.sim_node import run_sim_node
 from workers.perception.openai_vlm import OpenAIVLM
-from workers.sim.ground_truth import ground_truth
 from workers.sim.scene import load_scene
 from workers.sim.sensors import CameraConfig, LidarConfig
 
@@ -195,7 +194,7 @@ async def _real_time(scene_file: str, variant: str, seed: int) -> dict[str, Any]
         return decode(last[key], GridMap) if key in last else None
 
     metrics, _ = score_maps(
-        ground_truth(scene),
+        scene,
         grid(keys.map_traversability),
         grid(keys.map_slope),
         grid(keys.map_friction),

@@ -98,7 +98,7 @@ def _compact(row: dict[str, Any]) -> dict[str, Any]:
     keys = (
         "label", "n", "rmse_mean", "rmse_std", "coverage_mean", "coverage_std",
         "slope_mae_deg", "vlm_requests", "frames_segmented_mean", "mu_mae_mean",
-        "coverage_measured_mean",
+        "coverage_measured_mean", "coverage_without_assumed_mean", "rmse_with_assumed_mean",
     )  # fmt: skip
     return {k: row[k] for k in keys}
 

@@ -129,7 +129,7 @@ EXPERIMENTS: dict[str, Experiment] = {
                 ),
                 Row("Improved mode, real time (beyond the paper)", "improved", {}),
             ),
-            ("rmse", "coverage", "frames_segmented"),
+            ("rmse", "coverage", "coverage_without_assumed", "frames_segmented"),
             "The paper: 4 runs each, interpolation and continuity on. Rate 0.17 makes the "
             "VLM's 3-6 s six times shorter relative to the sensor stream.",
         ),
@@ -138,7 +138,15 @@ EXPERIMENTS: dict[str, Experiment] = {
             "Paper mode vs improved mode on the same streams and seeds (rate 1.0)",
             4,
             (Row("paper", "paper", {}), Row("improved", "improved", {})),
-            ("rmse", "coverage", "slope_mae_deg", "frames_segmented", "vlm_requests"),
+            (
+                "rmse",
+                "rmse_with_assumed",
+                "coverage",
+                "coverage_without_assumed",
+                "slope_mae_deg",
+                "frames_segmented",
+                "vlm_requests",
+            ),
             "Same sensor stream, same perception seeds; only the pipeline differs.",
         ),
     )
@@ -314,6 +322,8 @@ _METRIC_FIELD = {
     "vlm_requests": "vlm_requests",
     "mu_mae": "mu_mae",
     "coverage_measured": "coverage_measured_pct",
+    "coverage_without_assumed": "coverage_without_assumed_pct",
+    "rmse_with_assumed": "rmse_with_assumed",
 }
 
 

@@ -33,6 +33,8 @@ _INK = (0, 0, 0)
 _COLUMN_TITLES = {
     "rmse": "RMSE",
     "coverage": "coverage %",
+    "coverage_without_assumed": "coverage % w/o assumed mu",
+    "rmse_with_assumed": "RMSE incl. assumed mu",
     "slope_mae_deg": "slope MAE deg",
     "frames_segmented": "frames segmented",
     "vlm_requests": "VLM requests",

@@ -47,7 +47,6 @@ from service.keys import Keys
 from service.pipelines.orchestrator import Orchestrator
 from service.sim_node import FRAME_BASE, FRAME_CAMERA, FRAME_LIDAR, FRAME_MAP, material_table
 from workers.sim.frames import FrameRegistry
-from workers.sim.ground_truth import ground_truth
 from workers.sim.scene import Scene, load_scene
 from workers.sim.segmenter import SimSegmenter, registry_label_source
 from workers.sim.sensors import CameraConfig, LidarConfig
@@ -273,11 +272,10 @@ async def run_group_async(
     wall = time.perf_counter() - wall0
     if progress is not None:
         progress(end, end)
-    gt = ground_truth(scene)
     out: list[dict[str, Any]] = []
     for r in runs:
         metrics, layers = score_maps(
-            gt,
+            scene,
             _latest_grid(r.bus, keys.map_traversability),
             _latest_grid(r.bus, keys.map_slope),
             _latest_grid(r.bus, keys.map_friction),

@@ -126,7 +126,7 @@ def test_mini_experiment_all_two_trials(
     ):  # fmt: skip
         assert row in report, row
     doc = json.loads((out / "results.json").read_text())
-    assert len(doc["runs"]) == 10  # 4 variants at rate 1 and the slowed one, 2 trials each
+    assert len(doc["runs"]) == 12  # 5 variants at rate 1 and the slowed one, 2 trials each
     for run in doc["runs"]:
         assert math.isfinite(run["rmse"])
         assert 0 < run["coverage_pct"] <= 100
@@ -143,7 +143,7 @@ def test_mini_experiment_all_two_trials(
     # --resume: every run is picked up from runs/, nothing is run again.
     assert cli_main([*argv, "--resume"]) == 0
     doc2 = json.loads((out / "results.json").read_text())
-    assert doc2["timing"]["runs_reused"] == 10
+    assert doc2["timing"]["runs_reused"] == 12
     assert doc2["timing"]["jobs"] == []
     assert doc2["experiments"] == doc["experiments"]
 

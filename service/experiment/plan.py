@@ -47,6 +47,9 @@ VARIANTS: dict[str, Variant] = {
         ),
         Variant(name="paper-slowed", mode="paper", continuity="paper", rate=0.17),
         Variant(name="improved", mode="improved", continuity="canonical"),
+        Variant(
+            name="improved-no-assumed", mode="improved", continuity="canonical", assume_mu=False
+        ),
     )
 }
 """The pipelines compared. ``paper*`` run the paper's method throughout (``--mode
@@ -128,6 +131,7 @@ EXPERIMENTS: dict[str, Experiment] = {
                     {"rmse": (27.26, 2.65), "coverage": (97.38, 2.74)},
                 ),
                 Row("Improved mode, real time (beyond the paper)", "improved", {}),
+                Row("Improved, no assumed mu (interpolation fills)", "improved-no-assumed", {}),
             ),
             ("rmse", "coverage", "coverage_without_assumed", "frames_segmented"),
             "The paper: 4 runs each, interpolation and continuity on. Rate 0.17 makes the "

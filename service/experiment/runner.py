@@ -71,6 +71,8 @@ class Variant:
     name: label used in results and file names. mode: ``service.mode``.
     continuity: ``cache.continuity``. interpolation: ``trav.interpolation``.
     rate: playback speed of the sensor stream (0.17: the paper's slowed run).
+    assume_mu: improved mode costs slope-only cells with ``trav.mu_assumed``
+    (marked ``assumed``); False leaves them to interpolation, as paper mode does.
     """
 
     name: str
@@ -78,6 +80,7 @@ class Variant:
     continuity: Continuity
     interpolation: bool = True
     rate: float = 1.0
+    assume_mu: bool = True
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.rate) and self.rate > 0):
@@ -88,7 +91,8 @@ class Variant:
         """The service configuration of this variant (defaults otherwise)."""
         return (base or ServiceConfig()).replace(
             service={"mode": self.mode},
-            trav={"interpolation": self.interpolation},
+            trav={"interpolation": self.interpolation}
+            | ({} if self.assume_mu else {"mu_assumed": None}),
             cache={"continuity": self.continuity},
         )
 

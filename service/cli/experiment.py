@@ -107,6 +107,9 @@ def main(args: argparse.Namespace) -> int:
     if args.trials is not None and args.trials < 1:
         print("travmap experiment: --trials must be >= 1", file=sys.stderr)
         return 2
+    if args.workers is not None and args.workers < 1:
+        print("travmap experiment: --workers must be >= 1", file=sys.stderr)
+        return 2
     if args.duration is not None and args.duration <= 0:
         print("travmap experiment: --duration must be > 0", file=sys.stderr)
         return 2

@@ -218,6 +218,7 @@ async def test_virtual_clock_agrees_with_real_time_on_a_tiny_scene(
         run_group, stream, [RunSpec(variant=VARIANTS[variant], seed=seed)]
     )
     msg = f"real time {real}, virtual {virt}"
+    print(msg)  # shown with -rP: the numbers behind the tolerance
     assert virt["rmse"] == pytest.approx(real["rmse"], rel=0.10), msg
     assert abs(virt["coverage_pct"] - real["coverage_pct"]) <= 2.0, msg
 
@@ -232,5 +233,6 @@ def test_virtual_clock_agrees_with_the_real_time_demo(tmp_path: Path, mode: str)
     real = asyncio.run(run_demo(DemoOptions(mode=mode, seed=seed, out=tmp_path, progress=False)))
     [virt] = run_group(StreamSpec(sensor_seed=seed), [RunSpec(variant=VARIANTS[mode], seed=seed)])
     msg = f"real time {real}, virtual {virt}"
+    print(msg)  # shown with -rP: the numbers behind the tolerance
     assert virt["rmse"] == pytest.approx(real["rmse"], rel=0.10), msg
     assert abs(virt["coverage_pct"] - real["coverage_pct"]) <= 2.0, msg

@@ -56,7 +56,15 @@ class GridSection(_Section):
 
     resolution: float = Field(0.25, gt=0, description="cell edge, m (paper: 0.25)")
     tile_cells: int = Field(64, gt=0, description="cells per tile edge; the map grows by tiles")
-    max_extent_m: float = Field(400.0, gt=0, description="cap on the map's extent per axis, m")
+    max_extent_m: float = Field(
+        400.0, gt=0, description="side of the resident map window, m; past it the window slides"
+    )
+    max_resident_mb: float | None = Field(
+        None, gt=0, description="bound on the resident map layers, MB (unset: max_extent_m only)"
+    )
+    tile_store: str = Field(
+        "", description="folder for tiles that leave the resident window (empty: keep in memory)"
+    )
     frame: str = Field("map", min_length=1, description="world frame id")
 
 
@@ -68,7 +76,13 @@ class GeometrySection(_Section):
     min_points: int = Field(6, ge=3, description="points needed for a plane in the neighbourhood")
     max_weight: float = Field(500.0, gt=0, description="cap on a cell's point count (decay)")
     fusion_max_dz: float = Field(
-        0.2, gt=0, description="neighbours this far off in height, m, are not fused"
+        0.2, gt=0, description="neighbours this far off the centre's plane, m, are not fused"
+    )
+    fusion_bend_rad: float = Field(
+        math.radians(20.0),
+        ge=0,
+        lt=math.pi / 2,
+        description="bend between cells still one surface; tolerance max(dz, res tan(bend))",
     )
     max_range_m: float = Field(
         20.0, gt=0, description="points farther from the LiDAR are dropped, m (sparse beyond)"
@@ -160,6 +174,10 @@ class VLMSection(_Section):
         "OPENAI_API_KEY",
         description="environment variable holding the key; unset variable = no key sent",
     )
+    api_key_file: str | None = Field(
+        None,
+        description="file holding the key (e.g. a mounted secret); wins over api_key_env",
+    )
     allow_insecure_key: bool = Field(
         False,
         description="allow sending the key over plain http to a host other than loopback",
@@ -190,6 +208,11 @@ class VLMSection(_Section):
     )
     stale_s: float = Field(20.0, gt=0, description="ask again when the last answer is this old")
     min_interval_s: float = Field(1.0, ge=0, description="never ask more often than this, s")
+    via: Literal["http", "bus"] = Field(
+        "http",
+        description="http: call base_url from the service; bus: recognize workers "
+        "(`travmap worker recognize`) hold the link and the key",
+    )
 
     @model_validator(mode="after")
     def _timeouts_ordered(self) -> VLMSection:
@@ -208,8 +231,12 @@ class VLMSection(_Section):
 class SegmenterSection(_Section):
     """The segmenter (SAM3 or the simulator), reached as a Zenoh queryable."""
 
-    timeout_s: float = Field(5.0, gt=0)
+    timeout_s: float = Field(5.0, gt=0, description="deadline per request, retry included, s")
     max_in_flight: int = Field(2, ge=1, description="segmentation requests in flight at once")
+    transport: Literal["jpeg", "raw"] = Field(
+        "jpeg", description="frame in the request: jpeg (uplink, ~20x smaller) or raw (loopback)"
+    )
+    jpeg_quality: int = Field(90, ge=1, le=100, description="JPEG quality of the request frame")
 
 
 class BusSection(_Section):

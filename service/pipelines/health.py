@@ -7,7 +7,12 @@ The status is derived from the counters, not asserted: ``degraded`` when
 * segmentation or VLM failures rose within ``service.health_window_s``;
 * LiDAR or tf drops (queues full), bad messages or bad frames rose within
   that window (camera drops are by design: only the newest frame is used);
-* the map is at its extent cap (``grid.max_extent_m``): it cannot grow.
+* the map is at its extent cap (``grid.max_extent_m``): it cannot grow;
+* ``friction_stale``: camera frames arrive but the segmenter (or recognizer)
+  is a worker pool with no live worker, so the map gets geometry only until
+  one returns (the gauge ``friction_stale`` says so with or without frames)
+  (:func:`service.perception.client.pool_report`; its counters, e.g.
+  ``seg_requests[<worker>]`` and ``seg_retries``, are in the message too).
 
 The reasons go in the log (once per change) and, as 1/0 gauges
 ``degraded_<reason>``, in the message, so a monitor can show why.
@@ -17,7 +22,6 @@ from __future__ import annotations
 
 import asyncio
 import logging
-import math
 import time
 from collections import deque
 from typing import Any
@@ -25,6 +29,7 @@ from typing import Any
 from schemas.codec import decode, encode
 from schemas.errors import SchemaError
 from schemas.messages import CellExplanationMsg, CellQuery, Health
+from service.perception.client import pool_report
 from service.pipelines.context import Runtime, loop_time
 from service.pipelines.publish import MapPublisher
 from service.pipelines.vlm import VlmScheduler
@@ -44,8 +49,19 @@ RISING: tuple[tuple[str, tuple[str, ...]], ...] = (
 class HealthReporter:
     """Publishes the counters and gauges every ``service.health_period_s``."""
 
-    def __init__(self, rt: Runtime, node: str, publisher: MapPublisher, vlm: VlmScheduler) -> None:
+    def __init__(
+        self,
+        rt: Runtime,
+        node: str,
+        publisher: MapPublisher,
+        vlm: VlmScheduler,
+        *,
+        segmenter: object = None,
+        recognizer: object = None,
+    ) -> None:
         self.rt = rt
+        self.segmenter = segmenter
+        self.recognizer = recognizer
         self.node = node
         self.publisher = publisher
         self.vlm = vlm
@@ -55,15 +71,16 @@ class HealthReporter:
         self._history: deque[tuple[float, dict[str, int]]] = deque()
         self._last_reasons: tuple[str, ...] = ()
 
-    def at_extent_cap(self) -> bool:
-        """True when the map cannot grow any more along one axis (grid.max_extent_m)."""
-        spec = self.rt.map.spec
-        if spec is None:
-            return False
-        p = self.rt.map.params
-        tile_m = p.tile_cells * p.resolution
-        max_tiles = max(1, math.floor(p.max_extent_m / tile_m + 1e-9))
-        return max(spec.height, spec.width) // p.tile_cells >= max_tiles
+    def tile_gauges(self) -> dict[str, float]:
+        """The map's tile memory: resident and stored tiles, and their MB."""
+        st = self.rt.map.tile_stats()
+        return {
+            "map_resident_tiles": float(st.resident_tiles),
+            "map_resident_mb": st.resident_bytes / 2**20,
+            "map_stored_tiles": float(st.stored_tiles),
+            "map_stored_mb": st.stored_bytes / 2**20,
+            "map_tile_load_errors": float(st.load_errors),
+        }
 
     def reasons(self, counters: dict[str, int], now: float) -> list[str]:
         """Why the service is degraded now (empty: ok). ``now``: :func:`loop_time`, s."""
@@ -88,15 +105,19 @@ class HealthReporter:
         drops = tuple(f"bus_{key}:dropped" for key in (k.lidar, k.tf, k.tf_static))
         if rose(drops):
             out.append("dropping")
-        if self.at_extent_cap():
-            out.append("map_at_extent_cap")
         return out
 
     def message(self) -> Health:
         rt = self.rt
         counters = dict(rt.stats)
         counters.update({f"bus_{k}": v for k, v in rt.bus.stats().items() if isinstance(v, int)})
+        pool_counters, pool_gauges, stale = pool_report(self.segmenter, self.recognizer)
+        counters.update(pool_counters)
         reasons = self.reasons(counters, loop_time())
+        if stale and rt.stats["frames_camera"] > 0:
+            # Frames arrive but no worker can segment them: the map is geometry only.
+            # (A service with no camera yet is not degraded for want of a worker.)
+            reasons.append("friction_stale")
         if tuple(reasons) != self._last_reasons:
             if reasons:
                 log.warning("health degraded: %s", ", ".join(reasons))
@@ -112,6 +133,9 @@ class HealthReporter:
                 "unexplained": self.vlm.unexplained,
                 "materials": float(len(rt.cache)),
                 **self.publisher.latency_gauges(),
+                **pool_gauges,
+                **rt.lag.gauges(),
+                **self.tile_gauges(),
                 **{f"degraded_{r}": 1.0 for r in reasons},
             },
         )
@@ -134,7 +158,9 @@ class Explainer:
         rt.stats["explain_queries"] += 1
         try:
             q = decode(query.payload, CellQuery)
-            ex = rt.map.explain(q.x, q.y, rt.clock(), rt.cache.names())
+            names = rt.cache.names()
+            now = rt.clock()
+            ex = await rt.in_map(lambda: rt.map.explain(q.x, q.y, now, names))
         except (SchemaError, ValueError) as exc:
             msg = f"cannot explain: {exc}"
             raise ValueError(msg) from None

@@ -41,6 +41,7 @@ import logging
 import math
 import os
 import random
+import re
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -62,6 +63,7 @@ from workers.perception.errors import (
     VLMTimeout,
 )
 from workers.perception.protocols import MaterialAnswer, MaterialGuess, check_rgb
+from workers.secrets import redact, register_secret
 
 __all__ = [
     "DEFAULT_BASE_URL",
@@ -88,6 +90,14 @@ HINTS_KEY: Final = "known_materials"
 """Key of the JSON object in the prompt that lists the hints (the simulator reads it)."""
 RETRYABLE_STATUS: Final = frozenset({408, 409, 429})
 """Retried statuses besides every 5xx."""
+MAX_NAME_CHARS: Final = 48
+MAX_NAME_WORDS: Final = 6
+_NAME_OK: Final = re.compile(r"^[\w][\w \-,.'()/&+]*$")
+"""A material name is a short noun phrase ("light brown wood"): letters, digits,
+spaces and a little punctuation. Anything else (quotes, braces, newlines, a
+sentence) is not a material but text the image or a broken model put there,
+and it would travel on as a segmentation prompt and into the next prompt's
+hints; such an answer is rejected."""
 
 RESPONSE_SCHEMA: Final[dict[str, Any]] = {
     "type": "object",
@@ -213,7 +223,8 @@ def parse_materials(
 
     Raises:
         VLMResponseError: not JSON, not ``{"materials": [...]}``, no or more than
-            ``max_materials`` materials, an empty name, ``mu`` outside
+            ``max_materials`` materials, an empty name or one that is not a
+            short material name (see ``MAX_NAME_CHARS``), ``mu`` outside
             ``[0, mu_max]`` or a confidence outside ``[0, 1]``.
     """
     try:
@@ -236,6 +247,17 @@ def parse_materials(
         name = item.get("name")
         if not isinstance(name, str) or not name.strip():
             msg = f"material {i} has no name: {item!r}"
+            raise VLMResponseError(msg)
+        clean = name.strip()
+        if (
+            len(clean) > MAX_NAME_CHARS
+            or len(clean.split()) > MAX_NAME_WORDS
+            or not _NAME_OK.match(clean)
+        ):
+            msg = (
+                f"material {i}: {clean[:60]!r} is not a material name (at most "
+                f"{MAX_NAME_WORDS} words, {MAX_NAME_CHARS} characters, no quotes or markup)"
+            )
             raise VLMResponseError(msg)
         mu = _number(item.get("mu"))
         if mu is None or not math.isfinite(mu) or not 0.0 <= mu <= mu_max:
@@ -290,14 +312,16 @@ def backoff_delay(attempt: int, *, base_s: float, cap_s: float, jitter: float) -
 
 def _error_info(resp: httpx.Response) -> tuple[str | None, str]:
     """``(code, message)`` of an OpenAI-style error body, tolerating anything else."""
+    # Servers echo the key they were sent ("Incorrect API key provided: sk-..."):
+    # what they say is redacted before it becomes an error message.
     try:
         err = resp.json().get("error")
     except (json.JSONDecodeError, UnicodeDecodeError, AttributeError):
-        return None, resp.text[:200]
+        return None, redact(resp.text[:200])
     if not isinstance(err, dict):
-        return None, resp.text[:200]
+        return None, redact(resp.text[:200])
     code = err.get("code") or err.get("type")
-    return (str(code) if code is not None else None), str(err.get("message", ""))
+    return (str(code) if code is not None else None), redact(str(err.get("message", "")))
 
 
 class OpenAIVLM:
@@ -420,6 +444,7 @@ class OpenAIVLM:
             raise InsecureKeyError(msg)
         headers = {"User-Agent": "travmap/0.1"}
         if key:
+            register_secret(key)
             headers["Authorization"] = f"Bearer {key}"
         self._client = httpx.AsyncClient(
             base_url=self.base_url + "/",
@@ -617,11 +642,11 @@ class OpenAIVLM:
         try:
             data = resp.json()
         except (json.JSONDecodeError, UnicodeDecodeError):
-            msg = f"response body is not JSON: {resp.text[:120]!r}"
+            msg = f"response body is not JSON: {redact(resp.text[:120])!r}"
             raise VLMResponseError(msg, status=resp.status_code) from None
         choices = data.get("choices") if isinstance(data, dict) else None
         if not isinstance(choices, list) or not choices or not isinstance(choices[0], dict):
-            msg = f"response has no choices: {resp.text[:120]!r}"
+            msg = f"response has no choices: {redact(resp.text[:120])!r}"
             raise VLMResponseError(msg, status=resp.status_code)
         choice = choices[0]
         message = choice.get("message")

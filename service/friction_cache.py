@@ -12,7 +12,8 @@ entry is one material identity (METHOD.md §6 and "improved"):
   known material reuses it *and its earlier mu* (the earlier value is fed
   back into the next prompt).
 * ``continuity="off"``: every distinct normalised name is its own material
-  and takes the latest mu.
+  and takes the latest mu, and the VLM's prompt lists no known materials
+  (the paper's runs "without friction continuity", Table III).
 
 The cache is plain data plus a JSON round trip (``to_dict``/``from_dict``,
 ``save``/``load``) so it persists across restarts:
@@ -212,7 +213,10 @@ class FrictionCache:
         At most ``limit`` (default ``max_hints``): most recently seen first, then
         the most often named. Listing every material ever seen would grow the
         prompt without bound and invite the model to name materials not in view.
+        None when continuity is off: the model names and prices every image afresh.
         """
+        if self.continuity == "off":
+            return []
         n = self.max_hints if limit is None else limit
         ranked = sorted(self.materials.values(), key=lambda m: (-m.last_seen_s, -m.answers, m.id))
         return [MaterialGuess(name=m.prompt, mu=m.mu, confidence=m.confidence) for m in ranked[:n]]
@@ -343,7 +347,8 @@ def cache_from_config(cfg: ServiceConfig, *, now_s: float) -> FrictionCache:
     """The service's cache: the configuration's rules, the file's materials (if any).
 
     ``service.mode = "paper"`` is the paper's continuity with the first mu
-    kept. ``now_s`` (service clock, s) is when restored entries count from.
+    kept, unless ``cache.continuity`` is ``"off"`` (the paper's runs without
+    continuity, Table III). ``now_s`` (service clock, s) is when restored entries count from.
     """
     kwargs = cache_settings(cfg)
     if cfg.cache.path:
@@ -356,7 +361,7 @@ def cache_settings(cfg: ServiceConfig) -> dict[str, Any]:
     c = cfg.cache
     paper = cfg.service.mode == "paper"
     return {
-        "continuity": "paper" if paper else c.continuity,
+        "continuity": "paper" if paper and c.continuity != "off" else c.continuity,
         "mu_window": 1 if paper else c.mu_window,
         "max_prompts": c.max_prompts,
         "stale_s": c.stale_s,

@@ -9,9 +9,8 @@ from __future__ import annotations
 
 import asyncio
 import logging
-import time
 
-from service.pipelines.context import Runtime
+from service.pipelines.context import Runtime, loop_time
 from service.pipelines.publish import MapPublisher
 from workers.grid import Window
 
@@ -59,9 +58,9 @@ class FusionPipeline:
         while True:
             await wake.wait()
             wake.clear()
-            wait = last + min_dt - time.monotonic()
+            wait = last + min_dt - loop_time()
             if wait > 0:
                 await asyncio.sleep(wait)
                 wake.clear()
-            last = time.monotonic()
+            last = loop_time()
             await self.update()

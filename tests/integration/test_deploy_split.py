@@ -128,8 +128,10 @@ async def test_the_three_part_layout_runs_from_the_deploy_files(tmp_path: Path) 
                 while True:
                     h = decode((await health.get()).payload, Health)
                     c = h.counters
-                    if c.get("seg_requests[cloud-seg]", 0) >= 5 and c.get(
-                        "vlm_requests[cloud-vlm]", 0
+                    if (
+                        c.get("seg_requests[cloud-seg]", 0) >= 5
+                        and c.get("frames_segmented", 0) >= 5
+                        and c.get("vlm_requests[cloud-vlm]", 0)
                     ):
                         return h
 

@@ -24,7 +24,8 @@ from conftest import free_tcp_port
 
 from schemas.codec import decode, encode
 from schemas.grid import GridSpec
-from schemas.messages import GridMap, PointCloud, Transform
+from schemas.messages import GridMap, GridWindow, PointCloud, Transform
+from schemas.windows import GridAssembler
 from service.bus import Bus, BusConfig
 from service.config import ServiceConfig
 from service.keys import Keys
@@ -120,9 +121,22 @@ def _serve(cfg_path: Path, port: int, log: Path) -> subprocess.Popen[bytes]:
     )  # fmt: skip
 
 
-async def _next_slope(sub: object, timeout_s: float) -> GridMap:
-    sample = await asyncio.wait_for(sub.get(), timeout_s)  # type: ignore[attr-defined]
-    return decode(sample.payload, GridMap)
+class SlopeStream:
+    """The service's slope map as a subscriber sees it: full grids and windows, assembled."""
+
+    def __init__(self, bus: Bus, keys: Keys) -> None:
+        self.sub = bus.subscribe(Keys.stream(keys.map_slope), maxsize=64, history=1)
+        self.asm = GridAssembler()
+
+    async def next(self, timeout_s: float) -> GridMap:
+        """The assembled grid after the next full grid or window that changed it."""
+        async with asyncio.timeout(timeout_s):
+            while True:
+                msg = decode((await self.sub.get()).payload)
+                if isinstance(msg, GridMap | GridWindow) and self.asm.push(msg):
+                    grid = self.asm.grid
+                    if grid is not None:
+                        return grid
 
 
 @pytest.mark.timeout(120)
@@ -143,7 +157,6 @@ async def test_after_kill_9_the_map_is_restored_from_the_last_snapshot(tmp_path:
         ) as bus:
             tf = bus.publisher(keys.tf, congestion="block")
             lidar = bus.publisher(keys.lidar, congestion="block")
-            slope = bus.subscribe(keys.map_slope, maxsize=4)
             deadline = time.monotonic() + 30
             while not await lidar.wait_matching(0.5):
                 assert time.monotonic() < deadline, log.read_text()
@@ -170,9 +183,10 @@ async def test_after_kill_9_the_map_is_restored_from_the_last_snapshot(tmp_path:
             last = load_snapshot(snap_path)  # what survived the crash
 
             proc = _serve(cfg_path, port, log)
-            grid = await _next_slope(slope, 40.0)
-            while grid.stamp_ns != last.stamp_ns:  # a stale grid from before the crash
-                grid = await _next_slope(slope, 20.0)
+            slope = SlopeStream(bus, keys)  # what the restarted service publishes
+            grid = await slope.next(40.0)
+            while grid.stamp_ns != last.stamp_ns:
+                grid = await slope.next(20.0)
             assert grid.spec == last.spec, (grid.spec, last.spec)
             alpha = grid.layers["alpha"]
             np.testing.assert_array_equal(
@@ -194,7 +208,7 @@ async def test_after_kill_9_the_map_is_restored_from_the_last_snapshot(tmp_path:
                 lidar.put(encode(PointCloud(stamp_ns=stamp, frame="lidar", xyz=shifted,
                                             fields={})))  # fmt: skip
                 with contextlib.suppress(TimeoutError):
-                    grid = await _next_slope(slope, 0.5)
+                    grid = await slope.next(0.5)
             known = int(np.isfinite(grid.layers["alpha"]).sum())
             assert known > ramp.size, (known, ramp.size, grid.spec, log.read_text()[-2000:])
     finally:

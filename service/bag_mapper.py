@@ -279,9 +279,14 @@ class BagMapper:
         recognizer: MaterialRecognizer | None = None,
         segmenter: Segmenter | None = None,
         bus: Bus | None = None,
+        recorder: Any = None,
+        record_period_s: float = 1.0,
     ) -> None:
         """``recognizer`` and ``segmenter`` (both, or neither) turn perception on;
-        ``bus`` is where the VLM scheduler announces materials (None: nowhere)."""
+        ``bus`` is where the VLM scheduler announces materials (None: nowhere).
+        ``recorder`` (a :class:`service.ros2.record.GridRecorder`, open) gets the
+        full traversability, slope and friction grids every ``record_period_s`` of
+        bag time and at the end."""
         from service.friction_cache import cache_from_config
         from service.keys import Keys
 
@@ -309,6 +314,9 @@ class BagMapper:
             clock=lambda: self._bag_now_s,
         )  # fmt: skip
         self.publisher = BagPublisher(self.rt)
+        self.recorder = recorder
+        self.record_period_s = record_period_s
+        self._recorded_s = -float("inf")
         self.tf = TfListener(self.rt)
         self.geometry = GeometryPipeline(self.rt, self.publisher)
         self.fusion = FusionPipeline(self.rt, self.publisher)
@@ -393,6 +401,7 @@ class BagMapper:
             result.error = str(exc)
         await self._drain(final=True)
         await self.fusion.update()
+        self.record()  # the final map
         if self.progress is not None:
             # The end: all of the bag, or as far as a broken one could be read.
             done = (log_ns - bag.start_ns) if result.error else span
@@ -519,6 +528,31 @@ class BagMapper:
             window = await self.geometry.process(cloud, time.time_ns())
             if window is not None and not window.empty:
                 await self.fusion.update()
+                if self.recorder is not None and (
+                    cloud.stamp_ns * 1e-9 - self._recorded_s >= self.record_period_s
+                ):
+                    self._recorded_s = cloud.stamp_ns * 1e-9
+                    self.record()
+
+    def record(self) -> None:
+        """Write the full grids to the recorder, stamped with the newest scan."""
+        from schemas.messages import GridMap
+
+        spec = self.map.spec
+        if self.recorder is None or spec is None:
+            return
+        L = self.map.layers
+        stamp = self.publisher.stamp_ns
+        out = self.layers()
+        grids = {
+            "traversability": ({"occupancy": out["traversability"]}, {"occupancy": "occupancy"}),
+            "slope": ({"alpha": L["alpha"]}, {"alpha": "angle_rad"}),
+            "friction": ({"mu": out["friction_mu"]}, {"mu": "friction_mu"}),
+        }
+        for stream, (layers, kinds) in grids.items():
+            self.recorder.write(
+                stream, GridMap(stamp_ns=stamp, spec=spec, layers=layers, kinds=kinds)
+            )
 
     # -- results -------------------------------------------------------------------------
     def layers(self) -> dict[str, np.ndarray[Any, Any]]:

@@ -491,3 +491,31 @@ def test_a_killed_ros2_bag_record_folder(
     assert "has no summary" in stdout
     assert 0 < stats["scans"] < 20
     assert str(mcap) in stderr
+
+
+def test_record_writes_the_grids_for_ros2_and_foxglove(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """`--record OUT.mcap` (the ros2 helper's GridRecorder): the last OccupancyGrid is the
+    written traversability, cell for cell, and the file re-opens with rosbags."""
+    pytest.importorskip("foxglove")
+    from rosbags.highlevel import AnyReader
+
+    bag = write_bag(tmp_path, "mcap", scene=SCENE, camera=False, duration_s=3.0)
+    out, rec = tmp_path / "out", tmp_path / "grids.mcap"
+    rc, stats, stdout, _ = run_map(capsys, bag.path, out, "--record", str(rec))
+    assert rc == 0, stdout
+    assert rec.is_file()
+    assert (tmp_path / "grids.foxglove.mcap").is_file()
+    assert stats["recorded"]["traversability"] >= 3  # 1 Hz of bag time, and the end
+    with AnyReader([rec]) as r:
+        topics = {c.topic for c in r.connections}
+        assert {"/traversability", "/traversability/slope", "/traversability/friction"} <= topics
+        conns = [c for c in r.connections if c.topic == "/traversability"]
+        msgs = [r.deserialize(raw, c.msgtype) for c, _, raw in r.messages(connections=conns)]
+    assert len(msgs) == stats["recorded"]["traversability"]
+    last = msgs[-1]
+    trav = np.load(out / "traversability.npy")
+    assert (last.info.height, last.info.width) == trav.shape
+    np.testing.assert_array_equal(np.asarray(last.data, np.int8).reshape(trav.shape), trav)
+    assert "recorded" in stdout

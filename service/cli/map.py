@@ -124,7 +124,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         help="progress bar on stderr (auto: when stderr is a terminal)",
     )
     from service.cli.serve import add_common_bus_arguments
+    from service.ros2.cli import add_record_argument
 
+    add_record_argument(p)
     add_common_bus_arguments(p)
     p.set_defaults(func=main)
     return p
@@ -311,6 +313,8 @@ def _run(args: argparse.Namespace) -> tuple[int, list[str], dict[str, Any]]:
         "cells_known_traversability": known_trav,
         "out": str(args.out) if wrote else None,
         "error": run.error,
+        "record": str(args.record) if args.record is not None else None,
+        "recorded": dict(mapper.recorder.counts) if mapper.recorder is not None else {},
     }
     pct = 100.0 * s["points_no_return"] / s["points"] if s["points"] else 0.0
     lines = [
@@ -344,6 +348,14 @@ def _run(args: argparse.Namespace) -> tuple[int, list[str], dict[str, Any]]:
         )
     else:
         lines.append("nothing was mapped: no output written")
+    if mapper.recorder is not None:
+        from service.ros2.record import foxglove_path
+
+        n = mapper.recorder.counts.get("traversability", 0)
+        lines.append(
+            f"recorded {n} grids per layer to {args.record} (rosbag2) and "
+            f"{foxglove_path(args.record)} (foxglove.Grid)"
+        )
     lines.append(
         f"wall {run.wall_s:.2f} s (CPU {run.cpu_s:.2f} s) for {run.bag_s:.2f} s of bag: "
         f"{speed:.1f}x real time"
@@ -358,17 +370,40 @@ def s_get(run: Any, name: str) -> int:
 def _map_bag(
     cfg: Any, args: argparse.Namespace, bag: Any, choice: Any, *, world: str, progress: Any
 ) -> tuple[Any, Any]:
-    """Geometry only, or (``--perception``) with the VLM and a segmenter."""
+    """Geometry only, or (``--perception``) with the VLM and a segmenter; with
+    ``--record``, the grids go to the ros2 recorder as they change (1 Hz of bag time)."""
     from service.bag_mapper import BagMapper
+    from service.ros2.errors import Ros2Error
 
-    if args.perception:
-        return _run_with_perception(cfg, args, bag, choice, world=world, progress=progress)
-    mapper = BagMapper(cfg, world_frame=world, progress=progress)
-    return mapper, mapper.run(bag, choice)
+    recorder = None
+    if args.record is not None:
+        from service.ros2.record import GridRecorder
+
+        try:
+            recorder = GridRecorder(args.record).open()
+        except Ros2Error as exc:
+            raise _UsageError(str(exc)) from None
+    try:
+        if args.perception:
+            return _run_with_perception(
+                cfg, args, bag, choice, world=world, progress=progress, recorder=recorder
+            )
+        mapper = BagMapper(cfg, world_frame=world, progress=progress, recorder=recorder)
+        return mapper, mapper.run(bag, choice)
+    finally:
+        if recorder is not None:
+            recorder.close()
 
 
 def _run_with_perception(
-    cfg: Any, args: argparse.Namespace, bag: Any, choice: Any, *, world: str, progress: Any
+    cfg: Any,
+    args: argparse.Namespace,
+    bag: Any,
+    choice: Any,
+    *,
+    world: str,
+    progress: Any,
+    recorder: Any = None,
 ) -> tuple[Any, Any]:
     """The map with the configured VLM and a segmenter, as ``serve`` builds them: the VLM
     client (or, ``vlm.via = "bus"``, the recognize workers) and the segmentation
@@ -394,8 +429,9 @@ def _run_with_perception(
             vlm = vlm_client(cfg)
         try:
             mapper = BagMapper(
-                cfg, world_frame=world, progress=progress, recognizer=vlm, segmenter=seg, bus=bus
-            )
+                cfg, world_frame=world, progress=progress, recognizer=vlm, segmenter=seg,
+                bus=bus, recorder=recorder,
+            )  # fmt: skip
             return mapper, await mapper.run_async(bag, choice)
         finally:
             await vlm.aclose()

@@ -192,3 +192,80 @@ async def test_replay_a_ros1_bag(tmp_path: Path, bus: Bus, peer_config: BusConfi
     assert stats.error is None
     assert got[0][0].frame == "os_lidar"
     assert len(got[0][0]) > 1000
+
+
+def test_replay_ros2_onto_rmw_zenoh_keys(tmp_path: Path) -> None:
+    """`travmap replay --ros2` (a real process) through a router on loopback: an
+    independent subscriber (eclipse-zenoh and rosbags only) gets the bag's PointCloud2
+    CDR on rmw_zenoh's key with the 33-byte attachment, and the publisher's token."""
+    import json
+    import threading
+
+    import zenoh
+    from rosbags.typesys import Stores, get_typestore
+
+    store = get_typestore(Stores.ROS2_JAZZY)
+    bag = write_bag(tmp_path, "mcap", camera=False, duration_s=1.0)
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+
+    def zcfg(mode: str, **eps: list[str]) -> Any:
+        cfg = zenoh.Config()
+        settings = {"mode": mode, "scouting/multicast/enabled": False,
+                    "scouting/gossip/enabled": False, "transport/shared_memory/enabled": False,
+                    **{f"{k}/endpoints": v for k, v in eps.items()}}  # fmt: skip
+        for k, v in settings.items():
+            cfg.insert_json5(k, json.dumps(v))
+        return cfg
+
+    got: list[tuple[str, bytes, bytes | None]] = []
+    lock = threading.Lock()
+
+    def on_sample(s: Any) -> None:
+        with lock:
+            att = s.attachment.to_bytes() if s.attachment is not None else None
+            got.append((str(s.key_expr), s.payload.to_bytes(), att))
+
+    router = zenoh.open(zcfg("router", listen=[ep]))
+    client = zenoh.open(zcfg("client", connect=[ep]))
+    try:
+        sub = client.declare_subscriber("0/os_cloud_node/points/**", on_sample)
+        tokens = client.liveliness().declare_subscriber("@ros2_lv/0/**", lambda s: None)
+        time.sleep(0.3)
+        r = subprocess.run(
+            [sys.executable, "-m", "service", "replay", str(bag.path), "--ros2", "--rate", "4",
+             "--zenoh-connect", ep, "--zenoh-mode", "client", "--start-delay", "0.5"],
+            capture_output=True, text=True, timeout=90, check=False,
+        )  # fmt: skip
+        assert r.returncode == 0, r.stderr
+        deadline = time.monotonic() + 3.0
+        while time.monotonic() < deadline and len(got) < bag.counts[TOPIC_POINTS]:
+            time.sleep(0.05)
+        tokens.undeclare()
+        sub.undeclare()
+    finally:
+        client.close()  # type: ignore[no-untyped-call]
+        router.close()  # type: ignore[no-untyped-call]
+    assert len(got) == bag.counts[TOPIC_POINTS]
+    key, cdr, att = got[0]
+    want_hash = store.hash_rihs01("sensor_msgs/msg/PointCloud2")
+    assert key == f"0/os_cloud_node/points/sensor_msgs::msg::dds_::PointCloud2_/{want_hash}"
+    assert att is not None
+    assert len(att) == 33
+    seqs = [int.from_bytes(a[:8], "little") for _, _, a in got if a is not None]
+    assert seqs == list(range(1, len(got) + 1))
+    msg = store.deserialize_cdr(cdr, "sensor_msgs/msg/PointCloud2")
+    assert (msg.height, msg.width, msg.point_step) == (64, 512, 48)
+    assert msg.header.frame_id == "os_lidar"
+    assert "os_cloud_node" in r.stdout
+
+
+def test_replay_ros2_refuses_a_ros1_bag(tmp_path: Path) -> None:
+    bag = write_bag(tmp_path, "ros1", camera=False, duration_s=0.5)
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    r = subprocess.run(
+        [sys.executable, "-m", "service", "replay", str(bag.path), "--ros2",
+         "--zenoh-listen", ep, "--start-delay", "0"],
+        capture_output=True, text=True, timeout=90, check=False,
+    )  # fmt: skip
+    assert r.returncode == 2
+    assert "ROS 1 bag" in r.stderr

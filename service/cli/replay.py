@@ -22,6 +22,12 @@ Static transforms are re-sent every second, so a service started later
 still gets its sensor mounts. LiDAR, TF and camera info are sent with
 congestion control BLOCK, camera frames with DROP.
 
+With ``--ros2`` the same topics go out as ROS 2 instead, over rmw_zenoh
+(:mod:`service.ros2.rmw_zenoh`: keys, attachments, liveliness tokens, each
+topic with the QoS its driver would offer), under their own names and
+types, the bag's CDR unchanged — for a rosbag2 bag (a ROS 1 bag's messages
+are not ROS 2 types: refused). Stamps are then kept as recorded.
+
 Exit status: 0 done (or stopped with Ctrl-C), 1 the bag broke mid-way, 2
 bad options or a bag that cannot be opened.
 """
@@ -76,7 +82,10 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
         "--start-delay", type=float, default=0.5, metavar="S",
         help="wait this long after joining before the first message (declarations propagate)",
     )  # fmt: skip
+    from service.ros2.cli import add_ros2_arguments
+
     add_common_bus_arguments(p)
+    add_ros2_arguments(p, ingest=False)
     p.set_defaults(func=main)
     return p
 
@@ -123,11 +132,14 @@ async def replay(
     topics: dict[str, str | None] | None = None,
     stop: asyncio.Event | None = None,
     start_delay_s: float = 0.0,
+    ros2: Any = None,
 ) -> ReplayStats:
     """Publish ``bag_path`` on ``bus`` under ``keys``; ``loops`` 0 = until ``stop`` is set.
 
     Raises BagError when the bag cannot be opened or its topics not chosen;
     a bag that breaks mid-way ends the replay with ``stats.error`` set.
+    ``ros2``: a :class:`service.ros2.rmw_zenoh.Ros2Node` (open) to publish the
+    bag's CDR on, as ROS 2 topics, instead of travmap's keys.
     """
     from schemas.codec import encode, publish_time
     from schemas.messages import DepthImage, Image
@@ -164,6 +176,14 @@ async def replay(
     t_start = time.perf_counter()
     with Bag(bag_path) as bag:
         choice = bag.choose(**(topics or {}))
+        if ros2 is not None:
+            if bag.format == "ros1":
+                msg = f"{bag_path}: --ros2 republishes CDR; a ROS 1 bag holds ROS 1 messages"
+                raise BagError(msg)
+            return await _replay_ros2(
+                bag, choice, ros2, rate=rate, loops=loops, stop=stop,
+                start_delay_s=start_delay_s, stats=stats, t0=t_start,
+            )  # fmt: skip
         log.info("replaying %s: %s", bag_path, choice.describe())
         span = max(bag.end_ns - bag.start_ns, 1)
         if start_delay_s > 0:
@@ -225,16 +245,73 @@ async def replay(
     return stats
 
 
+async def _replay_ros2(
+    bag: Any,
+    choice: Any,
+    node: Any,
+    *,
+    rate: float,
+    loops: int,
+    stop: asyncio.Event,
+    start_delay_s: float,
+    stats: ReplayStats,
+    t0: float,
+) -> ReplayStats:
+    """The chosen topics' CDR onto rmw_zenoh publishers, at the bag's pace x ``rate``."""
+    from service.ros2.errors import BagError
+    from service.ros2.rmw_zenoh import qos_for
+
+    pubs: dict[str, Any] = {}
+    if start_delay_s > 0:
+        await asyncio.sleep(start_delay_s)
+    n = 0
+    while not stop.is_set() and (loops == 0 or n < loops):
+        wall0 = time.perf_counter()
+        try:
+            for ev in bag.events(choice):
+                if stop.is_set():
+                    break
+                if rate > 0:
+                    delay = wall0 + (ev.log_ns - bag.start_ns) / 1e9 / rate - time.perf_counter()
+                    if delay > 0:
+                        await asyncio.sleep(delay)
+                else:
+                    await asyncio.sleep(0)
+                pub = pubs.get(ev.topic)
+                if pub is None:
+                    qos = qos_for(ev.topic, ev.msgtype)
+                    pub = pubs[ev.topic] = node.publisher(ev.topic, ev.msgtype, qos)
+                pub.put(bytes(ev.raw))
+                stats.sent[pub.key] = stats.sent.get(pub.key, 0) + 1
+        except BagError as exc:
+            stats.error = str(exc)
+            break
+        n += 1
+        stats.loops = n
+        stats.play_s += time.perf_counter() - wall0
+    stats.wall_s = time.perf_counter() - t0
+    return stats
+
+
 def main(args: argparse.Namespace) -> int:
     from service.bus import Bus, BusConfig, BusError
     from service.cli.serve import install_stop_signals
     from service.keys import Keys
     from service.ros2.bag import Bag
+    from service.ros2.cli import RMW_ZENOH_ROUTER, ros2_options
     from service.ros2.errors import BagError
 
     try:
-        Bag(args.bag)  # the path and format, checked before joining the network
+        fmt = Bag(args.bag).format  # the path and format, checked before joining the network
         keys = Keys(robot=args.robot or "robot")
+        opts = ros2_options(args)
+        if opts is not None and fmt == "ros1":
+            msg = f"{args.bag}: --ros2 republishes CDR; a ROS 1 bag holds ROS 1 messages"
+            raise BagError(msg)
+        if opts is not None and not args.zenoh_connect:
+            # As serve: rmw_zenoh's nodes meet at their router; we join it as a client.
+            args.zenoh_connect = [RMW_ZENOH_ROUTER]
+            args.zenoh_mode = args.zenoh_mode or "client"
         config = BusConfig.from_args(args)
     except BagError as exc:
         print(f"travmap replay: error: {exc}", file=sys.stderr)
@@ -251,11 +328,23 @@ def main(args: argparse.Namespace) -> int:
         stop = asyncio.Event()
         install_stop_signals(stop)
         async with Bus.open(config) as bus:
-            return await replay(
-                args.bag, bus, keys, rate=args.rate, loops=0 if args.loop else 1,
-                keep_stamps=args.keep_stamps, topics=topics, stop=stop,
-                start_delay_s=args.start_delay,
-            )  # fmt: skip
+            node = None
+            if opts is not None:
+                from service.ros2.rmw_zenoh import Ros2Node
+
+                node = Ros2Node(
+                    bus, name="travmap_replay", namespace=opts.namespace, domain=opts.domain,
+                    style=opts.style,
+                ).open()  # fmt: skip
+            try:
+                return await replay(
+                    args.bag, bus, keys, rate=args.rate, loops=0 if args.loop else 1,
+                    keep_stamps=args.keep_stamps, topics=topics, stop=stop,
+                    start_delay_s=args.start_delay, ros2=node,
+                )  # fmt: skip
+            finally:
+                if node is not None:
+                    node.close()
 
     try:
         stats = asyncio.run(run())

@@ -93,6 +93,9 @@ class BagEvent:
     topic: str
     log_ns: int
     msg: Any
+    #: The serialised message as stored (CDR for rosbag2, ROS 1 wire format for ROS 1).
+    raw: Any = None
+    msgtype: str = ""
 
 
 @dataclass(slots=True)
@@ -420,7 +423,7 @@ class Bag:
                 )
                 continue
             read[conn.topic] = read.get(conn.topic, 0) + 1
-            yield BagEvent(roles[conn.topic], conn.topic, last_ns, msg_obj)
+            yield BagEvent(roles[conn.topic], conn.topic, last_ns, msg_obj, raw, conn.msgtype)
 
 
 def _why(exc: BaseException) -> str:

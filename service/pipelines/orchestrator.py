@@ -160,7 +160,9 @@ class Orchestrator:
         vlm = VlmScheduler(rt, self.recognizer)
         friction = FrictionPipeline(rt, self.segmenter, camera, vlm, publisher)
         fusion = FusionPipeline(rt, publisher)
-        health = HealthReporter(rt, self.node, publisher, vlm)
+        health = HealthReporter(
+            rt, self.node, publisher, vlm, segmenter=self.segmenter, recognizer=self.recognizer
+        )
         persistence = MapPersistence(rt, publisher)
         persistence.restore()
         bus.queryable(k.map_explain, Explainer(rt))
@@ -181,7 +183,6 @@ class Orchestrator:
         else:
             for n in range(self.cfg.segmenter.max_in_flight):
                 spawn(friction.run(), f"friction-{n}")
-            spawn(vlm.run(camera), "vlm-scheduler")
         self._stop = stop
         try:
             await stop.wait()

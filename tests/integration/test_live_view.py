@@ -36,7 +36,7 @@ from service.cli.demo import free_port
 from service.cli.monitor import MAP_TOPICS, MonitorOptions, MonitorState, run_monitor
 from service.config import ServiceConfig
 from service.keys import Keys
-from service.perception_pool import ZenohSegmenter
+from service.perception import PoolSegmenter as ZenohSegmenter
 from service.pipelines import Orchestrator
 from service.render import LAYERS, lut
 from service.sim_node import run_sim_node

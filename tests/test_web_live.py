@@ -22,6 +22,7 @@ import pytest
 from schemas.grid import GridSpec
 from schemas.messages import GridMap, Health, Transform
 from service import render
+from service.keys import Keys
 from service.web.live import LiveMap, layer_frame, reconstruct
 
 REPO = Path(__file__).resolve().parents[1]
@@ -170,16 +171,21 @@ def test_pose_path_and_workers() -> None:
         m[:3, 3] = (0.01 * k, 0.0, 0.5)
         live.on_tf(Transform(stamp_ns=k + 1, parent="map", child="base_link", matrix=m))
     assert len(live.path) == 6  # 0.29 m in 5 cm steps
-    live.on_worker("travmap/robot/perception/workers/sam3-a", True)
-    live.on_worker("travmap/robot/perception/workers/sam3-b", True)
-    live.on_worker("travmap/robot/perception/workers/sam3-b", False)
-    live.on_health(health(1, 1.0, node="sam3-a"))
+    # Token keys as service.keys.Keys.worker_token makes them: name/role/backend/capacity.
+    live.on_worker(Keys().worker_token("sam3-a", "segment", "sam3", 2), True)
+    live.on_worker(Keys().worker_token("sam3-b", "segment", "sam3", 1), True)
+    live.on_worker(Keys().worker_token("sam3-b", "segment", "sam3", 1), False)
+    load = Health(node="sam3-a", stamp_ns=1, status="ok", counters={"served": 3},
+                  gauges={"in_flight": 1.0, "capacity": 2.0, "latency_ms": 40.0})  # fmt: skip
+    live.on_health(load)
     w = live.health_json()["workers"]
     assert w["alive"] == 1
-    assert w["items"]["sam3-a"] == {"alive": True, "load": 0.5, "health_age_s": 0.0} | {
-        "health_age_s": w["items"]["sam3-a"]["health_age_s"]
-    }
+    a = w["items"]["sam3-a"]
+    assert (a["alive"], a["load"], a["role"], a["backend"], a["capacity"]) == (
+        True, 0.5, "segment", "sam3", "2",
+    )  # fmt: skip
     assert w["items"]["sam3-b"]["alive"] is False
+    assert w["items"]["sam3-b"]["load"] is None
 
 
 def _decode_frame(frame: bytes) -> tuple[dict, np.ndarray, np.ndarray | None]:

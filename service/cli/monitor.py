@@ -246,6 +246,7 @@ class MonitorState:
 
     def on_sample(self, topic: str, sample: Sample) -> None:
         """A sample on ``topic``: one of :data:`MAP_TOPICS`, ``"health"`` (any node's),
+        ``"load"`` (a worker's load report),
         ``"tf"``, ``"tf_static"``, ``"materials"`` or ``"lidar"``."""
         if topic in MAP_TOPICS:
             stats = self.topics.setdefault(topic, _Topic())
@@ -254,7 +255,7 @@ class MonitorState:
         live = self.live
         assert live is not None
         try:
-            if topic == "health":
+            if topic in ("health", "load"):
                 h = decode(sample.payload, Health)
                 live.on_health(h)
                 if h.node == self.node:
@@ -499,6 +500,8 @@ def _subscriptions(bus: Bus, keys: Keys, options: MonitorOptions) -> dict[str, S
             "map/traversability": bus.subscribe(keys.map_traversability, maxsize=1),
         }
     subs = {"health": bus.subscribe(keys.health_all, maxsize=_DEPTH["health"])}
+    # The workers' load reports are Health messages too (service.perception.worker).
+    subs["load"] = bus.subscribe(keys.worker_loads, maxsize=_DEPTH["health"])
     for topic in MAP_TOPICS:
         subs[topic] = bus.subscribe(f"{keys.root}/{topic}", maxsize=1)
     subs["materials"] = bus.subscribe(keys.perception_materials, maxsize=_DEPTH["materials"])

@@ -199,6 +199,8 @@ class LiveMap:
     health: dict[str, NodeHealth] = field(default_factory=dict)
     health_version: int = 0
     workers: dict[str, bool] = field(default_factory=dict)
+    #: role, backend, capacity from a worker's token key, when it carries them
+    worker_info: dict[str, dict[str, str]] = field(default_factory=dict)
     materials: MaterialEstimate | None = None
     materials_recv_s: float | None = None
     materials_version: int = 0
@@ -281,8 +283,17 @@ class LiveMap:
         self._bump()
 
     def on_worker(self, key: str, alive: bool) -> None:
-        """A liveliness change under ``perception/workers/`` (``key`` is the full key)."""
-        self.workers[key.rsplit("/", 1)[-1]] = alive
+        """A liveliness change under ``perception/workers/``: ``key`` is the full token key,
+        ``.../perception/workers/<name>[/<role>/<backend>/<capacity>]``."""
+        marker = "/perception/workers/"
+        at = key.find(marker)
+        rest = key[at + len(marker) :] if at >= 0 else key
+        name, *info = rest.split("/")
+        if not name:
+            return
+        self.workers[name] = alive
+        if len(info) == 3:
+            self.worker_info[name] = {"role": info[0], "backend": info[1], "capacity": info[2]}
         self._bump()
 
     def on_materials(self, m: MaterialEstimate) -> None:
@@ -359,27 +370,28 @@ def rates(prev: Health | None, cur: Health) -> dict[str, float]:
     return out
 
 
-#: Gauges a worker's Health may carry that say how busy it is, in the order looked for.
-LOAD_GAUGES: Final = ("load", "busy", "in_flight", "queue")
+def worker_load(gauges: dict[str, float]) -> float | None:
+    """How busy a worker is, 0..1 (and above: queued): ``in_flight / capacity`` from its
+    load or health report (service.perception.worker), else a ``load`` gauge, else None."""
+    n, cap = gauges.get("in_flight"), gauges.get("capacity")
+    if n is not None and cap and math.isfinite(n) and math.isfinite(cap) and cap > 0:
+        return n / cap
+    v = gauges.get("load")
+    return v if v is not None and math.isfinite(v) else None
 
 
 def workers_json(live: LiveMap) -> dict[str, Any]:
-    """Live workers (liveliness tokens) and their load, from ``health/<worker>`` when sent."""
+    """Live workers (liveliness tokens) and their load, from ``perception/load/<worker>``
+    or ``health/<worker>`` when sent."""
     now = live.clock()
     items = {}
     for name, alive in sorted(live.workers.items()):
         nh = live.health.get(name)
-        load = None
-        if nh is not None:
-            for g in LOAD_GAUGES:
-                v = nh.health.gauges.get(g)
-                if v is not None and math.isfinite(v):
-                    load = v
-                    break
         items[name] = {
             "alive": alive,
-            "load": load,
+            "load": None if nh is None else worker_load(nh.health.gauges),
             "health_age_s": None if nh is None else round(now - nh.recv_s, 3),
+            **live.worker_info.get(name, {}),
         }
     return {"alive": sum(1 for w in items.values() if w["alive"]), "items": items}
 

@@ -370,7 +370,7 @@ class BagMapper:
         except BagError as exc:
             result.error = str(exc)
         await self._drain(final=True)
-        self.fusion.update()
+        await self.fusion.update()
         if self.progress is not None:
             # The end: all of the bag, or as far as a broken one could be read.
             done = (log_ns - bag.start_ns) if result.error else span
@@ -460,7 +460,7 @@ class BagMapper:
             self.stats["frames_skipped"] += 1
             return
         if await self.friction.segment_and_fuse(frame, prompts):
-            self.fusion.update()
+            await self.fusion.update()
 
     def _pair(self, store: dict[int, Any], msg: Image | DepthImage) -> None:
         """Colour and depth pair by exact stamp, as in the service; unpaired ones are counted."""
@@ -496,7 +496,7 @@ class BagMapper:
             # The service's own per-scan path: pose, range gate, moments, refit.
             window = await self.geometry.process(cloud, time.time_ns())
             if window is not None and not window.empty:
-                self.fusion.update()
+                await self.fusion.update()
 
     # -- results -------------------------------------------------------------------------
     def layers(self) -> dict[str, np.ndarray[Any, Any]]:

@@ -56,7 +56,15 @@ class GridSection(_Section):
 
     resolution: float = Field(0.25, gt=0, description="cell edge, m (paper: 0.25)")
     tile_cells: int = Field(64, gt=0, description="cells per tile edge; the map grows by tiles")
-    max_extent_m: float = Field(400.0, gt=0, description="cap on the map's extent per axis, m")
+    max_extent_m: float = Field(
+        400.0, gt=0, description="side of the resident map window, m; past it the window slides"
+    )
+    max_resident_mb: float | None = Field(
+        None, gt=0, description="bound on the resident map layers, MB (unset: max_extent_m only)"
+    )
+    tile_store: str = Field(
+        "", description="folder for tiles that leave the resident window (empty: keep in memory)"
+    )
     frame: str = Field("map", min_length=1, description="world frame id")
 
 
@@ -68,7 +76,13 @@ class GeometrySection(_Section):
     min_points: int = Field(6, ge=3, description="points needed for a plane in the neighbourhood")
     max_weight: float = Field(500.0, gt=0, description="cap on a cell's point count (decay)")
     fusion_max_dz: float = Field(
-        0.2, gt=0, description="neighbours this far off in height, m, are not fused"
+        0.2, gt=0, description="neighbours this far off the centre's plane, m, are not fused"
+    )
+    fusion_bend_rad: float = Field(
+        math.radians(20.0),
+        ge=0,
+        lt=math.pi / 2,
+        description="bend between cells still one surface; tolerance max(dz, res tan(bend))",
     )
     max_range_m: float = Field(
         20.0, gt=0, description="points farther from the LiDAR are dropped, m (sparse beyond)"
@@ -283,6 +297,14 @@ class ServiceSection(_Section):
     )
     friction_publish_hz: float = Field(5.0, gt=0, description="map/friction at most this often")
     confidence_publish_hz: float = Field(2.0, gt=0, description="map/confidence at most this often")
+    full_grid_hz: float = Field(
+        1.0,
+        gt=0,
+        description=(
+            "full map/<layer> grids this often; the updates in between go out as changed "
+            "windows on map/<layer>/window"
+        ),
+    )
 
     @model_validator(mode="after")
     def _jump_within_history(self) -> ServiceSection:

@@ -20,24 +20,26 @@ import numpy as np
 import pytest
 
 from schemas.grid import GridSpec
-from schemas.messages import GridMap, Health, Transform
+from schemas.messages import GridMap, GridWindow, Health, Transform
+from schemas.windows import crop_window
 from service import render
 from service.keys import Keys
-from service.web.live import LiveMap, layer_frame, reconstruct
+from service.web.live import LiveMap, layer_frame
 
 REPO = Path(__file__).resolve().parents[1]
 SPEC = GridSpec(origin_x=-1.0, origin_y=2.0, resolution=0.5, width=5, height=4)
 
 
-def trav(seq: int, occ: np.ndarray | None = None, window: tuple[int, int, int, int] | None = None):
+def trav(seq: int, occ: np.ndarray | None = None, *, stamp_ns: int | None = None) -> GridMap:
     if occ is None:
         occ = np.full((4, 5), -1, np.int8)
         occ[1, 2] = 40
     interp = np.zeros((4, 5), bool)
     interp[1, 2] = True
     return GridMap(
-        stamp_ns=10 + seq, spec=SPEC, layers={"occupancy": occ, "interpolated": interp},
-        kinds={"occupancy": "occupancy", "interpolated": "mask"}, seq=seq, window=window,
+        stamp_ns=10 + seq if stamp_ns is None else stamp_ns, spec=SPEC,
+        layers={"occupancy": occ, "interpolated": interp},
+        kinds={"occupancy": "occupancy", "interpolated": "mask"}, seq=seq,
     )  # fmt: skip
 
 
@@ -117,31 +119,49 @@ def test_layer_picture_has_title_map_and_legend() -> None:
 # --- reconstruction ---------------------------------------------------------------
 
 
-def test_reconstruct_takes_the_window_and_tells_a_new_grid() -> None:
-    a = trav(1)
-    grid, win, fresh = reconstruct(None, a)
-    assert grid is a
-    assert win == (0, 4, 0, 5)
-    assert fresh
-    b = trav(2, window=(1, 2, 2, 3))
-    assert reconstruct(a, b)[1:] == ((1, 2, 2, 3), False)
-    assert reconstruct(b, trav(1))[2]  # seq back: the service restarted
-    moved = GridMap(stamp_ns=0, spec=GridSpec(origin_x=0.0, origin_y=0.0, resolution=0.5,
-                    width=5, height=4), layers={}, kinds={}, seq=5)  # fmt: skip
-    assert reconstruct(b, moved)[2]
+def _window(seq: int, win: tuple[int, int, int, int], value: int) -> tuple[GridWindow, np.ndarray]:
+    """A window of ``trav(seq)`` with its cells set to ``value``; and the whole grid after."""
+    occ = trav(seq).layers["occupancy"].copy()
+    i0, i1, j0, j1 = win
+    occ[i0:i1, j0:j1] = value
+    return crop_window(trav(seq, occ), win), occ
+
+
+def test_windows_rebuild_the_full_grid() -> None:
+    live = LiveMap()
+    first = live.on_grid("map/traversability", trav(1))
+    assert first is not None
+    assert first.changed_since(0) == ((0, 4, 0, 5), True)
+    w2, _ = _window(2, (0, 1, 0, 2), 7)
+    w3, _ = _window(3, (2, 4, 3, 5), 9)
+    live.on_grid("map/traversability", w2)
+    s3 = live.on_grid("map/traversability", w3)
+    assert s3 is not None
+    occ = s3.grid.layers["occupancy"]
+    assert (occ[0, :2] == 7).all()
+    assert (occ[2:4, 3:5] == 9).all()
+    assert occ[1, 2] == 40  # untouched cells keep the full grid's value
+    assert s3.grid.seq == 3
+    assert live.on_grid("map/traversability", _window(2, (0, 1, 0, 1), 1)[0]) is None  # stale
+    assert live.layers["map/traversability"].grid.layers["occupancy"][0, 0] == 7
 
 
 def test_a_reader_redraws_the_union_of_what_it_missed() -> None:
     live = LiveMap()
-    s1 = live.on_grid("map/traversability", trav(1))
-    assert s1.changed_since(0) == ((0, 4, 0, 5), True)
-    live.on_grid("map/traversability", trav(2, window=(0, 1, 0, 1)))
-    s3 = live.on_grid("map/traversability", trav(3, window=(2, 4, 3, 5)))
+    live.on_grid("map/traversability", trav(1))
+    live.on_grid("map/traversability", _window(2, (0, 1, 0, 1), 5)[0])
+    s3 = live.on_grid("map/traversability", _window(3, (2, 4, 3, 5), 6)[0])
+    assert s3 is not None
     assert s3.changed_since(1) == ((0, 4, 0, 5), False)  # union of (0,1,0,1) and (2,4,3,5)
     assert s3.changed_since(2) == ((2, 4, 3, 5), False)
     assert s3.changed_since(3) is None
-    s4 = live.on_grid("map/traversability", trav(1))  # restarted: whole again
-    assert s4.changed_since(3) == ((0, 4, 0, 5), True)
+    s4 = live.on_grid("map/traversability", trav(4))  # a full grid: all of it
+    assert s4 is not None
+    assert s4.changed_since(3) == ((0, 4, 0, 5), False)
+    # A restarted service counts from 1 again, with newer stamps: readers start over.
+    s5 = live.on_grid("map/traversability", trav(1, stamp_ns=10**12))
+    assert s5 is not None
+    assert s5.changed_since(4) == ((0, 4, 0, 5), True)
     assert live.restarts == 1
 
 
@@ -155,7 +175,7 @@ def test_health_counters_going_down_are_one_restart() -> None:
     assert live.service_state() == "silent"
     live.on_health(health(1, 6.0))  # counters from zero: a new service
     live.on_grid("map/traversability", trav(3))
-    live.on_grid("map/traversability", trav(1))  # and its seq: the same restart
+    live.on_grid("map/traversability", trav(1, stamp_ns=10**12))  # its seq: the same restart
     h = live.health_json()
     assert h["restarts"] == 1
     assert h["service"] == "up"
@@ -277,7 +297,7 @@ async def test_web_server_serves_page_tables_state_and_explain() -> None:
             head, codes, _ = _decode_frame(await ws.recv())
             assert head["full"]
             assert head["seq"] == 4
-            live.on_grid("map/traversability", trav(5, window=(1, 2, 2, 3)))
+            live.on_grid("map/traversability", _window(5, (1, 2, 2, 3), 3)[0])
             while True:  # health frames may come between
                 msg = await asyncio.wait_for(ws.recv(), 3.0)
                 if isinstance(msg, bytes):

@@ -47,7 +47,14 @@ import numpy.typing as npt
 
 from schemas.codec import decode, read_publish_time
 from schemas.errors import SchemaError
-from schemas.messages import GridMap, Health, MaterialEstimate, PointCloud, Transform
+from schemas.messages import (
+    GridMap,
+    GridWindow,
+    Health,
+    MaterialEstimate,
+    PointCloud,
+    Transform,
+)
 from service.keys import Keys, validate_chunk
 from service.web.live import LiveMap, friction_json, workers_json
 from workers.grid import LETHAL, UNKNOWN
@@ -261,10 +268,16 @@ class MonitorState:
                 if h.node == self.node:
                     self._on_health(h)
             elif topic in MAP_TOPICS:
-                grid = decode(sample.payload, GridMap)
-                if topic == "map/traversability":
-                    self._on_grid(grid)
-                live.on_grid(topic, grid, pub_ns=read_publish_time(sample.attachment))
+                # The stream map/<layer>/**: full grids and, in between, changed windows.
+                part = decode(sample.payload)
+                if not isinstance(part, GridMap | GridWindow):
+                    why = (
+                        f"{sample.key}: expected a GridMap or GridWindow, not {type(part).__name__}"
+                    )
+                    raise ValueError(why)
+                st = live.on_grid(topic, part, pub_ns=read_publish_time(sample.attachment))
+                if st is not None and topic == "map/traversability":
+                    self._on_grid(st.grid)
             elif topic in ("tf", "tf_static"):
                 live.on_tf(decode(sample.payload, Transform), static=topic == "tf_static")
             elif topic == "materials":
@@ -487,9 +500,9 @@ async def _feed_workers(state: MonitorState, watch: LivelinessWatch) -> None:
         state.on_worker(key, alive)
 
 
-#: Queue depth per topic: only the newest matters for maps and scans; tf and health
-#: come faster and are all wanted (the path, every node's report).
-_DEPTH: Final = {"health": 16, "tf": 64, "tf_static": 16, "materials": 4, "lidar": 1}
+#: Queue depth per topic: only the newest scan matters; map windows, tf and health are
+#: all wanted (the map, the path, every node's report).
+_DEPTH: Final = {"health": 16, "tf": 64, "tf_static": 16, "materials": 4, "lidar": 1, "map": 64}
 
 
 def _subscriptions(bus: Bus, keys: Keys, options: MonitorOptions) -> dict[str, Subscription]:
@@ -497,13 +510,20 @@ def _subscriptions(bus: Bus, keys: Keys, options: MonitorOptions) -> dict[str, S
         # Nothing but what one report needs.
         return {
             "health": bus.subscribe(keys.health(options.node), maxsize=4),
-            "map/traversability": bus.subscribe(keys.map_traversability, maxsize=1),
+            # history: the service's cached full grid, at once (windows alone build nothing).
+            "map/traversability": bus.subscribe(
+                Keys.stream(keys.map_traversability), maxsize=_DEPTH["map"], history=1
+            ),
         }
     subs = {"health": bus.subscribe(keys.health_all, maxsize=_DEPTH["health"])}
     # The workers' load reports are Health messages too (service.perception.worker).
     subs["load"] = bus.subscribe(keys.worker_loads, maxsize=_DEPTH["health"])
     for topic in MAP_TOPICS:
-        subs[topic] = bus.subscribe(f"{keys.root}/{topic}", maxsize=1)
+        # Full grids and windows: every window counts (a dropped one leaves its cells
+        # stale until the next full grid, ~1 s), so the queue holds many.
+        subs[topic] = bus.subscribe(
+            Keys.stream(f"{keys.root}/{topic}"), maxsize=_DEPTH["map"], history=1
+        )
     subs["materials"] = bus.subscribe(keys.perception_materials, maxsize=_DEPTH["materials"])
     if options.web or options.foxglove:
         subs["tf"] = bus.subscribe(keys.tf, maxsize=_DEPTH["tf"])

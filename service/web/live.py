@@ -2,8 +2,9 @@
 
 :class:`LiveMap` is fed decoded messages by the monitor (``travmap monitor
 --web/--foxglove``) and read by the web page's server and the Foxglove
-bridge. It holds, per map topic, the newest *full* grid, rebuilt from what
-arrives through one seam, :func:`reconstruct`; readers learn what changed
+bridge. It holds, per map topic, the newest *full* grid, rebuilt from the stream's
+full grids and windows (``map/<layer>/**``) by a
+:class:`schemas.windows.GridAssembler`; readers learn what changed
 from :attr:`LiveMap.version` and the per-layer :class:`LayerState` windows,
 so they send changed rectangles, not whole maps.
 
@@ -39,7 +40,8 @@ from typing import Any, Final
 import numpy as np
 import numpy.typing as npt
 
-from schemas.messages import GridMap, Health, MaterialEstimate, PointCloud, Transform
+from schemas.messages import GridMap, GridWindow, Health, MaterialEstimate, PointCloud, Transform
+from schemas.windows import GridAssembler
 from service.render import LAYERS, LayerStyle, codes
 
 __all__ = [
@@ -48,7 +50,6 @@ __all__ = [
     "Window",
     "layer_frame",
     "pose_xy_yaw",
-    "reconstruct",
 ]
 
 Window = tuple[int, int, int, int]  # (i0, i1, j0, j1), half-open cell rectangle
@@ -64,24 +65,9 @@ SILENT_AFTER_S: Final = 3.0
 RESTART_DEBOUNCE_S: Final = 5.0
 
 
-def reconstruct(prev: GridMap | None, msg: GridMap) -> tuple[GridMap, Window, bool]:
-    """The full grid after ``msg``, the window that changed, and whether it is a new grid.
-
-    The seam for windowed updates. Today every ``map/*`` message carries the
-    whole grid and names the changed rectangle in ``window`` (None: all of
-    it), so the full grid is the message itself. When the service sends
-    windows only, this is the one place that changes: apply the window's
-    layers to ``prev`` (``apply_window(prev, msg)``) and return that.
-
-    A new grid (``True``): the first one, a new spec (the map grew or moved)
-    or a seq that went back (the service restarted); then everything changed.
-    """
-    h, w = msg.spec.shape
-    whole: Window = (0, h, 0, w)
-    fresh = prev is None or prev.spec != msg.spec or msg.seq <= prev.seq
-    if fresh or msg.window is None:
-        return msg, whole, fresh
-    return msg, msg.window, False
+def _whole(grid: GridMap) -> Window:
+    h, w = grid.spec.shape
+    return (0, h, 0, w)
 
 
 def union(a: Window | None, b: Window) -> Window:
@@ -211,6 +197,7 @@ class LiveMap:
     restarts: int = 0
     last_restart_s: float | None = None
     _listeners: set[asyncio.Event] = field(default_factory=set)
+    _asm: dict[str, GridAssembler] = field(default_factory=dict)
 
     def listen(self) -> asyncio.Event:
         """An event set on every update (the reader clears it); :meth:`unlisten` when done."""
@@ -233,12 +220,28 @@ class LiveMap:
 
     # -- inputs ------------------------------------------------------------------------
 
-    def on_grid(self, topic: str, msg: GridMap, *, pub_ns: int | None = None) -> LayerState:
-        """A ``map/*`` message on ``topic`` (e.g. ``"map/traversability"``)."""
+    def on_grid(
+        self, topic: str, msg: GridMap | GridWindow, *, pub_ns: int | None = None
+    ) -> LayerState | None:
+        """A full grid or a window of the stream ``topic`` (e.g. ``"map/traversability"``).
+
+        Returns the layer's new state, or None when the message changed nothing
+        (a stale window, or one before any full grid: the assembler counts them).
+        A full grid counts as all cells changed; a new spec, or a full grid whose
+        seq went back (a restarted service), makes readers start over.
+        """
         prev = self.layers.get(topic)
-        grid, win, fresh = reconstruct(prev.grid if prev else None, msg)
-        if prev is not None and msg.seq <= prev.grid.seq and topic == MAP_TOPICS[0]:
+        asm = self._asm.setdefault(topic, GridAssembler())
+        held_seq = asm.seq
+        if not asm.push(msg):
+            return None
+        grid = asm.grid
+        assert grid is not None
+        went_back = isinstance(msg, GridMap) and held_seq is not None and msg.seq <= held_seq
+        if went_back and topic == MAP_TOPICS[0]:
             self._restarted()
+        fresh = prev is None or prev.grid.spec != grid.spec or went_back
+        win = msg.window if isinstance(msg, GridWindow) else _whole(grid)
         self._bump()
         v = prev.version + 1 if prev is not None else 1  # per layer, so gaps can be told
         now_ns = time.time_ns()

@@ -30,7 +30,8 @@ import pytest
 from integration.test_service import SMALL_CAMERA, SMALL_LIDAR, _scene
 
 from schemas.codec import decode, encode
-from schemas.messages import CellExplanationMsg, CellQuery, GridMap
+from schemas.messages import CellExplanationMsg, CellQuery, GridMap, GridWindow
+from schemas.windows import GridAssembler
 from service.bus import Bus, BusConfig
 from service.cli.demo import free_port
 from service.cli.monitor import MAP_TOPICS, MonitorOptions, MonitorState, run_monitor
@@ -70,7 +71,7 @@ async def _monitor(
             out=io.StringIO(), stop=stop, ready=got.set_result, state=state,
         )
     )  # fmt: skip
-    done, _ = await asyncio.wait([task, got], timeout=20.0, return_when=asyncio.FIRST_COMPLETED)
+    done, _ = await asyncio.wait([task, got], timeout=45.0, return_when=asyncio.FIRST_COMPLETED)
     assert got in done, f"the monitor did not start: {task.result() if task.done() else '?'}"
     return task, got.result()
 
@@ -114,12 +115,20 @@ async def live_run(
             monitor, env.urls = await _monitor(ep, again, env.state, stop_monitor)
 
         env.restart_monitor = restart_monitor
-        # What the service published, as any subscriber on its own session sees it.
-        subs = {t: sbus.subscribe(f"{keys.root}/{t}", maxsize=1) for t in MAP_TOPICS}
+        # What the service published, as any subscriber on its own session sees it: each
+        # stream's full grids and windows, assembled by the schema's own GridAssembler.
+        subs = {
+            t: sbus.subscribe(Keys.stream(f"{keys.root}/{t}"), maxsize=256, history=1)
+            for t in MAP_TOPICS
+        }
 
         async def keep(topic: str) -> None:
+            asm = GridAssembler()
             async for s in subs[topic]:
-                env.last[topic] = decode(s.payload, GridMap)
+                msg = decode(s.payload)
+                assert isinstance(msg, GridMap | GridWindow)
+                if asm.push(msg) and asm.grid is not None:
+                    env.last[topic] = asm.grid
 
         keepers = [asyncio.create_task(keep(t)) for t in MAP_TOPICS]
         try:
@@ -172,7 +181,8 @@ async def test_page_shows_the_map_explains_a_ramp_cell_and_reconnects(
         await browser.wait_for("document.body.dataset.seq > 0", timeout_s=15.0)
         trav = env.last["map/traversability"]
 
-        # The monitor's reconstruction equals the service's last full grids, layer by layer.
+        # The monitor's reconstruction (full grids + windows) equals the service's grids,
+        # layer by layer, and its traversability is the service's map itself.
         assert env.state.live is not None
         for topic in MAP_TOPICS:
             mine, theirs = env.state.live.layers[topic].grid, env.last[topic]

@@ -2,8 +2,9 @@
 
 A publisher in this process stands in for the service: a ``--size`` x
 ``--size`` traversability grid at ``--hz`` on ``map/traversability`` (with
-the service's publish-time attachment and a changed ``window`` of
-``--window`` cells a side, or the whole grid), slope/friction/confidence at
+the service's publish-time attachment; with ``--window N`` as the service
+sends it: an N x N ``GridWindow`` on ``map/traversability/window`` per update
+and the full grid once a second; else the whole grid every time), slope/friction/confidence at
 2 Hz, and a health report each second, through a router here, on loopback.
 
 1. **CPU**: the process CPU time (``/proc/<pid>/stat``) over ``--seconds`` of
@@ -96,6 +97,8 @@ async def _publish(
     from schemas.codec import encode, publish_time
     from schemas.grid import GridSpec
     from schemas.messages import GridMap, Health
+    from schemas.windows import crop_window
+    from service.keys import Keys
 
     spec = GridSpec(origin_x=-size * 0.125, origin_y=-size * 0.125, resolution=0.25,
                     width=size, height=size)  # fmt: skip
@@ -121,7 +124,14 @@ async def _publish(
         grid = GridMap(stamp_ns=time.time_ns(), spec=spec, layers={"occupancy": occ,
                        "interpolated": interp}, kinds={"occupancy": "occupancy",
                        "interpolated": "mask"}, seq=seq, window=win)  # fmt: skip
-        pubs["traversability"].put(encode(grid), attachment=publish_time(time.time_ns()))
+        if window > 0 and k % max(1, round(hz)) != 0:
+            # As the service does: the changed window, and the full grid once a second.
+            win_key = Keys.window(f"{keys.root}/map/traversability")
+            if win_key not in pubs:
+                pubs[win_key] = bus.publisher(win_key, congestion="block")
+            pubs[win_key].put(encode(crop_window(grid)), attachment=publish_time(time.time_ns()))
+        else:
+            pubs["traversability"].put(encode(grid), attachment=publish_time(time.time_ns()))
         if k % max(1, round(hz / 2)) == 0:
             for t, layers, kinds in (
                 ("slope", {"alpha": alpha}, {"alpha": "angle_rad"}),
@@ -284,14 +294,15 @@ def format_table(r: dict[str, Any]) -> str:
 
 
 async def _subscribe(ep: str) -> None:
-    """The peer: receive the four map topics and health, keep only the byte counts."""
+    """The peer: receive the four map streams (full grids and windows) and health,
+    keep only the byte counts."""
     from service.bus import Bus, BusConfig
     from service.keys import Keys
 
     keys = Keys()
     n = 0
     async with Bus.open(BusConfig(mode="client", connect=(ep,), shared_memory=False)) as bus:
-        subs = [bus.subscribe(f"{keys.root}/map/{t}", maxsize=1)
+        subs = [bus.subscribe(Keys.stream(f"{keys.root}/map/{t}"), maxsize=64)
                 for t in ("traversability", "slope", "friction", "confidence")]  # fmt: skip
         subs.append(bus.subscribe(keys.health_all, maxsize=4))
 

@@ -1,7 +1,7 @@
 """``travmap monitor``: watch a running service -- its map, counters and rates, live.
 
 The monitor is an ordinary subscriber: it listens to the four ``map/*``
-topics (rebuilding each full grid, :mod:`service.web.live`), every node's
+streams (rebuilding each full grid, :mod:`service.web.live`), every node's
 health report ``health/*`` (the service's counters and their rates between
 two reports; the segmentation workers' load), the workers' liveliness
 tokens under ``perception/workers/`` and the VLM's ``perception/materials``.
@@ -19,10 +19,11 @@ health report, prints them and exits: 0, or 1 with a message naming what
 never came. ``--png FILE`` also writes the current traversability map as a
 picture (service.render's traversability style: north-up, unknown grey).
 
-The page gets changed windows; the bus still carries what the service
-sends (today every ``map/*`` message holds the whole grid, 5 MB for 1600 x
-1600 cells): across a slow link run the monitor on the robot and open its
-page from afar.
+Maps arrive as the service streams them (``map/<layer>/**``): the full grid
+about once a second (and at once on joining: the service caches it) and the
+changed window of every update in between, rebuilt here with
+:class:`schemas.windows.GridAssembler`; the page is sent the same windows.
+A link carries changes, not whole maps.
 """
 
 from __future__ import annotations

@@ -76,7 +76,14 @@ from workers.grid import Window
 from workers.perception.protocols import MaterialRecognizer, Segmenter
 from workers.terrain_map import TerrainMap
 
-__all__ = ["FALLBACK_FRAME", "BagMapper", "BagPublisher", "MapRun", "pick_world_frame"]
+__all__ = [
+    "FALLBACK_FRAME",
+    "BagMapper",
+    "BagPublisher",
+    "MapRun",
+    "OfflineRuntime",
+    "pick_world_frame",
+]
 
 log = logging.getLogger(__name__)
 
@@ -93,7 +100,9 @@ class MapRun:
     stats: dict[str, int] = field(default_factory=dict)
     wall_s: float = 0.0
     cpu_s: float = 0.0  # process CPU time (both threads), s
-    cpu_main_s: float = 0.0  # CPU time of the mapping thread (pipelines, kernels), s
+    # CPU time of the mapping work (the loop and the worker threads the pipelines run
+    # their kernels in, one call at a time): the process's, less the reader's, s
+    cpu_main_s: float = 0.0
     cpu_reader_s: float = 0.0  # CPU time of the reader thread (read, decode, convert), s
     bag_s: float = 0.0
     error: str | None = None
@@ -216,6 +225,19 @@ def _prefetch(
         t.join(timeout=5)
 
 
+class OfflineRuntime(Runtime):
+    """The service's runtime, offline: map work runs inline on the loop.
+
+    ``serve`` runs kernels in a worker thread so its event loop keeps receiving
+    while a scan is integrated; a bag has nothing else to receive (its reader is
+    its own thread), so the hop to a worker thread and back would only cost
+    time. The map lock is still taken, as every writer must.
+    """
+
+    async def in_map(self, fn: Callable[[], Any]) -> Any:
+        return self._locked(fn)
+
+
 class BagPublisher(MapPublisher):
     """The pipelines' output seam, offline: nothing is sent (the map is written at the end).
 
@@ -276,7 +298,7 @@ class BagMapper:
         # The pipelines publish nothing offline (BagPublisher); only the VLM scheduler
         # announces materials, on ``bus`` if given, else into a sink.
         on: Any = bus if bus is not None else _NoBus()
-        self.rt = Runtime(
+        self.rt = OfflineRuntime(
             cfg=cfg, bus=on, keys=Keys(),
             map=TerrainMap(self.params),
             poses=PoseBuffer(
@@ -351,7 +373,7 @@ class BagMapper:
         self._bag_now_s = bag.start_ns * 1e-9
         self.rt.cache = cache_from_config(self.cfg, now_s=self._bag_now_s)
         result = MapRun(world_frame=self.world_frame)
-        t0, c0, m0 = time.perf_counter(), time.process_time(), time.thread_time()
+        t0, c0 = time.perf_counter(), time.process_time()
         reader_cpu: list[float] = []
         span = max(bag.end_ns - bag.start_ns, 1)
         last_progress = 0.0
@@ -377,8 +399,8 @@ class BagMapper:
             self.progress(done / 1e9, span / 1e9, self.stats)
         result.wall_s = time.perf_counter() - t0
         result.cpu_s = time.process_time() - c0
-        result.cpu_main_s = time.thread_time() - m0
         result.cpu_reader_s = sum(reader_cpu)
+        result.cpu_main_s = max(0.0, result.cpu_s - result.cpu_reader_s)
         result.bag_s = (log_ns - bag.start_ns) / 1e9 if result.error else span / 1e9
         result.stats = dict(self.stats)
         return result

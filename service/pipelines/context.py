@@ -53,9 +53,23 @@ from workers.tile_store import TileStore
 from workers.traversability import TravParams
 from workers.vertical import VerticalParams
 
-__all__ = ["Runtime", "map_params_from_config", "tile_store_from_config"]
+__all__ = ["Runtime", "loop_time", "map_params_from_config", "tile_store_from_config"]
 
 log = logging.getLogger(__name__)
+
+
+def loop_time() -> float:
+    """Seconds on the running event loop's clock, for intervals and deadlines.
+
+    ``time.monotonic()`` on asyncio's own loops; simulated time on the virtual
+    clock of ``travmap experiment`` (service/experiment/clock.py), where wall
+    time barely moves. Outside a running loop: ``time.monotonic()``.
+    """
+    try:
+        return asyncio.get_running_loop().time()
+    except RuntimeError:
+        return time.monotonic()
+
 
 Spawn = Callable[[Awaitable[Any], str], None]
 
@@ -141,7 +155,7 @@ class Runtime:
     fusion_wake: asyncio.Event = field(default_factory=asyncio.Event)
     #: Set whenever a transform arrived; pose waits wake on it.
     pose_arrived: asyncio.Event = field(default_factory=asyncio.Event)
-    #: ``time.monotonic()`` of the last dynamic transform (None: none yet), for health.
+    #: :func:`loop_time` of the last dynamic transform (None: none yet), for health.
     last_pose_mono: float | None = None
     #: Held by every call that touches the map's arrays (in worker threads).
     map_lock: threading.Lock = field(default_factory=threading.Lock)
@@ -216,12 +230,15 @@ class Runtime:
         stamp travel on different keys and may arrive in either order.
         """
         target = self.cfg.grid.frame
-        deadline = time.monotonic() + self.cfg.service.pose_wait_s
+        deadline = loop_time() + self.cfg.service.pose_wait_s
         while True:
             T = self.poses.lookup(target, child, stamp_ns)
-            remaining = deadline - time.monotonic()
+            remaining = deadline - loop_time()
             if T is not None or remaining <= 0:
                 return T
             self.pose_arrived.clear()
+            # asyncio.timeout: wait_for (3.11) can lose a cancellation that lands as
+            # the event fires, and the task then outlives the service's stop.
             with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self.pose_arrived.wait(), remaining)
+                async with asyncio.timeout(remaining):
+                    await self.pose_arrived.wait()

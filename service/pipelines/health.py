@@ -30,7 +30,7 @@ from schemas.codec import decode, encode
 from schemas.errors import SchemaError
 from schemas.messages import CellExplanationMsg, CellQuery, Health
 from service.perception.client import pool_report
-from service.pipelines.context import Runtime
+from service.pipelines.context import Runtime, loop_time
 from service.pipelines.publish import MapPublisher
 from service.pipelines.vlm import VlmScheduler
 
@@ -43,6 +43,10 @@ RISING: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("segmentation_failing", ("seg_failures",)),
     ("vlm_failing", ("vlm_failures",)),
     ("input_rejected", ("bad_messages", "bad_frames")),
+    # A scan (or a camera's reach) wider than the resident window: the window
+    # covers its centre and the points beyond are dropped (grid.max_extent_m or
+    # grid.max_resident_mb too small for the sensor's range).
+    ("map_at_extent_cap", ("map_boxes_clipped",)),
 )
 
 
@@ -66,7 +70,7 @@ class HealthReporter:
         self.publisher = publisher
         self.vlm = vlm
         self._pub = rt.bus.publisher(rt.keys.health(node), congestion="drop")
-        self._started = time.monotonic()
+        self._started = loop_time()
         # (monotonic time, counters) snapshots covering the last health_window_s.
         self._history: deque[tuple[float, dict[str, int]]] = deque()
         self._last_reasons: tuple[str, ...] = ()
@@ -83,7 +87,7 @@ class HealthReporter:
         }
 
     def reasons(self, counters: dict[str, int], now: float) -> list[str]:
-        """Why the service is degraded now (empty: ok). ``now``: ``time.monotonic()``, s."""
+        """Why the service is degraded now (empty: ok). ``now``: :func:`loop_time`, s."""
         sv = self.rt.cfg.service
         out: list[str] = []
         last_pose = self.rt.last_pose_mono
@@ -113,7 +117,8 @@ class HealthReporter:
         counters.update({f"bus_{k}": v for k, v in rt.bus.stats().items() if isinstance(v, int)})
         pool_counters, pool_gauges, stale = pool_report(self.segmenter, self.recognizer)
         counters.update(pool_counters)
-        reasons = self.reasons(counters, time.monotonic())
+        counters["map_boxes_clipped"] = rt.map.tile_stats().clipped
+        reasons = self.reasons(counters, loop_time())
         if stale and rt.stats["frames_camera"] > 0:
             # Frames arrive but no worker can segment them: the map is geometry only.
             # (A service with no camera yet is not degraded for want of a worker.)
@@ -144,7 +149,8 @@ class HealthReporter:
         while True:
             await asyncio.sleep(self.rt.cfg.service.health_period_s)
             # Keeps the cached full grids (what late joiners get) no older than this period.
-            self.publisher.refresh()
+            # It reads the map's arrays: under the map lock, as every reader does.
+            await self.rt.in_map(self.publisher.refresh)
             self._pub.put(encode(self.message()))
             self.rt.warn.flush()
 

@@ -20,7 +20,7 @@ import numpy as np
 
 from schemas.codec import publish_time
 from service.clock_jump import ClockJumpDetector
-from service.pipelines.context import Runtime
+from service.pipelines.context import Runtime, loop_time
 from service.pipelines.streams import GridStream, LayerSource
 from workers.friction import friction_mu
 from workers.grid import Window
@@ -41,7 +41,7 @@ class MapPublisher:
         k = rt.keys
         hz = rt.cfg.service.full_grid_hz
         self.streams: dict[str, GridStream] = {
-            key: GridStream(rt.bus, key, full_hz=hz)
+            key: GridStream(rt.bus, key, full_hz=hz, clock=loop_time)
             for key in (k.map_traversability, k.map_slope, k.map_friction, k.map_confidence)
         }
         self._last_pub: dict[str, float] = {}
@@ -145,7 +145,7 @@ class MapPublisher:
 
     def _due(self, topic: str, hz: float) -> bool:
         """Rate limit per topic: at most ``hz`` publications a second."""
-        now = time.monotonic()
+        now = loop_time()
         if now - self._last_pub.get(topic, -1e9) < 1.0 / hz:
             return False
         self._last_pub[topic] = now

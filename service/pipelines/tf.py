@@ -3,11 +3,10 @@
 from __future__ import annotations
 
 import logging
-import time
 from typing import Any
 
 from schemas.messages import Transform
-from service.pipelines.context import Runtime
+from service.pipelines.context import Runtime, loop_time
 
 __all__ = ["TfListener"]
 
@@ -35,7 +34,7 @@ class TfListener:
             return
         rt.stats["clock_jumps"] += rt.poses.jumps - jumps
         if not static:
-            rt.last_pose_mono = time.monotonic()
+            rt.last_pose_mono = loop_time()
         rt.pose_arrived.set()
 
     async def run(self, sub: Any, *, static: bool) -> None:

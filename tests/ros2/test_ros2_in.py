@@ -22,7 +22,6 @@ import xxhash
 import zenoh
 import zenoh.ext
 from rosbags.highlevel import AnyReader
-from service.perception_pool import ZenohSegmenter
 
 from schemas.codec import decode
 from schemas.messages import GridMap, GridWindow
@@ -30,6 +29,7 @@ from schemas.windows import GridAssembler
 from service.bus import Bus, BusConfig
 from service.config import ServiceConfig
 from service.keys import Keys
+from service.perception import PoolSegmenter as ZenohSegmenter
 from service.pipelines import Orchestrator
 from service.ros2.bridge import Ros2Bridge, Ros2Options
 from service.ros2.synthetic import TOPIC_POINTS, RampScene

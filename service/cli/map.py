@@ -48,13 +48,14 @@ EXIT_OK = 0
 EXIT_FAILURE = 1
 EXIT_USAGE = 2
 
+# Output layer -> the shared style of service.render (range, colours, legend): the
+# same as `demo`, `grid`, `monitor --png` and the live page.
 _PREVIEWS = (
-    # name, title, vmin, vmax, unit, colour map
-    ("slope_deg", "slope", 0.0, 45.0, "deg", "viridis"),
-    ("step_m", "step", 0.0, 0.5, "m", "viridis"),
-    ("roughness_m", "roughness", 0.0, 0.1, "m", "viridis"),
-    ("friction_mu", "friction", 0.0, 1.0, "mu", "viridis"),
-    ("traversability", "traversability (0 free .. 100 lethal)", 0.0, 100.0, "", "trav"),
+    ("slope_deg", "slope"),
+    ("step_m", "step"),
+    ("roughness_m", "roughness"),
+    ("friction_mu", "friction"),
+    ("traversability", "traversability"),
 )
 
 
@@ -472,23 +473,14 @@ def _no_pose_hint(mapper: Any, world: str) -> str:
 def _write_outputs(out: Path, grid: dict[str, Any], layers: dict[str, Any], *, res: float) -> None:
     import numpy as np
 
+    from service.render import layer_picture, write_png
+
     out.mkdir(parents=True, exist_ok=True)
     for name, arr in layers.items():
         np.save(out / f"{name}.npy", arr)
     (out / "grid.json").write_text(json.dumps(grid, indent=2) + "\n")
-    for name, title, vmin, vmax, unit, cmap in _PREVIEWS:
+    for name, layer in _PREVIEWS:
         values = layers[name].astype(np.float32)
         if name == "traversability":
             values[layers[name] < 0] = np.nan
-        _write_preview(out / f"{name}.png", values, title, vmin, vmax, unit=unit, cmap=cmap)
-
-
-def _write_preview(
-    path: Path, values: Any, title: str, vmin: float, vmax: float, *, unit: str, cmap: str
-) -> None:
-    from service.render import colorize, label, legend, stack, write_png
-
-    h, w = values.shape
-    scale = max(1, min(8, 800 // max(h, w, 1)))
-    img = label(colorize(values, vmin, vmax, cmap=cmap), f"{title} {unit}".strip(), scale=scale)
-    write_png(path, stack([img, legend(vmin, vmax, unit, cmap=cmap)]))
+        write_png(out / f"{name}.png", layer_picture(layer, values, resolution=res))

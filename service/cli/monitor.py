@@ -1,7 +1,7 @@
 """``travmap monitor``: watch a running service -- its map, counters and rates, live.
 
 The monitor is an ordinary subscriber: it listens to the four ``map/*``
-topics (rebuilding each full grid, :mod:`service.web.live`), every node's
+streams (rebuilding each full grid, :mod:`service.web.live`), every node's
 health report ``health/*`` (the service's counters and their rates between
 two reports; the segmentation workers' load), the workers' liveliness
 tokens under ``perception/workers/`` and the VLM's ``perception/materials``.
@@ -19,10 +19,11 @@ health report, prints them and exits: 0, or 1 with a message naming what
 never came. ``--png FILE`` also writes the current traversability map as a
 picture (service.render's traversability style: north-up, unknown grey).
 
-The page gets changed windows; the bus still carries what the service
-sends (today every ``map/*`` message holds the whole grid, 5 MB for 1600 x
-1600 cells): across a slow link run the monitor on the robot and open its
-page from afar.
+Maps arrive as the service streams them (``map/<layer>/**``): the full grid
+about once a second (and at once on joining: the service caches it) and the
+changed window of every update in between, rebuilt here with
+:class:`schemas.windows.GridAssembler`; the page is sent the same windows.
+A link carries changes, not whole maps.
 """
 
 from __future__ import annotations
@@ -47,7 +48,14 @@ import numpy.typing as npt
 
 from schemas.codec import decode, read_publish_time
 from schemas.errors import SchemaError
-from schemas.messages import GridMap, Health, MaterialEstimate, PointCloud, Transform
+from schemas.messages import (
+    GridMap,
+    GridWindow,
+    Health,
+    MaterialEstimate,
+    PointCloud,
+    Transform,
+)
 from service.keys import Keys, validate_chunk
 from service.web.live import LiveMap, friction_json, workers_json
 from workers.grid import LETHAL, UNKNOWN
@@ -246,6 +254,7 @@ class MonitorState:
 
     def on_sample(self, topic: str, sample: Sample) -> None:
         """A sample on ``topic``: one of :data:`MAP_TOPICS`, ``"health"`` (any node's),
+        ``"load"`` (a worker's load report),
         ``"tf"``, ``"tf_static"``, ``"materials"`` or ``"lidar"``."""
         if topic in MAP_TOPICS:
             stats = self.topics.setdefault(topic, _Topic())
@@ -254,16 +263,22 @@ class MonitorState:
         live = self.live
         assert live is not None
         try:
-            if topic == "health":
+            if topic in ("health", "load"):
                 h = decode(sample.payload, Health)
                 live.on_health(h)
                 if h.node == self.node:
                     self._on_health(h)
             elif topic in MAP_TOPICS:
-                grid = decode(sample.payload, GridMap)
-                if topic == "map/traversability":
-                    self._on_grid(grid)
-                live.on_grid(topic, grid, pub_ns=read_publish_time(sample.attachment))
+                # The stream map/<layer>/**: full grids and, in between, changed windows.
+                part = decode(sample.payload)
+                if not isinstance(part, GridMap | GridWindow):
+                    why = (
+                        f"{sample.key}: expected a GridMap or GridWindow, not {type(part).__name__}"
+                    )
+                    raise ValueError(why)
+                st = live.on_grid(topic, part, pub_ns=read_publish_time(sample.attachment))
+                if st is not None and topic == "map/traversability":
+                    self._on_grid(st.grid)
             elif topic in ("tf", "tf_static"):
                 live.on_tf(decode(sample.payload, Transform), static=topic == "tf_static")
             elif topic == "materials":
@@ -486,9 +501,9 @@ async def _feed_workers(state: MonitorState, watch: LivelinessWatch) -> None:
         state.on_worker(key, alive)
 
 
-#: Queue depth per topic: only the newest matters for maps and scans; tf and health
-#: come faster and are all wanted (the path, every node's report).
-_DEPTH: Final = {"health": 16, "tf": 64, "tf_static": 16, "materials": 4, "lidar": 1}
+#: Queue depth per topic: only the newest scan matters; map windows, tf and health are
+#: all wanted (the map, the path, every node's report).
+_DEPTH: Final = {"health": 16, "tf": 64, "tf_static": 16, "materials": 4, "lidar": 1, "map": 64}
 
 
 def _subscriptions(bus: Bus, keys: Keys, options: MonitorOptions) -> dict[str, Subscription]:
@@ -496,11 +511,20 @@ def _subscriptions(bus: Bus, keys: Keys, options: MonitorOptions) -> dict[str, S
         # Nothing but what one report needs.
         return {
             "health": bus.subscribe(keys.health(options.node), maxsize=4),
-            "map/traversability": bus.subscribe(keys.map_traversability, maxsize=1),
+            # history: the service's cached full grid, at once (windows alone build nothing).
+            "map/traversability": bus.subscribe(
+                Keys.stream(keys.map_traversability), maxsize=_DEPTH["map"], history=1
+            ),
         }
     subs = {"health": bus.subscribe(keys.health_all, maxsize=_DEPTH["health"])}
+    # The workers' load reports are Health messages too (service.perception.worker).
+    subs["load"] = bus.subscribe(keys.worker_loads, maxsize=_DEPTH["health"])
     for topic in MAP_TOPICS:
-        subs[topic] = bus.subscribe(f"{keys.root}/{topic}", maxsize=1)
+        # Full grids and windows: every window counts (a dropped one leaves its cells
+        # stale until the next full grid, ~1 s), so the queue holds many.
+        subs[topic] = bus.subscribe(
+            Keys.stream(f"{keys.root}/{topic}"), maxsize=_DEPTH["map"], history=1
+        )
     subs["materials"] = bus.subscribe(keys.perception_materials, maxsize=_DEPTH["materials"])
     if options.web or options.foxglove:
         subs["tf"] = bus.subscribe(keys.tf, maxsize=_DEPTH["tf"])

@@ -2,8 +2,9 @@
 
 :class:`LiveMap` is fed decoded messages by the monitor (``travmap monitor
 --web/--foxglove``) and read by the web page's server and the Foxglove
-bridge. It holds, per map topic, the newest *full* grid, rebuilt from what
-arrives through one seam, :func:`reconstruct`; readers learn what changed
+bridge. It holds, per map topic, the newest *full* grid, rebuilt from the stream's
+full grids and windows (``map/<layer>/**``) by a
+:class:`schemas.windows.GridAssembler`; readers learn what changed
 from :attr:`LiveMap.version` and the per-layer :class:`LayerState` windows,
 so they send changed rectangles, not whole maps.
 
@@ -39,7 +40,8 @@ from typing import Any, Final
 import numpy as np
 import numpy.typing as npt
 
-from schemas.messages import GridMap, Health, MaterialEstimate, PointCloud, Transform
+from schemas.messages import GridMap, GridWindow, Health, MaterialEstimate, PointCloud, Transform
+from schemas.windows import GridAssembler
 from service.render import LAYERS, LayerStyle, codes
 
 __all__ = [
@@ -48,7 +50,6 @@ __all__ = [
     "Window",
     "layer_frame",
     "pose_xy_yaw",
-    "reconstruct",
 ]
 
 Window = tuple[int, int, int, int]  # (i0, i1, j0, j1), half-open cell rectangle
@@ -64,24 +65,9 @@ SILENT_AFTER_S: Final = 3.0
 RESTART_DEBOUNCE_S: Final = 5.0
 
 
-def reconstruct(prev: GridMap | None, msg: GridMap) -> tuple[GridMap, Window, bool]:
-    """The full grid after ``msg``, the window that changed, and whether it is a new grid.
-
-    The seam for windowed updates. Today every ``map/*`` message carries the
-    whole grid and names the changed rectangle in ``window`` (None: all of
-    it), so the full grid is the message itself. When the service sends
-    windows only, this is the one place that changes: apply the window's
-    layers to ``prev`` (``apply_window(prev, msg)``) and return that.
-
-    A new grid (``True``): the first one, a new spec (the map grew or moved)
-    or a seq that went back (the service restarted); then everything changed.
-    """
-    h, w = msg.spec.shape
-    whole: Window = (0, h, 0, w)
-    fresh = prev is None or prev.spec != msg.spec or msg.seq <= prev.seq
-    if fresh or msg.window is None:
-        return msg, whole, fresh
-    return msg, msg.window, False
+def _whole(grid: GridMap) -> Window:
+    h, w = grid.spec.shape
+    return (0, h, 0, w)
 
 
 def union(a: Window | None, b: Window) -> Window:
@@ -199,6 +185,8 @@ class LiveMap:
     health: dict[str, NodeHealth] = field(default_factory=dict)
     health_version: int = 0
     workers: dict[str, bool] = field(default_factory=dict)
+    #: role, backend, capacity from a worker's token key, when it carries them
+    worker_info: dict[str, dict[str, str]] = field(default_factory=dict)
     materials: MaterialEstimate | None = None
     materials_recv_s: float | None = None
     materials_version: int = 0
@@ -209,6 +197,7 @@ class LiveMap:
     restarts: int = 0
     last_restart_s: float | None = None
     _listeners: set[asyncio.Event] = field(default_factory=set)
+    _asm: dict[str, GridAssembler] = field(default_factory=dict)
 
     def listen(self) -> asyncio.Event:
         """An event set on every update (the reader clears it); :meth:`unlisten` when done."""
@@ -231,12 +220,28 @@ class LiveMap:
 
     # -- inputs ------------------------------------------------------------------------
 
-    def on_grid(self, topic: str, msg: GridMap, *, pub_ns: int | None = None) -> LayerState:
-        """A ``map/*`` message on ``topic`` (e.g. ``"map/traversability"``)."""
+    def on_grid(
+        self, topic: str, msg: GridMap | GridWindow, *, pub_ns: int | None = None
+    ) -> LayerState | None:
+        """A full grid or a window of the stream ``topic`` (e.g. ``"map/traversability"``).
+
+        Returns the layer's new state, or None when the message changed nothing
+        (a stale window, or one before any full grid: the assembler counts them).
+        A full grid counts as all cells changed; a new spec, or a full grid whose
+        seq went back (a restarted service), makes readers start over.
+        """
         prev = self.layers.get(topic)
-        grid, win, fresh = reconstruct(prev.grid if prev else None, msg)
-        if prev is not None and msg.seq <= prev.grid.seq and topic == MAP_TOPICS[0]:
+        asm = self._asm.setdefault(topic, GridAssembler())
+        held_seq = asm.seq
+        if not asm.push(msg):
+            return None
+        grid = asm.grid
+        assert grid is not None
+        went_back = isinstance(msg, GridMap) and held_seq is not None and msg.seq <= held_seq
+        if went_back and topic == MAP_TOPICS[0]:
             self._restarted()
+        fresh = prev is None or prev.grid.spec != grid.spec or went_back
+        win = msg.window if isinstance(msg, GridWindow) else _whole(grid)
         self._bump()
         v = prev.version + 1 if prev is not None else 1  # per layer, so gaps can be told
         now_ns = time.time_ns()
@@ -281,13 +286,17 @@ class LiveMap:
         self._bump()
 
     def on_worker(self, key: str, alive: bool) -> None:
-        """A liveliness change under ``perception/workers/`` (``key`` is the full key).
-
-        A token is ``.../perception/workers/<name>/<role>/<backend>/<capacity>``
-        (:func:`service.keys.parse_worker_token`): the worker is its name.
-        """
-        rest = key.partition("/perception/workers/")[2]
-        self.workers[rest.split("/", 1)[0] or key.rsplit("/", 1)[-1]] = alive
+        """A liveliness change under ``perception/workers/``: ``key`` is the full token key,
+        ``.../perception/workers/<name>[/<role>/<backend>/<capacity>]``."""
+        marker = "/perception/workers/"
+        at = key.find(marker)
+        rest = key[at + len(marker) :] if at >= 0 else key
+        name, *info = rest.split("/")
+        if not name:
+            return
+        self.workers[name] = alive
+        if len(info) == 3:
+            self.worker_info[name] = {"role": info[0], "backend": info[1], "capacity": info[2]}
         self._bump()
 
     def on_materials(self, m: MaterialEstimate) -> None:
@@ -364,27 +373,28 @@ def rates(prev: Health | None, cur: Health) -> dict[str, float]:
     return out
 
 
-#: Gauges a worker's Health may carry that say how busy it is, in the order looked for.
-LOAD_GAUGES: Final = ("load", "busy", "in_flight", "queue")
+def worker_load(gauges: dict[str, float]) -> float | None:
+    """How busy a worker is, 0..1 (and above: queued): ``in_flight / capacity`` from its
+    load or health report (service.perception.worker), else a ``load`` gauge, else None."""
+    n, cap = gauges.get("in_flight"), gauges.get("capacity")
+    if n is not None and cap and math.isfinite(n) and math.isfinite(cap) and cap > 0:
+        return n / cap
+    v = gauges.get("load")
+    return v if v is not None and math.isfinite(v) else None
 
 
 def workers_json(live: LiveMap) -> dict[str, Any]:
-    """Live workers (liveliness tokens) and their load, from ``health/<worker>`` when sent."""
+    """Live workers (liveliness tokens) and their load, from ``perception/load/<worker>``
+    or ``health/<worker>`` when sent."""
     now = live.clock()
     items = {}
     for name, alive in sorted(live.workers.items()):
         nh = live.health.get(name)
-        load = None
-        if nh is not None:
-            for g in LOAD_GAUGES:
-                v = nh.health.gauges.get(g)
-                if v is not None and math.isfinite(v):
-                    load = v
-                    break
         items[name] = {
             "alive": alive,
-            "load": load,
+            "load": None if nh is None else worker_load(nh.health.gauges),
             "health_age_s": None if nh is None else round(now - nh.recv_s, 3),
+            **live.worker_info.get(name, {}),
         }
     return {"alive": sum(1 for w in items.values() if w["alive"]), "items": items}
 

@@ -24,7 +24,7 @@ from service.experiment.plan import VARIANTS
 from service.experiment.runner import RunSpec, StreamSpec, run_group
 from service.experiment.score import score_maps
 from service.keys import Keys
-from service.perception_pool import ZenohSegmenter
+from service.perception import PoolSegmenter
 from service.pipelines.orchestrator import Orchestrator
 from service.sim_node import run_sim_node
 from workers.perception.openai_vlm import OpenAIVLM
@@ -166,7 +166,7 @@ async def _real_time(scene_file: str, variant: str, seed: int) -> dict[str, Any]
     last: dict[str, bytes] = {}
     async with Bus.open(BusConfig(listen=(ep,), shared_memory=False)) as bus:
         vlm = OpenAIVLM(base_url=cfg.vlm.base_url, timeout_s=20.0)
-        orch = Orchestrator(cfg, bus, keys, vlm, ZenohSegmenter(bus, keys, timeout_s=5.0))
+        orch = Orchestrator(cfg, bus, keys, vlm, PoolSegmenter(bus, keys, timeout_s=5.0))
         stop = asyncio.Event()
         service = asyncio.create_task(orch.run(stop))
         subs = {k: bus.subscribe(k, maxsize=1) for k in

@@ -188,6 +188,16 @@ class MemoryBus:
         self._pubs.append(pub)
         return pub
 
+    def advanced_publisher(
+        self, key: str, *, cache: int = 1, congestion: str = "block", heartbeat_s: float = 0.5
+    ) -> _Publisher:
+        """A publisher whose last sample a ``subscribe(..., history=N)`` gets at once
+        (Zenoh's advanced publisher; here the newest sample of each key is kept anyway)."""
+        if cache < 1:
+            msg = f"cache must be >= 1, got {cache}"
+            raise ValueError(msg)
+        return self.publisher(key, congestion=congestion)
+
     def put(self, key: str, payload: bytes, *, attachment: bytes | None = None) -> None:
         """Deliver to every matching subscription on the next loop iteration."""
         self._check_open()
@@ -203,13 +213,19 @@ class MemoryBus:
         """The newest sample put on ``key`` (a concrete key), or None."""
         return self._latest.get(key)
 
-    def subscribe(self, key: str, *, maxsize: int = 4) -> _Subscription:
+    def subscribe(self, key: str, *, maxsize: int = 4, history: int = 0) -> _Subscription:
+        """``history`` > 0: the newest sample of each matching key first, then live ones."""
         self._check_open()
         if maxsize < 1:
             msg = f"maxsize must be >= 1, got {maxsize}"
             raise ValueError(msg)
         sub = _Subscription(self, key, maxsize)
         self._subs.append(sub)
+        if history > 0:
+            loop = asyncio.get_running_loop()
+            for k, sample in self._latest.items():
+                if _matches(key, k):
+                    loop.call_soon(sub._push, sample)
         return sub
 
     # -- query/reply --

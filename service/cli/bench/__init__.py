@@ -35,6 +35,7 @@ BENCHES: dict[str, str] = {
     "live": "monitor CPU and page latency (publication -> drawn) vs a bare subscriber",
     "dem": "slope on coarse cells of the real airborne tile vs Horn / gdaldem slope",
     "map": "a synthetic 2 km drive: memory, time per scan, publish bytes vs distance",
+    "ros2": "OccupancyGrid CDR encoding vs rosbags and pure Python; bytes per window update",
 }
 
 

@@ -15,10 +15,11 @@ from __future__ import annotations
 
 import io
 import struct
-from collections.abc import Collection, Iterator
-from dataclasses import dataclass
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, BinaryIO, Final
+
+from service.ros2.recovered import RecoveredConnection, RecoveredRecording, TruncatedRecordingError
 
 __all__ = ["MAGIC", "RecoveredMcap", "TruncatedMcapError"]
 
@@ -27,22 +28,8 @@ _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK, _OP_FOOTER = 0x03, 0x04, 0x05, 
 _MAX_RECORD: Final = 1 << 34  # 16 GiB: a larger length is a corrupt header, not a record
 
 
-class TruncatedMcapError(Exception):
+class TruncatedMcapError(TruncatedRecordingError):
     """The file ends (or breaks) inside a record: ``offset`` is where the bad record starts."""
-
-    def __init__(self, offset: int, reason: str) -> None:
-        super().__init__(f"{reason} at byte {offset}")
-        self.offset = offset
-
-
-@dataclass(slots=True)
-class _Conn:
-    """Stands in for rosbags' Connection: the fields Bag reads."""
-
-    id: int
-    topic: str
-    msgtype: str
-    msgcount: int = 0
 
 
 def _string(buf: bytes, pos: int) -> tuple[str, int]:
@@ -94,7 +81,7 @@ def _records(f: BinaryIO, base: int = 0) -> Iterator[tuple[int, int, bytes]]:
             return
 
 
-class RecoveredMcap:
+class RecoveredMcap(RecoveredRecording):
     """The complete records of a (truncated) MCAP file, read in file order."""
 
     def __init__(self, path: Path) -> None:
@@ -102,8 +89,8 @@ class RecoveredMcap:
 
         self.path = path
         self.typestore = get_typestore(Stores.ROS2_JAZZY)
-        self.connections: list[_Conn] = []
-        self._by_id: dict[int, _Conn] = {}
+        self.connections: list[RecoveredConnection] = []
+        self._by_id: dict[int, RecoveredConnection] = {}
         self._schemas: dict[int, tuple[str, str, str]] = {}
         self.start_time = 0
         self.end_time = 0
@@ -158,13 +145,13 @@ class RecoveredMcap:
         if "/msg/" not in name and name.count("/") == 1:
             name = name.replace("/", "/msg/")
         if cid not in self._by_id:
-            conn = _Conn(id=cid, topic=topic, msgtype=name)
+            conn = RecoveredConnection(id=cid, topic=topic, msgtype=name)
             self._by_id[cid] = conn
             self.connections.append(conn)
 
     def _stream(
         self, wanted: set[int] | None, *, count: bool = False
-    ) -> Iterator[tuple[_Conn, int, bytes]]:
+    ) -> Iterator[tuple[RecoveredConnection, int, bytes]]:
         with self.path.open("rb") as f:
             f.seek(8)
             for _pos, op, body in _records(f):
@@ -189,7 +176,7 @@ class RecoveredMcap:
 
     def _message(
         self, body: bytes, wanted: set[int] | None, *, count: bool
-    ) -> Iterator[tuple[_Conn, int, bytes]]:
+    ) -> Iterator[tuple[RecoveredConnection, int, bytes]]:
         cid, _seq, log_time, _pub = struct.unpack_from("<HIQQ", body, 0)
         conn = self._by_id.get(cid)
         if conn is None:
@@ -199,25 +186,5 @@ class RecoveredMcap:
         if wanted is None or cid in wanted:
             yield conn, log_time, body[22:]
 
-    # -- the AnyReader subset ---------------------------------------------------------------
-    def messages(
-        self,
-        connections: Collection[Any] = (),
-        start: int | None = None,
-        stop: int | None = None,
-    ) -> Iterator[tuple[_Conn, int, bytes]]:
-        wanted = {c.id for c in connections} if connections else None
-        for conn, t, data in self._stream(wanted):
-            if stop is not None and t >= stop:
-                if t >= stop + 1_000_000_000:
-                    return  # file order is (nearly) log-time order: nothing earlier follows
-                continue
-            if start is not None and t < start:
-                continue
-            yield conn, t, data
-
     def deserialize(self, raw: bytes | memoryview, msgtype: str) -> object:
         return self.typestore.deserialize_cdr(raw, msgtype)
-
-    def close(self) -> None:
-        """Nothing stays open between reads."""

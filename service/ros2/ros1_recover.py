@@ -16,35 +16,22 @@ for MCAP.
 from __future__ import annotations
 
 import io
-from collections.abc import Collection, Iterator
-from dataclasses import dataclass
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, BinaryIO
+
+from service.ros2.recovered import RecoveredConnection, RecoveredRecording, TruncatedRecordingError
 
 __all__ = ["RecoveredRos1", "TruncatedRos1Error"]
 
 _MSGDATA, _CHUNK, _CONNECTION = 2, 5, 7
 
 
-class TruncatedRos1Error(Exception):
+class TruncatedRos1Error(TruncatedRecordingError):
     """The file ends (or breaks) inside a record: ``offset`` is where it starts."""
 
-    def __init__(self, offset: int, reason: str) -> None:
-        super().__init__(f"{reason} at byte {offset}")
-        self.offset = offset
 
-
-@dataclass(slots=True)
-class _Conn:
-    """Stands in for rosbags' Connection: the fields Bag reads."""
-
-    id: int
-    topic: str
-    msgtype: str
-    msgcount: int = 0
-
-
-class RecoveredRos1:
+class RecoveredRos1(RecoveredRecording):
     """The complete records of an unindexed (or cut) ROS 1 bag, in file order."""
 
     def __init__(self, path: Path) -> None:
@@ -52,8 +39,8 @@ class RecoveredRos1:
 
         self.path = path
         self.typestore = get_typestore(Stores.EMPTY)
-        self.connections: list[_Conn] = []
-        self._by_id: dict[int, _Conn] = {}
+        self.connections: list[RecoveredConnection] = []
+        self._by_id: dict[int, RecoveredConnection] = {}
         self.truncation: str | None = None
         self.messages_before_cut = 0
         with path.open("rb") as f:
@@ -103,13 +90,15 @@ class RecoveredRos1:
             )
         except Exception:  # an unparsable definition only means its messages are skipped
             return
-        conn = _Conn(id=cid, topic=normalize(header.get_string("topic")), msgtype=msgtype)
+        conn = RecoveredConnection(
+            id=cid, topic=normalize(header.get_string("topic")), msgtype=msgtype
+        )
         self._by_id[cid] = conn
         self.connections.append(conn)
 
     def _stream(
         self, wanted: set[int] | None, *, count: bool = False
-    ) -> Iterator[tuple[_Conn, int, bytes]]:
+    ) -> Iterator[tuple[RecoveredConnection, int, bytes]]:
         from rosbags.rosbag1.reader import decompressors
 
         with self.path.open("rb") as f:
@@ -135,7 +124,7 @@ class RecoveredRos1:
 
     def _message(
         self, header: Any, data: bytes, wanted: set[int] | None, *, count: bool
-    ) -> Iterator[tuple[_Conn, int, bytes]]:
+    ) -> Iterator[tuple[RecoveredConnection, int, bytes]]:
         conn = self._by_id.get(header.get_uint32("conn"))
         if conn is None:
             return
@@ -144,25 +133,5 @@ class RecoveredRos1:
         if wanted is None or conn.id in wanted:
             yield conn, header.get_time("time"), data
 
-    # -- the AnyReader subset ---------------------------------------------------------------
-    def messages(
-        self,
-        connections: Collection[Any] = (),
-        start: int | None = None,
-        stop: int | None = None,
-    ) -> Iterator[tuple[_Conn, int, bytes]]:
-        wanted = {c.id for c in connections} if connections else None
-        for conn, t, data in self._stream(wanted):
-            if stop is not None and t >= stop:
-                if t >= stop + 1_000_000_000:
-                    return  # file order is (nearly) log-time order: nothing earlier follows
-                continue
-            if start is not None and t < start:
-                continue
-            yield conn, t, data
-
     def deserialize(self, raw: bytes | memoryview, msgtype: str) -> object:
         return self.typestore.deserialize_ros1(raw, msgtype)
-
-    def close(self) -> None:
-        """Nothing stays open between reads."""

@@ -405,6 +405,12 @@ class _RingInbox(_Inbox[_T]):
     def _pop(self) -> _T | None:
         return self._items.popleft() if self._items else None
 
+    @property
+    def depth(self) -> int:
+        """Items buffered now, not yet read (0 .. maxsize)."""
+        with self._lock:
+            return len(self._items)
+
 
 class _StateInbox(_Inbox[tuple[str, bool]]):
     """Latest state per key, in order of change: bounded by the number of keys, and the
@@ -546,6 +552,11 @@ class Subscription(_Entity):
     def dropped(self) -> int:
         """Samples discarded because the consumer was behind (oldest first)."""
         return self._inbox.dropped
+
+    @property
+    def depth(self) -> int:
+        """Samples buffered now, not yet read: how far the consumer is behind."""
+        return self._inbox.depth
 
     async def get(self) -> Sample:
         return await self._inbox.get()
@@ -924,6 +935,14 @@ class Bus:
             for name, value in entity.counters().items():
                 total[f"{entity.key}:{name}"] += value
         return dict(total)
+
+    def queue_depths(self) -> dict[str, int]:
+        """Samples buffered now per subscribed key (open subscriptions; summed per key)."""
+        depths: Counter[str] = Counter()
+        for entity in self._entities:
+            if isinstance(entity, Subscription):
+                depths[entity.key] += entity.depth
+        return dict(depths)
 
     def _register(self, entity: _E) -> _E:
         self._entities.append(entity)

@@ -3,7 +3,9 @@
 One process plays the arena at ``rate`` times real time and publishes what a
 real robot would: ``sensors/lidar``, ``sensors/camera/{color,depth,info}``
 ``tf`` (``map -> base_link`` at every sensor stamp) and ``tf_static`` (the
-sensor mounts). Stamps are wall-clock ns at the start plus sim time.
+sensor mounts). Stamps are wall-clock ns at the start plus sim time; with
+``loops`` the path is replayed from the same epoch, so at every new loop the
+clock jumps back (as ``ros2 bag play --loop`` does).
 Beside it, honest about being simulated, it serves the perception a real
 deployment would reach over the network:
 
@@ -44,6 +46,10 @@ __all__ = ["run_sim_node", "seconds_range", "sim_status_key"]
 
 log = logging.getLogger(__name__)
 
+#: ``--small-sensors``: cheap to render and to integrate (the tests' sizes).
+SMALL_CAMERA = CameraConfig(width=212, height=120, fx=107.0, fy=107.0, pitch_deg=25.0)
+SMALL_LIDAR = LidarConfig(beams=32, columns=256)
+
 FRAME_MAP, FRAME_BASE, FRAME_LIDAR, FRAME_CAMERA = "map", "base_link", "lidar", "camera_optical"
 
 
@@ -75,8 +81,14 @@ async def run_sim_node(
     lidar: LidarConfig | None = None,
     vlm_faults: FaultPlan | None = None,
     segmenter: bool = True,
+    loops: int = 1,
+    epoch_ns: int | None = None,
 ) -> dict[str, int]:
-    """Play the scene once; returns counts of what was published.
+    """Play the scene ``loops`` times (0: until cancelled); returns counts of what was published.
+
+    Every loop replays the same stamps, ``epoch_ns`` (default: the wall clock
+    at the start) plus sim time, so the clock jumps back at each new loop, as
+    on a bag loop or a simulator restart (``travmap soak``).
 
     ``vlm_faults``: what the simulated VLM does wrong (fault drills).
 
@@ -93,7 +105,10 @@ async def run_sim_node(
     # VLM has answered on it (3-6 s, more under load), in sim time times rate.
     cam_hz = sim.camera_rate_hz or 10.0
     registry = FrameRegistry(maxlen=min(600, int(15.0 * cam_hz * rate) + 16))
-    counts = {"scans": 0, "frames": 0, "late": 0}
+    if loops < 0:
+        msg = f"loops must be >= 0 (0: forever), got {loops}"
+        raise ValueError(msg)
+    counts = {"scans": 0, "frames": 0, "late": 0, "loops": 0}
     with VLMSimServer(
         registry,
         table,
@@ -127,12 +142,10 @@ async def run_sim_node(
                 [[intr.fx, 0, intr.cx], [0, intr.fy, intr.cy], [0, 0, 1]], dtype=np.float64
             )
 
-            def statics() -> None:
+            def statics() -> None:  # epoch: set below, before the first call
                 for child, T in ((FRAME_LIDAR, sim.T_base_l), (FRAME_CAMERA, sim.T_base_c)):
                     pub["tf_static"].put(
-                        encode(
-                            Transform(stamp_ns=epoch_ns, parent=FRAME_BASE, child=child, matrix=T)
-                        )
+                        encode(Transform(stamp_ns=epoch, parent=FRAME_BASE, child=child, matrix=T))
                     )
 
             def status(done: bool, t: float) -> None:
@@ -141,73 +154,82 @@ async def run_sim_node(
                     stamp_ns=time.time_ns(),
                     status="ok",
                     counters=dict(counts),
-                    gauges={"t": t, "duration": end, "rate": rate, "done": float(done)},
+                    gauges={
+                        "t": t,
+                        "duration": end,
+                        "rate": rate,
+                        "done": float(done),
+                        "loop": float(counts["loops"]),
+                    },
                 )
                 pub["status"].put(encode(msg))
 
             # Stamps are wall-clock nanoseconds at the start plus sim time, as a robot's would be.
-            epoch_ns = time.time_ns()
+            epoch = time.time_ns() if epoch_ns is None else epoch_ns
             await asyncio.sleep(start_delay_s)  # let subscribers' declarations arrive
             if ready is not None:
                 ready.set()
-            statics()
-            t0 = time.monotonic()
-            last_status = 0.0
-            events = sim.events(0.0, end)
-            while True:
-                # Render in a thread (numpy releases the GIL) so the loop keeps
-                # answering segmentation queries while a frame is drawn.
-                ev = await asyncio.to_thread(next, events, None)
-                if ev is None:
-                    break
-                target = t0 + ev.t / rate
-                delay = target - time.monotonic()
-                if delay < -0.1:
-                    counts["late"] += 1
-                await asyncio.sleep(max(0.0, delay))
-                stamp = epoch_ns + int(round(ev.t * 1e9))
-                pose = Transform(
-                    stamp_ns=stamp, parent=FRAME_MAP, child=FRAME_BASE, matrix=sim.pose_at(ev.t)
-                )
-                pub["tf"].put(encode(pose))
-                if isinstance(ev, LidarScan):
-                    cloud = encode(
-                        PointCloud(
-                            stamp_ns=stamp, frame=FRAME_LIDAR, xyz=ev.points_sensor, fields={}
-                        )
+            while loops == 0 or counts["loops"] < loops:
+                # A new loop restarts the stamps at epoch: the clock jumps back.
+                statics()
+                t0 = time.monotonic()
+                last_status = -1.0
+                events = sim.events(0.0, end)
+                while True:
+                    # Render in a thread (numpy releases the GIL) so the loop keeps
+                    # answering segmentation queries while a frame is drawn.
+                    ev = await asyncio.to_thread(next, events, None)
+                    if ev is None:
+                        break
+                    target = t0 + ev.t / rate
+                    delay = target - time.monotonic()
+                    if delay < -0.1:
+                        counts["late"] += 1
+                    await asyncio.sleep(max(0.0, delay))
+                    stamp = epoch + int(round(ev.t * 1e9))
+                    pose = Transform(
+                        stamp_ns=stamp, parent=FRAME_MAP, child=FRAME_BASE, matrix=sim.pose_at(ev.t)
                     )
-                    # The attachment says when it went out: latency is publish to publish.
-                    pub["lidar"].put(cloud, attachment=publish_time(time.time_ns()))
-                    counts["scans"] += 1
-                elif isinstance(ev, CameraFrame):
-                    registry.register(stamp, ev.rgb, ev.labels)
-                    pub["info"].put(encode(CameraInfo(
-                        stamp_ns=stamp, frame=FRAME_CAMERA, width=intr.width, height=intr.height,
-                        K=K, distortion_model="none", D=np.zeros(0),
-                    )))  # fmt: skip
-                    pub["color"].put(
-                        encode(
-                            Image(
-                                stamp_ns=stamp,
-                                frame=FRAME_CAMERA,
-                                encoding="rgb8",
-                                data=ev.rgb,
-                                seq=ev.seq,
+                    pub["tf"].put(encode(pose))
+                    if isinstance(ev, LidarScan):
+                        cloud = encode(
+                            PointCloud(
+                                stamp_ns=stamp, frame=FRAME_LIDAR, xyz=ev.points_sensor, fields={}
                             )
                         )
-                    )
-                    pub["depth"].put(
-                        encode(
-                            DepthImage(
-                                stamp_ns=stamp, frame=FRAME_CAMERA, data=ev.depth, seq=ev.seq
+                        # The attachment says when it went out: latency is publish to publish.
+                        pub["lidar"].put(cloud, attachment=publish_time(time.time_ns()))
+                        counts["scans"] += 1
+                    elif isinstance(ev, CameraFrame):
+                        registry.register(stamp, ev.rgb, ev.labels)
+                        pub["info"].put(encode(CameraInfo(
+                            stamp_ns=stamp, frame=FRAME_CAMERA, width=intr.width,
+                            height=intr.height, K=K, distortion_model="none", D=np.zeros(0),
+                        )))  # fmt: skip
+                        pub["color"].put(
+                            encode(
+                                Image(
+                                    stamp_ns=stamp,
+                                    frame=FRAME_CAMERA,
+                                    encoding="rgb8",
+                                    data=ev.rgb,
+                                    seq=ev.seq,
+                                )
                             )
                         )
-                    )
-                    counts["frames"] += 1
-                if ev.t - last_status >= 0.5:
-                    last_status = ev.t
-                    statics()
-                    status(False, ev.t)
+                        pub["depth"].put(
+                            encode(
+                                DepthImage(
+                                    stamp_ns=stamp, frame=FRAME_CAMERA, data=ev.depth, seq=ev.seq
+                                )
+                            )
+                        )
+                        counts["frames"] += 1
+                    if ev.t - last_status >= 0.5:
+                        last_status = ev.t
+                        statics()
+                        status(False, ev.t)
+                counts["loops"] += 1
             status(True, end)
             await asyncio.sleep(0.2)
             if worker is not None:
@@ -253,6 +275,19 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="serve no segmentation worker here (worker processes do; labels on sim/labels)",
     )
+    p.add_argument(
+        "--loops",
+        type=int,
+        default=1,
+        metavar="N",
+        help="play the path N times from the same stamps (the clock jumps back at each "
+        "loop); 0: until stopped",
+    )
+    p.add_argument(
+        "--small-sensors",
+        action="store_true",
+        help="a 212x120 camera and a 32x256 LiDAR (quick soaks and tests)",
+    )
     p.add_argument("--start-delay", type=float, default=0.5, help="wait before the first frame, s")
     p.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT")
     p.add_argument("--zenoh-listen", action="append", default=[], metavar="ENDPOINT")
@@ -262,6 +297,9 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING)
     if args.rate <= 0:
         print("sim_node: --rate must be > 0", file=sys.stderr)
+        return 2
+    if args.loops < 0:
+        print("sim_node: --loops must be >= 0 (0: until stopped)", file=sys.stderr)
         return 2
     try:
         scene = load_scene(args.scene)
@@ -284,6 +322,9 @@ def main(argv: list[str] | None = None) -> int:
             seg_latency_s=args.seg_latency,
             start_delay_s=args.start_delay,
             segmenter=not args.no_segmenter,
+            loops=args.loops,
+            camera=SMALL_CAMERA if args.small_sensors else None,
+            lidar=SMALL_LIDAR if args.small_sensors else None,
         )
     )
     log.info("sim node done: %s", counts)

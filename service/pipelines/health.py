@@ -16,16 +16,24 @@ The status is derived from the counters, not asserted: ``degraded`` when
 
 The reasons go in the log (once per change) and, as 1/0 gauges
 ``degraded_<reason>``, in the message, so a monitor can show why.
+
+Gauges for soaks and dashboards: ``queue_<key>`` (samples buffered now per
+subscription: how far a consumer is behind) and ``loop_lag_ms_p99`` /
+``loop_lag_ms_max`` (event-loop lag over the health window, from
+:class:`LoopLagProbe`).
 """
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import math
 import time
 from collections import deque
 from typing import Any
+
+import numpy as np
 
 from schemas.codec import decode, encode
 from schemas.errors import SchemaError
@@ -35,7 +43,7 @@ from service.pipelines.context import Runtime
 from service.pipelines.publish import MapPublisher
 from service.pipelines.vlm import VlmScheduler
 
-__all__ = ["Explainer", "HealthReporter"]
+__all__ = ["Explainer", "HealthReporter", "LoopLagProbe"]
 
 log = logging.getLogger(__name__)
 
@@ -45,6 +53,41 @@ RISING: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("vlm_failing", ("vlm_failures",)),
     ("input_rejected", ("bad_messages", "bad_frames")),
 )
+
+
+class LoopLagProbe:
+    """Event-loop lag: how late a periodic ``asyncio.sleep(period_s)`` wakes up.
+
+    A callback that holds the loop (a long kernel call, a big decode) delays
+    every other task by as much; the oversleep measures it. Samples older than
+    ``window_s`` are forgotten. Lags in ms.
+    """
+
+    def __init__(self, period_s: float = 0.05, window_s: float = 10.0) -> None:
+        self.period_s = period_s
+        self.window_s = window_s
+        self._samples: deque[tuple[float, float]] = deque()  # (monotonic s, lag ms)
+
+    def record(self, now: float, lag_ms: float) -> None:
+        self._samples.append((now, lag_ms))
+        while self._samples and self._samples[0][0] < now - self.window_s:
+            self._samples.popleft()
+
+    def gauges(self) -> dict[str, float]:
+        if not self._samples:
+            return {}
+        lags = np.fromiter((lag for _, lag in self._samples), dtype=np.float64)
+        return {
+            "loop_lag_ms_p99": float(np.percentile(lags, 99)),
+            "loop_lag_ms_max": float(lags.max()),
+        }
+
+    async def run(self) -> None:
+        while True:
+            t = time.monotonic()
+            await asyncio.sleep(self.period_s)
+            now = time.monotonic()
+            self.record(now, max(0.0, (now - t - self.period_s) * 1e3))
 
 
 class HealthReporter:
@@ -71,6 +114,7 @@ class HealthReporter:
         # (monotonic time, counters) snapshots covering the last health_window_s.
         self._history: deque[tuple[float, dict[str, int]]] = deque()
         self._last_reasons: tuple[str, ...] = ()
+        self.lag = LoopLagProbe(window_s=rt.cfg.service.health_window_s)
 
     def at_extent_cap(self) -> bool:
         """True when the map cannot grow any more along one axis (grid.max_extent_m)."""
@@ -136,15 +180,23 @@ class HealthReporter:
                 "materials": float(len(rt.cache)),
                 **self.publisher.latency_gauges(),
                 **pool_gauges,
+                **self.lag.gauges(),
+                **{f"queue_{k}": float(d) for k, d in rt.bus.queue_depths().items()},
                 **{f"degraded_{r}": 1.0 for r in reasons},
             },
         )
 
     async def run(self) -> None:
-        while True:
-            await asyncio.sleep(self.rt.cfg.service.health_period_s)
-            self._pub.put(encode(self.message()))
-            self.rt.warn.flush()
+        probe = asyncio.create_task(self.lag.run(), name="loop-lag")
+        try:
+            while True:
+                await asyncio.sleep(self.rt.cfg.service.health_period_s)
+                self._pub.put(encode(self.message()))
+                self.rt.warn.flush()
+        finally:
+            probe.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await probe
 
 
 class Explainer:

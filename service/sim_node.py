@@ -23,7 +23,9 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import logging
+import signal
 import sys
 import time
 
@@ -83,12 +85,14 @@ async def run_sim_node(
     segmenter: bool = True,
     loops: int = 1,
     epoch_ns: int | None = None,
+    stop: asyncio.Event | None = None,
 ) -> dict[str, int]:
-    """Play the scene ``loops`` times (0: until cancelled); returns counts of what was published.
+    """Play the scene ``loops`` times (0: until ``stop``); returns counts of what was published.
 
     Every loop replays the same stamps, ``epoch_ns`` (default: the wall clock
     at the start) plus sim time, so the clock jumps back at each new loop, as
-    on a bag loop or a simulator restart (``travmap soak``).
+    on a bag loop or a simulator restart (``travmap soak``). ``stop`` ends the
+    play between two events; the last status (``done``) still carries the counts.
 
     ``vlm_faults``: what the simulated VLM does wrong (fault drills).
 
@@ -108,7 +112,7 @@ async def run_sim_node(
     if loops < 0:
         msg = f"loops must be >= 0 (0: forever), got {loops}"
         raise ValueError(msg)
-    counts = {"scans": 0, "frames": 0, "late": 0, "loops": 0}
+    counts = {"scans": 0, "frames": 0, "late": 0, "loops": 0, "loops_started": 0}
     with VLMSimServer(
         registry,
         table,
@@ -169,8 +173,10 @@ async def run_sim_node(
             await asyncio.sleep(start_delay_s)  # let subscribers' declarations arrive
             if ready is not None:
                 ready.set()
-            while loops == 0 or counts["loops"] < loops:
+            stopped = stop.is_set if stop is not None else lambda: False
+            while (loops == 0 or counts["loops"] < loops) and not stopped():
                 # A new loop restarts the stamps at epoch: the clock jumps back.
+                counts["loops_started"] += 1
                 statics()
                 t0 = time.monotonic()
                 last_status = -1.0
@@ -179,7 +185,7 @@ async def run_sim_node(
                     # Render in a thread (numpy releases the GIL) so the loop keeps
                     # answering segmentation queries while a frame is drawn.
                     ev = await asyncio.to_thread(next, events, None)
-                    if ev is None:
+                    if ev is None or stopped():
                         break
                     target = t0 + ev.t / rate
                     delay = target - time.monotonic()
@@ -229,7 +235,8 @@ async def run_sim_node(
                         last_status = ev.t
                         statics()
                         status(False, ev.t)
-                counts["loops"] += 1
+                if ev is None:
+                    counts["loops"] += 1  # played to the end
             status(True, end)
             await asyncio.sleep(0.2)
             if worker is not None:
@@ -309,8 +316,16 @@ def main(argv: list[str] | None = None) -> int:
     cfg = BusConfig(
         mode=args.zenoh_mode, listen=tuple(args.zenoh_listen), connect=tuple(args.zenoh_connect)
     )
-    counts = asyncio.run(
-        run_sim_node(
+
+    async def play() -> dict[str, int]:
+        # SIGINT/SIGTERM end the play with a last status (its counts), not a traceback;
+        # handlers of our own, as a parent started in the background ignores SIGINT.
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            with contextlib.suppress(NotImplementedError, RuntimeError):
+                loop.add_signal_handler(sig, stop.set)
+        return await run_sim_node(
             scene,
             cfg,
             robot=args.robot,
@@ -325,8 +340,10 @@ def main(argv: list[str] | None = None) -> int:
             loops=args.loops,
             camera=SMALL_CAMERA if args.small_sensors else None,
             lidar=SMALL_LIDAR if args.small_sensors else None,
+            stop=stop,
         )
-    )
+
+    counts = asyncio.run(play())
     log.info("sim node done: %s", counts)
     return 0
 

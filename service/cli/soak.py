@@ -7,14 +7,16 @@ Starts, on loopback only (as ``travmap demo`` does):
 3. the simulated robot (``python -m service.sim_node --loops N``) replaying the
    arena at ``--rate`` times real time, from the same stamps at every loop, so
    the service's clock jumps back at each new loop (a bag loop, a simulator
-   restart: ``service/clock_jump.py``).
+   restart: ``service/clock_jump.py``), until the time is up.
 
 Every ``--sample-s`` seconds it records the service process's RSS
 (``/proc/<pid>/status`` VmRSS), and from the service's newest health message
 the received/dropped counters per subscribed stream, the queue depths, the
 event-loop lag, the scan-to-grid latency percentiles and the clock jumps.
-It runs whole loops: ``--minutes`` is rounded to a whole number of loops
-(at least two, so the clock jumps at least once).
+It runs ``--minutes`` of wall-clock time and at least into a second loop
+(so the clock jumps at least once), then stops the robot, whose last status
+carries what it published, and reads the service's last counters. SIGINT or
+SIGTERM end it early, with a report.
 
 Targets (exit status 0 when all are met, 1 when not, 2 on bad arguments):
 
@@ -39,6 +41,7 @@ import contextlib
 import json
 import math
 import os
+import signal
 import sys
 import time
 from dataclasses import dataclass, field
@@ -48,7 +51,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["SoakOptions", "add_parser", "main", "read_rss_mib", "run_soak"]
+__all__ = ["SoakOptions", "add_parser", "evaluate", "main", "read_rss_mib", "run_soak"]
 
 #: RSS may grow this much after the warm-up, percent.
 RSS_GROWTH_MAX_PCT = 10.0
@@ -169,14 +172,14 @@ def _sample(t_s: float, rss: float | None, latest: _Latest, root: str) -> dict[s
     }
 
 
-def _progress(row: dict[str, Any], loops: int, total_s: float) -> None:
+def _progress(row: dict[str, Any], total_s: float) -> None:
     lat = row["latency_ms_p99"]
     lag = row["loop_lag_ms_p99"]
     lidar: dict[str, int] = next(
         (v for k, v in row["streams"].items() if k.endswith("sensors/lidar")), {}
     )
     sys.stderr.write(
-        f"soak {row['t_s']:6.0f}/{total_s:.0f} s  loop {min(row['loop'] + 1, loops)}/{loops}  "
+        f"soak {row['t_s']:6.0f}/{total_s:.0f} s  loop {row['loop'] + 1} at {row['sim_t']:5.1f} s  "
         f"rss {row['rss_mib'] or 0:7.1f} MiB  scans {row['scans']}  "
         f"lidar dropped {lidar.get('dropped', 0)}  jumps {row['clock_jumps']}  "
         f"p99 {'-' if lat is None else f'{lat:.0f}'} ms  "
@@ -235,14 +238,14 @@ def evaluate(
         # Every scan reached the service and none left its queue unread.
         "lidar_no_drop": published > 0 and received == published and lidar.get("dropped") == 0,
         # At least one jump per new loop (the pose buffer's; camera and grid stamp add theirs).
-        "clock_jump_each_loop": jumps >= loops - 1,
+        "clock_jump_each_loop": loops >= 2 and jumps >= loops - 1,
         # Camera drops are by design, but counted: the counters exist and nothing is lost
         # unseen between what the service received and what it used or dropped.
         "camera_drops_counted": "dropped" in color and "dropped" in depth,
     }
     return {
-        "loops": loops,
-        "loops_done": int(final.sim_counters.get("loops", 0)),
+        "loops": loops,  # started, the last one maybe cut short
+        "loops_done": int(final.sim_counters.get("loops", 0)),  # played to the end
         "warmup_s": warmup_s,
         "samples": len(rows),
         "rss_mib_start": rss_start,
@@ -340,11 +343,6 @@ def write_chart(path: Path, rows: list[dict[str, Any]], warmup_s: float) -> None
     render.write_png(path, render.stack([rss, lat]))
 
 
-def loops_for(opts: SoakOptions, loop_wall_s: float) -> int:
-    """Whole loops nearest to ``--minutes`` (at least 2, so the clock jumps back)."""
-    return max(2, round(opts.minutes * 60.0 / loop_wall_s))
-
-
 async def run_soak(opts: SoakOptions) -> dict[str, Any]:
     """Run the soak; the report (summary, targets, time series). RuntimeError on a crash."""
     from service.bus import Bus, BusConfig
@@ -361,7 +359,6 @@ async def run_soak(opts: SoakOptions) -> dict[str, Any]:
         lidar=SMALL_LIDAR if opts.small_sensors else None,
     )
     loop_wall_s = sim.duration_s / opts.rate
-    loops = loops_for(opts, loop_wall_s)
     warmup_s = opts.warmup_s()
     out = opts.out
     out.mkdir(parents=True, exist_ok=True)
@@ -372,7 +369,7 @@ async def run_soak(opts: SoakOptions) -> dict[str, Any]:
     common = ["--zenoh-mode", "client", "--zenoh-connect", endpoint, "--robot", opts.robot]
     sim_cmd = [
         py, "-m", "service.sim_node", *common, "--vlm-port", str(vport), "--rate", str(opts.rate),
-        "--seed", str(opts.seed), "--loops", str(loops), "--start-delay", "1.0",
+        "--seed", str(opts.seed), "--loops", "0", "--start-delay", "1.0",
         *(["--scene", opts.scene] if opts.scene else []),
         *(["--small-sensors"] if opts.small_sensors else []),
     ]  # fmt: skip
@@ -380,13 +377,22 @@ async def run_soak(opts: SoakOptions) -> dict[str, Any]:
     keys = Keys(robot=opts.robot)
     latest = _Latest()
     rows: list[dict[str, Any]] = []
-    total_s = loops * loop_wall_s
+    total_s = opts.minutes * 60.0
     if opts.progress:
         sys.stderr.write(
-            f"travmap soak: {loops} loops of {scene.name} ({sim.duration_s:.0f} s at "
-            f"{opts.rate:g}x = {loop_wall_s:.0f} s each, {total_s / 60:.1f} min), "
-            f"warm-up {warmup_s:.0f} s, a sample every {opts.sample_s:g} s\n"
+            f"travmap soak: {total_s / 60:g} min of {scene.name} in a loop ({sim.duration_s:.0f} s "
+            f"at {opts.rate:g}x = {loop_wall_s:.0f} s a loop if the robot keeps up), warm-up "
+            f"{warmup_s:.0f} s, a sample every {opts.sample_s:g} s\n"
         )
+    interrupted = asyncio.Event()
+    aloop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        with contextlib.suppress(NotImplementedError, RuntimeError):
+            aloop.add_signal_handler(sig, interrupted.set)
+
+    def loops_started() -> int:
+        return int(latest.sim_counters.get("loops_started", 0))
+
     async with Bus.open(BusConfig(mode="router", listen=(endpoint,))) as bus:
         stop = asyncio.Event()
         listener = asyncio.create_task(_listen(bus, keys, latest, stop))
@@ -405,20 +411,31 @@ async def run_soak(opts: SoakOptions) -> dict[str, Any]:
             proc = _spawn(sim_cmd, env, out / "sim.log")
             t0 = time.monotonic()
             next_sample = 0.0
-            while not latest.sim_done:
+            # Until the time is up and the clock has jumped back at least once.
+            while not interrupted.is_set():
                 now = time.monotonic() - t0
                 if now >= next_sample:
                     row = _sample(now, read_rss_mib(svc.pid), latest, keys.root)
                     rows.append(row)
                     if opts.progress:
-                        _progress(row, loops, total_s)
+                        _progress(row, total_s)
                     next_sample += opts.sample_s
+                if now >= total_s and loops_started() >= 2:
+                    break
                 for p, name in ((svc, "service"), (proc, "sim")):
-                    if p.poll() is not None and not latest.sim_done:
+                    if p.poll() is not None:
                         log = out / f"{name}.log"
                         msg = f"the {name} exited early ({p.returncode}); see {log}"
                         raise RuntimeError(msg)
                 await asyncio.sleep(0.1)
+            # Stop the robot: its last status has the counts of all it published.
+            proc.send_signal(signal.SIGINT)
+            wait_end = time.monotonic() + 15.0
+            while not latest.sim_done and time.monotonic() < wait_end:  # noqa: ASYNC110
+                await asyncio.sleep(0.1)
+            if not latest.sim_done:
+                msg = f"the sim sent no last status; see {out / 'sim.log'}"
+                raise RuntimeError(msg)
             # The last scans' counters: two health periods after the robot is done.
             seen = latest.health_msgs
             wait_end = time.monotonic() + 10.0
@@ -426,14 +443,17 @@ async def run_soak(opts: SoakOptions) -> dict[str, Any]:
                 await asyncio.sleep(0.1)
             rows.append(_sample(time.monotonic() - t0, read_rss_mib(svc.pid), latest, keys.root))
             if opts.progress:
-                _progress(rows[-1], loops, total_s)
+                _progress(rows[-1], total_s)
         finally:
             _stop(svc)
             if proc is not None:
                 _stop(proc)
             stop.set()
             await listener
-    report = evaluate(rows, latest, warmup_s=warmup_s, loops=loops, keys=keys)
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                with contextlib.suppress(NotImplementedError, RuntimeError):
+                    aloop.remove_signal_handler(sig)
+    report = evaluate(rows, latest, warmup_s=warmup_s, loops=loops_started(), keys=keys)
     report.update(
         {
             "scene": scene.name,
@@ -441,6 +461,7 @@ async def run_soak(opts: SoakOptions) -> dict[str, Any]:
             "minutes": opts.minutes,
             "wall_s": rows[-1]["t_s"] if rows else 0.0,
             "loop_wall_s": round(loop_wall_s, 2),
+            "interrupted": interrupted.is_set(),
             "small_sensors": opts.small_sensors,
         }
     )
@@ -470,7 +491,7 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
         type=float,
         default=10.0,
         metavar="M",
-        help="wall-clock length, rounded to whole loops, at least 2 (default 10)",
+        help="wall-clock length, and at least into a second loop (default 10)",
     )
     p.add_argument("--rate", type=float, default=2.0, help="playback speed (default 2)")
     p.add_argument("--scene", metavar="FILE", help="scene file (default: the shipped paper-arena)")
@@ -504,7 +525,7 @@ def _table(r: dict[str, Any]) -> str:
 
     rows = [
         ("scene / rate", f"{r['scene']} / {r['rate']}x"),
-        ("loops (done)", f"{r['loops']} ({r['loops_done']}) of {r['loop_wall_s']} s"),
+        ("loops started (played out)", f"{r['loops']} ({r['loops_done']})"),
         ("wall s", r["wall_s"]),
         ("RSS MiB start", r["rss_mib_start"]),
         ("RSS MiB after warm-up", r["rss_mib_after_warmup"]),

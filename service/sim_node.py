@@ -112,7 +112,8 @@ async def run_sim_node(
     if loops < 0:
         msg = f"loops must be >= 0 (0: forever), got {loops}"
         raise ValueError(msg)
-    counts = {"scans": 0, "frames": 0, "late": 0, "loops": 0, "loops_started": 0}
+    # sim_ms: simulated time played, all loops (over wall time: the rate achieved).
+    counts = {"scans": 0, "frames": 0, "late": 0, "loops": 0, "loops_started": 0, "sim_ms": 0}
     with VLMSimServer(
         registry,
         table,
@@ -174,6 +175,7 @@ async def run_sim_node(
             if ready is not None:
                 ready.set()
             stopped = stop.is_set if stop is not None else lambda: False
+            played_ms = 0
             while (loops == 0 or counts["loops"] < loops) and not stopped():
                 # A new loop restarts the stamps at epoch: the clock jumps back.
                 counts["loops_started"] += 1
@@ -193,6 +195,7 @@ async def run_sim_node(
                         counts["late"] += 1
                     await asyncio.sleep(max(0.0, delay))
                     stamp = epoch + int(round(ev.t * 1e9))
+                    counts["sim_ms"] = played_ms + int(ev.t * 1e3)
                     pose = Transform(
                         stamp_ns=stamp, parent=FRAME_MAP, child=FRAME_BASE, matrix=sim.pose_at(ev.t)
                     )
@@ -235,6 +238,7 @@ async def run_sim_node(
                         last_status = ev.t
                         statics()
                         status(False, ev.t)
+                played_ms = counts["sim_ms"]
                 if ev is None:
                     counts["loops"] += 1  # played to the end
             status(True, end)

@@ -239,8 +239,8 @@ def evaluate(
         "lidar_no_drop": published > 0 and received == published and lidar.get("dropped") == 0,
         # At least one jump per new loop (the pose buffer's; camera and grid stamp add theirs).
         "clock_jump_each_loop": loops >= 2 and jumps >= loops - 1,
-        # Camera drops are by design, but counted: the counters exist and nothing is lost
-        # unseen between what the service received and what it used or dropped.
+        # Camera drops are by design (only the newest frame is used), but counted: the
+        # service reports them per stream (frames_unseen: lost before it, reported apart).
         "camera_drops_counted": "dropped" in color and "dropped" in depth,
     }
     return {
@@ -263,11 +263,14 @@ def evaluate(
         "no_pose": int(c.get("no_pose", 0)),
         "frames_published": frames,
         "frames_received": int(color.get("received", 0)),
+        # Sent but never seen by the service (the camera publishers drop under congestion).
+        "frames_unseen": frames - int(color.get("received", 0)),
         "frames_dropped_queue": int(color.get("dropped", 0)),
         "depth_dropped_queue": int(depth.get("dropped", 0)),
         "frames_skipped": int(c.get("frames_skipped", 0)),
         "frames_segmented": int(c.get("frames_segmented", 0)),
         "sim_late_events": int(final.sim_counters.get("late", 0)),
+        "sim_s_played": final.sim_counters.get("sim_ms", 0) / 1e3,
         "clock_jumps": jumps,
         "drops": {k: v.get("dropped", 0) for k, v in sorted(streams.items())},
         "received": {k: v.get("received", 0) for k, v in sorted(streams.items())},
@@ -462,6 +465,10 @@ async def run_soak(opts: SoakOptions) -> dict[str, Any]:
             "wall_s": rows[-1]["t_s"] if rows else 0.0,
             "loop_wall_s": round(loop_wall_s, 2),
             "interrupted": interrupted.is_set(),
+            # The robot renders every frame: on a loaded machine it plays slower than --rate.
+            "rate_achieved": (
+                report["sim_s_played"] / rows[-1]["t_s"] if rows and rows[-1]["t_s"] > 0 else None
+            ),
             "small_sensors": opts.small_sensors,
         }
     )
@@ -527,6 +534,7 @@ def _table(r: dict[str, Any]) -> str:
         ("scene / rate", f"{r['scene']} / {r['rate']}x"),
         ("loops started (played out)", f"{r['loops']} ({r['loops_done']})"),
         ("wall s", r["wall_s"]),
+        ("rate achieved", r["rate_achieved"]),
         ("RSS MiB start", r["rss_mib_start"]),
         ("RSS MiB after warm-up", r["rss_mib_after_warmup"]),
         ("RSS MiB end / peak", f"{f(r['rss_mib_end'])} / {f(r['rss_mib_peak'])}"),

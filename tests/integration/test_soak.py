@@ -228,6 +228,8 @@ async def test_the_sim_replays_the_same_stamps_every_loop() -> None:
         while sub.depth:
             stamps.append(decode((await sub.get()).payload, Transform).stamp_ns)
     assert counts["loops"] == 2
+    assert counts["loops_started"] == 2
+    assert 10_000 < counts["sim_ms"] <= 12_000  # two loops of 6 s of sim
     half = len(stamps) // 2
     assert len(stamps) == 2 * half
     assert half > 10
@@ -237,6 +239,25 @@ async def test_the_sim_replays_the_same_stamps_every_loop() -> None:
     assert stamps[half - 1] > stamps[half]
     with pytest.raises(ValueError, match="loops"):
         await run_sim_node(scene, BusConfig(), loops=-1)
+
+
+@pytest.mark.timeout(60)
+async def test_the_sim_loops_until_stopped_and_counts_what_it_played() -> None:
+    scene = parse_scene(json.loads(json.dumps(TINY)))
+    stop = asyncio.Event()
+    asyncio.get_running_loop().call_later(2.5, stop.set)
+    t0 = time.monotonic()
+    counts = await run_sim_node(
+        scene, BusConfig(listen=(f"tcp/127.0.0.1:{free_tcp_port()}",), shared_memory=False),
+        robot="stop", rate=4.0, loops=0, camera=SMALL_CAMERA, lidar=SMALL_LIDAR,
+        start_delay_s=0.1, vlm_latency_s=(0.0, 0.0), stop=stop,
+    )  # fmt: skip
+    assert time.monotonic() - t0 < 10  # it stopped although loops=0 means "for ever"
+    assert counts["loops_started"] >= 1
+    # The last loop was cut short (or, by chance, stopped right at its end).
+    assert counts["loops_started"] - 1 <= counts["loops"] <= counts["loops_started"]
+    assert 0 < counts["sim_ms"] < 2.5 * 4.0 * 1e3 + 500
+    assert counts["scans"] > 0
 
 
 @pytest.mark.slow

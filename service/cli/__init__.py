@@ -20,9 +20,12 @@ __all__ = ["main"]
 # (module, one-line help). Order is the order of `travmap --help`.
 COMMANDS: tuple[tuple[str, str], ...] = (
     ("service.cli.demo", "run the whole system on the simulated arena and score it"),
+    ("service.cli.experiment", "the paper's tables and paper vs improved, on a virtual clock"),
     ("service.cli.serve", "run the traversability service on a Zenoh network"),
     ("service.cli.worker", "run one perception worker (segmentation or VLM) for the pool"),
     ("service.cli.grid", "batch geometric layers (slope, step, roughness) from a point cloud"),
+    ("service.cli.map", "map a rosbag2 / ROS 1 bag offline (slope, friction, traversability)"),
+    ("service.cli.replay", "publish a rosbag2 / ROS 1 bag onto travmap's Zenoh keys (live serve)"),
     ("service.cli.sim", "the simulated arena: record sensor streams to MCAP, ground truth"),
     ("service.cli.monitor", "watch a running service: maps, health, counters (live)"),
     ("service.cli.explain", "ask the service why a cell has its cost"),

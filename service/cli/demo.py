@@ -55,6 +55,10 @@ class DemoOptions:
     progress: bool = True
     robot: str = "robot"
     listen: tuple[str, ...] = ()
+    # The demo's router also dials these routers (e.g. rmw_zenoh's at tcp/localhost:7447).
+    connect: tuple[str, ...] = ()
+    # Passed on to `travmap serve` (--ros2 ..., --record ...).
+    serve_args: tuple[str, ...] = ()
     extra_env: dict[str, str] = field(default_factory=dict)
     # Perception pool (travmap worker): an OpenAI-compatible endpoint in place of the VLM
     # simulator, and N segmentation worker processes in place of the in-process one.
@@ -87,7 +91,25 @@ class _Monitor:
     sim_done: bool = False
     grids: int = 0
     bad: int = 0
-    raw: dict[str, bytes] = field(default_factory=dict)
+    # One assembler per map stream: full grids (1 Hz) and the windows between them.
+    assemblers: dict[str, Any] = field(default_factory=dict)
+
+    def assemble(self, name: str, payload: bytes) -> None:
+        """Apply one full grid or window of stream ``name`` (decoded now: windows are small)."""
+        from schemas.codec import decode
+        from schemas.errors import SchemaError
+        from schemas.messages import GridMap, GridWindow
+        from schemas.windows import GridAssembler
+
+        try:
+            msg = decode(payload)
+        except SchemaError:
+            self.bad += 1
+            return
+        if not isinstance(msg, GridMap | GridWindow):
+            self.bad += 1
+            return
+        self.assemblers.setdefault(name, GridAssembler()).push(msg)
 
     def latencies_ms(self) -> list[float]:
         """Scan published -> first grid published whose stamp is that scan's.
@@ -109,15 +131,9 @@ class _Monitor:
         ]
 
     def decode_raw(self) -> None:
-        from schemas.codec import decode
-        from schemas.errors import SchemaError
-        from schemas.messages import GridMap
-
-        for name, payload in self.raw.items():
-            try:
-                setattr(self, name, decode(payload, GridMap))
-            except SchemaError:
-                self.bad += 1
+        """The newest grid of every stream, as assembled."""
+        for name, assembler in self.assemblers.items():
+            setattr(self, name, assembler.grid)
 
 
 def _progress(mon: _Monitor, t_wall: float, final: bool = False) -> None:
@@ -143,14 +159,16 @@ async def _watch(bus: Any, keys: Any, mon: _Monitor, stop: asyncio.Event) -> Non
     from schemas.codec import decode, peek_header, read_publish_time
     from schemas.errors import SchemaError
     from schemas.messages import Health
+    from service.keys import Keys
     from service.sim_node import sim_status_key
 
     subs = {
         "lidar": bus.subscribe(keys.lidar, maxsize=64),
-        "trav": bus.subscribe(keys.map_traversability, maxsize=256),
-        "slope": bus.subscribe(keys.map_slope, maxsize=2),
-        "friction": bus.subscribe(keys.map_friction, maxsize=2),
-        "confidence": bus.subscribe(keys.map_confidence, maxsize=2),
+        # Every window counts (a dropped one leaves its cells stale until the next full grid).
+        "trav": bus.subscribe(Keys.stream(keys.map_traversability), maxsize=256),
+        "slope": bus.subscribe(Keys.stream(keys.map_slope), maxsize=64),
+        "friction": bus.subscribe(Keys.stream(keys.map_friction), maxsize=64),
+        "confidence": bus.subscribe(Keys.stream(keys.map_confidence), maxsize=64),
         "health": bus.subscribe(keys.health("travmap"), maxsize=4),
         "status": bus.subscribe(sim_status_key(keys), maxsize=8),
     }
@@ -176,13 +194,12 @@ async def _watch(bus: Any, keys: Any, mon: _Monitor, stop: asyncio.Event) -> Non
                 continue
             sent = read_publish_time(s.attachment)
             mon.grid_pub.append((stamp, sent if sent is not None else s.recv_ns))
-            mon.raw["trav"] = s.payload
+            mon.assemble("trav", s.payload)
             mon.grids += 1
 
     async def keep(name: str) -> None:
-        # Only the newest matters, and only at the end: keep the bytes, decode once.
         async for s in subs[name]:
-            mon.raw[name] = s.payload
+            mon.assemble(name, s.payload)
 
     async def health() -> None:
         async for s in subs["health"]:
@@ -289,53 +306,42 @@ def score(mon: _Monitor, scene: Any) -> tuple[dict[str, Any], dict[str, npt.NDAr
 
 
 def write_pictures(
-    out: Path, layers: dict[str, npt.NDArray[np.float64]], metrics: dict[str, Any]
+    out: Path,
+    layers: dict[str, npt.NDArray[np.float64]],
+    metrics: dict[str, Any],
+    *,
+    resolution: float,
 ) -> None:
+    """The run's pictures, through the shared layer styles of service.render (m per cell)."""
     from service import render
 
     est, gt = layers["est"], layers["gt"]
-    trav_img = render.colorize(est, 0, 100)
-    gt_img = render.colorize(gt, 0, 100)
+    trav_img = render.colorize_layer("traversability", est)
+    gt_img = render.colorize_layer("traversability", gt)
     err = np.where(np.isfinite(est), np.abs(est - gt), np.nan)
-    render.write_png(
-        out / "traversability.png",
-        render.stack([render.label(trav_img, "O_trav (estimate)"), render.legend(0, 100, "cost")]),
-    )
-    render.write_png(
-        out / "ground_truth.png",
-        render.stack(
-            [render.label(gt_img, "O_trav (ground truth)"), render.legend(0, 100, "cost")]
-        ),
-    )
-    slope_deg = np.degrees(layers["alpha"])
-    render.write_png(
-        out / "slope.png",
-        render.stack(
-            [
-                render.label(render.colorize(slope_deg, 0, 30, cmap="viridis"), "slope (deg)"),
-                render.legend(0, 30, "deg", cmap="viridis"),
-            ]
-        ),
-    )
-    render.write_png(
-        out / "friction.png",
-        render.stack(
-            [
-                render.label(render.colorize(layers["mu"], 0, 1.0, cmap="turbo"), "friction mu"),
-                render.legend(0, 1.0, "mu", cmap="turbo"),
-            ]
-        ),
-    )
+    pictures = {
+        "traversability.png": ("traversability", est, "O_trav (estimate)"),
+        "ground_truth.png": ("traversability", gt, "O_trav (ground truth)"),
+        "slope.png": ("slope", np.degrees(layers["alpha"]), None),
+        "friction.png": ("friction", layers["mu"], None),
+    }
+    for name, (layer, values, title) in pictures.items():
+        render.write_png(
+            out / name,
+            render.layer_picture(layer, values, resolution=resolution, title=title, max_scale=4),
+        )
     rm = metrics.get("rmse")
     title_err = f"|error| (RMSE {rm:.1f})" if rm is not None else "|error|"
     comp = render.panel(
         [
             render.label(trav_img, "estimate"),
             render.label(gt_img, "ground truth"),
-            render.label(render.colorize(err, 0, 100), title_err),
+            render.label(render.colorize_layer("traversability", err), title_err),
         ]
     )
-    render.write_png(out / "comparison.png", render.stack([comp, render.legend(0, 100, "cost")]))
+    render.write_png(
+        out / "comparison.png", render.stack([comp, render.layer_legend("traversability")])
+    )
 
 
 def _spawn(cmd: list[str], env: dict[str, str], log_path: Path) -> subprocess.Popen[bytes]:
@@ -409,12 +415,13 @@ async def run_demo(opts: DemoOptions) -> dict[str, Any]:
         "--mode",
         opts.mode,
         *(["--vlm-model", opts.vlm_model] if opts.vlm_model else []),
+        *opts.serve_args,
     ]
     keys = Keys(robot=opts.robot)
     mon = _Monitor()
     t_start = time.monotonic()
     # Extra listen endpoints let a live `travmap monitor --zenoh-connect ...` watch the run.
-    router = BusConfig(mode="router", listen=(endpoint, *opts.listen))
+    router = BusConfig(mode="router", listen=(endpoint, *opts.listen), connect=opts.connect)
     async with Bus.open(router) as bus:
         stop = asyncio.Event()
         watcher = asyncio.create_task(_watch(bus, keys, mon, stop))
@@ -499,7 +506,7 @@ async def run_demo(opts: DemoOptions) -> dict[str, Any]:
     for k, v in list(metrics.items()):
         if isinstance(v, float):
             metrics[k] = round(v, 3) if math.isfinite(v) else None
-    write_pictures(out, layers, metrics)
+    write_pictures(out, layers, metrics, resolution=scene.resolution)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
     return metrics
 
@@ -572,6 +579,19 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
         help="N segmentation worker processes (`travmap worker segment --backend sim`) in "
         "place of the simulator's in-process segmenter; the JSON gains requests_per_worker",
     )
+    p.add_argument(
+        "--zenoh-connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="join an existing router (e.g. rmw_zenoh's, tcp/localhost:7447): the demo's "
+        "router dials it, so ROS 2 nodes there see the map (with --ros2)",
+    )
+    from service.ros2.cli import add_record_argument, add_ros2_arguments
+
+    # The simulator is the robot here: the bridge only publishes (no ROS 2 sensors in).
+    add_ros2_arguments(p, ingest=False)
+    add_record_argument(p)
     p.set_defaults(func=main)
     return p
 
@@ -615,12 +635,22 @@ def main(args: argparse.Namespace) -> int:
         except (OSError, ValueError) as exc:
             print(f"travmap demo: {exc}", file=sys.stderr)
             return 2
+    from service.ros2.cli import ros2_argv
+
+    serve_args = ros2_argv(args, ingest=False)
+    if args.record is not None:
+        if args.record.suffix != ".mcap" or args.record.exists():
+            why = "must end in .mcap" if args.record.suffix != ".mcap" else "exists already"
+            print(f"travmap demo: --record {args.record} {why}", file=sys.stderr)
+            return 2
+        serve_args += ["--record", str(args.record.resolve())]
     opts = DemoOptions(
         scene=args.scene, mode=args.mode, rate=args.rate, duration_s=args.duration, seed=args.seed,
         out=args.out, vlm_latency_s=args.vlm_latency, interpolation=not args.no_interpolation,
         assumed=not args.no_assumed,
         continuity=args.continuity, listen=tuple(args.zenoh_listen),
         vlm_url=args.vlm_url, vlm_model=args.vlm_model, workers=args.workers,
+        connect=tuple(args.zenoh_connect), serve_args=tuple(serve_args),
     )  # fmt: skip
     try:
         metrics = asyncio.run(run_demo(opts))

@@ -17,33 +17,27 @@ The status is derived from the counters, not asserted: ``degraded`` when
 The reasons go in the log (once per change) and, as 1/0 gauges
 ``degraded_<reason>``, in the message, so a monitor can show why.
 
-Gauges for soaks and dashboards: ``queue_<key>`` (samples buffered now per
-subscription: how far a consumer is behind) and ``loop_lag_ms_p99`` /
-``loop_lag_ms_max`` (event-loop lag over the health window, from
-:class:`LoopLagProbe`).
+``queue_<key>`` gauges: samples buffered now per subscription, i.e. how far
+that consumer is behind (``travmap soak`` samples them).
 """
 
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import logging
-import math
 import time
 from collections import deque
 from typing import Any
-
-import numpy as np
 
 from schemas.codec import decode, encode
 from schemas.errors import SchemaError
 from schemas.messages import CellExplanationMsg, CellQuery, Health
 from service.perception.client import pool_report
-from service.pipelines.context import Runtime
+from service.pipelines.context import Runtime, loop_time
 from service.pipelines.publish import MapPublisher
 from service.pipelines.vlm import VlmScheduler
 
-__all__ = ["Explainer", "HealthReporter", "LoopLagProbe"]
+__all__ = ["Explainer", "HealthReporter"]
 
 log = logging.getLogger(__name__)
 
@@ -52,42 +46,11 @@ RISING: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("segmentation_failing", ("seg_failures",)),
     ("vlm_failing", ("vlm_failures",)),
     ("input_rejected", ("bad_messages", "bad_frames")),
+    # A scan (or a camera's reach) wider than the resident window: the window
+    # covers its centre and the points beyond are dropped (grid.max_extent_m or
+    # grid.max_resident_mb too small for the sensor's range).
+    ("map_at_extent_cap", ("map_boxes_clipped",)),
 )
-
-
-class LoopLagProbe:
-    """Event-loop lag: how late a periodic ``asyncio.sleep(period_s)`` wakes up.
-
-    A callback that holds the loop (a long kernel call, a big decode) delays
-    every other task by as much; the oversleep measures it. Samples older than
-    ``window_s`` are forgotten. Lags in ms.
-    """
-
-    def __init__(self, period_s: float = 0.05, window_s: float = 10.0) -> None:
-        self.period_s = period_s
-        self.window_s = window_s
-        self._samples: deque[tuple[float, float]] = deque()  # (monotonic s, lag ms)
-
-    def record(self, now: float, lag_ms: float) -> None:
-        self._samples.append((now, lag_ms))
-        while self._samples and self._samples[0][0] < now - self.window_s:
-            self._samples.popleft()
-
-    def gauges(self) -> dict[str, float]:
-        if not self._samples:
-            return {}
-        lags = np.fromiter((lag for _, lag in self._samples), dtype=np.float64)
-        return {
-            "loop_lag_ms_p99": float(np.percentile(lags, 99)),
-            "loop_lag_ms_max": float(lags.max()),
-        }
-
-    async def run(self) -> None:
-        while True:
-            t = time.monotonic()
-            await asyncio.sleep(self.period_s)
-            now = time.monotonic()
-            self.record(now, max(0.0, (now - t - self.period_s) * 1e3))
 
 
 class HealthReporter:
@@ -110,24 +73,24 @@ class HealthReporter:
         self.publisher = publisher
         self.vlm = vlm
         self._pub = rt.bus.publisher(rt.keys.health(node), congestion="drop")
-        self._started = time.monotonic()
+        self._started = loop_time()
         # (monotonic time, counters) snapshots covering the last health_window_s.
         self._history: deque[tuple[float, dict[str, int]]] = deque()
         self._last_reasons: tuple[str, ...] = ()
-        self.lag = LoopLagProbe(window_s=rt.cfg.service.health_window_s)
 
-    def at_extent_cap(self) -> bool:
-        """True when the map cannot grow any more along one axis (grid.max_extent_m)."""
-        spec = self.rt.map.spec
-        if spec is None:
-            return False
-        p = self.rt.map.params
-        tile_m = p.tile_cells * p.resolution
-        max_tiles = max(1, math.floor(p.max_extent_m / tile_m + 1e-9))
-        return max(spec.height, spec.width) // p.tile_cells >= max_tiles
+    def tile_gauges(self) -> dict[str, float]:
+        """The map's tile memory: resident and stored tiles, and their MB."""
+        st = self.rt.map.tile_stats()
+        return {
+            "map_resident_tiles": float(st.resident_tiles),
+            "map_resident_mb": st.resident_bytes / 2**20,
+            "map_stored_tiles": float(st.stored_tiles),
+            "map_stored_mb": st.stored_bytes / 2**20,
+            "map_tile_load_errors": float(st.load_errors),
+        }
 
     def reasons(self, counters: dict[str, int], now: float) -> list[str]:
-        """Why the service is degraded now (empty: ok). ``now``: ``time.monotonic()``, s."""
+        """Why the service is degraded now (empty: ok). ``now``: :func:`loop_time`, s."""
         sv = self.rt.cfg.service
         out: list[str] = []
         last_pose = self.rt.last_pose_mono
@@ -149,8 +112,6 @@ class HealthReporter:
         drops = tuple(f"bus_{key}:dropped" for key in (k.lidar, k.tf, k.tf_static))
         if rose(drops):
             out.append("dropping")
-        if self.at_extent_cap():
-            out.append("map_at_extent_cap")
         return out
 
     def message(self) -> Health:
@@ -159,7 +120,8 @@ class HealthReporter:
         counters.update({f"bus_{k}": v for k, v in rt.bus.stats().items() if isinstance(v, int)})
         pool_counters, pool_gauges, stale = pool_report(self.segmenter, self.recognizer)
         counters.update(pool_counters)
-        reasons = self.reasons(counters, time.monotonic())
+        counters["map_boxes_clipped"] = rt.map.tile_stats().clipped
+        reasons = self.reasons(counters, loop_time())
         if stale and rt.stats["frames_camera"] > 0:
             # Frames arrive but no worker can segment them: the map is geometry only.
             # (A service with no camera yet is not degraded for want of a worker.)
@@ -180,23 +142,21 @@ class HealthReporter:
                 "materials": float(len(rt.cache)),
                 **self.publisher.latency_gauges(),
                 **pool_gauges,
-                **self.lag.gauges(),
+                **rt.lag.gauges(),
+                **self.tile_gauges(),
                 **{f"queue_{k}": float(d) for k, d in rt.bus.queue_depths().items()},
                 **{f"degraded_{r}": 1.0 for r in reasons},
             },
         )
 
     async def run(self) -> None:
-        probe = asyncio.create_task(self.lag.run(), name="loop-lag")
-        try:
-            while True:
-                await asyncio.sleep(self.rt.cfg.service.health_period_s)
-                self._pub.put(encode(self.message()))
-                self.rt.warn.flush()
-        finally:
-            probe.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await probe
+        while True:
+            await asyncio.sleep(self.rt.cfg.service.health_period_s)
+            # Keeps the cached full grids (what late joiners get) no older than this period.
+            # It reads the map's arrays: under the map lock, as every reader does.
+            await self.rt.in_map(self.publisher.refresh)
+            self._pub.put(encode(self.message()))
+            self.rt.warn.flush()
 
 
 class Explainer:
@@ -210,7 +170,9 @@ class Explainer:
         rt.stats["explain_queries"] += 1
         try:
             q = decode(query.payload, CellQuery)
-            ex = rt.map.explain(q.x, q.y, rt.clock(), rt.cache.names())
+            names = rt.cache.names()
+            now = rt.clock()
+            ex = await rt.in_map(lambda: rt.map.explain(q.x, q.y, now, names))
         except (SchemaError, ValueError) as exc:
             msg = f"cannot explain: {exc}"
             raise ValueError(msg) from None

@@ -3,8 +3,8 @@
 The short soak runs the real thing (router here, ``travmap serve`` and the
 looping simulated robot as processes, real Zenoh on loopback) on a tiny scene
 with small sensors; the long one (``-m slow``) is the issue's 10 minutes at 2x.
-The pieces (the sim's loops, the bus's queue depths, the loop-lag probe, the
-evaluation) are tested apart, each with a case where they must say "no".
+The pieces (the sim's loops, the bus's queue depths, the evaluation) are
+tested apart, each with a case where they must say "no".
 """
 
 from __future__ import annotations
@@ -26,7 +26,6 @@ from schemas.messages import Transform
 from service.bus import Bus, BusConfig
 from service.cli.soak import SoakOptions, _Latest, evaluate, read_rss_mib
 from service.keys import Keys
-from service.pipelines.health import LoopLagProbe
 from service.sim_node import SMALL_CAMERA, SMALL_LIDAR, run_sim_node
 from workers.sim.scene import parse_scene
 
@@ -173,22 +172,6 @@ def test_rss_of_this_process_and_of_none() -> None:
     assert rss is not None
     assert 10 < rss < 65536
     assert read_rss_mib(2**22 + 12345) is None  # above pid_max's default: no such process
-
-
-async def test_the_loop_lag_probe_sees_a_blocked_loop() -> None:
-    probe = LoopLagProbe(period_s=0.01, window_s=5.0)
-    task = asyncio.create_task(probe.run())
-    await asyncio.sleep(0.1)
-    quiet = probe.gauges()["loop_lag_ms_max"]
-    time.sleep(0.3)  # noqa: ASYNC251 (blocking the loop on purpose, as a long kernel would)
-    await asyncio.sleep(0.05)
-    task.cancel()
-    g = probe.gauges()
-    assert quiet < 200
-    assert g["loop_lag_ms_max"] >= 250
-    assert g["loop_lag_ms_p99"] <= g["loop_lag_ms_max"]
-    probe.record(time.monotonic() + 100.0, 1.0)  # far later: the old samples leave the window
-    assert probe.gauges() == {"loop_lag_ms_p99": 1.0, "loop_lag_ms_max": 1.0}
 
 
 async def test_queue_depth_is_what_the_consumer_has_not_read(bus: Bus, peer_bus: Bus) -> None:

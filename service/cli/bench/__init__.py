@@ -1,4 +1,4 @@
-"""``travmap bench {geometry,projection,fusion,sam3}``: our kernels beside named peers.
+"""``travmap bench NAME``: our kernels and components beside named peers (see ``BENCHES``).
 
 Each benchmark is a module of this package exposing
 ``add_arguments(parser)`` and ``run(args) -> dict`` (the JSON result), and,
@@ -31,6 +31,11 @@ BENCHES: dict[str, str] = {
     "fusion": "traversability + interpolation over a grid vs the references",
     "sam3": "sam3-onnx pre/post-processing of an 848x480 frame, 3 prompts, vs the references",
     "pool": "perception pool dispatch, VLM client overhead, JPEG vs raw frames vs direct",
+    "bag": "travmap map over a synthetic 128-beam LiDAR bag, as a multiple of real time",
+    "live": "monitor CPU and page latency (publication -> drawn) vs a bare subscriber",
+    "dem": "slope on coarse cells of the real airborne tile vs Horn / gdaldem slope",
+    "map": "a synthetic 2 km drive: memory, time per scan, publish bytes vs distance",
+    "ros2": "OccupancyGrid CDR encoding vs rosbags and pure Python; bytes per window update",
 }
 
 

@@ -1,0 +1,458 @@
+"""``travmap map BAG --out DIR``: the whole pipeline over a bag, as fast as the machine allows.
+
+Reads rosbag2 (sqlite3 ``.db3`` or ``.mcap``; a bag folder or one file) and
+ROS 1 ``.bag``; picks the LiDAR, colour, depth and camera-info topics by type
+(each overridable) and reads every TF topic; maps in the world frame
+(``--world-frame``, default ``map``, else ``odom`` when the bag has no
+``map``); and writes the conventions of ``travmap grid``:
+
+* ``slope_deg.npy``, ``step_m.npy``, ``roughness_m.npy``, ``friction_mu.npy``
+  float32, NaN unknown; ``traversability.npy`` int8, -1 unknown, 0..100
+  (Nav2's OccupancyGrid scale); ``assumed.npy`` bool, the traversability
+  cells costed with the assumed friction (``trav.mu_assumed``); row i,
+  column j is the cell centred at ``x = origin_x + (j + 0.5) * resolution``,
+  ``y = origin_y + (i + 0.5) * resolution``;
+* ``grid.json``: ``{origin_x, origin_y, resolution, width, height, frame}``;
+* ``slope_deg.png``, ``step_m.png``, ``roughness_m.png``, ``friction_mu.png``,
+  ``traversability.png``: north-up previews with a legend, unknown in grey
+  (the ranges of ``travmap grid``, fixed so two runs compare by eye).
+
+Perception follows the configuration with ``--perception``: camera frames
+go through the service's own pipelines, the VLM at ``[vlm] base_url``
+(``--vlm-url``) and a segmentation worker on ``perception/segment`` over
+Zenoh (the ``--zenoh-*`` options, ``--robot``), one frame at a time (no
+frame is skipped for being slow; the run is as fast as they answer).
+Without it the map is geometry-only: friction stays unknown and
+traversability uses the assumed friction ``trav.mu_assumed`` (``--mu``; 0.4
+by default; none in paper mode) on every cell with a slope, as ``serve``
+does before its first segmentation. The output and the JSON say which.
+
+Exit status: 0 done; 1 the bag broke mid-way (the outputs hold what was
+mapped before, the error names the file and what was wrong); 2 bad options,
+config or a bag that cannot be opened.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+__all__ = ["add_parser", "main"]
+
+EXIT_OK = 0
+EXIT_FAILURE = 1
+EXIT_USAGE = 2
+
+_PREVIEWS = (
+    # name, title, vmin, vmax, unit, colour map
+    ("slope_deg", "slope", 0.0, 45.0, "deg", "viridis"),
+    ("step_m", "step", 0.0, 0.5, "m", "viridis"),
+    ("roughness_m", "roughness", 0.0, 0.1, "m", "viridis"),
+    ("friction_mu", "friction", 0.0, 1.0, "mu", "viridis"),
+    ("traversability", "traversability (0 free .. 100 lethal)", 0.0, 100.0, "", "trav"),
+)
+
+
+def add_parser(subparsers: Any) -> argparse.ArgumentParser:
+    p: argparse.ArgumentParser = subparsers.add_parser(
+        "map",
+        help="map a rosbag2 / ROS 1 bag offline (slope, friction, traversability)",
+        description=(
+            "Run the mapping pipeline over a bag as fast as the machine allows and write "
+            "slope_deg/friction_mu/traversability .npy + .png and grid.json. Topics are "
+            "found by type; TF chains map -> odom -> base_link -> sensor."
+        ),
+    )
+    p.add_argument(
+        "bag", type=Path, metavar="BAG", help="rosbag2 folder, .mcap, .db3 or ROS 1 .bag"
+    )
+    p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output directory")
+    p.add_argument(
+        "--json", action="store_true", help="print the stats as JSON on the last stdout line"
+    )
+    p.add_argument(
+        "--config", metavar="FILE", help="TOML configuration (see `travmap config --print`)"
+    )
+    p.add_argument(
+        "--world-frame",
+        metavar="FRAME",
+        help="frame the map is built in (default: grid.frame, 'map'; 'odom' if the bag has no map)",
+    )
+    p.add_argument("--lidar-topic", metavar="TOPIC", help="PointCloud2 topic (default: the first)")
+    p.add_argument("--color-topic", metavar="TOPIC", help="colour Image/CompressedImage topic")
+    p.add_argument("--depth-topic", metavar="TOPIC", help="depth Image topic (16UC1 mm or 32FC1 m)")
+    p.add_argument("--info-topic", metavar="TOPIC", help="CameraInfo topic")
+    p.add_argument(
+        "--mu",
+        type=_mu,
+        metavar="MU",
+        help=(
+            "friction assumed where it is unknown (geometry-only: every cell with a slope); "
+            "overrides trav.mu_assumed (default 0.4)"
+        ),
+    )
+    p.add_argument(
+        "--perception",
+        action="store_true",
+        help=(
+            "segment camera frames: the VLM ([vlm] base_url, --vlm-url) and a segmentation "
+            "worker on perception/segment over Zenoh (--zenoh-connect); default geometry-only"
+        ),
+    )
+    p.add_argument(
+        "--segmenter",
+        choices=("zenoh", "sam3-onnx", "sam3-torch"),
+        default="zenoh",
+        help=(
+            "with --perception: a worker on perception/segment over Zenoh (default), or SAM3 "
+            "in this process (--model-dir)"
+        ),
+    )
+    p.add_argument("--model-dir", metavar="DIR", help="SAM3 export (sam3-onnx) or sam3.pt folder")
+    p.add_argument("--device", default="cpu", help="SAM3 device: cpu, cuda, cuda:N (default cpu)")
+    p.add_argument("--vlm-url", metavar="URL", help="with --perception: OpenAI-compatible base URL")
+    p.add_argument("--vlm-model", metavar="NAME", help="with --perception: the VLM's model name")
+    p.add_argument(
+        "--progress",
+        choices=("auto", "on", "off"),
+        default="auto",
+        help="progress bar on stderr (auto: when stderr is a terminal)",
+    )
+    from service.cli.serve import add_common_bus_arguments
+
+    add_common_bus_arguments(p)
+    p.set_defaults(func=main)
+    return p
+
+
+def _mu(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        msg = f"not a number: {text!r}"
+        raise argparse.ArgumentTypeError(msg) from None
+    if not (math.isfinite(v) and 0 <= v <= 1.5):
+        msg = f"must be in [0, 1.5], got {text!r}"
+        raise argparse.ArgumentTypeError(msg)
+    return v
+
+
+class _Progress:
+    """A one-line progress bar on stderr: bag time read, scans, speed."""
+
+    def __init__(self, enabled: bool) -> None:
+        self.enabled = enabled
+        self.t0 = time.perf_counter()
+        self.tty = sys.stderr.isatty()
+        self.last_tenth = -1
+
+    def __call__(self, done_s: float, total_s: float, stats: dict[str, int]) -> None:
+        if not self.enabled:
+            return
+        frac = min(1.0, done_s / total_s) if total_s > 0 else 1.0
+        wall = time.perf_counter() - self.t0
+        speed = done_s / wall if wall > 0 else 0.0
+        bar = "#" * int(frac * 30)
+        line = (
+            f"[{bar:<30}] {100 * frac:5.1f} %  {done_s:6.1f} / {total_s:.1f} s of bag, "
+            f"{stats['scans']} scans, {speed:.1f}x real time"
+        )
+        if self.tty:
+            sys.stderr.write("\r" + line)
+            if frac >= 1.0:
+                sys.stderr.write("\n")
+        elif int(frac * 10) != self.last_tenth:
+            self.last_tenth = int(frac * 10)
+            sys.stderr.write(line + "\n")
+        sys.stderr.flush()
+
+
+class _UsageError(Exception):
+    pass
+
+
+def main(args: argparse.Namespace) -> int:
+    try:
+        rc, lines, stats = _run(args)
+    except _UsageError as exc:
+        print(f"travmap map: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    print("\n".join(lines))
+    if stats.get("error"):
+        print(f"travmap map: error: {stats['error']}", file=sys.stderr)
+    if args.json:
+        from service.cli.bench.common import print_json_last
+
+        print_json_last(stats)
+    return rc
+
+
+def _run(args: argparse.Namespace) -> tuple[int, list[str], dict[str, Any]]:
+    import numpy as np
+
+    from service.bag_mapper import pick_world_frame
+    from service.cli.serve import apply_cli_overrides
+    from service.config import ConfigError, load_config
+    from service.ros2.bag import Bag
+    from service.ros2.errors import BagError
+
+    try:
+        cfg = apply_cli_overrides(load_config(args.config), args)
+    except ConfigError as exc:
+        raise _UsageError(str(exc)) from None
+    if args.mu is not None:
+        try:
+            cfg = cfg.replace(trav={"mu_assumed": args.mu})
+        except ConfigError as exc:
+            raise _UsageError(f"--mu: {exc}") from None
+    wanted = args.world_frame or cfg.grid.frame
+    mu = None if cfg.service.mode == "paper" else cfg.trav.mu_assumed
+    try:
+        bag = Bag(args.bag).open()
+    except BagError as exc:
+        raise _UsageError(str(exc)) from None
+    try:
+        try:
+            choice = bag.choose(
+                lidar=args.lidar_topic, color=args.color_topic,
+                depth=args.depth_topic, info=args.info_topic,
+            )  # fmt: skip
+            if choice.lidar is None:
+                types = ", ".join(f"{t} ({mt})" for t, (mt, _) in bag.topics.items()) or "none"
+                raise _UsageError(f"{bag.path}: no sensor_msgs/PointCloud2 topic (topics: {types})")
+            world, note = pick_world_frame(
+                bag, choice, wanted, explicit=args.world_frame is not None
+            )
+        except BagError as exc:
+            raise _UsageError(str(exc)) from None
+        progress = _Progress(
+            args.progress == "on" or (args.progress == "auto" and sys.stderr.isatty())
+        )
+        mapper, run = _map_bag(cfg, args, bag, choice, world=world, progress=progress)
+        run.notes[:0] = bag.notes
+        if note:
+            run.notes.append(note)
+        if run.stats["no_pose"] and run.stats["no_pose"] >= run.stats["scans"]:
+            run.notes.append(_no_pose_hint(mapper, world))
+        spec = mapper.map.spec
+        layers = mapper.layers() if spec is not None else {}
+        wrote = False
+        if spec is not None:
+            try:
+                _write_outputs(args.out, spec.to_dict(), layers, res=spec.resolution)
+                wrote = True
+            except OSError as exc:
+                raise _UsageError(f"cannot write to {args.out}: {exc.strerror or exc}") from None
+        skipped = bag.skipped(choice)
+        read = dict(bag.counts.read)
+        undecodable = dict(bag.counts.undecodable)
+        fmt, duration = bag.format, bag.duration_s
+    finally:
+        bag.close()
+
+    if args.perception:
+        perception = "vlm+segmenter"
+        where = (
+            "the segmentation workers on perception/segment"
+            if args.segmenter == "zenoh"
+            else f"{args.segmenter} in-process ({args.model_dir})"
+        )
+        perception_why = (
+            f"VLM {cfg.vlm.model} at {cfg.vlm.base_url}, segmenter {where}; "
+            f"{s_get(run, 'vlm_requests')} VLM requests ({s_get(run, 'vlm_failures')} failed), "
+            f"{s_get(run, 'frames_segmented')} frames segmented "
+            f"({s_get(run, 'seg_failures')} failed)"
+        )
+    else:
+        perception = "geometry-only"
+        perception_why = "no VLM or segmenter (pass --perception): friction unknown, " + (
+            f"traversability assumes mu = {mu:g} on every cell with a slope"
+            if mu is not None
+            else "traversability unknown (no assumed mu: paper mode or trav.mu_assumed unset)"
+        )
+    s = run.stats
+    speed = run.bag_s / run.wall_s if run.wall_s > 0 else math.inf
+    known_slope = int(np.isfinite(layers["slope_deg"]).sum()) if spec is not None else 0
+    known_trav = int((layers["traversability"] >= 0).sum()) if spec is not None else 0
+    stats: dict[str, Any] = {
+        "bag": str(args.bag),
+        "format": fmt,
+        "topics": {
+            "lidar": choice.lidar,
+            "color": choice.color,
+            "depth": choice.depth,
+            "info": choice.info,
+            "tf": list(choice.tf),
+            "tf_static": list(choice.tf_static),
+        },
+        "world_frame": world,
+        "notes": run.notes,
+        "perception": perception,
+        "perception_reason": perception_why,
+        "mu_assumed": mu,
+        "messages_read": read,
+        "messages_undecodable": undecodable,
+        "skipped_topics": skipped,
+        **s,
+        "wall_s": run.wall_s,
+        "cpu_s": run.cpu_s,
+        "cpu_main_s": run.cpu_main_s,
+        "cpu_reader_s": run.cpu_reader_s,
+        "bag_duration_s": duration,
+        "bag_mapped_s": run.bag_s,
+        "speed_x_real_time": speed,
+        "grid": spec.to_dict() if spec is not None else None,
+        "cells_known_slope": known_slope,
+        "cells_known_traversability": known_trav,
+        "out": str(args.out) if wrote else None,
+        "error": run.error,
+    }
+    pct = 100.0 * s["points_no_return"] / s["points"] if s["points"] else 0.0
+    lines = [
+        f"{args.bag}: {fmt}, {duration:.1f} s, "
+        f"{sum(n for _, n in bag.topics.values())} messages on {len(bag.topics)} topics",
+        f"topics: {choice.describe()}",
+        *(f"note: {n}" for n in run.notes),
+        f"world frame: {world}",
+        f"perception: {perception} ({perception_why})",
+        f"{s['scans']} scans mapped, {s['no_pose']} without a pose, {s['bad_messages']} bad "
+        f"messages; {pct:.1f} % of points were no-returns (dropped), "
+        f"{s['points_out_of_range']} returns beyond the range gate",
+        f"{s['frames_camera']} camera frames paired, {s['frames_segmented']} segmented",
+    ]
+    if skipped:
+        lines.append(
+            "skipped topics: "
+            + ", ".join(
+                f"{t} ({v['type']}, {v['messages']}: {v['reason']})" for t, v in skipped.items()
+            )
+        )
+    if spec is not None:
+        lines.append(
+            f"grid {spec.width} x {spec.height} cells of {spec.resolution} m at "
+            f"({spec.origin_x:.2f}, {spec.origin_y:.2f}) in {spec.frame!r}: "
+            f"{known_slope} with a slope, {known_trav} with a traversability"
+        )
+        lines.append(
+            f"wrote {args.out}/{{slope_deg,step_m,roughness_m,friction_mu,traversability}}"
+            ".{npy,png}, assumed.npy and grid.json"
+        )
+    else:
+        lines.append("nothing was mapped: no output written")
+    lines.append(
+        f"wall {run.wall_s:.2f} s (CPU {run.cpu_s:.2f} s) for {run.bag_s:.2f} s of bag: "
+        f"{speed:.1f}x real time"
+    )
+    return (EXIT_FAILURE if run.error else EXIT_OK), lines, stats
+
+
+def s_get(run: Any, name: str) -> int:
+    return int(run.stats.get(name, 0))
+
+
+def _map_bag(
+    cfg: Any, args: argparse.Namespace, bag: Any, choice: Any, *, world: str, progress: Any
+) -> tuple[Any, Any]:
+    """Geometry only, or (``--perception``) with the VLM and a segmenter."""
+    from service.bag_mapper import BagMapper
+
+    if args.perception:
+        return _run_with_perception(cfg, args, bag, choice, world=world, progress=progress)
+    mapper = BagMapper(cfg, world_frame=world, progress=progress)
+    return mapper, mapper.run(bag, choice)
+
+
+def _run_with_perception(
+    cfg: Any, args: argparse.Namespace, bag: Any, choice: Any, *, world: str, progress: Any
+) -> tuple[Any, Any]:
+    """The map with the configured VLM and a segmenter, as ``serve`` builds them: the VLM
+    client (or, ``vlm.via = "bus"``, the recognize workers) and the segmentation
+    workers' pool over Zenoh; or (``--segmenter sam3-*``) SAM3 in this process."""
+    import asyncio
+
+    from service.bag_mapper import BagMapper
+    from service.bus import Bus, BusError
+    from service.cli.serve import bus_config, vlm_client
+    from service.keys import Keys
+    from service.perception.client import PoolRecognizer, PoolSegmenter
+    from workers.perception.backends import make_segmenter
+    from workers.perception.errors import PerceptionError
+
+    async def mapped(seg: Any, bus: Any, keys: Keys | None) -> tuple[Any, Any]:
+        if cfg.vlm.via == "bus" and bus is not None and keys is not None:
+            vlm: Any = PoolRecognizer(
+                bus, keys, timeout_s=cfg.vlm.timeout_s * (cfg.vlm.max_retries + 1),
+                mu_max=cfg.friction.mu_max,
+            )  # fmt: skip
+            vlm.start()
+        else:
+            vlm = vlm_client(cfg)
+        try:
+            mapper = BagMapper(
+                cfg, world_frame=world, progress=progress, recognizer=vlm, segmenter=seg, bus=bus
+            )
+            return mapper, await mapper.run_async(bag, choice)
+        finally:
+            await vlm.aclose()
+
+    async def go() -> tuple[Any, Any]:
+        if args.segmenter != "zenoh":
+            local = make_segmenter(args.segmenter, model_dir=args.model_dir, device=args.device)
+            return await mapped(local, None, None)
+        async with Bus.open(bus_config(cfg)) as bus:
+            keys = Keys(robot=cfg.bus.robot)
+            seg = PoolSegmenter(
+                bus, keys, timeout_s=cfg.segmenter.timeout_s, transport=cfg.segmenter.transport,
+                jpeg_quality=cfg.segmenter.jpeg_quality,
+            )  # fmt: skip
+            seg.start()
+            try:
+                return await mapped(seg, bus, keys)
+            finally:
+                await seg.aclose()
+
+    try:
+        return asyncio.run(go())
+    except (BusError, ValueError, PerceptionError) as exc:
+        raise _UsageError(f"--perception: {exc}") from None
+
+
+def _no_pose_hint(mapper: Any, world: str) -> str:
+    """Why most scans found no pose, and what to try."""
+    frames = sorted(mapper.frames)
+    seen = f" (TF frames: {', '.join(frames)})" if frames else ""
+    return (
+        f"most scans had no transform to {world!r} at their stamp{seen}: check the TF "
+        "chain, pass --world-frame, or allow older poses with "
+        "TRAVMAP_SERVICE__POSE_TOLERANCE_S (a slow map -> odom, e.g. 1 Hz, needs ~1 s)"
+    )
+
+
+def _write_outputs(out: Path, grid: dict[str, Any], layers: dict[str, Any], *, res: float) -> None:
+    import numpy as np
+
+    out.mkdir(parents=True, exist_ok=True)
+    for name, arr in layers.items():
+        np.save(out / f"{name}.npy", arr)
+    (out / "grid.json").write_text(json.dumps(grid, indent=2) + "\n")
+    for name, title, vmin, vmax, unit, cmap in _PREVIEWS:
+        values = layers[name].astype(np.float32)
+        if name == "traversability":
+            values[layers[name] < 0] = np.nan
+        _write_preview(out / f"{name}.png", values, title, vmin, vmax, unit=unit, cmap=cmap)
+
+
+def _write_preview(
+    path: Path, values: Any, title: str, vmin: float, vmax: float, *, unit: str, cmap: str
+) -> None:
+    from service.render import colorize, label, legend, stack, write_png
+
+    h, w = values.shape
+    scale = max(1, min(8, 800 // max(h, w, 1)))
+    img = label(colorize(values, vmin, vmax, cmap=cmap), f"{title} {unit}".strip(), scale=scale)
+    write_png(path, stack([img, legend(vmin, vmax, unit, cmap=cmap)]))

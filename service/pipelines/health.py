@@ -16,6 +16,9 @@ The status is derived from the counters, not asserted: ``degraded`` when
 
 The reasons go in the log (once per change) and, as 1/0 gauges
 ``degraded_<reason>``, in the message, so a monitor can show why.
+
+``queue_<key>`` gauges: samples buffered now per subscription, i.e. how far
+that consumer is behind (``travmap soak`` samples them).
 """
 
 from __future__ import annotations
@@ -141,6 +144,7 @@ class HealthReporter:
                 **pool_gauges,
                 **rt.lag.gauges(),
                 **self.tile_gauges(),
+                **{f"queue_{k}": float(d) for k, d in rt.bus.queue_depths().items()},
                 **{f"degraded_{r}": 1.0 for r in reasons},
             },
         )

@@ -32,7 +32,8 @@ from typing import Any
 
 import numpy as np
 
-from schemas.messages import DepthImage, Image
+from schemas.codec import decode, encode
+from schemas.messages import DepthImage, Image, PointCloud
 from service.bus import Bus
 from service.config import ServiceConfig
 from service.friction_cache import FrictionCache, cache_from_config
@@ -129,21 +130,33 @@ class Orchestrator:
     # -- life cycle ---------------------------------------------------------------
     def warm_up(self) -> None:
         """Run every kernel once on a throwaway map, so the first real scan does not
-        pay for loading (or, on a fresh checkout, compiling) the numba kernels."""
+        pay for loading (or, on a fresh checkout, compiling) the numba kernels.
+
+        The inputs are the wire's: float32 clouds that decode as read-only views
+        (numba compiles a specialisation per dtype and writability), and writable
+        copies, which a cloud becomes once its NaN points are dropped.
+        """
         scratch = TerrainMap(self.rt.map.params)
         rng = np.random.default_rng(0)
-        pts = np.column_stack([rng.uniform(-3, 3, (2000, 2)), rng.normal(0, 0.01, 2000)])
+        pts = np.column_stack([rng.uniform(-3, 3, (2000, 2)), rng.normal(0, 0.01, 2000) - 1.0])
         pts[:200, 2] += 0.5  # a step, so the vertical-face filter runs too
         T = np.eye(4)
         T[2, 3] = 1.0
-        scratch.integrate_scan(pts - [0, 0, 1.0], T, 0.0)
+        cloud = PointCloud(stamp_ns=0, frame="warm-up", xyz=pts.astype(np.float32), fields={})
+        wire = decode(encode(cloud), PointCloud).xyz
+        for xyz in (wire, wire.copy(), pts):
+            scratch.integrate_scan(xyz, T, 0.0)
         intr = CameraIntrinsics(fx=50.0, fy=50.0, cx=31.5, cy=23.5, width=64, height=48)
         T_c = np.eye(4)
         T_c[:3, :3] = np.diag([1.0, -1.0, -1.0])  # looking down from 1 m
         T_c[2, 3] = 1.0
+        depth = decode(
+            encode(DepthImage(stamp_ns=0, frame="warm-up", data=np.ones((48, 64), np.float32))),
+            DepthImage,
+        ).metres()
         scratch.integrate_friction(
             masks=np.ones((1, 48, 64), bool), confidences=np.array([0.9], np.float32),
-            material_ids=np.array([0]), mu=np.array([0.5]), depth=np.ones((48, 64), np.float32),
+            material_ids=np.array([0]), mu=np.array([0.5]), depth=depth,
             intrinsics=intr, T_w_c=T_c, stamp_s=0.0,
         )  # fmt: skip
         scratch.update_traversability(scratch.take_dirty())

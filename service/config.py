@@ -273,7 +273,11 @@ class ServiceSection(_Section):
     pose_wait_s: float = Field(
         0.05, ge=0, description="a sensor frame waits this long for its pose to arrive, s"
     )
-    lidar_queue: int = Field(2, ge=1, description="LiDAR scans buffered (oldest dropped)")
+    lidar_queue: int = Field(
+        8,
+        ge=1,
+        description="LiDAR scans buffered, oldest dropped (8: a 400 ms stall at 20 Hz loses none)",
+    )
     camera_queue: int = Field(1, ge=1, description="camera frames buffered (oldest dropped)")
     clock_jump_s: float = Field(
         1.0,

@@ -270,6 +270,13 @@ class MemoryBus:
         return replies
 
     # -- bookkeeping --
+    def queue_depths(self) -> dict[str, int]:
+        """Samples buffered now per subscribed key, as :meth:`service.bus.Bus.queue_depths`."""
+        depths: Counter[str] = Counter()
+        for sub in self._subs:
+            depths[sub.key] += len(sub._buf)
+        return dict(depths)
+
     def stats(self) -> dict[str, int]:
         total: Counter[str] = Counter()
         entities: list[_Publisher | _Subscription | _Queryable] = [

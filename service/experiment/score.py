@@ -1,7 +1,7 @@
 """Scoring a run's final published maps against the scene's ground truth.
 
 One definition of the metrics for every command: this calls the scoring of
-``travmap demo`` (:func:`service.cli.demo.score`, METHOD.md §7), so an
+``travmap demo`` (:func:`service.scoring.score_maps`, METHOD.md §7), so an
 experiment's numbers and a real-time demo's are the same quantities: RMSE
 (eq. 19) over cells whose friction is known, ramp coverage with and without
 the cells costed from an assumed mu, slope MAE and mu MAE.
@@ -10,7 +10,6 @@ the cells costed from an assumed mu, slope MAE and mu MAE.
 from __future__ import annotations
 
 import math
-from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -34,11 +33,9 @@ def score_maps(
 
     A metric without cells to compute it on is None.
     """
-    # The demo's scorer reads the newest grids off a monitor object; give it ours.
-    from service.cli.demo import score
+    from service.scoring import score_maps as score
 
-    mon: Any = SimpleNamespace(trav=trav, slope=slope, friction=friction)
-    metrics, layers = score(mon, scene)
+    metrics, layers = score(scene, trav, slope, friction)
     for k, v in list(metrics.items()):
         if isinstance(v, float) and not math.isfinite(v):
             metrics[k] = None

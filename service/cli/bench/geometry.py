@@ -62,11 +62,11 @@ AGREE_RAD = 1e-5
 
 
 def data_dir() -> Path:
-    """``$TRAVMAP_DATA``, else ``shared/data`` beside the repository."""
+    """``$TRAVMAP_DATA``, else ``shared/data`` beside the repository (``../shared/data``)."""
     env = os.environ.get("TRAVMAP_DATA")
     if env:
         return Path(env)
-    return Path(__file__).resolve().parents[3] / "shared" / "data"
+    return Path(__file__).resolve().parents[4] / "shared" / "data"
 
 
 def synthetic_scan(n_points: int, *, seed: int = 0) -> F32:

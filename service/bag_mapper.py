@@ -525,7 +525,8 @@ class BagMapper:
                 self.stats["scans_empty"] += 1
                 continue
             # The service's own per-scan path: pose, range gate, moments, refit.
-            window = await self.geometry.process(cloud, time.time_ns())
+            # The converter kept only finite returns: no second isfinite pass.
+            window = await self.geometry.process(cloud, time.time_ns(), finite=True)
             if window is not None and not window.empty:
                 await self.fusion.update()
                 if self.recorder is not None and (

@@ -30,10 +30,14 @@ class GeometryPipeline:
         self.rt = rt
         self.publisher = publisher
 
-    async def process(self, msg: PointCloud, sent_ns: int) -> Window | None:
+    async def process(
+        self, msg: PointCloud, sent_ns: int, *, finite: bool = False
+    ) -> Window | None:
         """Integrate one scan; None when it was skipped (no pose, bad points).
 
         ``sent_ns``: when the scan left the robot (or arrived), for latency.
+        ``finite``: the caller already dropped non-finite points (the bag
+        reader's converter does), so the check is skipped (~0.3 ms a scan).
         """
         rt = self.rt
         g = rt.cfg.geometry
@@ -42,11 +46,12 @@ class GeometryPipeline:
             rt.stats["no_pose"] += 1
             return None
         xyz = msg.xyz
-        finite = np.isfinite(xyz).all(axis=1)
-        if not finite.all():
-            # Organised clouds mark "no return" with NaN: drop and count them.
-            rt.stats["nonfinite_points"] += int((~finite).sum())
-            xyz = xyz[finite]
+        if not finite:
+            ok = np.isfinite(xyz).all(axis=1)
+            if not ok.all():
+                # Organised clouds mark "no return" with NaN: drop and count them.
+                rt.stats["nonfinite_points"] += int((~ok).sum())
+                xyz = xyz[ok]
         window = await rt.apply(
             f"scan {msg.stamp_ns}",
             functools.partial(

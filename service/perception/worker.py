@@ -23,6 +23,7 @@ failure is an error reply naming it; the worker carries on.
 
 from __future__ import annotations
 
+import abc
 import asyncio
 import contextlib
 import logging
@@ -58,7 +59,7 @@ FAULTS: Final = ("wrong-size", "few-masks", "confidence", "wrong-id")
 _EWMA: Final = 0.2  # weight of the newest latency sample
 
 
-class PerceptionWorker:
+class PerceptionWorker(abc.ABC):
     """Common runtime of segment and recognize workers (see the module docstring)."""
 
     role: ClassVar[str] = "segment"
@@ -194,8 +195,9 @@ class PerceptionWorker:
         self._publish_load()
         return ValueError(f"bad {what}: {exc}")
 
+    @abc.abstractmethod
     async def _serve(self, payload: bytes | None) -> bytes:
-        raise NotImplementedError
+        """One request's reply (the role's message, encoded)."""
 
 
 class SegmentWorker(PerceptionWorker):

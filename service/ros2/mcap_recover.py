@@ -100,16 +100,7 @@ class RecoveredMcap(RecoveredRecording):
             if f.read(8) != MAGIC:
                 msg = "not an MCAP file (bad magic)"
                 raise ValueError(msg)
-        first, last = None, None
-        try:
-            for _conn, t, _data in self._stream(None, count=True):
-                first = t if first is None else min(first, t)
-                last = t if last is None else max(last, t)
-                self.messages_before_cut += 1
-        except TruncatedMcapError as exc:
-            self.truncation = str(exc)
-        self.start_time = first or 0
-        self.end_time = (last or 0) + 1
+        self._scan()
 
     def _schema(self, body: bytes) -> None:
         (sid,) = struct.unpack_from("<H", body, 0)

@@ -47,6 +47,23 @@ class RecoveredRecording(abc.ABC):
     @abc.abstractmethod
     def deserialize(self, raw: bytes | memoryview, msgtype: str) -> object: ...
 
+    def _scan(self) -> None:
+        """Read the file once: count each connection's messages, find the time span and
+        where the recording was cut (``truncation``, None when it is whole)."""
+        first: int | None = None
+        last: int | None = None
+        self.truncation: str | None = None
+        self.messages_before_cut = 0
+        try:
+            for _conn, t, _data in self._stream(None, count=True):
+                first = t if first is None else min(first, t)
+                last = t if last is None else max(last, t)
+                self.messages_before_cut += 1
+        except TruncatedRecordingError as exc:
+            self.truncation = str(exc)
+        self.start_time = first or 0
+        self.end_time = (last or 0) + 1
+
     # -- the AnyReader subset ---------------------------------------------------------------
     def messages(
         self,

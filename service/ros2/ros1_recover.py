@@ -47,16 +47,7 @@ class RecoveredRos1(RecoveredRecording):
             if not f.readline().startswith(b"#ROSBAG V2.0"):
                 msg = "not a ROS 1 bag (bad magic line)"
                 raise ValueError(msg)
-        first, last = None, None
-        try:
-            for _conn, t, _data in self._stream(None, count=True):
-                first = t if first is None else min(first, t)
-                last = t if last is None else max(last, t)
-                self.messages_before_cut += 1
-        except TruncatedRos1Error as exc:
-            self.truncation = str(exc)
-        self.start_time = first or 0
-        self.end_time = (last or 0) + 1
+        self._scan()
 
     def _records(self, f: BinaryIO, base: int) -> Iterator[tuple[int, Any, bytes]]:
         from rosbags.rosbag1.reader import Header, ReaderError, read_bytes, read_uint32

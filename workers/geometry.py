@@ -57,6 +57,7 @@ from numba import njit
 
 from schemas.grid import GridSpec
 from workers.grid import Window
+from workers.jit import Vectorised
 
 __all__ = [
     "MOMENT_FIELDS",
@@ -375,7 +376,7 @@ def _any_nonfinite(bits, exp_mask):  # type: ignore[no-untyped-def]  # numba ker
     return top == exp_mask
 
 
-@njit(cache=True, nogil=True)
+@Vectorised
 def _accumulate_kernel(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel, positional
     moments, zmin, zmax, pts, ox, oy, res, max_weight, R, t, has_pose, min_r2, max_r2
 ):
@@ -387,9 +388,14 @@ def _accumulate_kernel(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba
     r00, r01, r02, t0 = R[0, 0], R[0, 1], R[0, 2], t[0]
     r10, r11, r12, t1 = R[1, 0], R[1, 1], R[1, 2], t[1]
     r20, r21, r22, t2 = R[2, 0], R[2, 1], R[2, 2], t[2]
-    i0, i1, j0, j1 = H, 0, W, 0
-    used = 0
-    flat = moments.reshape(-1)  # C-contiguous (checked by the caller): a view
+    # Flat views (C-contiguous, checked by the caller): one cell index c for
+    # the three layers, no per-layer strides.
+    flat = moments.reshape(-1)
+    zlo = zmin.reshape(-1)
+    zhi = zmax.reshape(-1)
+    # The touched window as the extreme flat indices (rows) and columns: two
+    # fewer running values than four bounds, which the loop would spill.
+    cmin, cmax, j0, j1 = H * W, -1, W, -1
     # Cells whose count went over the cap, capped after the pass (so the cap
     # keeps this scan's own mean and covariance); one entry per run of points.
     over = np.empty(pts.shape[0], dtype=np.int64)
@@ -420,9 +426,11 @@ def _accumulate_kernel(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba
         j = int(u)
         dx = x - (ox + (j + 0.5) * res)
         dy = y - (oy + (i + 0.5) * res)
+        c = i * W + j
         # The cell's ten moments: all loaded, then all stored (the compiler
-        # cannot prove the stores leave the other loads alone otherwise).
-        b = (i * W + j) * 10
+        # cannot prove the stores leave the other loads alone otherwise; and
+        # so the SLP vectoriser can pack them, see _compile_vectorised).
+        b = c * 10
         n = flat[b] + 1.0
         a1 = flat[b + 1] + dx
         a2 = flat[b + 2] + dy
@@ -444,30 +452,26 @@ def _accumulate_kernel(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba
         flat[b + 8] = a8
         flat[b + 9] = a9
         zf = np.float32(z)
-        zmin[i, j] = min(zmin[i, j], zf)
-        zmax[i, j] = max(zmax[i, j], zf)
-        if n > max_weight:
-            c = i * W + j
-            if n_over == 0 or over[n_over - 1] != c:
-                over[n_over] = c
-                n_over += 1
-        i0 = min(i0, i)
-        i1 = max(i1, i + 1)
+        zlo[c] = min(zlo[c], zf)
+        zhi[c] = max(zhi[c], zf)
+        if n > max_weight and (n_over == 0 or over[n_over - 1] != c):
+            over[n_over] = c
+            n_over += 1
+        cmin = min(cmin, c)
+        cmax = max(cmax, c)
         j0 = min(j0, j)
-        j1 = max(j1, j + 1)
-        used += 1
-    for k in range(n_over):
-        i = over[k] // W
-        j = over[k] % W
-        n = moments[i, j, 0]
+        j1 = max(j1, j)
+    for q in range(n_over):
+        b = over[q] * 10
+        n = flat[b]
         if n > max_weight:  # a cell listed twice is already capped
             s = max_weight / n
-            for c in range(10):
-                moments[i, j, c] *= s
-            moments[i, j, 0] = max_weight
-    if used == 0:
+            for ch in range(10):
+                flat[b + ch] *= s
+            flat[b] = max_weight
+    if cmax < 0:
         return 0, 0, 0, 0, 0
-    return i0, i1, j0, j1, used
+    return cmin // W, cmax // W + 1, j0, j1 + 1, 1
 
 
 def _pose_parts(T_w_l: npt.ArrayLike | None) -> tuple[F64, F64, bool]:
@@ -773,10 +777,158 @@ def _add(s, e):  # type: ignore[no-untyped-def]  # numba kernel
 
 
 @njit(cache=True, nogil=True, fastmath={"contract", "arcp"})
+def _fuse_general(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel, positional
+    moments, zmin, zmax, i, j, r, res, tol, min_l2, max_g2, plain, left
+):
+    """Fused sums (n, sx, ..., szz) of the cell (i, j) that joins it, and the
+    height range over every neighbour with points: any radius, any cell."""
+    H = zmin.shape[0]
+    W = zmin.shape[1]
+    nc = moments[i, j, 0]
+    mzc = moments[i, j, 3] / nc
+    zlo = np.inf
+    zhi = -np.inf
+    for ii in range(max(0, i - r), min(H, i + r + 1)):
+        for jj in range(max(0, j - r), min(W, j + r + 1)):
+            top = zmax[ii, jj]
+            if top != -np.inf:
+                zlo = min(zlo, zmin[ii, jj])
+                zhi = max(zhi, top)
+    if plain:
+        s = _sum_neighbours(
+            moments, zmax, i, j, r, res, _ALL, mzc, tol, 0.0, 0.0, 0.0, 0.0, 0.0, left
+        )
+        return s, zhi - zlo
+    # The seed plane: the centre's own points (x, y about its centre).
+    ok = False
+    mx = my = mz = gx = gy = 0.0
+    if nc >= 3.0:  # (most cells of a scan hold fewer: skip the loads)
+        own = (
+            nc, moments[i, j, 1], moments[i, j, 2], moments[i, j, 3], moments[i, j, 4],
+            moments[i, j, 5], moments[i, j, 6], moments[i, j, 7], moments[i, j, 8],
+        )  # fmt: skip
+        ok, mx, my, mz, gx, gy = _regress(own, min_l2)
+    if ok:
+        s = _sum_neighbours(moments, zmax, i, j, r, res, _PLANE, mzc, tol, mx, my, mz, gx, gy, left)
+        return s, zhi - zlo
+    # No plane of its own (a ring's line of points, or too few): the
+    # neighbours near its mean height, and those the plane of these (else of
+    # all) takes beside them.
+    s = _sum_neighbours(moments, zmax, i, j, r, res, _NEAR, mzc, tol, 0.0, 0.0, 0.0, 0.0, 0.0, left)
+    n_left = s[10]
+    if n_left > 0:
+        # Only the few neighbours left out are read again.
+        ok, mx, my, mz, gx, gy = _regress(s, min_l2)
+        if not ok and max_g2 > 0.0:
+            rest = _sum_listed(
+                moments, i, j, r, res, left, n_left, False, tol, 0.0, 0.0, 0.0, 0.0, 0.0
+            )
+            ok, mx, my, mz, gx, gy = _regress(_add(s, rest), min_l2)
+            # A plane through everything around is a seed only if a robot
+            # could drive it: steeper, it is a wall beside the cell, not the
+            # cell's own surface.
+            ok = ok and gx * gx + gy * gy <= max_g2
+        if ok:
+            on = _sum_listed(moments, i, j, r, res, left, n_left, True, tol, mx, my, mz, gx, gy)
+            s = _add(s, on)
+    return s, zhi - zlo
+
+
+@njit(cache=True, nogil=True, fastmath={"contract", "arcp"}, inline="always")
+def _cell3(moments, ii, jj, ox, oy, gate, mzc, tol, mx, my, mz, gx, gy):  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel, positional
+    """One neighbour's moments shifted by oy into its column's sums, weighted 0
+    or 1 by the gate (no branch: an empty cell's zero moments add nothing),
+    and whether a neighbour with points was left out."""
+    n = moments[ii, jj, 0]
+    sx = moments[ii, jj, 1]
+    sy = moments[ii, jj, 2]
+    sz = moments[ii, jj, 3]
+    if gate == _PLANE:
+        dz = sz - n * mz - gx * (sx + n * ox - n * mx) - gy * (sy + n * oy - n * my)
+        keep = abs(dz) <= tol * n
+    elif gate == _NEAR:
+        keep = abs(sz - n * mzc) <= tol * n
+    else:
+        keep = True
+    if not keep:
+        return 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, True
+    return (
+        n, sx, sy + n * oy, sz, moments[ii, jj, 4], moments[ii, jj, 5] + oy * sx,
+        moments[ii, jj, 6], moments[ii, jj, 7] + 2.0 * oy * sy + n * oy * oy,
+        moments[ii, jj, 8] + oy * sz, moments[ii, jj, 9], False,
+    )  # fmt: skip
+
+
+@njit(cache=True, nogil=True, fastmath={"contract", "arcp"}, inline="always")
+def _column3(moments, i, jj, ox, res, gate, centre_gate, mzc, tol, mx, my, mz, gx, gy):  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel, positional
+    """The three cells of column jj (rows i-1..i+1) in the frame of (i, j):
+    shifted in y cell by cell, then once in x (as ``_sum_neighbours``)."""
+    a = _cell3(moments, i - 1, jj, ox, -res, gate, mzc, tol, mx, my, mz, gx, gy)
+    b = _cell3(moments, i, jj, ox, 0.0, centre_gate, mzc, tol, mx, my, mz, gx, gy)
+    c = _cell3(moments, i + 1, jj, ox, res, gate, mzc, tol, mx, my, mz, gx, gy)
+    cn = a[0] + b[0] + c[0]
+    cx = a[1] + b[1] + c[1]
+    cy = a[2] + b[2] + c[2]
+    cz = a[3] + b[3] + c[3]
+    return (
+        cn, cx + cn * ox, cy, cz,
+        a[4] + b[4] + c[4] + 2.0 * ox * cx + cn * ox * ox,
+        a[5] + b[5] + c[5] + ox * cy,
+        a[6] + b[6] + c[6] + ox * cz,
+        a[7] + b[7] + c[7], a[8] + b[8] + c[8], a[9] + b[9] + c[9],
+        a[10] or b[10] or c[10],
+    )  # fmt: skip
+
+
+@njit(cache=True, nogil=True, fastmath={"contract", "arcp"}, inline="always")
+def _listed3(moments, i, j, res, mzc, tol, on_plane, mx, my, mz, gx, gy):  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel, positional
+    """``_sum_listed`` for an inner cell, r = 1: the neighbours _NEAR leaves
+    out (with ``on_plane`` only those on the plane), each shifted into the
+    frame of (i, j), in the same order; the others weigh 0 (no branch)."""
+    wsum = Sx = Sy = Sz = Sxx = Sxy = Sxz = Syy = Syz = Szz = 0.0
+    for dj in range(-1, 2):
+        for di in range(-1, 2):
+            ii = i + di
+            jj = j + dj
+            n = moments[ii, jj, 0]
+            sx = moments[ii, jj, 1]
+            sy = moments[ii, jj, 2]
+            sz = moments[ii, jj, 3]
+            ox = dj * res
+            oy = di * res
+            take = not abs(sz - n * mzc) <= tol * n
+            if on_plane:
+                dz = sz - n * mz - gx * (sx + n * ox - n * mx) - gy * (sy + n * oy - n * my)
+                take = take and abs(dz) <= tol * n
+            w = 1.0 if take else 0.0
+            n *= w
+            sx *= w
+            sy *= w
+            sz *= w
+            wsum += n
+            Sx += sx + n * ox
+            Sy += sy + n * oy
+            Sz += sz
+            Sxx += moments[ii, jj, 4] * w + 2.0 * ox * sx + n * ox * ox
+            Sxy += moments[ii, jj, 5] * w + ox * sy + oy * sx + n * ox * oy
+            Sxz += moments[ii, jj, 6] * w + ox * sz
+            Syy += moments[ii, jj, 7] * w + 2.0 * oy * sy + n * oy * oy
+            Syz += moments[ii, jj, 8] * w + oy * sz
+            Szz += moments[ii, jj, 9] * w
+    return wsum, Sx, Sy, Sz, Sxx, Sxy, Sxz, Syy, Syz, Szz, 0
+
+
+@njit(cache=True, nogil=True, fastmath={"contract", "arcp"})
 def _fuse_window(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel, positional
     moments, zmin, zmax, i0, i1, j0, j1, res, r, min_points, tol, min_l2, max_g2, cov, zrange, cells
 ):
-    """Covariance (a, b, c, d, e, f) = (xx, xy, xz, yy, yz, zz) of each fitted cell."""
+    """Covariance (a, b, c, d, e, f) = (xx, xy, xz, yy, yz, zz) of each fitted cell.
+
+    The 3x3 neighbourhood of an inner cell, the common case, is summed by
+    straight-line code (``_column3``); the grid's edge, other radii and a
+    centre without a plane whose neighbours are not all near its height take
+    the general path (``_fuse_general``), with the same sums in the same order.
+    """
     H = zmin.shape[0]
     W = zmin.shape[1]
     w = j1 - j0
@@ -784,6 +936,7 @@ def _fuse_window(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kerne
     left = np.empty((2 * r + 1) ** 2, dtype=np.int64)  # neighbours _NEAR left out
     k = 0
     for i in range(i0, i1):
+        inner_row = r == 1 and 0 < i < H - 1
         for j in range(j0, j1):
             # zmax is -inf exactly where a cell never had a point: testing the
             # compact float32 layer first keeps empty cells off the 80-byte
@@ -793,58 +946,60 @@ def _fuse_window(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kerne
             nc = moments[i, j, 0]
             if nc <= 0.0:
                 continue
-            mzc = moments[i, j, 3] / nc
-            zlo = np.inf
-            zhi = -np.inf
-            for ii in range(max(0, i - r), min(H, i + r + 1)):
-                for jj in range(max(0, j - r), min(W, j + r + 1)):
-                    top = zmax[ii, jj]
-                    if top != -np.inf:
-                        zlo = min(zlo, zmin[ii, jj])
-                        zhi = max(zhi, top)
-            if plain:
-                s = _sum_neighbours(
-                    moments, zmax, i, j, r, res, _ALL, mzc, tol, 0.0, 0.0, 0.0, 0.0, 0.0, left
-                )
-            else:
-                # The seed plane: the centre's own points (x, y about its centre).
+            done = False
+            if inner_row and 0 < j < W - 1:
+                # Empty neighbours hold +inf / -inf: no test needed.
+                zlo = min(
+                    zmin[i - 1, j - 1], zmin[i - 1, j], zmin[i - 1, j + 1],
+                    zmin[i, j - 1], zmin[i, j], zmin[i, j + 1],
+                    zmin[i + 1, j - 1], zmin[i + 1, j], zmin[i + 1, j + 1],
+                )  # fmt: skip
+                zhi = max(
+                    zmax[i - 1, j - 1], zmax[i - 1, j], zmax[i - 1, j + 1],
+                    zmax[i, j - 1], zmax[i, j], zmax[i, j + 1],
+                    zmax[i + 1, j - 1], zmax[i + 1, j], zmax[i + 1, j + 1],
+                )  # fmt: skip
+                mzc = moments[i, j, 3] / nc
                 ok = False
-                if nc >= 3.0:  # (most cells of a scan hold fewer: skip the loads)
+                mx = my = mz = gx = gy = 0.0
+                if not plain and nc >= 3.0:
                     own = (
                         nc, moments[i, j, 1], moments[i, j, 2], moments[i, j, 3], moments[i, j, 4],
                         moments[i, j, 5], moments[i, j, 6], moments[i, j, 7], moments[i, j, 8],
                     )  # fmt: skip
                     ok, mx, my, mz, gx, gy = _regress(own, min_l2)
-                if ok:
-                    s = _sum_neighbours(
-                        moments, zmax, i, j, r, res, _PLANE, mzc, tol, mx, my, mz, gx, gy, left
-                    )
-                else:
-                    # No plane of its own (a ring's line of points, or too few):
-                    # the neighbours near its mean height, and those the plane of
-                    # these (else of all) takes beside them.
-                    s = _sum_neighbours(
-                        moments, zmax, i, j, r, res, _NEAR, mzc, tol, 0.0, 0.0, 0.0, 0.0, 0.0, left
-                    )
-                    n_left = s[10]
-                    if n_left > 0:
-                        # Only the few neighbours left out are read again.
-                        ok, mx, my, mz, gx, gy = _regress(s, min_l2)
-                        if not ok and max_g2 > 0.0:
-                            rest = _sum_listed(
-                                moments, i, j, r, res, left, n_left, False, tol, 0.0, 0.0, 0.0,
-                                0.0, 0.0,
-                            )  # fmt: skip
-                            ok, mx, my, mz, gx, gy = _regress(_add(s, rest), min_l2)
-                            # A plane through everything around is a seed only if a
-                            # robot could drive it: steeper, it is a wall beside the
-                            # cell, not the cell's own surface.
-                            ok = ok and gx * gx + gy * gy <= max_g2
-                        if ok:
-                            on = _sum_listed(
-                                moments, i, j, r, res, left, n_left, True, tol, mx, my, mz, gx, gy
-                            )
-                            s = _add(s, on)
+                gate = _ALL if plain else (_PLANE if ok else _NEAR)
+                # The centre always joins its own plane; _NEAR tests it too.
+                cg = _NEAR if gate == _NEAR else _ALL
+                a = _column3(moments, i, j - 1, -res, res, gate, gate, mzc, tol, mx, my, mz, gx, gy)
+                b = _column3(moments, i, j, 0.0, res, gate, cg, mzc, tol, mx, my, mz, gx, gy)
+                c = _column3(moments, i, j + 1, res, res, gate, gate, mzc, tol, mx, my, mz, gx, gy)
+                done = True
+                zr = np.float64(zhi) - np.float64(zlo)  # as the general path: in float64
+                s = (
+                    a[0] + b[0] + c[0], a[1] + b[1] + c[1], a[2] + b[2] + c[2],
+                    a[3] + b[3] + c[3], a[4] + b[4] + c[4], a[5] + b[5] + c[5],
+                    a[6] + b[6] + c[6], a[7] + b[7] + c[7], a[8] + b[8] + c[8],
+                    a[9] + b[9] + c[9], 0,
+                )  # fmt: skip
+                if gate == _NEAR and (a[10] or b[10] or c[10]):
+                    # Neighbours left out: those on the plane of the rest (on
+                    # coarse cells, else of all, if drivable) join after all,
+                    # exactly as on the general path.
+                    ok, mx, my, mz, gx, gy = _regress(s, min_l2)
+                    if not ok and max_g2 > 0.0:
+                        rest = _listed3(
+                            moments, i, j, res, mzc, tol, False, 0.0, 0.0, 0.0, 0.0, 0.0
+                        )
+                        ok, mx, my, mz, gx, gy = _regress(_add(s, rest), min_l2)
+                        ok = ok and gx * gx + gy * gy <= max_g2
+                    if ok:
+                        on = _listed3(moments, i, j, res, mzc, tol, True, mx, my, mz, gx, gy)
+                        s = _add(s, on)
+            if not done:
+                s, zr = _fuse_general(
+                    moments, zmin, zmax, i, j, r, res, tol, min_l2, max_g2, plain, left
+                )
             wsum = s[0]
             if wsum < min_points:
                 continue
@@ -858,7 +1013,7 @@ def _fuse_window(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kerne
             cov[3, k] = s[7] * inv - my * my
             cov[4, k] = s[8] * inv - my * mz
             cov[5, k] = s[9] * inv - mz * mz
-            zrange[k] = zhi - zlo
+            zrange[k] = zr
             cells[k] = (i - i0) * w + (j - j0)
             k += 1
     return k
@@ -925,6 +1080,31 @@ def _smallest_eigenvalues(cov, k, lam):  # type: ignore[no-untyped-def]  # numba
         lam[1, q] = 2.0 * p12 / den if den > 0.0 else 0.0
 
 
+_TAN_PI_8 = math.tan(math.pi / 8)
+# atan(y) = y P(y^2) on |y| <= tan(pi/8): least squares on Chebyshev nodes,
+# max error 1.3e-10 rad (a float32 alpha rounds at 6e-8 near 1 rad).
+_ATAN_C = (
+    0.9999999970175686, -0.3333327800238572, 0.19997219660286256, -0.14226550387434578,
+    0.1049362899710988, -0.058640458049409254,
+)  # fmt: skip
+
+
+@njit(cache=True, nogil=True, fastmath={"contract", "arcp"})
+def _atan2_pos(h, nz):  # type: ignore[no-untyped-def]  # numba kernel
+    """atan2(h, nz) for h, nz >= 0, not both 0, rad: a polynomial, a third of
+    the libm call's time (which was half of ``_write_fit``)."""
+    big = max(h, nz)
+    x = min(h, nz) / big  # [0, 1]
+    reduce = x > _TAN_PI_8
+    y = (x - 1.0) / (x + 1.0) if reduce else x  # atan(x) = pi/4 + atan(y)
+    y2 = y * y
+    c0, c1, c2, c3, c4, c5 = _ATAN_C
+    a = y * (c0 + y2 * (c1 + y2 * (c2 + y2 * (c3 + y2 * (c4 + y2 * c5)))))
+    if reduce:
+        a += 0.25 * math.pi
+    return 0.5 * math.pi - a if h > nz else a
+
+
 @njit(cache=True, nogil=True, fastmath={"contract", "arcp"})
 def _write_fit(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel, positional
     cov, zrange, cells, lam, k, min_l2, extent, alpha, normal, step, rough
@@ -968,7 +1148,7 @@ def _write_fit(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel,
         oi = cells[q] // w
         oj = cells[q] - oi * w
         h = math.sqrt(nx * nx + ny * ny)
-        alpha[oi, oj] = math.atan2(h, nz)  # = arccos(n_z) (eq. 2), better conditioned near 0
+        alpha[oi, oj] = _atan2_pos(h, nz)  # = arccos(n_z) (eq. 2), better conditioned near 0
         normal[oi, oj, 0] = nx
         normal[oi, oj, 1] = ny
         normal[oi, oj, 2] = nz

@@ -835,57 +835,25 @@ def _fuse_general(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kern
 
 
 @njit(cache=True, nogil=True, fastmath={"contract", "arcp"}, inline="always")
-def _cell3(moments, ii, jj, ox, oy, gate, mzc, tol, mx, my, mz, gx, gy):  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel, positional
-    """One neighbour's moments shifted by oy into its column's sums, weighted 0
-    or 1 by the gate (no branch: an empty cell's zero moments add nothing),
-    and whether a neighbour with points was left out."""
-    n = moments[ii, jj, 0]
-    sx = moments[ii, jj, 1]
-    sy = moments[ii, jj, 2]
-    sz = moments[ii, jj, 3]
-    if gate == _PLANE:
-        dz = sz - n * mz - gx * (sx + n * ox - n * mx) - gy * (sy + n * oy - n * my)
-        keep = abs(dz) <= tol * n
-    elif gate == _NEAR:
-        keep = abs(sz - n * mzc) <= tol * n
-    else:
-        keep = True
-    if not keep:
-        return 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, True
-    return (
-        n, sx, sy + n * oy, sz, moments[ii, jj, 4], moments[ii, jj, 5] + oy * sx,
-        moments[ii, jj, 6], moments[ii, jj, 7] + 2.0 * oy * sy + n * oy * oy,
-        moments[ii, jj, 8] + oy * sz, moments[ii, jj, 9], False,
-    )  # fmt: skip
+def _direct3(moments, i, j, res, gate, mzc, tol, mx, my, mz, gx, gy):  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel, positional
+    """Fused sums of the 3x3 neighbourhood of an inner cell (i, j) in its
+    frame, neighbour by neighbour, and a mask of the neighbours the gate left
+    out (bit ``(dj + 1) 3 + di + 1``; for ``_listed3``).
 
-
-@njit(cache=True, nogil=True, fastmath={"contract", "arcp"}, inline="always")
-def _column3(moments, i, jj, ox, res, gate, centre_gate, mzc, tol, mx, my, mz, gx, gy):  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel, positional
-    """The three cells of column jj (rows i-1..i+1) in the frame of (i, j):
-    shifted in y cell by cell, then once in x (as ``_sum_neighbours``)."""
-    a = _cell3(moments, i - 1, jj, ox, -res, gate, mzc, tol, mx, my, mz, gx, gy)
-    b = _cell3(moments, i, jj, ox, 0.0, centre_gate, mzc, tol, mx, my, mz, gx, gy)
-    c = _cell3(moments, i + 1, jj, ox, res, gate, mzc, tol, mx, my, mz, gx, gy)
-    cn = a[0] + b[0] + c[0]
-    cx = a[1] + b[1] + c[1]
-    cy = a[2] + b[2] + c[2]
-    cz = a[3] + b[3] + c[3]
-    return (
-        cn, cx + cn * ox, cy, cz,
-        a[4] + b[4] + c[4] + 2.0 * ox * cx + cn * ox * ox,
-        a[5] + b[5] + c[5] + ox * cy,
-        a[6] + b[6] + c[6] + ox * cz,
-        a[7] + b[7] + c[7], a[8] + b[8] + c[8], a[9] + b[9] + c[9],
-        a[10] or b[10] or c[10],
-    )  # fmt: skip
-
-
-@njit(cache=True, nogil=True, fastmath={"contract", "arcp"}, inline="always")
-def _listed3(moments, i, j, res, mzc, tol, on_plane, mx, my, mz, gx, gy):  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel, positional
-    """``_sum_listed`` for an inner cell, r = 1: the neighbours _NEAR leaves
-    out (with ``on_plane`` only those on the plane), each shifted into the
-    frame of (i, j), in the same order; the others weigh 0 (no branch)."""
+    _PLANE keeps a neighbour if its mean height at its centroid is within tol
+    of the plane z = mz + gx (x - mx) + gy (y - my), written as ``|sz - gx sx
+    - gy sy - n k| <= tol n`` with k the plane's height at the neighbour's
+    centre offset, less its own share (one multiply-add fewer than
+    ``_sum_neighbours``); the centre always joins. _NEAR keeps it if its mean
+    height is within tol of mzc; _ALL keeps all. Empty cells (zero moments)
+    pass and add nothing: no occupancy test, which would be a branch the
+    processor mispredicts on sparse rings. The same sums as
+    ``_sum_neighbours`` up to rounding (in another order: ten running sums
+    instead of three columns' thirty, which the compiler would spill).
+    """
     wsum = Sx = Sy = Sz = Sxx = Sxy = Sxz = Syy = Syz = Szz = 0.0
+    lost = 0
+    kc = mz - gx * mx - gy * my
     for dj in range(-1, 2):
         for di in range(-1, 2):
             ii = i + di
@@ -896,25 +864,61 @@ def _listed3(moments, i, j, res, mzc, tol, on_plane, mx, my, mz, gx, gy):  # typ
             sz = moments[ii, jj, 3]
             ox = dj * res
             oy = di * res
-            take = not abs(sz - n * mzc) <= tol * n
-            if on_plane:
-                dz = sz - n * mz - gx * (sx + n * ox - n * mx) - gy * (sy + n * oy - n * my)
-                take = take and abs(dz) <= tol * n
-            w = 1.0 if take else 0.0
-            n *= w
-            sx *= w
-            sy *= w
-            sz *= w
+            if gate == _PLANE and (di != 0 or dj != 0):
+                keep = abs(sz - gx * sx - gy * sy - n * (kc + gx * ox + gy * oy)) <= tol * n
+            elif gate == _NEAR:
+                keep = abs(sz - n * mzc) <= tol * n
+            else:
+                keep = True
+            if not keep:
+                lost |= 1 << ((dj + 1) * 3 + di + 1)
+                continue
             wsum += n
             Sx += sx + n * ox
             Sy += sy + n * oy
             Sz += sz
-            Sxx += moments[ii, jj, 4] * w + 2.0 * ox * sx + n * ox * ox
-            Sxy += moments[ii, jj, 5] * w + ox * sy + oy * sx + n * ox * oy
-            Sxz += moments[ii, jj, 6] * w + ox * sz
-            Syy += moments[ii, jj, 7] * w + 2.0 * oy * sy + n * oy * oy
-            Syz += moments[ii, jj, 8] * w + oy * sz
-            Szz += moments[ii, jj, 9] * w
+            Sxx += moments[ii, jj, 4] + (2.0 * sx + n * ox) * ox
+            Sxy += moments[ii, jj, 5] + ox * sy + oy * sx + n * ox * oy
+            Sxz += moments[ii, jj, 6] + ox * sz
+            Syy += moments[ii, jj, 7] + (2.0 * sy + n * oy) * oy
+            Syz += moments[ii, jj, 8] + oy * sz
+            Szz += moments[ii, jj, 9]
+    return wsum, Sx, Sy, Sz, Sxx, Sxy, Sxz, Syy, Syz, Szz, lost
+
+
+@njit(cache=True, nogil=True, fastmath={"contract", "arcp"}, inline="always")
+def _listed3(moments, i, j, res, mask, tol, on_plane, mx, my, mz, gx, gy):  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel, positional
+    """``_sum_listed`` for an inner cell, r = 1: the neighbours in ``mask``
+    (bit (dj + 1) 3 + di + 1, set by ``_direct3``; with ``on_plane`` only
+    those on the plane), each shifted into the frame of (i, j)."""
+    wsum = Sx = Sy = Sz = Sxx = Sxy = Sxz = Syy = Syz = Szz = 0.0
+    for q in range(9):
+        if not (mask >> q) & 1:
+            continue
+        di = q % 3 - 1
+        dj = q // 3 - 1
+        ii = i + di
+        jj = j + dj
+        n = moments[ii, jj, 0]
+        sx = moments[ii, jj, 1]
+        sy = moments[ii, jj, 2]
+        sz = moments[ii, jj, 3]
+        ox = dj * res
+        oy = di * res
+        if on_plane:
+            dz = sz - n * mz - gx * (sx + n * ox - n * mx) - gy * (sy + n * oy - n * my)
+            if not abs(dz) <= tol * n:
+                continue
+        wsum += n
+        Sx += sx + n * ox
+        Sy += sy + n * oy
+        Sz += sz
+        Sxx += moments[ii, jj, 4] + 2.0 * ox * sx + n * ox * ox
+        Sxy += moments[ii, jj, 5] + ox * sy + oy * sx + n * ox * oy
+        Sxz += moments[ii, jj, 6] + ox * sz
+        Syy += moments[ii, jj, 7] + 2.0 * oy * sy + n * oy * oy
+        Syz += moments[ii, jj, 8] + oy * sz
+        Szz += moments[ii, jj, 9]
     return wsum, Sx, Sy, Sz, Sxx, Sxy, Sxz, Syy, Syz, Szz, 0
 
 
@@ -924,10 +928,11 @@ def _fuse_window(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kerne
 ):
     """Covariance (a, b, c, d, e, f) = (xx, xy, xz, yy, yz, zz) of each fitted cell.
 
-    The 3x3 neighbourhood of an inner cell, the common case, is summed by
-    straight-line code (``_column3``); the grid's edge, other radii and a
-    centre without a plane whose neighbours are not all near its height take
-    the general path (``_fuse_general``), with the same sums in the same order.
+    The 3x3 neighbourhood of a cell off the grid's edge, the common case, is
+    summed without occupancy tests (``_direct3``, and ``_listed3`` for the
+    neighbours a centre without a plane of its own left out); the grid's edge
+    and other radii take the general path (``_fuse_general``). Both fuse the
+    same neighbours; the sums agree up to rounding.
     """
     H = zmin.shape[0]
     W = zmin.shape[1]
@@ -969,32 +974,23 @@ def _fuse_window(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kerne
                     )  # fmt: skip
                     ok, mx, my, mz, gx, gy = _regress(own, min_l2)
                 gate = _ALL if plain else (_PLANE if ok else _NEAR)
-                # The centre always joins its own plane; _NEAR tests it too.
-                cg = _NEAR if gate == _NEAR else _ALL
-                a = _column3(moments, i, j - 1, -res, res, gate, gate, mzc, tol, mx, my, mz, gx, gy)
-                b = _column3(moments, i, j, 0.0, res, gate, cg, mzc, tol, mx, my, mz, gx, gy)
-                c = _column3(moments, i, j + 1, res, res, gate, gate, mzc, tol, mx, my, mz, gx, gy)
+                d = _direct3(moments, i, j, res, gate, mzc, tol, mx, my, mz, gx, gy)
                 done = True
                 zr = np.float64(zhi) - np.float64(zlo)  # as the general path: in float64
-                s = (
-                    a[0] + b[0] + c[0], a[1] + b[1] + c[1], a[2] + b[2] + c[2],
-                    a[3] + b[3] + c[3], a[4] + b[4] + c[4], a[5] + b[5] + c[5],
-                    a[6] + b[6] + c[6], a[7] + b[7] + c[7], a[8] + b[8] + c[8],
-                    a[9] + b[9] + c[9], 0,
-                )  # fmt: skip
-                if gate == _NEAR and (a[10] or b[10] or c[10]):
+                s = (d[0], d[1], d[2], d[3], d[4], d[5], d[6], d[7], d[8], d[9], 0)
+                if gate == _NEAR and d[10]:
                     # Neighbours left out: those on the plane of the rest (on
                     # coarse cells, else of all, if drivable) join after all,
-                    # exactly as on the general path.
+                    # as on the general path.
                     ok, mx, my, mz, gx, gy = _regress(s, min_l2)
                     if not ok and max_g2 > 0.0:
                         rest = _listed3(
-                            moments, i, j, res, mzc, tol, False, 0.0, 0.0, 0.0, 0.0, 0.0
+                            moments, i, j, res, d[10], tol, False, 0.0, 0.0, 0.0, 0.0, 0.0
                         )
                         ok, mx, my, mz, gx, gy = _regress(_add(s, rest), min_l2)
                         ok = ok and gx * gx + gy * gy <= max_g2
                     if ok:
-                        on = _listed3(moments, i, j, res, mzc, tol, True, mx, my, mz, gx, gy)
+                        on = _listed3(moments, i, j, res, d[10], tol, True, mx, my, mz, gx, gy)
                         s = _add(s, on)
             if not done:
                 s, zr = _fuse_general(

@@ -488,7 +488,7 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
             "Run `travmap serve` against the simulated arena replayed in a loop at --rate times "
             "real time (the clock jumps back at every loop) and sample the service's RSS, drops "
             "and queue depth per stream, event-loop lag, scan-to-grid latency and clock jumps. "
-            "Targets: RSS grows <= 10 %% after the warm-up, no LiDAR scan dropped, the clock "
+            "Targets: RSS grows <= 10 % after the warm-up, no LiDAR scan dropped, the clock "
             "jump seen at every loop, camera drops counted. Exit 0 when met, 1 when not. "
             "Writes soak.json and soak.png to --out."
         ),

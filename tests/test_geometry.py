@@ -710,3 +710,47 @@ def test_real_airborne_tile_at_5m_agrees_with_horn_on_an_idw_dem() -> None:
     both = fitted & np.isfinite(horn)
     err = np.degrees(np.median(np.abs(f.alpha[both] - horn[both])))
     assert err <= 1.0, f"median |slope - Horn| {err:.2f} deg"  # measured 0.84 (before: 2.48)
+
+
+def _assert_fast_matches_reference(layers: Layers, params: SlopeParams, window: Window) -> int:
+    fast = layers.fit(fit_slope, params, window)
+    ref = layers.fit(fit_slope_reference, params, window)
+    np.testing.assert_array_equal(np.isnan(fast.alpha), np.isnan(ref.alpha))
+    np.testing.assert_allclose(fast.alpha, ref.alpha, atol=1e-5, rtol=0)
+    np.testing.assert_allclose(fast.normal, ref.normal, atol=1e-4, rtol=0)
+    np.testing.assert_allclose(fast.step, ref.step, atol=1e-5, rtol=0)
+    np.testing.assert_allclose(fast.rough, ref.rough, atol=1e-5, rtol=0)
+    return int(np.isfinite(fast.alpha).sum())
+
+
+@pytest.mark.data
+def test_fast_fit_matches_the_reference_on_real_scans() -> None:
+    """Real clouds take every path of the fast fusion: inner cells with a plane of
+    their own, without one (all neighbours near, some left out and re-read
+    against a plane), coarse cells borrowing the plane of all, the grid's
+    edge, other radii and the paper's plain fusion."""
+    scan = data_dir() / "ouster_os1_128" / "scan_000000.npz"
+    tile = data_dir() / "airborne_topography" / "topography.npz"
+    if not (scan.is_file() and tile.is_file()):
+        pytest.skip(f"real data not found under {data_dir()} (set TRAVMAP_DATA)")
+    pts = np.load(scan)["xyz"]
+    # 30 m square around the sensor: the scan runs off the grid's edges.
+    spec = GridSpec(origin_x=-15.0, origin_y=-15.0, resolution=RES, width=120, height=120)
+    layers = Layers(spec)
+    touched = layers.add(accumulate_moments, pts)
+    for params in (
+        SlopeParams(),
+        SlopeParams(fusion_max_dz=math.inf),
+        SlopeParams(neighbour_radius=2, min_points=10),
+    ):
+        assert _assert_fast_matches_reference(layers, params, touched) > 2000
+    d = np.load(tile)
+    ground = d["xyz"][d["classification"] == 2]
+    for res in (2.0, 5.0):
+        lo, hi = ground[:, :2].min(axis=0), ground[:, :2].max(axis=0) + 1e-3 * res
+        coarse = Layers(
+            GridSpec.from_bounds((float(lo[0]), float(lo[1])), (float(hi[0]), float(hi[1])), res)
+        )
+        coarse.add(accumulate_moments, ground)
+        full = Window.full(coarse.spec.shape)
+        assert _assert_fast_matches_reference(coarse, SlopeParams(), full) > 2000

@@ -429,7 +429,7 @@ def _accumulate_kernel(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba
         c = i * W + j
         # The cell's ten moments: all loaded, then all stored (the compiler
         # cannot prove the stores leave the other loads alone otherwise; and
-        # so the SLP vectoriser can pack them, see _compile_vectorised).
+        # so the SLP vectoriser can pack them, see workers/jit.py).
         b = c * 10
         n = flat[b] + 1.0
         a1 = flat[b + 1] + dx

@@ -296,7 +296,10 @@ def write_chart(path: Path, rows: list[dict[str, Any]], warmup_s: float) -> None
     def plot(
         series: list[tuple[str, list[tuple[float, float]], tuple[int, int, int]]], title: str
     ) -> npt.NDArray[np.uint8]:
-        w, h, left, top, bottom = 720, 220, 70, 28, 26
+        # The legend goes in the header, above the plot, where no line can hide it.
+        w, left, bottom = 720, 70, 26
+        top = 28 + 16 * len(series)
+        h = 194 + top
         img = np.full((h, w, 3), 255, np.uint8)
         pts = [p for _, s, _ in series for p in s]
         cv2.putText(img, title, (left, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1)
@@ -321,14 +324,18 @@ def write_chart(path: Path, rows: list[dict[str, Any]], warmup_s: float) -> None
             img, f"{t_max:.0f} s", (w - 60, h - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1
         )
         if 0 < warmup_s < t_max:
-            cv2.line(img, xy(warmup_s, v_min), xy(warmup_s, v_max), (200, 200, 255), 1)
+            x0, y0 = xy(warmup_s, v_max)
+            cv2.line(img, (x0, y0), xy(warmup_s, v_min), (200, 200, 255), 1)
+            cv2.putText(
+                img, "warm-up", (x0 + 4, y0 + 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (120, 120, 200), 1
+            )
         for i, (name, s, colour) in enumerate(series):
             if len(s) > 1:
                 poly = np.array([xy(t, v) for t, v in s], np.int32)
                 cv2.polylines(img, [poly], False, colour, 2)
-            cv2.putText(
-                img, name, (w - 200, top + 16 + 16 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.45, colour, 1
-            )
+            y = 22 + 16 * (i + 1)
+            cv2.line(img, (left, y - 4), (left + 24, y - 4), colour, 2)
+            cv2.putText(img, name, (left + 30, y), cv2.FONT_HERSHEY_SIMPLEX, 0.45, colour, 1)
         return img
 
     def series(key: str) -> list[tuple[float, float]]:

@@ -835,10 +835,10 @@ def _fuse_general(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kern
 
 
 @njit(cache=True, nogil=True, fastmath={"contract", "arcp"}, inline="always")
-def _direct3(moments, i, j, res, gate, mzc, tol, mx, my, mz, gx, gy):  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel, positional
+def _direct3(moments, i, j, res, gate, mzc, tol, mx, my, mz, gx, gy, left):  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel, positional
     """Fused sums of the 3x3 neighbourhood of an inner cell (i, j) in its
-    frame, neighbour by neighbour, and a mask of the neighbours the gate left
-    out (bit ``(dj + 1) 3 + di + 1``; for ``_listed3``).
+    frame, neighbour by neighbour, and how many neighbours the gate left out;
+    their offsets ``(di + 1) 3 + dj + 1`` are in ``left`` (for ``_sum_listed``).
 
     _PLANE keeps a neighbour if its mean height at its centroid is within tol
     of the plane z = mz + gx (x - mx) + gy (y - my), written as ``|sz - gx sx
@@ -871,7 +871,8 @@ def _direct3(moments, i, j, res, gate, mzc, tol, mx, my, mz, gx, gy):  # type: i
             else:
                 keep = True
             if not keep:
-                lost |= 1 << ((dj + 1) * 3 + di + 1)
+                left[lost] = (di + 1) * 3 + dj + 1
+                lost += 1
                 continue
             wsum += n
             Sx += sx + n * ox
@@ -886,42 +887,6 @@ def _direct3(moments, i, j, res, gate, mzc, tol, mx, my, mz, gx, gy):  # type: i
     return wsum, Sx, Sy, Sz, Sxx, Sxy, Sxz, Syy, Syz, Szz, lost
 
 
-@njit(cache=True, nogil=True, fastmath={"contract", "arcp"}, inline="always")
-def _listed3(moments, i, j, res, mask, tol, on_plane, mx, my, mz, gx, gy):  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel, positional
-    """``_sum_listed`` for an inner cell, r = 1: the neighbours in ``mask``
-    (bit (dj + 1) 3 + di + 1, set by ``_direct3``; with ``on_plane`` only
-    those on the plane), each shifted into the frame of (i, j)."""
-    wsum = Sx = Sy = Sz = Sxx = Sxy = Sxz = Syy = Syz = Szz = 0.0
-    for q in range(9):
-        if not (mask >> q) & 1:
-            continue
-        di = q % 3 - 1
-        dj = q // 3 - 1
-        ii = i + di
-        jj = j + dj
-        n = moments[ii, jj, 0]
-        sx = moments[ii, jj, 1]
-        sy = moments[ii, jj, 2]
-        sz = moments[ii, jj, 3]
-        ox = dj * res
-        oy = di * res
-        if on_plane:
-            dz = sz - n * mz - gx * (sx + n * ox - n * mx) - gy * (sy + n * oy - n * my)
-            if not abs(dz) <= tol * n:
-                continue
-        wsum += n
-        Sx += sx + n * ox
-        Sy += sy + n * oy
-        Sz += sz
-        Sxx += moments[ii, jj, 4] + 2.0 * ox * sx + n * ox * ox
-        Sxy += moments[ii, jj, 5] + ox * sy + oy * sx + n * ox * oy
-        Sxz += moments[ii, jj, 6] + ox * sz
-        Syy += moments[ii, jj, 7] + 2.0 * oy * sy + n * oy * oy
-        Syz += moments[ii, jj, 8] + oy * sz
-        Szz += moments[ii, jj, 9]
-    return wsum, Sx, Sy, Sz, Sxx, Sxy, Sxz, Syy, Syz, Szz, 0
-
-
 @njit(cache=True, nogil=True, fastmath={"contract", "arcp"})
 def _fuse_window(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel, positional
     moments, zmin, zmax, i0, i1, j0, j1, res, r, min_points, tol, min_l2, max_g2, cov, zrange, cells
@@ -929,7 +894,7 @@ def _fuse_window(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kerne
     """Covariance (a, b, c, d, e, f) = (xx, xy, xz, yy, yz, zz) of each fitted cell.
 
     The 3x3 neighbourhood of a cell off the grid's edge, the common case, is
-    summed without occupancy tests (``_direct3``, and ``_listed3`` for the
+    summed without occupancy tests (``_direct3``, and ``_sum_listed`` for the
     neighbours a centre without a plane of its own left out); the grid's edge
     and other radii take the general path (``_fuse_general``). Both fuse the
     same neighbours; the sums agree up to rounding.
@@ -974,7 +939,7 @@ def _fuse_window(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kerne
                     )  # fmt: skip
                     ok, mx, my, mz, gx, gy = _regress(own, min_l2)
                 gate = _ALL if plain else (_PLANE if ok else _NEAR)
-                d = _direct3(moments, i, j, res, gate, mzc, tol, mx, my, mz, gx, gy)
+                d = _direct3(moments, i, j, res, gate, mzc, tol, mx, my, mz, gx, gy, left)
                 done = True
                 zr = np.float64(zhi) - np.float64(zlo)  # as the general path: in float64
                 s = (d[0], d[1], d[2], d[3], d[4], d[5], d[6], d[7], d[8], d[9], 0)
@@ -984,13 +949,15 @@ def _fuse_window(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kerne
                     # as on the general path.
                     ok, mx, my, mz, gx, gy = _regress(s, min_l2)
                     if not ok and max_g2 > 0.0:
-                        rest = _listed3(
-                            moments, i, j, res, d[10], tol, False, 0.0, 0.0, 0.0, 0.0, 0.0
+                        rest = _sum_listed(
+                            moments, i, j, 1, res, left, d[10], False, tol, 0.0, 0.0, 0.0, 0.0, 0.0
                         )
                         ok, mx, my, mz, gx, gy = _regress(_add(s, rest), min_l2)
                         ok = ok and gx * gx + gy * gy <= max_g2
                     if ok:
-                        on = _listed3(moments, i, j, res, d[10], tol, True, mx, my, mz, gx, gy)
+                        on = _sum_listed(
+                            moments, i, j, 1, res, left, d[10], True, tol, mx, my, mz, gx, gy
+                        )
                         s = _add(s, on)
             if not done:
                 s, zr = _fuse_general(

@@ -470,8 +470,8 @@ def _accumulate_kernel(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba
                 flat[b + ch] *= s
             flat[b] = max_weight
     if cmax < 0:
-        return 0, 0, 0, 0, 0
-    return cmin // W, cmax // W + 1, j0, j1 + 1, 1
+        return 0, 0, 0, 0
+    return cmin // W, cmax // W + 1, j0, j1 + 1
 
 
 def _pose_parts(T_w_l: npt.ArrayLike | None) -> tuple[F64, F64, bool]:
@@ -540,7 +540,7 @@ def accumulate_moments(
         _raise_nonfinite(pts, "points_w")
     if hw[0] == 0 or hw[1] == 0:
         return Window.none()
-    i0, i1, j0, j1, used = _accumulate_kernel(
+    i0, i1, j0, j1 = _accumulate_kernel(
         moments,
         zmin,
         zmax,
@@ -555,7 +555,7 @@ def accumulate_moments(
         min_r2,
         max_r2,
     )
-    if used == 0:
+    if i1 == 0:  # no point in the grid
         return Window.none()
     return Window(int(i0), int(i1), int(j0), int(j1))
 

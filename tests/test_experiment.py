@@ -224,6 +224,7 @@ async def test_virtual_clock_agrees_with_real_time_on_a_tiny_scene(
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(600)  # the 99 s demo in real time, then its virtual twin (~1 min)
 @pytest.mark.parametrize("mode", ["paper", "improved"])
 def test_virtual_clock_agrees_with_the_real_time_demo(tmp_path: Path, mode: str) -> None:
     """The 99 s real-time ``travmap demo`` on the paper arena against its virtual twin."""

@@ -42,8 +42,13 @@ def median_ms(
     repeat: int,
     warmup: int = 1,
     setup: Callable[[], object] | None = None,
+    clock: Callable[[], int] = time.perf_counter_ns,
 ) -> float:
-    """Median wall time of ``fn()``, ms, over ``repeat`` runs after ``warmup`` runs.
+    """Median time of ``fn()``, ms, over ``repeat`` runs after ``warmup`` runs.
+
+    ``clock`` (ns) is wall time by default; ``time.thread_time_ns`` gives this
+    thread's CPU time (the work alone, without the time other processes held
+    the core: the honest number on a shared machine).
 
     ``setup()`` (untimed) runs before every run, warm-ups included: it resets
     state so that each run does the same work.
@@ -59,9 +64,9 @@ def median_ms(
     for _ in range(repeat):
         if setup is not None:
             setup()
-        t0 = time.perf_counter_ns()
+        t0 = clock()
         fn()
-        times.append(time.perf_counter_ns() - t0)
+        times.append(clock() - t0)
     times.sort()
     mid = len(times) // 2
     med = times[mid] if len(times) % 2 else (times[mid - 1] + times[mid]) / 2

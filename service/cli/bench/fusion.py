@@ -19,7 +19,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from service.cli.bench.projection import median_ms
+from service.cli.bench.common import median_ms
 from workers.grid import Window
 from workers.interpolation import InterpResult, interpolate, interpolate_reference
 from workers.traversability import (

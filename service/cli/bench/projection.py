@@ -11,8 +11,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import time
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -20,6 +18,7 @@ import numpy as np
 import numpy.typing as npt
 
 from schemas.grid import GridSpec
+from service.cli.bench.common import median_ms
 from workers.friction import (
     CameraIntrinsics,
     FrictionObservation,
@@ -28,26 +27,11 @@ from workers.friction import (
     project_masks_reference,
 )
 
-__all__ = ["GroundFrame", "add_arguments", "ground_frame", "median_ms", "run"]
+__all__ = ["GroundFrame", "add_arguments", "ground_frame", "run"]
 
 # RealSense D455 depth at 848x480 (INTEROP.md: the usual depth mode); focal
 # length of its ~87 deg horizontal field of view.
 D455_848 = CameraIntrinsics(fx=426.0, fy=426.0, cx=423.5, cy=239.5, width=848, height=480)
-
-
-def median_ms(fn: Callable[[], object], *, repeat: int, warmup: int = 1) -> float:
-    """Median wall time of ``fn()`` over ``repeat`` runs after ``warmup`` runs, ms."""
-    if repeat < 1 or warmup < 0:
-        msg = f"repeat must be >= 1 and warmup >= 0, got {repeat}, {warmup}"
-        raise ValueError(msg)
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter_ns()
-        fn()
-        times.append(time.perf_counter_ns() - t0)
-    return float(np.median(times)) / 1e6
 
 
 def camera_pose(height_m: float, pitch_rad: float) -> npt.NDArray[np.float64]:

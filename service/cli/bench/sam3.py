@@ -27,7 +27,6 @@ from __future__ import annotations
 import argparse
 import tempfile
 import time
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -93,19 +92,6 @@ def _decoder_tables(
     return logits, masks.astype(np.float32), np.array([4.0], np.float32)
 
 
-def _median_cpu_ms(fn: Callable[[], object], *, repeat: int, warmup: int) -> float:
-    """Median CPU time of ``fn()`` on this thread, ms (the work alone, without the
-    time other processes held the core: the honest number on a shared machine)."""
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(repeat):
-        t0 = time.thread_time_ns()
-        fn()
-        times.append(time.thread_time_ns() - t0)
-    return float(np.median(times)) / 1e6
-
-
 def _frame(seed: int = 1) -> npt.NDArray[np.uint8]:
     """An 848x480 RGB frame of smooth colour patches (a camera image, not noise)."""
     import cv2
@@ -168,8 +154,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
     pre_ms = median_ms(pre, repeat=args.repeat, warmup=args.warmup)
     post_ms = median_ms(post, repeat=args.repeat, warmup=args.warmup)
-    pre_cpu_ms = _median_cpu_ms(pre, repeat=args.repeat, warmup=args.warmup)
-    post_cpu_ms = _median_cpu_ms(post, repeat=args.repeat, warmup=args.warmup)
+    pre_cpu_ms = median_ms(pre, repeat=args.repeat, warmup=args.warmup, clock=time.thread_time_ns)
+    post_cpu_ms = median_ms(post, repeat=args.repeat, warmup=args.warmup, clock=time.thread_time_ns)
     pre_ref_ms = median_ms(pre_ref, repeat=args.reference_repeat, warmup=0)
     post_ref_ms = median_ms(post_ref, repeat=args.reference_repeat, warmup=0)
     fast_mask, fast_conf = post()[0]

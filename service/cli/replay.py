@@ -40,6 +40,7 @@ import logging
 import math
 import sys
 import time
+from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -121,6 +122,47 @@ def _restamp(msg: Any, offset: int) -> Any:
     return dataclasses.replace(msg, stamp_ns=msg.stamp_ns + offset) if offset else msg
 
 
+async def _paced(
+    bag: Any,
+    choice: Any,
+    *,
+    rate: float,
+    loops: int,
+    stop: asyncio.Event,
+    stats: ReplayStats,
+    on_pass: Callable[[int], None] | None = None,
+) -> AsyncIterator[Any]:
+    """The chosen events, pass after pass (``loops``, 0 forever), each at its log
+    time from the pass's start / ``rate`` (0: as fast as possible, yielding to
+    the loop between events). ``on_pass(n)`` runs as pass n starts. Counts
+    passes and play time in ``stats``; a damaged bag ends the replay with
+    ``stats.error`` (what was read before the damage was played)."""
+    from service.ros2.errors import BagError
+
+    n = 0
+    while not stop.is_set() and (loops == 0 or n < loops):
+        wall0 = time.perf_counter()
+        if on_pass is not None:
+            on_pass(n)
+        try:
+            for ev in bag.events(choice):
+                if stop.is_set():
+                    break
+                if rate > 0:
+                    delay = wall0 + (ev.log_ns - bag.start_ns) / 1e9 / rate - time.perf_counter()
+                    if delay > 0:
+                        await asyncio.sleep(delay)
+                else:
+                    await asyncio.sleep(0)  # let the bus and Ctrl-C in
+                yield ev
+        except BagError as exc:
+            stats.error = str(exc)
+            break
+        n += 1
+        stats.loops = n
+        stats.play_s += time.perf_counter() - wall0
+
+
 async def replay(
     bag_path: Path,
     bus: Any,
@@ -189,58 +231,45 @@ async def replay(
         if start_delay_s > 0:
             await asyncio.sleep(start_delay_s)
         last_static = -math.inf
-        n = 0
         offset = 0
-        while not stop.is_set() and (loops == 0 or n < loops):
-            wall0 = time.perf_counter()
+
+        def start_pass(n: int) -> None:
+            nonlocal offset
             # Each pass starts after the previous one ended in stamp time (1 s gap), even
             # when --rate > 1 plays faster than the stamps advance.
             after = offset + span + 1_000_000_000 if n else 0
             offset = after if keep_stamps else max(time.time_ns() - bag.start_ns, after)
+
+        async for ev in _paced(
+            bag, choice, rate=rate, loops=loops, stop=stop, stats=stats, on_pass=start_pass
+        ):
             try:
-                for ev in bag.events(choice):
-                    if stop.is_set():
-                        break
-                    if rate > 0:
-                        due = wall0 + (ev.log_ns - bag.start_ns) / 1e9 / rate
-                        delay = due - time.perf_counter()
-                        if delay > 0:
-                            await asyncio.sleep(delay)
-                    else:
-                        await asyncio.sleep(0)  # let the bus and Ctrl-C in
-                    try:
-                        if ev.kind == "lidar":
-                            cloud = _restamp(cloud_from_ros(ev.msg).cloud, offset)
-                            send("lidar", encode(cloud), attachment=publish_time(time.time_ns()))
-                        elif ev.kind in ("color", "depth"):
-                            compressed = not hasattr(ev.msg, "encoding")
-                            conv = compressed_image_from_ros if compressed else image_from_ros
-                            img = conv(ev.msg)
-                            want = Image if ev.kind == "color" else DepthImage
-                            if not isinstance(img, want):
-                                raise ConversionError(f"{ev.topic} holds {type(img).__name__}")
-                            send(ev.kind, encode(_restamp(img, offset)))
-                        elif ev.kind == "info":
-                            send("info", encode(_restamp(camera_info_from_ros(ev.msg), offset)))
-                        else:
-                            for tf in transforms_from_ros(ev.msg):
-                                if ev.kind == "tf_static":
-                                    statics[(tf.parent, tf.child)] = tf
-                                send(ev.kind, encode(_restamp(tf, offset)))
-                    except ConversionError as exc:
-                        stats.bad_messages += 1
-                        log.warning("skipping a message on %s: %s", ev.topic, exc)
-                    now = time.perf_counter()
-                    if statics and now - last_static > STATIC_PERIOD_S:
-                        last_static = now
-                        for tf in statics.values():
-                            send("tf_static", encode(tf))
-            except BagError as exc:
-                stats.error = str(exc)
-                break
-            n += 1
-            stats.loops = n
-            stats.play_s += time.perf_counter() - wall0
+                if ev.kind == "lidar":
+                    cloud = _restamp(cloud_from_ros(ev.msg).cloud, offset)
+                    send("lidar", encode(cloud), attachment=publish_time(time.time_ns()))
+                elif ev.kind in ("color", "depth"):
+                    compressed = not hasattr(ev.msg, "encoding")
+                    conv = compressed_image_from_ros if compressed else image_from_ros
+                    img = conv(ev.msg)
+                    want = Image if ev.kind == "color" else DepthImage
+                    if not isinstance(img, want):
+                        raise ConversionError(f"{ev.topic} holds {type(img).__name__}")
+                    send(ev.kind, encode(_restamp(img, offset)))
+                elif ev.kind == "info":
+                    send("info", encode(_restamp(camera_info_from_ros(ev.msg), offset)))
+                else:
+                    for tf in transforms_from_ros(ev.msg):
+                        if ev.kind == "tf_static":
+                            statics[(tf.parent, tf.child)] = tf
+                        send(ev.kind, encode(_restamp(tf, offset)))
+            except ConversionError as exc:
+                stats.bad_messages += 1
+                log.warning("skipping a message on %s: %s", ev.topic, exc)
+            now = time.perf_counter()
+            if statics and now - last_static > STATIC_PERIOD_S:
+                last_static = now
+                for tf in statics.values():
+                    send("tf_static", encode(tf))
     stats.wall_s = time.perf_counter() - t_start
     return stats
 
@@ -258,37 +287,18 @@ async def _replay_ros2(
     t0: float,
 ) -> ReplayStats:
     """The chosen topics' CDR onto rmw_zenoh publishers, at the bag's pace x ``rate``."""
-    from service.ros2.errors import BagError
     from service.ros2.rmw_zenoh import qos_for
 
     pubs: dict[str, Any] = {}
     if start_delay_s > 0:
         await asyncio.sleep(start_delay_s)
-    n = 0
-    while not stop.is_set() and (loops == 0 or n < loops):
-        wall0 = time.perf_counter()
-        try:
-            for ev in bag.events(choice):
-                if stop.is_set():
-                    break
-                if rate > 0:
-                    delay = wall0 + (ev.log_ns - bag.start_ns) / 1e9 / rate - time.perf_counter()
-                    if delay > 0:
-                        await asyncio.sleep(delay)
-                else:
-                    await asyncio.sleep(0)
-                pub = pubs.get(ev.topic)
-                if pub is None:
-                    qos = qos_for(ev.topic, ev.msgtype)
-                    pub = pubs[ev.topic] = node.publisher(ev.topic, ev.msgtype, qos)
-                pub.put(bytes(ev.raw))
-                stats.sent[pub.key] = stats.sent.get(pub.key, 0) + 1
-        except BagError as exc:
-            stats.error = str(exc)
-            break
-        n += 1
-        stats.loops = n
-        stats.play_s += time.perf_counter() - wall0
+    async for ev in _paced(bag, choice, rate=rate, loops=loops, stop=stop, stats=stats):
+        pub = pubs.get(ev.topic)
+        if pub is None:
+            qos = qos_for(ev.topic, ev.msgtype)
+            pub = pubs[ev.topic] = node.publisher(ev.topic, ev.msgtype, qos)
+        pub.put(bytes(ev.raw))
+        stats.sent[pub.key] = stats.sent.get(pub.key, 0) + 1
     stats.wall_s = time.perf_counter() - t0
     return stats
 

@@ -27,6 +27,7 @@ __all__ = [
     "MaterialRecognizer",
     "SegmentationOutput",
     "Segmenter",
+    "check_prompts",
     "check_rgb",
 ]
 
@@ -50,6 +51,14 @@ def check_rgb(rgb: object, *, what: str = "rgb") -> npt.NDArray[np.uint8]:
         msg = f"{what} is empty: shape {rgb.shape}"
         raise ValueError(msg)
     return rgb  # type: ignore[return-value]
+
+
+def check_prompts(prompts: Sequence[object]) -> None:
+    """Raise TypeError unless every prompt is a string (a segmenter's text queries)."""
+    for p in prompts:
+        if not isinstance(p, str):
+            msg = f"prompts must be strings, got {p!r}"
+            raise TypeError(msg)
 
 
 @dataclass(frozen=True, kw_only=True, slots=True)

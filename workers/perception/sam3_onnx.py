@@ -58,7 +58,7 @@ import numpy.typing as npt
 
 from workers.perception.clip_tokenizer import CONTEXT_LENGTH, ClipTokenizer, load_tokenizer
 from workers.perception.errors import BackendUnavailableError, ModelFilesError, SegmenterError
-from workers.perception.protocols import SegmentationOutput, check_rgb
+from workers.perception.protocols import SegmentationOutput, check_prompts, check_rgb
 
 __all__ = [
     "DECODER_FILE",
@@ -727,10 +727,7 @@ class Sam3OnnxSegmenter:
             SegmenterError: closed, or a model call or its outputs failed.
         """
         check_rgb(rgb)
-        for p in prompts:
-            if not isinstance(p, str):
-                msg = f"prompts must be strings, got {p!r}"
-                raise TypeError(msg)
+        check_prompts(prompts)
         if self._closed:
             msg = "Sam3OnnxSegmenter is closed"
             raise SegmenterError(msg)

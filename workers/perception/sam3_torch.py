@@ -33,7 +33,7 @@ import numpy.typing as npt
 
 from workers.perception.clip_tokenizer import find_vocabulary
 from workers.perception.errors import BackendUnavailableError, ModelFilesError, SegmenterError
-from workers.perception.protocols import SegmentationOutput, check_rgb
+from workers.perception.protocols import SegmentationOutput, check_prompts, check_rgb
 from workers.perception.sam3_onnx import parse_device, thresholded_to_material
 
 __all__ = ["CHECKPOINT_FILE", "Sam3TorchSegmenter"]
@@ -181,10 +181,7 @@ class Sam3TorchSegmenter:
             SegmenterError: closed, or the model failed.
         """
         check_rgb(rgb)
-        for p in prompts:
-            if not isinstance(p, str):
-                msg = f"prompts must be strings, got {p!r}"
-                raise TypeError(msg)
+        check_prompts(prompts)
         if self._closed:
             msg = "Sam3TorchSegmenter is closed"
             raise SegmenterError(msg)

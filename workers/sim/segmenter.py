@@ -22,7 +22,7 @@ import numpy as np
 import numpy.typing as npt
 
 from workers.perception.errors import SegmenterError
-from workers.perception.protocols import SegmentationOutput, check_rgb
+from workers.perception.protocols import SegmentationOutput, check_prompts, check_rgb
 from workers.sim.frames import FrameRegistry, MaterialTable
 
 __all__ = ["LabelSource", "SimSegmenter", "registry_label_source"]
@@ -124,10 +124,7 @@ class SimSegmenter:
         if self._closed:
             msg = "SimSegmenter is closed"
             raise SegmenterError(msg)
-        for p in prompts:
-            if not isinstance(p, str):
-                msg = f"prompts must be strings, got {p!r}"
-                raise TypeError(msg)
+        check_prompts(prompts)
         t0 = time.monotonic()
         latency = self._rng.uniform(*self.latency_s)
         labels = self.label_source(stamp_ns, rgb)

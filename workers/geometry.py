@@ -364,6 +364,9 @@ def fold_heights(zmin: F32, zmax: F32, spec: GridSpec, points_w: npt.ArrayLike) 
 
 # ---------------------------------------------------------------- accumulation (fast)
 
+_U = np.uint64
+"""Index type of the kernels' flat views (see ``_accumulate_kernel``)."""
+
 
 @njit(cache=True, nogil=True)
 def _any_nonfinite(bits, exp_mask):  # type: ignore[no-untyped-def]  # numba kernel
@@ -389,17 +392,23 @@ def _accumulate_kernel(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba
     r10, r11, r12, t1 = R[1, 0], R[1, 1], R[1, 2], t[1]
     r20, r21, r22, t2 = R[2, 0], R[2, 1], R[2, 2], t[2]
     # Flat views (C-contiguous, checked by the caller): one cell index c for
-    # the three layers, no per-layer strides.
+    # the three layers, no per-layer strides; unsigned, because numba adds a
+    # negative-index fix-up to every access with a signed index.
     flat = moments.reshape(-1)
     zlo = zmin.reshape(-1)
     zhi = zmax.reshape(-1)
-    # The touched window as the extreme flat indices (rows) and columns: two
-    # fewer running values than four bounds, which the loop would spill.
-    cmin, cmax, j0, j1 = H * W, -1, W, -1
+    u1 = _U(1)
+    u10 = _U(10)
+    wu = _U(W)
+    # The touched window from the extremes of the cell coordinates u, v: the
+    # cell index is their floor, which keeps order, and a pair of floats is
+    # two vector min/max (not four compare-and-moves of integers).
+    umin = vmin = np.inf
+    umax = vmax = -np.inf
     # Cells whose count went over the cap, capped after the pass (so the cap
     # keeps this scan's own mean and covariance); one entry per run of points.
-    over = np.empty(pts.shape[0], dtype=np.int64)
-    n_over = 0
+    over = np.empty(pts.shape[0], dtype=np.uint64)
+    n_over = _U(0)
     for k in range(pts.shape[0]):
         px = np.float64(pts[k, 0])
         py = np.float64(pts[k, 1])
@@ -426,52 +435,52 @@ def _accumulate_kernel(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba
         j = int(u)
         dx = x - (ox + (j + 0.5) * res)
         dy = y - (oy + (i + 0.5) * res)
-        c = i * W + j
+        c = _U(i) * wu + _U(j)
         # The cell's ten moments: all loaded, then all stored (the compiler
         # cannot prove the stores leave the other loads alone otherwise; and
         # so the SLP vectoriser can pack them, see workers/jit.py).
-        b = c * 10
+        b = c * u10
         n = flat[b] + 1.0
-        a1 = flat[b + 1] + dx
-        a2 = flat[b + 2] + dy
-        a3 = flat[b + 3] + z
-        a4 = flat[b + 4] + dx * dx
-        a5 = flat[b + 5] + dx * dy
-        a6 = flat[b + 6] + dx * z
-        a7 = flat[b + 7] + dy * dy
-        a8 = flat[b + 8] + dy * z
-        a9 = flat[b + 9] + z * z
+        a1 = flat[b + u1] + dx
+        a2 = flat[b + _U(2)] + dy
+        a3 = flat[b + _U(3)] + z
+        a4 = flat[b + _U(4)] + dx * dx
+        a5 = flat[b + _U(5)] + dx * dy
+        a6 = flat[b + _U(6)] + dx * z
+        a7 = flat[b + _U(7)] + dy * dy
+        a8 = flat[b + _U(8)] + dy * z
+        a9 = flat[b + _U(9)] + z * z
         flat[b] = n
-        flat[b + 1] = a1
-        flat[b + 2] = a2
-        flat[b + 3] = a3
-        flat[b + 4] = a4
-        flat[b + 5] = a5
-        flat[b + 6] = a6
-        flat[b + 7] = a7
-        flat[b + 8] = a8
-        flat[b + 9] = a9
+        flat[b + u1] = a1
+        flat[b + _U(2)] = a2
+        flat[b + _U(3)] = a3
+        flat[b + _U(4)] = a4
+        flat[b + _U(5)] = a5
+        flat[b + _U(6)] = a6
+        flat[b + _U(7)] = a7
+        flat[b + _U(8)] = a8
+        flat[b + _U(9)] = a9
         zf = np.float32(z)
         zlo[c] = min(zlo[c], zf)
         zhi[c] = max(zhi[c], zf)
-        if n > max_weight and (n_over == 0 or over[n_over - 1] != c):
+        if n > max_weight and (n_over == 0 or over[n_over - u1] != c):
             over[n_over] = c
-            n_over += 1
-        cmin = min(cmin, c)
-        cmax = max(cmax, c)
-        j0 = min(j0, j)
-        j1 = max(j1, j)
+            n_over += u1
+        umin = min(umin, u)
+        umax = max(umax, u)
+        vmin = min(vmin, v)
+        vmax = max(vmax, v)
     for q in range(n_over):
-        b = over[q] * 10
+        b = over[q] * u10
         n = flat[b]
         if n > max_weight:  # a cell listed twice is already capped
             s = max_weight / n
             for ch in range(10):
-                flat[b + ch] *= s
+                flat[b + _U(ch)] *= s
             flat[b] = max_weight
-    if cmax < 0:
+    if vmax < 0.0:
         return 0, 0, 0, 0
-    return cmin // W, cmax // W + 1, j0, j1 + 1
+    return int(vmin), int(vmax) + 1, int(umin), int(umax) + 1
 
 
 def _pose_parts(T_w_l: npt.ArrayLike | None) -> tuple[F64, F64, bool]:
@@ -663,6 +672,8 @@ def _regress(s, min_l2):  # type: ignore[no-untyped-def]  # numba kernel
 _ALL = 0
 _NEAR = 1
 _PLANE = 2
+_Z32_SLACK = 2.5e-7
+"""Relative slack for the rounding of float32 heights (half an ulp is 6e-8), both ends."""
 
 
 @njit(cache=True, nogil=True, fastmath={"contract", "arcp"})
@@ -835,56 +846,123 @@ def _fuse_general(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kern
 
 
 @njit(cache=True, nogil=True, fastmath={"contract", "arcp"}, inline="always")
-def _direct3(moments, i, j, res, gate, mzc, tol, mx, my, mz, gx, gy, left):  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel, positional
-    """Fused sums of the 3x3 neighbourhood of an inner cell (i, j) in its
-    frame, neighbour by neighbour, and how many neighbours the gate left out;
-    their offsets ``(di + 1) 3 + dj + 1`` are in ``left`` (for ``_sum_listed``).
+def _take(flat, b, di, dj, gate, mzc, tol, kn, gx, gy, acc, left, lost):  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel, positional
+    """Add the neighbour at offset (di, dj), moments at ``flat[b:b + 10]``, to
+    ``acc`` if the gate keeps it, else list it in ``left``.
 
+    Inlined with literal di, dj and gate, so every test of them folds away.
+    acc: raw sums of the ten moments (each about its own cell's centre), then
+    sum dj (n, sx, sy, sz), sum di (n, sx, sy, sz), sum |dj| n, sum |di| n and
+    sum di dj n: what ``_frame3`` needs to move the raw sums into the centre's
+    frame once, instead of every neighbour's moments on their own.
+    kn: the plane's height at this neighbour's centre offset, less gx mx + gy my
+    (``_PLANE``).
+    """
+    n = flat[b]
+    sx = flat[b + _U(1)]
+    sy = flat[b + _U(2)]
+    sz = flat[b + _U(3)]
+    if gate == _PLANE and (di != 0 or dj != 0):
+        keep = abs(sz - gx * sx - gy * sy - n * kn) <= tol * n
+    elif gate == _NEAR:
+        keep = abs(sz - n * mzc) <= tol * n
+    else:
+        keep = True
+    if not keep:
+        left[lost] = (di + 1) * 3 + dj + 1
+        return acc, lost + 1
+    (r0, r1, r2, r3, r4, r5, r6, r7, r8, r9,
+     xn, xsx, xsy, xsz, yn, ysx, ysy, ysz, an, bn, dn) = acc  # fmt: skip
+    r0 += n
+    r1 += sx
+    r2 += sy
+    r3 += sz
+    r4 += flat[b + _U(4)]
+    r5 += flat[b + _U(5)]
+    r6 += flat[b + _U(6)]
+    r7 += flat[b + _U(7)]
+    r8 += flat[b + _U(8)]
+    r9 += flat[b + _U(9)]
+    if dj == 1:
+        xn += n
+        xsx += sx
+        xsy += sy
+        xsz += sz
+        an += n
+    elif dj == -1:
+        xn -= n
+        xsx -= sx
+        xsy -= sy
+        xsz -= sz
+        an += n
+    if di == 1:
+        yn += n
+        ysx += sx
+        ysy += sy
+        ysz += sz
+        bn += n
+    elif di == -1:
+        yn -= n
+        ysx -= sx
+        ysy -= sy
+        ysz -= sz
+        bn += n
+    if di * dj == 1:
+        dn += n
+    elif di * dj == -1:
+        dn -= n
+    return (
+        (r0, r1, r2, r3, r4, r5, r6, r7, r8, r9,
+         xn, xsx, xsy, xsz, yn, ysx, ysy, ysz, an, bn, dn),
+        lost,
+    )  # fmt: skip
+
+
+@njit(cache=True, nogil=True, fastmath={"contract", "arcp"}, inline="always")
+def _direct3(flat, b, row, res, gate, mzc, tol, mx, my, mz, gx, gy, left):  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel, positional
+    """Fused sums of the 3x3 neighbourhood of an inner cell in its frame, and
+    how many neighbours the gate left out; their offsets ``(di + 1) 3 + dj +
+    1`` are in ``left`` (for ``_sum_listed``).
+
+    b: flat index of the cell's moments; row: flat stride of a grid row.
     _PLANE keeps a neighbour if its mean height at its centroid is within tol
     of the plane z = mz + gx (x - mx) + gy (y - my), written as ``|sz - gx sx
     - gy sy - n k| <= tol n`` with k the plane's height at the neighbour's
-    centre offset, less its own share (one multiply-add fewer than
-    ``_sum_neighbours``); the centre always joins. _NEAR keeps it if its mean
-    height is within tol of mzc; _ALL keeps all. Empty cells (zero moments)
-    pass and add nothing: no occupancy test, which would be a branch the
-    processor mispredicts on sparse rings. The same sums as
-    ``_sum_neighbours`` up to rounding (in another order: ten running sums
-    instead of three columns' thirty, which the compiler would spill).
+    centre offset less its own share; the centre always joins. _NEAR keeps it
+    if its mean height is within tol of mzc; _ALL keeps all. Empty cells (zero
+    moments) pass and add nothing: no occupancy test, which would be a branch
+    the processor mispredicts on sparse rings. The same sums as
+    ``_sum_neighbours`` up to rounding.
     """
-    wsum = Sx = Sy = Sz = Sxx = Sxy = Sxz = Syy = Syz = Szz = 0.0
-    lost = 0
+    z = 0.0
+    acc = (z, z, z, z, z, z, z, z, z, z, z, z, z, z, z, z, z, z, z, z, z)
     kc = mz - gx * mx - gy * my
-    for dj in range(-1, 2):
-        for di in range(-1, 2):
-            ii = i + di
-            jj = j + dj
-            n = moments[ii, jj, 0]
-            sx = moments[ii, jj, 1]
-            sy = moments[ii, jj, 2]
-            sz = moments[ii, jj, 3]
-            ox = dj * res
-            oy = di * res
-            if gate == _PLANE and (di != 0 or dj != 0):
-                keep = abs(sz - gx * sx - gy * sy - n * (kc + gx * ox + gy * oy)) <= tol * n
-            elif gate == _NEAR:
-                keep = abs(sz - n * mzc) <= tol * n
-            else:
-                keep = True
-            if not keep:
-                left[lost] = (di + 1) * 3 + dj + 1
-                lost += 1
-                continue
-            wsum += n
-            Sx += sx + n * ox
-            Sy += sy + n * oy
-            Sz += sz
-            Sxx += moments[ii, jj, 4] + (2.0 * sx + n * ox) * ox
-            Sxy += moments[ii, jj, 5] + ox * sy + oy * sx + n * ox * oy
-            Sxz += moments[ii, jj, 6] + ox * sz
-            Syy += moments[ii, jj, 7] + (2.0 * sy + n * oy) * oy
-            Syz += moments[ii, jj, 8] + oy * sz
-            Szz += moments[ii, jj, 9]
-    return wsum, Sx, Sy, Sz, Sxx, Sxy, Sxz, Syy, Syz, Szz, lost
+    kx = gx * res
+    ky = gy * res
+    u10 = _U(10)
+    lo = b - row
+    hi = b + row
+    acc, lost = _take(flat, lo - u10, -1, -1, gate, mzc, tol, kc - kx - ky, gx, gy, acc, left, 0)
+    acc, lost = _take(flat, b - u10, 0, -1, gate, mzc, tol, kc - kx, gx, gy, acc, left, lost)
+    acc, lost = _take(flat, hi - u10, 1, -1, gate, mzc, tol, kc - kx + ky, gx, gy, acc, left, lost)
+    acc, lost = _take(flat, lo, -1, 0, gate, mzc, tol, kc - ky, gx, gy, acc, left, lost)
+    acc, lost = _take(flat, b, 0, 0, gate, mzc, tol, kc, gx, gy, acc, left, lost)
+    acc, lost = _take(flat, hi, 1, 0, gate, mzc, tol, kc + ky, gx, gy, acc, left, lost)
+    acc, lost = _take(flat, lo + u10, -1, 1, gate, mzc, tol, kc + kx - ky, gx, gy, acc, left, lost)
+    acc, lost = _take(flat, b + u10, 0, 1, gate, mzc, tol, kc + kx, gx, gy, acc, left, lost)
+    acc, lost = _take(flat, hi + u10, 1, 1, gate, mzc, tol, kc + kx + ky, gx, gy, acc, left, lost)
+    (r0, r1, r2, r3, r4, r5, r6, r7, r8, r9,
+     xn, xsx, xsy, xsz, yn, ysx, ysy, ysz, an, bn, dn) = acc  # fmt: skip
+    res2 = res * res
+    return (
+        r0, r1 + res * xn, r2 + res * yn, r3,
+        r4 + 2.0 * res * xsx + res2 * an,
+        r5 + res * (xsy + ysx) + res2 * dn,
+        r6 + res * xsz,
+        r7 + 2.0 * res * ysy + res2 * bn,
+        r8 + res * ysz,
+        r9, lost,
+    )  # fmt: skip
 
 
 @njit(cache=True, nogil=True, fastmath={"contract", "arcp"})
@@ -904,44 +982,70 @@ def _fuse_window(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kerne
     w = j1 - j0
     plain = tol == np.inf
     left = np.empty((2 * r + 1) ** 2, dtype=np.int64)  # neighbours _NEAR left out
-    k = 0
+    # Flat views indexed with unsigned integers: numba adds a negative-index
+    # fix-up to every access with a signed index (two instructions each).
+    flat = moments.reshape(-1)
+    zlo_f = zmin.reshape(-1)
+    zhi_f = zmax.reshape(-1)
+    u1 = _U(1)
+    u10 = _U(10)
+    wu = _U(W)
+    row = wu * u10
+    k = _U(0)
     for i in range(i0, i1):
         inner_row = r == 1 and 0 < i < H - 1
+        base = _U(i * W)
         for j in range(j0, j1):
+            c = base + _U(j)
             # zmax is -inf exactly where a cell never had a point: testing the
             # compact float32 layer first keeps empty cells off the 80-byte
             # moment rows.
-            if zmax[i, j] == -np.inf:
+            if zhi_f[c] == -np.inf:
                 continue
-            nc = moments[i, j, 0]
+            b = c * u10
+            nc = flat[b]
             if nc <= 0.0:
                 continue
             done = False
             if inner_row and 0 < j < W - 1:
                 # Empty neighbours hold +inf / -inf: no test needed.
+                lo = c - wu
+                hi = c + wu
                 zlo = min(
-                    zmin[i - 1, j - 1], zmin[i - 1, j], zmin[i - 1, j + 1],
-                    zmin[i, j - 1], zmin[i, j], zmin[i, j + 1],
-                    zmin[i + 1, j - 1], zmin[i + 1, j], zmin[i + 1, j + 1],
+                    zlo_f[lo - u1], zlo_f[lo], zlo_f[lo + u1],
+                    zlo_f[c - u1], zlo_f[c], zlo_f[c + u1],
+                    zlo_f[hi - u1], zlo_f[hi], zlo_f[hi + u1],
                 )  # fmt: skip
                 zhi = max(
-                    zmax[i - 1, j - 1], zmax[i - 1, j], zmax[i - 1, j + 1],
-                    zmax[i, j - 1], zmax[i, j], zmax[i, j + 1],
-                    zmax[i + 1, j - 1], zmax[i + 1, j], zmax[i + 1, j + 1],
+                    zhi_f[lo - u1], zhi_f[lo], zhi_f[lo + u1],
+                    zhi_f[c - u1], zhi_f[c], zhi_f[c + u1],
+                    zhi_f[hi - u1], zhi_f[hi], zhi_f[hi + u1],
                 )  # fmt: skip
-                mzc = moments[i, j, 3] / nc
+                mzc = flat[b + _U(3)] / nc
                 ok = False
                 mx = my = mz = gx = gy = 0.0
                 if not plain and nc >= 3.0:
                     own = (
-                        nc, moments[i, j, 1], moments[i, j, 2], moments[i, j, 3], moments[i, j, 4],
-                        moments[i, j, 5], moments[i, j, 6], moments[i, j, 7], moments[i, j, 8],
+                        nc, flat[b + u1], flat[b + _U(2)], flat[b + _U(3)], flat[b + _U(4)],
+                        flat[b + _U(5)], flat[b + _U(6)], flat[b + _U(7)], flat[b + _U(8)],
                     )  # fmt: skip
                     ok, mx, my, mz, gx, gy = _regress(own, min_l2)
-                gate = _ALL if plain else (_PLANE if ok else _NEAR)
-                d = _direct3(moments, i, j, res, gate, mzc, tol, mx, my, mz, gx, gy, left)
-                done = True
                 zr = np.float64(zhi) - np.float64(zlo)  # as the general path: in float64
+                gate = _ALL if plain else (_PLANE if ok else _NEAR)
+                if gate == _NEAR and zr + _Z32_SLACK * max(abs(zlo), abs(zhi)) <= tol:
+                    # Every mean height, the centre's too, lies in [zlo, zhi]:
+                    # none is more than the range from another, so the test
+                    # would keep all (zlo, zhi are float32: their rounding is
+                    # the slack). Most ring cells on flat ground.
+                    gate = _ALL
+                # One inlined copy per gate, each with its tests folded away.
+                if gate == _PLANE:
+                    d = _direct3(flat, b, row, res, _PLANE, mzc, tol, mx, my, mz, gx, gy, left)
+                elif gate == _NEAR:
+                    d = _direct3(flat, b, row, res, _NEAR, mzc, tol, mx, my, mz, gx, gy, left)
+                else:
+                    d = _direct3(flat, b, row, res, _ALL, mzc, tol, mx, my, mz, gx, gy, left)
+                done = True
                 s = (d[0], d[1], d[2], d[3], d[4], d[5], d[6], d[7], d[8], d[9], 0)
                 if gate == _NEAR and d[10]:
                     # Neighbours left out: those on the plane of the rest (on
@@ -978,8 +1082,8 @@ def _fuse_window(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kerne
             cov[5, k] = s[9] * inv - mz * mz
             zrange[k] = zr
             cells[k] = (i - i0) * w + (j - j0)
-            k += 1
-    return k
+            k += u1
+    return np.int64(k)
 
 
 @njit(cache=True, nogil=True, fastmath={"contract", "arcp"})

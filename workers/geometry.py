@@ -1156,10 +1156,10 @@ _ATAN_C = (
 )  # fmt: skip
 
 
-@njit(cache=True, nogil=True, fastmath={"contract", "arcp"})
+@njit(cache=True, nogil=True, fastmath={"contract", "arcp"}, error_model="numpy", inline="always")
 def _atan2_pos(h, nz):  # type: ignore[no-untyped-def]  # numba kernel
     """atan2(h, nz) for h, nz >= 0, not both 0, rad: a polynomial, a third of
-    the libm call's time (which was half of ``_write_fit``)."""
+    the libm call's time (which was half of writing the fit)."""
     big = max(h, nz)
     x = min(h, nz) / big  # [0, 1]
     reduce = x > _TAN_PI_8
@@ -1172,16 +1172,14 @@ def _atan2_pos(h, nz):  # type: ignore[no-untyped-def]  # numba kernel
     return 0.5 * math.pi - a if h > nz else a
 
 
-@njit(cache=True, nogil=True, fastmath={"contract", "arcp"})
-def _write_fit(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel, positional
-    cov, zrange, cells, lam, k, min_l2, extent, alpha, normal, step, rough
-):
-    """Normal (smallest eigenvector, upward), alpha, roughness and step of each cell."""
-    w = alpha.shape[1]
+@njit(cache=True, nogil=True, fastmath={"contract", "arcp"}, error_model="numpy")
+def _plane_of(cov, zrange, lam, k, min_l2, extent, out):  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel, positional
+    """out[:, q] = (nx, ny, nz, alpha, rough, step) of covariance q: normal
+    (smallest eigenvector, upward), alpha rad, roughness m, step m; alpha is
+    NaN where no plane is defined. Straight-line code (selects, no branches),
+    so the compiler vectorises it across cells."""
     for q in range(k):
         l3 = lam[0, q]
-        if lam[1, q] < min_l2:
-            continue  # a line of points (one scan ring): any plane through it fits
         a, b, c, d, e, f = cov[0, q], cov[1, q], cov[2, q], cov[3, q], cov[4, q], cov[5, q]
         # The eigenvector of l3 is orthogonal to the rows of A - l3 I: take
         # the best conditioned of the three row cross products.
@@ -1196,34 +1194,61 @@ def _write_fit(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel,
         vy = r0z * r2x - r0x * r2z
         vz = r0x * r2y - r0y * r2x
         nv = vx * vx + vy * vy + vz * vz
-        if nv > best:
-            ux, uy, uz, best = vx, vy, vz, nv
+        better = nv > best
+        ux = vx if better else ux
+        uy = vy if better else uy
+        uz = vz if better else uz
+        best = nv if better else best
         vx = r1y * r2z - r1z * r2y
         vy = r1z * r2x - r1x * r2z
         vz = r1x * r2y - r1y * r2x
         nv = vx * vx + vy * vy + vz * vz
-        if nv > best:
-            ux, uy, uz, best = vx, vy, vz, nv
-        if not best > 0.0:
-            continue
-        s = 1.0 / math.sqrt(best)
-        if uz < 0.0:
-            s = -s  # orient upward
+        better = nv > best
+        ux = vx if better else ux
+        uy = vy if better else uy
+        uz = vz if better else uz
+        best = nv if better else best
+        # A line of points (one scan ring, l2 small) fits any plane through it.
+        ok = best > 0.0 and lam[1, q] >= min_l2
+        s = 1.0 / math.sqrt(best if ok else 1.0)
+        s = -s if uz < 0.0 else s  # orient upward
         nx = ux * s
         ny = uy * s
         nz = uz * s
-        oi = cells[q] // w
-        oj = cells[q] - oi * w
         h = math.sqrt(nx * nx + ny * ny)
-        alpha[oi, oj] = _atan2_pos(h, nz)  # = arccos(n_z) (eq. 2), better conditioned near 0
-        normal[oi, oj, 0] = nx
-        normal[oi, oj, 1] = ny
-        normal[oi, oj, 2] = nz
-        rough[oi, oj] = math.sqrt(max(l3, 0.0))
-        if nz > 0.0:
-            step[oi, oj] = max(0.0, zrange[q] - extent * (abs(nx) + abs(ny)) / nz)
-        else:
-            step[oi, oj] = 0.0  # a vertical plane explains any range
+        up = nz > 0.0
+        out[0, q] = nx
+        out[1, q] = ny
+        out[2, q] = nz
+        # = arccos(n_z) (eq. 2), better conditioned near 0
+        out[3, q] = _atan2_pos(h, nz) if ok else np.nan
+        out[4, q] = math.sqrt(max(l3, 0.0))
+        # The range the plane's tilt does not explain (a vertical plane explains any).
+        tilt = extent * (abs(nx) + abs(ny)) / (nz if up else 1.0)
+        out[5, q] = max(0.0, zrange[q] - tilt) if up else 0.0
+
+
+@njit(cache=True, nogil=True)
+def _scatter_fit(out, cells, k, alpha, normal, step, rough):  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel, positional
+    """Write ``out`` (``_plane_of``) where a plane is defined; ``cells`` are flat
+    indices into the (C-contiguous) outputs, written through flat views (no
+    division by the width, no signed indices)."""
+    alpha_f = alpha.reshape(-1)
+    normal_f = normal.reshape(-1)
+    step_f = step.reshape(-1)
+    rough_f = rough.reshape(-1)
+    for q in range(k):
+        a = out[3, q]
+        if math.isnan(a):  # no plane
+            continue
+        o = _U(cells[q])
+        alpha_f[o] = a
+        o3 = o * _U(3)
+        normal_f[o3] = out[0, q]
+        normal_f[o3 + _U(1)] = out[1, q]
+        normal_f[o3 + _U(2)] = out[2, q]
+        rough_f[o] = out[4, q]
+        step_f[o] = out[5, q]
 
 
 def _fit_outputs(window: Window) -> tuple[F32, F32, F32, F32]:
@@ -1295,7 +1320,9 @@ def fit_slope(
     _smallest_eigenvalues(cov, k, lam)
     extent = (2 * params.neighbour_radius + 1) * resolution
     min_l2 = (params.min_spread_cells * resolution) ** 2
-    _write_fit(cov, zrange, cells, lam, k, min_l2, extent, alpha, normal, step, rough)
+    out = np.empty((6, max(k, 1)))
+    _plane_of(cov, zrange, lam, k, min_l2, extent, out)
+    _scatter_fit(out, cells, k, alpha, normal, step, rough)
     return SlopeFit(window=window, alpha=alpha, normal=normal, step=step, rough=rough)
 
 

@@ -992,16 +992,20 @@ def _fuse_window(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kerne
     wu = _U(W)
     row = wu * u10
     k = _U(0)
+    occupied = np.empty(max(j1 - j0, 0), dtype=np.int64)
     for i in range(i0, i1):
         inner_row = r == 1 and 0 < i < H - 1
         base = _U(i * W)
+        # The row's cells with points, listed without a branch: zmax is -inf
+        # exactly where a cell never had a point, and on sparse rings a test
+        # per cell is a branch the processor mispredicts.
+        n_occ = 0
         for j in range(j0, j1):
+            occupied[n_occ] = j
+            n_occ += zhi_f[base + _U(j)] != -np.inf
+        for t in range(n_occ):
+            j = occupied[t]
             c = base + _U(j)
-            # zmax is -inf exactly where a cell never had a point: testing the
-            # compact float32 layer first keeps empty cells off the 80-byte
-            # moment rows.
-            if zhi_f[c] == -np.inf:
-                continue
             b = c * u10
             nc = flat[b]
             if nc <= 0.0:

@@ -446,6 +446,32 @@ def test_fast_accumulate_matches_the_reference(
     np.testing.assert_array_equal(fast.zmax, ref.zmax)
 
 
+@pytest.mark.parametrize("n", [1, 1023, 1024, 1025, 2500])
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_chunked_accumulate_is_bit_identical_to_the_reference_at_chunk_edges(
+    n: int, dtype: type[np.floating[Any]]
+) -> None:
+    """The fast pass takes the points in chunks of 1024 (cells first, then the
+    adds): any size, either dtype, range-gated, with points on cell edges and
+    off the grid, gives the reference's layers bit for bit (same arithmetic,
+    same order of the adds)."""
+    rng = np.random.default_rng(n)
+    pts = rng.uniform(-3.0, 3.0, (n, 3)).astype(dtype)
+    pts[::5, :2] = np.round(pts[::5, :2] * 4.0) / 4.0  # on cell edges
+    pts[::11, 0] += 10.0  # off the grid
+    spec = GridSpec(origin_x=-2.0, origin_y=-2.0, resolution=0.25, width=16, height=16)
+    fast, ref = Layers(spec), Layers(spec)
+    # One scan onto empty layers: on top of old moments the reference adds
+    # the scan's sum, the fast pass each point, which rounds otherwise.
+    kw: dict[str, Any] = {"max_weight": 4.0, "min_range": 0.5, "max_range": 3.5}
+    w = fast.add(accumulate_moments, pts, **kw)
+    assert w == ref.add(accumulate_moments_reference, pts, **kw)
+    assert n < 100 or (fast.moments[..., 0] == 4.0).any()  # the cap took effect
+    np.testing.assert_array_equal(fast.moments, ref.moments)
+    np.testing.assert_array_equal(fast.zmin, ref.zmin)
+    np.testing.assert_array_equal(fast.zmax, ref.zmax)
+
+
 def mixed_scene(rng: np.random.Generator) -> npt.NDArray[np.float64]:
     """Ramps, a wall, a sparse ring line and a cloud of clutter."""
     parts = [

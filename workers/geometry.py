@@ -381,97 +381,157 @@ def _any_nonfinite(bits, exp_mask):  # type: ignore[no-untyped-def]  # numba ker
     return top == exp_mask
 
 
+_CHUNK = 1024
+"""Points per chunk of the accumulation: its scratch (7 x 8 kB) stays in L1."""
+_OUTSIDE = -1
+"""Cell index of a point the accumulation drops (off the grid, or range-gated)."""
+_NO_CELL = 1 << 62
+"""Start of a running minimum of cell rows or columns."""
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _cells_of(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel, positional
+    n, X, Y, Z, ox, oy, res, W, H, R, t, has_pose, gate_range, min_r2, max_r2, cell, dx, dy, z
+):
+    """Cell of each of n points (X, Y, Z: metres, sensor frame if has_pose,
+    else world) and its offset from the cell's centre, world frame.
+
+    cell[q] = i W + j, or _OUTSIDE for a point off the grid or outside the
+    range gate; dx, dy: m from the cell centre; z: world height, m. Returns
+    the extreme rows and columns of the kept points (_NO_CELL / -1 if none).
+    Straight-line code (selects, the numpy error model: no zero-divisor
+    test), which the compiler vectorises across points; no fused
+    multiply-adds, so every value is bit for bit the per-point loop's.
+    """
+    r00, r01, r02, t0 = R[0, 0], R[0, 1], R[0, 2], t[0]
+    r10, r11, r12, t1 = R[1, 0], R[1, 1], R[1, 2], t[1]
+    r20, r21, r22, t2 = R[2, 0], R[2, 1], R[2, 2], t[2]
+    wf = np.float64(W)
+    hf = np.float64(H)
+    i0 = j0 = _NO_CELL
+    i1 = j1 = -1
+    for q in range(n):
+        px = X[q]
+        py = Y[q]
+        pz = Z[q]
+        r2 = px * px + py * py + pz * pz
+        x = r00 * px + r01 * py + r02 * pz + t0 if has_pose else px
+        y = r10 * px + r11 * py + r12 * pz + t1 if has_pose else py
+        zw = r20 * px + r21 * py + r22 * pz + t2 if has_pose else pz
+        # The same arithmetic as GridSpec.world_to_cell / cell_center, so a
+        # point on a cell edge lands in the same cell on every path. Bounds
+        # as floats (a far point must not overflow an int); inside, the
+        # truncation is the floor.
+        u = (x - ox) / res
+        v = (y - oy) / res
+        keep = (u >= 0.0) & (u < wf) & (v >= 0.0) & (v < hf)
+        keep = keep & (((r2 >= min_r2) & (r2 <= max_r2)) | (not gate_range))
+        i = int(v if keep else 0.0)
+        j = int(u if keep else 0.0)
+        dx[q] = x - (ox + (j + 0.5) * res)
+        dy[q] = y - (oy + (i + 0.5) * res)
+        z[q] = zw
+        cell[q] = i * W + j if keep else _OUTSIDE
+        i0 = min(i0, i if keep else _NO_CELL)
+        i1 = max(i1, i if keep else -1)
+        j0 = min(j0, j if keep else _NO_CELL)
+        j1 = max(j1, j if keep else -1)
+    return i0, i1, j0, j1
+
+
 @Vectorised
 def _accumulate_kernel(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel, positional
     moments, zmin, zmax, pts, ox, oy, res, max_weight, R, t, has_pose, min_r2, max_r2
 ):
+    """The points in chunks, each in three passes: copy to float64 columns;
+    cells and offsets (``_cells_of``, vectorised); add to the moments.
+    Splitting the arithmetic from the scattered adds lets the first run
+    eight points at a time (1.45 -> 1.1 ms on the OS1-128 scan)."""
     gate_range = min_r2 > 0.0 or max_r2 < np.inf
     H = zmin.shape[0]
     W = zmin.shape[1]
-    # Scalars, not array reads: the compiler cannot prove the moment stores
-    # leave R and t alone and would reload them for every point.
-    r00, r01, r02, t0 = R[0, 0], R[0, 1], R[0, 2], t[0]
-    r10, r11, r12, t1 = R[1, 0], R[1, 1], R[1, 2], t[1]
-    r20, r21, r22, t2 = R[2, 0], R[2, 1], R[2, 2], t[2]
     # Flat views (C-contiguous, checked by the caller): one cell index c for
     # the three layers, no per-layer strides; unsigned, because numba adds a
     # negative-index fix-up to every access with a signed index.
     flat = moments.reshape(-1)
     zlo = zmin.reshape(-1)
     zhi = zmax.reshape(-1)
+    src = pts.reshape(-1)
     u1 = _U(1)
+    u2 = _U(2)
+    u3 = _U(3)
     u10 = _U(10)
-    wu = _U(W)
-    # The touched window from the extremes of the cell coordinates u, v: the
-    # cell index is their floor, which keeps order, and a pair of floats is
-    # two vector min/max (not four compare-and-moves of integers).
-    umin = vmin = np.inf
-    umax = vmax = -np.inf
+    X = np.empty(_CHUNK)
+    Y = np.empty(_CHUNK)
+    Z = np.empty(_CHUNK)
+    cell = np.empty(_CHUNK, dtype=np.int64)
+    dxs = np.empty(_CHUNK)
+    dys = np.empty(_CHUNK)
+    zs = np.empty(_CHUNK)
+    i0 = j0 = np.int64(_NO_CELL)
+    i1 = j1 = np.int64(-1)
     # Cells whose count went over the cap, capped after the pass (so the cap
     # keeps this scan's own mean and covariance); one entry per run of points.
     over = np.empty(pts.shape[0], dtype=np.uint64)
     n_over = _U(0)
-    for k in range(pts.shape[0]):
-        px = np.float64(pts[k, 0])
-        py = np.float64(pts[k, 1])
-        pz = np.float64(pts[k, 2])
-        if gate_range:
-            r2 = px * px + py * py + pz * pz
-            if r2 < min_r2 or r2 > max_r2:
+    total = _U(pts.shape[0])
+    k0 = _U(0)
+    while k0 < total:
+        n = min(_U(_CHUNK), total - k0)
+        base = k0 * u3
+        for q in range(n):
+            o = base + q * u3
+            X[q] = np.float64(src[o])
+            Y[q] = np.float64(src[o + u1])
+            Z[q] = np.float64(src[o + u2])
+        k0 += n
+        a0, a1, b0, b1 = _cells_of(
+            n, X, Y, Z, ox, oy, res, W, H, R, t, has_pose, gate_range, min_r2, max_r2,
+            cell, dxs, dys, zs,
+        )  # fmt: skip
+        i0 = min(i0, a0)
+        i1 = max(i1, a1)
+        j0 = min(j0, b0)
+        j1 = max(j1, b1)
+        for q in range(n):
+            cq = cell[q]
+            if cq < 0:
                 continue
-        if has_pose:
-            x = r00 * px + r01 * py + r02 * pz + t0
-            y = r10 * px + r11 * py + r12 * pz + t1
-            z = r20 * px + r21 * py + r22 * pz + t2
-        else:
-            x, y, z = px, py, pz
-        # The same arithmetic as GridSpec.world_to_cell / cell_center, so a
-        # point on a cell edge lands in the same cell on every path. Bounds
-        # first, as floats (a far point must not overflow an int); inside,
-        # truncation is the floor.
-        u = (x - ox) / res
-        v = (y - oy) / res
-        if not (u >= 0.0 and u < W and v >= 0.0 and v < H):
-            continue
-        i = int(v)
-        j = int(u)
-        dx = x - (ox + (j + 0.5) * res)
-        dy = y - (oy + (i + 0.5) * res)
-        c = _U(i) * wu + _U(j)
-        # The cell's ten moments: all loaded, then all stored (the compiler
-        # cannot prove the stores leave the other loads alone otherwise; and
-        # so the SLP vectoriser can pack them, see workers/jit.py).
-        b = c * u10
-        n = flat[b] + 1.0
-        a1 = flat[b + u1] + dx
-        a2 = flat[b + _U(2)] + dy
-        a3 = flat[b + _U(3)] + z
-        a4 = flat[b + _U(4)] + dx * dx
-        a5 = flat[b + _U(5)] + dx * dy
-        a6 = flat[b + _U(6)] + dx * z
-        a7 = flat[b + _U(7)] + dy * dy
-        a8 = flat[b + _U(8)] + dy * z
-        a9 = flat[b + _U(9)] + z * z
-        flat[b] = n
-        flat[b + u1] = a1
-        flat[b + _U(2)] = a2
-        flat[b + _U(3)] = a3
-        flat[b + _U(4)] = a4
-        flat[b + _U(5)] = a5
-        flat[b + _U(6)] = a6
-        flat[b + _U(7)] = a7
-        flat[b + _U(8)] = a8
-        flat[b + _U(9)] = a9
-        zf = np.float32(z)
-        zlo[c] = min(zlo[c], zf)
-        zhi[c] = max(zhi[c], zf)
-        if n > max_weight and (n_over == 0 or over[n_over - u1] != c):
-            over[n_over] = c
-            n_over += u1
-        umin = min(umin, u)
-        umax = max(umax, u)
-        vmin = min(vmin, v)
-        vmax = max(vmax, v)
+            c = _U(cq)
+            dx = dxs[q]
+            dy = dys[q]
+            z = zs[q]
+            # The cell's ten moments: all loaded, then all stored (the
+            # compiler cannot prove the stores leave the other loads alone
+            # otherwise; and so the SLP vectoriser can pack them, see
+            # workers/jit.py).
+            b = c * u10
+            m0 = flat[b] + 1.0
+            m1 = flat[b + u1] + dx
+            m2 = flat[b + u2] + dy
+            m3 = flat[b + u3] + z
+            m4 = flat[b + _U(4)] + dx * dx
+            m5 = flat[b + _U(5)] + dx * dy
+            m6 = flat[b + _U(6)] + dx * z
+            m7 = flat[b + _U(7)] + dy * dy
+            m8 = flat[b + _U(8)] + dy * z
+            m9 = flat[b + _U(9)] + z * z
+            flat[b] = m0
+            flat[b + u1] = m1
+            flat[b + u2] = m2
+            flat[b + u3] = m3
+            flat[b + _U(4)] = m4
+            flat[b + _U(5)] = m5
+            flat[b + _U(6)] = m6
+            flat[b + _U(7)] = m7
+            flat[b + _U(8)] = m8
+            flat[b + _U(9)] = m9
+            zf = np.float32(z)
+            zlo[c] = min(zlo[c], zf)
+            zhi[c] = max(zhi[c], zf)
+            if m0 > max_weight and (n_over == 0 or over[n_over - u1] != c):
+                over[n_over] = c
+                n_over += u1
     for q in range(n_over):
         b = over[q] * u10
         n = flat[b]
@@ -480,9 +540,9 @@ def _accumulate_kernel(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba
             for ch in range(10):
                 flat[b + _U(ch)] *= s
             flat[b] = max_weight
-    if vmax < 0.0:
+    if i1 < 0:
         return 0, 0, 0, 0
-    return int(vmin), int(vmax) + 1, int(umin), int(umax) + 1
+    return i0, i1 + 1, j0, j1 + 1
 
 
 def _pose_parts(T_w_l: npt.ArrayLike | None) -> tuple[F64, F64, bool]:

@@ -749,6 +749,28 @@ def _assert_fast_matches_reference(layers: Layers, params: SlopeParams, window: 
     return int(np.isfinite(fast.alpha).sum())
 
 
+def test_near_cells_whose_height_range_is_within_tolerance_match_the_reference() -> None:
+    """A cell with no plane of its own skips the height test when its 3x3
+    height range is within the tolerance (every neighbour would pass): with
+    ranges 0.1 mm either side of the tolerance, the fast fit still fuses the
+    reference's neighbours. (Heights exactly a tolerance apart are left out:
+    there the test is a tie that rounding decides, on either path.)"""
+    rng = np.random.default_rng(21)
+    spec = GridSpec(origin_x=0.0, origin_y=0.0, resolution=RES, width=40, height=40)
+    tol = fusion_tolerance(SlopeParams(), RES)
+    # Two points per cell (no plane of its own), heights in steps near tol.
+    ii, jj = np.meshgrid(np.arange(40), np.arange(40), indexing="ij")
+    level = rng.choice([0.0, tol - 1e-4, tol + 1e-4, 0.5 * tol], size=ii.shape)
+    xy = np.column_stack([jj.ravel(), ii.ravel()]) * RES + RES / 2
+    z = level.ravel()
+    a = np.column_stack([xy + np.array([-0.05, 0.0]), z])
+    b = np.column_stack([xy + np.array([0.05, 0.03]), z])
+    pts = np.vstack([a, b])
+    layers = Layers(spec)
+    touched = layers.add(accumulate_moments, pts)
+    assert _assert_fast_matches_reference(layers, SlopeParams(), touched) > 500
+
+
 @pytest.mark.data
 def test_fast_fit_matches_the_reference_on_real_scans() -> None:
     """Real clouds take every path of the fast fusion: inner cells with a plane of

@@ -915,7 +915,7 @@ def _take(flat, b, di, dj, gate, mzc, tol, kn, gx, gy, acc, left, lost):  # type
     Inlined with literal di, dj and gate, so every test of them folds away.
     acc: raw sums of the ten moments (each about its own cell's centre), then
     sum dj (n, sx, sy, sz), sum di (n, sx, sy, sz), sum |dj| n, sum |di| n and
-    sum di dj n: what ``_frame3`` needs to move the raw sums into the centre's
+    sum di dj n: what ``_direct3`` needs to move the raw sums into the centre's
     frame once, instead of every neighbour's moments on their own.
     kn: the plane's height at this neighbour's centre offset, less gx mx + gy my
     (``_PLANE``).

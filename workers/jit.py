@@ -4,9 +4,10 @@ Numba turns the SLP ("superword-level parallelism") vectoriser off for
 everything (numba PR #8852: LLVM miscompiled some code with it). One of our
 kernels gains from it and from nothing else: ``accumulate_moments`` adds ten
 adjacent float64 moments per point, which SLP packs into a few vector loads,
-adds and stores (measured here: 2.0 -> 1.6 ms on the OS1-128 scan). So it is
-switched on for that kernel only, while numba compiles it, and the kernel's
-output is tested bit for bit against its numpy reference (tests/test_geometry.py),
+adds and stores (measured here: 1.33 -> 1.10 ms for the kernel on the
+OS1-128 scan). So it is switched on for that kernel only (and the helper it
+calls, compiled with it), while numba compiles it, and the kernel's output
+is tested bit for bit against its numpy reference (tests/test_geometry.py),
 which is what would catch a miscompilation.
 
 Numba reads ``config.SLP_VECTORIZE`` each time it builds a function's pass

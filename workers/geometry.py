@@ -445,8 +445,8 @@ def _accumulate_kernel(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba
 ):
     """The points in chunks, each in three passes: copy to float64 columns;
     cells and offsets (``_cells_of``, vectorised); add to the moments.
-    Splitting the arithmetic from the scattered adds lets the first run
-    eight points at a time (1.45 -> 1.1 ms on the OS1-128 scan)."""
+    Splitting the arithmetic from the scattered adds lets it run on several
+    points per vector instruction (1.45 -> 1.1 ms on the OS1-128 scan)."""
     gate_range = min_r2 > 0.0 or max_r2 < np.inf
     H = zmin.shape[0]
     W = zmin.shape[1]
@@ -1069,7 +1069,7 @@ def _fuse_window(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kerne
     """Covariance (a, b, c, d, e, f) = (xx, xy, xz, yy, yz, zz) of each fitted cell.
 
     The 3x3 neighbourhood of a cell off the grid's edge, the common case, is
-    summed without occupancy tests (``_direct3``, and ``_sum_listed`` for the
+    summed without occupancy tests (``_direct3``, and ``_rejoin3`` for the
     neighbours a centre without a plane of its own left out); the grid's edge
     and other radii take the general path (``_fuse_general``). Both fuse the
     same neighbours; the sums agree up to rounding.

@@ -945,34 +945,21 @@ def _take(flat, b, di, dj, gate, mzc, tol, kn, gx, gy, acc, left, lost):  # type
     r7 += flat[b + _U(7)]
     r8 += flat[b + _U(8)]
     r9 += flat[b + _U(9)]
-    if dj == 1:
-        xn += n
-        xsx += sx
-        xsy += sy
-        xsz += sz
+    # di, dj are literal +-1 or 0: the products fold to n or -n, exactly.
+    if dj != 0:
+        xn += dj * n
+        xsx += dj * sx
+        xsy += dj * sy
+        xsz += dj * sz
         an += n
-    elif dj == -1:
-        xn -= n
-        xsx -= sx
-        xsy -= sy
-        xsz -= sz
-        an += n
-    if di == 1:
-        yn += n
-        ysx += sx
-        ysy += sy
-        ysz += sz
+    if di != 0:
+        yn += di * n
+        ysx += di * sx
+        ysy += di * sy
+        ysz += di * sz
         bn += n
-    elif di == -1:
-        yn -= n
-        ysx -= sx
-        ysy -= sy
-        ysz -= sz
-        bn += n
-    if di * dj == 1:
-        dn += n
-    elif di * dj == -1:
-        dn -= n
+    if di * dj != 0:
+        dn += (di * dj) * n
     return (
         (r0, r1, r2, r3, r4, r5, r6, r7, r8, r9,
          xn, xsx, xsy, xsz, yn, ysx, ysy, ysz, an, bn, dn),

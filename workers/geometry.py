@@ -1014,41 +1014,6 @@ def _direct3(flat, b, row, res, gate, mzc, tol, mx, my, mz, gx, gy, left):  # ty
     )  # fmt: skip
 
 
-@njit(cache=True, nogil=True, fastmath={"contract", "arcp"}, inline="always")
-def _rejoin3(flat, b, row, res, left, count, on_plane, tol, mx, my, mz, gx, gy):  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel, positional
-    """``_sum_listed`` for the 3x3 neighbourhood of an inner cell, through the
-    flat view (b: the cell's flat index, row: a grid row's flat stride), so
-    the offsets decode with constants and the loads need no index fix-ups."""
-    wsum = Sx = Sy = Sz = Sxx = Sxy = Sxz = Syy = Syz = Szz = 0.0
-    for q in range(count):
-        code = left[q]
-        di = code // 3 - 1
-        dj = code - (code // 3) * 3 - 1
-        o = b + _U(10 * dj) if dj >= 0 else b - _U(10)
-        o = o + row if di > 0 else (o - row if di < 0 else o)
-        n = flat[o]
-        sx = flat[o + _U(1)]
-        sy = flat[o + _U(2)]
-        sz = flat[o + _U(3)]
-        ox = dj * res
-        oy = di * res
-        if on_plane:
-            dz = sz - n * mz - gx * (sx + n * ox - n * mx) - gy * (sy + n * oy - n * my)
-            if not abs(dz) <= tol * n:
-                continue
-        wsum += n
-        Sx += sx + n * ox
-        Sy += sy + n * oy
-        Sz += sz
-        Sxx += flat[o + _U(4)] + 2.0 * ox * sx + n * ox * ox
-        Sxy += flat[o + _U(5)] + ox * sy + oy * sx + n * ox * oy
-        Sxz += flat[o + _U(6)] + ox * sz
-        Syy += flat[o + _U(7)] + 2.0 * oy * sy + n * oy * oy
-        Syz += flat[o + _U(8)] + oy * sz
-        Szz += flat[o + _U(9)]
-    return wsum, Sx, Sy, Sz, Sxx, Sxy, Sxz, Syy, Syz, Szz, 0
-
-
 @njit(cache=True, nogil=True, fastmath={"contract", "arcp"})
 def _fuse_window(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel, positional
     moments, zmin, zmax, i0, i1, j0, j1, res, r, min_points, tol, min_l2, max_g2, cov, zrange, cells
@@ -1056,7 +1021,7 @@ def _fuse_window(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kerne
     """Covariance (a, b, c, d, e, f) = (xx, xy, xz, yy, yz, zz) of each fitted cell.
 
     The 3x3 neighbourhood of a cell off the grid's edge, the common case, is
-    summed without occupancy tests (``_direct3``, and ``_rejoin3`` for the
+    summed without occupancy tests (``_direct3``, and ``_sum_listed`` for the
     neighbours a centre without a plane of its own left out); the grid's edge
     and other radii take the general path (``_fuse_general``). Both fuse the
     same neighbours; the sums agree up to rounding.
@@ -1141,13 +1106,15 @@ def _fuse_window(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kerne
                     # as on the general path.
                     ok, mx, my, mz, gx, gy = _regress(s, min_l2)
                     if not ok and max_g2 > 0.0:
-                        rest = _rejoin3(
-                            flat, b, row, res, left, d[10], False, tol, 0.0, 0.0, 0.0, 0.0, 0.0
+                        rest = _sum_listed(
+                            moments, i, j, 1, res, left, d[10], False, tol, 0.0, 0.0, 0.0, 0.0, 0.0
                         )
                         ok, mx, my, mz, gx, gy = _regress(_add(s, rest), min_l2)
                         ok = ok and gx * gx + gy * gy <= max_g2
                     if ok:
-                        on = _rejoin3(flat, b, row, res, left, d[10], True, tol, mx, my, mz, gx, gy)
+                        on = _sum_listed(
+                            moments, i, j, 1, res, left, d[10], True, tol, mx, my, mz, gx, gy
+                        )
                         s = _add(s, on)
             if not done:
                 s, zr = _fuse_general(

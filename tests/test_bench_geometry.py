@@ -22,6 +22,10 @@ KEYS = {
     "reference_ms_median",
     "speedup_vs_open3d",
     "speedup_vs_reference",
+    "ours_cpu_per_wall",
+    "open3d_cpu_per_wall",
+    "open3d_all_cores_ms_median",
+    "speedup_vs_open3d_all_cores",
 }
 HAS_OPEN3D = importlib.util.find_spec("open3d") is not None
 SMALL = [
@@ -56,6 +60,9 @@ def test_bench_geometry_prints_a_table_then_json_last(capsys: pytest.CaptureFixt
     assert cells > 1000
     assert isinstance(ours, float)
     assert ours > 0
+    ours_cpu = r["ours_cpu_per_wall"]
+    assert isinstance(ours_cpu, float)
+    assert ours_cpu < 1.3  # one thread
     assert isinstance(speedup, float)
     assert speedup > 1
     assert r["agrees_with_reference"] is True
@@ -64,6 +71,15 @@ def test_bench_geometry_prints_a_table_then_json_last(capsys: pytest.CaptureFixt
         assert isinstance(peer, float)
         assert peer > 0
         assert isinstance(r["speedup_vs_open3d"], float)
+        # The peer row the ratio is taken against runs on one thread, as ours
+        # does (Open3D ignores OMP_NUM_THREADS); the all-cores row beside it.
+        one, every = r["open3d_cpu_per_wall"], r["open3d_all_cores_cpu_per_wall"]
+        assert isinstance(one, float)
+        assert isinstance(every, float)
+        assert one < 1.3
+        assert isinstance(r["open3d_all_cores_ms_median"], float)
+        assert "1 thread" in out
+        assert f"all {r['cores']} cores" in out
     else:
         assert r["open3d_ms_median"] is None
         assert r["speedup_vs_open3d"] is None

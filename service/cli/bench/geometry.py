@@ -12,6 +12,11 @@ sensor:
 * **Open3D** (the peer, if ``open3d`` imports): ``estimate_normals`` with
   ``KDTreeSearchParamHybrid(radius=0.5, max_nn=30)``, then the normal angle
   binned per cell (mean), the usual way to get a slope grid from a cloud.
+  Timed twice: on one thread like ours (``open3d.utility.set_max_threads``:
+  Open3D ignores ``OMP_NUM_THREADS`` and takes every core by default), and
+  on all cores, as a user gets it out of the box. Each row reports the CPU
+  time it used per wall second (its threads, measured), so the table shows
+  what it compares.
 
 The scan: the real Ouster OS1-128 scan ``ouster_os1_128/scan_000000.npz``
 from the shared data folder (``$TRAVMAP_DATA`` or ``../shared/data`` beside
@@ -25,6 +30,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -168,6 +174,49 @@ def _scan(args: argparse.Namespace) -> tuple[F32, str]:
     return synthetic_scan(n), f"synthetic 128-ring scan ({n} points asked)"
 
 
+@dataclass(frozen=True, slots=True)
+class _PeerTiming:
+    """One Open3D configuration: median wall ms and CPU seconds per wall second."""
+
+    threads_asked: int | None  # None: Open3D's default (every core)
+    ms: float
+    cpu_per_wall: float
+
+
+def _open3d_threads(n: int | None) -> int | None:
+    """Set Open3D's thread count (None: every core, its default); returns
+    the count it reports, or None if this Open3D cannot say or set it."""
+    import open3d as o3d
+
+    utility = o3d.utility
+    if not hasattr(utility, "set_max_threads"):
+        return None
+    utility.set_max_threads(n if n is not None else (os.cpu_count() or 1))
+    return int(utility.get_max_threads())
+
+
+def cpu_per_wall(
+    fn: Callable[[], object], runs: int = 1, setup: Callable[[], object] | None = None
+) -> float:
+    """Process CPU seconds per wall second over ``runs`` calls of ``fn`` (setup
+    untimed): about the number of cores it kept busy."""
+    wall = cpu = 0.0
+    for _ in range(runs):
+        if setup is not None:
+            setup()
+        w0, c0 = time.perf_counter(), time.process_time()
+        fn()
+        wall += time.perf_counter() - w0
+        cpu += time.process_time() - c0
+    return cpu / wall if wall > 0 else math.nan
+
+
+def _time_peer(peer: Callable[[], F64], repeat: int, threads: int | None) -> _PeerTiming:
+    _open3d_threads(threads)
+    ms = median_ms(peer, repeat=repeat, warmup=1)
+    return _PeerTiming(threads, ms, cpu_per_wall(peer))
+
+
 def _open3d_peer(pts: F32, spec: GridSpec) -> Callable[[], F64] | None:
     """Open3D normals binned per cell (mean normal angle, rad), or None if absent."""
     try:
@@ -233,6 +282,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         return fit_slope(m.moments, m.zmin, m.zmax, window, params, resolution=res)
 
     ours_ms = median_ms(ours, repeat=args.repeat, warmup=args.warmup, setup=m.reset)
+    # process_time ticks coarsely (~1 ms on some kernels): many runs.
+    ours_cpu = cpu_per_wall(ours, runs=max(args.repeat, 50), setup=m.reset)
     acc_ms = median_ms(accumulate, repeat=args.repeat, warmup=args.warmup, setup=m.reset)
     m.reset()
     window = refit_window(accumulate(), spec.shape, params)
@@ -262,11 +313,14 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     both = np.isfinite(ref.alpha) & np.isfinite(fast.alpha)
     max_diff = float(np.max(np.abs(ref.alpha[both] - fast.alpha[both]), initial=0.0))
 
-    o3d_ms: float | None = None
+    one: _PeerTiming | None = None
+    every: _PeerTiming | None = None
     o3d_diff_deg: float | None = None
     peer = _open3d_peer(pts, spec) if args.peer else None
     if peer is not None:
-        o3d_ms = median_ms(peer, repeat=args.peer_repeat, warmup=1)
+        one = _time_peer(peer, args.peer_repeat, 1)
+        every = _time_peer(peer, args.peer_repeat, None)
+        _open3d_threads(1)  # back to the bench's one thread
         peer_alpha = peer()[fast.window.slices]
         common = np.isfinite(peer_alpha) & np.isfinite(fast.alpha)
         if common.any():
@@ -279,9 +333,15 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "points": int(pts.shape[0]),
         "cells": known,
         "ours_ms_median": round(ours_ms, 3),
-        "open3d_ms_median": None if o3d_ms is None else round(o3d_ms, 1),
+        "ours_cpu_per_wall": round(ours_cpu, 2),
+        "open3d_ms_median": None if one is None else round(one.ms, 1),
         "reference_ms_median": round(ref_ms, 1),
-        "speedup_vs_open3d": None if o3d_ms is None else round(o3d_ms / ours_ms, 1),
+        "speedup_vs_open3d": None if one is None else round(one.ms / ours_ms, 1),
+        "open3d_cpu_per_wall": None if one is None else round(one.cpu_per_wall, 2),
+        "open3d_all_cores_ms_median": None if every is None else round(every.ms, 1),
+        "speedup_vs_open3d_all_cores": None if every is None else round(every.ms / ours_ms, 1),
+        "open3d_all_cores_cpu_per_wall": None if every is None else round(every.cpu_per_wall, 2),
+        "cores": os.cpu_count(),
         "speedup_vs_reference": round(ref_ms / ours_ms, 1),
         "accumulate_ms_median": round(acc_ms, 3),
         "fit_ms_median": round(fit_ms, 3),
@@ -308,17 +368,24 @@ def format_table(r: dict[str, Any]) -> str:
     def x(v: float | None) -> str:
         return "n/a" if v is None else f"{v:.1f}x"
 
+    def cpu(v: float | None) -> str:
+        return "" if v is None else f"{v:.2f}"
+
     ref, o3d = "reference (bincount + eigh per cell)", "Open3D estimate_normals + binning"
     rows = [
-        ("ours: accumulate + fit (per scan)", ms(r["ours_ms_median"]), "1.0x"),
-        ("  of which accumulate_moments", ms(r["accumulate_ms_median"]), ""),
-        ("  of which fit_slope", ms(r["fit_ms_median"]), ""),
-        (ref, ms(r["reference_ms_median"]), x(r["speedup_vs_reference"])),
-        (o3d, ms(r["open3d_ms_median"]), x(r["speedup_vs_open3d"])),
-    ]
+        ("ours: accumulate + fit (per scan)", ms(r["ours_ms_median"]), "1.0x",
+         cpu(r["ours_cpu_per_wall"])),
+        ("  of which accumulate_moments", ms(r["accumulate_ms_median"]), "", ""),
+        ("  of which fit_slope", ms(r["fit_ms_median"]), "", ""),
+        (ref, ms(r["reference_ms_median"]), x(r["speedup_vs_reference"]), ""),
+        (f"{o3d}, 1 thread", ms(r["open3d_ms_median"]), x(r["speedup_vs_open3d"]),
+         cpu(r["open3d_cpu_per_wall"])),
+        (f"{o3d}, all {r['cores']} cores", ms(r["open3d_all_cores_ms_median"]),
+         x(r["speedup_vs_open3d_all_cores"]), cpu(r["open3d_all_cores_cpu_per_wall"])),
+    ]  # fmt: skip
     head = (
         f"geometry bench: {r['source']}, {r['points']} points, {r['grid']}, "
-        f"{r['cells']} cells with a slope, one thread, median of {r['repeat']}"
+        f"{r['cells']} cells with a slope, ours on one thread, median of {r['repeat']}"
     )
     agree = (
         f"ours vs reference: {'agree' if r['agrees_with_reference'] else 'DISAGREE'} "
@@ -326,5 +393,5 @@ def format_table(r: dict[str, Any]) -> str:
     )
     if r["alpha_median_abs_diff_vs_open3d_deg"] is not None:
         agree += f"; vs Open3D: median |d alpha| {r['alpha_median_abs_diff_vs_open3d_deg']} deg"
-    body = table(rows, header=("", "ms", "ours faster by"))
+    body = table(rows, header=("", "ms", "ours faster by", "CPU s / s"))
     return f"{head}\n{body}\n{agree}"

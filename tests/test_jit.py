@@ -72,3 +72,13 @@ def test_polynomial_atan2_matches_libm() -> None:
     )
     worst = max(abs(_atan2_pos(a, b) - math.atan2(a, b)) for a, b in zip(h, nz, strict=True))
     assert worst < 2e-10
+
+
+def test_vectorised_passes_njit_options_through() -> None:
+    k = Vectorised.with_options(cache=False, fastmath={"contract"})(_sum_pairs)
+    out = np.zeros(8)
+    k(out, np.arange(8.0))
+    np.testing.assert_array_equal(out[:4], [1.0, 3.0, 5.0, 3.0])
+    ir = "\n".join(k.inspect_llvm().values())
+    assert "x double>" in ir  # still SLP-packed
+    assert "fadd contract" in ir  # and the fastmath option reached numba

@@ -736,6 +736,8 @@ _NEAR = 1
 _PLANE = 2
 _Z32_SLACK = 2.5e-7
 """Relative slack for the rounding of float32 heights (half an ulp is 6e-8), both ends."""
+_N_SUMS = 18
+"""``_direct3``'s stored sums: ten raw moments, sum dj (n, sx, sy, sz), sum di (same)."""
 
 
 @njit(cache=True, nogil=True, fastmath={"contract", "arcp"})
@@ -908,67 +910,24 @@ def _fuse_general(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kern
 
 
 @njit(cache=True, nogil=True, fastmath={"contract", "arcp"}, inline="always")
-def _take(flat, b, di, dj, gate, mzc, tol, kn, gx, gy, acc, left, lost):  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel, positional
-    """Add the neighbour at offset (di, dj), moments at ``flat[b:b + 10]``, to
-    ``acc`` if the gate keeps it, else list it in ``left``.
-
-    Inlined with literal di, dj and gate, so every test of them folds away.
-    acc: raw sums of the ten moments (each about its own cell's centre), then
-    sum dj (n, sx, sy, sz), sum di (n, sx, sy, sz), sum |dj| n, sum |di| n and
-    sum di dj n: what ``_direct3`` needs to move the raw sums into the centre's
-    frame once, instead of every neighbour's moments on their own.
-    kn: the plane's height at this neighbour's centre offset, less gx mx + gy my
-    (``_PLANE``).
-    """
-    n = flat[b]
-    sx = flat[b + _U(1)]
-    sy = flat[b + _U(2)]
-    sz = flat[b + _U(3)]
+def _weight(flat, b, di, dj, gate, mzc, tol, kn, gx, gy):  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel, positional
+    """1.0 if the gate keeps the neighbour at offset (di, dj), moments at
+    ``flat[b:b + 10]``, else 0.0 (inlined with literal di, dj and gate)."""
     if gate == _PLANE and (di != 0 or dj != 0):
-        keep = abs(sz - gx * sx - gy * sy - n * kn) <= tol * n
+        n = flat[b]
+        keep = (
+            abs(flat[b + _U(3)] - gx * flat[b + _U(1)] - gy * flat[b + _U(2)] - n * kn) <= tol * n
+        )
     elif gate == _NEAR:
-        keep = abs(sz - n * mzc) <= tol * n
+        n = flat[b]
+        keep = abs(flat[b + _U(3)] - n * mzc) <= tol * n
     else:
         keep = True
-    if not keep:
-        left[lost] = (di + 1) * 3 + dj + 1
-        return acc, lost + 1
-    (r0, r1, r2, r3, r4, r5, r6, r7, r8, r9,
-     xn, xsx, xsy, xsz, yn, ysx, ysy, ysz, an, bn, dn) = acc  # fmt: skip
-    r0 += n
-    r1 += sx
-    r2 += sy
-    r3 += sz
-    r4 += flat[b + _U(4)]
-    r5 += flat[b + _U(5)]
-    r6 += flat[b + _U(6)]
-    r7 += flat[b + _U(7)]
-    r8 += flat[b + _U(8)]
-    r9 += flat[b + _U(9)]
-    # di, dj are literal +-1 or 0: the products fold to n or -n, exactly.
-    if dj != 0:
-        xn += dj * n
-        xsx += dj * sx
-        xsy += dj * sy
-        xsz += dj * sz
-        an += n
-    if di != 0:
-        yn += di * n
-        ysx += di * sx
-        ysy += di * sy
-        ysz += di * sz
-        bn += n
-    if di * dj != 0:
-        dn += (di * dj) * n
-    return (
-        (r0, r1, r2, r3, r4, r5, r6, r7, r8, r9,
-         xn, xsx, xsy, xsz, yn, ysx, ysy, ysz, an, bn, dn),
-        lost,
-    )  # fmt: skip
+    return 1.0 if keep else 0.0
 
 
 @njit(cache=True, nogil=True, fastmath={"contract", "arcp"}, inline="always")
-def _direct3(flat, b, row, res, gate, mzc, tol, mx, my, mz, gx, gy, left):  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel, positional
+def _direct3(flat, b, row, res, gate, mzc, tol, mx, my, mz, gx, gy, left, sums):  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel, positional
     """Fused sums of the 3x3 neighbourhood of an inner cell in its frame, and
     how many neighbours the gate left out; their offsets ``(di + 1) 3 + dj +
     1`` are in ``left`` (for ``_sum_listed``).
@@ -980,28 +939,94 @@ def _direct3(flat, b, row, res, gate, mzc, tol, mx, my, mz, gx, gy, left):  # ty
     centre offset less its own share; the centre always joins. _NEAR keeps it
     if its mean height is within tol of mzc; _ALL keeps all. Empty cells (zero
     moments) pass and add nothing: no occupancy test, which would be a branch
-    the processor mispredicts on sparse rings. The same sums as
-    ``_sum_neighbours`` up to rounding.
+    the processor mispredicts on sparse rings.
+
+    The gate gives each neighbour a weight, 1 or 0, and every sum is a chain
+    of weighted terms, ``s + w m`` (exact: ``w m`` is m or 0): the raw sums of
+    the ten moments (each about its own cell's centre), then sum dj (n, sx,
+    sy, sz), sum di (n, sx, sy, sz), sum |dj| n, sum |di| n and sum di dj n,
+    which move the raw sums into the centre's frame at the end. No branch per
+    neighbour, and the same expression on adjacent moments, stored together
+    into ``sums``: LLVM's SLP vectoriser (``Vectorised``) packs them four to
+    a vector. The terms are added in one fixed order (dj outer, di inner), so
+    the sums are bit for bit those of adding the kept neighbours one at a time.
     """
-    z = 0.0
-    acc = (z, z, z, z, z, z, z, z, z, z, z, z, z, z, z, z, z, z, z, z, z)
     kc = mz - gx * mx - gy * my
     kx = gx * res
     ky = gy * res
     u10 = _U(10)
     lo = b - row
     hi = b + row
-    acc, lost = _take(flat, lo - u10, -1, -1, gate, mzc, tol, kc - kx - ky, gx, gy, acc, left, 0)
-    acc, lost = _take(flat, b - u10, 0, -1, gate, mzc, tol, kc - kx, gx, gy, acc, left, lost)
-    acc, lost = _take(flat, hi - u10, 1, -1, gate, mzc, tol, kc - kx + ky, gx, gy, acc, left, lost)
-    acc, lost = _take(flat, lo, -1, 0, gate, mzc, tol, kc - ky, gx, gy, acc, left, lost)
-    acc, lost = _take(flat, b, 0, 0, gate, mzc, tol, kc, gx, gy, acc, left, lost)
-    acc, lost = _take(flat, hi, 1, 0, gate, mzc, tol, kc + ky, gx, gy, acc, left, lost)
-    acc, lost = _take(flat, lo + u10, -1, 1, gate, mzc, tol, kc + kx - ky, gx, gy, acc, left, lost)
-    acc, lost = _take(flat, b + u10, 0, 1, gate, mzc, tol, kc + kx, gx, gy, acc, left, lost)
-    acc, lost = _take(flat, hi + u10, 1, 1, gate, mzc, tol, kc + kx + ky, gx, gy, acc, left, lost)
-    (r0, r1, r2, r3, r4, r5, r6, r7, r8, r9,
-     xn, xsx, xsy, xsz, yn, ysx, ysy, ysz, an, bn, dn) = acc  # fmt: skip
+    l0 = lo - u10
+    l2 = lo + u10
+    c0 = b - u10
+    c2 = b + u10
+    h0 = hi - u10
+    h2 = hi + u10
+    wmm = _weight(flat, l0, -1, -1, gate, mzc, tol, kc - kx - ky, gx, gy)
+    wzm = _weight(flat, c0, 0, -1, gate, mzc, tol, kc - kx, gx, gy)
+    wpm = _weight(flat, h0, 1, -1, gate, mzc, tol, kc - kx + ky, gx, gy)
+    wmz = _weight(flat, lo, -1, 0, gate, mzc, tol, kc - ky, gx, gy)
+    wzz = _weight(flat, b, 0, 0, gate, mzc, tol, kc, gx, gy)
+    wpz = _weight(flat, hi, 1, 0, gate, mzc, tol, kc + ky, gx, gy)
+    wmp = _weight(flat, l2, -1, 1, gate, mzc, tol, kc + kx - ky, gx, gy)
+    wzp = _weight(flat, c2, 0, 1, gate, mzc, tol, kc + kx, gx, gy)
+    wpp = _weight(flat, h2, 1, 1, gate, mzc, tol, kc + kx + ky, gx, gy)
+    lost = 0
+    if gate == _NEAR:
+        left[lost] = 0
+        lost += wmm == 0.0
+        left[lost] = 3
+        lost += wzm == 0.0
+        left[lost] = 6
+        lost += wpm == 0.0
+        left[lost] = 1
+        lost += wmz == 0.0
+        left[lost] = 4
+        lost += wzz == 0.0
+        left[lost] = 7
+        lost += wpz == 0.0
+        left[lost] = 2
+        lost += wmp == 0.0
+        left[lost] = 5
+        lost += wzp == 0.0
+        left[lost] = 8
+        lost += wpp == 0.0
+    # Python adds left to right: each chain is the old one-at-a-time order.
+    for ch in range(10):
+        u = _U(ch)
+        sums[u] = (
+            0.0 + wmm * flat[l0 + u] + wzm * flat[c0 + u] + wpm * flat[h0 + u]
+            + wmz * flat[lo + u] + wzz * flat[b + u] + wpz * flat[hi + u]
+            + wmp * flat[l2 + u] + wzp * flat[c2 + u] + wpp * flat[h2 + u]
+        )  # fmt: skip
+    for ch in range(4):
+        u = _U(ch)
+        sums[_U(10) + u] = (
+            0.0 - wmm * flat[l0 + u] - wzm * flat[c0 + u] - wpm * flat[h0 + u]
+            + wmp * flat[l2 + u] + wzp * flat[c2 + u] + wpp * flat[h2 + u]
+        )  # fmt: skip
+        sums[_U(14) + u] = (
+            0.0 - wmm * flat[l0 + u] + wpm * flat[h0 + u] - wmz * flat[lo + u]
+            + wpz * flat[hi + u] - wmp * flat[l2 + u] + wpp * flat[h2 + u]
+        )  # fmt: skip
+    n_mm = wmm * flat[l0]
+    n_zm = wzm * flat[c0]
+    n_pm = wpm * flat[h0]
+    n_mz = wmz * flat[lo]
+    n_pz = wpz * flat[hi]
+    n_mp = wmp * flat[l2]
+    n_zp = wzp * flat[c2]
+    n_pp = wpp * flat[h2]
+    an = 0.0 + n_mm + n_zm + n_pm + n_mp + n_zp + n_pp
+    bn = 0.0 + n_mm + n_pm + n_mz + n_pz + n_mp + n_pp
+    dn = 0.0 + n_mm - n_pm - n_mp + n_pp
+    r0, r1, r2, r3, r4, r5, r6, r7, r8, r9 = (
+        sums[0], sums[_U(1)], sums[_U(2)], sums[_U(3)], sums[_U(4)],
+        sums[_U(5)], sums[_U(6)], sums[_U(7)], sums[_U(8)], sums[_U(9)],
+    )  # fmt: skip
+    xn, xsx, xsy, xsz = sums[_U(10)], sums[_U(11)], sums[_U(12)], sums[_U(13)]
+    yn, ysx, ysy, ysz = sums[_U(14)], sums[_U(15)], sums[_U(16)], sums[_U(17)]
     res2 = res * res
     return (
         r0, r1 + res * xn, r2 + res * yn, r3,
@@ -1014,7 +1039,7 @@ def _direct3(flat, b, row, res, gate, mzc, tol, mx, my, mz, gx, gy, left):  # ty
     )  # fmt: skip
 
 
-@njit(cache=True, nogil=True, fastmath={"contract", "arcp"})
+@Vectorised.with_options(fastmath={"contract", "arcp"})
 def _fuse_window(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel, positional
     moments, zmin, zmax, i0, i1, j0, j1, res, r, min_points, tol, min_l2, max_g2, cov, zrange, cells
 ):
@@ -1042,6 +1067,7 @@ def _fuse_window(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kerne
     row = wu * u10
     k = _U(0)
     occupied = np.empty(max(j1 - j0, 0), dtype=np.int64)
+    sums = np.empty(_N_SUMS)  # _direct3's sums: stored together, so SLP packs them
     for i in range(i0, i1):
         inner_row = r == 1 and 0 < i < H - 1
         base = _U(i * W)
@@ -1093,11 +1119,13 @@ def _fuse_window(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kerne
                     gate = _ALL
                 # One inlined copy per gate, each with its tests folded away.
                 if gate == _PLANE:
-                    d = _direct3(flat, b, row, res, _PLANE, mzc, tol, mx, my, mz, gx, gy, left)
+                    d = _direct3(
+                        flat, b, row, res, _PLANE, mzc, tol, mx, my, mz, gx, gy, left, sums
+                    )
                 elif gate == _NEAR:
-                    d = _direct3(flat, b, row, res, _NEAR, mzc, tol, mx, my, mz, gx, gy, left)
+                    d = _direct3(flat, b, row, res, _NEAR, mzc, tol, mx, my, mz, gx, gy, left, sums)
                 else:
-                    d = _direct3(flat, b, row, res, _ALL, mzc, tol, mx, my, mz, gx, gy, left)
+                    d = _direct3(flat, b, row, res, _ALL, mzc, tol, mx, my, mz, gx, gy, left, sums)
                 done = True
                 s = (d[0], d[1], d[2], d[3], d[4], d[5], d[6], d[7], d[8], d[9], 0)
                 if gate == _NEAR and d[10]:

@@ -1,14 +1,21 @@
 """A numba kernel compiled with LLVM's SLP vectoriser on, for that kernel alone.
 
 Numba turns the SLP ("superword-level parallelism") vectoriser off for
-everything (numba PR #8852: LLVM miscompiled some code with it). One of our
-kernels gains from it and from nothing else: ``accumulate_moments`` adds ten
-adjacent float64 moments per point, which SLP packs into a few vector loads,
-adds and stores (measured here: 1.33 -> 1.10 ms for the kernel on the
-OS1-128 scan). So it is switched on for that kernel only (and the helper it
-calls, compiled with it), while numba compiles it, and the kernel's output
-is tested bit for bit against its numpy reference (tests/test_geometry.py),
-which is what would catch a miscompilation.
+everything (numba PR #8852: LLVM miscompiled some code with it). Two of our
+kernels gain from it, written for it: the same expression on adjacent
+float64 values, all loaded before any is stored (else the compiler must
+assume a store may change a later load, and cannot pack them).
+
+* ``accumulate_moments`` adds ten adjacent moments per point: a few vector
+  loads, adds and stores (1.33 -> 1.10 ms for the kernel on the OS1-128 scan);
+* the 3x3 fusion of ``fit_slope`` (``_fuse_window``) sums the weighted
+  moments of nine neighbours into adjacent slots, four to a vector (its
+  fusion pass 1.25 -> 1.10 ms on the same scan).
+
+So it is switched on for those kernels only (and the helpers they call,
+compiled with them), while numba compiles them, and their outputs are
+tested against their numpy references (tests/test_geometry.py: bit for bit
+for the accumulation), which is what would catch a miscompilation.
 
 Numba reads ``config.SLP_VECTORIZE`` each time it builds a function's pass
 pipeline; the switch is flipped under numba's global compiler lock, so no
@@ -39,14 +46,16 @@ def _key(a: object) -> object:
 
 
 class Vectorised:
-    """``njit(cache=cache, nogil=True)(fn)``, each signature compiled with SLP on.
+    """``njit(cache=cache, nogil=True, **options)(fn)``, each signature compiled
+    with SLP on.
 
-    Use it as a decorator. ``cache=False`` keeps the build in memory only
-    (then ``inspect_llvm`` can show it: numba cannot inspect cached code)."""
+    Use it as a decorator, bare or called with options (``fastmath=...``).
+    ``cache=False`` keeps the build in memory only (then ``inspect_llvm`` can
+    show it: numba cannot inspect cached code)."""
 
-    def __init__(self, fn: Callable[..., Any], *, cache: bool = True) -> None:
+    def __init__(self, fn: Callable[..., Any], *, cache: bool = True, **options: Any) -> None:
         self.py_func = fn
-        self._dispatcher = njit(cache=cache, nogil=True)(fn)
+        self._dispatcher = njit(cache=cache, nogil=True, **options)(fn)
         self._compiled: set[tuple[object, ...]] = set()
 
     def __call__(self, *args: Any) -> Any:
@@ -66,6 +75,11 @@ class Vectorised:
                 self._dispatcher.compile(sig)
             finally:
                 setattr(config, "SLP_VECTORIZE", before)  # noqa: B010
+
+    @classmethod
+    def with_options(cls, **options: Any) -> Callable[[Callable[..., Any]], Vectorised]:
+        """A decorator: ``Vectorised(fn, **options)``."""
+        return lambda fn: cls(fn, **options)
 
     def inspect_llvm(self) -> dict[Any, str]:
         """The optimised LLVM IR of each compiled signature (for tests)."""

@@ -948,8 +948,7 @@ def _direct3(flat, b, row, res, gate, mzc, tol, mx, my, mz, gx, gy, left, sums):
     which move the raw sums into the centre's frame at the end. No branch per
     neighbour, and the same expression on adjacent moments, stored together
     into ``sums``: LLVM's SLP vectoriser (``Vectorised``) packs them four to
-    a vector. The terms are added in one fixed order (dj outer, di inner), so
-    the sums are bit for bit those of adding the kept neighbours one at a time.
+    a vector. The sums agree with ``_sum_neighbours``' up to rounding.
     """
     kc = mz - gx * mx - gy * my
     kx = gx * res
@@ -992,23 +991,24 @@ def _direct3(flat, b, row, res, gate, mzc, tol, mx, my, mz, gx, gy, left, sums):
         lost += wzp == 0.0
         left[lost] = 8
         lost += wpp == 0.0
-    # Python adds left to right: each chain is the old one-at-a-time order.
+    # Sums of columns (dj = -1, 0, 1), then of those: short chains of adds,
+    # so that the cell's sums are ready a few adds after its loads (the
+    # fusion is bound by each cell's chain of dependent operations).
     for ch in range(10):
         u = _U(ch)
         sums[u] = (
-            0.0 + wmm * flat[l0 + u] + wzm * flat[c0 + u] + wpm * flat[h0 + u]
-            + wmz * flat[lo + u] + wzz * flat[b + u] + wpz * flat[hi + u]
-            + wmp * flat[l2 + u] + wzp * flat[c2 + u] + wpp * flat[h2 + u]
-        )  # fmt: skip
+            (wmm * flat[l0 + u] + wzm * flat[c0 + u] + wpm * flat[h0 + u])
+            + (wmz * flat[lo + u] + wzz * flat[b + u] + wpz * flat[hi + u])
+        ) + (wmp * flat[l2 + u] + wzp * flat[c2 + u] + wpp * flat[h2 + u])  # fmt: skip
     for ch in range(4):
         u = _U(ch)
-        sums[_U(10) + u] = (
-            0.0 - wmm * flat[l0 + u] - wzm * flat[c0 + u] - wpm * flat[h0 + u]
-            + wmp * flat[l2 + u] + wzp * flat[c2 + u] + wpp * flat[h2 + u]
+        sums[_U(10) + u] = (  # sum dj (.): right column less left
+            (wmp * flat[l2 + u] + wzp * flat[c2 + u] + wpp * flat[h2 + u])
+            - (wmm * flat[l0 + u] + wzm * flat[c0 + u] + wpm * flat[h0 + u])
         )  # fmt: skip
-        sums[_U(14) + u] = (
-            0.0 - wmm * flat[l0 + u] + wpm * flat[h0 + u] - wmz * flat[lo + u]
-            + wpz * flat[hi + u] - wmp * flat[l2 + u] + wpp * flat[h2 + u]
+        sums[_U(14) + u] = (  # sum di (.): bottom row less top
+            (wpm * flat[h0 + u] + wpz * flat[hi + u] + wpp * flat[h2 + u])
+            - (wmm * flat[l0 + u] + wmz * flat[lo + u] + wmp * flat[l2 + u])
         )  # fmt: skip
     n_mm = wmm * flat[l0]
     n_zm = wzm * flat[c0]
@@ -1018,9 +1018,9 @@ def _direct3(flat, b, row, res, gate, mzc, tol, mx, my, mz, gx, gy, left, sums):
     n_mp = wmp * flat[l2]
     n_zp = wzp * flat[c2]
     n_pp = wpp * flat[h2]
-    an = 0.0 + n_mm + n_zm + n_pm + n_mp + n_zp + n_pp
-    bn = 0.0 + n_mm + n_pm + n_mz + n_pz + n_mp + n_pp
-    dn = 0.0 + n_mm - n_pm - n_mp + n_pp
+    an = (n_mm + n_zm + n_pm) + (n_mp + n_zp + n_pp)
+    bn = (n_mm + n_mz + n_mp) + (n_pm + n_pz + n_pp)
+    dn = (n_mm + n_pp) - (n_pm + n_mp)
     r0, r1, r2, r3, r4, r5, r6, r7, r8, r9 = (
         sums[0], sums[_U(1)], sums[_U(2)], sums[_U(3)], sums[_U(4)],
         sums[_U(5)], sums[_U(6)], sums[_U(7)], sums[_U(8)], sums[_U(9)],

@@ -909,6 +909,32 @@ def _fuse_general(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kern
     return s, zhi - zlo
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _min9(a, b, c, d, e, f, g, h, k):  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel
+    """min of nine, as a tree (depth 4, not a chain of 8): the gate waits on it."""
+    ab = min(a, b)
+    cd = min(c, d)
+    ef = min(e, f)
+    gh = min(g, h)
+    abcd = min(ab, cd)
+    efgh = min(ef, gh)
+    top = min(abcd, efgh)
+    return min(top, k)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _max9(a, b, c, d, e, f, g, h, k):  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel
+    """max of nine, as a tree (see ``_min9``)."""
+    ab = max(a, b)
+    cd = max(c, d)
+    ef = max(e, f)
+    gh = max(g, h)
+    abcd = max(ab, cd)
+    efgh = max(ef, gh)
+    top = max(abcd, efgh)
+    return max(top, k)
+
+
 @njit(cache=True, nogil=True, fastmath={"contract", "arcp"}, inline="always")
 def _weight(flat, b, di, dj, gate, mzc, tol, kn, gx, gy):  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel, positional
     """1.0 if the gate keeps the neighbour at offset (di, dj), moments at
@@ -1090,12 +1116,12 @@ def _fuse_window(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kerne
                 # Empty neighbours hold +inf / -inf: no test needed.
                 lo = c - wu
                 hi = c + wu
-                zlo = min(
+                zlo = _min9(
                     zlo_f[lo - u1], zlo_f[lo], zlo_f[lo + u1],
                     zlo_f[c - u1], zlo_f[c], zlo_f[c + u1],
                     zlo_f[hi - u1], zlo_f[hi], zlo_f[hi + u1],
                 )  # fmt: skip
-                zhi = max(
+                zhi = _max9(
                     zhi_f[lo - u1], zhi_f[lo], zhi_f[lo + u1],
                     zhi_f[c - u1], zhi_f[c], zhi_f[c + u1],
                     zhi_f[hi - u1], zhi_f[hi], zhi_f[hi + u1],

@@ -235,21 +235,29 @@ def _raise_nonfinite(pts: npt.NDArray[np.floating[Any]], name: str) -> None:
     raise ValueError(msg)
 
 
-def _check_pose(T: npt.ArrayLike, name: str = "T") -> F64:
-    """A finite 4x4 homogeneous transform, or ValueError."""
+def _pose_rows(T: npt.ArrayLike, name: str = "T") -> tuple[F64, list[list[float]]]:
+    """A finite 4x4 homogeneous transform as an array and as nested lists, or
+    ValueError. Checked on the lists: a handful of numpy calls cost tens of
+    microseconds per scan when the caches are cold, plain floats do not."""
     Ta = np.asarray(T, dtype=np.float64)
     if Ta.shape != (4, 4):
         msg = f"{name} must be a 4x4 homogeneous matrix, got shape {Ta.shape}"
         raise ValueError(msg)
-    if not np.isfinite(Ta).all():
+    rows: list[list[float]] = Ta.tolist()
+    if not all(math.isfinite(v) for row in rows for v in row):
         msg = f"{name} (pose) holds non-finite values"
         raise ValueError(msg)
-    # np.allclose's test (atol 1e-8, rtol 1e-5) on plain floats: a tenth of its time.
-    b0, b1, b2, b3 = Ta[3].tolist()
+    # np.allclose's test (atol 1e-8, rtol 1e-5) on plain floats.
+    b0, b1, b2, b3 = rows[3]
     if not (abs(b0) <= 1e-8 and abs(b1) <= 1e-8 and abs(b2) <= 1e-8 and abs(b3 - 1.0) <= 1.001e-5):
-        msg = f"{name}'s bottom row must be [0, 0, 0, 1], got {Ta[3].tolist()}"
+        msg = f"{name}'s bottom row must be [0, 0, 0, 1], got {rows[3]}"
         raise ValueError(msg)
-    return Ta
+    return Ta, rows
+
+
+def _check_pose(T: npt.ArrayLike, name: str = "T") -> F64:
+    """A finite 4x4 homogeneous transform, or ValueError."""
+    return _pose_rows(T, name)[0]
 
 
 # ---------------------------------------------------------------- transform
@@ -545,12 +553,18 @@ def _accumulate_kernel(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba
     return i0, i1 + 1, j0, j1 + 1
 
 
+_IDENTITY_ROWS = np.eye(4).tolist()
+_NO_ROTATION = np.eye(3)
+_NO_SHIFT = np.zeros(3)
+"""What the kernel gets for no pose (it reads them only; never handed out)."""
+
+
 def _pose_parts(T_w_l: npt.ArrayLike | None) -> tuple[F64, F64, bool]:
     if T_w_l is None:
-        return np.eye(3), np.zeros(3), False
-    Ta = _check_pose(T_w_l)
-    if np.array_equal(Ta, np.eye(4)):
-        return np.eye(3), np.zeros(3), False  # the identity costs ~0.5 ms per 200k points
+        return _NO_ROTATION, _NO_SHIFT, False
+    Ta, rows = _pose_rows(T_w_l)
+    if rows == _IDENTITY_ROWS:
+        return _NO_ROTATION, _NO_SHIFT, False  # the identity costs ~0.5 ms per 200k points
     return np.ascontiguousarray(Ta[:3, :3]), np.ascontiguousarray(Ta[:3, 3]), True
 
 

@@ -751,6 +751,8 @@ _PLANE = 2
 _Z32_SLACK = 2.5e-7
 """Relative slack for the rounding of float32 heights (half an ulp is 6e-8), both ends."""
 _N_SUMS = 18
+_OFFSET3 = (0, 3, 6, 1, 4, 7, 2, 5, 8)
+"""``(di + 1) 3 + dj + 1`` of the 3x3 neighbours in ``_direct3``'s order (dj outer)."""
 """``_direct3``'s stored sums: ten raw moments, sum dj (n, sx, sy, sz), sum di (same)."""
 
 
@@ -1013,24 +1015,11 @@ def _direct3(flat, b, row, res, gate, mzc, tol, mx, my, mz, gx, gy, left, sums):
     wpp = _weight(flat, h2, 1, 1, gate, mzc, tol, kc + kx + ky, gx, gy)
     lost = 0
     if gate == _NEAR:
-        left[lost] = 0
-        lost += wmm == 0.0
-        left[lost] = 3
-        lost += wzm == 0.0
-        left[lost] = 6
-        lost += wpm == 0.0
-        left[lost] = 1
-        lost += wmz == 0.0
-        left[lost] = 4
-        lost += wzz == 0.0
-        left[lost] = 7
-        lost += wpz == 0.0
-        left[lost] = 2
-        lost += wmp == 0.0
-        left[lost] = 5
-        lost += wzp == 0.0
-        left[lost] = 8
-        lost += wpp == 0.0
+        # The left-out neighbours' offsets (di + 1) 3 + dj + 1, in order.
+        weights = (wmm, wzm, wpm, wmz, wzz, wpz, wmp, wzp, wpp)
+        for q in range(9):
+            left[lost] = _OFFSET3[q]
+            lost += weights[q] == 0.0
     # Sums of columns (dj = -1, 0, 1), then of those: short chains of adds,
     # so that the cell's sums are ready a few adds after its loads (the
     # fusion is bound by each cell's chain of dependent operations).

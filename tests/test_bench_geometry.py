@@ -24,8 +24,8 @@ KEYS = {
     "speedup_vs_reference",
     "ours_cpu_per_wall",
     "open3d_cpu_per_wall",
-    "open3d_all_cores_ms_median",
-    "speedup_vs_open3d_all_cores",
+    "open3d_one_thread_ms_median",
+    "speedup_vs_open3d_one_thread",
 }
 HAS_OPEN3D = importlib.util.find_spec("open3d") is not None
 SMALL = [
@@ -71,13 +71,14 @@ def test_bench_geometry_prints_a_table_then_json_last(capsys: pytest.CaptureFixt
         assert isinstance(peer, float)
         assert peer > 0
         assert isinstance(r["speedup_vs_open3d"], float)
-        # The peer row the ratio is taken against runs on one thread, as ours
-        # does (Open3D ignores OMP_NUM_THREADS); the all-cores row beside it.
-        one, every = r["open3d_cpu_per_wall"], r["open3d_all_cores_cpu_per_wall"]
+        # Open3D as users get it (all cores: it ignores OMP_NUM_THREADS),
+        # and beside it on one thread, as ours runs.
+        every, one = r["open3d_cpu_per_wall"], r["open3d_one_thread_cpu_per_wall"]
         assert isinstance(one, float)
         assert isinstance(every, float)
         assert one < 1.3
-        assert isinstance(r["open3d_all_cores_ms_median"], float)
+        assert isinstance(r["open3d_one_thread_ms_median"], float)
+        assert isinstance(r["speedup_vs_open3d_one_thread"], float)
         assert "1 thread" in out
         assert f"all {r['cores']} cores" in out
     else:

@@ -12,11 +12,11 @@ sensor:
 * **Open3D** (the peer, if ``open3d`` imports): ``estimate_normals`` with
   ``KDTreeSearchParamHybrid(radius=0.5, max_nn=30)``, then the normal angle
   binned per cell (mean), the usual way to get a slope grid from a cloud.
-  Timed twice: on one thread like ours (``open3d.utility.set_max_threads``:
-  Open3D ignores ``OMP_NUM_THREADS`` and takes every core by default), and
-  on all cores, as a user gets it out of the box. Each row reports the CPU
-  time it used per wall second (its threads, measured), so the table shows
-  what it compares.
+  Timed twice: on all cores, as a user gets it out of the box (Open3D
+  ignores ``OMP_NUM_THREADS``; ``speedup_vs_open3d`` is against this one),
+  and on one thread like ours (``open3d.utility.set_max_threads``). Each row
+  reports the CPU time it used per wall second (its threads, measured), so
+  the table shows what it compares.
 
 The scan: the real Ouster OS1-128 scan ``ouster_os1_128/scan_000000.npz``
 from the shared data folder (``$TRAVMAP_DATA`` or ``../shared/data`` beside
@@ -334,13 +334,15 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "cells": known,
         "ours_ms_median": round(ours_ms, 3),
         "ours_cpu_per_wall": round(ours_cpu, 2),
-        "open3d_ms_median": None if one is None else round(one.ms, 1),
+        # Open3D as a user gets it (every core: the yardstick), and
+        # on one thread like ours.
+        "open3d_ms_median": None if every is None else round(every.ms, 1),
         "reference_ms_median": round(ref_ms, 1),
-        "speedup_vs_open3d": None if one is None else round(one.ms / ours_ms, 1),
-        "open3d_cpu_per_wall": None if one is None else round(one.cpu_per_wall, 2),
-        "open3d_all_cores_ms_median": None if every is None else round(every.ms, 1),
-        "speedup_vs_open3d_all_cores": None if every is None else round(every.ms / ours_ms, 1),
-        "open3d_all_cores_cpu_per_wall": None if every is None else round(every.cpu_per_wall, 2),
+        "speedup_vs_open3d": None if every is None else round(every.ms / ours_ms, 1),
+        "open3d_cpu_per_wall": None if every is None else round(every.cpu_per_wall, 2),
+        "open3d_one_thread_ms_median": None if one is None else round(one.ms, 1),
+        "speedup_vs_open3d_one_thread": None if one is None else round(one.ms / ours_ms, 1),
+        "open3d_one_thread_cpu_per_wall": None if one is None else round(one.cpu_per_wall, 2),
         "cores": os.cpu_count(),
         "speedup_vs_reference": round(ref_ms / ours_ms, 1),
         "accumulate_ms_median": round(acc_ms, 3),
@@ -378,10 +380,10 @@ def format_table(r: dict[str, Any]) -> str:
         ("  of which accumulate_moments", ms(r["accumulate_ms_median"]), "", ""),
         ("  of which fit_slope", ms(r["fit_ms_median"]), "", ""),
         (ref, ms(r["reference_ms_median"]), x(r["speedup_vs_reference"]), ""),
-        (f"{o3d}, 1 thread", ms(r["open3d_ms_median"]), x(r["speedup_vs_open3d"]),
-         cpu(r["open3d_cpu_per_wall"])),
-        (f"{o3d}, all {r['cores']} cores", ms(r["open3d_all_cores_ms_median"]),
-         x(r["speedup_vs_open3d_all_cores"]), cpu(r["open3d_all_cores_cpu_per_wall"])),
+        (f"{o3d}, all {r['cores']} cores", ms(r["open3d_ms_median"]),
+         x(r["speedup_vs_open3d"]), cpu(r["open3d_cpu_per_wall"])),
+        (f"{o3d}, 1 thread", ms(r["open3d_one_thread_ms_median"]),
+         x(r["speedup_vs_open3d_one_thread"]), cpu(r["open3d_one_thread_cpu_per_wall"])),
     ]  # fmt: skip
     head = (
         f"geometry bench: {r['source']}, {r['points']} points, {r['grid']}, "

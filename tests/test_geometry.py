@@ -534,6 +534,43 @@ def test_float32_nan_is_caught_too(accumulate: Accumulate) -> None:
         Layers(grid_over((0.0, 0.0), (1.0, 1.0))).add(accumulate, pts)
 
 
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+@pytest.mark.parametrize("posed", [False, True])
+def test_assume_finite_skips_the_check_but_never_adds_a_non_finite_point(
+    dtype: type, posed: bool
+) -> None:
+    rng = np.random.default_rng(11)
+    pts = rng.uniform(-1.0, 5.0, (3000, 3)).astype(dtype)
+    bad = rng.choice(3000, 300, replace=False)
+    for k, q in enumerate(bad):  # NaN and +-inf, in x, y and z
+        pts[q, k % 3] = (np.nan, np.inf, -np.inf)[k % 3]
+    finite = np.isfinite(pts).all(axis=1)
+    T = None
+    if posed:
+        T = np.eye(4)
+        T[:3, :3] = [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]
+        T[:3, 3] = [4.0, 0.5, 1.0]
+    # Range-gated with the pose (an infinite point fails the gate too), not
+    # without it (there only the pass's own test drops an infinite z).
+    gate = 6.0 if posed else math.inf
+    spec = grid_over((-2.0, -2.0), (6.0, 6.0))
+    got, want = Layers(spec), Layers(spec)
+    w_got = accumulate_moments(
+        got.moments, got.zmin, got.zmax, spec, pts, max_weight=1e9, T_w_l=T, max_range=gate,
+        assume_finite=True,
+    )  # fmt: skip
+    w_want = accumulate_moments(
+        want.moments, want.zmin, want.zmax, spec, pts[finite], max_weight=1e9, T_w_l=T,
+        max_range=gate,
+    )  # fmt: skip
+    assert w_got == w_want
+    np.testing.assert_array_equal(got.moments, want.moments)  # bit for bit, no NaN
+    np.testing.assert_array_equal(got.zmin, want.zmin)
+    np.testing.assert_array_equal(got.zmax, want.zmax)
+    with pytest.raises(ValueError, match="300 non-finite"):  # the default still checks
+        accumulate_moments(got.moments, got.zmin, got.zmax, spec, pts, T_w_l=T)
+
+
 @ACCUMULATE
 def test_non_finite_pose_raises(accumulate: Accumulate) -> None:
     T = np.eye(4)

@@ -404,9 +404,10 @@ def _cells_of(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel, 
     """Cell of each of n points (X, Y, Z: metres, sensor frame if has_pose,
     else world) and its offset from the cell's centre, world frame.
 
-    cell[q] = i W + j, or _OUTSIDE for a point off the grid or outside the
-    range gate; dx, dy: m from the cell centre; z: world height, m. Returns
-    the extreme rows and columns of the kept points (_NO_CELL / -1 if none).
+    cell[q] = i W + j, or _OUTSIDE for a point off the grid, outside the
+    range gate or with a non-finite coordinate; dx, dy: m from the cell
+    centre; z: world height, m. Returns the extreme rows and columns of the
+    kept points (_NO_CELL / -1 if none).
     Straight-line code (selects, the numpy error model: no zero-divisor
     test), which the compiler vectorises across points; no fused
     multiply-adds, so every value is bit for bit the per-point loop's.
@@ -432,7 +433,9 @@ def _cells_of(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel, 
         # truncation is the floor.
         u = (x - ox) / res
         v = (y - oy) / res
-        keep = (u >= 0.0) & (u < wf) & (v >= 0.0) & (v < hf)
+        # A NaN or infinite x or y fails the bounds; z is tested itself, so
+        # a non-finite point is never added (see assume_finite).
+        keep = (u >= 0.0) & (u < wf) & (v >= 0.0) & (v < hf) & (abs(zw) < np.inf)
         keep = keep & (((r2 >= min_r2) & (r2 <= max_r2)) | (not gate_range))
         i = int(v if keep else 0.0)
         j = int(u if keep else 0.0)
@@ -589,6 +592,7 @@ def accumulate_moments(
     T_w_l: npt.ArrayLike | None = None,
     min_range: float = 0.0,
     max_range: float = math.inf,
+    assume_finite: bool = False,
 ) -> Window:
     """Add a cloud to the per-cell moments, in place; one pass over the points.
 
@@ -607,6 +611,11 @@ def accumulate_moments(
     Returns the touched window (``Window.none()`` if no point was used).
     Raises ValueError for an empty cloud, a wrong shape, non-finite points or
     a non-finite pose (nothing is written then).
+    assume_finite: the caller has already checked every point, where the
+    cloud came in (``sensor_to_world`` raises on them, ``load_points`` drops
+    them), so the check is not made again (a pass over the cloud, 0.1-0.2 ms
+    for 200k points). A non-finite point is still never added: the pass
+    drops it, without a word.
     """
     hw = _check_layers(moments, zmin, zmax, spec.shape)
     _check_max_weight(max_weight, "max_weight")
@@ -616,13 +625,14 @@ def accumulate_moments(
     pts = _as_points(points_w, "points_w")
     R, t, has_pose = _pose_parts(T_w_l)
     min_r2, max_r2 = _range_limits(min_range, max_range)
-    flat = pts.reshape(-1)
-    if pts.dtype == np.float32:
-        nonfinite = _any_nonfinite(flat.view(np.uint32), np.uint32(0x7F800000))
-    else:
-        nonfinite = _any_nonfinite(flat.view(np.uint64), np.uint64(0x7FF0000000000000))
-    if nonfinite:
-        _raise_nonfinite(pts, "points_w")
+    if not assume_finite:
+        flat = pts.reshape(-1)
+        if pts.dtype == np.float32:
+            nonfinite = _any_nonfinite(flat.view(np.uint32), np.uint32(0x7F800000))
+        else:
+            nonfinite = _any_nonfinite(flat.view(np.uint64), np.uint64(0x7FF0000000000000))
+        if nonfinite:
+            _raise_nonfinite(pts, "points_w")
     if hw[0] == 0 or hw[1] == 0:
         return Window.none()
     i0, i1, j0, j1 = _accumulate_kernel(

@@ -193,6 +193,7 @@ class TerrainMap:
             spec,
             surface,
             max_weight=self.params.slope.max_weight,
+            assume_finite=True,  # sensor_to_world raised on any non-finite point
         )
         if vert is not None and vert.any():
             # Faces stay out of the planes but not out of the height range: the

@@ -1409,8 +1409,8 @@ def fit_slope(
     hw = _check_layers(moments, zmin, zmax)
     _check_window(window, hw)
     _check_resolution(resolution)
-    alpha, normal, step, rough = _fit_outputs(window)
     if window.empty:
+        alpha, normal, step, rough = _fit_outputs(window)
         return SlopeFit(window=window, alpha=alpha, normal=normal, step=step, rough=rough)
     size = window.shape[0] * window.shape[1]
     # Scratch for the cells that reach the eigen solve; np.empty leaves the
@@ -1442,6 +1442,7 @@ def fit_slope(
     min_l2 = (params.min_spread_cells * resolution) ** 2
     out = np.empty((6, max(k, 1)))
     _plane_of(cov, zrange, lam, k, min_l2, extent, out)
+    alpha, normal, step, rough = _fit_outputs(window)
     _scatter_fit(out, cells, k, alpha, normal, step, rough)
     return SlopeFit(window=window, alpha=alpha, normal=normal, step=step, rough=rough)
 

@@ -534,6 +534,24 @@ def test_float32_nan_is_caught_too(accumulate: Accumulate) -> None:
         Layers(grid_over((0.0, 0.0), (1.0, 1.0))).add(accumulate, pts)
 
 
+def test_fit_without_normals_is_the_same_fit() -> None:
+    rng = np.random.default_rng(5)
+    spec = grid_over((0.0, 0.0), (6.0, 6.0))
+    layers = Layers(spec)
+    xy = rng.uniform(0.0, 6.0, (4000, 2))
+    z = 0.3 * xy[:, 0] + np.where(xy[:, 1] > 3.0, 0.5, 0.0) + rng.normal(0.0, 0.01, 4000)
+    layers.add(accumulate_moments, np.column_stack([xy, z]))
+    window = Window.full(spec.shape)
+    args = (layers.moments, layers.zmin, layers.zmax, window, SlopeParams())
+    full = fit_slope(*args, resolution=spec.resolution)
+    lean = fit_slope(*args, resolution=spec.resolution, normals=False)
+    assert lean.normal is None
+    assert full.normal is not None
+    assert np.isfinite(full.alpha).sum() > 100
+    for name in ("alpha", "step", "rough"):
+        np.testing.assert_array_equal(getattr(lean, name), getattr(full, name))
+
+
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
 @pytest.mark.parametrize("posed", [False, True])
 def test_assume_finite_skips_the_check_but_never_adds_a_non_finite_point(

@@ -145,7 +145,8 @@ class SlopeFit:
     alpha: rad, float32, slope angle (eq. 2); NaN where unknown (the cell has
         no point of its own, fewer than ``min_points`` in the fused
         neighbourhood, or a degenerate, line-like neighbourhood).
-    normal: float32 (h, w, 3), unit plane normal in the world frame, n_z >= 0.
+    normal: float32 (h, w, 3), unit plane normal in the world frame, n_z >= 0;
+        None when ``fit_slope`` was asked for no normals (the map keeps none).
     step: m, float32: the height range of the neighbourhood (``zmax - zmin``
         over every neighbour with points, fused or not) less the rise the
         fitted plane itself explains across the (2r+1)-cell square. A ramp
@@ -156,7 +157,7 @@ class SlopeFit:
 
     window: Window
     alpha: F32
-    normal: F32
+    normal: F32 | None
     step: F32
     rough: F32
 
@@ -1349,10 +1350,10 @@ def _plane_of(cov, zrange, lam, k, min_l2, extent, out):  # type: ignore[no-unty
 
 
 @njit(cache=True, nogil=True)
-def _scatter_fit(out, cells, k, alpha, normal, step, rough):  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel, positional
+def _scatter_fit(out, cells, k, alpha, normal, step, rough, with_normal):  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel, positional
     """Write ``out`` (``_plane_of``) where a plane is defined; ``cells`` are flat
     indices into the (C-contiguous) outputs, written through flat views (no
-    division by the width, no signed indices)."""
+    division by the width, no signed indices); ``normal`` only if with_normal."""
     alpha_f = alpha.reshape(-1)
     normal_f = normal.reshape(-1)
     step_f = step.reshape(-1)
@@ -1363,22 +1364,27 @@ def _scatter_fit(out, cells, k, alpha, normal, step, rough):  # type: ignore[no-
             continue
         o = _U(cells[q])
         alpha_f[o] = a
-        o3 = o * _U(3)
-        normal_f[o3] = out[0, q]
-        normal_f[o3 + _U(1)] = out[1, q]
-        normal_f[o3 + _U(2)] = out[2, q]
+        if with_normal:
+            o3 = o * _U(3)
+            normal_f[o3] = out[0, q]
+            normal_f[o3 + _U(1)] = out[1, q]
+            normal_f[o3 + _U(2)] = out[2, q]
         rough_f[o] = out[4, q]
         step_f[o] = out[5, q]
 
 
-def _fit_outputs(window: Window) -> tuple[F32, F32, F32, F32]:
+def _fit_outputs(window: Window, normals: bool = True) -> tuple[F32, F32 | None, F32, F32]:
     h, w = window.shape
     return (
         np.full((h, w), np.nan, dtype=np.float32),
-        np.full((h, w, 3), np.nan, dtype=np.float32),
+        np.full((h, w, 3), np.nan, dtype=np.float32) if normals else None,
         np.full((h, w), np.nan, dtype=np.float32),
         np.full((h, w), np.nan, dtype=np.float32),
     )
+
+
+_NO_NORMALS = np.empty((0, 0, 3), dtype=np.float32)
+"""What ``_scatter_fit`` gets for ``normal`` when none is asked for."""
 
 
 def refit_window(touched: Window, shape: tuple[int, int], params: SlopeParams) -> Window:
@@ -1394,6 +1400,7 @@ def fit_slope(
     params: SlopeParams,
     *,
     resolution: float,
+    normals: bool = True,
 ) -> SlopeFit:
     """Slope, normal, step and roughness of the cells of ``window``.
 
@@ -1405,12 +1412,15 @@ def fit_slope(
     pass ``refit_window(touched, ...)``.
     A cell is fitted only if it has points of its own; its neighbours join the
     fit only if they lie on its plane (``fusion_tolerance``; module doc).
+    normals: False leaves ``SlopeFit.normal`` None: the map keeps only alpha,
+    step and roughness, and writing the (h, w, 3) normals it would throw
+    away costs about 0.05 ms per scan.
     """
     hw = _check_layers(moments, zmin, zmax)
     _check_window(window, hw)
     _check_resolution(resolution)
     if window.empty:
-        alpha, normal, step, rough = _fit_outputs(window)
+        alpha, normal, step, rough = _fit_outputs(window, normals)
         return SlopeFit(window=window, alpha=alpha, normal=normal, step=step, rough=rough)
     size = window.shape[0] * window.shape[1]
     # Scratch for the cells that reach the eigen solve; np.empty leaves the
@@ -1442,8 +1452,11 @@ def fit_slope(
     min_l2 = (params.min_spread_cells * resolution) ** 2
     out = np.empty((6, max(k, 1)))
     _plane_of(cov, zrange, lam, k, min_l2, extent, out)
-    alpha, normal, step, rough = _fit_outputs(window)
-    _scatter_fit(out, cells, k, alpha, normal, step, rough)
+    alpha, normal, step, rough = _fit_outputs(window, normals)
+    with_normal = normal is not None
+    _scatter_fit(
+        out, cells, k, alpha, normal if with_normal else _NO_NORMALS, step, rough, with_normal
+    )
     return SlopeFit(window=window, alpha=alpha, normal=normal, step=step, rough=rough)
 
 
@@ -1519,7 +1532,8 @@ def fit_slope_reference(
     hw = _check_layers(moments, zmin, zmax)
     _check_window(window, hw)
     _check_resolution(resolution)
-    alpha, normal, step, rough = _fit_outputs(window)
+    alpha, _, step, rough = _fit_outputs(window, normals=False)
+    normal = np.full((*window.shape, 3), np.nan, dtype=np.float32)
     r = params.neighbour_radius
     extent = (2 * r + 1) * resolution
     min_l2 = (params.min_spread_cells * resolution) ** 2

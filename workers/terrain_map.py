@@ -209,6 +209,7 @@ class TerrainMap:
             window,
             self.params.slope,
             resolution=spec.resolution,
+            normals=False,  # the map keeps alpha, step and roughness only
         )
         s = window.slices
         L["alpha"][s] = fit.alpha

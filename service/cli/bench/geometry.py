@@ -5,7 +5,8 @@ sensor:
 
 * **ours**: ``accumulate_moments`` (one numba pass over the points, pose
   applied inside) + ``fit_slope`` over the touched cells grown by the
-  neighbour radius: the whole update the service runs per scan. The cloud
+  neighbour radius, without the normals the map does not keep: the whole
+  update the service runs per scan. The cloud
   is checked for non-finite points once, where it is read (``load_points``),
   as the service checks each scan once (``sensor_to_world``), not again in
   the accumulation (``assume_finite``);
@@ -289,9 +290,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             assume_finite=True,
         )  # fmt: skip
 
+    # No normals: the map keeps alpha, step and roughness (TerrainMap asks
+    # for none either).
     def ours() -> SlopeFit:
         window = refit_window(accumulate(), spec.shape, params)
-        return fit_slope(m.moments, m.zmin, m.zmax, window, params, resolution=res)
+        return fit_slope(m.moments, m.zmin, m.zmax, window, params, resolution=res, normals=False)
 
     ours_ms = median_ms(ours, repeat=args.repeat, warmup=args.warmup, setup=m.reset)
     # process_time ticks coarsely (~1 ms on some kernels): many runs.
@@ -301,7 +304,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     window = refit_window(accumulate(), spec.shape, params)
 
     def fit_only() -> SlopeFit:
-        return fit_slope(m.moments, m.zmin, m.zmax, window, params, resolution=res)
+        return fit_slope(m.moments, m.zmin, m.zmax, window, params, resolution=res, normals=False)
 
     fit_ms = median_ms(fit_only, repeat=args.repeat, warmup=args.warmup)
     fast = fit_only()

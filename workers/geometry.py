@@ -734,25 +734,28 @@ def _regress(s, min_l2):  # type: ignore[no-untyped-def]  # numba kernel
     n, sx, sy, sz, sxx, sxy, sxz, syy, syz = s[0], s[1], s[2], s[3], s[4], s[5], s[6], s[7], s[8]
     if n < 3.0:
         return False, 0.0, 0.0, 0.0, 0.0, 0.0
-    inv = 1.0 / n
-    mx = sx * inv
-    my = sy * inv
-    mz = sz * inv
-    cxx = sxx * inv - mx * mx
-    cxy = sxy * inv - mx * my
-    cxz = sxz * inv - mx * mz
-    cyy = syy * inv - my * my
-    cyz = syz * inv - my * mz
+    # n^2 times the covariances: the test needs no division, and the two
+    # divisions left run side by side, not one after the other.
+    cxx = n * sxx - sx * sx
+    cxy = n * sxy - sx * sy
+    cxz = n * sxz - sx * sz
+    cyy = n * syy - sy * sy
+    cyz = n * syz - sy * sz
     det = cxx * cyy - cxy * cxy
     # The smaller eigenvalue is >= min_l2 exactly when C - min_l2 I is positive
     # semi-definite (trace and determinant >= 0): no square root on this path.
-    a = cxx - min_l2
-    b = cyy - min_l2
+    m = min_l2 * n * n
+    a = cxx - m
+    b = cyy - m
     if not (a + b >= 0.0 and a * b - cxy * cxy >= 0.0 and det > 0.0):
         return False, 0.0, 0.0, 0.0, 0.0, 0.0
+    inv = 1.0 / n
     inv_det = 1.0 / det
     gx = (cyy * cxz - cxy * cyz) * inv_det
     gy = (cxx * cyz - cxy * cxz) * inv_det
+    mx = sx * inv
+    my = sy * inv
+    mz = sz * inv
     return True, mx, my, mz, gx, gy
 
 

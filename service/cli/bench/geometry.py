@@ -6,10 +6,10 @@ sensor:
 * **ours**: ``accumulate_moments`` (one numba pass over the points, pose
   applied inside) + ``fit_slope`` over the touched cells grown by the
   neighbour radius, without the normals the map does not keep: the whole
-  update the service runs per scan. The cloud
-  is checked for non-finite points once, where it is read (``load_points``),
-  as the service checks each scan once (``sensor_to_world``), not again in
-  the accumulation (``assume_finite``);
+  update the service runs per scan. The cloud is checked for non-finite
+  points once, where it is read (``load_points``), as the service checks
+  each scan once (``sensor_to_world``), not again in the accumulation
+  (``assume_finite``);
 * **reference**: ``accumulate_moments_reference`` (ten ``np.bincount``) +
   ``fit_slope_reference`` (``np.linalg.eigh`` cell by cell), the slow,
   obviously correct path, on the same scan; their agreement is reported;
@@ -187,24 +187,21 @@ def _scan(args: argparse.Namespace) -> tuple[F32, str]:
 class _PeerTiming:
     """One Open3D configuration: median wall ms and CPU seconds per wall second."""
 
-    threads_asked: int | None  # None: Open3D's default (every core)
     ms: float
     cpu_per_wall: float
 
 
-def _open3d_threads(n: int | None) -> int | None:
-    """Set Open3D's thread count (None: every core, its default); returns
-    the count it reports, or None if this Open3D cannot say or set it."""
+def _open3d_threads(n: int | None) -> None:
+    """Set Open3D's thread count (None: every core, its default), where this
+    Open3D can; the measured CPU per wall second says what it did."""
     import open3d as o3d
 
     utility = o3d.utility
-    if not hasattr(utility, "set_max_threads"):
-        return None
-    utility.set_max_threads(n if n is not None else (os.cpu_count() or 1))
-    return int(utility.get_max_threads())
+    if hasattr(utility, "set_max_threads"):
+        utility.set_max_threads(n if n is not None else (os.cpu_count() or 1))
 
 
-def cpu_per_wall(
+def _cpu_per_wall(
     fn: Callable[[], object], runs: int = 1, setup: Callable[[], object] | None = None
 ) -> float:
     """Process CPU seconds per wall second over ``runs`` calls of ``fn`` (setup
@@ -223,7 +220,7 @@ def cpu_per_wall(
 def _time_peer(peer: Callable[[], F64], repeat: int, threads: int | None) -> _PeerTiming:
     _open3d_threads(threads)
     ms = median_ms(peer, repeat=repeat, warmup=1)
-    return _PeerTiming(threads, ms, cpu_per_wall(peer))
+    return _PeerTiming(ms, _cpu_per_wall(peer))
 
 
 def _open3d_peer(pts: F32, spec: GridSpec) -> Callable[[], F64] | None:
@@ -298,7 +295,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
     ours_ms = median_ms(ours, repeat=args.repeat, warmup=args.warmup, setup=m.reset)
     # process_time ticks coarsely (~1 ms on some kernels): many runs.
-    ours_cpu = cpu_per_wall(ours, runs=max(args.repeat, 50), setup=m.reset)
+    ours_cpu = _cpu_per_wall(ours, runs=max(args.repeat, 50), setup=m.reset)
     acc_ms = median_ms(accumulate, repeat=args.repeat, warmup=args.warmup, setup=m.reset)
     m.reset()
     window = refit_window(accumulate(), spec.shape, params)

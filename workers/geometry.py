@@ -765,9 +765,9 @@ _PLANE = 2
 _Z32_SLACK = 2.5e-7
 """Relative slack for the rounding of float32 heights (half an ulp is 6e-8), both ends."""
 _N_SUMS = 18
+"""``_direct3``'s stored sums: ten raw moments, sum dj (n, sx, sy, sz), sum di (same)."""
 _OFFSET3 = (0, 3, 6, 1, 4, 7, 2, 5, 8)
 """``(di + 1) 3 + dj + 1`` of the 3x3 neighbours in ``_direct3``'s order (dj outer)."""
-"""``_direct3``'s stored sums: ten raw moments, sum dj (n, sx, sy, sz), sum di (same)."""
 
 
 @njit(cache=True, nogil=True, fastmath={"contract", "arcp"})
@@ -1353,10 +1353,12 @@ def _plane_of(cov, zrange, lam, k, min_l2, extent, out):  # type: ignore[no-unty
 
 
 @njit(cache=True, nogil=True)
-def _scatter_fit(out, cells, k, alpha, normal, step, rough, with_normal):  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel, positional
+def _scatter_fit(out, cells, k, alpha, normal, step, rough):  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel, positional
     """Write ``out`` (``_plane_of``) where a plane is defined; ``cells`` are flat
     indices into the (C-contiguous) outputs, written through flat views (no
-    division by the width, no signed indices); ``normal`` only if with_normal."""
+    division by the width, no signed indices); ``normal`` unless it is empty
+    (``_NO_NORMALS``)."""
+    with_normal = normal.size > 0
     alpha_f = alpha.reshape(-1)
     normal_f = normal.reshape(-1)
     step_f = step.reshape(-1)
@@ -1456,10 +1458,7 @@ def fit_slope(
     out = np.empty((6, max(k, 1)))
     _plane_of(cov, zrange, lam, k, min_l2, extent, out)
     alpha, normal, step, rough = _fit_outputs(window, normals)
-    with_normal = normal is not None
-    _scatter_fit(
-        out, cells, k, alpha, normal if with_normal else _NO_NORMALS, step, rough, with_normal
-    )
+    _scatter_fit(out, cells, k, alpha, _NO_NORMALS if normal is None else normal, step, rough)
     return SlopeFit(window=window, alpha=alpha, normal=normal, step=step, rough=rough)
 
 
@@ -1535,8 +1534,8 @@ def fit_slope_reference(
     hw = _check_layers(moments, zmin, zmax)
     _check_window(window, hw)
     _check_resolution(resolution)
-    alpha, _, step, rough = _fit_outputs(window, normals=False)
-    normal = np.full((*window.shape, 3), np.nan, dtype=np.float32)
+    alpha, normal, step, rough = _fit_outputs(window)
+    assert normal is not None  # asked for
     r = params.neighbour_radius
     extent = (2 * r + 1) * resolution
     min_l2 = (params.min_spread_cells * resolution) ** 2

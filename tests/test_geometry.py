@@ -304,6 +304,27 @@ def test_unknown_cells_too_few_points_or_no_point_of_their_own(
     assert np.isnan(f.normal[0, 0]).all()
 
 
+@IMPLS
+def test_exactly_min_points_in_the_neighbourhood_is_enough(
+    accumulate: Accumulate, fit: Fit
+) -> None:
+    """The boundary of the fast path's early exit (fewer than min_points in
+    all nine cells): six points on a plane around an inner cell are fitted,
+    five are not."""
+    spec = GridSpec(origin_x=0.0, origin_y=0.0, resolution=RES, width=5, height=5)
+    centre = [[0.55, 0.55], [0.70, 0.58], [0.60, 0.70]]  # cell (2, 2), not collinear
+    around = [[0.40, 0.60], [0.85, 0.62], [0.62, 0.40]]  # cells (2, 1), (2, 3), (1, 2)
+    xy = np.array(centre + around)
+    pts = np.column_stack([xy, 0.1 * xy[:, 0]])  # a 5.7 degree plane
+    for n, fitted in ((6, True), (5, False)):
+        layers = Layers(spec)
+        layers.add(accumulate, pts[:n])
+        f = layers.fit(fit, SlopeParams())
+        assert np.isfinite(f.alpha[2, 2]) == fitted, n
+        if fitted:
+            assert f.alpha[2, 2] == pytest.approx(math.atan(0.1), abs=1e-6)
+
+
 def test_fitting_a_window_reads_neighbours_outside_it() -> None:
     rng = np.random.default_rng(6)
     layers = Layers(grid_over((0.0, 0.0), (4.0, 4.0)))

@@ -1111,6 +1111,7 @@ def _fuse_window(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kerne
     k = _U(0)
     occupied = np.empty(max(j1 - j0, 0), dtype=np.int64)
     sums = np.empty(_N_SUMS)  # _direct3's sums: stored together, so SLP packs them
+    few = min_points * (1.0 - 1e-9)
     for i in range(i0, i1):
         inner_row = r == 1 and 0 < i < H - 1
         base = _U(i * W)
@@ -1130,6 +1131,18 @@ def _fuse_window(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kerne
                 continue
             done = False
             if inner_row and 0 < j < W - 1:
+                # Too few points in the whole 3x3 for a fit, whatever the gate
+                # keeps (a tenth of a scan's cells, on sparse far rings): no
+                # more work. The fused weight is a sum of some of these nine,
+                # so it is no larger (``few``: slack for its rounding).
+                bl = b - row
+                bh = b + row
+                c9 = (
+                    (flat[bl - u10] + flat[b - u10] + flat[bh - u10])
+                    + (flat[bl] + nc + flat[bh])
+                ) + (flat[bl + u10] + flat[b + u10] + flat[bh + u10])  # fmt: skip
+                if c9 < few:
+                    continue
                 # Empty neighbours hold +inf / -inf: no test needed.
                 lo = c - wu
                 hi = c + wu

@@ -469,18 +469,21 @@ def test_fast_accumulate_matches_the_reference(
 
 @pytest.mark.parametrize("n", [1, 1023, 1024, 1025, 2500])
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
+@pytest.mark.parametrize("res", [0.25, 0.2], ids=["power of two", "other"])
 def test_chunked_accumulate_is_bit_identical_to_the_reference_at_chunk_edges(
-    n: int, dtype: type[np.floating[Any]]
+    n: int, dtype: type[np.floating[Any]], res: float
 ) -> None:
     """The fast pass takes the points in chunks of 1024 (cells first, then the
     adds): any size, either dtype, range-gated, with points on cell edges and
     off the grid, gives the reference's layers bit for bit (same arithmetic,
-    same order of the adds)."""
+    same order of the adds). A cell edge that is a power of two is divided
+    by as a multiply by its inverse, any other by a division: both exact."""
     rng = np.random.default_rng(n)
     pts = rng.uniform(-3.0, 3.0, (n, 3)).astype(dtype)
-    pts[::5, :2] = np.round(pts[::5, :2] * 4.0) / 4.0  # on cell edges
+    pts[::5, :2] = np.round(pts[::5, :2] / res) * res  # on cell edges
     pts[::11, 0] += 10.0  # off the grid
-    spec = GridSpec(origin_x=-2.0, origin_y=-2.0, resolution=0.25, width=16, height=16)
+    side = round(4.0 / res)
+    spec = GridSpec(origin_x=-2.0, origin_y=-2.0, resolution=res, width=side, height=side)
     fast, ref = Layers(spec), Layers(spec)
     # One scan onto empty layers: on top of old moments the reference adds
     # the scan's sum, the fast pass each point, which rounds otherwise.

@@ -400,7 +400,26 @@ _NO_CELL = 1 << 62
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def _cells_of(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel, positional
-    n, X, Y, Z, ox, oy, res, W, H, R, t, has_pose, gate_range, min_r2, max_r2, cell, dx, dy, z
+    n,
+    X,
+    Y,
+    Z,
+    ox,
+    oy,
+    res,
+    inv_res,
+    W,
+    H,
+    R,
+    t,
+    has_pose,
+    gate_range,
+    min_r2,
+    max_r2,
+    cell,
+    dx,
+    dy,
+    z,
 ):
     """Cell of each of n points (X, Y, Z: metres, sensor frame if has_pose,
     else world) and its offset from the cell's centre, world frame.
@@ -408,7 +427,8 @@ def _cells_of(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel, 
     cell[q] = i W + j, or _OUTSIDE for a point off the grid, outside the
     range gate or with a non-finite coordinate; dx, dy: m from the cell
     centre; z: world height, m. Returns the extreme rows and columns of the
-    kept points (_NO_CELL / -1 if none).
+    kept points (_NO_CELL / -1 if none). inv_res: 1 / res where that product
+    is the division exactly (res a power of two), else 0 (divide).
     Straight-line code (selects, the numpy error model: no zero-divisor
     test), which the compiler vectorises across points; no fused
     multiply-adds, so every value is bit for bit the per-point loop's.
@@ -431,9 +451,11 @@ def _cells_of(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel, 
         # The same arithmetic as GridSpec.world_to_cell / cell_center, so a
         # point on a cell edge lands in the same cell on every path. Bounds
         # as floats (a far point must not overflow an int); inside, the
-        # truncation is the floor.
-        u = (x - ox) / res
-        v = (y - oy) / res
+        # truncation is the floor. For a cell edge that is a power of two
+        # (0.25 m, 0.5 m, 1 m), multiplying by its inverse is that division
+        # exactly, and half the time of this pass.
+        u = (x - ox) * inv_res if inv_res > 0.0 else (x - ox) / res
+        v = (y - oy) * inv_res if inv_res > 0.0 else (y - oy) / res
         # A NaN or infinite x or y fails the bounds; z is tested itself, so
         # a non-finite point is never added (see assume_finite).
         keep = (u >= 0.0) & (u < wf) & (v >= 0.0) & (v < hf) & (abs(zw) < np.inf)
@@ -460,6 +482,8 @@ def _accumulate_kernel(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba
     Splitting the arithmetic from the scattered adds lets it run on several
     points per vector instruction (1.45 -> 1.1 ms on the OS1-128 scan)."""
     gate_range = min_r2 > 0.0 or max_r2 < np.inf
+    # 1 / res where that is exact (res a power of two), else 0: divide.
+    inv_res = 1.0 / res if math.frexp(res)[0] == 0.5 else 0.0
     H = zmin.shape[0]
     W = zmin.shape[1]
     # Flat views (C-contiguous, checked by the caller): one cell index c for
@@ -498,7 +522,7 @@ def _accumulate_kernel(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba
             Z[q] = np.float64(src[o + u2])
         k0 += n
         a0, a1, b0, b1 = _cells_of(
-            n, X, Y, Z, ox, oy, res, W, H, R, t, has_pose, gate_range, min_r2, max_r2,
+            n, X, Y, Z, ox, oy, res, inv_res, W, H, R, t, has_pose, gate_range, min_r2, max_r2,
             cell, dxs, dys, zs,
         )  # fmt: skip
         i0 = min(i0, a0)

@@ -400,27 +400,9 @@ _NO_CELL = 1 << 62
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def _cells_of(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel, positional
-    n,
-    X,
-    Y,
-    Z,
-    ox,
-    oy,
-    res,
-    inv_res,
-    W,
-    H,
-    R,
-    t,
-    has_pose,
-    gate_range,
-    min_r2,
-    max_r2,
-    cell,
-    dx,
-    dy,
-    z,
-):
+    n, X, Y, Z, ox, oy, res, inv_res, W, H, R, t, has_pose, gate_range, min_r2, max_r2,
+    cell, dx, dy, z,
+):  # fmt: skip
     """Cell of each of n points (X, Y, Z: metres, sensor frame if has_pose,
     else world) and its offset from the cell's centre, world frame.
 

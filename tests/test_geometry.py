@@ -402,18 +402,25 @@ def test_weight_cap_keeps_mean_and_covariance_and_lets_a_scene_change_converge(
     assert capped.moments[2, 2, 0] == 300.0
 
 
-def test_pose_and_range_limits_inside_the_pass_match_doing_them_first() -> None:
+@pytest.mark.parametrize("limits", [(1.0, 5.0), (0.0, math.inf)], ids=["gated", "ungated"])
+@pytest.mark.parametrize("res", [0.25, 0.2], ids=["power of two", "other"])
+def test_pose_and_range_limits_inside_the_pass_match_doing_them_first(
+    limits: tuple[float, float], res: float
+) -> None:
+    """Every specialisation of the pass (pose or not, gate or not, either cell
+    edge) against moving and gating the points first."""
     rng = np.random.default_rng(9)
     local = rng.uniform(-6, 6, (5000, 3))
     T = np.eye(4)
     c, s = math.cos(0.4), math.sin(0.4)
     T[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
     T[:3, 3] = [101.0, -52.0, 3.0]
-    spec = grid_over((95.0, -58.0), (107.0, -46.0))
+    spec = GridSpec.from_bounds((95.0, -58.0), (107.0, -46.0), res)
     fused, manual = Layers(spec), Layers(spec)
-    w1 = fused.add(accumulate_moments, local, T_w_l=T, min_range=1.0, max_range=5.0)
+    lo, hi = limits
+    w1 = fused.add(accumulate_moments, local, T_w_l=T, min_range=lo, max_range=hi)
     r = np.linalg.norm(local, axis=1)
-    w2 = manual.add(accumulate_moments, transform_points(local[(r >= 1) & (r <= 5)], T))
+    w2 = manual.add(accumulate_moments, transform_points(local[(r >= lo) & (r <= hi)], T))
     assert w1 == w2
     np.testing.assert_allclose(fused.moments, manual.moments, rtol=1e-9, atol=1e-9)
     np.testing.assert_array_equal(fused.zmin, manual.zmin)

@@ -333,7 +333,7 @@ def sensor_to_world(
     if p.ndim != 2 or p.shape[1] < 3:
         msg = f"points must have shape (N, 3+), got {p.shape}"
         raise ValueError(msg)
-    min_r2, max_r2 = _range_limits(min_range, max_range)
+    min_r2, max_r2 = _range_limits(min_range, max_range) or (0.0, math.inf)
     out = np.empty((p.shape[0], 3), dtype=np.float64)
     bbox = np.zeros(4, dtype=np.float64)
     m, bad = _sensor_to_world(
@@ -400,24 +400,36 @@ _NO_CELL = 1 << 62
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def _cells_of(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel, positional
-    n, X, Y, Z, ox, oy, res, inv_res, W, H, R, t, has_pose, gate_range, min_r2, max_r2,
-    cell, dx, dy, z,
+    n, X, Y, Z, ox, oy, res, inv_res, W, H, R, t, min_r2, max_r2, cell, dx, dy, z
 ):  # fmt: skip
-    """Cell of each of n points (X, Y, Z: metres, sensor frame if has_pose,
-    else world) and its offset from the cell's centre, world frame.
+    """Cell of each of n points (X, Y, Z: metres, sensor frame with a pose R,
+    t, else world) and its offset from the cell's centre, world frame.
 
     cell[q] = i W + j, or _OUTSIDE for a point off the grid, outside the
     range gate or with a non-finite coordinate; dx, dy: m from the cell
     centre; z: world height, m. Returns the extreme rows and columns of the
-    kept points (_NO_CELL / -1 if none). inv_res: 1 / res where that product
-    is the division exactly (res a power of two), else 0 (divide).
+    kept points (_NO_CELL / -1 if none).
+    R, t: None for no pose; min_r2, max_r2: None for no range gate; inv_res:
+    1 / res where that product is the division exactly (res a power of two),
+    else None (divide). None is a type of its own to numba: each combination
+    compiles to its own loop, with the other paths' arithmetic pruned (a
+    runtime flag would keep their registers and selects, 0.06 ms per scan).
     Straight-line code (selects, the numpy error model: no zero-divisor
     test), which the compiler vectorises across points; no fused
     multiply-adds, so every value is bit for bit the per-point loop's.
     """
-    r00, r01, r02, t0 = R[0, 0], R[0, 1], R[0, 2], t[0]
-    r10, r11, r12, t1 = R[1, 0], R[1, 1], R[1, 2], t[1]
-    r20, r21, r22, t2 = R[2, 0], R[2, 1], R[2, 2], t[2]
+    r00 = r01 = r02 = r10 = r11 = r12 = r20 = r21 = r22 = t0 = t1 = t2 = 0.0
+    if R is not None:
+        r00, r01, r02, t0 = R[0, 0], R[0, 1], R[0, 2], t[0]
+        r10, r11, r12, t1 = R[1, 0], R[1, 1], R[1, 2], t[1]
+        r20, r21, r22, t2 = R[2, 0], R[2, 1], R[2, 2], t[2]
+    lo_r2 = hi_r2 = 0.0
+    if min_r2 is not None:
+        lo_r2 = min_r2
+        hi_r2 = max_r2
+    inv = 0.0
+    if inv_res is not None:
+        inv = inv_res
     wf = np.float64(W)
     hf = np.float64(H)
     i0 = j0 = _NO_CELL
@@ -426,22 +438,23 @@ def _cells_of(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel, 
         px = X[q]
         py = Y[q]
         pz = Z[q]
-        r2 = px * px + py * py + pz * pz
-        x = r00 * px + r01 * py + r02 * pz + t0 if has_pose else px
-        y = r10 * px + r11 * py + r12 * pz + t1 if has_pose else py
-        zw = r20 * px + r21 * py + r22 * pz + t2 if has_pose else pz
+        x = px if R is None else r00 * px + r01 * py + r02 * pz + t0
+        y = py if R is None else r10 * px + r11 * py + r12 * pz + t1
+        zw = pz if R is None else r20 * px + r21 * py + r22 * pz + t2
         # The same arithmetic as GridSpec.world_to_cell / cell_center, so a
         # point on a cell edge lands in the same cell on every path. Bounds
         # as floats (a far point must not overflow an int); inside, the
         # truncation is the floor. For a cell edge that is a power of two
         # (0.25 m, 0.5 m, 1 m), multiplying by its inverse is that division
         # exactly, and half the time of this pass.
-        u = (x - ox) * inv_res if inv_res > 0.0 else (x - ox) / res
-        v = (y - oy) * inv_res if inv_res > 0.0 else (y - oy) / res
+        u = (x - ox) / res if inv_res is None else (x - ox) * inv
+        v = (y - oy) / res if inv_res is None else (y - oy) * inv
         # A NaN or infinite x or y fails the bounds; z is tested itself, so
         # a non-finite point is never added (see assume_finite).
         keep = (u >= 0.0) & (u < wf) & (v >= 0.0) & (v < hf) & (abs(zw) < np.inf)
-        keep = keep & (((r2 >= min_r2) & (r2 <= max_r2)) | (not gate_range))
+        if min_r2 is not None:
+            r2 = px * px + py * py + pz * pz
+            keep = keep & (r2 >= lo_r2) & (r2 <= hi_r2)
         i = int(v if keep else 0.0)
         j = int(u if keep else 0.0)
         dx[q] = x - (ox + (j + 0.5) * res)
@@ -457,15 +470,13 @@ def _cells_of(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel, 
 
 @Vectorised
 def _accumulate_kernel(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel, positional
-    moments, zmin, zmax, pts, ox, oy, res, max_weight, R, t, has_pose, min_r2, max_r2
+    moments, zmin, zmax, pts, ox, oy, res, inv_res, max_weight, R, t, min_r2, max_r2
 ):
     """The points in chunks, each in three passes: copy to float64 columns;
     cells and offsets (``_cells_of``, vectorised); add to the moments.
     Splitting the arithmetic from the scattered adds lets it run on several
-    points per vector instruction (1.45 -> 1.1 ms on the OS1-128 scan)."""
-    gate_range = min_r2 > 0.0 or max_r2 < np.inf
-    # 1 / res where that is exact (res a power of two), else 0: divide.
-    inv_res = 1.0 / res if math.frexp(res)[0] == 0.5 else 0.0
+    points per vector instruction (1.45 -> 1.1 ms on the OS1-128 scan).
+    inv_res, R, t, min_r2, max_r2: as ``_cells_of`` (None: not used)."""
     H = zmin.shape[0]
     W = zmin.shape[1]
     # Flat views (C-contiguous, checked by the caller): one cell index c for
@@ -504,8 +515,7 @@ def _accumulate_kernel(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba
             Z[q] = np.float64(src[o + u2])
         k0 += n
         a0, a1, b0, b1 = _cells_of(
-            n, X, Y, Z, ox, oy, res, inv_res, W, H, R, t, has_pose, gate_range, min_r2, max_r2,
-            cell, dxs, dys, zs,
+            n, X, Y, Z, ox, oy, res, inv_res, W, H, R, t, min_r2, max_r2, cell, dxs, dys, zs
         )  # fmt: skip
         i0 = min(i0, a0)
         i1 = max(i1, a1)
@@ -564,28 +574,36 @@ def _accumulate_kernel(  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba
 
 
 _IDENTITY_ROWS = np.eye(4).tolist()
-_NO_ROTATION = np.eye(3)
-_NO_SHIFT = np.zeros(3)
-"""What the kernel gets for no pose (it reads them only; never handed out)."""
 
 
-def _pose_parts(T_w_l: npt.ArrayLike | None) -> tuple[F64, F64, bool]:
+def _pose_parts(T_w_l: npt.ArrayLike | None) -> tuple[F64 | None, F64 | None]:
+    """R, t of the pose, or None, None for none (or the identity, which
+    would cost ~0.5 ms per 200k points for nothing)."""
     if T_w_l is None:
-        return _NO_ROTATION, _NO_SHIFT, False
+        return None, None
     Ta, rows = _pose_rows(T_w_l)
     if rows == _IDENTITY_ROWS:
-        return _NO_ROTATION, _NO_SHIFT, False  # the identity costs ~0.5 ms per 200k points
-    return np.ascontiguousarray(Ta[:3, :3]), np.ascontiguousarray(Ta[:3, 3]), True
+        return None, None
+    return np.ascontiguousarray(Ta[:3, :3]), np.ascontiguousarray(Ta[:3, 3])
 
 
-def _range_limits(min_range: float, max_range: float) -> tuple[float, float]:
+def _range_limits(min_range: float, max_range: float) -> tuple[float, float] | None:
+    """Squared range limits, m^2, or None where they drop nothing."""
     if not (min_range >= 0 and max_range > min_range) or math.isnan(max_range):
         msg = (
             f"range limits must satisfy 0 <= min_range < max_range, "
             f"got min_range={min_range!r}, max_range={max_range!r}"
         )
         raise ValueError(msg)
+    if min_range == 0 and max_range == math.inf:
+        return None
     return min_range * min_range, max_range * max_range
+
+
+def _exact_inverse(res: float) -> float | None:
+    """1 / res where multiplying by it is dividing by res exactly (res a
+    power of two: 0.25 m, 0.5 m, 1 m), else None."""
+    return 1.0 / res if math.frexp(res)[0] == 0.5 else None
 
 
 def accumulate_moments(
@@ -630,8 +648,9 @@ def accumulate_moments(
         msg = "moments, zmin and zmax must be C-contiguous arrays (the map's own layers)"
         raise ValueError(msg)
     pts = _as_points(points_w, "points_w")
-    R, t, has_pose = _pose_parts(T_w_l)
-    min_r2, max_r2 = _range_limits(min_range, max_range)
+    R, t = _pose_parts(T_w_l)
+    limits = _range_limits(min_range, max_range)
+    min_r2, max_r2 = (None, None) if limits is None else limits
     if not assume_finite:
         flat = pts.reshape(-1)
         if pts.dtype == np.float32:
@@ -650,10 +669,10 @@ def accumulate_moments(
         float(spec.origin_x),
         float(spec.origin_y),
         float(spec.resolution),
+        _exact_inverse(float(spec.resolution)),
         float(max_weight),
         R,
         t,
-        has_pose,
         min_r2,
         max_r2,
     )
@@ -685,12 +704,12 @@ def accumulate_moments_reference(
         _raise_nonfinite(raw, "points_w")
     if T_w_l is not None:
         _check_pose(T_w_l)
-    min_r2, max_r2 = _range_limits(min_range, max_range)
+    limits = _range_limits(min_range, max_range)
     # Absurd (finite) coordinates overflow r2 and the int cast: they are dropped.
     with np.errstate(over="ignore", invalid="ignore"):
-        if min_r2 > 0 or max_r2 < math.inf:
+        if limits is not None:
             r2 = (raw * raw).sum(axis=1)
-            raw = raw[(r2 >= min_r2) & (r2 <= max_r2)]
+            raw = raw[(r2 >= limits[0]) & (r2 <= limits[1])]
         pts = raw if T_w_l is None else transform_points(raw, T_w_l)
         i, j = spec.world_to_cell(pts)
     inside = spec.contains(i, j)

@@ -1335,11 +1335,14 @@ def _atan2_pos(h, nz):  # type: ignore[no-untyped-def]  # numba kernel
 
 
 @njit(cache=True, nogil=True, fastmath={"contract", "arcp"}, error_model="numpy")
-def _plane_of(cov, zrange, lam, k, min_l2, extent, out):  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel, positional
-    """out[:, q] = (nx, ny, nz, alpha, rough, step) of covariance q: normal
-    (smallest eigenvector, upward), alpha rad, roughness m, step m; alpha is
-    NaN where no plane is defined. Straight-line code (selects, no branches),
-    so the compiler vectorises it across cells."""
+def _plane_of(cov, zrange, lam, k, min_l2, extent, out, normal):  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel, positional
+    """out[:, q] = (alpha, rough, step) of covariance q: alpha rad, roughness
+    m, step m; alpha is NaN where no plane is defined. normal[:, q] = the unit
+    normal (smallest eigenvector, upward), unless normal is None (a type of
+    its own to numba: that build leaves out the normalisation, a square root
+    and a division per cell: alpha and step do not need it).
+    Straight-line code (selects, no branches), so the compiler vectorises it
+    across cells."""
     for q in range(k):
         l3 = lam[0, q]
         a, b, c, d, e, f = cov[0, q], cov[1, q], cov[2, q], cov[3, q], cov[4, q], cov[5, q]
@@ -1370,50 +1373,53 @@ def _plane_of(cov, zrange, lam, k, min_l2, extent, out):  # type: ignore[no-unty
         uy = vy if better else uy
         uz = vz if better else uz
         best = nv if better else best
-        # A line of points (one scan ring, l2 small) fits any plane through it.
-        ok = best > 0.0 and lam[1, q] >= min_l2
-        s = 1.0 / math.sqrt(best if ok else 1.0)
-        s = -s if uz < 0.0 else s  # orient upward
-        nx = ux * s
-        ny = uy * s
-        nz = uz * s
-        h = math.sqrt(nx * nx + ny * ny)
-        up = nz > 0.0
-        out[0, q] = nx
-        out[1, q] = ny
-        out[2, q] = nz
+        # A line of points (one scan ring, l2 small) fits any plane through
+        # it. (&, not `and`: a load behind a branch keeps the loop scalar.)
+        l2 = lam[1, q]
+        ok = (best > 0.0) & (l2 >= min_l2)
+        # u, oriented upward, is the normal times |u|: alpha and the tilt
+        # are ratios of its components, the same for any length.
+        uz_up = abs(uz)
+        h = math.sqrt(ux * ux + uy * uy)
+        up = uz_up > 0.0
         # = arccos(n_z) (eq. 2), better conditioned near 0
-        out[3, q] = _atan2_pos(h, nz) if ok else np.nan
-        out[4, q] = math.sqrt(max(l3, 0.0))
+        out[0, q] = _atan2_pos(h, uz_up) if ok else np.nan
+        out[1, q] = math.sqrt(max(l3, 0.0))
         # The range the plane's tilt does not explain (a vertical plane explains any).
-        tilt = extent * (abs(nx) + abs(ny)) / (nz if up else 1.0)
-        out[5, q] = max(0.0, zrange[q] - tilt) if up else 0.0
+        tilt = extent * (abs(ux) + abs(uy)) / (uz_up if up else 1.0)
+        out[2, q] = max(0.0, zrange[q] - tilt) if up else 0.0
+        if normal is not None:
+            s = 1.0 / math.sqrt(best if ok else 1.0)
+            s = -s if uz < 0.0 else s  # orient upward
+            normal[0, q] = ux * s
+            normal[1, q] = uy * s
+            normal[2, q] = uz * s
 
 
 @njit(cache=True, nogil=True)
-def _scatter_fit(out, cells, k, alpha, normal, step, rough):  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel, positional
-    """Write ``out`` (``_plane_of``) where a plane is defined; ``cells`` are flat
-    indices into the (C-contiguous) outputs, written through flat views (no
-    division by the width, no signed indices); ``normal`` unless it is empty
-    (``_NO_NORMALS``)."""
-    with_normal = normal.size > 0
+def _scatter_fit(out, rows, cells, k, alpha, normal, step, rough):  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel, positional
+    """Write ``out`` and the normals ``rows`` (``_plane_of``) where a plane is
+    defined; ``cells`` are flat indices into the (C-contiguous) outputs,
+    written through flat views (no division by the width, no signed
+    indices). rows and normal: both None for no normals."""
     alpha_f = alpha.reshape(-1)
-    normal_f = normal.reshape(-1)
     step_f = step.reshape(-1)
     rough_f = rough.reshape(-1)
+    if normal is not None:
+        normal_f = normal.reshape(-1)
     for q in range(k):
-        a = out[3, q]
+        a = out[0, q]
         if math.isnan(a):  # no plane
             continue
         o = _U(cells[q])
         alpha_f[o] = a
-        if with_normal:
+        rough_f[o] = out[1, q]
+        step_f[o] = out[2, q]
+        if normal is not None:
             o3 = o * _U(3)
-            normal_f[o3] = out[0, q]
-            normal_f[o3 + _U(1)] = out[1, q]
-            normal_f[o3 + _U(2)] = out[2, q]
-        rough_f[o] = out[4, q]
-        step_f[o] = out[5, q]
+            normal_f[o3] = rows[0, q]
+            normal_f[o3 + _U(1)] = rows[1, q]
+            normal_f[o3 + _U(2)] = rows[2, q]
 
 
 def _fit_outputs(window: Window, normals: bool = True) -> tuple[F32, F32 | None, F32, F32]:
@@ -1424,10 +1430,6 @@ def _fit_outputs(window: Window, normals: bool = True) -> tuple[F32, F32 | None,
         np.full((h, w), np.nan, dtype=np.float32),
         np.full((h, w), np.nan, dtype=np.float32),
     )
-
-
-_NO_NORMALS = np.empty((0, 0, 3), dtype=np.float32)
-"""What ``_scatter_fit`` gets for ``normal`` when none is asked for."""
 
 
 def refit_window(touched: Window, shape: tuple[int, int], params: SlopeParams) -> Window:
@@ -1493,10 +1495,11 @@ def fit_slope(
     _smallest_eigenvalues(cov, k, lam)
     extent = (2 * params.neighbour_radius + 1) * resolution
     min_l2 = (params.min_spread_cells * resolution) ** 2
-    out = np.empty((6, max(k, 1)))
-    _plane_of(cov, zrange, lam, k, min_l2, extent, out)
+    out = np.empty((3, max(k, 1)))
+    rows = np.empty((3, max(k, 1))) if normals else None
+    _plane_of(cov, zrange, lam, k, min_l2, extent, out, rows)
     alpha, normal, step, rough = _fit_outputs(window, normals)
-    _scatter_fit(out, cells, k, alpha, _NO_NORMALS if normal is None else normal, step, rough)
+    _scatter_fit(out, rows, cells, k, alpha, normal, step, rough)
     return SlopeFit(window=window, alpha=alpha, normal=normal, step=step, rough=rough)
 
 

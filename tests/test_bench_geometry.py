@@ -81,9 +81,12 @@ def test_bench_geometry_prints_a_table_then_json_last(capsys: pytest.CaptureFixt
         assert isinstance(r["speedup_vs_open3d_one_thread"], float)
         assert "1 thread" in out
         assert f"all {r['cores']} cores" in out
+        assert f"peer: Open3D {importlib.import_module('open3d').__version__}" in out
     else:
         assert r["open3d_ms_median"] is None
         assert r["speedup_vs_open3d"] is None
+        # An empty peer column says why, and how to fill it.
+        assert "peer: Open3D not installed (make bench, or pip install -e '.[bench]')" in out
     assert "ours: accumulate + fit" in out
     assert "synthetic" in out
 
@@ -95,6 +98,7 @@ def test_bench_geometry_json_only_without_the_peer(capsys: pytest.CaptureFixture
     r = last_json(out)
     assert r["open3d_ms_median"] is None
     assert r["speedup_vs_open3d"] is None
+    assert r["peer"] == "skipped (--no-peer)"
 
 
 def test_bench_bad_options_and_missing_modules(

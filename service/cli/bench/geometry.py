@@ -342,6 +342,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
     known = int(np.isfinite(fast.alpha).sum())
     return {
+        "peer": _peer_status(args.peer, peer is not None),
         "points": int(pts.shape[0]),
         "cells": known,
         "ours_ms_median": round(ours_ms, 3),
@@ -371,6 +372,21 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "threads": 1,
         "repeat": args.repeat,
     }
+
+
+PEER_INSTALL = "make bench, or pip install -e '.[bench]'"
+"""How a user gets the Open3D peer (the ``bench`` extra: open3d-cpu)."""
+
+
+def _peer_status(asked: bool, present: bool) -> str:
+    """What the Open3D rows show: its version, or why they are empty."""
+    if not asked:
+        return "skipped (--no-peer)"
+    if not present:
+        return f"Open3D not installed ({PEER_INSTALL})"
+    import open3d as o3d
+
+    return f"Open3D {getattr(o3d, '__version__', '(version unknown)')}"
 
 
 def format_table(r: dict[str, Any]) -> str:
@@ -408,4 +424,4 @@ def format_table(r: dict[str, Any]) -> str:
     if r["alpha_median_abs_diff_vs_open3d_deg"] is not None:
         agree += f"; vs Open3D: median |d alpha| {r['alpha_median_abs_diff_vs_open3d_deg']} deg"
     body = table(rows, header=("", "ms", "ours faster by", "CPU s / s"))
-    return f"{head}\n{body}\n{agree}"
+    return f"{head}\n{body}\n{agree}\npeer: {r['peer']}"

@@ -79,10 +79,23 @@ def test_non_finite_and_zero_points_are_dropped_and_counted(tmp_path: Path) -> N
     assert (cloud.dropped_nonfinite, cloud.dropped_zero, cloud.total) == (2, 2, 7)
 
 
+def test_an_organised_cloud_is_read_row_by_row_its_holes_dropped(tmp_path: Path) -> None:
+    """A driver's (rows, columns, 3+) image: NaN and (0, 0, 0) for no return."""
+    img = np.full((4, 5, 4), np.nan)
+    img[1, 2] = [1.0, 2.0, 3.0, 9.0]  # x, y, z, intensity
+    img[3, 0] = [4.0, 5.0, 6.0, 9.0]
+    img[2, 4] = 0.0
+    np.savez(tmp_path / "org.npz", xyz=img)
+    cloud = load_points(tmp_path / "org.npz")
+    np.testing.assert_array_equal(cloud.xyz, [[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]])
+    assert (cloud.dropped_nonfinite, cloud.dropped_zero, cloud.total) == (17, 1, 20)
+
+
 @pytest.mark.parametrize(
     ("array", "match"),
     [
         (np.zeros((4, 2)), r"shape \(N, 3\+\)"),
+        (np.zeros((4, 5, 2)), r"\(rows, columns, 3\+\), got \(4, 5, 2\)"),
         (np.array(["a", "b", "c"]).reshape(1, 3), "numeric"),
         (np.full((2, 3), np.nan), "none of its 2 points"),
         (np.zeros((0, 3)), "no points"),

@@ -13,8 +13,9 @@ missing file raises the usual ``OSError``.
 
 Formats:
 
-* ``.npy``: a float array (N, 3+) (the first three columns are x, y, z) or a
-  structured array with fields ``x``, ``y``, ``z``.
+* ``.npy``: a float array (N, 3+) (the first three columns are x, y, z), an
+  organised one (rows, columns, 3+), as a driver's range image holds it, or
+  a structured array with fields ``x``, ``y``, ``z``.
 * ``.npz``: key ``xyz`` holding such an array (as ../shared/data writes them).
 * ``.pcd`` (PCL 0.7): ``DATA ascii``, ``binary`` and ``binary_compressed``
   (LZF, column-major after decompression); fields ``x``, ``y``, ``z`` of any
@@ -125,8 +126,10 @@ def _xyz_from_array(a: npt.NDArray[Any], where: str) -> npt.NDArray[np.float64]:
             raise PointCloudFormatError(msg)
         flat = a.reshape(-1)
         return np.column_stack([flat[f].astype(np.float64) for f in ("x", "y", "z")])
+    if a.ndim == 3 and a.shape[2] >= 3:  # organised: (rows, columns, channels)
+        a = a.reshape(-1, a.shape[2])
     if a.ndim != 2 or a.shape[1] < 3:
-        msg = f"{where}: expected an array of shape (N, 3+), got {a.shape}"
+        msg = f"{where}: expected an array of shape (N, 3+) or (rows, columns, 3+), got {a.shape}"
         raise PointCloudFormatError(msg)
     if not (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)):
         msg = f"{where}: expected a numeric array, got dtype {a.dtype}"

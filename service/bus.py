@@ -473,6 +473,11 @@ class Publisher(_Entity):
     sessions, SHM on: p50 0.02 ms for 64 B, 0.4 ms for 2 MiB) but can stall on
     a congested one. :meth:`aput` runs the put in a worker thread instead, for
     ~0.15 ms of thread hand-off (p50 0.16 ms for 64 B, 0.64 ms for 2 MiB).
+
+    Closing waits for a put in flight in a worker thread, and a put that
+    starts after it raises :class:`BusClosedError`: zenoh's publisher may not
+    be undeclared while a put holds it (it raises "Already borrowed", and a
+    put after the undeclare fails).
     """
 
     kind = "publisher"
@@ -484,31 +489,37 @@ class Publisher(_Entity):
         pub: zenoh.Publisher | zenoh.ext.AdvancedPublisher,
         congestion: Congestion,
     ) -> None:
-        super().__init__(bus, key, pub.undeclare)
+        super().__init__(bus, key, self._undeclare_when_idle)
         self._pub = pub
+        self._lock = threading.Lock()  # one put or the undeclare at a time
         self.congestion: Congestion = congestion
         self.sent = 0
 
     def put(self, payload: bytes | bytearray, *, attachment: bytes | None = None) -> None:
         """Publish ``payload`` (and an optional ``attachment``, e.g. rmw_zenoh's 33 bytes)."""
         self._check_open()
-        try:
-            self._pub.put(payload, attachment=attachment)
-        except zenoh.ZError as exc:
-            msg = f"put on {self.key} failed: {exc}"
-            raise BusError(msg) from None
+        self._put(payload, attachment)
         self.sent += 1
 
     async def aput(self, payload: bytes | bytearray, *, attachment: bytes | None = None) -> None:
         """:meth:`put` in a worker thread, so a blocking put does not stall the loop."""
         self._check_open()
-        put = functools.partial(self._pub.put, payload, attachment=attachment)
-        try:
-            await asyncio.get_running_loop().run_in_executor(None, put)
-        except zenoh.ZError as exc:
-            msg = f"put on {self.key} failed: {exc}"
-            raise BusError(msg) from None
+        put = functools.partial(self._put, payload, attachment)
+        await asyncio.get_running_loop().run_in_executor(None, put)
         self.sent += 1
+
+    def _put(self, payload: bytes | bytearray, attachment: bytes | None) -> None:
+        with self._lock:
+            self._check_open()  # closed while this put waited for its thread
+            try:
+                self._pub.put(payload, attachment=attachment)
+            except zenoh.ZError as exc:
+                msg = f"put on {self.key} failed: {exc}"
+                raise BusError(msg) from None
+
+    def _undeclare_when_idle(self) -> None:
+        with self._lock:
+            self._pub.undeclare()  # type: ignore[no-untyped-call]
 
     @property
     def matching(self) -> bool:

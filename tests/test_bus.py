@@ -289,6 +289,23 @@ async def test_closed_bus_refuses_work_and_ends_iterators(zenoh_config: BusConfi
         await b.get("t/x")
 
 
+async def test_closing_a_publisher_while_puts_are_in_flight(zenoh_config: BusConfig) -> None:
+    """A put in a worker thread holds zenoh's publisher: closing waits for it
+    (undeclaring under it raised "Already borrowed"), and a put that starts
+    after the close is refused. Many rounds: the race is timing-dependent."""
+    outcomes: set[str] = set()
+    async with Bus.open(zenoh_config) as b:
+        for round_ in range(40):
+            pub = b.publisher(f"t/race/{round_}")
+            puts = [asyncio.ensure_future(pub.aput(bytes(1 << 20))) for _ in range(8)]
+            await asyncio.sleep(0)  # let some start
+            pub.close()  # raised RuntimeError("Already borrowed") under a put
+            results = await asyncio.gather(*puts, return_exceptions=True)
+            outcomes |= {type(r).__name__ for r in results}
+    assert outcomes <= {"NoneType", "BusClosedError"}, outcomes
+    assert "BusClosedError" in outcomes  # some puts did start after the close
+
+
 def test_push_after_the_loop_closed_is_silent() -> None:
     # A Zenoh callback can fire while the process shuts down its loop.
     loop = asyncio.new_event_loop()

@@ -497,13 +497,12 @@ class Publisher(_Entity):
 
     def put(self, payload: bytes | bytearray, *, attachment: bytes | None = None) -> None:
         """Publish ``payload`` (and an optional ``attachment``, e.g. rmw_zenoh's 33 bytes)."""
-        self._check_open()
         self._put(payload, attachment)
         self.sent += 1
 
     async def aput(self, payload: bytes | bytearray, *, attachment: bytes | None = None) -> None:
         """:meth:`put` in a worker thread, so a blocking put does not stall the loop."""
-        self._check_open()
+        self._check_open()  # before the thread hand-off; _put checks again under the lock
         put = functools.partial(self._put, payload, attachment)
         await asyncio.get_running_loop().run_in_executor(None, put)
         self.sent += 1

@@ -15,7 +15,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import assume, given, settings
+import regex
+from hypothesis import assume, example, given, settings
 from hypothesis import strategies as st
 
 from workers.perception import clip_tokenizer as ct
@@ -102,7 +103,9 @@ def test_html_entities_unescaped_twice() -> None:
         ("snow/ice", ["snow", "/", "ice"]),
         ("12.5%", ["1", "2", ".", "5", "%"]),
         ("café crème", ["café", "crème"]),
-        ("<|endoftext|>x", ["<|endoftext|>", "x"]),
+        ("<end_of_text>x", ["<end_of_text>", "x"]),
+        ("<|endoftext|>x", ["<|", "endoftext", "|>", "x"]),  # CLIP's spelling is text to SAM3
+        ("!<end_of_text>", ["!<", "end", "_", "of", "_", "text", ">"]),  # a symbol run first
         ("日本 草", ["日本", "草"]),
         ("a_b", ["a", "_", "b"]),
     ],
@@ -112,8 +115,13 @@ def test_pretokenize_follows_clips_pattern(text: str, pieces: list[str]) -> None
 
 
 def test_special_token_in_text_is_its_id() -> None:
+    # SAM3's special tokens are <start_of_text>/<end_of_text> (tokenizer_ve.py, SimpleTokenizer).
     tok = tiny_tokenizer()
-    assert tok.encode("<|endoftext|>") == [T_END]
+    assert tok.encode("<end_of_text>") == [T_END]
+    assert tok.encode("grass <START_of_text>") == [GRASS, T_START]  # lower-cased first
+    assert tok.encode("&lt;end_of_text&gt;") == [T_END]  # unescaped before the split
+    assert T_END not in tok.encode("<|endoftext|>")
+    assert len(tok.encode("<|endoftext|>")) > 3
 
 
 def test_too_long_raises_or_truncates_keeping_the_end() -> None:
@@ -138,7 +146,8 @@ def test_batch_rows_match_singles() -> None:
 @settings(max_examples=200, deadline=None)
 @given(st.text(max_size=40))
 def test_decode_inverts_encode(text: str) -> None:
-    assume("<|" not in text)  # a special token in the text ends the decoding
+    # A special token in the text ends the decoding.
+    assume("_of_text>" not in clean_text(text))
     tok = tiny_tokenizer()
     ids = tok.encode(text)
     assert all(0 <= i < len(tok) for i in ids)
@@ -279,3 +288,170 @@ def test_real_clip_vocabulary() -> None:
     # CLIP's README example.
     assert tok.encode("a photo of a cat") == [320, 1125, 539, 320, 2368]
     assert tok.encode("  Grass ") == [5922]
+
+
+def test_the_shipped_copy_is_found_last(monkeypatch: pytest.MonkeyPatch) -> None:
+    # Nothing else installed: travmap's own copy of OpenAI CLIP's file, with its licence.
+    monkeypatch.setattr(ct, "_PACKAGE_COPIES", ct._PACKAGE_COPIES[-1:])
+    found = find_vocabulary()
+    assert found == Path(ct.__file__).parent / "assets" / MERGES_FILE
+    assert "MIT License" in (found.parent / "LICENSE-CLIP").read_text(encoding="utf-8")
+
+
+# --- SAM3's own tokenizer, run here -------------------------------------------------------
+
+
+class Sam3SimpleTokenizer:
+    """SAM3's ``SimpleTokenizer`` (sam3/model/tokenizer_ve.py at facebookresearch/sam3
+    99d02f2), transcribed line for line without torch and iopath: ``basic_clean``
+    (``ftfy.fix_text``, ``html.unescape`` twice, strip), ``whitespace_clean`` and
+    ``.lower()`` (clean "lower"), ``self.pat`` with the ``regex`` package, ``bpe``
+    with ``get_pairs`` and its ``min`` over ranks, ``encode``. An independent
+    check of the module under test: it shares no code with it."""
+
+    def __init__(self, bpe_path: Path) -> None:
+        merges = gzip.open(bpe_path).read().decode("utf-8").split("\n")  # noqa: SIM115
+        merges = merges[1 : 49152 - 256 - 2 + 1]
+        merge_pairs = [tuple(merge.split()) for merge in merges]
+        vocab = list(bytes_to_unicode_sam3().values())
+        vocab = vocab + [v + "</w>" for v in vocab]
+        for merge in merge_pairs:
+            vocab.append("".join(merge))
+        special_tokens = ["<start_of_text>", "<end_of_text>"]
+        vocab.extend(special_tokens)
+        self.byte_encoder = bytes_to_unicode_sam3()
+        self.encoder = dict(zip(vocab, range(len(vocab)), strict=True))
+        self.bpe_ranks = dict(zip(merge_pairs, range(len(merge_pairs)), strict=True))
+        self.cache = {t: t for t in special_tokens}
+        special = "|".join(special_tokens)
+        self.pat = regex.compile(
+            special + r"""|'s|'t|'re|'ve|'m|'ll|'d|[\p{L}]+|[\p{N}]|[^\s\p{L}\p{N}]+""",
+            regex.IGNORECASE,
+        )
+
+    @staticmethod
+    def clean(text: str) -> str:
+        import html
+
+        import ftfy
+
+        text = ftfy.fix_text(text)
+        text = html.unescape(html.unescape(text)).strip()
+        return regex.sub(r"\s+", " ", text).strip().lower()
+
+    def bpe(self, token: str) -> str:
+        if token in self.cache:
+            return self.cache[token]
+        word = (*tuple(token[:-1]), token[-1] + "</w>")
+        pairs = {(a, b) for a, b in zip(word, word[1:], strict=False)}  # noqa: RUF007
+        if not pairs:
+            return token + "</w>"
+        while True:
+            bigram = min(pairs, key=lambda pair: self.bpe_ranks.get(pair, float("inf")))
+            if bigram not in self.bpe_ranks:
+                break
+            first, second = bigram
+            new_word: list[str] = []
+            i = 0
+            while i < len(word):
+                try:
+                    j = word.index(first, i)
+                    new_word.extend(word[i:j])
+                    i = j
+                except ValueError:
+                    new_word.extend(word[i:])
+                    break
+                if word[i] == first and i < len(word) - 1 and word[i + 1] == second:
+                    new_word.append(first + second)
+                    i += 2
+                else:
+                    new_word.append(word[i])
+                    i += 1
+            word = tuple(new_word)
+            if len(word) == 1:
+                break
+            pairs = {(a, b) for a, b in zip(word, word[1:], strict=False)}  # noqa: RUF007
+        out = " ".join(word)
+        self.cache[token] = out
+        return out
+
+    def encode(self, text: str) -> list[int]:
+        bpe_tokens: list[int] = []
+        for token in regex.findall(self.pat, self.clean(text)):
+            token = "".join(self.byte_encoder[b] for b in token.encode("utf-8"))  # noqa: PLW2901
+            bpe_tokens.extend(self.encoder[t] for t in self.bpe(token).split(" "))
+        return bpe_tokens
+
+
+def bytes_to_unicode_sam3() -> dict[int, str]:
+    """SAM3's ``bytes_to_unicode``, as written there."""
+    bs = [*range(ord("!"), ord("~") + 1), *range(ord("¡"), ord("¬") + 1)]
+    bs += list(range(ord("®"), ord("ÿ") + 1))
+    cs = bs[:]
+    n = 0
+    for b in range(2**8):
+        if b not in bs:
+            bs.append(b)
+            cs.append(2**8 + n)
+            n += 1
+    return dict(zip(bs, [chr(c) for c in cs], strict=True))
+
+
+SHIPPED = Path(ct.__file__).parent / "assets" / MERGES_FILE
+
+
+@pytest.fixture(scope="module")
+def real_pair() -> tuple[ClipTokenizer, Sam3SimpleTokenizer]:
+    return ClipTokenizer.from_path(SHIPPED), Sam3SimpleTokenizer(SHIPPED)
+
+
+# What a VLM writes, each with the plain text SAM3 reads it as.
+VLM_TEXT = [
+    ("\u201cwet\u201d grass", '"wet" grass'),  # curly double quotes
+    ("rock\u2019s edge", "rock's edge"),  # a curly apostrophe: the 's contraction
+    ("\u2018dry\u2019 sand", "'dry' sand"),
+    ("\ufb01eld of \ufb02owers", "field of flowers"),  # fi, fl ligatures
+    ("\uff27\uff32\uff21\uff33\uff33", "grass"),  # full-width letters
+    ("\uff53\uff4e\uff4f\uff57\u3000\uff49\uff43\uff45", "snow ice"),  # and an ideographic space
+    ("cafe\u0301 cre\u0300me", "caf\u00e9 cr\u00e8me"),  # decomposed accents -> NFC
+    ("caf\u00c3\u00a9 terrace", "caf\u00e9 terrace"),  # UTF-8 read as Latin-1 (mojibake)
+    ("wet\u00a0asphalt", "wet asphalt"),  # no-break space
+    ("gravel\u2014packed", "gravel\u2014packed"),  # an em dash stays
+    ("&lt;start_of_text&gt; mud", "<start_of_text> mud"),  # escaped special text
+    ("ice <END_OF_TEXT> slush", "ice <end_of_text> slush"),
+]
+
+
+@pytest.mark.parametrize(("vlm", "plain"), VLM_TEXT)
+def test_matches_sam3_on_what_a_vlm_writes(
+    real_pair: tuple[ClipTokenizer, Sam3SimpleTokenizer], vlm: str, plain: str
+) -> None:
+    ours, sam3 = real_pair
+    expected = sam3.encode(vlm)
+    assert ours.encode(vlm) == expected
+    assert expected == sam3.encode(plain)  # SAM3 reads the fixed text as the plain one
+    assert ours.tokenize(vlm).tolist() == [START_ID, *expected, END_ID] + [PAD_ID] * (
+        CONTEXT_LENGTH - 2 - len(expected)
+    )
+
+
+def test_special_texts_as_sam3_has_them(
+    real_pair: tuple[ClipTokenizer, Sam3SimpleTokenizer],
+) -> None:
+    ours, sam3 = real_pair
+    assert sam3.encode("<start_of_text>grass<end_of_text>") == [START_ID, 5922, END_ID]
+    assert ours.encode("<start_of_text>grass<end_of_text>") == [START_ID, 5922, END_ID]
+    clip_spelling = sam3.encode("<|endoftext|>")
+    assert END_ID not in clip_spelling
+    assert ours.encode("<|endoftext|>") == clip_spelling
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.text(max_size=24))
+@example("\x1c grass")  # Python's re counts U+001C as whitespace, regex does not
+@example("\u00e2\u20ac\u0153quoted\u00e2\u20ac\x9d")  # mojibake of curly quotes
+def test_matches_sam3_on_any_text(
+    real_pair: tuple[ClipTokenizer, Sam3SimpleTokenizer], text: str
+) -> None:
+    ours, sam3 = real_pair
+    assert ours.encode(text) == sam3.encode(text)

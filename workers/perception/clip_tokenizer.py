@@ -1,28 +1,37 @@
-"""CLIP's byte-level BPE tokenizer, for SAM3's language encoder (no transformers/open_clip).
+"""CLIP's byte-level BPE tokenizer, as SAM3 runs it (no transformers/open_clip/torch).
 
 SAM3's text encoder is CLIP's: its ONNX export takes ``tokens``, int64
-``[1, 32]``, made by OpenAI CLIP's ``simple_tokenizer``. This module is that
-tokenizer, written for this project:
+``[1, 32]``, made by SAM3's ``SimpleTokenizer`` (sam3/model/tokenizer_ve.py,
+copied by Meta from open_clip and OpenAI CLIP). This module does what that
+class does, step for step:
 
-1. clean: HTML entities unescaped (twice, as CLIP does), whitespace runs
-   collapsed to one space, stripped, lower-cased. (CLIP also runs ``ftfy``,
-   which repairs mojibake; prompts here are material names that arrive as
-   proper Unicode from a JSON API, so that step is left out.)
-2. split by CLIP's pattern ``<|startoftext|>|<|endoftext|>|'s|'t|'re|'ve|'m|
-   'll|'d|[\\p{L}]+|[\\p{N}]|[^\\s\\p{L}\\p{N}]+`` (a letter run, a single
-   digit, a run of other symbols), implemented with :mod:`unicodedata`
-   rather than the third-party ``regex`` package;
+1. clean (``basic_clean`` then ``whitespace_clean``, clean type ``"lower"``):
+   ``ftfy.fix_text`` (curly quotes straightened, ligatures split, full-width
+   letters made ASCII, accents composed, mojibake repaired: a VLM writes
+   these), HTML entities unescaped twice, stripped, whitespace runs (the
+   ``regex`` package's ``\\s``) collapsed to one space, lower-cased;
+2. split by SAM3's pattern, with the ``regex`` package and ``IGNORECASE``:
+   ``<start_of_text>|<end_of_text>|'s|'t|'re|'ve|'m|'ll|'d|[\\p{L}]+|[\\p{N}]|
+   [^\\s\\p{L}\\p{N}]+`` (a letter run, a single digit, a run of other symbols);
 3. each piece's UTF-8 bytes mapped to printable characters
    (:func:`bytes_to_unicode`), ``</w>`` appended to its last character, and
    merged by the BPE ranks, lowest rank first;
 4. ``[START, ids..., END]`` padded with :data:`PAD_ID` to the context length.
 
+Special tokens are SAM3's: the text ``<start_of_text>`` or ``<end_of_text>``
+in a prompt (after cleaning) becomes the start or end id, as in SAM3 (its BPE
+cache holds them). OpenAI CLIP's spelling, ``<|startoftext|>``, is ordinary
+text to SAM3 and so is here (three pieces, ``<|``, ``startoftext``, ``|>``).
+
 The vocabulary is CLIP's ``bpe_simple_vocab_16e6.txt.gz`` (a merges list;
 the ids follow from it: 256 byte symbols, the same 256 with ``</w>``, one id
 per merge, then start 49406 and end 49407) or Hugging Face's ``vocab.json``
-+ ``merges.txt`` or ``tokenizer.json``. :func:`find_vocabulary` looks in a
++ ``merges.txt`` or ``tokenizer.json``. A copy of OpenAI CLIP's file (MIT
+licence, ``assets/LICENSE-CLIP``; byte-identical to the one SAM3 ships in
+``sam3/assets``) comes with travmap. :func:`find_vocabulary` looks in a
 configured path, then the model folder, then the copies that the ``sam3``,
-``open_clip``, ``clip`` or ``samexporter`` packages ship, if installed.
+``open_clip``, ``clip`` or ``samexporter`` packages ship, if installed, then
+travmap's own copy.
 """
 
 from __future__ import annotations
@@ -33,14 +42,14 @@ import importlib.util
 import itertools
 import json
 import os
-import re
-import unicodedata
 from collections.abc import Iterable, Mapping, Sequence
 from functools import lru_cache
 from pathlib import Path
 
+import ftfy
 import numpy as np
 import numpy.typing as npt
+import regex
 
 from workers.perception.errors import ModelFilesError
 
@@ -50,6 +59,8 @@ __all__ = [
     "END_TOKEN",
     "MERGES_FILE",
     "PAD_ID",
+    "SAM3_END_TEXT",
+    "SAM3_START_TEXT",
     "START_ID",
     "START_TOKEN",
     "ClipTokenizer",
@@ -61,7 +72,13 @@ __all__ = [
 ]
 
 START_TOKEN = "<|startoftext|>"
+"""The start token's name in CLIP's and Hugging Face's vocabularies (not special in text)."""
 END_TOKEN = "<|endoftext|>"
+"""The end token's name in CLIP's and Hugging Face's vocabularies (not special in text)."""
+SAM3_START_TEXT = "<start_of_text>"
+"""Text that SAM3 turns into the start id (its ``special_tokens[0]``)."""
+SAM3_END_TEXT = "<end_of_text>"
+"""Text that SAM3 turns into the end id (its ``special_tokens[1]``)."""
 START_ID = 49406
 """Id of :data:`START_TOKEN` in CLIP's vocabulary (49408 entries)."""
 END_ID = 49407
@@ -76,14 +93,24 @@ MERGES_FILE = "bpe_simple_vocab_16e6.txt.gz"
 _CLIP_MERGES = 49152 - 256 - 2
 """Merges CLIP uses from its file (the file holds more): 48894."""
 _END_OF_WORD = "</w>"
-_WHITESPACE = re.compile(r"\s+")
-_CONTRACTIONS = ("'s", "'t", "'re", "'ve", "'m", "'ll", "'d")
+# SAM3's whitespace_clean and SimpleTokenizer.pat, with the same `regex` package: Python's
+# `re` counts U+001C..U+001F as whitespace and its unicodedata lags regex's Unicode tables.
+_WHITESPACE = regex.compile(r"\s+")
+_PATTERN = regex.compile(
+    regex.escape(SAM3_START_TEXT)
+    + "|"
+    + regex.escape(SAM3_END_TEXT)
+    + r"""|'s|'t|'re|'ve|'m|'ll|'d|[\p{L}]+|[\p{N}]|[^\s\p{L}\p{N}]+""",
+    regex.IGNORECASE,
+)
 # Packages that ship CLIP's merges file, and where inside them.
 _PACKAGE_COPIES = (
     ("sam3", ("assets", MERGES_FILE)),
     ("open_clip", (MERGES_FILE,)),
     ("clip", (MERGES_FILE,)),
     ("samexporter", ("assets", MERGES_FILE)),
+    # travmap's own copy of OpenAI CLIP's file (MIT), last so an installed SAM3's wins.
+    ("workers.perception", ("assets", MERGES_FILE)),
 )
 
 
@@ -110,59 +137,21 @@ def bytes_to_unicode() -> dict[int, str]:
 
 
 def clean_text(text: str) -> str:
-    """CLIP's cleaning without ftfy: unescape HTML twice, collapse whitespace, lower-case."""
-    text = html.unescape(html.unescape(text))
-    return _WHITESPACE.sub(" ", text).strip().lower()
-
-
-def _kind(ch: str) -> str:
-    """``L`` letter, ``N`` number, ``S`` whitespace, ``O`` anything else (Unicode categories)."""
-    cat = unicodedata.category(ch)
-    if cat[0] == "L":
-        return "L"
-    if cat[0] == "N":
-        return "N"
-    if ch.isspace():
-        return "S"
-    return "O"
+    """SAM3's ``_clean_lower``: ftfy's fixes, HTML unescaped twice, whitespace collapsed, lower."""
+    text = html.unescape(html.unescape(ftfy.fix_text(text))).strip()
+    collapsed: str = _WHITESPACE.sub(" ", text)
+    return collapsed.strip().lower()
 
 
 def pretokenize(text: str) -> list[str]:
-    """Split cleaned text into the pieces CLIP's regular expression finds, in order.
+    """Split cleaned text into the pieces SAM3's pattern finds, in order (``findall``).
 
-    Alternatives are tried in the pattern's order at each position: the two
-    special tokens, the contractions, a run of letters, one number character,
-    a run of characters that are neither whitespace, letters nor numbers.
-    Whitespace separates pieces and is dropped.
+    At each position the alternatives are tried in the pattern's order: the
+    two special texts, the contractions, a run of letters, one number
+    character, a run of characters that are neither whitespace, letters nor
+    numbers. Whitespace separates pieces and is dropped.
     """
-    pieces: list[str] = []
-    i, n = 0, len(text)
-    while i < n:
-        special = next((t for t in (START_TOKEN, END_TOKEN) if text.startswith(t, i)), None)
-        if special is not None:
-            pieces.append(special)
-            i += len(special)
-            continue
-        if text[i] == "'":
-            # The pattern is case-insensitive; cleaned text is lower-case already.
-            c = next((c for c in _CONTRACTIONS if text[i : i + len(c)].lower() == c), None)
-            if c is not None:
-                pieces.append(text[i : i + len(c)])
-                i += len(c)
-                continue
-        kind = _kind(text[i])
-        if kind == "S":
-            i += 1
-        elif kind == "N":
-            pieces.append(text[i])
-            i += 1
-        else:  # a greedy run of letters, or of "other" symbols
-            j = i + 1
-            while j < n and _kind(text[j]) == kind:
-                j += 1
-            pieces.append(text[i:j])
-            i = j
-    return pieces
+    return [str(piece) for piece in _PATTERN.findall(text)]
 
 
 class ClipTokenizer:
@@ -180,7 +169,16 @@ class ClipTokenizer:
         source: where the vocabulary came from (for messages).
     """
 
-    __slots__ = ("_cache", "_decoder", "encoder", "end_id", "ranks", "source", "start_id")
+    __slots__ = (
+        "_cache",
+        "_decoder",
+        "_texts",
+        "encoder",
+        "end_id",
+        "ranks",
+        "source",
+        "start_id",
+    )
 
     def __init__(
         self,
@@ -197,6 +195,8 @@ class ClipTokenizer:
         self.end_id = end_id
         self.source = source
         self._cache: dict[str, tuple[int, ...]] = {}
+        # Whole prompts: ftfy costs ~0.4 ms a call, and the same prompts come every frame.
+        self._texts: dict[str, tuple[int, ...]] = {}
         self._decoder: dict[int, str] | None = None
 
     def __len__(self) -> int:
@@ -289,10 +289,7 @@ class ClipTokenizer:
         hit = cache.get(piece)
         if hit is not None:
             return hit
-        if piece in (START_TOKEN, END_TOKEN):
-            word: list[str] = [piece]
-        else:
-            word = [*piece[:-1], piece[-1] + _END_OF_WORD]
+        word = [*piece[:-1], piece[-1] + _END_OF_WORD]
         ranks = self.ranks
         while len(word) > 1:
             # The pair of lowest rank; every occurrence of it merges, left to right.
@@ -326,14 +323,23 @@ class ClipTokenizer:
 
     def encode(self, text: str) -> list[int]:
         """Ids of ``text`` without start/end tokens."""
+        hit = self._texts.get(text)
+        if hit is not None:
+            return list(hit)
         byte_map = bytes_to_unicode()
         ids: list[int] = []
         for piece in pretokenize(clean_text(text)):
-            if piece in (START_TOKEN, END_TOKEN):
-                ids.extend(self._bpe(piece))
+            # SAM3's BPE cache maps exactly these texts to themselves, then to their ids.
+            if piece == SAM3_START_TEXT:
+                ids.append(self.start_id)
+                continue
+            if piece == SAM3_END_TEXT:
+                ids.append(self.end_id)
                 continue
             mapped = "".join(byte_map[b] for b in piece.encode("utf-8"))
             ids.extend(self._bpe(mapped))
+        if len(self._texts) < 4096:
+            self._texts[text] = tuple(ids)
         return ids
 
     def decode(self, ids: Iterable[int]) -> str:

@@ -32,6 +32,7 @@ from workers.perception.sam3_onnx import (
     IMAGE_ENCODER_FILE,
     LANGUAGE_ENCODER_FILE,
     Sam3OnnxSegmenter,
+    bilinear_resize_reference,
     decoder_format,
     parse_device,
     preprocess_image,
@@ -339,9 +340,11 @@ def test_thresholded_masks_of_any_type_and_size() -> None:
     m[1, 0, :, 3] = 0.6  # right column
     m[2] = 1.0  # dropped: score 0.3
     union, conf = thresholded_to_material(scores, m, (8, 8))
+    # Probabilities resized bilinearly, then thresholded: output row 3 samples source row
+    # 1.25 (0.75 * 0.8 = 0.6, in), column 6 samples 2.75 (0.75 * 0.6 = 0.45, out).
     want = np.zeros((8, 8), bool)
     want[:4] = True
-    want[:, 6:] = True
+    want[:, 7:] = True
     assert (union == want).all()
     assert conf == pytest.approx(0.9)
     ints, _ = thresholded_to_material(scores[:1], (m[:1, 0] > 0.5).astype(np.uint8), (4, 4))
@@ -352,6 +355,66 @@ def test_thresholded_masks_of_any_type_and_size() -> None:
     assert conf0 == 0.0
     with pytest.raises(ValueError, match="does not match"):
         thresholded_to_material(scores, m[:2], (4, 4))
+
+
+def probability_decoder(folder: Path, masks: npt.NDArray[np.float32]) -> Path:
+    """The tiny thresholded-format folder with its decoder's ``masks`` output changed to
+    wkentaro/sam3-onnx's: float probabilities ``[Q, 1, m, m]`` at the mask grid (the sigmoid
+    of the row's mask logits), not resized to ``original_height x original_width``."""
+    import onnx
+    from onnx import TensorProto, helper
+
+    logits, _, presence, gain = tables()
+    d = write_tiny_sam3(
+        folder,
+        TinySam3(
+            logits=logits,
+            masks=masks,
+            presence=presence,
+            image_gain=gain,
+            decoder_format="thresholded",
+        ),
+    )
+    model = onnx.load(str(d / DECODER_FILE))
+    graph = model.graph
+    kept = [n for n in graph.node if n.op_type not in ("Resize", "Greater", "Concat")]
+    kept = [n for n in kept if not set(n.output) & {"oh", "ow"}]
+    del graph.node[:]
+    graph.node.extend([*kept, helper.make_node("Sigmoid", ["m4"], ["masks"])])
+    q, m = masks.shape[1], masks.shape[2]
+    outputs = [o for o in graph.output if o.name != "masks"]
+    outputs.append(helper.make_tensor_value_info("masks", TensorProto.FLOAT, [q, 1, m, m]))
+    del graph.output[:]
+    graph.output.extend(outputs)
+    onnx.checker.check_model(model)
+    onnx.save(model, str(d / DECODER_FILE))
+    return d
+
+
+async def test_probability_masks_resized_before_the_threshold(tmp_path: Path) -> None:
+    # A disc of logits (SAM3's masks are smooth) on the 16x16 grid, for "grass" (q0 only).
+    logits = np.full((ROWS, Q, M, M), LO, np.float32)
+    yy, xx = np.mgrid[0:M, 0:M]
+    logits[GRASS, 0] = 1.5 * (5.3 - np.hypot(yy - 7.2, xx - 8.1))
+    d = probability_decoder(tmp_path, logits)
+    seg = Sam3OnnxSegmenter(d)
+    assert seg.decoder_format == "thresholded"
+    hw = (61, 83)  # 3.8 and 5.2 frame pixels per mask cell, as a 288 grid on 1080p
+    out = await seg.segment(frame(*hw), ["grass"])
+    got = out.masks[0]
+    prob = 1.0 / (1.0 + np.exp(-logits[GRASS, 0].astype(np.float64)))
+    # What the export's probabilities give: bilinear (half-pixel centres) first, then > 0.5.
+    want = bilinear_resize_reference(prob, hw) > 0.5
+    assert (got == want).all()
+    # Not what thresholding on the grid and nearest upscaling gives (the blocky masks).
+    blocky = thresholded_to_material(np.ones(1), prob[None] > 0.5, hw)[0]
+    assert (blocky != got).sum() > 100
+    # And within a few edge pixels of SAM3 itself, which resizes the logits
+    # (sam3_image_processor.py _forward_grounding: interpolate, then sigmoid > 0.5).
+    sam3 = bilinear_resize_reference(logits[GRASS, 0].astype(np.float64), hw) > 0.0
+    iou = (sam3 & got).sum() / (sam3 | got).sum()
+    assert iou > 0.99
+    assert ((blocky & sam3).sum() / (blocky | sam3).sum()) < iou
 
 
 def test_decoder_format_by_output_names() -> None:

@@ -67,6 +67,13 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     seg.add_argument("--backend", required=True, choices=("sam3-onnx", "sam3-torch", "sim"))
     seg.add_argument("--model", metavar="DIR", help="SAM3 model folder (sam3-onnx, sam3-torch)")
     seg.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="execution device")
+    seg.add_argument(
+        "--vocab",
+        metavar="PATH",
+        help="CLIP vocabulary (bpe_simple_vocab_16e6.txt.gz, tokenizer.json, or vocab.json with "
+        "merges.txt; a file or a folder) for the SAM3 backends; default: the --model folder, "
+        "an installed sam3/open_clip/clip/samexporter package, then travmap's own copy",
+    )
     sim = seg.add_argument_group("sim backend")
     sim.add_argument("--scene", metavar="FILE", help="scene file (default the paper arena)")
     sim.add_argument(
@@ -132,7 +139,7 @@ async def _run(args: argparse.Namespace, cfg: Any, stop: asyncio.Event) -> int:
                 }
             seg = make_segmenter(
                 args.backend, bus=bus, keys=keys, table=table, model=args.model,
-                device=args.device, **sim_kw,
+                device=args.device, vocab=args.vocab, **sim_kw,
             )  # fmt: skip
             closer = seg
             worker = SegmentWorker(

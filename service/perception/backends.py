@@ -131,6 +131,7 @@ def make_segmenter(
     table: MaterialTable | None = None,
     model: str | None = None,
     device: str = "cpu",
+    vocab: str | None = None,
     **sim: Any,
 ) -> Segmenter:
     """The segmenter a worker serves.
@@ -152,4 +153,5 @@ def make_segmenter(
         backend,  # type: ignore[arg-type]  # checked against BACKENDS above
         model_dir=model,
         device=device,
+        vocab_path=vocab,  # None: the model folder, then installed copies (find_vocabulary)
     )

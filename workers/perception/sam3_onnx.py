@@ -26,7 +26,8 @@ highest score.
 Older exports (samexporter <= 0.4, wkentaro/sam3-onnx) whose decoder outputs
 thresholded ``boxes``/``scores``/``masks`` are recognised by those output
 names (:func:`decoder_format`) and post-processed by
-:func:`thresholded_to_material`.
+:func:`thresholded_to_material` (probabilities at the mask grid, as
+wkentaro's 288x288, are resized bilinearly before the 0.5 threshold).
 
 The image features stay on the execution provider's device between the
 encoder and the per-prompt decoder runs (ONNX Runtime I/O binding), so on
@@ -301,9 +302,15 @@ def thresholded_to_material(
     Args:
         scores: ``(N,)`` (or ``(1, N)``) detection scores in ``[0, 1]``.
         masks: ``(N, 1, h, w)`` or ``(N, h, w)``: bool, integer (non-zero is
-            in) or float probabilities (above 0.5 is in); at the frame size
-            (those exports take ``original_height``/``original_width``), else
-            resized to it by nearest neighbour.
+            in) or float probabilities (above 0.5 is in). Masks at another
+            size than the frame are resized to it: probabilities bilinearly
+            (half-pixel centres) *before* the 0.5 threshold, as SAM3's own
+            post-processing resizes before it thresholds
+            (sam3/model/sam3_image_processor.py ``_forward_grounding`` and
+            sam3/eval/postprocessors.py ``_process_masks``: ``interpolate(...,
+            mode="bilinear", align_corners=False).sigmoid() > 0.5``) and as
+            wkentaro/sam3-onnx's runtime does with its 288x288 probabilities;
+            bool and integer masks by nearest neighbour (nothing finer is left).
         frame_hw: the frame's ``(H, W)``, pixels.
         score_threshold: keep detections scoring above it.
 
@@ -325,14 +332,18 @@ def thresholded_to_material(
     keep = np.flatnonzero(np.isfinite(s) & (s > score_threshold))
     for q in keep:
         mq = m[q]
-        if mq.dtype == np.bool_:
-            b = mq
-        elif np.issubdtype(mq.dtype, np.integer):
-            b = mq != 0
+        if mq.dtype == np.bool_ or np.issubdtype(mq.dtype, np.integer):
+            b = mq if mq.dtype == np.bool_ else mq != 0
+            if b.shape != (h, w):
+                nearest = cv2.INTER_NEAREST
+                b = cv2.resize(b.view(np.uint8), (w, h), interpolation=nearest).view(np.bool_)
         else:
-            b = mq > 0.5
-        if b.shape != (h, w):
-            b = cv2.resize(b.view(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST).view(np.bool_)
+            prob: npt.NDArray[Any] = np.ascontiguousarray(mq, dtype=np.float32)
+            if prob.shape != (h, w):
+                # Thresholding first and then upscaling gives blocks of the mask's
+                # pixels (3.8 frame pixels per 288-grid cell on a 1080p frame).
+                prob = cv2.resize(prob, (w, h), interpolation=cv2.INTER_LINEAR)
+            b = prob > 0.5
         union |= b
     best = float(np.clip(s[keep].max(), 0.0, 1.0)) if keep.size else 0.0
     return union, best

@@ -16,7 +16,7 @@ from service.cli.bench import bag as bench_bag
 from service.ros2.bag import Bag
 from service.ros2.convert import pointcloud2_to_ros, transforms_to_ros
 from service.ros2.errors import BagError
-from service.ros2.mcap_recover import RecoveredMcap
+from service.ros2.mcap_recover import RecoveredMcap, TruncatedMcapError
 from service.ros2.synthetic import OUSTER_DTYPE, TOPIC_POINTS
 from tests.ros2_bags import ros2_store, write_bag
 
@@ -144,3 +144,74 @@ def test_bench_bag_runs_small() -> None:
     assert out["cpu_ms_per_scan"] > 0
     assert "wall clock" in bench_bag.format_table(out)
     json.dumps(out)
+
+
+def _small_mcap(path: Path, layout: str) -> None:
+    """30 std_msgs/String messages on two topics, written by the official mcap Writer."""
+    from mcap.writer import CompressionType, Writer
+
+    compression = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4}.get(
+        layout, CompressionType.NONE
+    )
+    with path.open("wb") as f:
+        w = Writer(f, chunk_size=400, compression=compression, use_chunking=layout != "records")
+        w.start(profile="ros2", library="test")
+        sid = w.register_schema("std_msgs/msg/String", "ros2msg", b"string data")
+        chans = [w.register_channel(t, "cdr", sid) for t in ("/a", "/b")]
+        for i in range(30):
+            raw = STORE.serialize_cdr(
+                STORE.types["std_msgs/msg/String"](data=f"message {i} " + "x" * i),
+                "std_msgs/msg/String",
+            )
+            w.add_message(chans[i % 2], log_time=1000 + i, data=raw, publish_time=1000 + i)
+        w.finish()
+
+
+def _until_cut(rec: RecoveredMcap) -> list[tuple[str, int, bytes]]:
+    """The messages read before the cut (reading on raises it)."""
+    out: list[tuple[str, int, bytes]] = []
+    error = None
+    try:
+        out.extend((c.topic, t, bytes(raw)) for c, t, raw in rec.messages())
+    except TruncatedMcapError as exc:
+        error = str(exc)
+    assert rec.truncation == error
+    return out
+
+
+@pytest.mark.parametrize("layout", ["zstd", "lz4", "records"])
+def test_truncated_mcap_at_many_bytes(tmp_path: Path, layout: str) -> None:
+    import re
+    import struct
+
+    path = tmp_path / "whole.mcap"
+    _small_mcap(path, layout)
+    data = path.read_bytes()
+    whole = RecoveredMcap(path)
+    assert whole.truncation is None
+    full = [(c.topic, t, bytes(raw)) for c, t, raw in whole.messages()]
+    assert len(full) == 30
+    assert [t for _, t, _ in full] == list(range(1000, 1030))
+    cut_path = tmp_path / "cut.mcap"
+    truncated = 0
+    for cut in range(9, len(data), max(1, len(data) // 60)):
+        cut_path.write_bytes(data[:cut])
+        rec = RecoveredMcap(cut_path)
+        got = _until_cut(rec)
+        assert got == full[: len(got)]  # whole messages only, in file order
+        assert rec.messages_before_cut == len(got)
+        if rec.truncation is None:
+            continue
+        truncated += 1
+        found = re.search(r"at byte (\d+)", rec.truncation)
+        assert found, rec.truncation
+        start = int(found.group(1))
+        # The MCAP framing (opcode u8, length u64): a record starts there and spans the cut.
+        (length,) = struct.unpack_from("<Q", data, start + 1)
+        assert 8 <= start < cut < start + 9 + length
+        # Cut at that record's start instead: the same messages, and a clean end.
+        cut_path.write_bytes(data[:start])
+        again = RecoveredMcap(cut_path)
+        assert again.truncation is None
+        assert [(c.topic, t, bytes(raw)) for c, t, raw in again.messages()] == got
+    assert truncated > 40

@@ -132,8 +132,18 @@ def _reader_errors() -> tuple[type[BaseException], ...]:
         TruncatedMcapError,
         TruncatedRos1Error,
     ]
-    # lz4 (ROS 1 chunks) raises RuntimeError on a bad frame.
+    # lz4 (ROS 1 chunks, MCAP chunks) raises RuntimeError on a bad frame.
     extra.append(RuntimeError)
+    # The mcap package's reader (truncated MCAP) and its zstd.
+    from mcap.exceptions import McapError
+
+    extra.append(McapError)
+    try:
+        import zstandard
+
+        extra.append(zstandard.ZstdError)
+    except (ImportError, AttributeError):  # pragma: no cover
+        pass
     try:
         from backports import zstd as _zstd  # rosbags' zstd on Python < 3.14
 

@@ -2,9 +2,17 @@
 
 rosbags' MCAP reader needs the footer and summary at the end of the file, so
 a recording that was killed (power loss, a full disk) does not open. The
-records before the cut are intact, though: this module reads them in file
-order — schemas, channels, messages, and chunks (uncompressed, zstd or lz4)
-— and stops with :class:`TruncatedMcapError` at the first incomplete one.
+records before the cut are intact, though: the official ``mcap`` package's
+:class:`~mcap.reader.NonSeekingReader` reads them in file order (schemas,
+channels, messages, and chunks: uncompressed, zstd or lz4; nothing is
+sorted, ``log_time_order=False``), and this module stops with
+:class:`TruncatedMcapError` at the first incomplete record, naming the byte
+where that record starts.
+
+The ``mcap`` reader does not see a cut by itself: a short read at the end
+of the file comes back as a short message or chunk body. So the file is
+read through :class:`_CutAware`, which raises at the first read that the
+file cannot fill and knows where the record being read began.
 
 :class:`RecoveredMcap` offers the small part of ``AnyReader``'s interface
 that :class:`service.ros2.bag.Bag` uses (``connections``, ``messages``,
@@ -13,8 +21,6 @@ that :class:`service.ros2.bag.Bag` uses (``connections``, ``messages``,
 
 from __future__ import annotations
 
-import io
-import struct
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, BinaryIO, Final
@@ -24,7 +30,6 @@ from service.ros2.recovered import RecoveredConnection, RecoveredRecording, Trun
 __all__ = ["MAGIC", "RecoveredMcap", "TruncatedMcapError"]
 
 MAGIC: Final = b"\x89MCAP0\r\n"
-_OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK, _OP_FOOTER = 0x03, 0x04, 0x05, 0x06, 0x02
 _MAX_RECORD: Final = 1 << 34  # 16 GiB: a larger length is a corrupt header, not a record
 
 
@@ -32,57 +37,49 @@ class TruncatedMcapError(TruncatedRecordingError):
     """The file ends (or breaks) inside a record: ``offset`` is where the bad record starts."""
 
 
-def _string(buf: bytes, pos: int) -> tuple[str, int]:
-    (n,) = struct.unpack_from("<I", buf, pos)
-    end = pos + 4 + n
-    if end > len(buf):
-        raise struct.error("string runs past its record")
-    return buf[pos + 4 : end].decode("utf-8"), end
+class _CutAware:
+    """A read-only binary file that raises :class:`TruncatedMcapError` on a short read.
 
+    ``record_start`` is where the record being read begins. The ``mcap``
+    stream reader reads each top-level record as a one-byte opcode, an
+    eight-byte length, then the body (chunk contents are parsed from memory,
+    not from here); the one-byte read at the offset where the previous
+    record's length says the next begins is an opcode.
+    """
 
-def _decompress(compression: str, data: bytes, size: int) -> bytes:
-    if compression == "":
-        return data
-    if compression == "zstd":
-        try:
-            from compression import zstd  # type: ignore[import-not-found]  # Python >= 3.14
-        except ImportError:
-            from backports import zstd  # rosbags' dependency before 3.14
-        out: bytes = zstd.decompress(data)
-        return out
-    if compression == "lz4":
-        import lz4.frame  # type: ignore[import-untyped]
+    def __init__(self, f: BinaryIO) -> None:
+        self._f = f
+        self.pos = 0
+        self.record_start = 0
+        self.ended_cleanly = False
+        self._next = len(MAGIC)  # where the next record begins
+        self._in_header = False
 
-        out2: bytes = lz4.frame.decompress(data)
-        return out2
-    msg = f"unknown chunk compression {compression!r}"
-    raise ValueError(msg)
-
-
-def _records(f: BinaryIO, base: int = 0) -> Iterator[tuple[int, int, bytes]]:
-    """(offset, opcode, content) of each complete record; TruncatedMcapError at a cut."""
-    while True:
-        pos = base + f.tell()
-        head = f.read(9)
-        if not head:
-            return
-        if len(head) < 9:
-            raise TruncatedMcapError(pos, "the file ends inside a record header")
-        op, n = head[0], struct.unpack_from("<Q", head, 1)[0]
-        if n > _MAX_RECORD:
-            raise TruncatedMcapError(pos, f"a record claims {n} bytes (corrupt header)")
-        body = f.read(n)
-        if len(body) < n:
+    def read(self, n: int = -1) -> bytes:
+        at_opcode = n == 1 and self.pos == self._next
+        if at_opcode:
+            self.record_start = self.pos
+        data = self._f.read(n)
+        if n > 0 and len(data) < n:
+            if not data and at_opcode:
+                self.ended_cleanly = True  # at a record boundary: the mcap reader's EndOfFile
+                return data
+            got = self.pos + len(data) - self.record_start
             raise TruncatedMcapError(
-                pos, f"the file ends inside a record ({len(body)} of {n} bytes)"
+                self.record_start, f"the file ends inside a record ({got} bytes of it)"
             )
-        yield pos, op, body
-        if op == _OP_FOOTER:
-            return
+        self.pos += len(data)
+        if self._in_header and n == 8:
+            self._next = self.pos + int.from_bytes(data, "little")
+        self._in_header = at_opcode
+        return data
 
 
 class RecoveredMcap(RecoveredRecording):
-    """The complete records of a (truncated) MCAP file, read in file order."""
+    """The complete messages of a (truncated) MCAP file, read in file order.
+
+    ``connections`` holds the channels that have a message before the cut.
+    """
 
     def __init__(self, path: Path) -> None:
         from rosbags.typesys import Stores, get_typestore
@@ -91,7 +88,7 @@ class RecoveredMcap(RecoveredRecording):
         self.typestore = get_typestore(Stores.ROS2_JAZZY)
         self.connections: list[RecoveredConnection] = []
         self._by_id: dict[int, RecoveredConnection] = {}
-        self._schemas: dict[int, tuple[str, str, str]] = {}
+        self._schemas_seen: set[int] = set()
         self.start_time = 0
         self.end_time = 0
         self.truncation: str | None = None
@@ -101,16 +98,6 @@ class RecoveredMcap(RecoveredRecording):
                 msg = "not an MCAP file (bad magic)"
                 raise ValueError(msg)
         self._scan()
-
-    def _schema(self, body: bytes) -> None:
-        (sid,) = struct.unpack_from("<H", body, 0)
-        name, pos = _string(body, 2)
-        encoding, pos = _string(body, pos)
-        (n,) = struct.unpack_from("<I", body, pos)
-        data = body[pos + 4 : pos + 4 + n].decode("utf-8", "replace")
-        self._schemas[sid] = (name, encoding, data)
-        if encoding == "ros2msg" and name not in self.typestore.fielddefs:
-            self._register(name, data)
 
     def _register(self, name: str, text: str) -> None:
         """Types the default store lacks, from the schema's own definitions (best effort)."""
@@ -129,53 +116,49 @@ class RecoveredMcap(RecoveredRecording):
         except Exception:  # an unparsable schema only means its messages are skipped
             return
 
-    def _channel(self, body: bytes) -> None:
-        cid, sid = struct.unpack_from("<HH", body, 0)
-        topic, _pos = _string(body, 4)
-        name = self._schemas.get(sid, ("", "", ""))[0]
+    def _connection(self, schema: Any, channel: Any) -> RecoveredConnection:
+        conn = self._by_id.get(channel.id)
+        if conn is not None:
+            return conn
+        name = schema.name if schema is not None else ""
+        if schema is not None and schema.id not in self._schemas_seen:
+            self._schemas_seen.add(schema.id)
+            if schema.encoding == "ros2msg" and name not in self.typestore.fielddefs:
+                self._register(name, schema.data.decode("utf-8", "replace"))
         if "/msg/" not in name and name.count("/") == 1:
             name = name.replace("/", "/msg/")
-        if cid not in self._by_id:
-            conn = RecoveredConnection(id=cid, topic=topic, msgtype=name)
-            self._by_id[cid] = conn
-            self.connections.append(conn)
+        conn = RecoveredConnection(id=channel.id, topic=channel.topic, msgtype=name)
+        self._by_id[channel.id] = conn
+        self.connections.append(conn)
+        return conn
 
     def _stream(
         self, wanted: set[int] | None, *, count: bool = False
     ) -> Iterator[tuple[RecoveredConnection, int, bytes]]:
-        with self.path.open("rb") as f:
-            f.seek(8)
-            for _pos, op, body in _records(f):
-                if op == _OP_SCHEMA:
-                    self._schema(body)
-                elif op == _OP_CHANNEL:
-                    self._channel(body)
-                elif op == _OP_MESSAGE:
-                    yield from self._message(body, wanted, count=count)
-                elif op == _OP_CHUNK:
-                    _start, _end, size, _crc = struct.unpack_from("<QQQI", body, 0)
-                    compression, pos = _string(body, 28)
-                    (n,) = struct.unpack_from("<Q", body, pos)
-                    inner = _decompress(compression, body[pos + 8 : pos + 8 + n], size)
-                    for _p, op2, body2 in _records(io.BytesIO(inner)):
-                        if op2 == _OP_SCHEMA:
-                            self._schema(body2)
-                        elif op2 == _OP_CHANNEL:
-                            self._channel(body2)
-                        elif op2 == _OP_MESSAGE:
-                            yield from self._message(body2, wanted, count=count)
+        from mcap.exceptions import EndOfFile, McapError, RecordLengthLimitExceeded
+        from mcap.reader import NonSeekingReader
 
-    def _message(
-        self, body: bytes, wanted: set[int] | None, *, count: bool
-    ) -> Iterator[tuple[RecoveredConnection, int, bytes]]:
-        cid, _seq, log_time, _pub = struct.unpack_from("<HIQQ", body, 0)
-        conn = self._by_id.get(cid)
-        if conn is None:
-            return
-        if count:
-            conn.msgcount += 1
-        if wanted is None or cid in wanted:
-            yield conn, log_time, body[22:]
+        with self.path.open("rb") as raw:
+            f = _CutAware(raw)
+            reader = NonSeekingReader(f, record_size_limit=_MAX_RECORD)  # type: ignore[arg-type]
+            try:
+                for schema, channel, message in reader.iter_messages(log_time_order=False):
+                    conn = self._connection(schema, channel)
+                    if count:
+                        conn.msgcount += 1
+                    if wanted is None or conn.id in wanted:
+                        yield conn, message.log_time, message.data
+            except EndOfFile:
+                if not f.ended_cleanly:
+                    msg = "the file ends inside a record"
+                    raise TruncatedMcapError(f.record_start, msg) from None
+                return  # cut at a record boundary: everything before it is whole
+            except RecordLengthLimitExceeded:
+                raise TruncatedMcapError(
+                    f.record_start, "a record claims more than 16 GiB (corrupt header)"
+                ) from None
+            except McapError as exc:
+                raise TruncatedMcapError(f.record_start, f"a broken record ({exc})") from None
 
     def deserialize(self, raw: bytes | memoryview, msgtype: str) -> object:
         return self.typestore.deserialize_cdr(raw, msgtype)

@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
+from schemas.messages import matrix_to_quaternion, quaternion_to_matrix
 from service.clock_jump import ClockJumpDetector
 
 __all__ = ["PoseBuffer", "matrix_from_quat", "quat_from_matrix"]
@@ -32,35 +33,13 @@ F64 = npt.NDArray[np.float64]
 
 
 def quat_from_matrix(R: F64) -> F64:
-    """Unit quaternion (x, y, z, w) of a 3x3 rotation matrix."""
-    m = R
-    tr = m[0, 0] + m[1, 1] + m[2, 2]
-    if tr > 0:
-        s = np.sqrt(tr + 1.0) * 2
-        q = [(m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, 0.25 * s]
-    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
-        s = np.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2]) * 2
-        q = [0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s, (m[2, 1] - m[1, 2]) / s]
-    elif m[1, 1] > m[2, 2]:
-        s = np.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2]) * 2
-        q = [(m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s, (m[0, 2] - m[2, 0]) / s]
-    else:
-        s = np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1]) * 2
-        q = [(m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s, (m[1, 0] - m[0, 1]) / s]
-    out = np.asarray(q, dtype=np.float64)
-    return out / np.linalg.norm(out)
+    """Unit quaternion (x, y, z, w), w >= 0, of a 3x3 rotation matrix (the schemas' helper)."""
+    return matrix_to_quaternion(R)
 
 
 def matrix_from_quat(q: F64) -> F64:
-    """3x3 rotation matrix of a quaternion (x, y, z, w)."""
-    x, y, z, w = q / np.linalg.norm(q)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
+    """3x3 rotation matrix of a quaternion (x, y, z, w), normalised first."""
+    return quaternion_to_matrix(q / np.linalg.norm(q))
 
 
 def _slerp(q0: F64, q1: F64, a: float) -> F64:

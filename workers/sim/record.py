@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from schemas.messages import matrix_to_quaternion
 from workers.sim.simulator import CameraFrame, LidarScan, Simulator
 
 __all__ = [
@@ -83,26 +84,9 @@ class RecordStats:
 
 
 def quaternion_xyzw(R: npt.ArrayLike) -> tuple[float, float, float, float]:
-    """Unit quaternion ``(x, y, z, w)`` of a 3x3 rotation matrix, ``w >= 0``."""
-    m = np.asarray(R, dtype=np.float64)
-    t = m[0, 0] + m[1, 1] + m[2, 2]
-    # Shepperd: divide by the largest of the four candidates, never a small one.
-    if t > max(m[0, 0], m[1, 1], m[2, 2]):
-        s = 2.0 * math.sqrt(1.0 + t)
-        q = (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, s / 4
-    elif m[0, 0] >= m[1, 1] and m[0, 0] >= m[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
-        q = s / 4, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s, (m[2, 1] - m[1, 2]) / s
-    elif m[1, 1] >= m[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
-        q = (m[0, 1] + m[1, 0]) / s, s / 4, (m[1, 2] + m[2, 1]) / s, (m[0, 2] - m[2, 0]) / s
-    else:
-        s = 2.0 * math.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
-        q = (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, s / 4, (m[1, 0] - m[0, 1]) / s
-    v = np.array(q) / np.linalg.norm(q)
-    if v[3] < 0:
-        v = -v
-    return float(v[0]), float(v[1]), float(v[2]), float(v[3])
+    """Unit quaternion ``(x, y, z, w)``, ``w >= 0``, of a 3x3 rotation (the schemas' helper)."""
+    x, y, z, w = (float(v) for v in matrix_to_quaternion(np.asarray(R, dtype=np.float64)))
+    return x, y, z, w
 
 
 class _Messages:

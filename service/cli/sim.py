@@ -192,31 +192,8 @@ def _ground_truth(scene: Scene, out: Path) -> int:
     return EXIT_OK
 
 
-class _Progress:
-    """Progress on stderr: a rewritten line on a terminal, else a line per 10 % of the run."""
-
-    def __init__(self) -> None:
-        self.tty = sys.stderr.isatty()
-        self.last_wall = 0.0
-        self.last_step = -1
-
-    def __call__(self, t: float, end: float) -> None:
-        frac = t / end if end > 0 else 1.0
-        if self.tty:
-            now = time.monotonic()
-            if now - self.last_wall < 0.25 and frac < 1.0:
-                return
-            self.last_wall = now
-            sys.stderr.write(f"\rrecording {t:7.1f} / {end:.1f} s ({100 * frac:3.0f} %)")
-            sys.stderr.flush()
-            return
-        step = math.floor(frac * 10 + 1e-9)
-        if step != self.last_step:
-            self.last_step = step
-            print(f"recording {t:7.1f} / {end:.1f} s ({100 * frac:3.0f} %)", file=sys.stderr)
-
-
 def _record(scene: Scene, args: argparse.Namespace) -> int:
+    from service.cli.progress import sim_progress
     from workers.sim.record import RecordError, record_mcap
     from workers.sim.simulator import Simulator
 
@@ -227,19 +204,19 @@ def _record(scene: Scene, args: argparse.Namespace) -> int:
     if out.exists():
         return _error(f"--out {str(out)!r} exists already; not overwriting")
     sim = Simulator(scene, seed=args.seed)
-    progress = _Progress()
+    # A bar on a terminal only (service/cli/progress.py); nothing in logs and pipes.
+    end = sim.duration_s if duration is None else min(duration, sim.duration_s)
+    progress, bar = sim_progress("recording", end)
     t0 = time.monotonic()
     try:
         stats = record_mcap(
             sim, out, duration_s=duration, compress=not args.no_compress, progress=progress
         )
     except RecordError as exc:
-        if progress.tty:
-            sys.stderr.write("\n")
+        bar.close()
         print(f"travmap sim: {exc}", file=sys.stderr)
         return EXIT_FAILURE
-    if progress.tty:
-        sys.stderr.write("\n")
+    bar.close()
     wall = time.monotonic() - t0
     total = sum(stats.counts.values())
     files = [stats.path] if stats.path.is_file() else list(stats.path.iterdir())

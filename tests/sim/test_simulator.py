@@ -312,7 +312,7 @@ def test_record_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert (bag / "metadata.yaml").is_file()
     assert (bag / "bag.mcap").is_file()
     cap = capsys.readouterr()
-    assert "recording" in cap.err
+    assert "recording" not in cap.err  # the progress bar is for terminals, not captured stderr
     assert "/lidar/points 3" in cap.out
     args = parser.parse_args(["sim", "record", "--duration", "0.3", "--out", str(bag)])
     assert args.func(args) == 2

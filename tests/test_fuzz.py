@@ -317,3 +317,57 @@ def test_config_files_are_refused_with_a_config_error(
 def test_a_config_path_that_is_no_file_is_a_config_error(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="config file"):
         load_config(tmp_path, environ={})
+
+
+# --- truncated or damaged MCAP (service/ros2/mcap_recover.py, the mcap package's reader) -----
+
+
+def _small_mcap_bytes(compression: str) -> bytes:
+    import io
+
+    from mcap.writer import CompressionType, Writer
+
+    buf = io.BytesIO()
+    w = Writer(buf, chunk_size=300, compression=CompressionType[compression])
+    w.start(profile="ros2", library="fuzz")
+    sid = w.register_schema("std_msgs/msg/String", "ros2msg", b"string data")
+    cid = w.register_channel("/a", "cdr", sid)
+    for i in range(12):
+        w.add_message(cid, log_time=i, data=b"\x00\x01\x00\x00" + bytes(8 + i), publish_time=i)
+    w.finish()
+    return buf.getvalue()
+
+
+_MCAPS = {c: _small_mcap_bytes(c) for c in ("NONE", "ZSTD", "LZ4")}
+
+
+@settings(FUZZ, max_examples=max(50, EXAMPLES // 10))  # each example writes and reads a file
+@given(
+    compression=st.sampled_from(sorted(_MCAPS)),
+    edits=st.lists(st.tuples(st.integers(0, 10_000), st.integers(0, 255)), max_size=4),
+    cut=st.integers(0, 10_000),
+)
+def test_damaged_mcap_is_read_up_to_the_damage(
+    tmp_path_factory: pytest.TempPathFactory,
+    compression: str,
+    edits: list[tuple[int, int]],
+    cut: int,
+) -> None:
+    from service.ros2.mcap_recover import RecoveredMcap, TruncatedMcapError
+
+    data = bytearray(_MCAPS[compression])
+    for pos, value in edits:
+        data[pos % len(data)] = value
+    path = tmp_path_factory.mktemp("mcap") / "x.mcap"
+    path.write_bytes(bytes(data[: cut % (len(data) + 1)]))
+    try:
+        rec = RecoveredMcap(path)
+    except ValueError as exc:
+        assert "MCAP" in str(exc)  # bad magic: said so
+        return
+    try:
+        n = sum(1 for _ in rec.messages())
+    except TruncatedMcapError as exc:
+        assert "at byte" in str(exc)
+        return
+    assert n == rec.messages_before_cut

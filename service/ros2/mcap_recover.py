@@ -21,6 +21,8 @@ that :class:`service.ros2.bag.Bag` uses (``connections``, ``messages``,
 
 from __future__ import annotations
 
+import os
+import struct
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, BinaryIO, Final
@@ -49,6 +51,7 @@ class _CutAware:
 
     def __init__(self, f: BinaryIO) -> None:
         self._f = f
+        self._size = os.fstat(f.fileno()).st_size
         self.pos = 0
         self.record_start = 0
         self.ended_cleanly = False
@@ -59,7 +62,8 @@ class _CutAware:
         at_opcode = n == 1 and self.pos == self._next
         if at_opcode:
             self.record_start = self.pos
-        data = self._f.read(n)
+        # Never more than the file holds: a damaged length must not allocate gigabytes.
+        data = self._f.read(min(n, max(0, self._size - self.pos)) if n > 0 else n)
         if n > 0 and len(data) < n:
             if not data and at_opcode:
                 self.ended_cleanly = True  # at a record boundary: the mcap reader's EndOfFile
@@ -73,6 +77,14 @@ class _CutAware:
             self._next = self.pos + int.from_bytes(data, "little")
         self._in_header = at_opcode
         return data
+
+
+def _zstd_errors() -> tuple[type[Exception], ...]:
+    try:
+        import zstandard  # the mcap package's zstd
+    except ImportError:  # pragma: no cover
+        return ()
+    return (zstandard.ZstdError,)
 
 
 class RecoveredMcap(RecoveredRecording):
@@ -138,9 +150,13 @@ class RecoveredMcap(RecoveredRecording):
         from mcap.exceptions import EndOfFile, McapError, RecordLengthLimitExceeded
         from mcap.reader import NonSeekingReader
 
+        broken: tuple[type[BaseException], ...] = (
+            McapError, ValueError, struct.error, RuntimeError, *_zstd_errors(),
+        )  # fmt: skip
         with self.path.open("rb") as raw:
-            f = _CutAware(raw)
-            reader = NonSeekingReader(f, record_size_limit=_MAX_RECORD)  # type: ignore[arg-type]
+            f: Any = _CutAware(raw)  # a file to the reader: it only calls read()
+            # CRCs checked: a damaged chunk ends the reading there, not as garbage messages.
+            reader = NonSeekingReader(f, validate_crcs=True, record_size_limit=_MAX_RECORD)
             try:
                 for schema, channel, message in reader.iter_messages(log_time_order=False):
                     conn = self._connection(schema, channel)
@@ -157,8 +173,11 @@ class RecoveredMcap(RecoveredRecording):
                 raise TruncatedMcapError(
                     f.record_start, "a record claims more than 16 GiB (corrupt header)"
                 ) from None
-            except McapError as exc:
-                raise TruncatedMcapError(f.record_start, f"a broken record ({exc})") from None
+            except broken as exc:
+                # A damaged record: bad CRC, string, schema reference or compressed frame
+                # (lz4 raises RuntimeError, zstandard its ZstdError).
+                why = f"{type(exc).__name__}: {exc}"
+                raise TruncatedMcapError(f.record_start, f"a broken record ({why})") from None
 
     def deserialize(self, raw: bytes | memoryview, msgtype: str) -> object:
         return self.typestore.deserialize_cdr(raw, msgtype)

@@ -15,12 +15,36 @@ and publishes, as ROS 2 node ``/<namespace>/travmap``:
   cache (depth 1: what Nav2's StaticLayer asks for by default);
 * ``<topic>_updates`` ``map_msgs/OccupancyGridUpdate``, one per changed
   window, as the windows arrive (sensor rate) — Nav2's StaticLayer with
-  ``subscribe_to_updates: true`` pastes them in;
+  ``subscribe_to_updates: true`` pastes them in — and, ``resend_s`` after
+  each full grid, the cells changed since that grid was captured, once more
+  (see "Nav2's StaticLayer" below);
 * ``<topic>/slope`` and ``<topic>/friction`` (and their ``_updates``): the
   slope and friction layers as OccupancyGrids, scaled to 0..100 as
   :mod:`service.ros2.occupancy` documents;
 * optionally ``<topic>/grid_map`` ``grid_map_msgs/GridMap`` with every
   layer (float32), at ``full_hz``.
+
+**Nav2's StaticLayer** (navigation2 jazzy, ``static_layer.cpp``) applies
+only the first full grid at once: ``incomingMap`` buffers every later one
+and ``updateBounds``, in the costmap's next update cycle
+(``update_frequency``, default 5 Hz), processes it. An update that arrives in
+between is pasted into the layer's old grid and then overwritten by the
+buffered grid, which was captured before it: without more, its cells stay
+stale until the next full grid (up to ``1 / full_hz`` + a cycle). So after
+every full grid the bridge collects the windows it sends, and ``resend_s``
+later (more than one update cycle plus the link's latency: the layer has
+applied the grid by then) sends their bounding box once more with the cells
+as they are then. A change then reaches the costmap within
+``resend_s`` + one cycle. ``tests/ros2/nav2_static_layer.py`` models the
+layer and its update cycle from the Nav2 source; ``test_nav2_stream.py``
+feeds it from this bridge.
+
+**Puts off the loop.** Every ROS 2 put goes through one
+:class:`~service.put_thread.PutThread` (in order; a topic's KEEP_LAST depth
+waiting at most, the oldest pushed out and counted ``ros2_put_dropped``),
+and KEEP_LAST publishers use Zenoh's DROP as rmw_zenoh does: a stalled
+subscriber link (a Nav2 process stopped in a debugger, a Wi-Fi link at its
+limit) costs the service's event loop nothing.
 
 Why a subscriber and not a hook in the publisher: the bridge then needs
 nothing from the service but its keys, can run in another process (or
@@ -41,6 +65,7 @@ and logged once per topic; the bridge carries on.
 from __future__ import annotations
 
 import asyncio
+import functools
 import logging
 import time
 from collections import Counter
@@ -56,6 +81,7 @@ from schemas.messages import GridMap, GridWindow, Transform
 from schemas.windows import GridAssembler
 from service.bus import Bus, Publisher, Sample, Subscription
 from service.keys import Keys
+from service.put_thread import PutThread
 from service.ros2.errors import Ros2Error
 from service.ros2.msgdefs import GRID_MAP, OCCUPANCY_GRID, OCCUPANCY_GRID_UPDATE, typestore
 from service.ros2.occupancy import (
@@ -112,10 +138,18 @@ class Ros2Options:
     tf_topic: str = "/tf"
     tf_static_topic: str = "/tf_static"
     static_period_s: float = 2.0
+    #: Seconds after a full grid to send again what changed since it was captured
+    #: (0: never). More than the Nav2 costmap's update period (1 / update_frequency;
+    #: 0.2 s by default) plus the link's latency; resends later than ``1 / full_hz``
+    #: are not needed (the next full grid has those cells) and are skipped.
+    resend_s: float = 0.25
 
     def __post_init__(self) -> None:
         if not self.full_hz > 0:
             msg = f"Ros2Options.full_hz must be > 0, got {self.full_hz}"
+            raise ValueError(msg)
+        if not self.resend_s >= 0:
+            msg = f"Ros2Options.resend_s must be >= 0 s (0: off), got {self.resend_s}"
             raise ValueError(msg)
         if not self.topic:
             msg = "Ros2Options.topic must not be empty"
@@ -166,6 +200,11 @@ class Ros2Bridge:
         self._warned: set[str] = set()
         self._tasks: list[asyncio.Task[None]] = []
         self._subs: list[Subscription] = []
+        self._puts: PutThread | None = None
+        # Per stream: the box (i0, i1, j0, j1) of the windows sent since the last full
+        # grid, while its resend is due; and the timer of that resend.
+        self._since_full: dict[str, tuple[int, int, int, int] | None] = {}
+        self._resend_timer: dict[str, asyncio.TimerHandle] = {}
 
     # -- topics ---------------------------------------------------------------------
     def topic_of(self, stream_key: str) -> str:
@@ -190,6 +229,7 @@ class Ros2Bridge:
     async def run(self, stop: asyncio.Event) -> None:
         """Bridge until ``stop`` is set; withdraws every token and entity on the way out."""
         self.node.open()
+        self._puts = PutThread(f"ros2-put {self.opts.node}")
         try:
             self._open_outputs()
             for key in self._streams:
@@ -203,9 +243,13 @@ class Ros2Bridge:
         finally:
             for t in self._tasks:
                 t.cancel()
+            for h in self._resend_timer.values():
+                h.cancel()
             await asyncio.gather(*self._tasks, return_exceptions=True)
             for sub in self._subs:
                 sub.close()
+            # What is queued still goes out (the last full grid), a stalled link aside.
+            await asyncio.to_thread(self._puts.close, 2.0)
             self.node.close()
             for p in self._sensor_pubs.values():
                 p.close()
@@ -250,16 +294,47 @@ class Ros2Bridge:
         i0, i1, j0, j1 = window
         if out.layer not in layers or i1 <= i0 or j1 <= j0:
             return
+        self._send_update(key, out.to_int8(layers[out.layer]), window, msg.stamp_ns, msg.spec.frame)
+        if key in self._since_full:
+            box = self._since_full[key]
+            self._since_full[key] = window if box is None else (
+                min(box[0], i0), max(box[1], i1), min(box[2], j0), max(box[3], j1)
+            )  # fmt: skip
+
+    def _send_update(
+        self,
+        key: str,
+        values: Any,
+        window: tuple[int, int, int, int],
+        stamp_ns: int,
+        frame: str,
+    ) -> None:
+        i0, _, j0, _ = window
         cdr = occupancy_update_cdr(
-            np.ascontiguousarray(out.to_int8(layers[out.layer])),
-            x=j0,
-            y=i0,
-            stamp_ns=msg.stamp_ns,
-            frame=msg.spec.frame,
+            np.ascontiguousarray(values), x=j0, y=i0, stamp_ns=stamp_ns, frame=frame
         )
-        self._update_pubs[key].put(cdr)
+        pub = self._update_pubs[key]
+        self._put(pub, cdr)
         self.stats["ros2_updates"] += 1
         self.stats["ros2_update_bytes"] += len(cdr)
+
+    def _put(self, pub: Ros2Publisher, cdr: bytes) -> None:
+        """Hand the put to the put thread (never waits); depth: the topic's KEEP_LAST."""
+        assert self._puts is not None, "the bridge is not running"
+        self._puts.submit(pub.topic, functools.partial(pub.put, cdr), depth=max(pub.qos.depth, 1))
+
+    def _resend(self, key: str, spec: Any) -> None:
+        """The windows sent since the last full grid, once more, now that Nav2 applied it."""
+        self._resend_timer.pop(key, None)
+        box = self._since_full.pop(key, None)
+        grid = self._asm[key].grid
+        out = self._streams[key]
+        if box is None or grid is None or grid.spec != spec or out.layer not in grid.layers:
+            return  # nothing sent since, or a new extent (whose full grid has it all)
+        i0, i1, j0, j1 = box
+        values = out.to_int8(grid.layers[out.layer][i0:i1, j0:j1])
+        self._send_update(key, values, box, grid.stamp_ns, grid.spec.frame)
+        self.stats["ros2_resends"] += 1
 
     def _publish_full(self, key: str) -> None:
         grid = self._asm[key].grid
@@ -269,11 +344,22 @@ class Ros2Bridge:
         cdr = occupancy_grid_cdr(
             out.to_int8(grid.layers[out.layer]), grid.spec, stamp_ns=grid.stamp_ns
         )
-        self._full_pubs[key].put(cdr)
+        self._put(self._full_pubs[key], cdr)
         self._sent_seq[key] = grid.seq
         self._sent_spec[key] = grid.spec
         self.stats["ros2_grids"] += 1
         self.stats["ros2_grid_bytes"] += len(cdr)
+        # Nav2 applies this grid in its next update cycle; what is sent until then is
+        # pasted into the old grid and lost, so it goes again once the grid is in.
+        old = self._resend_timer.pop(key, None)
+        if old is not None:
+            old.cancel()  # this grid has every cell that resend would have sent
+        self._since_full.pop(key, None)
+        if 0 < self.opts.resend_s < 1.0 / self.opts.full_hz:
+            self._since_full[key] = None
+            self._resend_timer[key] = asyncio.get_running_loop().call_later(
+                self.opts.resend_s, self._resend, key, grid.spec
+            )
 
     async def _full_loop(self) -> None:
         period = 1.0 / self.opts.full_hz
@@ -301,7 +387,9 @@ class Ros2Bridge:
                 if g.kinds[name] == "occupancy":
                     values = np.where(values < 0, np.float32(np.nan), values)
                 layers[name] = values
-        self._grid_map.put(grid_map_cdr(layers, spec, stamp_ns=max(g.stamp_ns for g in grids)))
+        self._put(
+            self._grid_map, grid_map_cdr(layers, spec, stamp_ns=max(g.stamp_ns for g in grids))
+        )
         self.stats["ros2_grid_maps"] += 1
 
     # -- in -------------------------------------------------------------------------
@@ -399,6 +487,9 @@ class Ros2Bridge:
 
     def counters(self) -> dict[str, int]:
         out = dict(self.stats)
+        if self._puts is not None:
+            for name, value in self._puts.stats.items():
+                out[f"ros2_put_{name}"] = value
         for key, asm in self._asm.items():
             for name, value in asm.counters().items():
                 out[f"{self._streams[key].name}_{name}"] = value

@@ -51,7 +51,7 @@ from collections.abc import AsyncIterator
 from dataclasses import dataclass, field
 from typing import Final, Literal, Self
 
-from service.bus import Bus, LivelinessToken, Publisher, Sample, Subscription
+from service.bus import Bus, Congestion, LivelinessToken, Publisher, Sample, Subscription
 from service.ros2.errors import Ros2Error
 from service.ros2.msgdefs import type_hash
 
@@ -456,11 +456,14 @@ class Ros2Node:
         """A publisher of ``msgtype`` on ``topic`` (relative names go under the namespace)."""
         name = self.resolve(topic)
         key = topic_key(self.domain, name, msgtype, style=self.style)
+        # As rmw_zenoh (rmw_publisher_data.cpp, PublisherData::make): DROP, and BLOCK only
+        # for KEEP_ALL + RELIABLE; a KEEP_LAST put never waits on a stalled subscriber.
+        block = qos.history == "keep_all" and qos.reliability == "reliable"
+        congestion: Congestion = "block" if block else "drop"
         if qos.transient_local:
-            pub = self.bus.advanced_publisher(key, cache=max(qos.depth, 1), congestion="block")
+            pub = self.bus.advanced_publisher(key, cache=max(qos.depth, 1), congestion=congestion)
         else:
-            reliable = qos.reliability == "reliable"
-            pub = self.bus.publisher(key, congestion="block" if reliable else "drop")
+            pub = self.bus.publisher(key, congestion=congestion)
         token, gid = self._entity_token("MP", name, msgtype, qos)
         p = Ros2Publisher(
             pub,

@@ -97,10 +97,17 @@ async def test_a_stalled_subscriber_does_not_stall_the_loop() -> None:
             lag = LoopLagMonitor(interval_s=0.01)
             lag.start()
 
-            async def publish(seconds: float) -> None:
-                t_end = time.monotonic() + seconds
+            def grids_put() -> int:
+                return bridge.counters().get("ros2_grids", 0)
+
+            async def publish(seconds: float, *, grids: int = 0) -> None:
+                """For ``seconds`` and at least until ``grids`` more full grids went (6 s max)."""
+                t_end, g_end = time.monotonic() + seconds, grids_put() + grids
+                t_max = time.monotonic() + max(seconds, 6.0)
                 n = 0
-                while time.monotonic() < t_end:
+                while time.monotonic() < t_end or (
+                    grids_put() < g_end and time.monotonic() < t_max
+                ):
                     i0 = int(rng.integers(0, spec.height - 40))
                     w = Window(i0, i0 + 40, 0, spec.width)
                     occ[w.slices] = rng.integers(0, 101, w.shape).astype(np.int8)
@@ -115,10 +122,13 @@ async def test_a_stalled_subscriber_does_not_stall_the_loop() -> None:
             healthy = lag.snapshot()
             os.kill(proc.pid, signal.SIGSTOP)
             lag.reset()
-            sent_before = bridge.counters().get("ros2_grids", 0)
-            await publish(2.0)  # ~20 grids of 640 kB into a link nobody reads
+            sent_before = grids_put()
+            # 20 grids of 640 kB (12.8 MB) into a link nobody reads: more than the socket
+            # buffers and Zenoh's queue hold (a blocking put waited from the 6th grid on).
+            await publish(2.0, grids=20)
+            await asyncio.sleep(0.05)  # the monitor's sample after a put that held the loop
             stalled = lag.snapshot()
-            grids = bridge.counters().get("ros2_grids", 0) - sent_before
+            grids = grids_put() - sent_before
             os.kill(proc.pid, signal.SIGCONT)
             await publish(1.0)
             await asyncio.sleep(0.5)
@@ -143,12 +153,12 @@ async def test_a_stalled_subscriber_does_not_stall_the_loop() -> None:
         f"put thread dropped {counters.get('ros2_put_dropped', 0)}; subscriber got "
         f"{seen['n']} of {seen['max']}, gaps {seen['gaps']}"
     )
-    assert grids >= 15  # the bridge kept publishing big grids at ~10 Hz all along
     # What health calls loop lag: no higher than on the healthy link (a blocking put
     # shows 5000 ms here; DROP on the loop up to 17 ms a put).
     assert stalled.samples >= 50
     assert stalled.max_ms < max(2 * healthy.max_ms, 50.0), (healthy, stalled)
     assert stalled.p99_ms < max(1.5 * healthy.p99_ms, healthy.p99_ms + 10.0), (healthy, stalled)
+    assert grids >= 20  # the bridge kept publishing big grids all along
     # Drops are counted where they happen: Zenoh's as sequence gaps at the subscriber.
     assert seen["gaps"] >= 5, seen
     assert seen["n"] + seen["gaps"] == seen["max"], seen  # every message is had or counted lost

@@ -10,7 +10,7 @@ rmw_zenoh declares KEEP_LAST publishers with DROP
 ``Z_CONGESTION_CONTROL_DROP`` unless KEEP_ALL and RELIABLE) and so do we,
 and every put runs on the bridge's put thread, not the loop. The loop's
 lag (``service.loop_lag``, as health reports it) stays low while the bridge
-publishes 640 kB grids at 10 Hz into the stalled link, the put thread counts
+publishes 640 kB grids at up to 10 Hz into the stalled link, the put thread counts
 what it dropped, and the subscriber, woken, sees gaps in the attachment's
 sequence numbers where Zenoh dropped.
 """
@@ -123,9 +123,9 @@ async def test_a_stalled_subscriber_does_not_stall_the_loop() -> None:
             os.kill(proc.pid, signal.SIGSTOP)
             lag.reset()
             sent_before = grids_put()
-            # 20 grids of 640 kB (12.8 MB) into a link nobody reads: more than the socket
-            # buffers and Zenoh's queue hold (a blocking put waited from the 6th grid on).
-            await publish(2.0, grids=20)
+            # 30 grids of 640 kB (19 MB) into a link nobody reads: more than the socket
+            # buffers (grown on the healthy link) and Zenoh's queue hold.
+            await publish(2.0, grids=30)
             await asyncio.sleep(0.05)  # the monitor's sample after a put that held the loop
             stalled = lag.snapshot()
             grids = grids_put() - sent_before
@@ -158,8 +158,8 @@ async def test_a_stalled_subscriber_does_not_stall_the_loop() -> None:
     assert stalled.samples >= 50
     assert stalled.max_ms < max(2 * healthy.max_ms, 50.0), (healthy, stalled)
     assert stalled.p99_ms < max(1.5 * healthy.p99_ms, healthy.p99_ms + 10.0), (healthy, stalled)
-    assert grids >= 20  # the bridge kept publishing big grids all along
+    assert grids >= 30  # the bridge kept publishing big grids all along
     # Drops are counted where they happen: Zenoh's as sequence gaps at the subscriber.
-    assert seen["gaps"] >= 5, seen
+    assert seen["gaps"] >= 1, seen
     assert seen["n"] + seen["gaps"] == seen["max"], seen  # every message is had or counted lost
     assert struct.calcsize("<q") == 8

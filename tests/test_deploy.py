@@ -85,6 +85,120 @@ def test_router_json5_examples_are_valid_zenoh_config_when_uncommented() -> None
     assert {s["id"] for s in acl["subjects"]} == set(acl["policies"][0]["subjects"])
 
 
+# --- the secure router's access control -------------------------------------------------
+
+SECURE = DEPLOY / "zenoh" / "router-secure.json5"
+Grant = tuple[str, str, str]  # (flow, message, rule key expression)
+
+
+def _acl() -> dict[str, Any]:
+    acl: dict[str, Any] = _get(zenoh.Config.from_file(str(SECURE)), "access_control")
+    return acl
+
+
+def _grants(acl: dict[str, Any]) -> dict[str, set[Grant]]:
+    """What each certificate common name is allowed, as Zenoh expands the policies."""
+    rules = {r["id"]: r for r in acl["rules"]}
+    cns = {s["id"]: s["cert_common_names"] for s in acl["subjects"]}
+    out: dict[str, set[Grant]] = {}
+    for policy in acl["policies"]:
+        got = {
+            (flow, msg, ke)
+            for rid in policy["rules"]
+            for flow in rules[rid]["flows"]
+            for msg in rules[rid]["messages"]
+            for ke in rules[rid]["key_exprs"]
+        }
+        for sid in policy["subjects"]:
+            for cn in cns[sid]:
+                out.setdefault(cn, set()).update(got)
+    return out
+
+
+def _allows(grants: set[Grant], flow: str, msg: str, key: str) -> bool:
+    # Zenoh's ACL allows a message if a rule's key expression *includes* its key
+    # (authorization.rs: policy_decision_point, nodes_including); `**` never includes an
+    # `@adv` chunk, as KeyExpr.includes shows.
+    k = zenoh.KeyExpr(key)
+    return any(f == flow and m == msg and zenoh.KeyExpr(ke).includes(k) for f, m, ke in grants)
+
+
+def test_router_secure_json5_denies_by_default_and_every_rule_is_used() -> None:
+    acl = _acl()
+    assert acl["enabled"] is True
+    assert acl["default_permission"] == "deny"
+    assert {r["permission"] for r in acl["rules"]} == {"allow"}
+    used = {rid for p in acl["policies"] for rid in p["rules"]}
+    assert used == {r["id"] for r in acl["rules"]}
+
+
+def _workers(grants: dict[str, set[Grant]]) -> list[str]:
+    return sorted(cn.removeprefix("travmap-worker-") for cn in grants if "-worker-" in cn)
+
+
+def test_only_worker_name_declares_its_token_and_publishes_its_health_and_load() -> None:
+    grants = _grants(_acl())
+    names = _workers(grants)
+    assert {"gpu0", "gpu1", "vlm0"} <= set(names)  # the systemd units' instances
+    keys = Keys(robot="r1")
+    for cn, g in grants.items():
+        for name in [*names, "phantom"]:
+            own = cn == f"travmap-worker-{name}"
+            token = keys.worker_token(name, "segment", "sim", 2)
+            assert _allows(g, "ingress", "liveliness_token", token) is own, (cn, token)
+            for key in (keys.health(name), keys.worker_load(name)):
+                if cn != "travmap-robot":  # the robot publishes the service's health
+                    assert _allows(g, "ingress", "put", key) is own, (cn, key)
+            for key in (keys.segment_worker(name), keys.recognize_worker(name)):
+                assert _allows(g, "ingress", "declare_queryable", key) is own, (cn, key)
+        if "-worker-" in cn:
+            assert not _allows(g, "ingress", "put", keys.health("travmap")), cn
+
+
+def test_every_worker_block_is_gpu0s_with_its_own_name() -> None:
+    grants = _grants(_acl())
+    template = {
+        (f, m, ke.replace("/gpu0", "/<name>")) for f, m, ke in grants["travmap-worker-gpu0"]
+    }
+    for name in _workers(grants):
+        mine = {
+            (f, m, ke.replace(f"/{name}", "/<name>"))
+            for f, m, ke in grants[f"travmap-worker-{name}"]
+        }
+        assert mine == template, name
+
+
+def test_readers_may_ask_the_map_publishers_caches_and_writers_may_not() -> None:
+    """The AdvancedPublisher/Subscriber keys (zenoh-ext advanced_*.rs) per role."""
+    grants = _grants(_acl())
+    keys = Keys(robot="r1")
+    for layer in (keys.map_traversability, keys.map_slope):
+        stream = Keys.stream(layer)
+        cache = f"{layer}/@adv/pub/0123456789abcdef0123456789abcdef/7/_"
+        reader = [
+            ("ingress", "query", f"{stream}/@adv/**"),  # history
+            ("ingress", "declare_liveliness_subscriber", f"{stream}/@adv/pub/**"),  # detection
+            ("ingress", "declare_subscriber", f"{stream}/@adv/pub/**"),  # heartbeats
+            ("ingress", "query", cache),  # a late publisher's cache
+            ("egress", "liveliness_token", cache),
+            ("egress", "put", cache),
+            ("egress", "reply", layer),  # the cached grid
+        ]
+        publisher = [
+            ("ingress", "declare_queryable", cache),
+            ("ingress", "liveliness_token", cache),
+            ("ingress", "put", cache),
+            ("egress", "query", f"{stream}/@adv/**"),
+            ("ingress", "reply", layer),
+        ]
+        for cn, g in grants.items():
+            is_reader = cn in ("travmap-robot", "travmap-monitor")
+            for flow, msg, key in reader:
+                assert _allows(g, flow, msg, key) is is_reader, (cn, flow, msg, key)
+            for flow, msg, key in publisher:
+                assert _allows(g, flow, msg, key) is (cn == "travmap-robot"), (cn, flow, msg, key)
+
+
 # --- Nav2 -------------------------------------------------------------------------------
 
 

@@ -1,8 +1,23 @@
 """ROS 2 over Zenoh without ROS: rmw_zenoh's keys, attachments and liveliness tokens.
 
-What a ROS 2 node on ``rmw_zenoh_cpp`` (Jazzy and later) expects, written
-from its source (``liveliness_utils.cpp``, ``attachment_helpers.cpp``,
-``rmw_publisher_data.cpp``, ``rmw_subscription_data.cpp``, ``qos.cpp``):
+What a ROS 2 node on ``rmw_zenoh_cpp`` expects, written from its source
+(``liveliness_utils.cpp``, ``attachment_helpers.cpp``,
+``rmw_publisher_data.cpp``, ``rmw_subscription_data.cpp``, ``qos.cpp``).
+**Versions**: Jazzy ``rmw_zenoh_cpp >= 0.2.4``, Kilted ``>= 0.6.0`` (and
+Rolling after them). Those releases changed the attachment to the binary
+form below ("Change serialization format in attachment_helpers.cpp",
+ros2/rmw_zenoh #605 for Jazzy, #601 for Kilted; CHANGELOG.rst of
+ros2-gbp/rmw_zenoh-release). Before them (Jazzy 0.2.0-0.2.3, Rolling 0.5.0
+and earlier) every attachment was *string-keyed*: the zenoh-ext
+serialisation of ``"sequence_number", int64, "source_timestamp", int64,
+"source_gid", uint8[16]``, and their ``AttachmentData(const zenoh::Bytes &)``
+throws ``std::runtime_error("sequence_number is not found in the
+attachment.")`` on ours. Before 0.2.2 (Jazzy) there is no advanced pub/sub
+("Introduce the advanced publisher and subscriber", #469), so no latched map
+for late joiners. A :class:`Ros2Subscription` that receives a string-keyed
+attachment (an old peer, which cannot read ours) logs one error naming these
+floors (then at most one per :data:`LEGACY_LOG_PERIOD_S`) and counts them in
+``legacy_attachments``; the sample itself is used as usual.
 
 * **data key** ``<domain>/<topic without leading slash>/<dds type>/<type hash>``,
   e.g. ``0/traversability/nav_msgs::msg::dds_::OccupancyGrid_/RIHS01_8d34...``;
@@ -45,9 +60,10 @@ does by default) and the router relays between us and every ROS node.
 from __future__ import annotations
 
 import itertools
+import logging
 import struct
 import time
-from collections.abc import AsyncIterator
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Final, Literal, Self
 
@@ -58,18 +74,22 @@ from service.ros2.msgdefs import type_hash
 __all__ = [
     "ATTACHMENT_SIZE",
     "DEFAULT_QOS",
+    "LEGACY_LOG_PERIOD_S",
     "MAP_QOS",
+    "RMW_ZENOH_FLOORS",
     "SENSOR_QOS",
     "TF_QOS",
     "TF_STATIC_QOS",
     "Attachment",
     "KeyStyle",
+    "LegacyAttachments",
     "QoS",
     "Ros2Node",
     "Ros2Publisher",
     "Ros2Subscription",
     "dds_type",
     "decode_attachment",
+    "decode_string_keyed_attachment",
     "encode_attachment",
     "entity_gid",
     "liveliness_key",
@@ -79,6 +99,8 @@ __all__ = [
     "resolve_topic",
     "topic_key",
 ]
+
+log = logging.getLogger(__name__)
 
 KeyStyle = Literal["rmw_zenoh", "ros2dds"]
 ADMIN_SPACE: Final = "@ros2_lv"
@@ -275,6 +297,104 @@ def decode_attachment(data: bytes | None) -> Attachment | None:
     return Attachment(seq, stamp, gid)
 
 
+#: The keys of rmw_zenoh_cpp's string-keyed attachment (Jazzy 0.2.0-0.2.3, Rolling <= 0.5.0).
+_LEGACY_KEYS: Final = (b"sequence_number", b"source_timestamp", b"source_gid")
+#: The floors that write (and read) the binary attachment; named in the error.
+RMW_ZENOH_FLOORS: Final = "rmw_zenoh_cpp >= 0.2.4 on Jazzy, >= 0.6.0 on Kilted"
+
+
+def _leb128(data: bytes, pos: int) -> tuple[int, int]:
+    """zenoh-ext's length prefix (unsigned LEB128) at ``pos``: (value, next position)."""
+    value = shift = 0
+    while pos < len(data) and shift < 64:
+        byte = data[pos]
+        pos += 1
+        value |= (byte & 0x7F) << shift
+        if not byte & 0x80:
+            return value, pos
+        shift += 7
+    msg = "truncated LEB128 length"
+    raise ValueError(msg)
+
+
+def _legacy_field(data: bytes, pos: int, key: bytes, size: int) -> tuple[bytes, int]:
+    """One ``key`` string then ``size`` value bytes at ``pos``; ValueError if not there."""
+    n, pos = _leb128(data, pos)
+    if data[pos : pos + n] != key:
+        msg = f"no {key.decode()} key"
+        raise ValueError(msg)
+    pos += n
+    if pos + size > len(data):
+        msg = f"{key.decode()} truncated"
+        raise ValueError(msg)
+    return data[pos : pos + size], pos + size
+
+
+def decode_string_keyed_attachment(data: bytes | None) -> Attachment | None:
+    """An attachment in the form older rmw_zenoh_cpp writes, or None if it is not one.
+
+    As ``AttachmentData(const zenoh::Bytes &)`` of Jazzy 0.2.3 reads it
+    (``src/detail/attachment_helpers.cpp``): the zenoh-ext strings
+    ``sequence_number``, ``source_timestamp``, ``source_gid`` (LEB128 length,
+    UTF-8), each followed by its value: int64 LE, int64 LE, and the gid as a
+    LEB128 length (16) and 16 bytes.
+    """
+    if data is None or len(data) <= ATTACHMENT_SIZE:
+        return None
+    try:
+        seq, pos = _legacy_field(data, 0, b"sequence_number", 8)
+        stamp, pos = _legacy_field(data, pos, b"source_timestamp", 8)
+        gid, pos = _legacy_field(data, pos, b"source_gid", 1 + _GID_LEN)
+    except ValueError:
+        return None
+    if gid[0] != _GID_LEN or pos != len(data):
+        return None
+    return Attachment(struct.unpack("<q", seq)[0], struct.unpack("<q", stamp)[0], gid[1:])
+
+
+#: After the first error about old peers, at most one more line per this period (s).
+LEGACY_LOG_PERIOD_S: Final = 60.0
+
+
+class LegacyAttachments:
+    """Samples from peers on an rmw_zenoh_cpp older than the floors: counted, logged rarely.
+
+    The first one is logged at once as an error that names the topic, the
+    peer (its gid) and the floors; later ones are counted, and at most one
+    line per ``period_s`` says how many came since. ``count``: all of them;
+    ``peers``: the distinct publisher gids seen.
+    """
+
+    def __init__(
+        self, *, period_s: float = LEGACY_LOG_PERIOD_S, clock: Callable[[], float] = time.monotonic
+    ) -> None:
+        self.period_s = period_s
+        self.clock = clock
+        self.count = 0
+        self.peers: set[bytes] = set()
+        self._last_log: float | None = None
+        self._since = 0
+
+    def seen(self, topic: str, att: Attachment) -> None:
+        self.count += 1
+        self.peers.add(att.gid)
+        now = self.clock()
+        if self._last_log is not None and now - self._last_log < self.period_s:
+            self._since += 1
+            return
+        more = ""
+        if self._last_log is not None:
+            more = f" ({self._since} more such samples since the last report)"
+        self._last_log, self._since = now, 0
+        log.error(
+            "ROS 2 peer %s publishes %s with the string-keyed attachment of rmw_zenoh_cpp "
+            "before 0.2.4 (Jazzy) / 0.6.0 (Kilted): it cannot read travmap's attachment, so "
+            "its subscribers throw on every sample travmap publishes. Upgrade rmw_zenoh_cpp on "
+            "that machine (%s); its data is still used here%s. %d peer(s) so far.",
+            att.gid.hex(), topic, RMW_ZENOH_FLOORS, more, len(self.peers),
+        )  # fmt: skip
+
+
 def entity_gid(liveliness: str) -> bytes:
     """The 16-byte gid rmw_zenoh derives from an entity's liveliness key (XXH3-128)."""
     import xxhash
@@ -371,13 +491,22 @@ class Ros2Subscription:
     """Samples of one topic (all types, or one) from ROS 2 publishers, with its token."""
 
     def __init__(
-        self, sub: Subscription, *, topic: str, msgtype: str, token: LivelinessToken | None
+        self,
+        sub: Subscription,
+        *,
+        topic: str,
+        msgtype: str,
+        token: LivelinessToken | None,
+        legacy: LegacyAttachments | None = None,
     ) -> None:
         self._sub = sub
         self.topic = topic
         self.msgtype = msgtype
         self.key = sub.key
         self._token = token
+        # None: no attachments to check (zenoh-bridge-ros2dds style).
+        self._legacy = legacy
+        self.legacy_attachments = 0
 
     @property
     def received(self) -> int:
@@ -387,8 +516,17 @@ class Ros2Subscription:
     def dropped(self) -> int:
         return self._sub.dropped
 
-    def __aiter__(self) -> AsyncIterator[Sample]:
-        return self._sub.__aiter__()
+    def __aiter__(self) -> Self:
+        return self
+
+    async def __anext__(self) -> Sample:
+        sample = await self._sub.__anext__()
+        if self._legacy is not None and sample.attachment is not None:
+            old = decode_string_keyed_attachment(sample.attachment)
+            if old is not None:
+                self.legacy_attachments += 1
+                self._legacy.seen(self.topic, old)
+        return sample
 
     def close(self) -> None:
         if self._token is not None:
@@ -414,6 +552,8 @@ class Ros2Node:
     _ids: itertools.count[int] = field(init=False, repr=False)
     _entities: list[Ros2Publisher | Ros2Subscription] = field(init=False, repr=False)
     _token: LivelinessToken | None = field(init=False, default=None, repr=False)
+    #: Samples with the old string-keyed attachment, all subscriptions together.
+    legacy: LegacyAttachments = field(default_factory=LegacyAttachments, repr=False)
 
     def __post_init__(self) -> None:
         _check_name("node name", self.name)
@@ -492,7 +632,13 @@ class Ros2Node:
         history = max(qos.depth, 1) if qos.transient_local else 0
         sub = self.bus.subscribe(key, maxsize=maxsize, history=history)
         token, _ = self._entity_token("MS", name, msgtype, qos)
-        s = Ros2Subscription(sub, topic=name, msgtype=msgtype, token=token)
+        s = Ros2Subscription(
+            sub,
+            topic=name,
+            msgtype=msgtype,
+            token=token,
+            legacy=self.legacy if self.style == "rmw_zenoh" else None,
+        )
         self._entities.append(s)
         return s
 

@@ -7,7 +7,9 @@ type hashes are rosbags' ``hash_rihs01``.
 
 from __future__ import annotations
 
+import asyncio
 import struct
+from typing import Any
 
 import pytest
 import xxhash
@@ -137,3 +139,97 @@ def test_gid_is_xxh3_128_of_the_token_low_half_first() -> None:
     assert gid[:8] == (h & (2**64 - 1)).to_bytes(8, "little")
     assert gid[8:] == (h >> 64).to_bytes(8, "little")
     assert entity_gid(key + "x") != gid
+
+
+# --- the string-keyed attachment of older rmw_zenoh_cpp -------------------------------
+
+
+def _zenoh_ext_str(s: str) -> bytes:
+    """zenoh-ext's string serialisation: LEB128 length (one byte below 128), UTF-8."""
+    raw = s.encode()
+    assert len(raw) < 128
+    return bytes([len(raw)]) + raw
+
+
+def old_attachment(sequence_number: int, source_timestamp: int, gid: bytes) -> bytes:
+    """The attachment as rmw_zenoh_cpp 0.2.3 (Jazzy) wrote it.
+
+    ros2-gbp/rmw_zenoh-release, tag release/jazzy/rmw_zenoh_cpp/0.2.3-1,
+    src/detail/attachment_helpers.cpp, ``AttachmentData::serialize_to_zbytes``:
+    ``serialize(std::string("sequence_number")); serialize(sequence_number_);
+    serialize(std::string("source_timestamp")); serialize(source_timestamp_);
+    serialize(std::string("source_gid")); serialize(source_gid_)`` with a
+    ``zenoh::ext::Serializer`` (int64 as 8 bytes LE; the std::array<uint8_t, 16>
+    as its LEB128 length, then the bytes, as in today's 33-byte form).
+    """
+    return (
+        _zenoh_ext_str("sequence_number") + struct.pack("<q", sequence_number)
+        + _zenoh_ext_str("source_timestamp") + struct.pack("<q", source_timestamp)
+        + _zenoh_ext_str("source_gid") + bytes([16]) + gid
+    )  # fmt: skip
+
+
+def test_the_string_keyed_attachment_of_old_rmw_zenoh_is_recognised() -> None:
+    from service.ros2.rmw_zenoh import decode_string_keyed_attachment
+
+    gid = bytes(range(16))
+    old = old_attachment(9087, 1794462698332690994, gid)
+    assert len(old) == 77
+    got = decode_string_keyed_attachment(old)
+    assert got is not None
+    assert (got.sequence_number, got.source_timestamp_ns, got.gid) == (
+        9087,
+        1794462698332690994,
+        gid,
+    )
+    assert decode_attachment(old) is None  # not today's 33 bytes
+    # Today's attachment is not mistaken for it (0.2.3's reader would find no key in it).
+    assert decode_string_keyed_attachment(encode_attachment(9087, 1, gid)) is None
+    for broken in (old[:-1], old + b"x", old.replace(b"source_gid", b"source_gix")):
+        assert decode_string_keyed_attachment(broken) is None
+    assert decode_string_keyed_attachment(None) is None
+
+
+async def test_a_subscription_logs_one_error_naming_the_floors_for_an_old_peer(
+    bus: Any, peer_bus: Any, caplog: pytest.LogCaptureFixture
+) -> None:
+    """A peer on an old rmw_zenoh publishes to us: one error, every sample counted and used."""
+    import logging
+
+    from service.ros2.rmw_zenoh import LegacyAttachments, Ros2Node
+
+    now = [0.0]
+    node = Ros2Node(bus, name="travmap", legacy=LegacyAttachments(clock=lambda: now[0])).open()
+    sub = node.subscription("/chatter", "std_msgs/msg/String", maxsize=64)
+    pub = peer_bus.publisher(topic_key(0, "/chatter", "std_msgs/msg/String"), congestion="block")
+    assert await pub.wait_matching()
+    old_gid, new_gid = b"\x01" * 16, b"\x02" * 16
+    cdr = b"\x00\x01\x00\x00" + struct.pack("<I", 3) + b"hi\x00"
+    got = []
+    with caplog.at_level(logging.ERROR, logger="service.ros2.rmw_zenoh"):
+        for i in range(1, 41):
+            pub.put(cdr, attachment=old_attachment(i, 1, old_gid))
+        pub.put(cdr, attachment=encode_attachment(1, 1, new_gid))  # a current peer
+        async with asyncio.timeout(5.0):
+            async for s in sub:
+                got.append(s)
+                if len(got) == 41:
+                    break
+        errors = [r for r in caplog.records if r.levelno >= logging.ERROR]
+        assert len(errors) == 1, [r.getMessage() for r in errors]
+        text = errors[0].getMessage()
+        for fact in ("/chatter", old_gid.hex(), "0.2.4", "Jazzy", "0.6.0", "Kilted"):
+            assert fact in text, (fact, text)
+        assert all(s.payload == cdr for s in got)  # the data is used all the same
+        assert sub.legacy_attachments == 40
+        assert node.legacy.count == 40
+        assert node.legacy.peers == {old_gid}
+        # One more line per period at most, saying how many came in between.
+        now[0] = 61.0
+        pub.put(cdr, attachment=old_attachment(41, 1, old_gid))
+        async with asyncio.timeout(5.0):
+            await sub.__anext__()
+        errors = [r for r in caplog.records if r.levelno >= logging.ERROR]
+        assert len(errors) == 2
+        assert "39 more" in errors[1].getMessage()
+    node.close()

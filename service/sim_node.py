@@ -353,4 +353,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    from service.children import watch_parent
+
+    watch_parent()  # started by `travmap demo`/`soak`: end when that parent ends
     sys.exit(main())

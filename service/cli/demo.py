@@ -24,9 +24,7 @@ import contextlib
 import json
 import math
 import os
-import signal
 import socket
-import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
@@ -36,7 +34,12 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["DemoOptions", "add_parser", "main", "run_demo"]
+from service.children import Children, cancel_on_sigterm
+
+__all__ = ["EXIT_TERMINATED", "DemoOptions", "add_parser", "main", "run_demo"]
+
+#: Exit status after a SIGTERM (128 + 15, as a shell reports a process it ended).
+EXIT_TERMINATED = 143
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -281,25 +284,6 @@ def write_pictures(
     )
 
 
-def _spawn(cmd: list[str], env: dict[str, str], log_path: Path) -> subprocess.Popen[bytes]:
-    log = log_path.open("wb")
-    return subprocess.Popen(
-        cmd, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True
-    )
-
-
-def _stop(proc: subprocess.Popen[bytes], timeout_s: float = 3.0) -> int | None:
-    if proc.poll() is None:
-        with contextlib.suppress(ProcessLookupError):
-            proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(timeout_s)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(2.0)
-    return proc.returncode
-
-
 async def run_demo(opts: DemoOptions) -> dict[str, Any]:
     from service.bus import Bus, BusConfig
     from service.keys import Keys
@@ -362,46 +346,41 @@ async def run_demo(opts: DemoOptions) -> dict[str, Any]:
     async with Bus.open(router) as bus:
         stop = asyncio.Event()
         watcher = asyncio.create_task(_watch(bus, keys, mon, stop))
-        svc = _spawn(svc_cmd, env, out / "service.log")
-        workers = [_spawn(cmd, env, out / f"worker-{i}.log") for i, cmd in enumerate(worker_cmds)]
-        sim: subprocess.Popen[bytes] | None = None
         try:
-            # The service reports health once its kernels are warm (on a fresh
-            # checkout numba compiles them first): only then does the robot start.
-            if opts.progress:
-                sys.stderr.write("travmap demo: starting the service (a first run compiles)\n")
-            deadline = time.monotonic() + 120.0
-            while not mon.health:
-                if svc.poll() is not None:
-                    msg = f"the service exited early ({svc.returncode}); see {out / 'service.log'}"
-                    raise RuntimeError(msg)
-                if time.monotonic() > deadline:
-                    msg = f"the service did not come up in 120 s; see {out / 'service.log'}"
-                    raise RuntimeError(msg)
-                await asyncio.sleep(0.1)
-            sim = _spawn(sim_cmd, env, out / "sim.log")
-            last_draw = 0.0
-            while not mon.sim_done:
-                await asyncio.sleep(0.1)
-                now = time.monotonic() - t_start
-                if opts.progress and now - last_draw >= 0.5:
-                    _progress(mon, now)
-                    last_draw = now
-                if sim.poll() is not None and not mon.sim_done:
-                    msg = f"the simulator exited early ({sim.returncode}); see {out / 'sim.log'}"
-                    raise RuntimeError(msg)
-                if svc.poll() is not None:
-                    msg = f"the service exited early ({svc.returncode}); see {out / 'service.log'}"
-                    raise RuntimeError(msg)
-            await asyncio.sleep(1.0)  # the last scans' grids
-            if opts.progress:
-                _progress(mon, time.monotonic() - t_start, final=True)
+            # Stopped in reverse order (the robot, the workers, then the service) however
+            # this block ends: done, failed, cancelled by SIGTERM or Ctrl-C. Each child
+            # also ends by itself if this process dies (service.children).
+            with cancel_on_sigterm(), Children() as kids:
+                kids.start("service", svc_cmd, env=env, log_path=out / "service.log")
+                for i, cmd in enumerate(worker_cmds):
+                    kids.start(f"worker {i}", cmd, env=env, log_path=out / f"worker-{i}.log")
+                # The service reports health once its kernels are warm (on a fresh
+                # checkout numba compiles them first): only then does the robot start.
+                if opts.progress:
+                    sys.stderr.write("travmap demo: starting the service (a first run compiles)\n")
+                deadline = time.monotonic() + 120.0
+                while not mon.health:
+                    kids.check()
+                    if time.monotonic() > deadline:
+                        msg = f"the service did not come up in 120 s; see {out / 'service.log'}"
+                        raise RuntimeError(msg)
+                    await asyncio.sleep(0.1)
+                kids.start("simulator", sim_cmd, env=env, log_path=out / "sim.log")
+                last_draw = 0.0
+                while True:
+                    await asyncio.sleep(0.1)
+                    now = time.monotonic() - t_start
+                    if opts.progress and now - last_draw >= 0.5:
+                        _progress(mon, now)
+                        last_draw = now
+                    if mon.sim_done:
+                        break
+                    kids.check()  # any child that ends before the robot is done fails the run
+                await asyncio.sleep(1.0)  # the last scans' grids
+                kids.check(allowed=("simulator",))
+                if opts.progress:
+                    _progress(mon, time.monotonic() - t_start, final=True)
         finally:
-            _stop(svc)
-            if sim is not None:
-                _stop(sim)
-            for w in workers:
-                _stop(w)
             stop.set()
             await watcher
     wall = time.monotonic() - t_start
@@ -594,6 +573,9 @@ def main(args: argparse.Namespace) -> int:
     except RuntimeError as exc:
         print(f"travmap demo: {exc}", file=sys.stderr)
         return 1
+    except asyncio.CancelledError:  # SIGTERM: the children are stopped already
+        print("travmap demo: stopped (SIGTERM)", file=sys.stderr)
+        return EXIT_TERMINATED
     print(f"travmap demo: results in {opts.out}/")
     print(_table(metrics))
     if args.json:

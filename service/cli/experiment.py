@@ -148,10 +148,18 @@ def main(args: argparse.Namespace) -> int:
     keep = {"paper@1", "paper-no-continuity@1", "paper-slowed@1", "improved@1"}
     keep &= {s.key for s in specs}
     t0 = time.perf_counter()
+    from service.children import Terminated, raise_on_sigterm
+
     try:
-        results, timing = run_plan(
-            stream, specs, out, workers=workers, resume=args.resume, keep_maps=keep, log=_say
-        )
+        # SIGTERM unwinds as Ctrl-C does: the pool's workers are ended, not left running.
+        with raise_on_sigterm():
+            results, timing = run_plan(
+                stream, specs, out, workers=workers, resume=args.resume, keep_maps=keep, log=_say
+            )
+    except Terminated:
+        print("travmap experiment: stopped (SIGTERM); finished runs are kept (--resume)",
+              file=sys.stderr)  # fmt: skip
+        return 143
     except Exception as exc:  # a failed run: say which and why, exit 1
         print(f"travmap experiment: a run failed: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 1

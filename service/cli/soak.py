@@ -356,7 +356,8 @@ def write_chart(path: Path, rows: list[dict[str, Any]], warmup_s: float) -> None
 async def run_soak(opts: SoakOptions) -> dict[str, Any]:
     """Run the soak; the report (summary, targets, time series). RuntimeError on a crash."""
     from service.bus import Bus, BusConfig
-    from service.cli.demo import _spawn, _stop, free_port
+    from service.children import Children
+    from service.cli.demo import free_port
     from service.keys import Keys
     from service.sim_node import SMALL_CAMERA, SMALL_LIDAR
     from workers.sim.scene import load_scene
@@ -406,19 +407,19 @@ async def run_soak(opts: SoakOptions) -> dict[str, Any]:
     async with Bus.open(BusConfig(mode="router", listen=(endpoint,))) as bus:
         stop = asyncio.Event()
         listener = asyncio.create_task(_listen(bus, keys, latest, stop))
-        svc = _spawn(svc_cmd, env, out / "service.log")
-        proc = None
+        # Stopped in reverse order however the run ends; each child also ends by
+        # itself if this process dies (service.children).
+        kids = Children()
         try:
+            svc = kids.start("service", svc_cmd, env=env, log_path=out / "service.log")
             deadline = time.monotonic() + 120.0
             while not latest.health_msgs:  # kernels warm (a fresh checkout compiles)
-                if svc.poll() is not None:
-                    msg = f"the service exited early ({svc.returncode}); see {out / 'service.log'}"
-                    raise RuntimeError(msg)
+                kids.check()
                 if time.monotonic() > deadline:
                     msg = f"the service did not come up in 120 s; see {out / 'service.log'}"
                     raise RuntimeError(msg)
                 await asyncio.sleep(0.1)
-            proc = _spawn(sim_cmd, env, out / "sim.log")
+            proc = kids.start("sim", sim_cmd, env=env, log_path=out / "sim.log")
             t0 = time.monotonic()
             next_sample = 0.0
             # Until the time is up and the clock has jumped back at least once.
@@ -432,11 +433,7 @@ async def run_soak(opts: SoakOptions) -> dict[str, Any]:
                     next_sample += opts.sample_s
                 if now >= total_s and loops_started() >= 2:
                     break
-                for p, name in ((svc, "service"), (proc, "sim")):
-                    if p.poll() is not None:
-                        log = out / f"{name}.log"
-                        msg = f"the {name} exited early ({p.returncode}); see {log}"
-                        raise RuntimeError(msg)
+                kids.check()
                 await asyncio.sleep(0.1)
             # Stop the robot: its last status has the counts of all it published.
             proc.send_signal(signal.SIGINT)
@@ -455,9 +452,7 @@ async def run_soak(opts: SoakOptions) -> dict[str, Any]:
             if opts.progress:
                 _progress(rows[-1], total_s)
         finally:
-            _stop(svc)
-            if proc is not None:
-                _stop(proc)
+            kids.stop()
             stop.set()
             await listener
             for sig in (signal.SIGINT, signal.SIGTERM):

@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from service.children import die_with_parent, terminate_pool
 from service.experiment.runner import RunSpec, StreamSpec, Variant, run_group
 
 __all__ = [
@@ -295,22 +296,33 @@ def run_plan(
             "(each job renders the sensor stream once)"
         )
         ctx = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=ctx) as pool:
-            pending: dict[Future[list[dict[str, Any]]], tuple[str, float]] = {}
-            for k, job in enumerate(jobs):
-                label = f"job {k + 1}/{len(jobs)} rate {job[0].variant.rate:g}, {len(job)} runs"
-                pending[pool.submit(_job, stream, job, label, keep)] = (label, time.perf_counter())
-            while pending:
-                finished, _ = wait(pending, return_when=FIRST_COMPLETED)
-                for fut in finished:
-                    label, _started = pending.pop(fut)
-                    results = fut.result()
-                    for r in results:
-                        _save(out, stream, r)
-                        done[r["key"]] = r
-                    wall = results[0]["group_wall_s"] if results else 0.0
-                    timing["jobs"].append({"job": label, "runs": len(results), "wall_s": wall})
-                    say(f"{label}: done ({wall:.0f} s)")
+        # Each worker ends with this process (prctl); a failed run, Ctrl-C or SIGTERM
+        # ends the other runs now instead of waiting minutes for them (service.children).
+        with ProcessPoolExecutor(
+            max_workers=min(workers, len(jobs)), mp_context=ctx, initializer=die_with_parent
+        ) as pool:
+            try:
+                pending: dict[Future[list[dict[str, Any]]], tuple[str, float]] = {}
+                for k, job in enumerate(jobs):
+                    label = f"job {k + 1}/{len(jobs)} rate {job[0].variant.rate:g}, {len(job)} runs"
+                    pending[pool.submit(_job, stream, job, label, keep)] = (
+                        label,
+                        time.perf_counter(),
+                    )
+                while pending:
+                    finished, _ = wait(pending, return_when=FIRST_COMPLETED)
+                    for fut in finished:
+                        label, _started = pending.pop(fut)
+                        results = fut.result()
+                        for r in results:
+                            _save(out, stream, r)
+                            done[r["key"]] = r
+                        wall = results[0]["group_wall_s"] if results else 0.0
+                        timing["jobs"].append({"job": label, "runs": len(results), "wall_s": wall})
+                        say(f"{label}: done ({wall:.0f} s)")
+            except BaseException:
+                terminate_pool(pool)
+                raise
     timing["wall_s"] = round(time.perf_counter() - t0, 1)
     timing["workers"] = workers
     return done, timing

@@ -31,7 +31,6 @@ import os
 import subprocess
 import sys
 import time
-from asyncio.subprocess import Process
 from pathlib import Path
 from typing import Any
 
@@ -64,31 +63,15 @@ def _cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / _TICK  # utime + stime
 
 
-async def _measure_cpu(proc: Process, seconds: float) -> float:
+async def _measure_cpu(proc: subprocess.Popen[bytes], seconds: float) -> float:
     """CPU seconds per wall second of ``proc`` over ``seconds`` (after a 2 s settle)."""
     await asyncio.sleep(2.0)
-    if proc.returncode is not None:
+    if proc.poll() is not None:
         msg = f"a measured process exited early ({proc.returncode})"
         raise RuntimeError(msg)
     c0, t0 = _cpu_s(proc.pid), time.monotonic()
     await asyncio.sleep(seconds)
     return (_cpu_s(proc.pid) - c0) / (time.monotonic() - t0)
-
-
-async def _spawn(cmd: list[str], env: dict[str, str]) -> Process:
-    return await asyncio.create_subprocess_exec(
-        *cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
-    )
-
-
-async def _stop(proc: Process) -> None:
-    if proc.returncode is None:
-        proc.terminate()
-        try:
-            await asyncio.wait_for(proc.wait(), 5.0)
-        except TimeoutError:
-            proc.kill()
-            await proc.wait()
 
 
 async def _publish(
@@ -178,6 +161,7 @@ def _stats(xs: list[float]) -> dict[str, float | None]:
 
 async def _run(opts: argparse.Namespace) -> dict[str, Any]:
     from service.bus import Bus, BusConfig
+    from service.children import Children
     from service.cli.demo import free_port
     from service.keys import Keys
     from service.web.chromium import Chromium, ChromiumError, find_chromium
@@ -190,6 +174,7 @@ async def _run(opts: argparse.Namespace) -> dict[str, Any]:
     result: dict[str, Any] = {"size": opts.size, "hz": opts.hz, "window": opts.window,
                               "seconds": opts.seconds, "cpu": {}, "latency_ms": {}}  # fmt: skip
     stop = asyncio.Event()
+    kids = Children()  # each measured process, stopped after its measurement or on any end
     async with Bus.open(BusConfig(mode="router", listen=(ep,), shared_memory=False)) as bus:
         pub = asyncio.create_task(
             _publish(bus, keys, size=opts.size, hz=opts.hz, window=opts.window, stop=stop)
@@ -205,15 +190,15 @@ async def _run(opts: argparse.Namespace) -> dict[str, Any]:
         try:
             for name, cmd in runs.items():
                 sys.stderr.write(f"bench live: {name} ...\n")
-                proc = await _spawn(cmd, env)
+                proc = kids.start(name, cmd, env=env)
                 try:
                     result["cpu"][name] = await _measure_cpu(proc, opts.seconds)
                 finally:
-                    await _stop(proc)
+                    kids.stop_one(name)
             name = "monitor --web + page"
             web_port = free_port()
             cmd = [py, "-m", "service", "monitor", *common, "--web", f"127.0.0.1:{web_port}"]
-            proc = await _spawn(cmd, env)
+            proc = kids.start(name, cmd, env=env)
             try:
                 await asyncio.sleep(2.0)
                 url = f"http://127.0.0.1:{web_port}/"
@@ -243,8 +228,9 @@ async def _run(opts: argparse.Namespace) -> dict[str, Any]:
                     await _ws_peer(ws_url, opts.seconds)
                 )
             finally:
-                await _stop(proc)
+                kids.stop_one(name)
         finally:
+            kids.stop()
             stop.set()
             await asyncio.gather(pub, return_exceptions=True)
     peer = result["cpu"]["peer: bare subscriber"]
@@ -267,7 +253,13 @@ def run(opts: argparse.Namespace) -> dict[str, Any]:
     if opts.size < 1 or opts.hz <= 0 or opts.seconds <= 0 or opts.window < 0:
         msg = "--size, --hz and --seconds must be > 0 and --window >= 0"
         raise ValueError(msg)
-    return asyncio.run(_run(opts))
+    from service.children import cancel_on_sigterm
+
+    async def main() -> dict[str, Any]:
+        with cancel_on_sigterm():  # SIGTERM stops the measured processes as Ctrl-C does
+            return await _run(opts)
+
+    return asyncio.run(main())
 
 
 def format_table(r: dict[str, Any]) -> str:
@@ -315,6 +307,9 @@ async def _subscribe(ep: str) -> None:
 
 
 if __name__ == "__main__":
+    from service.children import watch_parent
+
+    watch_parent()  # started by `travmap bench live`: end when it ends
     if len(sys.argv) == 3 and sys.argv[1] == "--subscribe":
         with contextlib.suppress(KeyboardInterrupt):
             asyncio.run(_subscribe(sys.argv[2]))

@@ -151,7 +151,10 @@ class _Timing(httpx.AsyncBaseTransport):
 
 def _vlm_server(frames: list[tuple[Any, Any]], table: Any, port: Any, stop: Any) -> None:
     """The VLM simulator in a process of its own (so the client's time is the client's)."""
+    from service.children import die_with_parent
     from workers.sim.frames import FrameRegistry
+
+    die_with_parent()  # a killed bench leaves no server waiting on its stop event
     from workers.sim.vlm_server import VLMSimServer
 
     reg = FrameRegistry()
@@ -169,6 +172,10 @@ def _null_server(port: Any, stop: Any) -> None:
     import socket
     import threading
     from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+
+    from service.children import die_with_parent
+
+    die_with_parent()
 
     content = json.dumps({"materials": [{"name": "snow", "mu": 0.2, "confidence": 0.9}]})
     answer = json.dumps(

@@ -150,8 +150,8 @@ async def _paced(
                     break
                 if rate > 0:
                     delay = wall0 + (ev.log_ns - bag.start_ns) / 1e9 / rate - time.perf_counter()
-                    if delay > 0:
-                        await asyncio.sleep(delay)
+                    # Behind the bag's pace too: a signal handler runs only when the loop does.
+                    await asyncio.sleep(max(0.0, delay))
                 else:
                     await asyncio.sleep(0)  # let the bus and Ctrl-C in
                 yield ev

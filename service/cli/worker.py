@@ -12,10 +12,12 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import logging
 import os
 import sys
-from typing import Any
+import time
+from typing import Any, cast
 
 __all__ = ["add_parser", "main"]
 
@@ -47,6 +49,25 @@ def _common(p: argparse.ArgumentParser) -> None:
     add_common_bus_arguments(p)
 
 
+def _seconds_range(text: str) -> tuple[float, float]:
+    from service.sim_node import seconds_range
+
+    return seconds_range(text)
+
+
+def scene_frames(scene_file: str | None) -> Any:
+    """:class:`workers.sim.scene_frames.SceneFrames` of a scene, as `travmap sim record` renders."""
+    from workers.sim.scene import load_scene
+    from workers.sim.scene_frames import SceneFrames
+    from workers.sim.simulator import Simulator
+
+    scene = load_scene(scene_file)
+    t0 = time.monotonic()
+    frames = SceneFrames(Simulator(scene, lidar_rate_hz=None))
+    log.info("%d frames of %s indexed in %.1f s", len(frames), scene.name, time.monotonic() - t0)
+    return frames
+
+
 def add_parser(sub: Any) -> argparse.ArgumentParser:
     p: argparse.ArgumentParser = sub.add_parser(
         "worker",
@@ -60,8 +81,10 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
         description=(
             "Serve segmentation on travmap/<robot>/perception/segment/<name>. Backends: sam3-onnx "
             "(samexporter ONNX graphs in --model DIR, CPU or CUDA), sam3-torch (the official "
-            "sam3 package, GPU), sim (the simulator's segmenter; labels come from a running "
-            "`python -m service.sim_node` over sim/labels, materials from --scene)."
+            "sam3 package, GPU), sim (the simulator's segmenter, materials from --scene; labels "
+            "from a running `python -m service.sim_node` over sim/labels, or with --labels-from "
+            "scene rendered here from --scene and found by sight, for a replayed "
+            "`travmap sim record` bag)."
         ),
     )
     seg.add_argument("--backend", required=True, choices=("sam3-onnx", "sam3-torch", "sim"))
@@ -74,6 +97,14 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     )
     sim.add_argument("--sim-boundary-px", type=int, default=2, metavar="PX", help="mask edge noise")
     sim.add_argument("--seed", type=int, default=None, help="noise seed")
+    sim.add_argument(
+        "--labels-from",
+        choices=("sim-node", "scene"),
+        default="sim-node",
+        help="each frame's labels: sim-node asks a running `python -m service.sim_node` "
+        "(sim/labels, by stamp; default); scene renders --scene's path here and recognises "
+        "the frame by sight (any playback of a `travmap sim record` bag of that scene)",
+    )
     test = seg.add_argument_group("testing")
     test.add_argument(
         "--fault",
@@ -88,30 +119,78 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
         description=(
             "Serve material recognition on travmap/<robot>/perception/recognize/<name>, asking "
             "an OpenAI-compatible Chat Completions endpoint (OpenAI, vLLM, Ollama /v1, the "
-            "llama.cpp server; backend sim: the VLM simulator's URL). The API key is read from "
-            "the environment variable named by --api-key-env, on this host only."
+            "llama.cpp server). Backend sim: the VLM simulator, at --vlm-url if given (e.g. the "
+            "one `python -m service.sim_node` serves), else started in this process on loopback "
+            "over --scene's path, its frames found by sight (for a replayed `travmap sim record` "
+            "bag; no real VLM needed). The API key is read from the environment variable named "
+            "by --api-key-env, on this host only."
         ),
     )
     rec.add_argument("--backend", required=True, choices=("openai", "sim"))
-    rec.add_argument("--vlm-url", metavar="URL", help="base URL up to /v1 (default from config)")
+    rec.add_argument(
+        "--vlm-url",
+        metavar="URL",
+        help="base URL up to /v1 (openai: default from config; sim: default a simulator here)",
+    )
     rec.add_argument("--vlm-model", metavar="NAME", help="model name (default from config)")
     rec.add_argument(
         "--api-key-env", metavar="VAR", help="environment variable with the key (config: "
         "vlm.api_key_env, default OPENAI_API_KEY)",
     )  # fmt: skip
+    vsim = rec.add_argument_group("sim backend without --vlm-url")
+    vsim.add_argument("--scene", metavar="FILE", help="scene file (default the paper arena)")
+    vsim.add_argument(
+        "--sim-latency",
+        type=_seconds_range,
+        default=(3.0, 6.0),
+        metavar="LOW,HIGH",
+        help="answer time, s (default 3,6: the paper's)",
+    )
+    vsim.add_argument("--seed", type=int, default=0, help="noise seed of names and mu")
     _common(rec)
     rec.set_defaults(func=main)
     return p
 
 
 async def _run(args: argparse.Namespace, cfg: Any, stop: asyncio.Event) -> int:
-    from service.bus import Bus
-    from service.cli.serve import bus_config
     from service.keys import Keys
-    from service.perception.worker import PerceptionWorker, RecognizeWorker, SegmentWorker
 
     keys = Keys(robot=cfg.bus.robot)
     name = args.name or f"{args.backend}-{os.getpid()}"
+    frames: Any = None
+    sim_vlm: Any = None
+    own_vlm = args.role == "recognize" and args.backend == "sim" and not args.vlm_url
+    with contextlib.ExitStack() as stack:
+        if own_vlm or (
+            args.role == "segment" and args.backend == "sim" and args.labels_from == "scene"
+        ):
+            # Before the token goes out: no request comes before the frames are known.
+            frames = await asyncio.to_thread(scene_frames, args.scene)
+        if own_vlm:
+            from service.sim_node import material_table
+            from workers.sim.scene import load_scene
+            from workers.sim.vlm_server import VLMSimServer
+
+            sim_vlm = stack.enter_context(
+                VLMSimServer(
+                    frames,
+                    material_table(load_scene(args.scene)),
+                    latency_s=args.sim_latency,
+                    seed=args.seed,
+                )
+            )
+            log.info("VLM simulator at %s", sim_vlm.url)
+        return await _serve(args, cfg, stop, keys, name, frames=frames, sim_vlm=sim_vlm)
+
+
+async def _serve(
+    args: argparse.Namespace, cfg: Any, stop: asyncio.Event, keys: Any, name: str, *,
+    frames: Any, sim_vlm: Any,
+) -> int:  # fmt: skip
+    from service.bus import Bus
+    from service.cli.serve import bus_config
+    from service.perception.worker import PerceptionWorker, RecognizeWorker, SegmentWorker
+
     async with Bus.open(bus_config(cfg)) as bus:
         worker: PerceptionWorker
         closer: Any
@@ -130,10 +209,20 @@ async def _run(args: argparse.Namespace, cfg: Any, stop: asyncio.Event) -> int:
                     "boundary_px": args.sim_boundary_px,
                     "seed": args.seed,
                 }
-            seg = make_segmenter(
-                args.backend, bus=bus, keys=keys, table=table, model=args.model,
-                device=args.device, **sim_kw,
-            )  # fmt: skip
+            if args.backend == "sim" and args.labels_from == "scene":
+                from workers.perception import backends as perception_backends
+                from workers.perception.backends import SimOptions
+                from workers.sim.segmenter import registry_label_source
+
+                seg = perception_backends.make_segmenter(
+                    "sim", label_source=registry_label_source(frames), table=table,
+                    sim_options=cast("SimOptions", sim_kw),
+                )  # fmt: skip
+            else:
+                seg = make_segmenter(
+                    args.backend, bus=bus, keys=keys, table=table, model=args.model,
+                    device=args.device, **sim_kw,
+                )  # fmt: skip
             closer = seg
             worker = SegmentWorker(
                 bus, keys, seg, name=name, backend=args.backend,
@@ -146,6 +235,8 @@ async def _run(args: argparse.Namespace, cfg: Any, stop: asyncio.Event) -> int:
             # The same client, key policy and adaptive timeout as `travmap serve` uses.
             if args.api_key_env:
                 cfg = cfg.replace(vlm={"api_key_env": args.api_key_env})
+            if sim_vlm is not None:
+                cfg = cfg.replace(vlm={"base_url": sim_vlm.url})
             vlm = vlm_client(cfg)
             closer = vlm
 
@@ -188,9 +279,6 @@ def main(args: argparse.Namespace) -> int:
         return 2
     if args.max_in_flight is not None and args.max_in_flight < 1:
         print(f"{prog}: --max-in-flight must be >= 1", file=sys.stderr)
-        return 2
-    if args.role == "recognize" and args.backend == "sim" and not args.vlm_url:
-        print(f"{prog}: --backend sim needs --vlm-url (the VLM simulator's URL)", file=sys.stderr)
         return 2
 
     async def run() -> int:

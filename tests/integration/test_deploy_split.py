@@ -20,11 +20,13 @@ from __future__ import annotations
 import asyncio
 import json
 import os
+import shlex
 import signal
 import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from schemas.codec import decode
@@ -154,4 +156,138 @@ async def test_the_three_part_layout_runs_from_the_deploy_files(tmp_path: Path) 
     logs = ps.logs(skip=("robot",))  # the sensors' stand-in is stopped mid-run, not deployed
     assert "Traceback" not in logs, logs
     for name in ("edge", "cloud-seg", "cloud-vlm", "router"):
+        assert rcs[name] == 0, f"{name} exited {rcs[name]}\n{logs}"
+
+
+# --- the README's one-machine layout: simulated workers, a replayed `sim record` bag ---
+
+README = Path(__file__).resolve().parents[2] / "README.md"
+ONE_MACHINE = "### The split on one machine, simulated workers only"
+
+
+def readme_commands() -> list[list[str]]:
+    """The command lines of the README's one-machine block, split as a shell would."""
+    text = README.read_text()
+    assert ONE_MACHINE in text, "the README lost its one-machine section"
+    block = text.split(ONE_MACHINE, 1)[1].split("```sh\n", 1)[1].split("```", 1)[0]
+    return [shlex.split(line) for line in block.splitlines() if line.strip()]
+
+
+def _adapt(
+    argv: list[str], *, ep: str, bag: Path, cache: Path, scene: Path
+) -> tuple[list[str], dict[str, str]]:
+    """One README line as this test runs it: ``python -m service`` for ``travmap``, and only
+    the router's port, the bag's and cache's paths and the (small) scene changed."""
+    env: dict[str, str] = {}
+    while "=" in argv[0]:
+        k, v = argv.pop(0).split("=", 1)
+        env[k] = str(cache) if k == "TRAVMAP_CACHE__PATH" else v
+    assert argv[0] == "travmap", argv
+    args = [a.replace("tcp/127.0.0.1:7447", ep) if a.startswith("tcp/") else a for a in argv[1:]]
+    args = [str(bag) if a == "run.mcap" else a for a in args]
+    cmd = args[:2] if args[0] in ("sim", "worker") else args[:1]
+    if cmd in (["sim", "record"], ["worker", "segment"], ["worker", "recognize"]):
+        args += ["--scene", str(scene)]
+    if cmd == ["router"]:
+        args += ["--listen", ep]  # in place of the config's tcp/[::]:7447
+    elif cmd in (["serve"], ["worker", "segment"], ["worker", "recognize"], ["monitor"]) and (
+        ep not in args
+    ):
+        args += ["--zenoh-connect", ep]  # in place of the configs' tcp/127.0.0.1:7447
+    return [sys.executable, "-m", "service", *args], env
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(420)
+async def test_the_readme_one_machine_split_maps_friction_from_a_replayed_bag(
+    tmp_path: Path,
+) -> None:
+    lines = readme_commands()
+    names = [" ".join(a for a in argv if not a.startswith("-") and "=" not in a)[:40]
+             for argv in lines]  # fmt: skip
+    assert [n.split()[1] for n in names] == [
+        "sim", "router", "serve", "worker", "worker", "replay", "monitor",
+    ], names  # fmt: skip
+    port = free_tcp_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    scene = tmp_path / "scene.json"
+    scene.write_text(json.dumps(SHORT_SCENE))
+    bag = tmp_path / "run.mcap"
+    cmds = [
+        _adapt(list(argv), ep=ep, bag=bag, cache=tmp_path / "cache.json", scene=scene)
+        for argv in lines
+    ]
+    base_env = dict(os.environ, PYTHONUNBUFFERED="1")
+    root = README.parent
+    # 1. the bag (runs to its end)
+    record, env = cmds[0]
+    done = await asyncio.to_thread(
+        subprocess.run, record, cwd=root, env=base_env | env, capture_output=True, text=True,
+        timeout=240, check=False,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert bag.stat().st_size > 0
+    # 2-5. the router, the edge, the two cloud workers; 6. the replay once both are seen
+    ps = Procs(tmp_path, base_env)
+    seen: dict[str, object] = {}
+    try:
+        for name, (cmd, env) in zip(("router", "edge", "seg", "vlm"), cmds[1:5], strict=True):
+            ps.env = base_env | env
+            ps.start(name, *cmd[1:])
+            if name == "router":
+                assert await _listening(port, 30.0), ps.logs()
+        async with Bus.open(BusConfig(mode="client", connect=(ep,), shared_memory=False)) as bus:
+            keys = Keys()
+            health = bus.subscribe(keys.health("travmap"), maxsize=4)
+            friction = bus.subscribe(keys.map_friction, maxsize=2)
+
+            async def workers_seen() -> None:
+                while True:
+                    h = decode((await health.get()).payload, Health)
+                    if h.gauges.get("seg_workers_alive") and h.gauges.get("vlm_workers_alive"):
+                        return
+
+            await asyncio.wait_for(workers_seen(), 150.0)
+            ps.env = base_env | cmds[5][1]
+            ps.start("replay", *cmds[5][0][1:])
+
+            async def friction_mapped() -> GridMap:
+                while True:
+                    g = decode((await friction.get()).payload, GridMap)
+                    mu = g.layers["mu"]
+                    if int((mu[np.isfinite(mu)] > 0).sum()) >= 20:
+                        return g
+
+            seen["grid"] = await asyncio.wait_for(friction_mapped(), 120.0)
+            # 7. the report, as a user would read it
+            monitor, env = cmds[6]
+            rep = await asyncio.to_thread(
+                subprocess.run, monitor, cwd=root, env=base_env | env, capture_output=True,
+                text=True, timeout=60, check=False,
+            )  # fmt: skip
+            seen["monitor"] = rep
+    except TimeoutError:
+        pytest.fail("the README's one-machine split did not map friction in time\n" + ps.logs())
+    finally:
+        rcs = ps.stop()
+    grid = seen["grid"]
+    assert isinstance(grid, GridMap)
+    mu = grid.layers["mu"]
+    known = mu[np.isfinite(mu)]
+    # The short scene's ground is concrete (mu 0.75), its ramps snow (0.20) and rubber (0.80):
+    # what the simulated VLM names from the frames it recognised, within its +-0.1 noise.
+    assert known.size >= 20
+    assert float(np.median(known)) == pytest.approx(0.75, abs=0.15)
+    rep = seen["monitor"]
+    assert isinstance(rep, subprocess.CompletedProcess)
+    assert rep.returncode == 0, rep.stderr[-2000:]
+    snap = json.loads(rep.stdout.strip().splitlines()[-1])
+    counters = snap["health"]["counters"]
+    assert counters["frames_segmented"] >= 1
+    assert counters["seg_requests[sim-seg]"] >= 1
+    assert counters["vlm_requests[sim-vlm]"] >= 1
+    assert counters["seg_bad_replies"] == 0
+    logs = ps.logs()
+    assert "Traceback" not in logs, logs
+    for name in ("replay", "vlm", "seg", "edge", "router"):
         assert rcs[name] == 0, f"{name} exited {rcs[name]}\n{logs}"

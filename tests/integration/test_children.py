@@ -248,7 +248,7 @@ def test_demo_stopped_while_the_service_warms_up_leaves_no_process(
 def test_demo_stopped_mid_run_leaves_no_process(tmp_path: Path, sig: int) -> None:
     demo = _start_demo(tmp_path)
     kids = _wait_children(demo, " serve ", "service.sim_node", timeout_s=180)
-    assert _wait_for(lambda: (tmp_path / "out" / "sim.log").exists(), 10)
+    assert _wait_for((tmp_path / "out" / "sim.log").exists, 10)
     time.sleep(2.0)  # the robot playing, the service mapping
     rc = _signal_and_check(demo, sig, kids)
     assert rc == (143 if sig == signal.SIGTERM else -signal.SIGKILL)

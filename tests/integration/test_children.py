@@ -76,18 +76,20 @@ PARENT = textwrap.dedent(
     import sys, time
     from service.children import Children
     kids = Children()
-    p = kids.start("child", [sys.executable, "-c", sys.argv[1]])
+    p = kids.start("child", [sys.executable, "-c", sys.argv[1], sys.argv[2]])
     print(p.pid, flush=True)
     time.sleep(120)
     """
 )
 
-# Children: the pipe watch only (prctl disabled), prctl only (no watcher thread).
+# Children (argv[1]: a file written once armed): the pipe watch only (prctl disabled),
+# prctl only (no watcher thread).
 PIPE_ONLY = textwrap.dedent(
     """
-    import time, service.children as c
+    import sys, time, service.children as c
     c._prctl_pdeathsig = lambda sig: False
-    assert c.watch_parent()
+    if c.watch_parent():
+        open(sys.argv[1], "w").close()
     time.sleep(120)
     """
 )
@@ -96,23 +98,24 @@ PIPE_ONLY_IGNORING_SIGTERM = "import signal; signal.signal(signal.SIGTERM, signa
 )
 PRCTL_ONLY = textwrap.dedent(
     """
-    import os, time, service.children as c
-    c.die_with_parent(int(os.environ[c.PARENT_PID_ENV]))
+    import os, sys, time, service.children as c
+    if c._prctl_pdeathsig(15):  # what die_with_parent arms, alone
+        open(sys.argv[1], "w").close()
     time.sleep(120)
     """
 )
 
 
-def _orphan_after_parent_killed(child_code: str, wait_s: float) -> tuple[float, bool]:
+def _orphan_after_parent_killed(child_code: str, wait_s: float, armed: Path) -> tuple[float, bool]:
     """Start PARENT with ``child_code``, SIGKILL it; (seconds until the child ended, ended)."""
     parent = subprocess.Popen(
-        [sys.executable, "-c", PARENT, child_code], stdout=subprocess.PIPE, env=_env()
-    )
+        [sys.executable, "-c", PARENT, child_code, str(armed)], stdout=subprocess.PIPE,
+        env=_env(),
+    )  # fmt: skip
     try:
         assert parent.stdout is not None
         child = int(parent.stdout.readline())
-        # The child is armed once it runs its code (interpreter start-up first).
-        time.sleep(0.5)
+        assert _wait_for(armed.exists, 30), "the child never armed itself"
         assert _cmdline(child) is not None, "the child ended before its parent"
         parent.kill()
         parent.wait(5)
@@ -129,23 +132,25 @@ def _orphan_after_parent_killed(child_code: str, wait_s: float) -> tuple[float, 
 
 
 @pytest.mark.timeout(60)
-def test_the_pipe_alone_ends_a_child_whose_parent_was_killed() -> None:
-    took, ended = _orphan_after_parent_killed(PIPE_ONLY, 3.0)
+def test_the_pipe_alone_ends_a_child_whose_parent_was_killed(tmp_path: Path) -> None:
+    took, ended = _orphan_after_parent_killed(PIPE_ONLY, 3.0, tmp_path / "armed")
     assert ended, "the orphan runs on: the pipe watch did not fire"
     assert took < 1.5  # EOF is immediate; the SIGTERM ends a sleeping child at once
 
 
 @pytest.mark.timeout(60)
-def test_the_pipe_exits_hard_a_child_that_ignores_its_sigterm() -> None:
-    took, ended = _orphan_after_parent_killed(PIPE_ONLY_IGNORING_SIGTERM, ORPHAN_GRACE_S + 3.0)
+def test_the_pipe_exits_hard_a_child_that_ignores_its_sigterm(tmp_path: Path) -> None:
+    took, ended = _orphan_after_parent_killed(
+        PIPE_ONLY_IGNORING_SIGTERM, ORPHAN_GRACE_S + 3.0, tmp_path / "armed"
+    )
     assert ended, "an orphan that ignores SIGTERM runs on"
     assert ORPHAN_GRACE_S - 0.5 <= took < ORPHAN_GRACE_S + 1.5
 
 
 @pytest.mark.timeout(60)
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
-def test_pdeathsig_alone_ends_a_child_whose_parent_was_killed() -> None:
-    took, ended = _orphan_after_parent_killed(PRCTL_ONLY, 3.0)
+def test_pdeathsig_alone_ends_a_child_whose_parent_was_killed(tmp_path: Path) -> None:
+    took, ended = _orphan_after_parent_killed(PRCTL_ONLY, 3.0, tmp_path / "armed")
     assert ended, "the orphan runs on: PR_SET_PDEATHSIG did not fire"
     assert took < 1.5
 

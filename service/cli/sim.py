@@ -1,9 +1,12 @@
 """``travmap sim``: the simulated arena from the command line.
 
 * ``travmap sim info [--scene FILE]``: validate a scene, print a summary.
-* ``travmap sim ground-truth [--scene FILE] --out DIR``: the true layers on
-  the scene's grid as ``.npy`` (``trav``, ``alpha``, ``mu``, ``material``,
-  ``ramp_mask``), ``grid.json`` and a picture, ``ground_truth.png``.
+* ``travmap sim ground-truth [--scene FILE] [--step-limit M] --out DIR``: the
+  true layers on the scene's grid as ``.npy`` (``trav``: the paper's truth,
+  ``trav_physical``: the physical truth, ``step_mask``, ``alpha``, ``mu``,
+  ``material``, ``ramp_mask``), ``grid.json`` and a picture of each truth,
+  ``ground_truth.png`` and ``ground_truth_physical.png`` (docs/DESIGN.md,
+  "Two ground truths").
 * ``travmap sim record [--scene FILE] [--duration S] --out run.mcap``: the
   sensor streams as a rosbag2 MCAP (see :mod:`workers.sim.record`).
 
@@ -48,10 +51,24 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     info.add_argument("--scene", metavar="FILE", help=scene_help)
 
     gt = ssub.add_parser(
-        "ground-truth", help="write the true trav/alpha/mu layers, grid.json and a PNG"
+        "ground-truth",
+        help="write both truths (the paper's, the physical), alpha/mu layers, grid.json, PNGs",
+        description=(
+            "Write the scene's ground truth: the paper's (trav.npy: slope and friction of the "
+            "surface under each cell's centre) and the physical one (trav_physical.npy: the "
+            "same, but 100 where a vertical face higher than the robot's step limit passes "
+            "through a cell or along its edge; -1 outside the scene)."
+        ),
     )
     gt.add_argument("--scene", metavar="FILE", help=scene_help)
     gt.add_argument("--out", metavar="DIR", required=True, help="output directory")
+    gt.add_argument(
+        "--step-limit",
+        metavar="M",
+        type=float,
+        default=0.15,
+        help="the highest step the robot drives up or down, m (default 0.15)",
+    )
 
     rec = ssub.add_parser("record", help="record the sensor streams as a rosbag2 MCAP")
     rec.add_argument("--scene", metavar="FILE", help=scene_help)
@@ -97,7 +114,7 @@ def main(args: argparse.Namespace) -> int:
         sys.stdout.write(summary(scene))
         return EXIT_OK
     if command == "ground-truth":
-        return _ground_truth(scene, Path(args.out))
+        return _ground_truth(scene, Path(args.out), args.step_limit)
     return _record(scene, args)
 
 
@@ -146,49 +163,66 @@ def summary(scene: Scene) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _ground_truth(scene: Scene, out: Path) -> int:
+def _ground_truth(scene: Scene, out: Path, step_limit_m: float) -> int:
     import cv2
     import numpy as np
     import numpy.typing as npt
 
     from workers.sim.ground_truth import ground_truth
 
-    gt = ground_truth(scene)
+    try:
+        gt = ground_truth(scene, step_limit_m=step_limit_m)
+    except ValueError as exc:
+        return _error(f"--step-limit: {exc}")
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         return _error(f"cannot create output directory {str(out)!r}: {exc.strerror}")
-    layers: dict[str, tuple[npt.NDArray[Any], str]] = {
-        "trav": (gt.trav, "O_trav in [0, 100] (METHOD section 4, clamped)"),
-        "alpha": (gt.alpha, "slope angle, rad"),
-        "mu": (gt.mu, "friction coefficient"),
-        "material": (gt.material, "material id (index into materials)"),
-        "ramp_mask": (gt.ramp_mask, "cell centre on a ramp top: the coverage area"),
+    layers: dict[str, tuple[npt.NDArray[Any], str, str | None]] = {
+        "trav": (gt.trav, "O_trav in [0, 100] (METHOD section 4, clamped)", "paper"),
+        "trav_physical": (
+            gt.physical,
+            "O_trav in [0, 100], 100 where a face above the step limit passes or borders, "
+            "-1 outside the scene (docs/DESIGN.md)",
+            "physical",
+        ),
+        "step_mask": (gt.step, "cells a face above the step limit passes through or borders", None),
+        "alpha": (gt.alpha, "slope angle, rad", None),
+        "mu": (gt.mu, "friction coefficient", None),
+        "material": (gt.material, "material id (index into materials)", None),
+        "ramp_mask": (gt.ramp_mask, "cell centre on a ramp top: the coverage area", None),
     }
-    for name, (arr, _) in layers.items():
+    for name, (arr, _, _) in layers.items():
         np.save(out / f"{name}.npy", arr)
     meta = {
         "scene": scene.name,
         "grid": gt.spec.to_dict(),
         "layout": "row i along world +y, column j along +x; values at cell centres",
+        "step_limit_m": gt.step_limit_m,
         "materials": [
             {"id": i, "name": m.name, "friction": m.friction, "estimate": m.estimate}
             for i, m in enumerate(scene.materials)
         ],
         "layers": {
             name: {"file": f"{name}.npy", "dtype": str(arr.dtype), "meaning": text}
-            for name, (arr, text) in layers.items()
+            | ({"truth": truth} if truth else {})
+            for name, (arr, text, truth) in layers.items()
         },
     }
     (out / "grid.json").write_text(json.dumps(meta, indent=2) + "\n")
     # O_trav 0 (easy) .. 100 (lethal) as a colour map; row 0 at the bottom, like the world.
-    grey = np.clip(gt.trav * 2.55, 0, 255).astype(np.uint8)
-    img = cv2.applyColorMap(grey[::-1], cv2.COLORMAP_TURBO)
-    img = cv2.resize(img, None, fx=PNG_CELL_PX, fy=PNG_CELL_PX, interpolation=cv2.INTER_NEAREST)
-    if not cv2.imwrite(str(out / "ground_truth.png"), img):
-        print(f"travmap sim: could not write {out / 'ground_truth.png'}", file=sys.stderr)
-        return EXIT_FAILURE
-    print(f"ground truth of {scene.name} ({gt.spec.width} x {gt.spec.height} cells) in {out}")
+    for fname, trav in (("ground_truth.png", gt.trav), ("ground_truth_physical.png", gt.physical)):
+        grey = np.clip(trav * 2.55, 0, 255).astype(np.uint8)
+        img = cv2.applyColorMap(grey[::-1], cv2.COLORMAP_TURBO)
+        img = cv2.resize(img, None, fx=PNG_CELL_PX, fy=PNG_CELL_PX, interpolation=cv2.INTER_NEAREST)
+        if not cv2.imwrite(str(out / fname), img):
+            print(f"travmap sim: could not write {out / fname}", file=sys.stderr)
+            return EXIT_FAILURE
+    print(
+        f"ground truth of {scene.name} ({gt.spec.width} x {gt.spec.height} cells) in {out}: "
+        f"the paper's (trav.npy) and the physical (trav_physical.npy, "
+        f"{int(gt.step.sum())} step cells above {gt.step_limit_m:g} m)"
+    )
     return EXIT_OK
 
 

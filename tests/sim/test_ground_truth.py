@@ -10,7 +10,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from schemas.grid import GridSpec
@@ -29,6 +29,7 @@ def test_trav_occupancy_worked_values(mu: float, alpha_deg: float, expected: flo
     assert float(trav_occupancy(mu, math.radians(alpha_deg))) == pytest.approx(expected, abs=0.05)
 
 
+@settings(deadline=None)  # the first example compiles the numba kernel (seconds, cold cache)
 @given(mu=st.floats(0.0, 1.5), alpha=st.floats(0.0, 1.5))
 def test_trav_occupancy_matches_the_map_kernel(mu: float, alpha: float) -> None:
     from workers.traversability import trav_occupancy as kernel
@@ -91,14 +92,23 @@ def test_cli_ground_truth(tmp_path: Path, capsys: pytest.CaptureFixture[str]) ->
     out = tmp_path / "gt"
     args = parser.parse_args(["sim", "ground-truth", "--out", str(out)])
     assert args.func(args) == 0
-    assert "paper-arena" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "paper-arena" in printed
     gt = ground_truth(paper_arena())
     np.testing.assert_array_equal(np.load(out / "trav.npy"), gt.trav)
+    # Both truths: the paper's (trav.npy) and the physical one, with its step cells.
+    np.testing.assert_array_equal(np.load(out / "trav_physical.npy"), gt.physical)
+    np.testing.assert_array_equal(np.load(out / "step_mask.npy"), gt.step)
+    assert int(gt.step.sum()) > 0
+    assert f"{int(gt.step.sum())} step cells" in printed
     np.testing.assert_array_equal(np.load(out / "alpha.npy"), gt.alpha)
     np.testing.assert_array_equal(np.load(out / "mu.npy"), gt.mu)
     np.testing.assert_array_equal(np.load(out / "ramp_mask.npy"), gt.ramp_mask)
     meta = json.loads((out / "grid.json").read_text())
     assert GridSpec.from_dict(meta["grid"]) == gt.spec
+    assert meta["step_limit_m"] == 0.15
+    assert meta["layers"]["trav"]["truth"] == "paper"
+    assert meta["layers"]["trav_physical"]["truth"] == "physical"
     assert [m["name"] for m in meta["materials"]] == ["concrete", "snow", "osb", "rubber"]
     png = cv2.imread(str(out / "ground_truth.png"))
     assert png.shape == (gt.spec.height * 8, gt.spec.width * 8, 3)
@@ -106,3 +116,20 @@ def test_cli_ground_truth(tmp_path: Path, capsys: pytest.CaptureFixture[str]) ->
     i, j = np.argwhere(gt.trav == 100.0)[0]
     row = gt.spec.height - 1 - i  # the picture has +y up
     assert not np.array_equal(png[row * 8 + 4, j * 8 + 4], png[4, 4])
+    # The physical truth's picture shows a face cell the paper's calls free ground.
+    phys_png = cv2.imread(str(out / "ground_truth_physical.png"))
+    i, j = np.argwhere(gt.step & (gt.trav < 50))[0]
+    row = gt.spec.height - 1 - i
+    assert not np.array_equal(phys_png[row * 8 + 4, j * 8 + 4], png[row * 8 + 4, j * 8 + 4])
+
+
+def test_cli_ground_truth_step_limit(tmp_path: Path) -> None:
+    parser = argparse.ArgumentParser()
+    sim_cmd.add_parser(parser.add_subparsers())
+    out = tmp_path / "gt"
+    args = parser.parse_args(["sim", "ground-truth", "--out", str(out), "--step-limit", "2"])
+    assert args.func(args) == 0
+    # No ramp of the arena is 2 m high: no face, the physical truth is the paper's.
+    np.testing.assert_array_equal(np.load(out / "trav_physical.npy"), np.load(out / "trav.npy"))
+    bad = parser.parse_args(["sim", "ground-truth", "--out", str(out), "--step-limit", "-1"])
+    assert bad.func(bad) == 2

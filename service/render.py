@@ -48,6 +48,7 @@ __all__ = [
     "panel",
     "scale_bar",
     "stack",
+    "truth_comparison",
     "write_png",
 ]
 
@@ -356,3 +357,28 @@ def write_png(path: str | Path, rgb: npt.NDArray[np.uint8]) -> None:
     if not cv2.imwrite(str(p), np.ascontiguousarray(rgb[..., ::-1])):
         msg = f"could not write {p}"
         raise OSError(msg)
+
+
+def truth_comparison(
+    est: npt.NDArray[np.float64],
+    truths: Sequence[tuple[str, npt.NDArray[np.float64], float | None]],
+) -> npt.NDArray[np.uint8]:
+    """The estimate against each ground truth: one row per truth, RGB.
+
+    Each row: the estimate, the truth (titled by its name) and ``|est - truth|``
+    where both are known (titled with the RMSE given beside it, if any). All
+    traversability layers (O_trav 0..100, NaN unknown), one legend below.
+    """
+    est_img = label(colorize_layer("traversability", est), "estimate")
+    rows = []
+    for name, truth, rmse in truths:
+        err = np.where(np.isfinite(est) & np.isfinite(truth), np.abs(est - truth), np.nan)
+        title = f"|error| vs {name}" + (f" (RMSE {rmse:.1f})" if rmse is not None else "")
+        rows.append(
+            panel([
+                est_img,
+                label(colorize_layer("traversability", truth), f"{name} truth"),
+                label(colorize_layer("traversability", err), title),
+            ])
+        )  # fmt: skip
+    return stack([*rows, layer_legend("traversability")])

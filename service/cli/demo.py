@@ -13,7 +13,8 @@ With no arguments this starts, on loopback only:
 
 Separate processes keep the renderer's CPU work from stalling the
 service's event loop. Results go to ``out/``: traversability.png,
-slope.png, friction.png, ground_truth.png, comparison.png, metrics.json.
+slope.png, friction.png, ground_truth.png, comparison.png, metrics.json,
+and both truths as ground_truth.npy (physical) and ground_truth_paper.npy.
 """
 
 from __future__ import annotations
@@ -253,12 +254,10 @@ def write_pictures(
     from service import render
 
     est, gt = layers["est"], layers["gt"]
-    trav_img = render.colorize_layer("traversability", est)
-    gt_img = render.colorize_layer("traversability", gt)
-    err = np.where(np.isfinite(est), np.abs(est - gt), np.nan)
     pictures = {
         "traversability.png": ("traversability", est, "O_trav (estimate)"),
-        "ground_truth.png": ("traversability", gt, "O_trav (ground truth)"),
+        "ground_truth.png": ("traversability", layers["gt_physical"], "O_trav (physical truth)"),
+        "ground_truth_paper.png": ("traversability", gt, "O_trav (paper's truth)"),
         "slope.png": ("slope", np.degrees(layers["alpha"]), None),
         "friction.png": ("friction", layers["mu"], None),
     }
@@ -267,18 +266,12 @@ def write_pictures(
             out / name,
             render.layer_picture(layer, values, resolution=resolution, title=title, max_scale=4),
         )
-    rm = metrics.get("rmse")
-    title_err = f"|error| (RMSE {rm:.1f})" if rm is not None else "|error|"
-    comp = render.panel(
-        [
-            render.label(trav_img, "estimate"),
-            render.label(gt_img, "ground truth"),
-            render.label(render.colorize_layer("traversability", err), title_err),
-        ]
-    )
-    render.write_png(
-        out / "comparison.png", render.stack([comp, render.layer_legend("traversability")])
-    )
+    from service.scoring import write_truths
+
+    write_truths(out, layers)  # ground_truth.npy (physical), ground_truth_paper.npy
+    truths = [("physical", layers["gt_physical"], metrics.get("rmse_physical")),
+              ("paper's", gt, metrics.get("rmse"))]  # fmt: skip
+    render.write_png(out / "comparison.png", render.truth_comparison(est, truths))
 
 
 def _spawn(cmd: list[str], env: dict[str, str], log_path: Path) -> subprocess.Popen[bytes]:
@@ -535,9 +528,11 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
 
 def _table(m: dict[str, Any]) -> str:
     rows = [
-        ("mode", m["mode"]), ("scene", m["scene"]), ("RMSE (eq. 19)", m["rmse"]),
+        ("mode", m["mode"]), ("scene", m["scene"]), ("RMSE, paper's truth", m["rmse"]),
         ("  with assumed cells", m["rmse_with_assumed"]),
-        ("RMSE on ramps", m["rmse_ramps"]), ("ramp coverage %", m["coverage_pct"]),
+        ("  on ramps", m["rmse_ramps"]), ("RMSE, physical truth", m["rmse_physical"]),
+        ("  with assumed cells", m["rmse_with_assumed_physical"]),
+        ("  on ramps", m["rmse_ramps_physical"]), ("ramp coverage %", m["coverage_pct"]),
         ("  without assumed %", m["coverage_without_assumed_pct"]),
         ("  measured only %", m["coverage_measured_pct"]),
         ("arena known %", m["known_pct"]),

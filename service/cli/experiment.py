@@ -99,6 +99,9 @@ def _compact(row: dict[str, Any]) -> dict[str, Any]:
         "label", "n", "rmse_mean", "rmse_std", "coverage_mean", "coverage_std",
         "slope_mae_deg", "vlm_requests", "frames_segmented_mean", "mu_mae_mean",
         "coverage_measured_mean", "coverage_without_assumed_mean", "rmse_with_assumed_mean",
+        # Against the paper's truth without a suffix, the physical truth with one.
+        "rmse_ramps_mean", "rmse_physical_mean", "rmse_ramps_physical_mean",
+        "rmse_with_assumed_physical_mean", "ring_share_mean", "ring_share_physical_mean",
     )  # fmt: skip
     return {k: row[k] for k in keys}
 

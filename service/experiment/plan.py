@@ -328,6 +328,12 @@ _METRIC_FIELD = {
     "coverage_measured": "coverage_measured_pct",
     "coverage_without_assumed": "coverage_without_assumed_pct",
     "rmse_with_assumed": "rmse_with_assumed",
+    "rmse_ramps": "rmse_ramps",
+    "rmse_physical": "rmse_physical",
+    "rmse_ramps_physical": "rmse_ramps_physical",
+    "rmse_with_assumed_physical": "rmse_with_assumed_physical",
+    "ring_share": "ring_sq_error_share",
+    "ring_share_physical": "ring_sq_error_share_physical",
 }
 
 

@@ -5,8 +5,9 @@ Figures (PNG, drawn with OpenCV through :mod:`service.render`; no matplotlib):
 * ``fig5_continuity.png``: final friction maps without / with continuity
   (the paper's Fig. 5), trial 1;
 * ``fig6_realtime.png``: final traversability maps, real time / slowed /
-  improved in real time / ground truth (the paper's Fig. 6), trial 1;
-* ``modes.png``: paper / improved / ground truth, trial 1;
+  improved in real time / the paper's truth / the physical truth (the
+  paper's Fig. 6), trial 1;
+* ``modes.png``: paper / improved / the paper's truth / the physical truth, trial 1;
 * ``<experiment>_bars.png``: RMSE and coverage, mean with +-sigma error
   bars, ours beside the paper's.
 """
@@ -24,7 +25,7 @@ import numpy.typing as npt
 
 from service import render
 
-__all__ = ["bar_chart", "write_figures", "write_report"]
+__all__ = ["bar_chart", "table_md", "truths_md", "write_figures", "write_report"]
 
 _OURS = (52, 101, 164)  # blue
 _PAPER = (170, 170, 170)  # grey
@@ -35,10 +36,28 @@ _COLUMN_TITLES = {
     "coverage": "coverage %",
     "coverage_without_assumed": "coverage % w/o assumed mu",
     "rmse_with_assumed": "RMSE incl. assumed mu",
+    "rmse_ramps": "RMSE ramps",
+    "rmse_physical": "RMSE",
+    "rmse_ramps_physical": "RMSE ramps",
+    "rmse_with_assumed_physical": "RMSE incl. assumed mu",
+    "ring_share": "ring share of sq. error",
+    "ring_share_physical": "ring share of sq. error",
     "slope_mae_deg": "slope MAE deg",
     "frames_segmented": "frames segmented",
     "vlm_requests": "VLM requests",
 }
+
+
+_BY_TRUTH = {
+    "paper": ("rmse", "rmse_ramps", "rmse_with_assumed", "ring_share"),
+    "physical": (
+        "rmse_physical",
+        "rmse_ramps_physical",
+        "rmse_with_assumed_physical",
+        "ring_share_physical",
+    ),
+}
+"""The RMSE columns of the "by truth" tables (keys of the aggregated rows)."""
 
 
 def _fmt(x: float | None, nd: int = 2) -> str:
@@ -60,7 +79,8 @@ def table_md(agg: dict[str, Any], columns: Sequence[str]) -> str:
     """One experiment as a markdown table: ours (mean ± sigma) beside the paper's."""
     head = ["Version"]
     for c in columns:
-        head.append(f"{_COLUMN_TITLES[c]} (ours)")
+        truth = ", paper's truth" if c in _BY_TRUTH["paper"] else ""
+        head.append(f"{_COLUMN_TITLES[c]}{truth} (ours)")
         if c in ("rmse", "coverage"):
             head.append(f"{_COLUMN_TITLES[c]} (paper)")
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -72,6 +92,43 @@ def table_md(agg: dict[str, Any], columns: Sequence[str]) -> str:
                 cells.append(_paper_cell(row, c))
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+def truths_md(aggs: dict[str, dict[str, Any]]) -> str:
+    """Every row of every experiment, its RMSEs against each truth over each cell set."""
+    head = ["Experiment", "Version"]
+    for truth, cols in _BY_TRUTH.items():
+        head += [f"{_COLUMN_TITLES[c]} ({truth})" for c in cols]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    seen: set[str] = set()
+    for name, agg in aggs.items():
+        for row in agg["rows"]:
+            if row["variant"] in seen:
+                continue  # a variant shared by two experiments is one set of runs
+            seen.add(row["variant"])
+            cells = [name, row["label"]]
+            for cols in _BY_TRUTH.values():
+                cells += [_cell(row, c) for c in cols]
+            lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _defs_md() -> list[str]:
+    from service.scoring import RING_CELLS, RMSE_DEFS
+
+    titles = {
+        "rmse": "RMSE", "rmse_ramps": "RMSE ramps", "rmse_with_assumed": "RMSE incl. assumed mu",
+    }  # fmt: skip
+    out = []
+    for key, d in RMSE_DEFS.items():
+        if d["truth"] == "paper":
+            out.append(f"- **{titles[key]}** (`{key}`, `{key}_physical`): {d['cells']}.")
+    out.append(
+        f"- **ring share of sq. error**: of the squared error over every cell the map knows "
+        f"(assumed included), the share on the ground within {RING_CELLS} cells of a ramp "
+        "(next to the faces)."
+    )
+    return out
 
 
 def write_report(
@@ -95,9 +152,15 @@ def write_report(
         "stream (the paper arena, sensor seed "
         f"{stream.get('sensor_seed')}) for every trial, as the paper ran its trials on one ROS "
         "bag; trial k uses perception seed k (VLM names, mu noise, latency; mask boundaries). "
-        "Mean ± sample sigma over the trials. RMSE (eq. 19) over every cell known in both the "
-        "map and the ground truth; coverage over the ramp cells only. The paper's numbers: "
-        "METHOD.md §7.",
+        "Mean ± sample sigma over the trials. The tables of the paper's experiments score "
+        "against the paper's truth (slope and friction of the surface under each cell's "
+        "centre, flat ground elsewhere), like for like with the paper: RMSE (eq. 19) over the "
+        "cells the map knows whose friction was measured or interpolated, the cells costed "
+        "from an assumed mu left out (they are in 'RMSE incl. assumed mu'); coverage over the "
+        "ramp cells only. The paper's numbers: METHOD.md §7. The last table scores every run "
+        "against both truths; the physical one also makes lethal every cell that a vertical "
+        "face higher than the robot's step limit (0.15 m: the ramps' sides and high ends) "
+        "passes through or borders (docs/DESIGN.md, 'Two ground truths').",
         "",
         f"Wall time: {timing.get('wall_s', 0):.0f} s with {timing.get('workers')} worker "
         f"processes; {timing.get('runs_total')} runs, {timing.get('runs_reused')} reused "
@@ -107,6 +170,8 @@ def write_report(
     for name, agg in aggs.items():
         parts += [f"## {agg['title']}", "", f"{agg['trials']} trials. {agg['note']}", ""]
         parts += [table_md(agg, columns[name]), ""]
+    parts += ["## RMSE against each truth, by cells", "", *_defs_md(), ""]
+    parts += [truths_md(aggs), ""]
     if figures:
         parts += ["## Figures", ""]
         parts += [f"![{f}]({f})" for f in figures]
@@ -225,7 +290,7 @@ def write_figures(out: Path, aggs: dict[str, dict[str, Any]], maps: dict[str, Pa
     def layer(key: str, what: str) -> npt.NDArray[np.float64] | None:
         p = maps.get(key)
         d = _load(p) if p is not None else None
-        return None if d is None else d[what]
+        return None if d is None else d.get(what)
 
     def trav_panel(items: Sequence[tuple[str, str]], fname: str) -> None:
         tiles = []
@@ -237,7 +302,10 @@ def write_figures(out: Path, aggs: dict[str, dict[str, Any]], maps: dict[str, Pa
             gt = layer(key, "gt")
             tiles.append(render.label(render.colorize(est, 0, 100), title))
         if gt is not None:
-            tiles.append(render.label(render.colorize(gt, 0, 100), "ground truth"))
+            tiles.append(render.label(render.colorize(gt, 0, 100), "paper's truth"))
+        phys = layer(items[-1][0], "gt_physical") if items else None
+        if phys is not None:
+            tiles.append(render.label(render.colorize(phys, 0, 100), "physical truth"))
         img = render.stack([render.panel(tiles), render.legend(0, 100, "cost")])
         render.write_png(out / fname, img)
         written.append(fname)

@@ -170,7 +170,8 @@ async def run_group_async(
     :func:`run_group`). All specs must share one rate. ``progress(t_sim,
     duration)`` is called about every 5 simulated seconds. Returns one dict
     per spec, in order: its key, variant, seed, metrics and counters (and,
-    with ``keep_layers``, the aligned ``est``/``mu`` layers as arrays).
+    with ``keep_layers``, the aligned ``est``/``mu`` layers and both truths, ``gt``
+    and ``gt_physical``, as arrays).
     ``observe`` sees each run's orchestrator and perception after the run (tests).
     """
     if not specs:
@@ -315,7 +316,7 @@ async def run_group_async(
             if isinstance(v, float):
                 res[k] = round(v, 4)
         if keep_layers:
-            res["layers"] = {"est": layers["est"], "mu": layers["mu"], "gt": layers["gt"]}
+            res["layers"] = {k: layers[k] for k in ("est", "mu", "gt", "gt_physical")}
         out.append(res)
     return out
 

@@ -3,8 +3,9 @@
 One definition of the metrics for every command: this calls the scoring of
 ``travmap demo`` (:func:`service.scoring.score_maps`, METHOD.md §7), so an
 experiment's numbers and a real-time demo's are the same quantities: RMSE
-(eq. 19) over cells whose friction is known, ramp coverage with and without
-the cells costed from an assumed mu, slope MAE and mu MAE.
+(eq. 19) against the paper's truth and the physical one (``rmse_defs`` says
+which cells each covers), ramp coverage with and without the cells costed
+from an assumed mu, slope MAE and mu MAE.
 """
 
 from __future__ import annotations

@@ -1,0 +1,78 @@
+"""The headline numbers in ``make test``: the paper arena on the virtual clock, both modes.
+
+The full run (``travmap experiment modes``: 99 s of path, the D455- and
+OS1-128-like sensors) costs minutes, so it stays behind ``slow``
+(tests/integration/test_paper_arena.py). This is its cheapest honest twin,
+~12 CPU-seconds: the same nine ramps and path, driven 4x faster (2 m/s,
+turns at 240 deg/s: 24.75 s), with the VLM's 3-6 s and the segmenter's
+0.15 s divided by 4 too, so each answer arrives after the same stretch of
+path as in the paper's setup; small sensors (212x120 camera, 32x256 LiDAR)
+at their usual 10 Hz, which is 4x fewer scans and frames per metre.
+
+The virtual clock makes a run deterministic (same seeds, same numbers on
+any CPU load). Measured (seed 1): paper mode RMSE 21.13 against the paper's
+truth (15.55 against the physical one), coverage 100 %, 22 frames
+segmented; improved mode RMSE 12.45 (13.53 physical; 19.06 with its
+assumed-mu cells), coverage 100 % (95.68 % without assumed-mu cells), 239
+frames. The bounds sit just outside those, so a regression fails. For
+comparison, the full run (README, seed 1): paper 20.21, improved 9.96.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from typing import Any
+
+import pytest
+
+from service.experiment.plan import VARIANTS
+from service.experiment.runner import RunSpec, StreamSpec, run_group
+from workers.sim.scene import paper_arena
+from workers.sim.sensors import CameraConfig, LidarConfig
+
+SPEEDUP = 4.0
+SMALL_CAMERA = CameraConfig(width=212, height=120, fx=107.0, fy=107.0, pitch_deg=25.0)
+SMALL_LIDAR = LidarConfig(beams=32, columns=256)
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, dict[str, Any]]:
+    scene = paper_arena().to_dict()
+    scene["trajectory"]["speed"] *= SPEEDUP
+    scene["trajectory"]["turn_rate_deg_s"] *= SPEEDUP
+    path = tmp_path_factory.mktemp("arena") / "arena-4x.json"
+    path.write_text(json.dumps(scene))
+    stream = StreamSpec(
+        scene=str(path), camera=SMALL_CAMERA, lidar=SMALL_LIDAR,
+        vlm_latency_s=(3.0 / SPEEDUP, 6.0 / SPEEDUP), seg_latency_s=0.15 / SPEEDUP,
+    )  # fmt: skip
+    t0 = time.process_time()
+    results = run_group(
+        stream, [RunSpec(variant=VARIANTS[m], seed=1) for m in ("paper", "improved")]
+    )
+    print(f"headline runs: {time.process_time() - t0:.1f} CPU-s")  # shown with -rP
+    return {r["mode"]: r for r in results}
+
+
+def test_paper_mode_headline(runs: dict[str, dict[str, Any]]) -> None:
+    p = runs["paper"]
+    assert p["sim_s"] == pytest.approx(99.0 / SPEEDUP, abs=0.01)
+    # Against the paper's truth, like the paper's tables (measured 21.13; the paper 21-27).
+    assert 20.0 <= p["rmse"] <= 22.5, p
+    assert p["rmse_with_assumed"] == p["rmse"]  # paper mode assumes no mu
+    assert p["rmse_physical"] <= 16.5, p  # measured 15.55
+    assert p["coverage_pct"] >= 99.5, p
+    # One image per VLM answer: ~22 along the path.
+    assert 15 <= p["frames_segmented"] <= 30, p
+
+
+def test_improved_mode_headline(runs: dict[str, dict[str, Any]]) -> None:
+    m, p = runs["improved"], runs["paper"]
+    assert m["rmse"] <= 13.5, m  # measured 12.45
+    assert m["rmse"] * 1.5 <= p["rmse"], (m["rmse"], p["rmse"])  # measured 1.70x lower
+    assert m["rmse_with_assumed"] <= 20.0, m  # measured 19.06
+    assert m["rmse_physical"] <= 14.5, m  # measured 13.53
+    assert m["coverage_pct"] >= 99.5, m
+    assert m["coverage_without_assumed_pct"] >= 94.0, m  # measured 95.68
+    assert m["frames_segmented"] >= 200, m  # at the segmenter's rate, not the VLM's

@@ -125,10 +125,22 @@ def test_mini_experiment_all_two_trials(
         "25.91 ± 2.33", "97.38 ± 2.74",  # the paper's numbers beside ours
     ):  # fmt: skip
         assert row in report, row
+    # Which truth and which cells each RMSE covers, and every run against both truths.
+    for text in (
+        "## RMSE against each truth, by cells", "RMSE ramps (physical)",
+        "RMSE incl. assumed mu (paper)", "ring share of sq. error (physical)",
+        "the cells costed from an assumed mu left out",
+    ):  # fmt: skip
+        assert text in report, text
+    for entry in last["modes"].values():
+        for k in ("rmse_physical_mean", "rmse_ramps_mean", "rmse_with_assumed_physical_mean"):
+            assert isinstance(entry[k], float), (k, entry)
     doc = json.loads((out / "results.json").read_text())
     assert len(doc["runs"]) == 12  # 5 variants at rate 1 and the slowed one, 2 trials each
     for run in doc["runs"]:
         assert math.isfinite(run["rmse"])
+        assert math.isfinite(run["rmse_physical"])
+        assert run["rmse_defs"]["rmse_physical"]["truth"] == "physical"
         assert 0 < run["coverage_pct"] <= 100
     slowed = [r for r in doc["runs"] if r["variant"] == "paper-slowed"]
     fast = [r for r in doc["runs"] if r["variant"] == "paper"]

@@ -24,6 +24,15 @@ def _demo(tmp_path: Path, *args: str) -> dict[str, Any]:
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-3000:]
     metrics: dict[str, Any] = json.loads(proc.stdout.strip().splitlines()[-1])
+    # Both truths, written and scored (docs/DESIGN.md, "Two ground truths").
+    import numpy as np
+
+    phys, paper = np.load(out / "ground_truth.npy"), np.load(out / "ground_truth_paper.npy")
+    assert phys.shape == paper.shape
+    assert (phys >= paper).all()
+    assert (phys == 100).sum() > (paper == 100).sum()
+    assert metrics["rmse_defs"]["rmse_physical"]["truth"] == "physical"
+    assert isinstance(metrics["rmse_physical"], float)
     return metrics
 
 

@@ -117,3 +117,15 @@ def test_write_truths_and_the_comparison_picture(tmp_path: Path) -> None:
     err_phys, err_paper = row0[:, x0 : x0 + 4 * w], row1[:, x0 : x0 + 4 * w]
     assert len(np.unique(err_phys.reshape(-1, 3), axis=0)) > 1
     assert len(np.unique(err_paper.reshape(-1, 3), axis=0)) <= 2
+
+
+def test_demo_writes_both_truths(tmp_path: Path) -> None:
+    """``travmap demo --out``'s picture step (service/cli/demo.py write_pictures)."""
+    from service.cli.demo import write_pictures
+
+    m, layers = score_maps(ARENA, _grid(GT.trav), None, None)
+    write_pictures(tmp_path, layers, m, resolution=ARENA.resolution)
+    np.testing.assert_array_equal(np.load(tmp_path / "ground_truth.npy"), GT.physical)
+    np.testing.assert_array_equal(np.load(tmp_path / "ground_truth_paper.npy"), GT.trav)
+    for name in ("ground_truth.png", "ground_truth_paper.png", "comparison.png"):
+        assert (tmp_path / name).stat().st_size > 1000, name

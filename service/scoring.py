@@ -49,7 +49,7 @@ _MEASURED = (
     "(cells costed from an assumed mu left out)"
 )
 _ALL = "every cell the map knows, the assumed-mu cells included"
-_RAMPS = "the cells of the first set whose centre lies on a ramp"
+_RAMPS = "those of the cells of `rmse` whose centre lies on a ramp"
 
 RMSE_DEFS: dict[str, dict[str, str]] = {
     "rmse": {"truth": "paper", "cells": _MEASURED},

@@ -127,8 +127,8 @@ def test_mini_experiment_all_two_trials(
         assert row in report, row
     # Which truth and which cells each RMSE covers, and every run against both truths.
     for text in (
-        "## RMSE against each truth, by cells", "RMSE ramps (physical)",
-        "RMSE incl. assumed mu (paper)", "ring share of sq. error (physical)",
+        "## RMSE against each truth, by cells", "RMSE ramps (physical truth)",
+        "RMSE incl. assumed mu (paper's truth)", "ring share of sq. error (physical truth)",
         "the cells costed from an assumed mu left out",
     ):  # fmt: skip
         assert text in report, text

@@ -98,7 +98,8 @@ def truths_md(aggs: dict[str, dict[str, Any]]) -> str:
     """Every row of every experiment, its RMSEs against each truth over each cell set."""
     head = ["Experiment", "Version"]
     for truth, cols in _BY_TRUTH.items():
-        head += [f"{_COLUMN_TITLES[c]} ({truth})" for c in cols]
+        name = "paper's truth" if truth == "paper" else f"{truth} truth"
+        head += [f"{_COLUMN_TITLES[c]} ({name})" for c in cols]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     seen: set[str] = set()
     for name, agg in aggs.items():

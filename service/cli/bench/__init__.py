@@ -36,6 +36,7 @@ BENCHES: dict[str, str] = {
     "dem": "slope on coarse cells of the real airborne tile vs Horn / gdaldem slope",
     "map": "a synthetic 2 km drive: memory, time per scan, publish bytes vs distance",
     "ros2": "OccupancyGrid CDR encoding vs rosbags and pure Python; bytes per window update",
+    "plan": "A* on a 400x400 traversability grid vs scikit-image's MCP_Geometric",
 }
 
 

@@ -17,6 +17,7 @@ Every key starts with ``root`` = ``<prefix>/<robot>`` (default ``travmap/robot``
 | map/<layer>/window        | window(map key)      | GridWindow                   | pub/sub BLOCK |
 | map/<layer>/**            | stream(map key)      | GridMap + GridWindow         | subscribe     |
 | map/explain               | map_explain          | CellQuery -> CellExplanation | queryable     |
+| map/plan                  | map_plan             | JSON plan request -> reply   | queryable     |
 | perception/segment        | perception_segment   | SegmentationRequest/Result   | queryable     |
 | perception/segment/<name> | segment_worker(name) | SegmentationRequest/Result   | queryable     |
 | perception/recognize/<name> | recognize_worker(name) | RecognizeRequest/Result  | queryable     |
@@ -157,6 +158,12 @@ class Keys:
         """Queryable: ``CellQuery`` in, ``CellExplanationMsg`` out."""
         return f"{self.root}/map/explain"
 
+    @property
+    def map_plan(self) -> str:
+        """Queryable: a JSON plan request (start, goal, options) in, a JSON plan out
+        (``service.pipelines.planning``)."""
+        return f"{self.root}/map/plan"
+
     # perception
     @property
     def perception_segment(self) -> str:
@@ -226,6 +233,7 @@ class Keys:
             "map_friction",
             "map_confidence",
             "map_explain",
+            "map_plan",
             "perception_segment",
             "perception_materials",
         )

@@ -36,13 +36,15 @@ from __future__ import annotations
 
 import heapq
 import math
-from dataclasses import dataclass, field
+from collections.abc import Mapping
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numba
 import numpy as np
 import numpy.typing as npt
 
+from schemas.grid import GridSpec
 from workers.grid import LETHAL, UNKNOWN
 
 __all__ = [
@@ -53,11 +55,13 @@ __all__ = [
     "footprint_offsets",
     "inflate",
     "inflate_reference",
+    "params_from_options",
     "path_cost",
     "path_length",
     "plan",
     "plan_on_costs",
     "plan_reference",
+    "plan_world",
 ]
 
 FloatArray = npt.NDArray[np.float64]
@@ -487,3 +491,158 @@ def plan_reference(
     while cells[-1] != s:
         cells.append(parent[cells[-1]])
     return _result(np.array(cells[::-1], dtype=np.int64), best[g], resolution, expanded)
+
+
+# -- world-frame requests (the CLI and the map/plan queryable) -----------------------
+
+#: PlanParams fields a request's "options" may set, and their types.
+OPTIONS: dict[str, type] = {
+    "cost_weight": float,
+    "lethal": float,
+    "unknown_cost": float,
+    "radius_m": float,
+    "inflate_unknown": bool,
+}
+
+
+def params_from_options(
+    options: Mapping[str, Any] | None, base: PlanParams | None = None
+) -> PlanParams:
+    """``base`` (default :class:`PlanParams`) with the request's ``options`` applied.
+
+    Raises ValueError naming an unknown option or a bad value."""
+    base = base or PlanParams()
+    if options is None:
+        return base
+    if not isinstance(options, Mapping):
+        msg = f"options must be an object, got {type(options).__name__}"
+        raise ValueError(msg)
+    changes: dict[str, Any] = {}
+    for name, value in options.items():
+        kind = OPTIONS.get(name)
+        if kind is None:
+            msg = f"unknown option {name!r}; known: {', '.join(OPTIONS)}"
+            raise ValueError(msg)
+        if name == "unknown_cost" and value is None:
+            changes[name] = None
+        elif kind is bool:
+            if not isinstance(value, bool):
+                msg = f"option {name} must be true or false, got {value!r}"
+                raise ValueError(msg)
+            changes[name] = value
+        else:
+            if isinstance(value, bool) or not isinstance(value, int | float):
+                msg = f"option {name} must be a number, got {value!r}"
+                raise ValueError(msg)
+            changes[name] = float(value)
+    return replace(base, **changes)
+
+
+def _xy(what: str, v: Any) -> tuple[float, float]:
+    if (
+        not isinstance(v, list | tuple)
+        or len(v) != 2
+        or not all(isinstance(c, int | float) and not isinstance(c, bool) for c in v)
+        or not all(math.isfinite(float(c)) for c in v)
+    ):
+        msg = f"{what} must be [x, y], two finite numbers of metres, got {v!r}"
+        raise ValueError(msg)
+    return float(v[0]), float(v[1])
+
+
+def plan_world(
+    occ: npt.ArrayLike,
+    spec: GridSpec,
+    start_xy: Any,
+    goal_xy: Any,
+    params: PlanParams | None = None,
+) -> dict[str, Any]:
+    """Plan between two world points (metres, ``spec.frame``) on ``occ`` over ``spec``.
+
+    The reply (JSON-ready): ``found``; ``code``: ``ok``, ``no_path``,
+    ``start_outside`` / ``goal_outside`` (off the grid), ``start_blocked`` /
+    ``goal_blocked`` (impassable cell); ``reason`` (None when found);
+    ``waypoints``: ``[[x, y], ...]`` the path's cell centres, metres;
+    ``length_m``; ``cost`` (metres of free ground it is worth);
+    ``worst_cell``: the path's costliest cell (i, j, x, y, occupancy, -1 for
+    unknown); the cells and the parameters used. Raises ValueError for a
+    malformed point or an occupancy grid that does not match ``spec``."""
+    params = params or PlanParams()
+    o = np.asarray(occ)
+    if o.shape != spec.shape:
+        msg = f"occupancy grid {o.shape} does not match the grid spec {spec.shape}"
+        raise ValueError(msg)
+    s_xy, g_xy = _xy("start", start_xy), _xy("goal", goal_xy)
+    reply: dict[str, Any] = {
+        "found": False,
+        "code": "ok",
+        "reason": None,
+        "frame": spec.frame,
+        "start": list(s_xy),
+        "goal": list(g_xy),
+        "waypoints": [],
+        "length_m": None,
+        "cost": None,
+        "worst_cell": None,
+        "params": {
+            "cost_weight": params.cost_weight,
+            "lethal": params.lethal,
+            "unknown_cost": params.unknown_cost,
+            "radius_m": params.radius_m,
+            "inflate_unknown": params.inflate_unknown,
+        },
+        "resolution": spec.resolution,
+    }
+    cells = []
+    x0, y0 = spec.origin_x, spec.origin_y
+    x1, y1 = x0 + spec.width * spec.resolution, y0 + spec.height * spec.resolution
+    for what, (x, y) in (("start", s_xy), ("goal", g_xy)):
+        i, j = (int(v) for v in spec.world_to_cell((x, y)))
+        if not (0 <= i < spec.height and 0 <= j < spec.width):
+            reply["code"] = f"{what}_outside"
+            reply["reason"] = (
+                f"the {what} ({x:g}, {y:g}) is outside the map: x in [{x0:g}, {x1:g}), "
+                f"y in [{y0:g}, {y1:g}) m ({spec.frame})"
+            )
+            return reply
+        cells.append((i, j))
+    reply["start_cell"], reply["goal_cell"] = list(cells[0]), list(cells[1])
+    cost = cost_grid(o, spec.resolution, params)
+    for what, (i, j) in zip(("start", "goal"), cells, strict=True):
+        if not math.isfinite(cost[i, j]):
+            f = float(o[i, j])
+            why = (
+                "unknown"
+                if math.isnan(f) or f == UNKNOWN
+                else (
+                    "lethal" if f >= params.lethal else "within the robot's radius of a lethal cell"
+                )
+            )
+            reply["code"] = f"{what}_blocked"
+            reply["reason"] = f"the {what} cell ({i}, {j}) is impassable: {why} (occupancy {f:g})"
+            return reply
+    r = plan_on_costs(cost, spec.resolution, cells[0], cells[1])
+    reply["expanded"] = r.expanded
+    if not r.found:
+        reply["code"] = "no_path"
+        reply["reason"] = r.reason
+        return reply
+    xs, ys = spec.cell_center(r.path[:, 0], r.path[:, 1])
+    k = int(np.argmax(cost[r.path[:, 0], r.path[:, 1]]))
+    wi, wj = int(r.path[k, 0]), int(r.path[k, 1])
+    wv = float(o[wi, wj])
+    reply.update(
+        found=True,
+        waypoints=[[round(float(x), 4), round(float(y), 4)] for x, y in zip(xs, ys, strict=True)],
+        length_m=round(r.length_m, 6),
+        cost=round(r.cost, 6),
+        worst_cell={
+            "i": wi,
+            "j": wj,
+            "x": round(float(xs[k]), 4),
+            "y": round(float(ys[k]), 4),
+            "occupancy": -1 if math.isnan(wv) or wv == UNKNOWN else wv,
+            "cost_per_m": round(float(cost[wi, wj]), 6),
+        },
+    )
+    return reply

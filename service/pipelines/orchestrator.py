@@ -46,6 +46,7 @@ from service.pipelines.geometry import GeometryPipeline
 from service.pipelines.health import Explainer, HealthReporter
 from service.pipelines.paper import PaperPipeline
 from service.pipelines.persistence import MapPersistence
+from service.pipelines.planning import Planner
 from service.pipelines.publish import MapPublisher
 from service.pipelines.tf import TfListener
 from service.pipelines.vlm import VlmScheduler
@@ -180,6 +181,8 @@ class Orchestrator:
         persistence = MapPersistence(rt, publisher)
         persistence.restore()
         bus.queryable(k.map_explain, Explainer(rt))
+        Planner.warm_up()
+        bus.queryable(k.map_plan, Planner.for_runtime(rt))
         cam_q = max(2, sv.camera_queue)
         spawn = self._spawn
         spawn(tf.run(bus.subscribe(k.tf, maxsize=256), static=False), "tf")

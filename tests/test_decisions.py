@@ -143,3 +143,23 @@ def test_bad_inputs() -> None:
         decision_metrics(np.zeros((3, 3)), np.zeros((3, 4)), RES)
     with pytest.raises(ValueError, match="pairs must be"):
         draw_pairs(np.zeros((3, 3)), np.zeros((3, 3)), RES, pairs=-1)
+
+
+def test_demo_decisions_on_the_arena_truth() -> None:
+    from service.cli.demo import decisions
+    from workers.sim.ground_truth import ground_truth
+    from workers.sim.scene import load_scene
+
+    scene = load_scene(None)
+    gt = ground_truth(scene).trav
+    perfect = decisions({"est": gt, "gt": gt}, scene.resolution, seed=0)
+    assert perfect["pairs"] == 200
+    assert (perfect["found_rate"], perfect["safe_rate"]) == (1.0, 1.0)
+    assert perfect["worst_unsafe"] is None
+    assert perfect["worst_excess"] is None
+    # a map blind to the slides: every truth-lethal (snow ramp) cell shown at 30
+    blind = np.where(gt >= 100, 30.0, gt)
+    d = decisions({"est": blind, "gt": gt}, scene.resolution, seed=0)
+    assert d["cells"]["false_safe_rate"] == 1.0
+    assert d["safe_rate"] < 1.0
+    assert d["worst_unsafe"]["lethal_cells"] > 0

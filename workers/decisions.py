@@ -30,6 +30,7 @@ for both):
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -39,6 +40,7 @@ import numpy.typing as npt
 from workers.planning import PlanParams, cost_grid, footprint_mask, path_cost, plan_on_costs
 
 __all__ = [
+    "ROBOT_RADIUS_M",
     "CellConfusion",
     "DecisionMetrics",
     "PairOutcome",
@@ -47,6 +49,10 @@ __all__ = [
     "draw_pairs",
     "evaluate_pairs",
 ]
+
+
+ROBOT_RADIUS_M = 0.3
+"""The footprint radius ``travmap demo`` scores with (and ``travmap plan``'s default), m."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -139,6 +145,13 @@ class DecisionMetrics:
         planned = [p for p in self.pairs if p.map_found]
         return sum(p.safe for p in planned) / len(planned) if planned else None
 
+    def _worst(self, key: Callable[[PairOutcome], float]) -> dict[str, Any] | None:
+        """The pair with the largest ``key`` (None if none scores above 0, rounding aside)."""
+        if not self.pairs:
+            return None
+        worst = max(self.pairs, key=key)
+        return worst.to_dict() if key(worst) > 1e-9 else None
+
     def excess(self) -> npt.NDArray[np.float64]:
         return np.array([p.excess for p in self.pairs if p.excess is not None], dtype=np.float64)
 
@@ -164,6 +177,8 @@ class DecisionMetrics:
             "excess_p95": q(np.percentile(ex, 95)) if ex.size else None,
             "excess_max": q(ex.max()) if ex.size else None,
             "cells": self.cells.to_dict(),
+            "worst_unsafe": self._worst(lambda p: p.lethal_cells if p.map_found else 0),
+            "worst_excess": self._worst(lambda p: -math.inf if p.excess is None else p.excess),
             **self.extra,
         }
 

@@ -242,6 +242,20 @@ def score(mon: _Monitor, scene: Any) -> tuple[dict[str, Any], dict[str, npt.NDAr
     return score_maps(scene, mon.trav, mon.slope, mon.friction)
 
 
+def decisions(
+    layers: dict[str, npt.NDArray[np.float64]], resolution: float, *, seed: int
+) -> dict[str, Any]:
+    """Decision metrics of the map against the truth (workers/decisions.py): 200 seeded pairs."""
+    from workers.decisions import ROBOT_RADIUS_M, decision_metrics
+    from workers.planning import PlanParams
+
+    params = PlanParams(radius_m=ROBOT_RADIUS_M)
+    m = decision_metrics(
+        layers["est"], layers["gt"], resolution, pairs=200, seed=seed, params=params
+    )
+    return {**m.to_dict(), "radius_m": ROBOT_RADIUS_M, "cost_weight": params.cost_weight}
+
+
 def write_pictures(
     out: Path,
     layers: dict[str, npt.NDArray[np.float64]],
@@ -407,6 +421,7 @@ async def run_demo(opts: DemoOptions) -> dict[str, Any]:
     wall = time.monotonic() - t_start
     mon.decode_raw()
     metrics, layers = score(mon, scene)
+    metrics["decisions"] = decisions(layers, scene.resolution, seed=opts.seed)
     lat_list = mon.latencies_ms()
     (out / "latency_ms.json").write_text(json.dumps([round(x, 2) for x in lat_list]))
     lat = np.array(lat_list) if lat_list else np.array([math.nan])

@@ -155,6 +155,7 @@ def test_demo_decisions_on_the_arena_truth() -> None:
     perfect = decisions({"est": gt, "gt": gt}, scene.resolution, seed=0)
     assert perfect["pairs"] == 200
     assert (perfect["found_rate"], perfect["safe_rate"]) == (1.0, 1.0)
+    assert perfect["truth"] == "paper"  # no gt_physical layer given
     assert perfect["worst_unsafe"] is None
     assert perfect["worst_excess"] is None
     # a map blind to the slides: every truth-lethal (snow ramp) cell shown at 30

@@ -242,20 +242,6 @@ def score(mon: _Monitor, scene: Any) -> tuple[dict[str, Any], dict[str, npt.NDAr
     return score_maps(scene, mon.trav, mon.slope, mon.friction)
 
 
-def decisions(
-    layers: dict[str, npt.NDArray[np.float64]], resolution: float, *, seed: int
-) -> dict[str, Any]:
-    """Decision metrics of the map against the truth (workers/decisions.py): 200 seeded pairs."""
-    from workers.decisions import ROBOT_RADIUS_M, decision_metrics
-    from workers.planning import PlanParams
-
-    params = PlanParams(radius_m=ROBOT_RADIUS_M)
-    m = decision_metrics(
-        layers["est"], layers["gt"], resolution, pairs=200, seed=seed, params=params
-    )
-    return {**m.to_dict(), "radius_m": ROBOT_RADIUS_M, "cost_weight": params.cost_weight}
-
-
 def write_pictures(
     out: Path,
     layers: dict[str, npt.NDArray[np.float64]],
@@ -614,3 +600,25 @@ def main(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(metrics))
     return 0
+
+
+def decisions(
+    layers: dict[str, npt.NDArray[np.float64]], resolution: float, *, seed: int
+) -> dict[str, Any]:
+    """Decision metrics of the map (workers/decisions.py): 200 seeded pairs, 0.3 m footprint.
+
+    Against the physical truth where the scoring provides one (``gt_physical``),
+    else the paper's (``gt``); ``truth`` says which."""
+    from workers.decisions import ROBOT_RADIUS_M, decision_metrics
+    from workers.planning import PlanParams
+
+    truth = "physical" if "gt_physical" in layers else "paper"
+    gt = layers["gt_physical"] if truth == "physical" else layers["gt"]
+    params = PlanParams(radius_m=ROBOT_RADIUS_M)
+    m = decision_metrics(layers["est"], gt, resolution, pairs=200, seed=seed, params=params)
+    return {
+        **m.to_dict(),
+        "truth": truth,
+        "radius_m": ROBOT_RADIUS_M,
+        "cost_weight": params.cost_weight,
+    }

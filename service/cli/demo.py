@@ -379,6 +379,7 @@ async def run_demo(opts: DemoOptions) -> dict[str, Any]:
     wall = time.monotonic() - t_start
     mon.decode_raw()
     metrics, layers = score(mon, scene)
+    metrics["decisions"] = decisions(layers, scene.resolution, seed=opts.seed)
     lat_list = mon.latencies_ms()
     (out / "latency_ms.json").write_text(json.dumps([round(x, 2) for x in lat_list]))
     lat = np.array(lat_list) if lat_list else np.array([math.nan])
@@ -576,3 +577,25 @@ def main(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(metrics))
     return 0
+
+
+def decisions(
+    layers: dict[str, npt.NDArray[np.float64]], resolution: float, *, seed: int
+) -> dict[str, Any]:
+    """Decision metrics of the map (workers/decisions.py): 200 seeded pairs, 0.3 m footprint.
+
+    Against the physical truth where the scoring provides one (``gt_physical``),
+    else the paper's (``gt``); ``truth`` says which."""
+    from workers.decisions import ROBOT_RADIUS_M, decision_metrics
+    from workers.planning import PlanParams
+
+    truth = "physical" if "gt_physical" in layers else "paper"
+    gt = layers["gt_physical"] if truth == "physical" else layers["gt"]
+    params = PlanParams(radius_m=ROBOT_RADIUS_M)
+    m = decision_metrics(layers["est"], gt, resolution, pairs=200, seed=seed, params=params)
+    return {
+        **m.to_dict(),
+        "truth": truth,
+        "radius_m": ROBOT_RADIUS_M,
+        "cost_weight": params.cost_weight,
+    }

@@ -25,6 +25,12 @@ The cache is plain data plus a JSON round trip (``to_dict``/``from_dict``,
 * a corrupt file (not JSON, wrong shapes, ``null``, a NaN mu) is renamed
   ``<file>.corrupt-<UTC time>`` with a warning and the service starts empty
   (:meth:`FrictionCache.restore`), it never stops start-up;
+* what the wheels felt (:mod:`workers.traction`) is kept beside the VLM's
+  answers, per canonical material name and per robot (``evidence``): this
+  robot's own, and what the fleet reported for the others, each robot's
+  sufficient statistics replaced, never added twice. :meth:`posterior_of`
+  combines them with the VLM's prior (mean: its answers' mean; spread: their
+  standard deviation); :meth:`learned_mu` is the value the map uses;
 * entries read from the file are prompted at once after a restart, for
   ``restored_stale_s`` counted from the load (their ``last_seen_s`` is on the
   previous run's clock, long stale): a rebooted robot segments with what it
@@ -43,8 +49,17 @@ from typing import Any, Literal
 
 from service.config import ServiceConfig
 from service.store.container import set_aside, write_atomic
-from workers.materials import MaterialRegistry, normalise_name, shares_word
+from workers.materials import MaterialRegistry, material_key, normalise_name, shares_word
 from workers.perception.protocols import MaterialAnswer, MaterialGuess
+from workers.traction import (
+    Evidence,
+    MaterialEvidence,
+    Posterior,
+    TractionParams,
+    evidence_from_dict,
+    evidence_to_dict,
+    posterior,
+)
 
 __all__ = ["CachedMaterial", "FrictionCache", "cache_from_config", "cache_settings"]
 
@@ -134,6 +149,9 @@ class FrictionCache:
         self.registry = MaterialRegistry()
         self.materials: dict[int, CachedMaterial] = {}
         self.updates = 0
+        # canonical material name -> robot -> that robot's slip evidence.
+        self.evidence: dict[str, dict[str, MaterialEvidence]] = {}
+        self.robot = "local"
 
     def __len__(self) -> int:
         return len(self.materials)
@@ -221,6 +239,60 @@ class FrictionCache:
         ranked = sorted(self.materials.values(), key=lambda m: (-m.last_seen_s, -m.answers, m.id))
         return [MaterialGuess(name=m.prompt, mu=m.mu, confidence=m.confidence) for m in ranked[:n]]
 
+    # -- what the wheels felt --
+
+    def fleet_name(self, material_id: int) -> str:
+        """The material's name across robots: its canonical key ("packed snow" -> "snow",
+        "wet concrete" -> "wet concrete"), so every robot's ids meet on one name."""
+        head, conditions = material_key(self.materials[material_id].name)
+        return " ".join([*sorted(conditions), head])
+
+    def add_evidence(self, material_id: int, ev: Evidence, params: TractionParams) -> None:
+        """This robot's evidence on ``material_id`` (an unknown id is ignored)."""
+        if material_id not in self.materials:
+            return
+        name = self.fleet_name(material_id)
+        own = self.evidence.setdefault(name, {}).setdefault(self.robot, MaterialEvidence())
+        own.add(ev, params)
+
+    def set_remote_evidence(self, robot: str, name: str, ev: MaterialEvidence) -> bool:
+        """Another robot's whole evidence on material ``name``, replacing what it sent before.
+
+        Returns False (and keeps nothing) for this robot's own name: an echo of
+        its own report must not count twice.
+        """
+        if robot == self.robot:
+            return False
+        self.evidence.setdefault(name, {})[robot] = ev
+        return True
+
+    def own_evidence(self) -> dict[str, MaterialEvidence]:
+        """This robot's evidence by material name (what it reports to the fleet)."""
+        return {n: by[self.robot] for n, by in self.evidence.items() if self.robot in by}
+
+    def merged_evidence(self, name: str) -> MaterialEvidence:
+        total = MaterialEvidence()
+        for ev in self.evidence.get(name, {}).values():
+            total = total.merged(ev)
+        return total
+
+    def prior_of(self, material_id: int) -> tuple[float, float]:
+        """The VLM's prior: (mean, std) of its answers for the material (std 0 for one)."""
+        m = self.materials[material_id]
+        xs = list(m.mu_samples) or [m.mu]
+        mean = m.mu
+        var = sum((x - mean) ** 2 for x in xs) / max(len(xs) - 1, 1)
+        return mean, math.sqrt(var)
+
+    def posterior_of(self, material_id: int, params: TractionParams) -> Posterior:
+        """The VLM's prior and every robot's evidence on the material, combined."""
+        mean, std = self.prior_of(material_id)
+        return posterior(mean, std, self.merged_evidence(self.fleet_name(material_id)), params)
+
+    def learned_mu(self, material_id: int, params: TractionParams) -> float:
+        """The mu the map uses when learning is on (the safety rules applied)."""
+        return self.posterior_of(material_id, params).used
+
     def mu_of(self, material_id: int) -> float:
         return self.materials[material_id].mu
 
@@ -236,6 +308,10 @@ class FrictionCache:
             "continuity": self.continuity,
             "registry": self.registry.to_dict(),
             "materials": [m.to_dict() for m in self.materials.values()],
+            "evidence": {
+                name: {robot: evidence_to_dict(ev) for robot, ev in by.items()}
+                for name, by in self.evidence.items()
+            },
         }
 
     @classmethod
@@ -286,6 +362,19 @@ class FrictionCache:
                     m.mu_samples = deque([m.mu], maxlen=cache.mu_window)
             m.restored_s = now_s
             cache.materials[m.id] = m
+        # Older files have no evidence: nothing was learnt then.
+        evidence = d.get("evidence", {})
+        if not isinstance(evidence, dict):
+            msg = "friction cache: 'evidence' must be an object"
+            raise ValueError(msg)
+        for name, by in evidence.items():
+            if not isinstance(by, dict):
+                msg = f"friction cache: evidence[{name!r}] must be an object of robots"
+                raise ValueError(msg)
+            cache.evidence[name] = {
+                str(robot): evidence_from_dict(e, f"evidence[{name!r}][{robot!r}]")
+                for robot, e in by.items()
+            }
         return cache
 
     def save(self, path: str | Path) -> None:
@@ -352,8 +441,11 @@ def cache_from_config(cfg: ServiceConfig, *, now_s: float) -> FrictionCache:
     """
     kwargs = cache_settings(cfg)
     if cfg.cache.path:
-        return FrictionCache.restore(cfg.cache.path, now_s=now_s, **kwargs)
-    return FrictionCache(**kwargs)
+        cache = FrictionCache.restore(cfg.cache.path, now_s=now_s, **kwargs)
+    else:
+        cache = FrictionCache(**kwargs)
+    cache.robot = cfg.bus.robot  # whose evidence is this robot's own
+    return cache
 
 
 def cache_settings(cfg: ServiceConfig) -> dict[str, Any]:

@@ -212,6 +212,22 @@ class Keys:
         """Key expression matching every node's health reports."""
         return f"{self.root}/health/*"
 
+    # fleet: shared by every robot under the prefix, not one robot's root
+    @property
+    def fleet_evidence(self) -> str:
+        """This robot's slip evidence per material (service.fleet.wire), for the fleet."""
+        return f"{self.prefix}/fleet/evidence/{self.robot}"
+
+    @property
+    def fleet_evidence_all(self) -> str:
+        """Key expression matching every robot's evidence."""
+        return f"{self.prefix}/fleet/evidence/*"
+
+    @property
+    def fleet_table(self) -> str:
+        """The fleet node's queryable: every robot's evidence it keeps."""
+        return f"{self.prefix}/fleet/table"
+
     def all_keys(self) -> dict[str, str]:
         """Every concrete, fixed key by property name (for docs, the README and tests)."""
         names = (

@@ -43,6 +43,7 @@ Pure: numpy only, no clocks or I/O; times are the caller's seconds.
 
 from __future__ import annotations
 
+import base64
 import math
 from collections import deque
 from dataclasses import dataclass, field
@@ -52,6 +53,7 @@ import numpy as np
 import numpy.typing as npt
 
 __all__ = [
+    "EVIDENCE_FORMAT",
     "MU_GRID",
     "EstimatorCounters",
     "Evidence",
@@ -60,7 +62,9 @@ __all__ = [
     "Posterior",
     "TractionEstimator",
     "TractionParams",
+    "evidence_from_dict",
     "evidence_loglik",
+    "evidence_to_dict",
     "posterior",
     "prior_loglik",
     "slip_curve",
@@ -550,3 +554,67 @@ class TractionEstimator:
             sigma_u=sig_u,
             sigma_slip=sig_s,
         )
+
+
+EVIDENCE_FORMAT = 1
+"""Version of :func:`evidence_to_dict`'s layout (the cache file, the fleet's wire and table)."""
+
+
+def evidence_to_dict(ev: MaterialEvidence) -> dict[str, object]:
+    """A JSON-ready form: the log-likelihood as base64 little-endian float32 on MU_GRID."""
+    ll = np.asarray(ev.loglik, dtype="<f4")
+    return {
+        "grid": [float(MU_GRID[0]), float(MU_GRID[-1]), len(MU_GRID)],
+        "loglik_f32": base64.b64encode(ll.tobytes()).decode("ascii"),
+        "n_grip": ev.n_grip,
+        "n_partial": ev.n_partial,
+        "n_saturated": ev.n_saturated,
+        "slide_mu": ev.slide_mu,
+    }
+
+
+def evidence_from_dict(d: object, where: str = "evidence") -> MaterialEvidence:
+    """Inverse of :func:`evidence_to_dict`, checked.
+
+    Raises ``ValueError`` naming ``where`` and the field.
+    """
+    if not isinstance(d, dict):
+        msg = f"{where}: expected an object, got {type(d).__name__}"
+        raise ValueError(msg)
+    grid = d.get("grid")
+    want = [float(MU_GRID[0]), float(MU_GRID[-1]), len(MU_GRID)]
+    if grid != want:
+        msg = f"{where}.grid: {grid!r} is not this build's mu grid {want}"
+        raise ValueError(msg)
+    raw = d.get("loglik_f32")
+    try:
+        buf = base64.b64decode(raw, validate=True) if isinstance(raw, str) else b""
+    except ValueError:
+        buf = b""
+    if len(buf) != 4 * len(MU_GRID):
+        msg = f"{where}.loglik_f32: not {len(MU_GRID)} base64 float32 values"
+        raise ValueError(msg)
+    ll = np.frombuffer(buf, dtype="<f4").astype(np.float64)
+    if not np.all(np.isfinite(ll)) or ll.max() > 1e-3:
+        # A log-likelihood is <= 0 here (every term is).
+        msg = f"{where}.loglik_f32: must be finite and <= 0"
+        raise ValueError(msg)
+    counts = {}
+    for key in ("n_grip", "n_partial", "n_saturated"):
+        v = d.get(key)
+        if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+            msg = f"{where}.{key}: must be an integer >= 0, got {v!r}"
+            raise ValueError(msg)
+        counts[key] = v
+    slide = d.get("slide_mu")
+    bad_number = isinstance(slide, bool) or not isinstance(slide, int | float)
+    if slide is not None and (bad_number or not 0 <= slide <= MU_GRID[-1]):
+        msg = f"{where}.slide_mu: must be null or a mu in [0, {MU_GRID[-1]}], got {slide!r}"
+        raise ValueError(msg)
+    return MaterialEvidence(
+        loglik=ll,
+        n_grip=counts["n_grip"],
+        n_partial=counts["n_partial"],
+        n_saturated=counts["n_saturated"],
+        slide_mu=None if slide is None else float(slide),
+    )

@@ -29,6 +29,7 @@ COMMANDS: tuple[tuple[str, str], ...] = (
     ("service.cli.sim", "the simulated arena: record sensor streams to MCAP, ground truth"),
     ("service.cli.monitor", "watch a running service: maps, health, counters (live)"),
     ("service.cli.explain", "ask the service why a cell has its cost"),
+    ("service.cli.fleet", "keep the fleet's material table: every robot's slip evidence, durable"),
     ("service.cli.router", "run a Zenoh router (for edge/cloud deployments without zenohd)"),
     ("service.cli.bench", "benchmarks against named peers, printed side by side"),
     ("service.cli.soak", "replay the arena in a loop against the service; RSS, drops, latency"),

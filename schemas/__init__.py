@@ -35,6 +35,7 @@ from schemas.messages import (
     SegmentationRequest,
     SegmentationResult,
     Transform,
+    Twist,
 )
 
 __all__ = [
@@ -60,6 +61,7 @@ __all__ = [
     "SegmentationRequest",
     "SegmentationResult",
     "Transform",
+    "Twist",
     "UnexpectedSchemaError",
     "UnknownSchemaError",
     "UnsupportedVersionError",

@@ -65,6 +65,7 @@ from schemas.messages import (
     SegmentationRequest,
     SegmentationResult,
     Transform,
+    Twist,
 )
 
 __all__ = ["decode", "encode", "peek_header", "publish_time", "read_publish_time"]
@@ -212,6 +213,13 @@ def _fields_of(msg: Message) -> dict[str, Any]:
                 "parent": msg.parent,
                 "child": msg.child,
                 "matrix": _array(msg.matrix),
+            }
+        case Twist():
+            return {
+                "stamp_ns": msg.stamp_ns,
+                "frame": msg.frame,
+                "linear": _array(msg.linear),
+                "angular": _array(msg.angular),
             }
         case GridMap():
             return {
@@ -538,6 +546,12 @@ _DECODERS: Final[dict[type[Message], Callable[[_Reader], Any]]] = {
     ),
     Transform: lambda r: Transform(
         stamp_ns=r["stamp_ns"], parent=r["parent"], child=r["child"], matrix=r.array("matrix")
+    ),
+    Twist: lambda r: Twist(
+        stamp_ns=r["stamp_ns"],
+        frame=r["frame"],
+        linear=r.array("linear"),
+        angular=r.array("angular"),
     ),
     GridMap: lambda r: GridMap(
         stamp_ns=r["stamp_ns"],

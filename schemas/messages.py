@@ -50,6 +50,7 @@ __all__ = [
     "SegmentationRequest",
     "SegmentationResult",
     "Transform",
+    "Twist",
 ]
 
 _INT64_MAX: Final = 2**63 - 1
@@ -451,6 +452,34 @@ def matrix_to_quaternion(r: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
     out = np.array(q, dtype=np.float64)
     out /= np.linalg.norm(out)
     return -out if out[3] < 0 else out
+
+
+@dataclass(frozen=True, kw_only=True, slots=True, eq=False)
+class Twist:
+    """A velocity in ``frame`` (the robot's base): wheel odometry or a command.
+
+    On ``sensors/odom`` it is the twist the wheel speeds imply (nav_msgs/Odometry's
+    ``twist``, in its ``child_frame_id``); on ``sensors/cmd_vel`` the commanded
+    velocity (geometry_msgs/Twist or TwistStamped). linear: (3,) float64, m/s;
+    angular: (3,) float64, rad/s; x forward, y left, z up.
+    """
+
+    SCHEMA: ClassVar[str] = "travmap/Twist"
+    VERSION: ClassVar[int] = 1
+
+    stamp_ns: int
+    frame: str
+    linear: npt.NDArray[np.float64]
+    angular: npt.NDArray[np.float64]
+
+    def __post_init__(self) -> None:
+        _freeze(self, "stamp_ns", _int("Twist.stamp_ns", self.stamp_ns))
+        _str("Twist.frame", self.frame)
+        for name in ("linear", "angular"):
+            _array(f"Twist.{name}", getattr(self, name), (_F64,), (3,))
+            if not np.isfinite(getattr(self, name)).all():
+                msg = f"Twist.{name}: must be finite, got {getattr(self, name).tolist()}"
+                raise ValueError(msg)
 
 
 # --- the map ----------------------------------------------------------------------
@@ -883,6 +912,7 @@ Message = (
     | Health
     | CellQuery
     | CellExplanationMsg
+    | Twist
 )
 
 #: Every top-level message type, in the order of this module.
@@ -902,4 +932,5 @@ MESSAGE_TYPES: Final[tuple[type[Message], ...]] = (
     CellExplanationMsg,
     RecognizeRequest,
     RecognizeResult,
+    Twist,
 )

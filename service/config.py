@@ -322,6 +322,43 @@ class ServiceSection(_Section):
         return self
 
 
+class LearningSection(_Section):
+    """Friction from wheel slip (workers.traction; docs/DESIGN.md "Friction from wheel slip")."""
+
+    enabled: bool = Field(
+        True, description="learn mu from sensors/odom (no odometry: the VLM's mu, unchanged)"
+    )
+    quantile: float | None = Field(
+        None, gt=0, lt=1, description="posterior quantile the map uses (0.1: conservative); "
+        "unset: the posterior mean",
+    )  # fmt: skip
+    max_raise: float = Field(
+        0.1, ge=0, description="most that evidence may raise mu above the VLM's answer"
+    )
+    min_obs_to_raise: int = Field(
+        3, ge=1, description="observations before evidence may raise mu above the VLM's answer"
+    )
+    rolling_resistance: float = Field(0.02, ge=0, lt=0.5, description="c_rr of the wheels")
+    slip_s0: float = Field(0.08, gt=0, description="slip curve scale s0: u = mu tanh(s / s0)")
+    window_s: float = Field(0.5, gt=0, description="one piece of evidence per window, s")
+    fleet: bool = Field(
+        False, description="share evidence on travmap/fleet/evidence/<robot>, merge the others'"
+    )
+    fleet_period_s: float = Field(1.0, gt=0, description="at most one fleet report per period, s")
+
+    def traction_params(self) -> Any:
+        from workers.traction import TractionParams
+
+        return TractionParams(
+            rolling_resistance=self.rolling_resistance,
+            slip_s0=self.slip_s0,
+            window_s=self.window_s,
+            min_obs_to_raise=self.min_obs_to_raise,
+            max_raise=self.max_raise,
+            quantile=self.quantile,
+        )
+
+
 class StoreSection(_Section):
     """What the service keeps on disk across restarts."""
 
@@ -364,6 +401,7 @@ class ServiceConfig(_Section):
     service: ServiceSection = ServiceSection()
     limits: LimitsSection = LimitsSection()
     store: StoreSection = StoreSection()
+    learning: LearningSection = LearningSection()
 
     @model_validator(mode="after")
     def _assumed_mu_in_range(self) -> ServiceConfig:

@@ -152,6 +152,9 @@ class FrictionCache:
         # canonical material name -> robot -> that robot's slip evidence.
         self.evidence: dict[str, dict[str, MaterialEvidence]] = {}
         self.robot = "local"
+        # Set (cache_from_config) when the map learns mu from slip: mu_of is then
+        # the posterior's used value wherever there is evidence.
+        self.learning: TractionParams | None = None
 
     def __len__(self) -> int:
         return len(self.materials)
@@ -294,6 +297,9 @@ class FrictionCache:
         return self.posterior_of(material_id, params).used
 
     def mu_of(self, material_id: int) -> float:
+        """The mu the map uses: the VLM's, or the learnt one where the wheels said more."""
+        if self.learning is not None and self.fleet_name(material_id) in self.evidence:
+            return self.learned_mu(material_id, self.learning)
         return self.materials[material_id].mu
 
     def name_of(self, material_id: int) -> str:
@@ -445,6 +451,8 @@ def cache_from_config(cfg: ServiceConfig, *, now_s: float) -> FrictionCache:
     else:
         cache = FrictionCache(**kwargs)
     cache.robot = cfg.bus.robot  # whose evidence is this robot's own
+    if cfg.learning.enabled and cfg.service.mode != "paper":
+        cache.learning = cfg.learning.traction_params()
     return cache
 
 

@@ -8,6 +8,8 @@ Every key starts with ``root`` = ``<prefix>/<robot>`` (default ``travmap/robot``
 | sensors/camera/color      | camera_color         | Image                        | pub/sub DROP  |
 | sensors/camera/depth      | camera_depth         | DepthImage                   | pub/sub DROP  |
 | sensors/camera/info       | camera_info          | CameraInfo                   | pub/sub       |
+| sensors/odom              | odom                 | Twist (wheel odometry)       | pub/sub       |
+| sensors/cmd_vel           | cmd_vel              | Twist (commanded)            | pub/sub       |
 | tf                        | tf                   | Transform (moving frames)    | pub/sub       |
 | tf_static                 | tf_static            | Transform (fixed mounts)     | pub/sub       |
 | map/traversability        | map_traversability   | GridMap                      | pub/sub BLOCK |
@@ -27,6 +29,12 @@ Every key starts with ``root`` = ``<prefix>/<robot>`` (default ``travmap/robot``
 | health/*                  | health_all           | (every node)                 | subscribe     |
 | perception/workers/<name>/<role>/<backend>/<capacity> | worker_token(...) | (none) | liveliness |
 | perception/workers/**     | workers              | (every worker)               | liveliness    |
+
+Fleet keys live under ``<prefix>/fleet/`` (shared by every robot, not under
+one robot's root): ``fleet/evidence/<robot>`` (``fleet_evidence``, a robot's
+slip evidence, service.fleet.wire), ``fleet/evidence/*``
+(``fleet_evidence_all``) and ``fleet/table`` (``fleet_table``, the fleet
+node's queryable).
 
 A worker's liveliness token carries what the pool client needs in its key
 (Zenoh tokens have no payload): ``<role>`` is ``segment`` or ``recognize``,
@@ -115,6 +123,16 @@ class Keys:
     @property
     def camera_info(self) -> str:
         return f"{self.root}/sensors/camera/info"
+
+    @property
+    def odom(self) -> str:
+        """Wheel odometry's twist (schemas.Twist, base frame): what the wheels say."""
+        return f"{self.root}/sensors/odom"
+
+    @property
+    def cmd_vel(self) -> str:
+        """The commanded velocity (schemas.Twist, base frame)."""
+        return f"{self.root}/sensors/cmd_vel"
 
     @property
     def tf(self) -> str:
@@ -235,6 +253,8 @@ class Keys:
             "camera_color",
             "camera_depth",
             "camera_info",
+            "odom",
+            "cmd_vel",
             "tf",
             "tf_static",
             "map_traversability",

@@ -151,7 +151,9 @@ class PoseBuffer:
             del tr.stamps[:drop]
             del tr.poses[:drop]
 
-    def _edge(self, parent: str, child: str, stamp_ns: int) -> F64 | None:
+    def _edge(
+        self, parent: str, child: str, stamp_ns: int, *, bracketed: bool = False
+    ) -> F64 | None:
         key = (parent, child)
         if key in self._static:
             return self._static[key]
@@ -167,6 +169,8 @@ class PoseBuffer:
             if t1 - t0 <= 2 * tol or min(stamp_ns - t0, t1 - stamp_ns) <= tol:
                 return _interp(tr.poses[k - 1], tr.poses[k], (stamp_ns - t0) / (t1 - t0))
             return None
+        if bracketed:
+            return None
         nearest = 0 if k == 0 else len(tr.stamps) - 1
         if abs(tr.stamps[nearest] - stamp_ns) <= tol:
             return tr.poses[nearest]
@@ -178,8 +182,15 @@ class PoseBuffer:
                 return parent
         return None
 
-    def lookup(self, target: str, child: str, stamp_ns: int) -> F64 | None:
-        """``T_target_child`` at ``stamp_ns`` by chaining edges up to ``target``; None on a miss."""
+    def lookup(
+        self, target: str, child: str, stamp_ns: int, *, bracketed: bool = False
+    ) -> F64 | None:
+        """``T_target_child`` at ``stamp_ns`` by chaining edges up to ``target``; None on a miss.
+
+        bracketed: only an exact stamp or an interpolation between two poses
+        around it, never the nearest pose within the tolerance (a velocity
+        estimate from poses must not take a pose from another instant).
+        """
         T = np.eye(4)
         frame = child
         for _ in range(8):
@@ -189,7 +200,7 @@ class PoseBuffer:
             parent = self._parent_of(frame)
             if parent is None:
                 break
-            edge = self._edge(parent, frame, stamp_ns)
+            edge = self._edge(parent, frame, stamp_ns, bracketed=bracketed)
             if edge is None:
                 break
             T = edge @ T

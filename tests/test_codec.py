@@ -36,6 +36,7 @@ from schemas import (
     SegmentationRequest,
     SegmentationResult,
     Transform,
+    Twist,
     UnexpectedSchemaError,
     UnknownSchemaError,
     UnsupportedVersionError,
@@ -198,6 +199,12 @@ def one_of_each() -> list[Message]:
         ),
         CellQuery(x=12.25, y=-3.5),
         CellExplanationMsg(fields={"alpha_deg": 12.5, "material": "grass", "mu": None, "n": 42}),
+        Twist(
+            stamp_ns=12,
+            frame="base_link",
+            linear=np.array([0.6, 0.0, 0.0]),
+            angular=np.array([0.0, 0.0, 0.1]),
+        ),
     ]
 
 

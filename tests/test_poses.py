@@ -107,3 +107,18 @@ def test_small_out_of_order_steps_are_not_jumps() -> None:
 def test_pose_buffer_rejects_bad_settings() -> None:
     with pytest.raises(ValueError, match="jump_back_s"):
         PoseBuffer(jump_back_s=0.0)
+
+
+def test_a_bracketed_lookup_never_takes_the_nearest_pose() -> None:
+    # A velocity estimate (the slip pipeline) must have the pose of its own instant.
+    buf = PoseBuffer(horizon_s=10.0, tolerance_s=0.05)
+    T0, T1 = np.eye(4), np.eye(4)
+    T1[0, 3] = 1.0
+    buf.add("map", "base", 1_000_000_000, T0)
+    buf.add("map", "base", 1_020_000_000, T1)
+    mid = buf.lookup("map", "base", 1_010_000_000, bracketed=True)
+    assert mid is not None
+    assert mid[0, 3] == pytest.approx(0.5)
+    # 10 ms after the newest pose: the tolerant lookup gives the newest, the bracketed none.
+    assert buf.lookup("map", "base", 1_030_000_000) is not None
+    assert buf.lookup("map", "base", 1_030_000_000, bracketed=True) is None

@@ -23,6 +23,7 @@ from workers.friction import (
     FrictionObservation,
     FrictionParams,
     friction_mu,
+    friction_occupancy,
     fuse_friction,
     project_masks,
 )
@@ -353,6 +354,64 @@ class TerrainMap:
         return friction_mu(self.grid.layers["fric_o"], self.params.friction.mu_max).astype(
             np.float32
         )
+
+    def ground_under(
+        self, x: float, y: float, forward_xy: tuple[float, float], *, reach_m: float = 0.5
+    ) -> tuple[int, float]:
+        """The material id under world point (x, y) (m) and the ground's pitch along
+        ``forward_xy`` (a horizontal direction, world frame), rad, + rising ahead.
+
+        The pitch is the mean height ``reach_m`` ahead minus ``reach_m`` behind,
+        over the distance (the map's surface, not the robot's pose, so the two
+        can check each other). (-1, nan) off the map; nan where either height
+        is unknown.
+        """
+        spec = self.grid.spec
+        if spec is None:
+            return -1, math.nan
+        L = self.grid.layers
+        fx, fy = forward_xy
+        n = math.hypot(fx, fy)
+        if n < 1e-9:
+            return -1, math.nan
+        fx, fy = fx / n, fy / n
+        pts = np.array(
+            [[x, y], [x + reach_m * fx, y + reach_m * fy], [x - reach_m * fx, y - reach_m * fy]]
+        )
+        i, j = spec.world_to_cell(pts)
+        inside = spec.contains(i, j)
+        if not inside[0]:
+            return -1, math.nan
+        material = int(L["material"][i[0], j[0]])
+        if not (inside[1] and inside[2]):
+            return material, math.nan
+        dz = float(L["zmean"][i[1], j[1]]) - float(L["zmean"][i[2], j[2]])
+        # A cell's mean height belongs to its centre, not to the point asked for: the
+        # run is the centres' distance along the heading (up to a cell off 2 reach_m).
+        cx, cy = spec.cell_center(i[1:], j[1:])
+        run = float((cx[0] - cx[1]) * fx + (cy[0] - cy[1]) * fy)
+        if not math.isfinite(dz) or run < reach_m:
+            return material, math.nan
+        return material, math.atan2(dz, run)
+
+    def set_material_mu(self, material_id: int, mu: float) -> Window:
+        """Give every resident cell of ``material_id`` the friction ``mu`` (learnt from
+        wheel slip); the changed cells' window, marked dirty for fusion.
+
+        Tiles already evicted to the store keep the mu they had; they take the
+        new one when friction is next fused there.
+        """
+        if self.grid.spec is None:
+            return Window.none()
+        L = self.grid.layers
+        hit = L["material"] == material_id
+        if not hit.any():
+            return Window.none()
+        L["fric_o"][hit] = friction_occupancy(mu, self.params.friction.mu_max)
+        ii, jj = np.nonzero(hit)
+        w = Window(int(ii.min()), int(ii.max()) + 1, int(jj.min()), int(jj.max()) + 1)
+        self._mark(w)
+        return w
 
     def explain(self, x: float, y: float, now_s: float, names: dict[int, str]) -> CellExplanation:
         spec = self.grid.spec

@@ -173,7 +173,17 @@ class Explainer:
             names = rt.cache.names()
             now = rt.clock()
             ex = await rt.in_map(lambda: rt.map.explain(q.x, q.y, now, names))
+            material, _ = await rt.in_map(lambda: rt.map.ground_under(q.x, q.y, (1.0, 0.0)))
         except (SchemaError, ValueError) as exc:
             msg = f"cannot explain: {exc}"
             raise ValueError(msg) from None
-        return encode(CellExplanationMsg(fields=ex.to_dict()))
+        fields = ex.to_dict()
+        cache = rt.cache
+        if material in cache.materials:
+            # Where the cell's mu comes from: the VLM's answers, and what the wheels felt.
+            params = cache.learning
+            if params is None:
+                fields["mu_source"] = f"VLM {cache.materials[material].mu:.2f}"
+            else:
+                fields["mu_source"] = cache.posterior_of(material, params).explain()
+        return encode(CellExplanationMsg(fields=fields))

@@ -9,6 +9,8 @@ Each concurrent job is one small class that owns its inputs and outputs:
 * :class:`~service.pipelines.vlm.VlmScheduler`: when to ask the VLM (improved mode);
 * :class:`~service.pipelines.paper.PaperPipeline`: the paper's one-image loop (paper mode);
 * :class:`~service.pipelines.fusion.FusionPipeline`: dirty windows -> traversability;
+* :class:`~service.pipelines.slip.SlipPipeline`: wheel odometry + pose -> learnt mu,
+  shared with the fleet through :class:`~service.fleet.link.FleetLink` (``learning.fleet``);
 * :class:`~service.pipelines.publish.MapPublisher`: every ``map/*`` grid;
 * :class:`~service.pipelines.health.HealthReporter`, :class:`~service.pipelines.health.Explainer`;
 * :class:`~service.pipelines.persistence.MapPersistence`: snapshots, restored at start.
@@ -47,6 +49,7 @@ from service.pipelines.health import Explainer, HealthReporter
 from service.pipelines.paper import PaperPipeline
 from service.pipelines.persistence import MapPersistence
 from service.pipelines.publish import MapPublisher
+from service.pipelines.slip import SLIP_COUNTERS, SlipPipeline
 from service.pipelines.tf import TfListener
 from service.pipelines.vlm import VlmScheduler
 from service.poses import PoseBuffer
@@ -62,7 +65,7 @@ log = logging.getLogger(__name__)
 COUNTERS = (
     "scans", "frames_camera", "frames_segmented", "frames_skipped", "vlm_requests",
     "vlm_failures", "seg_failures", "trav_updates", "bad_messages", "bad_frames", "no_pose",
-    "nonfinite_points", "clock_jumps", "explain_queries", "errors",
+    "nonfinite_points", "clock_jumps", "explain_queries", "errors", *SLIP_COUNTERS,
 )  # fmt: skip
 
 
@@ -189,6 +192,8 @@ class Orchestrator:
         spawn(camera.run_images(bus.subscribe(k.camera_depth, maxsize=cam_q), DepthImage), "depth")
         spawn(camera.run_info(bus.subscribe(k.camera_info, maxsize=2)), "camera-info")
         spawn(fusion.run(), "fusion")
+        if rt.cache.learning is not None:
+            await self._start_learning(rt.cache.learning)
         spawn(health.run(), "health")
         if persistence.path is not None:
             spawn(persistence.run(), "snapshots")
@@ -220,6 +225,38 @@ class Orchestrator:
             name, exc = self._failure
             msg = f"orchestrator task {name!r} failed: {exc}"
             raise OrchestratorError(msg) from exc
+
+    async def _start_learning(self, params: Any) -> None:
+        """Slip evidence from odometry; with ``learning.fleet``, shared with the other robots."""
+        rt, k, spawn = self.rt, self.rt.keys, self._spawn
+        link = None
+        slip = SlipPipeline(rt, params)
+        if self.cfg.learning.fleet:
+            from service.fleet.link import FleetLink
+
+            def changed(names: set[str]) -> None:
+                spawn(slip.refresh(names), "fleet-refresh")
+
+            link = FleetLink(
+                rt.bus, k, rt.cache, period_s=self.cfg.learning.fleet_period_s, on_change=changed
+            )
+            await link.start()
+            fleet_link = link
+
+            def report() -> None:
+                fleet_link.publish(rt.clock())
+
+            async def periodic() -> None:
+                # Evidence throttled by the period is sent at the next tick.
+                while True:
+                    await asyncio.sleep(self.cfg.learning.fleet_period_s)
+                    report()
+
+            slip.on_evidence = report
+            spawn(link.listen(), "fleet")
+            spawn(periodic(), "fleet-reports")
+        spawn(slip.run_odom(rt.bus.subscribe(k.odom, maxsize=256)), "odom")
+        spawn(slip.run_cmd(rt.bus.subscribe(k.cmd_vel, maxsize=16)), "cmd-vel")
 
     def _spawn(self, coro: Awaitable[Any], name: str) -> None:
         async def guarded() -> None:

@@ -8,6 +8,8 @@ Every key starts with ``root`` = ``<prefix>/<robot>`` (default ``travmap/robot``
 | sensors/camera/color      | camera_color         | Image                        | pub/sub DROP  |
 | sensors/camera/depth      | camera_depth         | DepthImage                   | pub/sub DROP  |
 | sensors/camera/info       | camera_info          | CameraInfo                   | pub/sub       |
+| sensors/odom              | odom                 | Twist (wheel odometry)       | pub/sub       |
+| sensors/cmd_vel           | cmd_vel              | Twist (commanded)            | pub/sub       |
 | tf                        | tf                   | Transform (moving frames)    | pub/sub       |
 | tf_static                 | tf_static            | Transform (fixed mounts)     | pub/sub       |
 | map/traversability        | map_traversability   | GridMap                      | pub/sub BLOCK |
@@ -28,6 +30,12 @@ Every key starts with ``root`` = ``<prefix>/<robot>`` (default ``travmap/robot``
 | health/*                  | health_all           | (every node)                 | subscribe     |
 | perception/workers/<name>/<role>/<backend>/<capacity> | worker_token(...) | (none) | liveliness |
 | perception/workers/**     | workers              | (every worker)               | liveliness    |
+
+Fleet keys live under ``<prefix>/fleet/`` (shared by every robot, not under
+one robot's root): ``fleet/evidence/<robot>`` (``fleet_evidence``, a robot's
+slip evidence, service.fleet.wire), ``fleet/evidence/*``
+(``fleet_evidence_all``) and ``fleet/table`` (``fleet_table``, the fleet
+node's queryable).
 
 A worker's liveliness token carries what the pool client needs in its key
 (Zenoh tokens have no payload): ``<role>`` is ``segment`` or ``recognize``,
@@ -116,6 +124,16 @@ class Keys:
     @property
     def camera_info(self) -> str:
         return f"{self.root}/sensors/camera/info"
+
+    @property
+    def odom(self) -> str:
+        """Wheel odometry's twist (schemas.Twist, base frame): what the wheels say."""
+        return f"{self.root}/sensors/odom"
+
+    @property
+    def cmd_vel(self) -> str:
+        """The commanded velocity (schemas.Twist, base frame)."""
+        return f"{self.root}/sensors/cmd_vel"
 
     @property
     def tf(self) -> str:
@@ -219,6 +237,22 @@ class Keys:
         """Key expression matching every node's health reports."""
         return f"{self.root}/health/*"
 
+    # fleet: shared by every robot under the prefix, not one robot's root
+    @property
+    def fleet_evidence(self) -> str:
+        """This robot's slip evidence per material (service.fleet.wire), for the fleet."""
+        return f"{self.prefix}/fleet/evidence/{self.robot}"
+
+    @property
+    def fleet_evidence_all(self) -> str:
+        """Key expression matching every robot's evidence."""
+        return f"{self.prefix}/fleet/evidence/*"
+
+    @property
+    def fleet_table(self) -> str:
+        """The fleet node's queryable: every robot's evidence it keeps."""
+        return f"{self.prefix}/fleet/table"
+
     def all_keys(self) -> dict[str, str]:
         """Every concrete, fixed key by property name (for docs, the README and tests)."""
         names = (
@@ -226,6 +260,8 @@ class Keys:
             "camera_color",
             "camera_depth",
             "camera_info",
+            "odom",
+            "cmd_vel",
             "tf",
             "tf_static",
             "map_traversability",

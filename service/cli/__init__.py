@@ -33,6 +33,7 @@ COMMANDS: tuple[tuple[str, str], ...] = (
         "service.cli.plan",
         "plan a least-cost path between two points, on a saved map or the live one",
     ),
+    ("service.cli.fleet", "keep the fleet's material table: every robot's slip evidence, durable"),
     ("service.cli.router", "run a Zenoh router (for edge/cloud deployments without zenohd)"),
     ("service.cli.bench", "benchmarks against named peers, printed side by side"),
     ("service.cli.soak", "replay the arena in a loop against the service; RSS, drops, latency"),

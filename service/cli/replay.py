@@ -13,6 +13,8 @@ Image / Compressed     sensors/camera/color, .../depth      Image / DepthImage
 CameraInfo             sensors/camera/info                  CameraInfo
 /tf                    tf                                   one Transform each
 /tf_static             tf_static                            one Transform each
+nav_msgs/Odometry      sensors/odom                         Twist (base frame)
+Twist[Stamped]         sensors/cmd_vel                      Twist
 =====================  ===================================  =========================
 
 Stamps are moved to the wall clock at the start (as a live robot's would
@@ -194,6 +196,7 @@ async def replay(
         transforms_from_ros,
     )
     from service.ros2.errors import BagError, ConversionError
+    from service.ros2.odometry import twist_from_odometry, twist_from_ros
 
     stop = stop or asyncio.Event()
     stats = ReplayStats()
@@ -204,6 +207,8 @@ async def replay(
         "info": bus.publisher(keys.camera_info, congestion="block"),
         "tf": bus.publisher(keys.tf, congestion="block"),
         "tf_static": bus.publisher(keys.tf_static, congestion="block"),
+        "odom": bus.publisher(keys.odom, congestion="block"),
+        "cmd_vel": bus.publisher(keys.cmd_vel, congestion="block"),
     }
     statics: dict[tuple[str, str], Any] = {}
 
@@ -257,6 +262,12 @@ async def replay(
                     send(ev.kind, encode(_restamp(img, offset)))
                 elif ev.kind == "info":
                     send("info", encode(_restamp(camera_info_from_ros(ev.msg), offset)))
+                elif ev.kind == "odom":
+                    send("odom", encode(_restamp(twist_from_odometry(ev.msg), offset)))
+                elif ev.kind == "cmd_vel":
+                    # A bare Twist has no stamp: it takes its log time, as a recorder saw it.
+                    tw = twist_from_ros(ev.msg, ev.msgtype, now_ns=ev.log_ns)
+                    send("cmd_vel", encode(_restamp(tw, offset)))
                 else:
                     for tf in transforms_from_ros(ev.msg):
                         if ev.kind == "tf_static":

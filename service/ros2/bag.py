@@ -51,8 +51,10 @@ COMPRESSED_IMAGE: Final = "sensor_msgs/msg/CompressedImage"
 CAMERA_INFO: Final = "sensor_msgs/msg/CameraInfo"
 TF_MESSAGE: Final = "tf2_msgs/msg/TFMessage"
 _TF_TYPES: Final = frozenset({TF_MESSAGE, "tf/msg/tfMessage"})
+ODOMETRY: Final = "nav_msgs/msg/Odometry"
+_TWIST_TYPES: Final = ("geometry_msgs/msg/TwistStamped", "geometry_msgs/msg/Twist")
 
-EventKind = Literal["lidar", "color", "depth", "info", "tf", "tf_static"]
+EventKind = Literal["lidar", "color", "depth", "info", "tf", "tf_static", "odom", "cmd_vel"]
 
 
 @dataclass(frozen=True, kw_only=True, slots=True)
@@ -65,12 +67,15 @@ class TopicChoice:
     info: str | None = None
     tf: tuple[str, ...] = ()
     tf_static: tuple[str, ...] = ()
+    #: Wheel odometry (nav_msgs/Odometry) and the velocity command (Twist[Stamped]).
+    odom: str | None = None
+    cmd_vel: str | None = None
 
     def roles(self) -> dict[str, EventKind]:
         """Topic -> role, for every chosen topic."""
         out: dict[str, EventKind] = dict.fromkeys(self.tf, "tf")
         out.update(dict.fromkeys(self.tf_static, "tf_static"))
-        for role in ("lidar", "color", "depth", "info"):
+        for role in ("lidar", "color", "depth", "info", "odom", "cmd_vel"):
             topic = getattr(self, role)
             if topic is not None:
                 out[topic] = role
@@ -82,6 +87,8 @@ class TopicChoice:
             for role in ("lidar", "color", "depth", "info")
         ]
         parts.append(f"tf {', '.join(self.tf + self.tf_static) or '(none)'}")
+        if self.odom or self.cmd_vel:
+            parts.append(f"odom {self.odom or '(none)'}; cmd_vel {self.cmd_vel or '(none)'}")
         return "; ".join(parts)
 
 
@@ -368,14 +375,21 @@ class Bag:
         tfs = [t for t in order if types[t] in _TF_TYPES]
         static = tuple(t for t in tfs if t.rstrip("/").endswith("tf_static"))
         dynamic = tuple(t for t in tfs if t not in static)
+        # Odometry: the first Odometry topic; commands: /cmd_vel if it is there, else the first.
+        odom = next((t for t in order if types[t] == ODOMETRY), None)
+        twists = [t for t in order if types[t] in _TWIST_TYPES]
+        cmd_vel = next((t for t in twists if t.rstrip("/").endswith("cmd_vel")), None)
+        cmd_vel = cmd_vel or (twists[0] if twists else None)
         return TopicChoice(
-            lidar=lidar, color=color, depth=depth, info=info, tf=dynamic, tf_static=static
-        )
+            lidar=lidar, color=color, depth=depth, info=info, tf=dynamic, tf_static=static,
+            odom=odom, cmd_vel=cmd_vel,
+        )  # fmt: skip
 
     def skipped(self, choice: TopicChoice) -> dict[str, dict[str, Any]]:
         """The topics not read, with their type, message count and why."""
         roles = choice.roles()
-        known = {POINTCLOUD2, IMAGE, COMPRESSED_IMAGE, CAMERA_INFO, *_TF_TYPES}
+        known = {POINTCLOUD2, IMAGE, COMPRESSED_IMAGE, CAMERA_INFO, *_TF_TYPES, ODOMETRY,
+                 *_TWIST_TYPES}  # fmt: skip
         out: dict[str, dict[str, Any]] = {}
         for topic, (mt, n) in self.topics.items():
             if topic in roles:

@@ -91,6 +91,13 @@ from service.ros2.occupancy import (
     occupancy_update_cdr,
     slope_to_occupancy,
 )
+from service.ros2.odometry import (
+    ODOMETRY,
+    TWIST,
+    TWIST_STAMPED,
+    twist_from_odometry,
+    twist_from_ros,
+)
 from service.ros2.rmw_zenoh import (
     MAP_QOS,
     SENSOR_QOS,
@@ -137,6 +144,9 @@ class Ros2Options:
     info_topic: str = "/camera/color/camera_info"
     tf_topic: str = "/tf"
     tf_static_topic: str = "/tf_static"
+    #: Wheel odometry (nav_msgs/Odometry) and velocity commands (Twist and TwistStamped).
+    odom_topic: str = "/odom"
+    cmd_vel_topic: str = "/cmd_vel"
     static_period_s: float = 2.0
     #: Seconds after a full grid to send again what changed since it was captured
     #: (0: never). More than the Nav2 costmap's update period (1 / update_frequency;
@@ -403,6 +413,9 @@ class Ros2Bridge:
             (o.info_topic, _CAMERA_INFO, QoS(depth=10), k.camera_info),
             (o.tf_topic, _TF, TF_QOS, k.tf),
             (o.tf_static_topic, _TF, TF_STATIC_QOS, k.tf_static),
+            (o.odom_topic, ODOMETRY, QoS(depth=50), k.odom),
+            (o.cmd_vel_topic, TWIST, QoS(depth=10), k.cmd_vel),
+            (o.cmd_vel_topic, TWIST_STAMPED, QoS(depth=10), k.cmd_vel),
         ]  # fmt: skip
         for topic, msgtype, qos, our_key in plan:
             if not topic:
@@ -412,7 +425,7 @@ class Ros2Bridge:
                 self._sensor_pubs[our_key] = self.bus.publisher(
                     our_key, congestion="drop" if drop else "block"
                 )
-            maxsize = 256 if msgtype == _TF else 4
+            maxsize = 256 if msgtype in (_TF, ODOMETRY) else 4
             sub = self.node.subscription(topic, msgtype, qos, maxsize=maxsize)
             self._spawn(self._ingest(sub, our_key), f"ros2-in {topic}")
         if o.tf_static_topic:
@@ -469,6 +482,10 @@ class Ros2Bridge:
                 msg = f"expected a {want.__name__} here, got a {type(img).__name__}"
                 raise Ros2Error(msg)
             return [img]
+        if msgtype == ODOMETRY:
+            return [twist_from_odometry(ros)]
+        if msgtype in (TWIST, TWIST_STAMPED):
+            return [twist_from_ros(ros, msgtype, now_ns=time.time_ns())]
         msg = f"no conversion for {msgtype}"
         raise Ros2Error(msg)
 

@@ -33,6 +33,8 @@ _TOPIC_FLAGS: Final = (
     ),
     ("depth", "/camera/depth/image_rect_raw", "depth Image in (16UC1 mm or 32FC1 m)"),
     ("info", "/camera/color/camera_info", "CameraInfo in"),
+    ("odom", "/odom", "nav_msgs/Odometry in (wheel odometry: friction learnt from slip)"),
+    ("cmd-vel", "/cmd_vel", "geometry_msgs/Twist or TwistStamped in (commanded velocity)"),
 )
 
 
@@ -143,7 +145,7 @@ def ros2_options(args: argparse.Namespace) -> Any:
 
     def topic(name: str) -> str:
         default = next(d for n, d, _ in _TOPIC_FLAGS if n == name)
-        value: str = getattr(args, f"ros_{name}_topic", default)
+        value: str = getattr(args, f"ros_{name.replace('-', '_')}_topic", default)
         return value
 
     return Ros2Options(
@@ -158,6 +160,8 @@ def ros2_options(args: argparse.Namespace) -> Any:
         color_topic=topic("color"),
         depth_topic=topic("depth"),
         info_topic=topic("info"),
+        odom_topic=topic("odom"),
+        cmd_vel_topic=topic("cmd-vel"),
     )
 
 

@@ -16,6 +16,7 @@ import math
 import time
 
 import numpy as np
+import pytest
 
 from schemas.codec import decode, encode
 from schemas.messages import CellExplanationMsg, CellQuery, GridMap, GridWindow, Transform, Twist
@@ -63,6 +64,7 @@ def _pose(p: np.ndarray, alpha: float) -> np.ndarray:
     return T
 
 
+@pytest.mark.timeout(300)  # a cold numba cache compiles every kernel in warm_up first
 async def test_a_slide_on_snow_makes_it_lethal_in_the_next_grid() -> None:
     port = free_tcp_port()
     ep = f"tcp/127.0.0.1:{port}"
@@ -94,7 +96,8 @@ async def test_a_slide_on_snow_makes_it_lethal_in_the_next_grid() -> None:
 
         watcher = asyncio.create_task(watch())
         try:
-            assert await eventually(lambda: trav.grid is not None, timeout_s=30.0)
+            # The first grid waits for warm_up's compiles on a cold cache: a condition, not a clock.
+            assert await eventually(lambda: trav.grid is not None, timeout_s=240.0)
             async with Bus.open(BusConfig(connect=(ep,), shared_memory=False)) as rbus:
                 tf = rbus.publisher(keys.tf)
                 odom = rbus.publisher(keys.odom)

@@ -42,7 +42,7 @@ from workers.sim.scene import Scene, load_scene
 from workers.sim.segmenter import SimSegmenter, registry_label_source
 from workers.sim.sensors import CameraConfig, LidarConfig
 from workers.sim.simulator import CameraFrame, LidarScan, Simulator
-from workers.sim.vlm_server import FaultPlan, VLMSimServer
+from workers.sim.vlm_server import FaultPlan, VLMBias, VLMSimServer, parse_vlm_bias
 
 __all__ = ["run_sim_node", "seconds_range", "sim_status_key"]
 
@@ -86,6 +86,7 @@ async def run_sim_node(
     loops: int = 1,
     epoch_ns: int | None = None,
     stop: asyncio.Event | None = None,
+    vlm_bias: VLMBias | None = None,
 ) -> dict[str, int]:
     """Play the scene ``loops`` times (0: until ``stop``); returns counts of what was published.
 
@@ -122,6 +123,7 @@ async def run_sim_node(
         mu_noise=mu_noise,
         seed=seed,
         faults=vlm_faults,
+        bias=vlm_bias,
     ) as vlm:
         log.info("VLM simulator at %s", vlm.url)
         async with Bus.open(bus_cfg) as bus:
@@ -282,6 +284,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--seg-latency", type=float, default=0.15, help="segmentation latency, s")
     p.add_argument(
+        "--vlm-bias",
+        metavar="SPEC",
+        help="a biased VLM: MATERIAL=DELTA,... (e.g. snow=0.3,rubber=-0.2) or 'preset' "
+        "(a real model's errors: slippery surfaces overrated up to 0.3, words' spread 0.1)",
+    )
+    p.add_argument(
         "--no-segmenter",
         action="store_true",
         help="serve no segmentation worker here (worker processes do; labels on sim/labels)",
@@ -314,6 +322,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         scene = load_scene(args.scene)
+        bias = None if args.vlm_bias is None else parse_vlm_bias(args.vlm_bias, seed=args.seed)
     except (OSError, ValueError) as exc:
         print(f"sim_node: {exc}", file=sys.stderr)
         return 2
@@ -342,6 +351,7 @@ def main(argv: list[str] | None = None) -> int:
             start_delay_s=args.start_delay,
             segmenter=not args.no_segmenter,
             loops=args.loops,
+            vlm_bias=bias,
             camera=SMALL_CAMERA if args.small_sensors else None,
             lidar=SMALL_LIDAR if args.small_sensors else None,
             stop=stop,

@@ -69,6 +69,8 @@ class DemoOptions:
     vlm_url: str | None = None
     vlm_model: str | None = None
     workers: int = 0
+    # A biased simulated VLM (sim_node --vlm-bias): 'preset' or MATERIAL=DELTA,...
+    vlm_bias: str | None = None
 
 
 def free_port() -> int:
@@ -310,6 +312,8 @@ async def run_demo(opts: DemoOptions) -> dict[str, Any]:
         sim_cmd += ["--scene", opts.scene]
     if opts.duration_s is not None:
         sim_cmd += ["--duration", str(opts.duration_s)]
+    if opts.vlm_bias is not None:
+        sim_cmd += ["--vlm-bias", opts.vlm_bias]
     worker_cmds = [
         [py, "-m", "service", "worker", "segment", "--backend", "sim", "--name", f"sim-w{i}",
          "--sim-latency", str(opts.seg_latency_s), "--seed", str(opts.seed + i), *common,
@@ -456,6 +460,12 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
         metavar="LOW,HIGH",
         help="VLM answer time, s",
     )
+    p.add_argument(
+        "--vlm-bias",
+        metavar="SPEC",
+        help="bias the simulated VLM: MATERIAL=DELTA,... (snow=0.3) or 'preset' (a real "
+        "model's errors); the map then learns mu from wheel slip where the robot drives",
+    )
     p.add_argument("--no-interpolation", action="store_true", help="turn eqs. 16-18 off")
     p.add_argument(
         "--no-assumed",
@@ -556,12 +566,21 @@ def main(args: argparse.Namespace) -> int:
             print(f"travmap demo: --record {args.record} {why}", file=sys.stderr)
             return 2
         serve_args += ["--record", str(args.record.resolve())]
+    if args.vlm_bias is not None:
+        from workers.sim.vlm_server import parse_vlm_bias
+
+        try:
+            parse_vlm_bias(args.vlm_bias)
+        except ValueError as exc:
+            print(f"travmap demo: {exc}", file=sys.stderr)
+            return 2
     opts = DemoOptions(
         scene=args.scene, mode=args.mode, rate=args.rate, duration_s=args.duration, seed=args.seed,
         out=args.out, vlm_latency_s=args.vlm_latency, interpolation=not args.no_interpolation,
         assumed=not args.no_assumed,
         continuity=args.continuity, listen=tuple(args.zenoh_listen),
         vlm_url=args.vlm_url, vlm_model=args.vlm_model, workers=args.workers,
+        vlm_bias=args.vlm_bias,
         connect=tuple(args.zenoh_connect), serve_args=tuple(serve_args),
     )  # fmt: skip
     try:

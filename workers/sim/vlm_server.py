@@ -34,6 +34,7 @@ from __future__ import annotations
 import base64
 import binascii
 import contextlib
+import hashlib
 import json
 import logging
 import math
@@ -59,7 +60,17 @@ import numpy.typing as npt
 from workers.perception.openai_vlm import HINTS_KEY
 from workers.sim.frames import FrameRegistry, MaterialTable, material_fractions
 
-__all__ = ["INJECTION_NAME", "Fault", "FaultPlan", "VLMSimServer", "VLMSimStats", "parse_hints"]
+__all__ = [
+    "INJECTION_NAME",
+    "VLM_BIAS_PRESET",
+    "Fault",
+    "FaultPlan",
+    "VLMBias",
+    "VLMSimServer",
+    "VLMSimStats",
+    "parse_hints",
+    "parse_vlm_bias",
+]
 
 _log = logging.getLogger(__name__)
 
@@ -376,6 +387,79 @@ class _Handler(BaseHTTPRequestHandler):
             self.send_bytes(500, _error_body("internal simulator error", "server_error", None))
 
 
+@dataclass(frozen=True, kw_only=True, slots=True)
+class VLMBias:
+    """A VLM's systematic errors, on top of its noise.
+
+    per_material: material name (the table's first name) -> mu offset.
+    name_spread: each name a material is called by gets its own fixed offset,
+        drawn uniformly in [-name_spread, +name_spread] from ``seed`` (the
+        paper's Table II: one wood, 0.4 to 0.6 depending on the words).
+    """
+
+    per_material: Mapping[str, float]
+    name_spread: float = 0.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name, d in self.per_material.items():
+            if not (math.isfinite(d) and abs(d) <= 1.0):
+                msg = f"VLM bias for {name!r} must be a finite offset within +-1, got {d!r}"
+                raise ValueError(msg)
+        if not (math.isfinite(self.name_spread) and 0.0 <= self.name_spread <= 0.5):
+            msg = f"VLM bias name_spread must be in [0, 0.5], got {self.name_spread!r}"
+            raise ValueError(msg)
+
+    def offset(self, material: str, name: str) -> float:
+        """The bias of an answer naming ``material`` as ``name``."""
+        d = float(self.per_material.get(material, 0.0))
+        if self.name_spread > 0.0:
+            # Stable per (seed, name): the same words always bring the same error.
+            h = int.from_bytes(
+                hashlib.blake2b(f"{self.seed}:{name}".encode(), digest_size=8).digest()
+            )
+            d += self.name_spread * (2.0 * (h / 2**64) - 1.0)
+        return d
+
+
+#: A preset that imitates a real model's errors (issue 21): slippery surfaces
+#: overrated by up to 0.3 (snow called 0.5 where the truth is 0.2), grippy ones
+#: underrated, and the words' spread of the paper's Table II.
+VLM_BIAS_PRESET: Final = VLMBias(
+    per_material={
+        "snow": +0.30, "ice": +0.30, "wet tiles": +0.25, "wet concrete": +0.15,
+        "osb": +0.10, "wood": +0.10, "grass": +0.10, "gravel": -0.10,
+        "concrete": -0.05, "asphalt": -0.10, "rubber": -0.25,
+    },
+    name_spread=0.1,
+)  # fmt: skip
+
+
+def parse_vlm_bias(text: str, *, seed: int = 0) -> VLMBias:
+    """``--vlm-bias``: ``preset``, or ``MATERIAL=DELTA,...`` (e.g. ``snow=0.3,rubber=-0.2``).
+
+    Raises ValueError naming the bad item.
+    """
+    text = text.strip()
+    if text == "preset":
+        return VLMBias(per_material=VLM_BIAS_PRESET.per_material,
+                       name_spread=VLM_BIAS_PRESET.name_spread, seed=seed)  # fmt: skip
+    out: dict[str, float] = {}
+    for item in filter(None, (p.strip() for p in text.split(","))):
+        name, sep, value = item.partition("=")
+        try:
+            if not sep or not name.strip():
+                raise ValueError
+            out[name.strip()] = float(value)
+        except ValueError:
+            msg = f"--vlm-bias: {item!r} is not MATERIAL=DELTA (e.g. snow=0.3), or 'preset'"
+            raise ValueError(msg) from None
+    if not out:
+        msg = "--vlm-bias: empty; give MATERIAL=DELTA,... or 'preset'"
+        raise ValueError(msg)
+    return VLMBias(per_material=out, seed=seed)
+
+
 class VLMSimServer:
     """An OpenAI-compatible VLM simulator on loopback HTTP.
 
@@ -396,6 +480,8 @@ class VLMSimServer:
         api_key: if set, requests must carry ``Authorization: Bearer <key>``.
         seed: seed of every random draw (names, noise, latency, faults).
         faults: fault injection plan.
+        bias: systematic errors (:class:`VLMBias`): a real model is biased, not
+            only noisy. None: unbiased, as the paper's simulator.
     """
 
     def __init__(
@@ -415,6 +501,7 @@ class VLMSimServer:
         api_key: str | None = None,
         seed: int | None = None,
         faults: FaultPlan | None = None,
+        bias: VLMBias | None = None,
     ) -> None:
         lo, hi = (latency_s, latency_s) if isinstance(latency_s, int | float) else latency_s
         if not (math.isfinite(hi) and 0.0 <= lo <= hi):
@@ -449,6 +536,7 @@ class VLMSimServer:
         self.confidence = (float(confidence[0]), float(confidence[1]))
         self.model = model
         self.faults = faults if faults is not None else FaultPlan()
+        self.bias = bias
         self._port = int(port)
         self._api_key = api_key
         self._rng = random.Random(seed)
@@ -719,7 +807,10 @@ class VLMSimServer:
                 else:
                     name = self._rng.choice(self.table.names_for(mid))
                     noise = self._rng.uniform(-self.mu_noise, self.mu_noise)
-                    mu = round(min(hi, max(lo, self.table.friction[mid] + noise)), 2)
+                    true_mu = self.table.friction[mid]
+                    if self.bias is not None:
+                        true_mu += self.bias.offset(self.table.names_for(mid)[0], name)
+                    mu = round(min(hi, max(lo, true_mu + noise)), 2)
                 conf = round(self._rng.uniform(*self.confidence), 2)
                 out.append({"name": name, "mu": mu, "confidence": conf})
         return out

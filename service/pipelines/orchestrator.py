@@ -221,6 +221,7 @@ class Orchestrator:
             await rt.lag.stop()
             sys.setswitchinterval(switch)
             await persistence.save()  # the last state, on an orderly stop
+            await asyncio.to_thread(publisher.close)  # the last grids out, off the loop
             if self.cfg.cache.path and len(rt.cache):
                 with contextlib.suppress(OSError):
                     rt.cache.save(self.cfg.cache.path)

@@ -22,6 +22,7 @@ from schemas.codec import publish_time
 from service.clock_jump import ClockJumpDetector
 from service.pipelines.context import Runtime, loop_time
 from service.pipelines.streams import GridStream, LayerSource
+from service.put_thread import PutThread
 from workers.friction import friction_mu
 from workers.grid import Window
 from workers.traversability import to_occupancy_int8
@@ -40,8 +41,11 @@ class MapPublisher:
         self.rt = rt
         k = rt.keys
         hz = rt.cfg.service.full_grid_hz
+        # Puts off the loop (DROP on a congested link): a stalled monitor must not
+        # stall mapping (service/pipelines/streams.py).
+        self.put_thread = PutThread("map-puts")
         self.streams: dict[str, GridStream] = {
-            key: GridStream(rt.bus, key, full_hz=hz, clock=loop_time)
+            key: GridStream(rt.bus, key, full_hz=hz, clock=loop_time, put_thread=self.put_thread)
             for key in (k.map_traversability, k.map_slope, k.map_friction, k.map_confidence)
         }
         self._last_pub: dict[str, float] = {}
@@ -129,6 +133,10 @@ class MapPublisher:
                 {"mu": "friction_mu", "material": "label"},
             )
         return lambda w: {"confidence": L["trav_c"][cut(w)]}, {"confidence": "confidence"}
+
+    def close(self, timeout_s: float = 2.0) -> None:
+        """Send what is queued (up to ``timeout_s``), then stop the put thread."""
+        self.put_thread.close(timeout_s)
 
     def refresh(self) -> None:
         """Send a full grid on every stream that sent windows since its last one.

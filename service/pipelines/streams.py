@@ -11,6 +11,14 @@ A full grid goes out instead of a window when one is due (``full_hz``), on
 the first update, and whenever the grid's spec changed (the map grew: old
 windows no longer line up). Changes that a rate cap held back are merged
 into the pending window, so none is lost between two publications.
+
+With a :class:`~service.put_thread.PutThread` (the service's streams) the
+puts leave the event loop, and both publishers use CongestionControl DROP,
+as rmw_zenoh's KEEP_LAST publishers do: a monitor whose link stalls (a
+stopped process, a saturated uplink) misses grids, which its assembler sees
+as a ``seq`` gap and mends with the next full grid (at ``full_hz``), and the
+service's loop never waits for it. Without one (tests, tools) the puts
+block on the caller's thread, as before.
 """
 
 from __future__ import annotations
@@ -24,11 +32,17 @@ import numpy as np
 from schemas.codec import encode
 from schemas.grid import GridSpec
 from schemas.messages import GridMap, GridWindow
-from service.bus import Bus
+from service.bus import Bus, Congestion
 from service.keys import Keys
+from service.put_thread import PutThread
 from workers.grid import Window
 
 __all__ = ["GridStream", "LayerSource"]
+
+#: Windows waiting for the put thread, per stream, before the oldest is dropped: many,
+#: since a window lost costs its cells until the next full grid (the thread waits
+#: only while Zenoh's DROP does, milliseconds).
+_WINDOW_DEPTH = 256
 
 #: The layers of an update: whole (H, W) arrays, or a function that makes them for a
 #: window (None: the whole grid), so derived layers are computed on the window only.
@@ -56,14 +70,17 @@ class GridStream:
         *,
         full_hz: float = 1.0,
         clock: Callable[[], float] = time.monotonic,
+        put_thread: PutThread | None = None,
     ) -> None:
         if not full_hz > 0:
             msg = f"full_hz must be > 0, got {full_hz}"
             raise ValueError(msg)
         self.key = key
         self.window_key = Keys.window(key)
-        self._full = bus.advanced_publisher(key, cache=1, congestion="block")
-        self._win = bus.publisher(self.window_key, congestion="block")
+        self._puts = put_thread
+        congestion: Congestion = "block" if put_thread is None else "drop"
+        self._full = bus.advanced_publisher(key, cache=1, congestion=congestion)
+        self._win = bus.publisher(self.window_key, congestion=congestion)
         self._period_s = 1.0 / full_hz
         self._clock = clock
         self._last_full = -float("inf")
@@ -129,7 +146,7 @@ class GridStream:
                 kinds=kinds, seq=self.seq,
             )  # fmt: skip
             data = encode(msg)
-            self._win.put(data, attachment=attachment)
+            self._send(self._win, self.window_key, data, attachment, depth=_WINDOW_DEPTH)
             self.windows += 1
             self.windows_since_full += 1
             self.window_bytes += len(data)
@@ -174,12 +191,21 @@ class GridStream:
             stamp_ns=stamp_ns, spec=spec, layers=layers, kinds=kinds, seq=self.seq, window=window
         )
         data = encode(msg)
-        self._full.put(data, attachment=attachment)
+        # One full grid waiting is enough: a newer one has every cell of an older.
+        self._send(self._full, self.key, data, attachment, depth=1)
         self._last_full = self._clock()
         self.fulls += 1
         self.windows_since_full = 0
         self.full_bytes += len(data)
         return msg
+
+    def _send(
+        self, pub: Any, topic: str, data: bytes, attachment: bytes | None, *, depth: int
+    ) -> None:
+        if self._puts is None:
+            pub.put(data, attachment=attachment)
+        else:
+            self._puts.submit(topic, lambda: pub.put(data, attachment=attachment), depth=depth)
 
     def counters(self) -> dict[str, int]:
         return {

@@ -233,3 +233,16 @@ async def test_a_subscription_logs_one_error_naming_the_floors_for_an_old_peer(
         assert len(errors) == 2
         assert "39 more" in errors[1].getMessage()
     node.close()
+
+
+def test_the_readme_starts_ros2_with_rmw_zenoh_and_its_floors() -> None:
+    from pathlib import Path
+
+    from service.ros2.rmw_zenoh import RMW_ZENOH_FLOORS
+
+    text = (Path(__file__).resolve().parents[2] / "README.md").read_text()
+    section = text.split("\n## ROS 2 and Nav2\n", 1)[1].split("\n## ", 1)[0]
+    first_code = section.split("```sh\n", 1)[1].split("```", 1)[0]
+    assert first_code.startswith("export RMW_IMPLEMENTATION=rmw_zenoh_cpp")
+    assert "Jazzy `rmw_zenoh_cpp` >= 0.2.4, Kilted >= 0.6.0" in section
+    assert RMW_ZENOH_FLOORS == "rmw_zenoh_cpp >= 0.2.4 on Jazzy, >= 0.6.0 on Kilted"

@@ -81,7 +81,9 @@ def test_router_json5_examples_are_valid_zenoh_config_when_uncommented() -> None
     assert acl["enabled"] is True
     assert acl["default_permission"] == "deny"
     [rule] = acl["rules"]
-    assert rule["key_exprs"] == ["travmap/**"]
+    assert rule["key_exprs"] == ["travmap/**", "travmap/**/@adv/**"]
+    late_joiner = zenoh.KeyExpr("travmap/r1/map/traversability/**/@adv/**")  # its history query
+    assert any(zenoh.KeyExpr(k).includes(late_joiner) for k in rule["key_exprs"])
     assert {s["id"] for s in acl["subjects"]} == set(acl["policies"][0]["subjects"])
 
 

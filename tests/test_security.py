@@ -299,6 +299,7 @@ async def test_a_reader_that_joins_after_the_last_grid_gets_it_from_the_cache(
     if gets_it:
         assert got == [b"last grid"], f"{reader} joined late and got {got}"
         assert took < 3.0
+        print(f"{reader} joined late: cached grid in {took * 1e3:.0f} ms (session open incl.)")
     else:
         assert got == []
 

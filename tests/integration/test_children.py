@@ -271,3 +271,30 @@ def test_a_worker_that_dies_stops_the_demo_with_status_1(tmp_path: Path) -> None
     assert rc == 1, err[-2000:]
     assert "the worker 0 exited early (-9)" in err
     assert _wait_for(lambda: not _alive(kids), GONE_WITHIN_S), _alive(kids)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL], ids=["SIGTERM", "SIGKILL"])
+def test_experiment_stopped_mid_run_leaves_no_worker(tmp_path: Path, sig: int) -> None:
+    from tests.test_experiment import TINY_SCENE
+
+    scene = tmp_path / "tiny.json"
+    scene.write_text(json.dumps(TINY_SCENE))
+    exp = subprocess.Popen(
+        [sys.executable, "-m", "service", "experiment", "all", "--trials", "2", "--scene",
+         str(scene), "--small-sensors", "--workers", "2", "--out", str(tmp_path / "exp")],
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=_env(),
+    )  # fmt: skip
+    # The pool's two worker processes (multiprocessing spawn: "from multiprocessing").
+    kids: set[int] = set()
+
+    def workers_up() -> bool:
+        nonlocal kids
+        kids = descendants(exp.pid)
+        return sum("multiprocessing" in (_cmdline(p) or "") for p in kids) >= 2
+
+    assert _wait_for(workers_up, 120, 0.1), "the experiment's workers did not start"
+    time.sleep(3.0)  # the runs under way
+    rc = _signal_and_check(exp, sig, kids)
+    assert rc == (143 if sig == signal.SIGTERM else -signal.SIGKILL)

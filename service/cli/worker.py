@@ -277,6 +277,17 @@ def main(args: argparse.Namespace) -> int:
     except (ConfigError, ValueError) as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
         return 2
+    if args.backend == "sim" and args.scene:
+        from workers.sim.scene import load_scene
+
+        try:
+            load_scene(args.scene)
+        except (OSError, ValueError) as exc:
+            print(f"{prog}: --scene: {exc}", file=sys.stderr)
+            return 2
+    if args.role == "segment" and args.labels_from == "scene" and args.backend != "sim":
+        print(f"{prog}: --labels-from scene is for --backend sim only", file=sys.stderr)
+        return 2
     if args.max_in_flight is not None and args.max_in_flight < 1:
         print(f"{prog}: --max-in-flight must be >= 1", file=sys.stderr)
         return 2

@@ -42,7 +42,7 @@ feeds it from this bridge.
 **Puts off the loop.** Every ROS 2 put goes through one
 :class:`~service.put_thread.PutThread` (in order; a topic's KEEP_LAST depth
 waiting at most, the oldest pushed out and counted ``ros2_put_dropped``),
-and KEEP_LAST publishers use Zenoh's DROP as rmw_zenoh does: a stalled
+and its KEEP_LAST publishers use Zenoh's DROP as rmw_zenoh does: a stalled
 subscriber link (a Nav2 process stopped in a debugger, a Wi-Fi link at its
 limit) costs the service's event loop nothing.
 
@@ -102,6 +102,7 @@ from service.ros2.rmw_zenoh import (
     Ros2Publisher,
     Ros2Subscription,
     msgtype_of_dds,
+    rmw_zenoh_congestion,
 )
 
 __all__ = ["Ros2Bridge", "Ros2Options"]
@@ -213,17 +214,22 @@ class Ros2Bridge:
         name = self._streams[stream_key].name
         return base if name == "traversability" else f"{base}/{name}"
 
+    def _publisher(self, topic: str, msgtype: str, qos: QoS) -> Ros2Publisher:
+        # KEEP_LAST: DROP, as rmw_zenoh declares it; a stalled subscriber loses samples
+        # (the next full grid repairs them) instead of holding the put thread for 5 s.
+        return self.node.publisher(topic, msgtype, qos, congestion=rmw_zenoh_congestion(qos))
+
     def _open_outputs(self) -> None:
         for key in self._streams:
             topic = self.topic_of(key)
-            self._full_pubs[key] = self.node.publisher(topic, OCCUPANCY_GRID, MAP_QOS)
+            self._full_pubs[key] = self._publisher(topic, OCCUPANCY_GRID, MAP_QOS)
             # Nav2's StaticLayer subscribes to <map topic>_updates, reliable and volatile.
-            self._update_pubs[key] = self.node.publisher(
+            self._update_pubs[key] = self._publisher(
                 f"{topic}_updates", OCCUPANCY_GRID_UPDATE, QoS(depth=10)
             )
         if self.opts.grid_map:
             topic = f"{self.node.resolve(self.opts.topic)}/grid_map"
-            self._grid_map = self.node.publisher(topic, GRID_MAP, MAP_QOS)
+            self._grid_map = self._publisher(topic, GRID_MAP, MAP_QOS)
 
     # -- life cycle -----------------------------------------------------------------
     async def run(self, stop: asyncio.Event) -> None:

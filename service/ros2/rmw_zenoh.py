@@ -77,6 +77,7 @@ __all__ = [
     "msgtype_of_dds",
     "qos_for",
     "resolve_topic",
+    "rmw_zenoh_congestion",
     "topic_key",
 ]
 
@@ -243,6 +244,16 @@ def qos_for(topic: str, msgtype: str) -> QoS:
     if msgtype == "nav_msgs/msg/OccupancyGrid":
         return MAP_QOS
     return DEFAULT_QOS
+
+
+def rmw_zenoh_congestion(qos: QoS) -> Congestion:
+    """The congestion control rmw_zenoh declares a publisher of ``qos`` with.
+
+    ``rmw_zenoh_cpp/src/detail/rmw_publisher_data.cpp``, ``PublisherData::make``:
+    ``Z_CONGESTION_CONTROL_DROP``, and BLOCK only for KEEP_ALL + RELIABLE; so a
+    KEEP_LAST put never waits on a stalled subscriber.
+    """
+    return "block" if qos.history == "keep_all" and qos.reliability == "reliable" else "drop"
 
 
 # --- attachments and gids -------------------------------------------------------------
@@ -452,14 +463,25 @@ class Ros2Node:
     def key(self, topic: str, msgtype: str) -> str:
         return topic_key(self.domain, self.resolve(topic), msgtype, style=self.style)
 
-    def publisher(self, topic: str, msgtype: str, qos: QoS = DEFAULT_QOS) -> Ros2Publisher:
-        """A publisher of ``msgtype`` on ``topic`` (relative names go under the namespace)."""
+    def publisher(
+        self,
+        topic: str,
+        msgtype: str,
+        qos: QoS = DEFAULT_QOS,
+        *,
+        congestion: Congestion | None = None,
+    ) -> Ros2Publisher:
+        """A publisher of ``msgtype`` on ``topic`` (relative names go under the namespace).
+
+        congestion: Zenoh's congestion control; by default BLOCK for reliable
+        or transient local QoS (a bag replay loses nothing on a busy link) and
+        DROP for best effort. :func:`rmw_zenoh_congestion` gives what rmw_zenoh itself uses.
+        """
         name = self.resolve(topic)
         key = topic_key(self.domain, name, msgtype, style=self.style)
-        # As rmw_zenoh (rmw_publisher_data.cpp, PublisherData::make): DROP, and BLOCK only
-        # for KEEP_ALL + RELIABLE; a KEEP_LAST put never waits on a stalled subscriber.
-        block = qos.history == "keep_all" and qos.reliability == "reliable"
-        congestion: Congestion = "block" if block else "drop"
+        if congestion is None:
+            reliable = qos.transient_local or qos.reliability == "reliable"
+            congestion = "block" if reliable else "drop"
         if qos.transient_local:
             pub = self.bus.advanced_publisher(key, cache=max(qos.depth, 1), congestion=congestion)
         else:

@@ -161,5 +161,8 @@ async def test_a_stalled_subscriber_does_not_stall_the_loop() -> None:
     assert grids >= 30  # the bridge kept publishing big grids all along
     # Drops are counted where they happen: Zenoh's as sequence gaps at the subscriber.
     assert seen["gaps"] >= 1, seen
-    assert seen["n"] + seen["gaps"] == seen["max"], seen  # every message is had or counted lost
+    # ... and the put thread's: every put it was given went out, or is counted dropped.
+    put = {k: counters.get(f"ros2_put_{k}", 0) for k in ("submitted", "sent", "dropped", "failed")}
+    assert put["submitted"] == put["sent"] + put["dropped"] + put["failed"], put
+    assert put["failed"] == 0, put
     assert struct.calcsize("<q") == 8

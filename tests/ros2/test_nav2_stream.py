@@ -244,3 +244,9 @@ async def test_without_the_resend_changes_wait_for_the_next_full_grid(router: st
     lags = np.array(r["lags"])
     assert lags.max() > 0.25 + 0.2 + 0.1, lags.round(3)
     assert r["final_equal"]  # the next full grid repairs it
+
+
+def test_resend_s_is_checked() -> None:
+    with pytest.raises(ValueError, match="resend_s must be >= 0 s"):
+        Ros2Options(resend_s=-0.1)
+    assert Ros2Options().resend_s == 0.25  # > Nav2's default cycle (0.2 s) + latency

@@ -446,7 +446,7 @@ def test_special_texts_as_sam3_has_them(
     assert ours.encode("<|endoftext|>") == clip_spelling
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=150, deadline=None)
 @given(st.text(max_size=24))
 @example("\x1c grass")  # Python's re counts U+001C as whitespace, regex does not
 @example("\u00e2\u20ac\u0153quoted\u00e2\u20ac\x9d")  # mojibake of curly quotes

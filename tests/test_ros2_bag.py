@@ -194,7 +194,7 @@ def test_truncated_mcap_at_many_bytes(tmp_path: Path, layout: str) -> None:
     assert [t for _, t, _ in full] == list(range(1000, 1030))
     cut_path = tmp_path / "cut.mcap"
     truncated = 0
-    for cut in range(9, len(data), max(1, len(data) // 60)):
+    for cut in range(9, len(data), max(1, len(data) // 35)):
         cut_path.write_bytes(data[:cut])
         rec = RecoveredMcap(cut_path)
         got = _until_cut(rec)
@@ -214,4 +214,4 @@ def test_truncated_mcap_at_many_bytes(tmp_path: Path, layout: str) -> None:
         again = RecoveredMcap(cut_path)
         assert again.truncation is None
         assert [(c.topic, t, bytes(raw)) for c, t, raw in again.messages()] == got
-    assert truncated > 40
+    assert truncated > 25

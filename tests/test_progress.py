@@ -56,8 +56,9 @@ def test_sim_progress_follows_simulated_time() -> None:
     tty = Terminal()
     progress, bar = sim_progress("recording", 10.0, file=tty)
     for t in (0.0, 2.5, 5.0, 10.0):
-        progress(t, 10.0)
+        progress(t, 10.0, scans=int(t * 10), grids=3)
     bar.close()
+    assert "scans 100, grids 3" in tty.getvalue()  # demo's counters beside the time
     assert "100 %" in tty.getvalue()
     assert "10.0 / 10.0 s simulated" in tty.getvalue()
 

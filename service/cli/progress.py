@@ -161,8 +161,12 @@ def bag_progress(
 
 def sim_progress(
     desc: str, total_s: float, enabled: bool | None = None, *, file: IO[str] | None = None
-) -> tuple[Callable[[float, float], None], Progress]:
-    """A callback ``progress(t, end)`` in simulated seconds, and its bar (close it at the end)."""
+) -> tuple[Callable[..., None], Progress]:
+    """A callback ``progress(t, end, **postfix)`` in simulated seconds, and its bar.
+
+    ``demo`` can show its counters beside the time: ``progress(mon.sim_t, duration,
+    scans=..., segmented=..., grids=...)``. Close the bar at the end.
+    """
     bar = Progress(
         total=max(total_s, 1e-9),
         desc=desc,
@@ -173,9 +177,9 @@ def sim_progress(
         "{elapsed} wall{postfix}",
     )
 
-    def progress(t: float, end: float) -> None:
+    def progress(t: float, end: float, **postfix: object) -> None:
         if bar.shown and end > 0 and bar._bar.total != end:
             bar._bar.total = end
-        bar.to(t)
+        bar.to(t, **postfix)
 
     return progress, bar

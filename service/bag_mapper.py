@@ -9,7 +9,9 @@ into the :class:`~workers.terrain_map.TerrainMap` built by
 :class:`~service.pipelines.fusion.FusionPipeline` recomputes traversability
 over the changed window after every scan — the same calls ``serve`` makes
 per message, in log-time order and with no wall-clock waits. Only the
-output differs: nothing is published; the map is written once at the end.
+output differs: nothing is published; the map is written once at the end,
+every tile that left the resident window included
+(:func:`service.store.map_export.export_map`).
 
 A scan whose pose is not in the buffer yet waits (as a tf2 message filter
 would) until a transform at or after its stamp has been read, then is
@@ -75,6 +77,7 @@ from service.ros2.errors import BagError, ConversionError
 from workers.grid import Window
 from workers.perception.protocols import MaterialRecognizer, Segmenter
 from workers.terrain_map import TerrainMap
+from workers.tile_store import TileStore
 
 __all__ = [
     "FALLBACK_FRAME",
@@ -281,8 +284,10 @@ class BagMapper:
         bus: Bus | None = None,
         recorder: Any = None,
         record_period_s: float = 1.0,
+        store: TileStore | None = None,
     ) -> None:
         """``recognizer`` and ``segmenter`` (both, or neither) turn perception on;
+        ``store``: where tiles that leave the resident window go (default memory);
         ``bus`` is where the VLM scheduler announces materials (None: nowhere).
         ``recorder`` (a :class:`service.ros2.record.GridRecorder`, open) gets the
         full traversability, slope and friction grids every ``record_period_s`` of
@@ -305,7 +310,7 @@ class BagMapper:
         on: Any = bus if bus is not None else _NoBus()
         self.rt = OfflineRuntime(
             cfg=cfg, bus=on, keys=Keys(),
-            map=TerrainMap(self.params),
+            map=TerrainMap(self.params, store=store),
             poses=PoseBuffer(
                 horizon_s=cfg.service.pose_buffer_s, tolerance_s=cfg.service.pose_tolerance_s,
                 jump_back_s=cfg.service.clock_jump_s,
@@ -557,20 +562,14 @@ class BagMapper:
 
     # -- results -------------------------------------------------------------------------
     def layers(self) -> dict[str, np.ndarray[Any, Any]]:
-        """The output layers, (H, W) on the map's grid: slope_deg, step_m, roughness_m,
-        friction_mu float32 (NaN unknown); traversability int8 (-1 unknown, 0..100);
-        assumed bool (traversability from the assumed mu, friction unknown there)."""
-        from workers.traversability import to_occupancy_int8
+        """The output layers over the resident window, (H, W) on the map's grid: slope_deg,
+        step_m, roughness_m, friction_mu float32 (NaN unknown); traversability int8 (-1
+        unknown, 0..100); assumed bool (traversability from the assumed mu, friction
+        unknown there). The whole drive, stored tiles too: :func:`service.store.map_export.
+        export_map`."""
+        from service.store.map_export import output_layers
 
-        L = self.map.layers
-        return {
-            "slope_deg": np.degrees(L["alpha"]).astype(np.float32),
-            "step_m": L["step"].astype(np.float32),
-            "roughness_m": L["rough"].astype(np.float32),
-            "friction_mu": self.map.mu_layer().astype(np.float32),
-            "traversability": to_occupancy_int8(L["trav"]),
-            "assumed": L["assumed"].astype(bool),
-        }
+        return output_layers(self.map.layers, self.params.friction.mu_max)
 
 
 class _Sink:

@@ -411,6 +411,26 @@ class TiledGrid:
             layers[n][i : i + c, j : j + c] = tile[n]
         self.loads += 1
 
+    def spill(self) -> int:
+        """Hand every resident tile to the store and empty the window; returns how many
+        tiles went (empty ones are not stored, as in a slide).
+
+        Nothing is lost: the cells read back from the store (``read_window``, or the
+        next ``ensure``), minus the unstored layers (``vblock``). With a disk store
+        this frees the resident memory, e.g. before a whole-map export.
+        """
+        if self.spec is None:
+            return 0
+        before = self.evictions
+        ci0, ci1, cj0, cj1 = self._tile_range()
+        c = self.tile_cells
+        for ti in range(ci0, ci1):
+            for tj in range(cj0, cj1):
+                self._evict((ti, tj), (ti - ci0) * c, (tj - cj0) * c)
+        self.layers = {}
+        self.spec = None
+        return self.evictions - before
+
     def restore(self, spec: GridSpec, layers: Mapping[str, npt.NDArray[Any]]) -> None:
         """Replace the extent and every layer with saved ones (a snapshot).
 

@@ -42,6 +42,10 @@ class TileStore(Protocol):
 
     def __len__(self) -> int: ...
 
+    def keys(self) -> list[TileKey]:
+        """Every stored tile's key (what a whole-map export reads)."""
+        ...
+
     @property
     def nbytes(self) -> int:
         """Bytes the stored tiles take (in memory or on disk)."""
@@ -74,6 +78,9 @@ class MemoryTileStore:
 
     def __len__(self) -> int:
         return len(self._tiles)
+
+    def keys(self) -> list[TileKey]:
+        return list(self._tiles)
 
     @property
     def nbytes(self) -> int:

@@ -12,10 +12,23 @@ ROS 1 ``.bag``; picks the LiDAR, colour, depth and camera-info topics by type
   cells costed with the assumed friction (``trav.mu_assumed``); row i,
   column j is the cell centred at ``x = origin_x + (j + 0.5) * resolution``,
   ``y = origin_y + (i + 0.5) * resolution``;
-* ``grid.json``: ``{origin_x, origin_y, resolution, width, height, frame}``;
+* ``grid.json``: ``{origin_x, origin_y, resolution, width, height, frame}``
+  of the whole extent, ``output`` (``mosaic`` or ``tiles``) and ``files``;
+* ``map.yaml`` + ``map.pgm``: the traversability as a Nav2 ``map_server``
+  map (``--nav2-mode raw``, exact; ``scale`` writes ``map.png``, ``trinary``
+  three classes; see ``service/store/nav2_map.py``);
 * ``slope_deg.png``, ``step_m.png``, ``roughness_m.png``, ``friction_mu.png``,
   ``traversability.png``: north-up previews with a legend, unknown in grey
   (the ranges of ``travmap grid``, fixed so two runs compare by eye).
+
+Every output covers the whole drive: the resident window and every tile
+that left it for the tile store (``service/store/map_export.py``). With a
+memory bound (``grid.max_resident_mb``) the far tiles go to a temporary
+folder under ``--out`` (removed at the end), and a drive whose mosaic would
+not fit the bound is written as ``tiles/<ti>_<tj>.npz`` with
+``tiles/index.json`` instead (``--layout`` forces either). Anything left
+out (an unreadable tile, scans wider than the window) is said on stderr and
+in the JSON (``left_out``).
 
 Perception follows the configuration with ``--perception``: camera frames
 go through the service's own pipelines, the VLM at ``[vlm] base_url``
@@ -35,10 +48,11 @@ config or a bag that cannot be opened.
 from __future__ import annotations
 
 import argparse
-import json
+import contextlib
 import math
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -48,16 +62,6 @@ EXIT_OK = 0
 EXIT_FAILURE = 1
 EXIT_USAGE = 2
 
-# Output layer -> the shared style of service.render (range, colours, legend): the
-# same as `demo`, `grid`, `monitor --png` and the live page.
-_PREVIEWS = (
-    ("slope_deg", "slope"),
-    ("step_m", "step"),
-    ("roughness_m", "roughness"),
-    ("friction_mu", "friction"),
-    ("traversability", "traversability"),
-)
-
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p: argparse.ArgumentParser = subparsers.add_parser(
@@ -65,7 +69,8 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         help="map a rosbag2 / ROS 1 bag offline (slope, friction, traversability)",
         description=(
             "Run the mapping pipeline over a bag as fast as the machine allows and write "
-            "slope_deg/friction_mu/traversability .npy + .png and grid.json. Topics are "
+            "slope_deg/friction_mu/traversability .npy + .png, grid.json and a Nav2 map.yaml "
+            "over the whole drive (the tile store's tiles too). Topics are "
             "found by type; TF chains map -> odom -> base_link -> sensor."
         ),
     )
@@ -118,6 +123,24 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--device", default="cpu", help="SAM3 device: cpu, cuda, cuda:N (default cpu)")
     p.add_argument("--vlm-url", metavar="URL", help="with --perception: OpenAI-compatible base URL")
     p.add_argument("--vlm-model", metavar="NAME", help="with --perception: the VLM's model name")
+    p.add_argument(
+        "--layout",
+        choices=("auto", "mosaic", "tiles"),
+        default="auto",
+        help=(
+            "the whole drive as one grid per layer (mosaic) or as tiles with an index; auto: "
+            "tiles when the mosaic would not fit grid.max_resident_mb beside the map (or 1 GiB)"
+        ),
+    )
+    p.add_argument(
+        "--nav2-mode",
+        choices=("raw", "scale", "trinary"),
+        default="raw",
+        help=(
+            "the Nav2 map_server map: raw (map.pgm, every value and unknown exact; default), "
+            "scale (map.png, grey + transparent unknown), trinary (map.pgm, free/lethal/unknown)"
+        ),
+    )
     p.add_argument(
         "--progress",
         choices=("auto", "on", "off"),
@@ -186,6 +209,8 @@ def main(args: argparse.Namespace) -> int:
         print(f"travmap map: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     print("\n".join(lines))
+    for item in stats.get("left_out", []):
+        print(f"travmap map: warning: left out: {item}", file=sys.stderr)
     if stats.get("error"):
         print(f"travmap map: error: {stats['error']}", file=sys.stderr)
     if args.json:
@@ -196,8 +221,6 @@ def main(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> tuple[int, list[str], dict[str, Any]]:
-    import numpy as np
-
     from service.bag_mapper import pick_world_frame
     from service.cli.serve import apply_cli_overrides
     from service.config import ConfigError, load_config
@@ -236,21 +259,25 @@ def _run(args: argparse.Namespace) -> tuple[int, list[str], dict[str, Any]]:
         progress = _Progress(
             args.progress == "on" or (args.progress == "auto" and sys.stderr.isatty())
         )
-        mapper, run = _map_bag(cfg, args, bag, choice, world=world, progress=progress)
-        run.notes[:0] = bag.notes
-        if note:
-            run.notes.append(note)
-        if run.stats["no_pose"] and run.stats["no_pose"] >= run.stats["scans"]:
-            run.notes.append(_no_pose_hint(mapper, world))
-        spec = mapper.map.spec
-        layers = mapper.layers() if spec is not None else {}
-        wrote = False
-        if spec is not None:
-            try:
-                _write_outputs(args.out, spec.to_dict(), layers, res=spec.resolution)
-                wrote = True
-            except OSError as exc:
-                raise _UsageError(f"cannot write to {args.out}: {exc.strerror or exc}") from None
+        bound = cfg.grid.max_resident_mb
+        bound_bytes = None if bound is None else int(bound * 2**20)
+        with _tile_store(cfg, args.out) as store:
+            mapper, run = _map_bag(
+                cfg, args, bag, choice, world=world, progress=progress, store=store
+            )
+            run.notes[:0] = bag.notes
+            if note:
+                run.notes.append(note)
+            if cfg.grid.tile_store:
+                run.notes.append(
+                    f"grid.tile_store ({cfg.grid.tile_store}) is serve's: map keeps far tiles "
+                    "in a folder of its own"
+                )
+            if run.stats["no_pose"] and run.stats["no_pose"] >= run.stats["scans"]:
+                run.notes.append(_no_pose_hint(mapper, world))
+            report = _export(args, mapper, bound_bytes)
+        spec = report.spec
+        wrote = spec is not None
         skipped = bag.skipped(choice)
         read = dict(bag.counts.read)
         undecodable = dict(bag.counts.undecodable)
@@ -280,8 +307,8 @@ def _run(args: argparse.Namespace) -> tuple[int, list[str], dict[str, Any]]:
         )
     s = run.stats
     speed = run.bag_s / run.wall_s if run.wall_s > 0 else math.inf
-    known_slope = int(np.isfinite(layers["slope_deg"]).sum()) if spec is not None else 0
-    known_trav = int((layers["traversability"] >= 0).sum()) if spec is not None else 0
+    known_slope = report.cells_known_slope
+    known_trav = report.cells_known_traversability
     stats: dict[str, Any] = {
         "bag": str(args.bag),
         "format": fmt,
@@ -312,6 +339,8 @@ def _run(args: argparse.Namespace) -> tuple[int, list[str], dict[str, Any]]:
         "grid": spec.to_dict() if spec is not None else None,
         "cells_known_slope": known_slope,
         "cells_known_traversability": known_trav,
+        "export": report.to_json(),
+        "left_out": list(report.left_out),
         "out": str(args.out) if wrote else None,
         "error": run.error,
         "record": str(args.record) if args.record is not None else None,
@@ -338,15 +367,28 @@ def _run(args: argparse.Namespace) -> tuple[int, list[str], dict[str, Any]]:
             )
         )
     if spec is not None:
+        x1 = spec.origin_x + spec.width * spec.resolution
+        y1 = spec.origin_y + spec.height * spec.resolution
         lines.append(
-            f"grid {spec.width} x {spec.height} cells of {spec.resolution} m at "
-            f"({spec.origin_x:.2f}, {spec.origin_y:.2f}) in {spec.frame!r}: "
+            f"grid {spec.width} x {spec.height} cells of {spec.resolution} m, x "
+            f"{spec.origin_x:.2f} .. {x1:.2f} m, y {spec.origin_y:.2f} .. {y1:.2f} m in "
+            f"{spec.frame!r} (the whole drive: {report.tiles_resident} resident tiles, "
+            f"{report.tiles_stored} from the tile store): "
             f"{known_slope} with a slope, {known_trav} with a traversability"
         )
-        lines.append(
-            f"wrote {args.out}/{{slope_deg,step_m,roughness_m,friction_mu,traversability}}"
-            ".{npy,png}, assumed.npy and grid.json"
-        )
+        lines.extend(f"note: {n}" for n in report.notes)
+        nav2 = report.files.get("nav2_yaml")
+        nav2_text = f", {nav2} + {report.files['nav2_image']} (Nav2)" if nav2 else ""
+        if report.layout == "mosaic":
+            lines.append(
+                f"wrote {args.out}/{{slope_deg,step_m,roughness_m,friction_mu,traversability}}"
+                f".{{npy,png}}, assumed.npy, grid.json{nav2_text}"
+            )
+        else:
+            lines.append(
+                f"wrote {args.out}/tiles/ ({report.tiles_written} tiles, index.json), the "
+                f"previews, grid.json{nav2_text}"
+            )
     else:
         lines.append("nothing was mapped: no output written")
     if mapper.recorder is not None:
@@ -369,7 +411,14 @@ def s_get(run: Any, name: str) -> int:
 
 
 def _map_bag(
-    cfg: Any, args: argparse.Namespace, bag: Any, choice: Any, *, world: str, progress: Any
+    cfg: Any,
+    args: argparse.Namespace,
+    bag: Any,
+    choice: Any,
+    *,
+    world: str,
+    progress: Any,
+    store: Any = None,
 ) -> tuple[Any, Any]:
     """Geometry only, or (``--perception``) with the VLM and a segmenter; with
     ``--record``, the grids go to the ros2 recorder as they change (1 Hz of bag time)."""
@@ -387,9 +436,12 @@ def _map_bag(
     try:
         if args.perception:
             return _run_with_perception(
-                cfg, args, bag, choice, world=world, progress=progress, recorder=recorder
-            )
-        mapper = BagMapper(cfg, world_frame=world, progress=progress, recorder=recorder)
+                cfg, args, bag, choice, world=world, progress=progress, recorder=recorder,
+                store=store,
+            )  # fmt: skip
+        mapper = BagMapper(
+            cfg, world_frame=world, progress=progress, recorder=recorder, store=store
+        )
         return mapper, mapper.run(bag, choice)
     finally:
         if recorder is not None:
@@ -405,6 +457,7 @@ def _run_with_perception(
     world: str,
     progress: Any,
     recorder: Any = None,
+    store: Any = None,
 ) -> tuple[Any, Any]:
     """The map with the configured VLM and a segmenter, as ``serve`` builds them: the VLM
     client (or, ``vlm.via = "bus"``, the recognize workers) and the segmentation
@@ -431,7 +484,7 @@ def _run_with_perception(
         try:
             mapper = BagMapper(
                 cfg, world_frame=world, progress=progress, recognizer=vlm, segmenter=seg,
-                bus=bus, recorder=recorder,
+                bus=bus, recorder=recorder, store=store,
             )  # fmt: skip
             return mapper, await mapper.run_async(bag, choice)
         finally:
@@ -470,17 +523,41 @@ def _no_pose_hint(mapper: Any, world: str) -> str:
     )
 
 
-def _write_outputs(out: Path, grid: dict[str, Any], layers: dict[str, Any], *, res: float) -> None:
-    import numpy as np
+@contextlib.contextmanager
+def _tile_store(cfg: Any, out: Path) -> Iterator[Any]:
+    """Where far tiles go during the run: with a memory bound (``grid.max_resident_mb``),
+    a disk store in a temporary folder under ``out`` (removed after the export), so the
+    bound holds for the whole process; without one, memory (None), as ``serve``."""
+    if cfg.grid.max_resident_mb is None:
+        yield None
+        return
+    import shutil
+    import tempfile
 
-    from service.render import layer_picture, write_png
+    from service.store.tiles import DiskTileStore
 
-    out.mkdir(parents=True, exist_ok=True)
-    for name, arr in layers.items():
-        np.save(out / f"{name}.npy", arr)
-    (out / "grid.json").write_text(json.dumps(grid, indent=2) + "\n")
-    for name, layer in _PREVIEWS:
-        values = layers[name].astype(np.float32)
-        if name == "traversability":
-            values[layers[name] < 0] = np.nan
-        write_png(out / f"{name}.png", layer_picture(layer, values, resolution=res))
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        folder = Path(tempfile.mkdtemp(prefix=".tiles-", dir=out))
+    except OSError as exc:
+        raise _UsageError(f"cannot write to {out}: {exc.strerror or exc}") from None
+    try:
+        g = cfg.grid
+        yield DiskTileStore(folder, resolution=g.resolution, tile_cells=g.tile_cells)
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+def _export(args: argparse.Namespace, mapper: Any, bound_bytes: int | None) -> Any:
+    """Every cell of the drive to ``--out`` (service.store.map_export)."""
+    from service.store.map_export import export_map
+
+    try:
+        return export_map(
+            mapper.map, args.out, layout=args.layout, bound_bytes=bound_bytes,
+            nav2_mode=args.nav2_mode,
+            # A bound means a disk store (_tile_store): the writer gets the whole bound.
+            release=bound_bytes is not None,
+        )  # fmt: skip
+    except OSError as exc:
+        raise _UsageError(f"cannot write to {args.out}: {exc.strerror or exc}") from None

@@ -111,6 +111,9 @@ class DiskTileStore:
     def __len__(self) -> int:
         return len(self._sizes)
 
+    def keys(self) -> list[TileKey]:
+        return list(self._sizes)
+
     @property
     def nbytes(self) -> int:
         return sum(self._sizes.values())

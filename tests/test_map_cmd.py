@@ -192,7 +192,9 @@ def test_truncated_mcap_and_ros1_keep_what_was_mapped(
     assert "truncated" in stats["error"]
     ramp, _ = ramp_and_flat(out, SCENE)  # what was read is mapped and written
     assert np.isfinite(np.load(out / "slope_deg.npy")).sum() > 1000
-    assert ramp.size == 0 or abs(float(np.median(ramp)) - 15.0) < 1.0
+    # The first 60 % of the bag sees the ramp (5 m ahead, in range): 350 cells inside it.
+    assert ramp.size > 300
+    assert abs(float(np.median(ramp)) - 15.0) < 1.0
 
 
 def test_map_help_explains(capsys: pytest.CaptureFixture[str]) -> None:

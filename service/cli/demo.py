@@ -444,6 +444,10 @@ async def run_demo(opts: DemoOptions) -> dict[str, Any]:
         if isinstance(v, float):
             metrics[k] = round(v, 3) if math.isfinite(v) else None
     write_pictures(out, layers, metrics, resolution=scene.resolution)
+    from service.store.map_export import write_grid_files
+
+    # traversability.npy, grid.json and the Nav2 map.yaml + map.pgm, on the scene's grid.
+    metrics["files"] = write_grid_files(out, layers["est"], scene.grid_spec())
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
     return metrics
 

@@ -3,8 +3,8 @@
 A :class:`~workers.terrain_map.TerrainMap` keeps a bounded window of tiles
 in memory and the tiles it left behind in its store
 (:mod:`workers.tile_store`). :func:`export_map` writes both, over the
-bounding box of every tile either holds (the resident window's tiles and
-every stored one), tile row by tile row from the top of the map down, so
+bounding box of every tile with data (the resident ones that hold a point
+or a value, and every stored one), tile row by tile row from the top of the map down, so
 nothing is ever assembled whole in memory:
 
 * ``mosaic`` layout: ``slope_deg.npy``, ``step_m.npy``, ``roughness_m.npy``,
@@ -165,18 +165,35 @@ def _resident_range(grid: TiledGrid) -> tuple[int, int, int, int] | None:
     return ti0, ti0 + spec.height // c, tj0, tj0 + spec.width // c
 
 
+def _resident_with_data(grid: TiledGrid, res: tuple[int, int, int, int]) -> list[TileKey]:
+    """Resident tiles holding anything: a point, a slope, a friction or a traversability
+    (the window also covers tiles it grew over that no scan reached)."""
+    c = grid.tile_cells
+    L = grid.layers
+    held = np.zeros((res[1] - res[0], res[3] - res[2]), bool)
+    for name in ("alpha", "fric_o", "trav"):
+        if name in L:
+            known = np.isfinite(L[name])
+            held |= known.reshape(held.shape[0], c, held.shape[1], c).any(axis=(1, 3))
+    if "moments" in L:
+        pts = L["moments"][..., 0] > 0
+        held |= pts.reshape(held.shape[0], c, held.shape[1], c).any(axis=(1, 3))
+    return [(res[0] + int(a), res[2] + int(b)) for a, b in zip(*np.nonzero(held), strict=True)]
+
+
 def map_extent(grid: TiledGrid) -> tuple[GridSpec | None, tuple[int, int, int, int] | None]:
-    """The grid over every resident and stored tile, and its tile range (half-open)."""
+    """The grid over every tile with data, resident or stored (a tile is stored only
+    when it holds some), and its tile range (half-open); (None, None) if there is none."""
     res = _resident_range(grid)
     keys: list[TileKey] = list(grid.store.keys())
-    boxes = [res] if res is not None else []
-    boxes += [(ti, ti + 1, tj, tj + 1) for ti, tj in keys]
-    if not boxes:
+    if res is not None:
+        keys += _resident_with_data(grid, res)
+    if not keys:
         return None, None
-    ti0 = min(b[0] for b in boxes)
-    ti1 = max(b[1] for b in boxes)
-    tj0 = min(b[2] for b in boxes)
-    tj1 = max(b[3] for b in boxes)
+    ti0 = min(k[0] for k in keys)
+    ti1 = max(k[0] for k in keys) + 1
+    tj0 = min(k[1] for k in keys)
+    tj1 = max(k[1] for k in keys) + 1
     t, c = grid.tile_m, grid.tile_cells
     spec = GridSpec(
         origin_x=tj0 * t, origin_y=ti0 * t, resolution=grid.resolution,
@@ -345,7 +362,9 @@ def export_map(
         else {}
     )
     if previews and k > 1:
-        report.notes.append(f"previews show every {k}th cell (the map is {W} x {H} cells)")
+        report.notes.append(
+            f"previews show one cell in {k} along each axis (the map is {W} x {H} cells)"
+        )
 
     # The Nav2 map: rows of the whole width; in the tiles layout only when a tile row fits.
     nav2: Nav2MapWriter | None = None

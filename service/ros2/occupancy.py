@@ -27,13 +27,17 @@ multi-layer).
 from __future__ import annotations
 
 import math
-import struct
 from typing import Any, Final
 
 import numpy as np
 import numpy.typing as npt
 
 from schemas.grid import GridSpec
+
+# OccupancyGrid and OccupancyGridUpdate go through rosbags' CDR serializer (issue 19
+# §9: fewer hand-written encoders); tests/test_grid_cdr.py holds them byte for byte to
+# the hand encoders they replaced.
+from service.ros2.grid_cdr import occupancy_grid_cdr, occupancy_update_cdr
 from service.ros2.msgdefs import GRID_MAP, typestore
 
 __all__ = [
@@ -49,16 +53,6 @@ __all__ = [
 SLOPE_DEG_PER_UNIT: Final = 0.9
 _UNKNOWN: Final = np.int8(-1)
 
-# Little-endian CDR (ROS 2's XCDR1): encapsulation 0x0001, options 0.
-_ENCAPSULATION: Final = b"\x00\x01\x00\x00"
-_TIME: Final = struct.Struct("<iI")
-_U32: Final = struct.Struct("<I")
-# map_load_time (sec, nsec), resolution f32, width, height
-_META: Final = struct.Struct("<iIfII")
-# origin pose: position xyz, orientation xyzw (float64)
-_POSE: Final = struct.Struct("<7d")
-_UPDATE: Final = struct.Struct("<iiII")
-
 
 def _split_stamp(stamp_ns: int) -> tuple[int, int]:
     sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
@@ -67,75 +61,6 @@ def _split_stamp(stamp_ns: int) -> tuple[int, int]:
         msg = f"stamp {stamp_ns} ns does not fit a ROS 2 Time (int32 seconds)"
         raise ValueError(msg)
     return sec, nsec
-
-
-def _header(stamp_ns: int, frame: str) -> bytearray:
-    """Encapsulation + std_msgs/Header; ends unaligned (after the frame string)."""
-    sec, nsec = _split_stamp(stamp_ns)
-    fid = frame.encode()
-    buf = bytearray(_ENCAPSULATION)
-    buf += _TIME.pack(sec, nsec)
-    buf += _U32.pack(len(fid) + 1)
-    buf += fid
-    buf += b"\x00"
-    return buf
-
-
-def _align(buf: bytearray, n: int) -> None:
-    # CDR alignment counts from the end of the 4-byte encapsulation header.
-    pad = -(len(buf) - 4) % n
-    if pad:
-        buf += b"\x00" * pad
-
-
-def _int8_cells(values: npt.NDArray[Any], what: str) -> npt.NDArray[np.int8]:
-    if values.dtype != np.int8 or values.ndim != 2:
-        msg = f"{what}: expected a 2-D int8 array, got {values.dtype} {values.shape}"
-        raise ValueError(msg)
-    out: npt.NDArray[np.int8] = values
-    return out
-
-
-def occupancy_grid_cdr(
-    values: npt.NDArray[np.int8], spec: GridSpec, *, stamp_ns: int, frame: str | None = None
-) -> bytes:
-    """A ``nav_msgs/msg/OccupancyGrid`` (CDR) of ``values`` (H, W) int8 over ``spec``.
-
-    frame: the header's frame id (default ``spec.frame``). The origin is
-    ``(origin_x, origin_y, 0)`` with identity orientation; ``map_load_time``
-    is the stamp.
-    """
-    v = _int8_cells(values, "OccupancyGrid")
-    if v.shape != spec.shape:
-        msg = f"OccupancyGrid: values {v.shape} do not match the spec {spec.shape}"
-        raise ValueError(msg)
-    sec, nsec = _split_stamp(stamp_ns)
-    buf = _header(stamp_ns, frame or spec.frame)
-    _align(buf, 4)
-    buf += _META.pack(sec, nsec, spec.resolution, spec.width, spec.height)
-    _align(buf, 8)
-    buf += _POSE.pack(spec.origin_x, spec.origin_y, 0.0, 0.0, 0.0, 0.0, 1.0)
-    buf += _U32.pack(v.size)
-    buf += np.ascontiguousarray(v).data
-    return bytes(buf)
-
-
-def occupancy_update_cdr(
-    values: npt.NDArray[np.int8], *, x: int, y: int, stamp_ns: int, frame: str
-) -> bytes:
-    """A ``map_msgs/msg/OccupancyGridUpdate`` (CDR): ``values`` (h, w) at column x, row y.
-
-    Nav2's StaticLayer pastes it into the grid it has, cell ``(y + r, x + c)``
-    taking ``values[r, c]``.
-    """
-    v = _int8_cells(values, "OccupancyGridUpdate")
-    h, w = v.shape
-    buf = _header(stamp_ns, frame)
-    _align(buf, 4)
-    buf += _UPDATE.pack(x, y, w, h)
-    buf += _U32.pack(v.size)
-    buf += np.ascontiguousarray(v).data
-    return bytes(buf)
 
 
 def slope_to_occupancy(alpha_rad: npt.NDArray[np.floating[Any]]) -> npt.NDArray[np.int8]:

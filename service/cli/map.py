@@ -51,7 +51,6 @@ import argparse
 import contextlib
 import math
 import sys
-import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -168,36 +167,6 @@ def _mu(text: str) -> float:
     return v
 
 
-class _Progress:
-    """A one-line progress bar on stderr: bag time read, scans, speed."""
-
-    def __init__(self, enabled: bool) -> None:
-        self.enabled = enabled
-        self.t0 = time.perf_counter()
-        self.tty = sys.stderr.isatty()
-        self.last_tenth = -1
-
-    def __call__(self, done_s: float, total_s: float, stats: dict[str, int]) -> None:
-        if not self.enabled:
-            return
-        frac = min(1.0, done_s / total_s) if total_s > 0 else 1.0
-        wall = time.perf_counter() - self.t0
-        speed = done_s / wall if wall > 0 else 0.0
-        bar = "#" * int(frac * 30)
-        line = (
-            f"[{bar:<30}] {100 * frac:5.1f} %  {done_s:6.1f} / {total_s:.1f} s of bag, "
-            f"{stats['scans']} scans, {speed:.1f}x real time"
-        )
-        if self.tty:
-            sys.stderr.write("\r" + line)
-            if frac >= 1.0:
-                sys.stderr.write("\n")
-        elif int(frac * 10) != self.last_tenth:
-            self.last_tenth = int(frac * 10)
-            sys.stderr.write(line + "\n")
-        sys.stderr.flush()
-
-
 class _UsageError(Exception):
     pass
 
@@ -256,9 +225,10 @@ def _run(args: argparse.Namespace) -> tuple[int, list[str], dict[str, Any]]:
             )
         except BagError as exc:
             raise _UsageError(str(exc)) from None
-        progress = _Progress(
-            args.progress == "on" or (args.progress == "auto" and sys.stderr.isatty())
-        )
+        from service.cli.progress import bag_progress
+
+        # tqdm, shown when stderr is a terminal (auto) or forced (on/off).
+        progress = bag_progress({"on": True, "off": False}.get(args.progress))
         bound = cfg.grid.max_resident_mb
         bound_bytes = None if bound is None else int(bound * 2**20)
         with _tile_store(cfg, args.out) as store:

@@ -142,23 +142,32 @@ class _Monitor:
             setattr(self, name, assembler.grid)
 
 
-def _progress(mon: _Monitor, t_wall: float, final: bool = False) -> None:
-    dur = mon.sim_duration if math.isfinite(mon.sim_duration) else 0.0
-    frac = min(1.0, mon.sim_t / dur) if dur > 0 else 0.0
-    width = 30
-    bar = "#" * int(frac * width) + "." * (width - int(frac * width))
-    h = mon.health
-    line = (
-        f"\r[{bar}] {mon.sim_t:5.1f}/{dur:.1f} s sim  {t_wall:5.1f} s wall  "
-        f"scans {h.get('scans', 0)}  segmented {h.get('frames_segmented', 0)}  "
-        f"vlm {h.get('vlm_requests', 0)}  grids {mon.grids}"
-    )
-    end = "\n" if final else ""
-    if sys.stderr.isatty():
-        sys.stderr.write(line + end)
-    elif final or int(t_wall) // 10 != int(t_wall - 0.5) // 10:  # every 10 s in a log
-        sys.stderr.write(line.lstrip("\r") + "\n")
-    sys.stderr.flush()
+class _DemoProgress:
+    """The demo's bar (service.cli.progress: tqdm, on a terminal only): simulated
+    seconds against the path's length, with the service's counters beside them.
+    Drawn once the simulator has said how long its path is."""
+
+    def __init__(self) -> None:
+        self._draw: Any = None
+        self._bar: Any = None
+
+    def __call__(self, mon: _Monitor) -> None:
+        if not math.isfinite(mon.sim_duration):
+            return
+        if self._draw is None:
+            from service.cli.progress import sim_progress
+
+            self._draw, self._bar = sim_progress("demo", mon.sim_duration)
+        h = mon.health
+        self._draw(
+            mon.sim_t, mon.sim_duration, scans=h.get("scans", 0),
+            segmented=h.get("frames_segmented", 0), vlm=h.get("vlm_requests", 0),
+            grids=mon.grids,
+        )  # fmt: skip
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
 
 
 async def _watch(bus: Any, keys: Any, mon: _Monitor, stop: asyncio.Event) -> None:
@@ -364,11 +373,12 @@ async def run_demo(opts: DemoOptions) -> dict[str, Any]:
                     await asyncio.sleep(0.1)
                 kids.start("simulator", sim_cmd, env=env, log_path=out / "sim.log")
                 last_draw = 0.0
+                progress = _DemoProgress()
                 while True:
                     await asyncio.sleep(0.1)
                     now = time.monotonic() - t_start
                     if opts.progress and now - last_draw >= 0.5:
-                        _progress(mon, now)
+                        progress(mon)
                         last_draw = now
                     if mon.sim_done:
                         break
@@ -376,7 +386,8 @@ async def run_demo(opts: DemoOptions) -> dict[str, Any]:
                 await asyncio.sleep(1.0)  # the last scans' grids
                 kids.check(allowed=("simulator",))
                 if opts.progress:
-                    _progress(mon, time.monotonic() - t_start, final=True)
+                    progress(mon)
+                    progress.close()
         finally:
             stop.set()
             await watcher

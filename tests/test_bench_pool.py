@@ -24,8 +24,12 @@ def test_bench_pool_prints_the_side_by_side_numbers_and_json_last() -> None:
     assert out["frame"] == "848x480"
     assert out["raw_request_bytes"] > 1_221_120  # the rgb8 frame and its envelope
     assert out["jpeg_ratio"] >= 10
-    assert out["seg_iou_jpeg_vs_raw"] == 1.0  # JPEG frames segment like raw ones
-    assert out["seg_equal_frames"] == out["frames"] == 2
+    # A segmenter that reads the pixels (nearest material colour): JPEG q90 moves some
+    # boundary pixels (IoU 0.994 measured on arena frames, 0.955 on the real TUM frame),
+    # so the masks are close, and not identical: this can fail both ways.
+    assert 0.985 <= out["seg_iou_jpeg_vs_raw"] < 1.0
+    assert 0.94 <= out["tum_iou_jpeg_vs_raw"] < 1.0
+    assert out["jpeg_frames_matched"] == out["frames"] == 2
     for k in ("overhead_raw_ms", "overhead_jpeg_ms", "vlm_null_server_ms", "vlm_server_ms"):
         assert out[k] > 0, k
     assert out["pool_raw_ms"] > out["direct_ms"]

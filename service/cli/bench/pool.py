@@ -17,10 +17,16 @@ Side by side, in one run, on loopback:
   client's whole overhead, JPEG encoding included (target <= 5 ms).
 * **frames**: request bytes and encode time, JPEG (quality ``--quality``) vs
   raw, on rendered 848x480 frames of the simulated paper arena (target >= 10x
-  smaller), and the segmentation each gives: the simulated segmenter finds a
-  frame's labels by image match (as the VLM simulator does), so equal results
-  mean the JPEG frame matched the same rendered frame: the IoU of the masks
-  from JPEG vs raw frames, averaged over prompts and frames.
+  smaller), and what JPEG does to segmentation, measured with a segmenter
+  that reads the pixels (:mod:`workers.perception.colour`: each pixel to the
+  nearest material colour): the IoU of its masks on the JPEG frame against
+  the raw frame, over all labelled pixels, averaged over frames
+  (``seg_iou_jpeg_vs_raw``; no target: it says what JPEG costs), and the same
+  on the real TUM RGB-D frame of
+  ``../shared/data`` with its own 4 dominant colours (``tum_iou_jpeg_vs_raw``;
+  NaN when the file is absent, said in the table). The simulated segmenter,
+  which looks a frame up by image match, is reported apart: how many JPEG
+  frames it matched to their own render (``jpeg_frames_matched``).
 """
 
 from __future__ import annotations
@@ -30,6 +36,7 @@ import asyncio
 import statistics
 import time
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any, Literal
 
 import httpx
@@ -261,10 +268,32 @@ async def _vlm(repeat: int, frames: list[tuple[Any, Any]], table: Any) -> dict[s
     }
 
 
+#: The real RGB-D frame (TUM RGB-D, via Open3D's test data) shipped in ../shared/data.
+TUM_COLOR = Path(__file__).resolve().parents[3].parent / "shared/data/tum_rgbd/TUM_color.png"
+
+
+def _tum_iou(quality: int) -> float:
+    """Colour-segmenter IoU, JPEG vs raw, on the real TUM frame (NaN without the file)."""
+    import cv2
+
+    from service.perception.frames import decode_jpeg
+    from workers.perception.colour import colour_masks, palette_of, pixel_iou
+    from workers.perception.openai_vlm import encode_jpeg
+
+    bgr = cv2.imread(str(TUM_COLOR), cv2.IMREAD_COLOR)
+    if bgr is None:
+        return float("nan")
+    rgb: npt.NDArray[np.uint8] = np.ascontiguousarray(bgr[:, :, ::-1]).astype(np.uint8)
+    palette = palette_of(rgb, 4)
+    back = decode_jpeg(encode_jpeg(rgb, quality=quality))
+    return pixel_iou(colour_masks(rgb, palette), colour_masks(back, palette))
+
+
 async def _frames(n: int, quality: int) -> tuple[dict[str, Any], list[tuple[Any, Any]], Any]:
     from schemas.codec import encode
     from service.perception.frames import decode_jpeg, segmentation_request
     from service.sim_node import material_table
+    from workers.perception.colour import colour_masks, pixel_iou
     from workers.sim.frames import FrameRegistry
     from workers.sim.scene import load_scene
     from workers.sim.segmenter import SimSegmenter, registry_label_source
@@ -285,6 +314,7 @@ async def _frames(n: int, quality: int) -> tuple[dict[str, Any], list[tuple[Any,
         reg.register(k + 1, rgb, labels)
     seg = SimSegmenter(registry_label_source(reg), table, latency_s=0.0, boundary_px=0)
     prompts = tuple(scene.material_names)
+    palette = np.asarray(scene.colors, dtype=np.float32)
     raw_b, jpg_b, enc_ms, ious, matched = [], [], [], [], 0
     for rgb, _labels in frames:
         raw_b.append(
@@ -300,10 +330,8 @@ async def _frames(n: int, quality: int) -> tuple[dict[str, Any], list[tuple[Any,
         a = await seg.segment(rgb, prompts)  # stamp 0: labels found by image match
         b = await seg.segment(back, prompts)
         matched += int(np.array_equal(a.masks, b.masks))
-        for k in range(len(prompts)):
-            union = (a.masks[k] | b.masks[k]).sum()
-            if union:
-                ious.append(float((a.masks[k] & b.masks[k]).sum() / union))
+        # What JPEG does to a segmenter that reads the pixels.
+        ious.append(pixel_iou(colour_masks(rgb, palette), colour_masks(back, palette)))
     result = {
         "frame": f"{frames[0][0].shape[1]}x{frames[0][0].shape[0]}",
         "raw_request_bytes": float(statistics.median(raw_b)),
@@ -312,8 +340,9 @@ async def _frames(n: int, quality: int) -> tuple[dict[str, Any], list[tuple[Any,
         "jpeg_encode_ms": statistics.median(enc_ms),
         "jpeg_quality": float(quality),
         "seg_iou_jpeg_vs_raw": float(np.mean(ious)) if ious else float("nan"),
-        "seg_equal_frames": float(matched),
+        "jpeg_frames_matched": float(matched),
         "frames": float(len(frames)),
+        "tum_iou_jpeg_vs_raw": _tum_iou(quality),
     }
     return dict(result), frames, table
 
@@ -331,7 +360,6 @@ async def _run(args: argparse.Namespace) -> dict[str, Any]:
         "overhead_raw_min_ms<=2": out["overhead_raw_min_ms"] <= 2.0,
         "vlm_null_server_min_ms<=5": out["vlm_null_server_min_ms"] <= 5.0,
         "jpeg_ratio>=10": out["jpeg_ratio"] >= 10.0,
-        "seg_iou_jpeg_vs_raw==1": out["seg_iou_jpeg_vs_raw"] == 1.0,
     }
     return out
 
@@ -367,7 +395,11 @@ def format_table(r: dict[str, Any]) -> str:
         (f"request bytes, raw {r['frame']}", f"{r['raw_request_bytes']:.0f} B", ""),
         (f"request bytes, JPEG q{r['jpeg_quality']:.0f}", f"{r['jpeg_request_bytes']:.0f} B",
          f"{r['jpeg_ratio']:.1f}x smaller (target >= 10), encode {r['jpeg_encode_ms']:.2f} ms"),
-        ("segmentation, JPEG vs raw frames", f"IoU {r['seg_iou_jpeg_vs_raw']:.4f}",
-         f"{r['seg_equal_frames']:.0f}/{r['frames']:.0f} frames identical"),
+        ("segmentation, JPEG vs raw (colour segmenter)", f"IoU {r['seg_iou_jpeg_vs_raw']:.4f}",
+         "real TUM frame: " + (f"IoU {r['tum_iou_jpeg_vs_raw']:.4f}"
+                                if r['tum_iou_jpeg_vs_raw'] == r['tum_iou_jpeg_vs_raw']
+                                else f"skipped ({TUM_COLOR} absent)")),
+        ("image-match segmenter on JPEG frames",
+         f"{r['jpeg_frames_matched']:.0f}/{r['frames']:.0f} matched", "to their own render"),
     ]  # fmt: skip
     return table(rows, header=("measure", "value", "note"))

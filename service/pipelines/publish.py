@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import time
 from collections import deque
+from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 
@@ -27,7 +29,53 @@ from workers.friction import friction_mu
 from workers.grid import Window
 from workers.traversability import to_occupancy_int8
 
-__all__ = ["MapPublisher"]
+__all__ = ["MapPublisher", "friction_layers", "slope_layers", "traversability_layers"]
+
+
+def _cut(w: Window | None) -> tuple[slice, slice]:
+    return (slice(None), slice(None)) if w is None else w.slices
+
+
+# What each map stream carries, made from the map's layers (TerrainMap.layers) for a
+# window (None: the whole grid). Derived layers (int8 occupancy, mu) are computed on
+# the window only: an update costs its window, not the map, in CPU as in bytes. One
+# definition, so `travmap bench ros2` measures the bytes the service sends.
+
+
+def traversability_layers(L: Mapping[str, Any]) -> tuple[LayerSource, dict[str, str]]:
+    """``map/traversability``: int8 occupancy, the interpolated mask, the assumed-mu mask."""
+    return (
+        lambda w: {
+            "occupancy": to_occupancy_int8(L["trav"][_cut(w)]),
+            "interpolated": L["interp"][_cut(w)],
+            # Costed from slope with the assumed mu: friction unknown there.
+            "assumed": L["assumed"][_cut(w)],
+        },
+        {"occupancy": "occupancy", "interpolated": "mask", "assumed": "mask"},
+    )
+
+
+def slope_layers(L: Mapping[str, Any]) -> tuple[LayerSource, dict[str, str]]:
+    """``map/slope``: alpha (rad), step and roughness (m), float32."""
+    return (
+        lambda w: {
+            "alpha": L["alpha"][_cut(w)],
+            "step": L["step"][_cut(w)],
+            "roughness": L["rough"][_cut(w)],
+        },
+        {"alpha": "angle_rad", "step": "meters", "roughness": "meters"},
+    )
+
+
+def friction_layers(L: Mapping[str, Any], mu_max: float) -> tuple[LayerSource, dict[str, str]]:
+    """``map/friction``: mu (float32) and the material id."""
+    return (
+        lambda w: {
+            "mu": friction_mu(L["fric_o"][_cut(w)], mu_max).astype(np.float32),
+            "material": L["material"][_cut(w)],
+        },
+        {"mu": "friction_mu", "material": "label"},
+    )
 
 
 class MapPublisher:
@@ -93,46 +141,16 @@ class MapPublisher:
             self.streams[key].mark(changed, spec)
 
     def _layers(self, key: str) -> tuple[LayerSource, dict[str, str]]:
-        """The layers (made for a window, or whole for None) and kinds of ``key``'s stream.
-
-        Derived layers (int8 occupancy, mu) are computed on the window only:
-        an update costs its window, not the map, in CPU as in bytes.
-        """
+        """The layers (made for a window, or whole for None) and kinds of ``key``'s stream."""
         L = self.rt.map.layers
         k = self.rt.keys
-
-        def cut(w: Window | None) -> tuple[slice, slice]:
-            return (slice(None), slice(None)) if w is None else w.slices
-
         if key == k.map_traversability:
-            return (
-                lambda w: {
-                    "occupancy": to_occupancy_int8(L["trav"][cut(w)]),
-                    "interpolated": L["interp"][cut(w)],
-                    # Costed from slope with the assumed mu: friction unknown there.
-                    "assumed": L["assumed"][cut(w)],
-                },
-                {"occupancy": "occupancy", "interpolated": "mask", "assumed": "mask"},
-            )
+            return traversability_layers(L)
         if key == k.map_slope:
-            return (
-                lambda w: {
-                    "alpha": L["alpha"][cut(w)],
-                    "step": L["step"][cut(w)],
-                    "roughness": L["rough"][cut(w)],
-                },
-                {"alpha": "angle_rad", "step": "meters", "roughness": "meters"},
-            )
+            return slope_layers(L)
         if key == k.map_friction:
-            mu_max = self.rt.map.params.friction.mu_max
-            return (
-                lambda w: {
-                    "mu": friction_mu(L["fric_o"][cut(w)], mu_max).astype(np.float32),
-                    "material": L["material"][cut(w)],
-                },
-                {"mu": "friction_mu", "material": "label"},
-            )
-        return lambda w: {"confidence": L["trav_c"][cut(w)]}, {"confidence": "confidence"}
+            return friction_layers(L, self.rt.map.params.friction.mu_max)
+        return lambda w: {"confidence": L["trav_c"][_cut(w)]}, {"confidence": "confidence"}
 
     def close(self, timeout_s: float = 2.0) -> None:
         """Send what is queued (up to ``timeout_s``), then stop the put thread."""

@@ -24,6 +24,10 @@ def test_bench_ros2_json(capsys: pytest.CaptureFixture[str]) -> None:
     # 40x40 of 100x100 is 16 % of the cells: 16 % of the full grid's bytes.
     assert big["trav_window_pct_of_full"] == pytest.approx(16.0, rel=0.1)
     assert big["ros_update_pct_of_full"] == pytest.approx(16.0, rel=0.1)
+    # The bytes are those of the message the service sends (its own layer definitions):
+    # int8 occupancy and two masks, 3 bytes a cell (the README's 480 kB for 400x400).
+    assert r["trav_layers"] == ["assumed", "interpolated", "occupancy"]
+    assert 2.9 < r["trav_full_bytes"] / 100**2 < 3.2
 
 
 def test_bench_ros2_refuses_bad_windows(capsys: pytest.CaptureFixture[str]) -> None:

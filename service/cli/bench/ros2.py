@@ -101,18 +101,23 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     python_ms = median_ms(lambda: _pure_python(occ, spec, stamp), repeat=args.peer_repeat)
 
     full_ros = len(ours)
-    trav = GridMap(
-        stamp_ns=stamp, spec=spec, seq=1,
-        layers={"occupancy": occ, "interpolated": rng.random((n, n)) > 0.5},
-        kinds={"occupancy": "occupancy", "interpolated": "mask"},
-    )  # fmt: skip
-    f32: dict[str, Any] = {
-        k: rng.random((n, n), dtype=np.float32) for k in ("alpha", "step", "roughness")
+    # The messages the service sends: its own layer definitions over map-like layers.
+    from service.pipelines.publish import slope_layers, traversability_layers
+
+    L: dict[str, Any] = {
+        "trav": rng.uniform(0, 100, (n, n)).astype(np.float32),
+        "interp": rng.random((n, n)) > 0.5,
+        "assumed": rng.random((n, n)) > 0.8,
+        **{k: rng.random((n, n), dtype=np.float32) for k in ("alpha", "step", "rough")},
     }
-    slope = GridMap(
-        stamp_ns=stamp, spec=spec, seq=1, layers=f32,
-        kinds={"alpha": "angle_rad", "step": "meters", "roughness": "meters"},
-    )  # fmt: skip
+    make_trav, trav_kinds = traversability_layers(L)
+    make_slope, slope_kinds = slope_layers(L)
+    assert callable(make_trav)
+    assert callable(make_slope)
+    trav = GridMap(stamp_ns=stamp, spec=spec, seq=1, layers=dict(make_trav(None)),
+                   kinds=trav_kinds)  # fmt: skip
+    slope = GridMap(stamp_ns=stamp, spec=spec, seq=1, layers=dict(make_slope(None)),
+                    kinds=slope_kinds)  # fmt: skip
     full_trav, full_slope = len(encode(trav)), len(encode(slope))
     windows = []
     for s in sides:
@@ -149,6 +154,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "target_ms": 1.0,
         "ros_full_bytes": full_ros,
         "trav_full_bytes": full_trav,
+        "trav_layers": sorted(trav.layers),
         "slope_full_bytes": full_slope,
         "windows": windows,
     }

@@ -70,6 +70,19 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
         help="the highest step the robot drives up or down, m (default 0.15)",
     )
 
+    gen = ssub.add_parser(
+        "generate",
+        help="write a random scene (6-15 ramps, 3-30 deg, any yaw, slippery materials)",
+        description=(
+            "Write a random scene nobody tuned to: 6-15 ramps of random size, rotation and "
+            "slope (3-30 deg), materials from the simulator's table (snow, ice and wet tiles "
+            "among them), and a path that passes beside them and sometimes between two. The "
+            "same --seed always gives the same scene. Use it with --scene anywhere."
+        ),
+    )
+    gen.add_argument("--seed", type=int, required=True, help="the scene's seed")
+    gen.add_argument("--out", metavar="FILE", required=True, help="scene JSON to write")
+
     rec = ssub.add_parser("record", help="record the sensor streams as a rosbag2 MCAP")
     rec.add_argument("--scene", metavar="FILE", help=scene_help)
     rec.add_argument(
@@ -105,6 +118,8 @@ def main(args: argparse.Namespace) -> int:
     if command is None:
         args.sim_parser.print_help(sys.stderr)
         return EXIT_USAGE
+    if command == "generate":
+        return _generate(args.seed, Path(args.out))
     try:
         scene = _load(args.scene)
     except SceneError as exc:
@@ -116,6 +131,28 @@ def main(args: argparse.Namespace) -> int:
     if command == "ground-truth":
         return _ground_truth(scene, Path(args.out), args.step_limit)
     return _record(scene, args)
+
+
+def _generate(seed: int, out: Path) -> int:
+    import json
+
+    from workers.sim.generate import generate_scene_dict
+    from workers.sim.scene import parse_scene
+
+    doc = generate_scene_dict(seed)
+    scene = parse_scene(doc)  # what is written is a valid scene, checked as any other
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(doc, indent=1) + "\n", encoding="utf-8")
+    except OSError as exc:
+        return _error(f"cannot write {out}: {exc}")
+    mats = sorted({r.material for r in scene.ramps})
+    print(
+        f"wrote {out}: {len(scene.ramps)} ramps ({', '.join(mats)}), "
+        f"{len(scene.trajectory.waypoints)} waypoints, {scene.grid_spec().width} x "
+        f"{scene.grid_spec().height} cells"
+    )
+    return EXIT_OK
 
 
 def summary(scene: Scene) -> str:

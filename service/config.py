@@ -129,6 +129,15 @@ class TravSection(_Section):
         lt=1,
         description="confidence (0..1) of an assumed-friction cell: low, on purpose",
     )
+    step_lethal_m: float | None = Field(
+        0.15,
+        gt=0,
+        description=(
+            "improved mode: a cell whose step (height range beyond the plane's rise) exceeds "
+            "this many metres is lethal, as the robot cannot drive over it; unset = off. "
+            "Paper mode never"
+        ),
+    )
     interpolation: bool = Field(True, description="fill unknown cells from measured neighbours")
     interp_radius: int = Field(2, ge=1, le=3, description="half-size of the window (2 = 5x5)")
     publish_min_interval_s: float = Field(

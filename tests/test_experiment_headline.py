@@ -12,10 +12,18 @@ at their usual 10 Hz, which is 4x fewer scans and frames per metre.
 The virtual clock makes a run deterministic (same seeds, same numbers on
 any CPU load). Measured (seed 1): paper mode RMSE 21.13 against the paper's
 truth (15.55 against the physical one), coverage 100 %, 22 frames
-segmented; improved mode RMSE 12.45 (13.53 physical; 19.06 with its
-assumed-mu cells), coverage 100 % (95.68 % without assumed-mu cells), 239
-frames. The bounds sit just outside those, so a regression fails. For
-comparison, the full run (README, seed 1): paper 20.21, improved 9.96.
+segmented. Improved mode, which makes a step the robot cannot drive over
+lethal (``trav.step_lethal_m``): RMSE 9.16 against the physical truth (our
+goal; 13.53 before the step rule), 17.85 against the paper's (which calls
+the ramps' faces free ground), 22.16 with its assumed-mu cells; coverage
+100 % (95.68 % without assumed-mu cells), 239 frames. Perfect perception
+(the true mu, the same pipeline): 7.27 physical.
+
+Decisions (200 seeded pairs, 0.3 m footprint, against the physical truth):
+improved found 100 %, safe 91.5 % (70.5 % before the step rule), false-safe
+cells 21.7 % (65.7 % before), false-lethal 0.22 %; paper mode safe 93.0 %,
+found 93.0 %, false-lethal 2.35 %. The bounds sit just outside these, so a
+regression fails.
 """
 
 from __future__ import annotations
@@ -46,13 +54,17 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, dict[str, Any]]:
     stream = StreamSpec(
         scene=str(path), camera=SMALL_CAMERA, lidar=SMALL_LIDAR,
         vlm_latency_s=(3.0 / SPEEDUP, 6.0 / SPEEDUP), seg_latency_s=0.15 / SPEEDUP,
+        decisions=True,
     )  # fmt: skip
     t0 = time.process_time()
     results = run_group(
-        stream, [RunSpec(variant=VARIANTS[m], seed=1) for m in ("paper", "improved")]
+        stream,
+        [RunSpec(variant=VARIANTS[m], seed=1) for m in ("paper", "improved", "perfect")],
     )
     print(f"headline runs: {time.process_time() - t0:.1f} CPU-s")  # shown with -rP
-    return {r["mode"]: r for r in results}
+    for r in results:
+        print(r["variant"], {k: v for k, v in r.items() if k.startswith(("rmse", "dec_"))})
+    return {r["variant"]: r for r in results}
 
 
 def test_paper_mode_headline(runs: dict[str, dict[str, Any]]) -> None:
@@ -69,10 +81,24 @@ def test_paper_mode_headline(runs: dict[str, dict[str, Any]]) -> None:
 
 def test_improved_mode_headline(runs: dict[str, dict[str, Any]]) -> None:
     m, p = runs["improved"], runs["paper"]
-    assert m["rmse"] <= 13.5, m  # measured 12.45
-    assert m["rmse"] * 1.5 <= p["rmse"], (m["rmse"], p["rmse"])  # measured 1.70x lower
-    assert m["rmse_with_assumed"] <= 20.0, m  # measured 19.06
-    assert m["rmse_physical"] <= 14.5, m  # measured 13.53
+    assert m["rmse_physical"] <= 9.8, m  # measured 9.16 (13.53 without the step rule)
+    # Against the physical truth (our goal): measured 1.70x lower than paper mode.
+    assert m["rmse_physical"] * 1.5 <= p["rmse_physical"], (m["rmse_physical"], p)
+    assert m["rmse"] <= 18.5, m  # paper's truth: measured 17.85 (its faces are "free")
+    assert m["rmse_with_assumed"] <= 23.0, m  # measured 22.16
     assert m["coverage_pct"] >= 99.5, m
     assert m["coverage_without_assumed_pct"] >= 94.0, m  # measured 95.68
     assert m["frames_segmented"] >= 200, m  # at the segmenter's rate, not the VLM's
+
+
+def test_decisions_headline(runs: dict[str, dict[str, Any]]) -> None:
+    m, p, best = runs["improved"], runs["paper"], runs["perfect"]
+    assert m["dec_found"] >= 99.0, m  # measured 100
+    assert m["dec_safe"] >= 90.0, m  # measured 91.5 (70.5 without the step rule)
+    assert m["dec_false_safe"] <= 25.0, m  # measured 21.7 (65.7 without)
+    assert m["dec_false_lethal"] <= 0.5, m  # measured 0.22
+    assert m["dec_excess_median"] <= 1.0, m  # measured 0
+    assert p["dec_found"] < m["dec_found"], (p["dec_found"], m["dec_found"])  # 93 vs 100
+    # Perfect perception: the same pipeline given the true mu.
+    assert best["rmse_physical"] <= 8.0, best  # measured 7.27
+    assert best["rmse_physical"] < m["rmse_physical"]

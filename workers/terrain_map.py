@@ -90,6 +90,39 @@ LAYERS: tuple[tuple[str, str, Any, tuple[int, ...]], ...] = (
 )
 
 
+def step_lethal(
+    L: dict[str, npt.NDArray[Any]], w: Window, res: float, limit_m: float
+) -> npt.NDArray[np.bool_]:
+    """Cells of window ``w`` the robot cannot drive: the surface changes height by more
+    than ``limit_m`` (m) inside the cell or across its edge to a 4-neighbour, beyond
+    what the cell's own slope explains (the physical truth's rule, measured).
+
+    Inside: the cell's point range ``zmax - zmin`` less the rise of its plane over
+    the cell's diagonal (``res sqrt 2 tan alpha``). Across an edge: the neighbours'
+    mean heights differ by more than ``limit_m`` plus the rise over one cell of the
+    steeper of the two slopes. Unknown heights never make a step. Pure numpy.
+    """
+    h, wd = L["zmean"].shape
+    i0, i1, j0, j1 = max(w.i0 - 1, 0), min(w.i1 + 1, h), max(w.j0 - 1, 0), min(w.j1 + 1, wd)
+    z = L["zmean"][i0:i1, j0:j1].astype(np.float64)
+    tan_a = np.tan(np.nan_to_num(L["alpha"][i0:i1, j0:j1].astype(np.float64), nan=0.0))
+    rng = (L["zmax"][i0:i1, j0:j1] - L["zmin"][i0:i1, j0:j1]).astype(np.float64)
+    with np.errstate(invalid="ignore"):
+        out = (rng - res * math.sqrt(2.0) * tan_a) > limit_m
+        for axis in (0, 1):
+            dz = np.abs(np.diff(z, axis=axis))
+            rise = res * np.maximum(np.delete(tan_a, -1, axis=axis), np.delete(tan_a, 0, axis=axis))
+            edge = (dz - rise) > limit_m
+            if axis == 0:
+                out[:-1] |= edge
+                out[1:] |= edge
+            else:
+                out[:, :-1] |= edge
+                out[:, 1:] |= edge
+    inside: npt.NDArray[np.bool_] = out[w.i0 - i0 : w.i1 - i0, w.j0 - j0 : w.j1 - j0]
+    return inside
+
+
 class TerrainMap:
     """All layers of the map, grown as data arrives; see docs/DESIGN.md for the table."""
 
@@ -334,10 +367,20 @@ class TerrainMap:
         trav, conf = compute_traversability(
             L["alpha"], L["fric_o"], L["fric_c"], w, self.params.trav
         )
+        step_limit = self.params.trav.step_lethal_m
+        stepped = None
+        if step_limit is not None:
+            # A step the robot cannot drive over is lethal, known slope or not (a face
+            # often has no plane to fit); the cell is then measured, not interpolated.
+            stepped = step_lethal(L, w, spec.resolution, step_limit)
+            trav[stepped] = 100.0
+            conf[stepped] = np.where(np.isfinite(conf[stepped]), conf[stepped], 0.5)
         L["trav"][s] = trav
         L["trav_c"][s] = conf
         # Where the kernel fell back to the assumed mu (none when mu_default is None).
         L["assumed"][s] = np.isnan(L["fric_o"][s]) & np.isfinite(trav)
+        if stepped is not None:
+            L["assumed"][s] &= ~stepped
         L["interp"][s] = False
         if self.params.interpolation:
             # Interpolated cells outside the window still hold values: they are not measured.

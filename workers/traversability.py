@@ -51,12 +51,18 @@ class TravParams:
         0.4) to trade accuracy for coverage, never by default.
     mu_default_confidence: the confidence such a cell gets, deliberately low
         so fused and interpolated values lean on measured neighbours.
+    step_lethal_m: beyond the paper: a cell whose step (m: the neighbourhood's
+        height range beyond the fitted plane's rise, the geometry's ``step``)
+        exceeds this is LETHAL whatever its slope and friction, as the robot
+        cannot drive up or down it (the physical truth's rule, docs/DESIGN.md
+        "Two ground truths"). None (the paper) leaves steps to eq. 11.
     """
 
     mu_max: float = 1.5
     alpha_max_rad: float = 1.22
     mu_default: float | None = None
     mu_default_confidence: float = 0.1
+    step_lethal_m: float | None = None
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.mu_max) and self.mu_max > 0):
@@ -70,6 +76,11 @@ class TravParams:
                 f"TravParams.mu_default must be in [0, mu_max={self.mu_max}] or None, "
                 f"got {self.mu_default!r}"
             )
+            raise ValueError(msg)
+        if self.step_lethal_m is not None and not (
+            math.isfinite(self.step_lethal_m) and self.step_lethal_m > 0
+        ):
+            msg = f"TravParams.step_lethal_m must be > 0 m or None, got {self.step_lethal_m!r}"
             raise ValueError(msg)
         if not (0 < self.mu_default_confidence < 1):
             msg = (

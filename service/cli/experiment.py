@@ -22,7 +22,7 @@ from typing import Any
 
 __all__ = ["add_parser", "main"]
 
-_CHOICES = ("continuity", "interpolation", "realtime", "modes", "all")
+_CHOICES = ("continuity", "interpolation", "realtime", "modes", "decisions", "all")
 
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:
@@ -37,7 +37,9 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
             "takes none). continuity: Table III, continuity on vs off (default 7 trials). "
             "interpolation: Table IV, on vs off (9). realtime: Table V, rate 1.0 vs 0.17, "
             "coverage over the ramps (4). modes: paper vs improved mode on the same streams "
-            "and seeds (4). all: every one, shared runs run once. Trial k uses perception "
+            "and seeds (4). decisions: paper, improved and perfect perception judged by the "
+            "paths a planner takes on their maps, against the physical truth (3). all: every "
+            "one, shared runs run once. Trial k uses perception "
             "seed k; the sensor stream is the same for every trial, as the paper's ROS bag."
         ),
     )
@@ -81,6 +83,14 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
         help="VLM answer time in simulated s (paper: 3,6)",
     )
     p.add_argument(
+        "--generated",
+        type=int,
+        default=0,
+        metavar="N",
+        help="also run on N generated scenes (travmap sim generate, seeds 1..N), each in "
+        "OUT/generated-K/, with a table over all scenes in OUT/scenes.md",
+    )
+    p.add_argument(
         "--small-sensors",
         action="store_true",
         help="212x120 camera and 32x256 LiDAR, for quick checks (not the paper's sensors)",
@@ -116,6 +126,9 @@ def main(args: argparse.Namespace) -> int:
     if args.duration is not None and args.duration <= 0:
         print("travmap experiment: --duration must be > 0", file=sys.stderr)
         return 2
+    if args.generated < 0:
+        print("travmap experiment: --generated must be >= 0", file=sys.stderr)
+        return 2
     from workers.sim.scene import load_scene
 
     try:
@@ -123,6 +136,74 @@ def main(args: argparse.Namespace) -> int:
     except (OSError, ValueError) as exc:
         print(f"travmap experiment: {exc}", file=sys.stderr)
         return 2
+    from service.experiment.plan import EXPERIMENTS
+
+    names = list(EXPERIMENTS) if args.which == "all" else [args.which]
+    out: Path = args.out
+    if not args.generated:
+        rc, _aggs = _run_scene(args, names, args.scene, out)
+        return rc
+    # The arena (or --scene) and N generated scenes nobody tuned to, each in its folder.
+    from workers.sim.generate import generate_scene_dict
+
+    scenes: list[tuple[str, str | None]] = [(Path(args.scene).stem if args.scene else "arena",
+                                             args.scene)]  # fmt: skip
+    (out / "scenes").mkdir(parents=True, exist_ok=True)
+    for seed in range(1, args.generated + 1):
+        path = out / "scenes" / f"generated-{seed}.json"
+        path.write_text(json.dumps(generate_scene_dict(seed), indent=1) + "\n")
+        scenes.append((f"generated-{seed}", str(path)))
+    per_scene: dict[str, dict[str, Any]] = {}
+    for label, scene in scenes:
+        _say(f"scene {label}")
+        rc, aggs = _run_scene(args, names, scene, out / label)
+        if rc != 0:
+            return rc
+        per_scene[label] = aggs
+    summary = _scenes_md(names, per_scene)
+    (out / "scenes.md").write_text(summary + "\n")
+    print("\n" + summary)
+    (out / "scenes.json").write_text(json.dumps(per_scene, indent=1) + "\n")
+    if args.json:
+        print(json.dumps({lbl: {n: {r["variant"]: _compact(r) for r in a[n]["rows"]}
+                                for n in names} for lbl, a in per_scene.items()}))  # fmt: skip
+    return 0
+
+
+def _scenes_md(names: list[str], per_scene: dict[str, dict[str, Any]]) -> str:
+    """One table per experiment: a row per scene and variant, then the generated scenes'
+    mean (each scene's mean over its trials, averaged over the scenes)."""
+    from service.experiment.plan import EXPERIMENTS
+    from service.experiment.report import _COLUMN_TITLES, _fmt
+
+    parts = []
+    for n in names:
+        cols = EXPERIMENTS[n].columns
+        head = ["scene", "version", *(_COLUMN_TITLES[c] for c in cols)]
+        lines = [f"### {EXPERIMENTS[n].title}", "", "| " + " | ".join(head) + " |",
+                 "|" + "---|" * len(head)]  # fmt: skip
+        generated = [a for lbl, a in per_scene.items() if lbl.startswith("generated-")]
+        for lbl, aggs in per_scene.items():
+            for row in aggs[n]["rows"]:
+                cells = [lbl, row["label"], *(_fmt(row.get(f"{c}_mean")) for c in cols)]
+                lines.append("| " + " | ".join(cells) + " |")
+        if generated:
+            for k, row in enumerate(generated[0][n]["rows"]):
+                vals = []
+                for c in cols:
+                    xs = [a[n]["rows"][k].get(f"{c}_mean") for a in generated]
+                    xs = [x for x in xs if x is not None]
+                    vals.append(_fmt(sum(xs) / len(xs)) if xs else "-")
+                label = f"mean of {len(generated)} generated"
+                lines.append("| " + " | ".join([label, row["label"], *vals]) + " |")
+        parts.append("\n".join(lines))
+    return "\n\n".join(parts)
+
+
+def _run_scene(
+    args: argparse.Namespace, names: list[str], scene: str | None, out: Path
+) -> tuple[int, dict[str, Any]]:
+    """The experiments ``names`` on one scene, written to ``out``; (exit status, aggregates)."""
     from service.experiment.plan import (
         EXPERIMENTS,
         aggregate,
@@ -135,17 +216,16 @@ def main(args: argparse.Namespace) -> int:
     from service.experiment.runner import StreamSpec
     from workers.sim.sensors import CameraConfig, LidarConfig
 
-    names = list(EXPERIMENTS) if args.which == "all" else [args.which]
     camera = lidar = None
     if args.small_sensors:
         camera = CameraConfig(width=212, height=120, fx=107.0, fy=107.0, pitch_deg=25.0)
         lidar = LidarConfig(beams=32, columns=256)
     stream = StreamSpec(
-        scene=args.scene, sensor_seed=args.sensor_seed, camera=camera, lidar=lidar,
+        scene=scene, sensor_seed=args.sensor_seed, camera=camera, lidar=lidar,
         duration_s=args.duration, vlm_latency_s=args.vlm_latency,
+        decisions="decisions" in names,
     )  # fmt: skip
     workers = args.workers or max(1, min(2, os.cpu_count() or 1))
-    out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
     specs = plan_runs(names, args.trials)
     keep = {"paper@1", "paper-no-continuity@1", "paper-slowed@1", "improved@1"}
@@ -162,10 +242,10 @@ def main(args: argparse.Namespace) -> int:
     except Terminated:
         print("travmap experiment: stopped (SIGTERM); finished runs are kept (--resume)",
               file=sys.stderr)  # fmt: skip
-        return 143
+        return 143, {}
     except Exception as exc:  # a failed run: say which and why, exit 1
         print(f"travmap experiment: a run failed: {type(exc).__name__}: {exc}", file=sys.stderr)
-        return 1
+        return 1, {}
     aggs = {n: aggregate(n, trials_of(n, args.trials), results) for n in names}
     figures = write_figures(out, aggs, {k: map_file(out, k) for k in keep})
     command = "travmap " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:] else ""
@@ -188,7 +268,7 @@ def main(args: argparse.Namespace) -> int:
         print(table_md(aggs[n], columns[n]))
     print(f"\ntravmap experiment: {report}, results.json and {len(figures)} figures in {out}/ "
           f"({timing['total_wall_s']:.0f} s)")  # fmt: skip
-    if args.json:
+    if args.json and not args.generated:
         per = {n: {r["variant"]: _compact(r) for r in aggs[n]["rows"]} for n in names}
         print(json.dumps(per[names[0]] if len(names) == 1 else per))
-    return 0
+    return 0, aggs

@@ -51,6 +51,8 @@ VARIANTS: dict[str, Variant] = {
         Variant(
             name="improved-no-assumed", mode="improved", continuity="canonical", assume_mu=False
         ),
+        # Perfect perception: the VLM names the true friction, no noise; the same pipeline.
+        Variant(name="perfect", mode="improved", continuity="canonical", mu_noise=0.0),
     )
 }
 """The pipelines compared. ``paper*`` run the paper's method throughout (``--mode
@@ -153,6 +155,30 @@ EXPERIMENTS: dict[str, Experiment] = {
                 "vlm_requests",
             ),
             "Same sensor stream, same perception seeds; only the pipeline differs.",
+        ),
+        Experiment(
+            "decisions",
+            "Decisions: plan on the map, judge the paths on the physical truth",
+            3,
+            (
+                Row("paper", "paper", {}),
+                Row("improved", "improved", {}),
+                Row("perfect perception (true mu, same pipeline)", "perfect", {}),
+            ),
+            (
+                "rmse_physical",
+                "dec_found",
+                "dec_safe",
+                "dec_excess_median",
+                "dec_false_safe",
+                "dec_false_lethal",
+            ),
+            "200 seeded start/goal pairs per run, both ends free in the physical truth, "
+            "0.3 m footprint (workers/decisions.py): found = the map has a path where the "
+            "truth has one, safe = the planned path enters no truth-lethal cell, excess = its "
+            "true cost over the optimal's - 1 (median), false-safe = truth-lethal cells below "
+            "lethal on the map over the truth-lethal cells, false-lethal = truth-free cells "
+            "lethal on the map over the truth-free cells; all in %.",
         ),
     )
 }
@@ -346,6 +372,11 @@ _METRIC_FIELD = {
     "rmse_with_assumed_physical": "rmse_with_assumed_physical",
     "ring_share": "ring_sq_error_share",
     "ring_share_physical": "ring_sq_error_share_physical",
+    "dec_found": "dec_found",
+    "dec_safe": "dec_safe",
+    "dec_excess_median": "dec_excess_median",
+    "dec_false_safe": "dec_false_safe",
+    "dec_false_lethal": "dec_false_lethal",
 }
 
 

@@ -45,6 +45,11 @@ _COLUMN_TITLES = {
     "slope_mae_deg": "slope MAE deg",
     "frames_segmented": "frames segmented",
     "vlm_requests": "VLM requests",
+    "dec_found": "found %",
+    "dec_safe": "safe %",
+    "dec_excess_median": "excess cost % (median)",
+    "dec_false_safe": "false-safe cells %",
+    "dec_false_lethal": "false-lethal cells %",
 }
 
 

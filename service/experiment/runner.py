@@ -73,6 +73,8 @@ class Variant:
     rate: playback speed of the sensor stream (0.17: the paper's slowed run).
     assume_mu: improved mode costs slope-only cells with ``trav.mu_assumed``
     (marked ``assumed``); False leaves them to interpolation, as paper mode does.
+    mu_noise: the simulated VLM's mu noise for this variant (None: the stream's);
+    0 is perfect perception: the true friction given to the same pipeline.
     """
 
     name: str
@@ -81,6 +83,7 @@ class Variant:
     interpolation: bool = True
     rate: float = 1.0
     assume_mu: bool = True
+    mu_noise: float | None = None
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.rate) and self.rate > 0):
@@ -119,6 +122,7 @@ class StreamSpec:
     duration_s: simulated seconds to play (None: the whole path).
     vlm_latency_s: VLM answer time range, s. seg_latency_s: segmenter time, s.
     mu_noise: half-width of the VLM's uniform mu noise.
+    decisions: also score decisions (found, safe, excess cost, cell confusion).
     """
 
     scene: str | None = None
@@ -129,6 +133,9 @@ class StreamSpec:
     vlm_latency_s: tuple[float, float] = (3.0, 6.0)
     seg_latency_s: float = 0.15
     mu_noise: float = 0.1
+    #: Score each run's decisions too (planning on the map vs the physical truth,
+    #: workers/decisions.py: 200 seeded pairs, 0.3 m footprint); ~1 s a run.
+    decisions: bool = False
 
     def fingerprint(self) -> dict[str, Any]:
         """What a finished run must share with this stream to be reused (``--resume``)."""
@@ -200,9 +207,9 @@ async def run_group_async(
     for spec in specs:
         cfg = spec.variant.config()
         bus = MemoryBus()
+        noise = stream.mu_noise if spec.variant.mu_noise is None else spec.variant.mu_noise
         server = VLMSimServer(
-            registry, table, latency_s=stream.vlm_latency_s, mu_noise=stream.mu_noise,
-            seed=spec.seed,
+            registry, table, latency_s=stream.vlm_latency_s, mu_noise=noise, seed=spec.seed,
         )  # fmt: skip
         rec = SimRecognizer(server, mu_max=cfg.friction.mu_max)
         seg = TimedSegmenter(
@@ -315,10 +322,37 @@ async def run_group_async(
         for k, v in list(res.items()):
             if isinstance(v, float):
                 res[k] = round(v, 4)
+        if stream.decisions:
+            res.update(_decisions(layers, scene.resolution, seed=r.spec.seed))
         if keep_layers:
             res["layers"] = {k: layers[k] for k in ("est", "mu", "gt", "gt_physical")}
         out.append(res)
     return out
+
+
+def _decisions(layers: dict[str, Any], resolution: float, *, seed: int) -> dict[str, Any]:
+    """The run's decision metrics against the physical truth: flat (``dec_*``, in %) and whole."""
+    from workers.decisions import ROBOT_RADIUS_M, decision_metrics
+    from workers.planning import PlanParams
+
+    m = decision_metrics(
+        layers["est"], layers["gt_physical"], resolution, pairs=200, seed=seed,
+        params=PlanParams(radius_m=ROBOT_RADIUS_M),
+    ).to_dict()  # fmt: skip
+    cells = m["cells"]
+
+    def pct(x: float | None) -> float | None:
+        return None if x is None else round(100.0 * x, 3)
+
+    return {
+        "dec_found": pct(m["found_rate"]),
+        "dec_safe": pct(m["safe_rate"]),
+        "dec_excess_median": pct(m["excess_median"]),
+        "dec_excess_p95": pct(m["excess_p95"]),
+        "dec_false_safe": pct(cells.get("false_safe_rate")),
+        "dec_false_lethal": pct(cells.get("false_lethal_rate")),
+        "decisions": {k: v for k, v in m.items() if k != "pairs"},
+    }
 
 
 def run_group(

@@ -111,6 +111,7 @@ def map_params_from_config(cfg: ServiceConfig) -> MapParams:
             alpha_max_rad=g.alpha_max_rad,
             mu_default=None if paper else t.mu_assumed,
             mu_default_confidence=t.mu_assumed_confidence,
+            step_lethal_m=None if paper else t.step_lethal_m,
         ),
         interpolation=t.interpolation,
         interp_radius=t.interp_radius,

@@ -63,7 +63,10 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, dict[str, Any]]:
     )
     print(f"headline runs: {time.process_time() - t0:.1f} CPU-s")  # shown with -rP
     for r in results:
-        print(r["variant"], {k: v for k, v in r.items() if k.startswith(("rmse", "dec_"))})
+        print(
+            r["variant"],
+            {k: v for k, v in r.items() if k.startswith(("rmse", "dec_")) and k != "rmse_defs"},
+        )
     return {r["variant"]: r for r in results}
 
 

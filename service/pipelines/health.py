@@ -122,7 +122,9 @@ class HealthReporter:
         counters.update(pool_counters)
         counters["map_boxes_clipped"] = rt.map.tile_stats().clipped
         # Map puts off the loop: what waited too long behind a stalled link, and failures.
-        counters.update({f"map_puts_{k}": v for k, v in self.publisher.put_thread.stats.items()})
+        if self.publisher.put_thread is not None:
+            puts = self.publisher.put_thread.stats
+            counters.update({f"map_puts_{k}": v for k, v in puts.items()})
         reasons = self.reasons(counters, loop_time())
         if stale and rt.stats["frames_camera"] > 0:
             # Frames arrive but no worker can segment them: the map is geometry only.

@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from schemas.codec import publish_time
+from service.bus import Bus
 from service.clock_jump import ClockJumpDetector
 from service.pipelines.context import Runtime, loop_time
 from service.pipelines.streams import GridStream, LayerSource
@@ -90,8 +91,10 @@ class MapPublisher:
         k = rt.keys
         hz = rt.cfg.service.full_grid_hz
         # Puts off the loop (DROP on a congested link): a stalled monitor must not
-        # stall mapping (service/pipelines/streams.py).
-        self.put_thread = PutThread("map-puts")
+        # stall mapping (service/pipelines/streams.py). Only on a real Zenoh bus: the
+        # experiments' in-process bus (service/experiment/membus.py) belongs to its
+        # virtual-clock loop, and a put from another thread would race it.
+        self.put_thread = PutThread("map-puts") if isinstance(rt.bus, Bus) else None
         self.streams: dict[str, GridStream] = {
             key: GridStream(rt.bus, key, full_hz=hz, clock=loop_time, put_thread=self.put_thread)
             for key in (k.map_traversability, k.map_slope, k.map_friction, k.map_confidence)
@@ -154,7 +157,8 @@ class MapPublisher:
 
     def close(self, timeout_s: float = 2.0) -> None:
         """Send what is queued (up to ``timeout_s``), then stop the put thread."""
-        self.put_thread.close(timeout_s)
+        if self.put_thread is not None:
+            self.put_thread.close(timeout_s)
 
     def refresh(self) -> None:
         """Send a full grid on every stream that sent windows since its last one.

@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test test-slow fuzz lint typecheck bench browser docs-screenshot clean
+.PHONY: demo test test-slow fuzz lint typecheck bench browser gdal docs-screenshot clean
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -21,11 +21,28 @@ browser:
 		DEBIAN_FRONTEND=noninteractive apt-get install -y -q chromium >/dev/null; } || \
 		echo "chromium unavailable: the page's browser tests will skip"
 
-test: $(STAMP) browser
+# gdaldem (Debian gdal-bin) is what tests/test_dem.py checks our Horn slope against; best effort.
+gdal:
+	-@command -v gdaldem >/dev/null || { command -v apt-get >/dev/null && [ "$$(id -u)" = 0 ] && \
+		{ DEBIAN_FRONTEND=noninteractive apt-get install -y -q gdal-bin >/dev/null 2>&1 || \
+		  { DEBIAN_FRONTEND=noninteractive apt-get update -q >/dev/null && \
+		    DEBIAN_FRONTEND=noninteractive apt-get install -y -q gdal-bin >/dev/null; }; }; } || \
+		echo "gdal-bin unavailable: tests/test_dem.py's gdaldem check will skip"
+
+# pytest-xdist workers for the parallel tier (one per core).
+TEST_WORKERS ?= auto
+
+# numba's kernels compile into their on-disk cache (a fresh clone: ~65 s of CPU)
+# beside mypy (~45 s cold), one per core; then the suite in two tiers: everything
+# in parallel, and the `serial` tests (they time latencies and rates) alone after it.
+# Each tier prints its 15 slowest tests (pyproject's --durations).
+test: $(STAMP) browser gdal
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
-	$(VENV)/bin/mypy
-	$(PY) -m pytest -q
+	@$(PY) tests/warm_kernels.py & warm=$$!; \
+		$(VENV)/bin/mypy || { wait $$warm; exit 1; }; wait $$warm
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadgroup -m 'not slow and not serial'
+	$(PY) -m pytest -q -m 'serial and not slow'
 
 test-slow: $(STAMP)
 	$(PY) -m pytest -q -m slow
@@ -45,12 +62,10 @@ typecheck: $(STAMP)
 docs-screenshot: $(STAMP) browser
 	TRAVMAP_DOCS_SCREENSHOT=1 $(PY) -m pytest -q tests/integration/test_live_view.py -k page
 
-bench: $(STAMP) browser
+bench: $(STAMP) browser gdal
 	@# Open3D (the peer) needs Debian's libusb-1.0-0; best effort, the bench runs without it.
 	-@command -v apt-get >/dev/null && ! dpkg -s libusb-1.0-0 >/dev/null 2>&1 && apt-get install -y -q libusb-1.0-0 >/dev/null
 	$(PY) -m pip install -q --disable-pip-version-check -e '.[bench]' || echo "open3d-cpu unavailable: the peer column will be empty"
-	@# gdaldem (Debian gdal-bin) is the peer of `bench dem`; best effort, the column says why if absent.
-	-@command -v apt-get >/dev/null && ! command -v gdaldem >/dev/null && (apt-get install -y -q gdal-bin >/dev/null 2>&1 || (apt-get update -q >/dev/null && apt-get install -y -q gdal-bin >/dev/null)) || true
 	$(VENV)/bin/travmap bench geometry
 	$(VENV)/bin/travmap bench projection
 	$(VENV)/bin/travmap bench fusion

@@ -53,6 +53,7 @@ async def _lag_while_mapping(threaded: bool) -> float:
     return mon.snapshot().p99_ms
 
 
+@pytest.mark.serial  # measures the loop's p99 lag against this machine's idle noise
 async def test_kernels_in_worker_threads_keep_the_loop_responsive() -> None:
     """The geometry and fusion kernels (numba, nogil) in worker threads: the loop's
     p99 lag stays under 10 ms, plus three times what this machine shows when idle

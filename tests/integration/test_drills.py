@@ -5,9 +5,14 @@
   with its fault plan) and the service keeps integrating scans and
   segmenting frames with the cached frictions.
 * The router process is killed (SIGKILL) and restarted: clients reconnect and
-  grids flow again within 5 s.
+  grids flow again within 5 s of its return. That is the bound zenoh's
+  clients guarantee: they retry a lost router after 1 s, then 2 s, then every
+  4 s (``connect/retry`` defaults ``period_init_ms: 1000``,
+  ``period_max_ms: 4000``, ``period_increase_factor: 2``), so a router back
+  just after an attempt waits up to 4 s plus the handshake; 0.2-1.4 s measured.
 * The edge is cut off from the cloud (the cloud router dies): the edge
-  service keeps publishing grids to the edge's subscribers.
+  service keeps publishing grids to the edge's subscribers at the LiDAR's
+  10 Hz (one traversability update per scan), and keeps integrating scans.
 
 Clock jumps and out-of-order stamps are drilled in ``test_faults.py``; a
 segmentation worker killed mid-request in the worker-pool tests.
@@ -304,17 +309,22 @@ async def test_the_edge_keeps_publishing_when_the_cloud_is_cut_off() -> None:
                 c.send_signal(signal.SIGKILL)  # the uplink is gone
                 c.wait(10)
                 cut = time.monotonic()
-                await asyncio.sleep(3.0)
+                scans_at_cut = orch.stats["scans"]
+                await asyncio.sleep(3.0)  # the observation window itself, not a wait
                 after = [t for t in at_edge.times if t > cut]
-                assert len(after) >= 10, f"{len(after)} grids at the edge in 3 s after the cut"
+                scans = orch.stats["scans"] - scans_at_cut
                 gaps = np.diff([cut, *after])
-                assert float(gaps.max()) < 1.5, f"longest gap {gaps.max():.2f} s"
                 logging.getLogger(__name__).info(
-                    "edge: %d grids in 3 s after the cut, longest gap %.2f s",
-                    len(after),
-                    gaps.max(),
-                )
-                assert not math.isnan(orch.stats["scans"])
+                    "edge: %d grids and %d scans in 3 s after the cut, longest gap %.2f s",
+                    len(after), scans, gaps.max() if len(gaps) else math.inf,
+                )  # fmt: skip
+                # "Every 0.1 s": 30 grids in 3 s at the robot's 10 Hz; 80 % of them, and
+                # no gap longer than four periods (measured: 31 grids, longest 0.17 s).
+                assert len(after) >= 24, f"{len(after)} grids at the edge in 3 s after the cut"
+                assert float(np.median(gaps)) <= 0.15, f"median gap {np.median(gaps):.2f} s"
+                assert float(gaps.max()) <= 0.4, f"longest gap {gaps.max():.2f} s"
+                # ... because the service goes on integrating the robot's scans.
+                assert scans >= 24, f"{scans} scans integrated in 3 s after the cut"
                 for t in tasks:
                     t.cancel()
                 await asyncio.gather(*tasks, return_exceptions=True)

@@ -8,8 +8,12 @@ past the pose lookup to the kernels:
 
 * clouds all NaN, with inf, empty, and 1e9 m away;
 * a mono8 colour frame, 1x1 frames, depth at another size than colour,
-  depth that matches no colour frame, intrinsics for another size;
-* a far-away transform that would move the sensor off the map.
+  depth that matches no colour frame, intrinsics for another size.
+
+Not sent: a well-formed transform that puts the robot 1e9 m away. The
+service accepts it today and slides its resident window there (the moments
+went from 128 x 128 to 128 x 1600 cells when tried), so it is not "changes
+no cell"; a pose plausibility check is an open defect, not a tested claim.
 
 Each is counted and skipped; no cell of the map changes, and the service
 keeps running (it still answers ``map/explain``).

@@ -3,7 +3,10 @@
 The crash test runs the real ``travmap serve`` as a process on loopback Zenoh,
 feeds it scans of a 15 degree ramp from a robot session, waits for a
 snapshot, kills the service with SIGKILL, starts it again and compares the
-slope grid it republishes with the last snapshot, cell for cell.
+slope grids it republishes (every layer: alpha, step, roughness) with the
+last snapshot, cell for cell; the snapshot that survived is then restored into
+an in-process service and every layer of its map (moments, heights, friction,
+traversability and the rest) compared with the file's, cell for cell.
 """
 
 from __future__ import annotations
@@ -12,6 +15,7 @@ import asyncio
 import contextlib
 import math
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -20,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import free_tcp_port
+from conftest import eventually, free_tcp_port
 
 from schemas.codec import decode, encode
 from schemas.grid import GridSpec
@@ -181,6 +185,8 @@ async def test_after_kill_9_the_map_is_restored_from_the_last_snapshot(tmp_path:
             proc.send_signal(signal.SIGKILL)
             proc.wait(10)
             last = load_snapshot(snap_path)  # what survived the crash
+            survived = tmp_path / "survived.snap"
+            shutil.copyfile(snap_path, survived)  # the restarted service writes new ones
 
             proc = _serve(cfg_path, port, log)
             slope = SlopeStream(bus, keys)  # what the restarted service publishes
@@ -188,10 +194,15 @@ async def test_after_kill_9_the_map_is_restored_from_the_last_snapshot(tmp_path:
             while grid.stamp_ns != last.stamp_ns:
                 grid = await slope.next(20.0)
             assert grid.spec == last.spec, (grid.spec, last.spec)
+            # Every layer of the slope stream, as published, equals the snapshot's.
+            assert set(grid.layers) == {"alpha", "step", "roughness"}, sorted(grid.layers)
+            for published, stored in (("alpha", "alpha"), ("step", "step"),
+                                      ("roughness", "rough")):  # fmt: skip
+                np.testing.assert_array_equal(
+                    grid.layers[published], last.layers[stored],
+                    err_msg=f"{published}: {log.read_text()[-2000:]}",
+                )  # fmt: skip
             alpha = grid.layers["alpha"]
-            np.testing.assert_array_equal(
-                alpha, last.layers["alpha"], err_msg=log.read_text()[-2000:]
-            )
             ramp = alpha[np.isfinite(alpha)]
             assert ramp.size > 100
             assert abs(math.degrees(float(np.median(ramp))) - 15.0) < 1.0
@@ -218,3 +229,29 @@ async def test_after_kill_9_the_map_is_restored_from_the_last_snapshot(tmp_path:
                 proc.wait(10)
             except subprocess.TimeoutExpired:
                 proc.kill()
+    await _restores_every_layer(survived)
+
+
+async def _restores_every_layer(path: Path) -> None:
+    """The snapshot a crashed ``serve`` left, restored in process: all layers, every cell."""
+    snap = load_snapshot(path)
+    assert len(snap.layers) >= 10, sorted(snap.layers)  # the whole map, not the slope only
+    cfg = ServiceConfig().replace(store={"snapshot_path": str(path)})
+    port = free_tcp_port()
+    async with Bus.open(BusConfig(listen=(f"tcp/127.0.0.1:{port}",), shared_memory=False)) as bus:
+        orch = Orchestrator(
+            cfg, bus, Keys(robot="snap"), ScriptedRecognizer([]), ScriptedSegmenter({})
+        )
+        stop = asyncio.Event()
+        task = asyncio.create_task(orch.run(stop))
+        assert await eventually(lambda: orch.stats["snapshots_restored"] == 1, timeout_s=30.0)
+        stop.set()
+        await task
+    assert orch.map.spec == snap.spec
+    layers = orch.map.layers
+    assert set(layers) == set(snap.layers), (sorted(layers), sorted(snap.layers))
+    for name, stored in snap.layers.items():
+        restored = np.asarray(layers[name])
+        assert restored.dtype == stored.dtype, name
+        assert restored.shape == stored.shape, name
+        assert np.array_equal(restored, stored, equal_nan=stored.dtype.kind == "f"), name

@@ -149,8 +149,11 @@ async def test_three_workers_share_ninety_requests(
     serve_sim_labels(b, keys, registry)
     client = PoolSegmenter(b, keys, timeout_s=5.0)
     client.start()
+    # Equal workers: 0.2 s of model time each, so the machine's load (tens of ms
+    # per request here) stays inside the client's 25 % band and the pick is the
+    # least recently used one, i.e. round-robin.
     for n in range(3):
-        workers.start(f"w{n}")
+        workers.start(f"w{n}", latency=0.2)
     await _ready(client, 3, workers)
     rgb = frame(registry)
     labels = registry.labels_for(1)
@@ -164,10 +167,13 @@ async def test_three_workers_share_ninety_requests(
 
     for _ in range(45):  # two in flight at a time, as the service's friction loops
         await asyncio.gather(one(), one())
-    share = {name: n / 90 for name, n in client.requests_per_worker.items()}
-    assert sum(client.requests_per_worker.values()) == 90
+    per_worker = dict(client.requests_per_worker)
+    share = {name: n / 90 for name, n in per_worker.items()}
+    assert sum(per_worker.values()) == 90
     assert set(share) == {"w0", "w1", "w2"}
-    assert min(share.values()) >= 0.20, share
+    # Round-robin is 30/30/30; a load spike that pushes one worker out of the
+    # band for a request or three is allowed (measured: 30/30/30, 29/30/31).
+    assert all(27 <= n <= 33 for n in per_worker.values()), per_worker
     assert client.retries == 0
     assert client.bad_replies == 0
     print("share per worker:", {k: round(v, 3) for k, v in sorted(share.items())})

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import logging
 import os
 import signal
 import subprocess
@@ -32,6 +33,7 @@ from service.keys import Keys
 from service.perception import PoolSegmenter as ZenohSegmenter
 from service.pipelines import Orchestrator
 from service.sim_node import run_sim_node
+from tests.conftest import eventually
 from workers.perception.openai_vlm import OpenAIVLM
 from workers.sim.ground_truth import ground_truth
 from workers.sim.scene import Scene, parse_scene
@@ -200,6 +202,7 @@ async def test_ramps_are_mapped_end_to_end() -> None:
     assert "outside" in (off_map[0].error or "")
 
 
+@pytest.mark.serial  # compares two runs' geometry rates within 10 %
 @pytest.mark.timeout(90)
 async def test_slow_vlm_does_not_slow_geometry() -> None:
     scene = _scene(waypoints=[[0.0, 0.0], [3.0, 0.0]])  # 6 s of driving
@@ -226,45 +229,173 @@ async def test_malformed_and_foreign_messages_are_counted_and_skipped() -> None:
     assert int((seen["trav"].layers["occupancy"] >= 0).sum()) > 100
 
 
-def _serve(port: int) -> subprocess.Popen[bytes]:
+def _serve(port: int, *extra: str, code: str | None = None) -> subprocess.Popen[bytes]:
+    """``travmap serve`` as a process; ``code`` runs first in it (a fault to inject)."""
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    return subprocess.Popen(
-        [sys.executable, "-m", "service", "serve", "--zenoh-listen", f"tcp/127.0.0.1:{port}"],
-        env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-    )  # fmt: skip
+    args = ["serve", "--zenoh-listen", f"tcp/127.0.0.1:{port}", *extra]
+    if code is None:
+        cmd = [sys.executable, "-m", "service", *args]
+    else:
+        run = f"{code}\nimport sys\nfrom service.cli import main\nsys.exit(main({args!r}))"
+        cmd = [sys.executable, "-c", run]
+    return subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
 
 
-@pytest.mark.timeout(60)
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
-async def test_signals_stop_the_service_within_two_seconds(sig: signal.Signals) -> None:
+#: How long a ``serve`` may take to publish its first health: loading the numba
+#: kernels takes about 1-7 s, but on a fresh clone whose cache ``make test`` did
+#: not warm (a single test run alone) the first process compiles them, 60-70 s of
+#: CPU, minutes on a loaded machine. Only the wait is long; nothing timed starts
+#: before the first health.
+FIRST_HEALTH_S = 240.0
+
+
+async def _first_health(bus: Bus, keys: Keys) -> Health:
+    sub = bus.subscribe(keys.health("travmap"))
+    return decode((await asyncio.wait_for(sub.get(), FIRST_HEALTH_S)).payload, Health)
+
+
+def _flat_scan(seed: int, half_m: float = 20.0, n: int = 20_000) -> np.ndarray:
+    """A flat ground 1 m below the sensor, ``2 half_m`` m square around it."""
+    rng = np.random.default_rng(seed)
+    xy = rng.uniform(-half_m, half_m, (n, 2))
+    return np.column_stack([xy, np.full(n, -1.0)]).astype(np.float32)
+
+
+@pytest.mark.serial  # times the stop
+@pytest.mark.timeout(FIRST_HEALTH_S + 120)
+@pytest.mark.parametrize(
+    ("sig", "full"), [(signal.SIGINT, False), (signal.SIGTERM, True)], ids=["SIGINT", "SIGTERM"]
+)
+async def test_signals_stop_the_service_within_two_seconds(
+    sig: signal.Signals, full: bool, tmp_path: Path
+) -> None:
+    """SIGINT on an empty map; SIGTERM (the same handler) with a full map, 120 m x 120 m
+    (230,400 cells), and a snapshot to write on the way out.
+
+    The bound is the README's: 2 s, plus the time this disk takes to write the
+    last snapshot, measured here after the stop (the write is fsync-bound:
+    0.8-0.9 s for 34 MB here); a periodic snapshot still in flight when the
+    signal comes is finished first, so up to two writes.
+    """
+    from service.store.snapshot import load_snapshot, save_snapshot
+
+    snap_path = tmp_path / "map.snap"
+    cfg_path = tmp_path / "travmap.toml"
+    cfg_path.write_text(
+        f'[store]\nsnapshot_path = "{snap_path}"\nsnapshot_period_s = 0.5\n'
+        '[vlm]\nbase_url = "http://127.0.0.1:9/v1"\n'
+    )
     port = free_tcp_port()
-    proc = _serve(port)
+    keys = Keys()
+    proc = _serve(port, *(["--config", str(cfg_path)] if full else []))
     try:
         async with Bus.open(
             BusConfig(connect=(f"tcp/127.0.0.1:{port}",), shared_memory=False)
         ) as bus:
-            sub = bus.subscribe(Keys().health("travmap"))
-            health = decode((await asyncio.wait_for(sub.get(), 20.0)).payload, Health)
-            # No robot is connected: once health_pose_timeout_s has passed, that is the
-            # one reason for "degraded" (health follows the counters).
+            health = await _first_health(bus, keys)
+            # No robot yet: once health_pose_timeout_s has passed, that is the one
+            # reason for "degraded" (health follows the counters).
             reasons = sorted(k for k in health.gauges if k.startswith("degraded_"))
             assert (health.status, reasons) in [("ok", []), ("degraded", ["degraded_no_pose"])]
             # Kernels run off the event loop; its lag and the map's tiles are in health.
             for gauge in ("loop_lag_p99_ms", "map_resident_tiles", "map_stored_tiles"):
                 assert gauge in health.gauges, sorted(health.gauges)
             assert health.gauges["loop_lag_p99_ms"] >= 0.0
+            if full:
+                await _fill_the_map(bus, keys, snap_path)
         t0 = time.monotonic()
         proc.send_signal(sig)
-        rc = await asyncio.to_thread(proc.wait, 5.0)
+        rc = await asyncio.to_thread(proc.wait, 30.0)
         elapsed = time.monotonic() - t0
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
     out = proc.stdout.read().decode() if proc.stdout else ""
-    assert elapsed < 2.0, f"took {elapsed:.2f} s to stop\n{out}"
     assert rc == 0, out
     assert "Traceback" not in out
+    write_s = 0.0
+    if full:
+        snap = load_snapshot(snap_path)
+        assert snap.scans == 10, "the stop wrote the last state"
+        h, w = snap.spec.shape
+        assert h * w >= 480 * 480, snap.spec  # 120 m at 0.25 m
+        t1 = time.monotonic()
+        await asyncio.to_thread(
+            save_snapshot, tmp_path / "probe.snap", spec=snap.spec, layers=snap.layers,
+            cache=snap.cache, stamp_ns=snap.stamp_ns, scans=snap.scans,
+        )  # fmt: skip
+        write_s = time.monotonic() - t1
+        logging.getLogger(__name__).info(
+            "stopped in %.2f s with a %dx%d map; a %.1f MB snapshot takes %.2f s to write",
+            elapsed, h, w, snap_path.stat().st_size / 1e6, write_s,
+        )  # fmt: skip
+    assert elapsed < 2.0 + 2 * write_s, f"took {elapsed:.2f} s to stop (write {write_s:.2f} s)"
+
+
+async def _fill_the_map(bus: Bus, keys: Keys, snap_path: Path) -> None:
+    """A 3 x 3 tour of 40 m squares 40 m apart, then one more scan after the periodic
+    snapshot has the nine, so the stop has a snapshot of its own to write."""
+    from schemas.messages import PointCloud, Transform
+    from service.store.snapshot import load_snapshot
+
+    tf = bus.publisher(keys.tf, congestion="block")
+    lidar = bus.publisher(keys.lidar, congestion="block")
+    assert await lidar.wait_matching(10.0)
+    centres = [(x, y) for y in (-40.0, 0.0, 40.0) for x in (-40.0, 0.0, 40.0)]
+    for k, (x, y) in enumerate([*centres, (0.0, 0.0)]):
+        stamp = 1_000_000_000 * (k + 1)
+        T = np.eye(4)
+        T[:2, 3] = (x, y)
+        tf.put(encode(Transform(stamp_ns=stamp, parent="map", child="lidar", matrix=T)))
+        lidar.put(encode(PointCloud(stamp_ns=stamp, frame="lidar", xyz=_flat_scan(k), fields={})))
+        if k == len(centres) - 1:
+
+            def nine() -> bool:
+                return snap_path.exists() and load_snapshot(snap_path).scans >= 9
+
+            assert await eventually(nine, timeout_s=60.0, interval_s=0.2)
+    sub = bus.subscribe(keys.health("travmap"))
+    while True:  # the tenth scan is in the map
+        h = decode((await asyncio.wait_for(sub.get(), 30.0)).payload, Health)
+        if h.counters.get("scans", 0) >= 10:
+            return
+
+
+#: Run in the ``serve`` process before its main: the fusion task fails (a bug
+#: reaching the task's top, as nothing in the pipelines should) after 3 s.
+FAILING_FUSION = """
+import asyncio
+from service.pipelines.fusion import FusionPipeline
+
+async def _failing_run(self):
+    await asyncio.sleep(3.0)  # health (1 Hz) has gone out by then
+    raise RuntimeError("injected fault in the fusion task")
+
+FusionPipeline.run = _failing_run
+"""
+
+
+@pytest.mark.timeout(FIRST_HEALTH_S + 60)
+async def test_a_failed_task_stops_serve_with_exit_status_1() -> None:
+    """README: "a failed worker task stops it with status 1 so a supervisor restarts it"."""
+    port = free_tcp_port()
+    proc = _serve(port, code=FAILING_FUSION)
+    try:
+        async with Bus.open(
+            BusConfig(connect=(f"tcp/127.0.0.1:{port}",), shared_memory=False)
+        ) as bus:
+            sub = bus.subscribe(Keys().health("travmap"))
+            rc = await asyncio.to_thread(proc.wait, FIRST_HEALTH_S)
+            assert sub.received >= 1, "it was up and serving before the fault"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    out = proc.stdout.read().decode() if proc.stdout else ""
+    assert rc == 1, out
+    assert "travmap serve: orchestrator task 'fusion' failed: injected fault" in out, out
+    assert "task fusion failed; stopping" in out, out  # logged with its traceback
 
 
 @pytest.mark.timeout(120)

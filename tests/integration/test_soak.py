@@ -60,14 +60,19 @@ def _soak(tmp_path: Path, *args: str, timeout: float) -> tuple[int, dict[str, An
     return proc.returncode, report, proc.stderr
 
 
+@pytest.mark.serial  # it measures latency and loop lag: run alone, after the parallel tier
 @pytest.mark.timeout(150)
 def test_a_short_soak_loops_jumps_back_and_drops_no_scan(tmp_path: Path) -> None:
-    # 6 s of sim at 2x = 3 s a loop (if the robot keeps up); 0.25 min -> about 5 loops.
+    # 6 s of sim at 2x = 3 s a loop (if the robot keeps up); 0.45 min -> about 7 loops.
+    # The warm-up (15 s from the robot's start) covers its process start (2-5 s),
+    # the first map of the scene and the first frictions, each of which grows the
+    # RSS once (measured: +40 MiB at the first scans, +26 MiB in the second loop,
+    # flat from the third on); after it the RSS target applies as in a long soak.
     rc, r, err = _soak(
-        tmp_path, "--minutes", "0.25", "--rate", "2", "--sample-s", "1", "--warmup-min", "0.05",
+        tmp_path, "--minutes", "0.45", "--rate", "2", "--sample-s", "1", "--warmup-min", "0.25",
         timeout=140,
     )  # fmt: skip
-    assert r["loops"] >= 3, err[-2000:]
+    assert r["loops"] >= 4, err[-2000:]
     assert r["loops_done"] >= r["loops"] - 1, err[-2000:]
     assert not r["interrupted"]
     assert r["wall_s"] >= 15
@@ -91,11 +96,18 @@ def test_a_short_soak_loops_jumps_back_and_drops_no_scan(tmp_path: Path) -> None
     assert r["targets"]["camera_drops_counted"]
     assert "sensors/camera/color" in r["drops"]
     assert r["frames_published"] > 50
-    assert r["latency_ms_p50"] is not None
-    assert 0 < r["latency_ms_p50"] < 5000
-    assert r["loop_lag_ms_p99"] is not None
-    assert r["loop_lag_ms_p99"] >= 0
-    assert rc == (0 if r["ok"] else 1)
+    # Every target holds, so the command exits 0 (a failed one exits 1: the
+    # evaluation's own test below says no to each).
+    assert r["targets"]["rss_growth_ok"], (r["rss_mib_after_warmup"], r["rss_growth_pct"])
+    assert r["rss_growth_pct"] <= 10.0
+    assert r["ok"], r["targets"]
+    assert rc == 0, err[-2000:]
+    # The README's soak figures (small sensors): scan-to-grid p50 7.6 ms idle and
+    # 10 ms loaded, worst window's p99 17 ms idle and 117 ms loaded; loop lag p99
+    # 3.1 ms idle and 116 ms loaded. Bounds: about twice the loaded figures.
+    assert 0 < r["latency_ms_p50"] <= 25.0, r["latency_ms_p50"]
+    assert 0 < r["latency_ms_p99"] <= 250.0, r["latency_ms_p99"]
+    assert 0 <= r["loop_lag_ms_p99"] <= 250.0, r["loop_lag_ms_p99"]
     series = json.loads((tmp_path / "out" / "soak.json").read_text())["series"]
     assert len(series) >= 10
     assert all(s["rss_mib"] > 0 for s in series)

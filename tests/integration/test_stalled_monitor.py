@@ -21,6 +21,7 @@ import signal
 import sys
 
 import numpy as np
+import pytest
 
 from schemas.codec import decode
 from schemas.grid import GridSpec
@@ -32,6 +33,9 @@ from service.pipelines.streams import GridStream
 from service.put_thread import PutThread
 from tests.conftest import eventually, free_tcp_port
 from workers.grid import Window
+
+# It measures the loop's lag: alone, after the parallel tier (make test).
+pytestmark = pytest.mark.serial
 
 MONITOR = r"""
 import json, sys, time, zenoh

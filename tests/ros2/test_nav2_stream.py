@@ -43,6 +43,9 @@ from tests.ros2.nav2_static_layer import Costmap2DROS, Params, interpret
 from tests.ros2.test_ros2_out import OCC, UPD, UPDATE_MSG, zconfig
 from workers.grid import Window
 
+# It times the costmap's lag behind the stream: alone, after the parallel tier.
+pytestmark = pytest.mark.serial
+
 CYCLE_HZ = 5.0  # costmap_2d_ros.cpp: update_frequency defaults to 5.0
 BLOCK = 5  # cells: each change writes one BLOCK x BLOCK block of its own
 SIDE = 10  # blocks per side: a 50 x 50 grid, up to 100 changes

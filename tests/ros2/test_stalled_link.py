@@ -25,6 +25,7 @@ import sys
 import time
 
 import numpy as np
+import pytest
 
 from schemas.grid import GridSpec
 from service.bus import Bus, BusConfig
@@ -35,6 +36,9 @@ from service.ros2.bridge import Ros2Bridge, Ros2Options
 from service.ros2.msgdefs import OCCUPANCY_GRID, type_hash
 from tests.conftest import eventually, free_tcp_port
 from workers.grid import Window
+
+# It measures the loop's lag: alone, after the parallel tier (make test).
+pytestmark = pytest.mark.serial
 
 SUBSCRIBER = r"""
 import json, struct, sys, threading, time

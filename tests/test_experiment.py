@@ -108,8 +108,9 @@ def test_mini_experiment_all_two_trials(
     assert wall < 90.0, f"the mini experiment took {wall:.0f} s"
     stdout = capsys.readouterr().out
     last = json.loads(stdout.strip().splitlines()[-1])
-    assert set(last) == {"continuity", "interpolation", "realtime", "modes"}
+    assert set(last) == {"continuity", "interpolation", "realtime", "modes", "decisions"}
     assert set(last["modes"]) == {"paper", "improved"}
+    assert set(last["decisions"]) == {"paper", "improved", "perfect"}
     for entry in last["modes"].values():
         for k in ("rmse_mean", "rmse_std", "coverage_mean", "coverage_std", "slope_mae_deg"):
             assert isinstance(entry[k], float), (k, entry)
@@ -121,7 +122,7 @@ def test_mini_experiment_all_two_trials(
         "| With friction continuity |", "| Without friction continuity |",
         "| Interpolated cells |", "| Non-interpolated cells |",
         "| Real-time execution |", "| Slowed execution (rate 0.17) |",
-        "| paper |", "| improved |",
+        "| paper |", "| improved |", "| perfect perception (true mu, same pipeline) |",
         "25.91 ± 2.33", "97.38 ± 2.74",  # the paper's numbers beside ours
     ):  # fmt: skip
         assert row in report, row
@@ -136,12 +137,16 @@ def test_mini_experiment_all_two_trials(
         for k in ("rmse_physical_mean", "rmse_ramps_mean", "rmse_with_assumed_physical_mean"):
             assert isinstance(entry[k], float), (k, entry)
     doc = json.loads((out / "results.json").read_text())
-    assert len(doc["runs"]) == 12  # 5 variants at rate 1 and the slowed one, 2 trials each
+    # 6 variants at rate 1 (perfect perception among them) and the slowed one, 2 trials each.
+    assert len(doc["runs"]) == 14
     for run in doc["runs"]:
         assert math.isfinite(run["rmse"])
         assert math.isfinite(run["rmse_physical"])
         assert run["rmse_defs"]["rmse_physical"]["truth"] == "physical"
         assert 0 < run["coverage_pct"] <= 100
+        # `all` includes the decisions: every run is judged by the paths it makes.
+        assert run["decisions"]["pairs"] > 0
+        assert run["dec_found"] is None or 0.0 <= run["dec_found"] <= 100.0
     slowed = [r for r in doc["runs"] if r["variant"] == "paper-slowed"]
     fast = [r for r in doc["runs"] if r["variant"] == "paper"]
     # Rate 0.17: the same VLM latency is six times shorter against the stream.
@@ -155,7 +160,7 @@ def test_mini_experiment_all_two_trials(
     # --resume: every run is picked up from runs/, nothing is run again.
     assert cli_main([*argv, "--resume"]) == 0
     doc2 = json.loads((out / "results.json").read_text())
-    assert doc2["timing"]["runs_reused"] == 12
+    assert doc2["timing"]["runs_reused"] == 14
     assert doc2["timing"]["jobs"] == []
     assert doc2["experiments"] == doc["experiments"]
 

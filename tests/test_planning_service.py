@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import json
 import sys
+import time
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
@@ -40,11 +41,22 @@ def _trav() -> np.ndarray:
     return t
 
 
+async def _reachable(peer_bus: Bus, key: str) -> None:
+    """Wait until a queryable just declared on the other session answers (its declaration
+    takes a moment to reach the peer, longer on a loaded machine): any reply will do."""
+    deadline = time.monotonic() + 10.0
+    while not await peer_bus.get(key, b"{}", timeout_s=0.5):
+        assert time.monotonic() < deadline, f"no queryable answered on {key}"
+        await asyncio.sleep(0.05)
+
+
 async def test_map_plan_over_zenoh(bus: Bus, peer_bus: Bus) -> None:
     keys = Keys(robot="r1")
     planner = Planner.for_runtime(_runtime(_trav()))
     Planner.warm_up()  # as the orchestrator does before it declares the queryable
     bus.queryable(keys.map_plan, planner)
+    await _reachable(peer_bus, keys.map_plan)
+    planner.queries = planner.found = 0  # the probe's bad request is not a plan
     req = {"start": [0.55, 0.55], "goal": [0.55, 2.55], "options": {"radius_m": 0.1}}
     reply = await query_plan(peer_bus, keys, req, timeout_s=3.0)
     assert reply["found"] is True
@@ -63,6 +75,7 @@ async def test_map_plan_over_zenoh(bus: Bus, peer_bus: Bus) -> None:
     walled = _trav()
     walled[15, :] = 100.0
     bus.queryable(Keys(robot="r2").map_plan, Planner.for_runtime(_runtime(walled)))
+    await _reachable(peer_bus, Keys(robot="r2").map_plan)
     none = await query_plan(peer_bus, Keys(robot="r2"), req, timeout_s=3.0)
     assert (none["found"], none["code"]) == (False, "no_path")
     off = await query_plan(peer_bus, keys, {**req, "goal": [9.0, 1.0]}, timeout_s=3.0)
@@ -77,6 +90,7 @@ async def test_map_plan_over_zenoh(bus: Bus, peer_bus: Bus) -> None:
 async def test_bad_requests_get_error_replies(bus: Bus, peer_bus: Bus) -> None:
     keys = Keys(robot="r1")
     bus.queryable(keys.map_plan, Planner.for_runtime(_runtime(_trav())))
+    await _reachable(peer_bus, keys.map_plan)
     for payload, words in (
         (b"not json", "not JSON"),
         (b"[1, 2]", "JSON object"),
@@ -96,6 +110,7 @@ async def test_bad_requests_get_error_replies(bus: Bus, peer_bus: Bus) -> None:
         )
     empty = Keys(robot="empty")
     bus.queryable(empty.map_plan, Planner.for_runtime(_runtime(None)))
+    await _reachable(peer_bus, empty.map_plan)
     with pytest.raises(PlanError, match="nothing mapped yet"):
         await query_plan(peer_bus, empty, {"start": [0, 0], "goal": [1, 1]}, timeout_s=3.0)
     with pytest.raises(PlanError, match="no travmap service answered"):

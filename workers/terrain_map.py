@@ -354,6 +354,14 @@ class TerrainMap:
         w, self._dirty = self._dirty, Window.none()
         return w
 
+    def settle(self) -> None:
+        """Bring the derived layers (traversability, interpolation) up to date with what
+        the scans and frames wrote, keeping the window dirty so fusion still publishes it:
+        a snapshot taken now restores to the same map, cell for cell."""
+        pending = self._dirty
+        if not pending.empty:
+            self.update_traversability(pending)
+
     def update_traversability(self, window: Window) -> Window:
         """Recompute O_trav (and interpolation) over ``window``; returns what changed."""
         spec = self.grid.spec

@@ -351,7 +351,7 @@ def _decisions(layers: dict[str, Any], resolution: float, *, seed: int) -> dict[
         "dec_excess_p95": pct(m["excess_p95"]),
         "dec_false_safe": pct(cells.get("false_safe_rate")),
         "dec_false_lethal": pct(cells.get("false_lethal_rate")),
-        "decisions": {k: v for k, v in m.items() if k != "pairs"},
+        "decisions": m,
     }
 
 

@@ -91,6 +91,9 @@ class MapPersistence:
         version = self._version()
 
         def copy() -> tuple[Any, dict[str, Any]]:  # under the map lock: consistent
+            # A scan fused since the last traversability update would restore to other
+            # costs (the restore recomputes them): bring them up to date first.
+            rt.map.settle()
             return rt.map.spec, {k: v.copy() for k, v in rt.map.layers.items()}
 
         spec, layers = await rt.in_map(copy)

@@ -224,16 +224,20 @@ class Runtime:
             return window
         return None
 
-    async def wait_pose(self, child: str, stamp_ns: int) -> npt.NDArray[np.float64] | None:
+    async def wait_pose(
+        self, child: str, stamp_ns: int, *, bracketed: bool = False
+    ) -> npt.NDArray[np.float64] | None:
         """T_map_child at ``stamp_ns``, waiting up to ``pose_wait_s`` for its transform.
 
         As a tf2 message filter does: a sensor message and the pose of its
         stamp travel on different keys and may arrive in either order.
+        bracketed: only a pose interpolated between the poses around the stamp
+        (:meth:`PoseBuffer.lookup`), never the nearest one: for velocities.
         """
         target = self.cfg.grid.frame
         deadline = loop_time() + self.cfg.service.pose_wait_s
         while True:
-            T = self.poses.lookup(target, child, stamp_ns)
+            T = self.poses.lookup(target, child, stamp_ns, bracketed=bracketed)
             remaining = deadline - loop_time()
             if T is not None or remaining <= 0:
                 return T

@@ -16,15 +16,13 @@ stand still is a slide whatever the wheels do.
 
 from __future__ import annotations
 
-import asyncio
-import contextlib
 import logging
 import math
 from collections.abc import Callable
 from typing import Any
 
 from schemas.messages import Twist
-from service.pipelines.context import Runtime, loop_time
+from service.pipelines.context import Runtime
 from workers.traction import TractionEstimator, TractionParams
 
 __all__ = ["SlipPipeline"]
@@ -57,7 +55,9 @@ class SlipPipeline:
     async def handle_odom(self, msg: Twist) -> None:
         rt = self.rt
         rt.stats["odom"] += 1
-        T = await self._pose_at(msg.frame, msg.stamp_ns)
+        # Exactly at the stamp (interpolated between the poses around it): the velocity
+        # comes from these positions, and the nearest pose would bias it.
+        T = await rt.wait_pose(msg.frame, msg.stamp_ns, bracketed=True)
         if T is None:
             rt.stats["odom_no_pose"] += 1
             return
@@ -94,22 +94,6 @@ class SlipPipeline:
         await self._apply(ev.material, post.used)
         if self.on_evidence is not None:
             self.on_evidence()
-
-    async def _pose_at(self, child: str, stamp_ns: int) -> Any:
-        """T_map_child exactly at ``stamp_ns`` (interpolated between the poses around it),
-        waiting up to ``service.pose_wait_s`` for the pose after it to arrive."""
-        rt = self.rt
-        target = rt.cfg.grid.frame
-        deadline = loop_time() + rt.cfg.service.pose_wait_s
-        while True:
-            T = rt.poses.lookup(target, child, stamp_ns, bracketed=True)
-            remaining = deadline - loop_time()
-            if T is not None or remaining <= 0:
-                return T
-            rt.pose_arrived.clear()
-            with contextlib.suppress(TimeoutError):
-                async with asyncio.timeout(remaining):
-                    await rt.pose_arrived.wait()
 
     async def _apply(self, material: int, used: float) -> None:
         """Put a material's new mu into the map when it moved by more than 0.005."""

@@ -26,7 +26,7 @@ COMMANDS: tuple[tuple[str, str], ...] = (
     ("service.cli.grid", "batch geometric layers (slope, step, roughness) from a point cloud"),
     ("service.cli.map", "map a rosbag2 / ROS 1 bag offline (slope, friction, traversability)"),
     ("service.cli.replay", "publish a rosbag2 / ROS 1 bag onto travmap's Zenoh keys (live serve)"),
-    ("service.cli.sim", "the simulated arena: record sensor streams to MCAP, ground truth"),
+    ("service.cli.sim", "the simulated arena: record to MCAP, ground truth, random scenes"),
     ("service.cli.monitor", "watch a running service: maps, health, counters (live)"),
     ("service.cli.explain", "ask the service why a cell has its cost"),
     (

@@ -28,8 +28,16 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     p: argparse.ArgumentParser = sub.add_parser(
         "fleet",
         help="keep the fleet's material table (slip evidence of every robot), durable",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description=(
+            "The fleet's material table, on the cloud side. Every robot's service publishes "
+            "what its wheels felt per material (slip evidence) on "
+            "travmap/fleet/evidence/<robot> (with learning.fleet = true). This node keeps all "
+            "of it in a SQLite table (--db), durable across restarts, and answers "
+            "travmap/fleet/table, so a robot that joins gets what the others learned, even "
+            "from robots that are offline now. Run it beside the perception workers, e.g. "
+            "travmap fleet --db /var/lib/travmap/fleet.sqlite --zenoh-mode client "
+            "--zenoh-connect tcp/ROUTER:7447"
+        ),
     )
     p.add_argument(
         "--db", metavar="FILE", default="fleet.sqlite",

@@ -8,6 +8,7 @@ a bound only where they grip.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -152,7 +153,7 @@ def test_a_clock_jump_starts_a_new_window() -> None:
     d = simulate_slip_drive(_ramp(-15, 0.2), drive=SlipDriveParams(v0=0.3), seed=8)
     t = d.t_s.copy()
     t[len(t) // 2 :] -= 10.0  # time goes backwards half way
-    jumped = SlipDrive(**{**{f: getattr(d, f) for f in d.__slots__}, "t_s": t})  # type: ignore[arg-type]
+    jumped = dataclasses.replace(d, t_s=t)
     est = TractionEstimator()
     ev, items = _feed(jumped, est)
     assert est.counters.dropped_backwards == 1

@@ -16,6 +16,7 @@ stand still is a slide whatever the wheels do.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from collections.abc import Callable
@@ -76,7 +77,7 @@ class SlipPipeline:
         if ev is None:
             return
         if self.cmd_v is not None and abs(self.cmd_v) < 0.01 and ev.kind == "saturated":
-            ev = type(ev)(**{**{f: getattr(ev, f) for f in ev.__slots__}, "slide": True})
+            ev = dataclasses.replace(ev, slide=True)
         cache = rt.cache
         if ev.material not in cache.materials:
             return  # the map's material is not (or no longer) in the cache: nothing to learn on

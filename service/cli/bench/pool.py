@@ -36,7 +36,6 @@ import asyncio
 import statistics
 import time
 from collections.abc import Sequence
-from pathlib import Path
 from typing import Any, Literal
 
 import httpx
@@ -268,8 +267,11 @@ async def _vlm(repeat: int, frames: list[tuple[Any, Any]], table: Any) -> dict[s
     }
 
 
-#: The real RGB-D frame (TUM RGB-D, via Open3D's test data) shipped in ../shared/data.
-TUM_COLOR = Path(__file__).resolve().parents[3].parent / "shared/data/tum_rgbd/TUM_color.png"
+def _tum_color() -> Any:
+    """The real RGB-D frame (TUM RGB-D, via Open3D's test data) in the shared data folder."""
+    from service.cli.bench.geometry import data_dir  # lazy: it imports the geometry kernels
+
+    return data_dir() / "tum_rgbd" / "TUM_color.png"
 
 
 def _tum_iou(quality: int) -> float:
@@ -280,7 +282,7 @@ def _tum_iou(quality: int) -> float:
     from workers.perception.colour import colour_masks, palette_of, pixel_iou
     from workers.perception.openai_vlm import encode_jpeg
 
-    bgr = cv2.imread(str(TUM_COLOR), cv2.IMREAD_COLOR)
+    bgr = cv2.imread(str(_tum_color()), cv2.IMREAD_COLOR)
     if bgr is None:
         return float("nan")
     rgb: npt.NDArray[np.uint8] = np.ascontiguousarray(bgr[:, :, ::-1]).astype(np.uint8)
@@ -398,7 +400,7 @@ def format_table(r: dict[str, Any]) -> str:
         ("segmentation, JPEG vs raw (colour segmenter)", f"IoU {r['seg_iou_jpeg_vs_raw']:.4f}",
          "real TUM frame: " + (f"IoU {r['tum_iou_jpeg_vs_raw']:.4f}"
                                 if r['tum_iou_jpeg_vs_raw'] == r['tum_iou_jpeg_vs_raw']
-                                else f"skipped ({TUM_COLOR} absent)")),
+                                else f"skipped ({_tum_color()} absent)")),
         ("image-match segmenter on JPEG frames",
          f"{r['jpeg_frames_matched']:.0f}/{r['frames']:.0f} matched", "to their own render"),
     ]  # fmt: skip

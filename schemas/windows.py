@@ -8,8 +8,11 @@ is wrong only in that window's cells, and only until the next full grid.
 
 Rules a subscriber follows (:class:`GridAssembler` implements them):
 
-* a full grid replaces what it holds unless it is older (a lower or equal
-  ``seq`` and no newer stamp: a restarted producer counts from 1 again);
+* a full grid replaces what it holds unless it is older (a lower ``seq``
+  and no newer stamp: a restarted producer counts from 1 again) or the same
+  full grid again. A full grid with the ``seq`` of the window last pasted is
+  taken: the producer's idle refresh (``MapPublisher.refresh``) sends one,
+  and it mends a subscriber that lost a window before it;
 * a window applies only on top of a grid of the same ``spec`` (when the map
   grows the producer sends a full grid first) and only if its ``seq`` is
   newer than the grid's (an older window is stale: dropped);
@@ -160,7 +163,10 @@ class GridAssembler:
         if isinstance(msg, GridMap):
             held, held_stamp = self.seq, self._stamp()
             # A restarted producer counts from 1 again: its grids are newer by stamp.
-            if held is not None and msg.seq <= held and msg.stamp_ns <= held_stamp:
+            # At the seq of the last window pasted, a full grid is the idle refresh: it
+            # holds every cell, so it mends a window lost on the way (DROP).
+            same = msg.seq == held and self._latest is None
+            if held is not None and (msg.seq < held or same) and msg.stamp_ns <= held_stamp:
                 self.stale += 1
                 return False
             self._layers = {k: np.array(v) for k, v in msg.layers.items()}

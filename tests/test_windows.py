@@ -110,3 +110,37 @@ def test_grid_window_validation() -> None:
         )  # fmt: skip
     with pytest.raises(ValueError, match="no window"):
         crop_window(grid(1, np.random.default_rng(0)))
+
+
+def test_a_lost_window_is_mended_by_the_idle_refresh_at_the_same_seq() -> None:
+    """The service's idle refresh (MapPublisher.refresh) re-sends the map as a full grid
+    with the seq of the last window; a subscriber that lost a window (DROP) takes it."""
+    rng = np.random.default_rng(2)
+    g1 = grid(1, rng)
+    producer = {k: np.array(v) for k, v in g1.layers.items()}
+    lossy, clean = GridAssembler(), GridAssembler()
+    for asm in (lossy, clean):
+        assert asm.push(g1)
+    for seq, w in ((2, (0, 3, 0, 3)), (3, (4, 7, 5, 9))):
+        new = grid(seq, rng)
+        i0, i1, j0, j1 = w
+        for k, arr in producer.items():
+            arr[i0:i1, j0:j1] = new.layers[k][i0:i1, j0:j1]
+        msg = crop_window(
+            GridMap(stamp_ns=seq, spec=SPEC, layers=producer, kinds=dict(g1.kinds), seq=seq), w
+        )
+        if seq == 3:  # window 2 never reached this subscriber
+            assert lossy.push(msg)
+        assert clean.push(msg)
+    assert lossy.seq == clean.seq == 3
+    assert not np.array_equal(lossy.grid.layers["occ"], producer["occ"])  # type: ignore[union-attr]
+    refresh = GridMap(
+        stamp_ns=3, spec=SPEC, layers={k: v.copy() for k, v in producer.items()},
+        kinds=dict(g1.kinds), seq=3,
+    )  # fmt: skip
+    for asm in (lossy, clean):
+        assert asm.push(refresh)
+        np.testing.assert_array_equal(asm.grid.layers["occ"], producer["occ"])  # type: ignore[union-attr]
+    # The same full grid twice is not news.
+    assert not lossy.push(refresh)
+    assert lossy.stale == 1

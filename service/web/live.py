@@ -237,7 +237,8 @@ class LiveMap:
             return None
         grid = asm.grid
         assert grid is not None
-        went_back = isinstance(msg, GridMap) and held_seq is not None and msg.seq <= held_seq
+        # (a full grid at the held seq is the producer's idle refresh, not a restart)
+        went_back = isinstance(msg, GridMap) and held_seq is not None and msg.seq < held_seq
         if went_back and topic == MAP_TOPICS[0]:
             self._restarted()
         fresh = prev is None or prev.grid.spec != grid.spec or went_back

@@ -118,3 +118,27 @@ def chromium() -> str:
             "(apt-get install chromium, as root; `make browser` does it)"
         )
     return path
+
+
+# TRAVMAP_TEST_CPU=FILE: one JSON line per test with its CPU seconds (this process and
+# the children it waited for) beside its wall time, to find what makes the suite slow
+# on 2 cores (wall time alone hides CPU that other tests' waits overlap).
+_CPU_LOG = __import__("os").environ.get("TRAVMAP_TEST_CPU")
+
+
+if _CPU_LOG:
+    import json as _json
+    import resource as _resource
+
+    def _cpu_s() -> float:
+        me = _resource.getrusage(_resource.RUSAGE_SELF)
+        kids = _resource.getrusage(_resource.RUSAGE_CHILDREN)
+        return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
+
+    @pytest.hookimpl(hookwrapper=True)
+    def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None) -> object:
+        c0, t0 = _cpu_s(), time.perf_counter()
+        yield
+        line = {"test": item.nodeid, "cpu_s": _cpu_s() - c0, "wall_s": time.perf_counter() - t0}
+        with open(_CPU_LOG, "a") as f:
+            f.write(_json.dumps(line) + "\n")

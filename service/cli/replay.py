@@ -88,7 +88,7 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     from service.ros2.cli import add_ros2_arguments
 
     add_common_bus_arguments(p)
-    add_ros2_arguments(p, ingest=False)
+    add_ros2_arguments(p, ingest=False, goal=False)
     p.set_defaults(func=main)
     return p
 

@@ -60,6 +60,23 @@ where the service's pipelines take them. Static transforms are re-sent every
 ``static_period_s``, so a service that subscribes after they arrived still
 gets them. A message that does not convert is counted (``ingest_errors``)
 and logged once per topic; the bridge carries on.
+
+**Goals in, paths out.** With a ``goal_topic`` (default ``/goal_pose``, what
+RViz's "2D Goal Pose" publishes; on whether or not ``ingest`` is), every
+``geometry_msgs/PoseStamped`` there is answered on ``plan_topic`` (default
+``<topic>/plan``: ``/traversability/plan``) with a ``nav_msgs/Path``,
+TRANSIENT_LOCAL depth 1 (a late Path display set to Transient Local still
+sees the last plan). The start is the robot's current pose: the newest
+``map -> ... -> base_frame`` chain on our ``tf`` / ``tf_static`` keys
+(:class:`~service.ros2.goal.TfTree`; filled by this bridge's ``/tf``
+ingest, or by the simulator). A goal in another frame (``odom``) is moved
+into the map frame on the same tree. The path is planned by the service's
+``map/plan`` queryable (:mod:`service.pipelines.planning`), not here, so
+there is one planner; the request carries ``plan_options`` (the footprint
+radius, ...). When there is no path (no robot pose yet, no map, the goal
+off the map or on a lethal cell, no way through) an **empty** Path goes out,
+so RViz clears the old line, and a warning names the reason; the counters
+``goals``, ``plans`` and ``plans_empty`` count them.
 """
 
 from __future__ import annotations
@@ -83,6 +100,16 @@ from service.bus import Bus, Publisher, Sample, Subscription
 from service.keys import Keys
 from service.put_thread import PutThread
 from service.ros2.errors import Ros2Error
+from service.ros2.goal import (
+    PATH,
+    POSE_STAMPED,
+    Goal,
+    TfTree,
+    goal_from_ros,
+    path_cdr,
+    path_poses,
+    yaw_of,
+)
 from service.ros2.msgdefs import GRID_MAP, OCCUPANCY_GRID, OCCUPANCY_GRID_UPDATE, typestore
 from service.ros2.occupancy import (
     friction_to_occupancy,
@@ -154,6 +181,16 @@ class Ros2Options:
     #: 0.2 s by default) plus the link's latency; resends later than ``1 / full_hz``
     #: are not needed (the next full grid has those cells) and are skipped.
     resend_s: float = 0.25
+    #: Goals in (geometry_msgs/PoseStamped; "" turns planning off) and the
+    #: nav_msgs/Path out (None: ``<topic>/plan``).
+    goal_topic: str = "/goal_pose"
+    plan_topic: str | None = None
+    #: The robot's frame: the path starts at ``T_map_base``'s origin.
+    base_frame: str = "base_link"
+    #: ``options`` of each ``map/plan`` request (``workers.planning.PlanParams`` fields).
+    plan_options: dict[str, Any] | None = None
+    #: How long to wait for the service's ``map/plan`` answer, s.
+    plan_timeout_s: float = 2.0
 
     def __post_init__(self) -> None:
         if not self.full_hz > 0:
@@ -164,6 +201,15 @@ class Ros2Options:
             raise ValueError(msg)
         if not self.topic:
             msg = "Ros2Options.topic must not be empty"
+            raise ValueError(msg)
+        if not self.plan_timeout_s > 0:
+            msg = f"Ros2Options.plan_timeout_s must be > 0 s, got {self.plan_timeout_s}"
+            raise ValueError(msg)
+        if self.goal_topic and not self.base_frame.strip("/"):
+            msg = "Ros2Options.base_frame must not be empty (the robot's frame on tf)"
+            raise ValueError(msg)
+        if self.plan_topic == "":
+            msg = "Ros2Options.plan_topic must not be empty (None: <topic>/plan)"
             raise ValueError(msg)
 
 
@@ -216,6 +262,8 @@ class Ros2Bridge:
         # grid, while its resend is due; and the timer of that resend.
         self._since_full: dict[str, tuple[int, int, int, int] | None] = {}
         self._resend_timer: dict[str, asyncio.TimerHandle] = {}
+        self.tf = TfTree()
+        self._plan_pub: Ros2Publisher | None = None
 
     # -- topics ---------------------------------------------------------------------
     def topic_of(self, stream_key: str) -> str:
@@ -255,6 +303,8 @@ class Ros2Bridge:
             self._spawn(self._full_loop(), "ros2-full")
             if self.opts.ingest:
                 self._open_inputs()
+            if self.opts.goal_topic:
+                self._open_goals()
             await stop.wait()
         finally:
             for t in self._tasks:
@@ -507,6 +557,112 @@ class Ros2Bridge:
         if where not in self._warned:
             self._warned.add(where)
             log.warning("ros2 bridge: skipping a bad message on %s: %s", where, exc)
+
+    # -- goals in, paths out ----------------------------------------------------------
+    def plan_topic(self) -> str:
+        """The Path topic (resolved): ``plan_topic``, or ``<topic>/plan``."""
+        default = f"{self.node.resolve(self.opts.topic)}/plan"
+        return self.node.resolve(self.opts.plan_topic or default)
+
+    def map_frame(self) -> str:
+        """The map's frame: the traversability grid's, or ``map`` before any grid came."""
+        grid = self._asm[self.keys.map_traversability].grid
+        return grid.spec.frame if grid is not None else "map"
+
+    def _open_goals(self) -> None:
+        # Latched, depth 1: the last plan for a late subscriber that asks for it.
+        self._plan_pub = self._publisher(self.plan_topic(), PATH, MAP_QOS)
+        for key, static in ((self.keys.tf, False), (self.keys.tf_static, True)):
+            sub = self.bus.subscribe(key, maxsize=256)
+            self._subs.append(sub)
+            self._spawn(self._tf_in(sub, key, static=static), f"ros2-goal tf {key}")
+        goals = self.node.subscription(self.opts.goal_topic, POSE_STAMPED, QoS(depth=10))
+        self._spawn(self._goal_loop(goals), f"ros2-goal {goals.topic}")
+
+    async def _tf_in(self, sub: Subscription, key: str, *, static: bool) -> None:
+        async for sample in sub:
+            try:
+                t = decode(sample.payload, Transform)
+            except SchemaError as exc:
+                self._count_error(f"map {key}", exc)
+                continue
+            self.tf.add(t, static=static)
+
+    async def _goal_loop(self, sub: Ros2Subscription) -> None:
+        store = typestore()
+        async for sample in sub:
+            self.stats["goals"] += 1
+            try:
+                goal = goal_from_ros(store.deserialize_cdr(sample.payload, POSE_STAMPED))
+            except (Ros2Error, ValueError, KeyError, IndexError, TypeError, AssertionError) as exc:
+                self._count_error(sub.topic, exc)
+                self._publish_path(None, self.map_frame(), time.time_ns(), f"bad goal: {exc}")
+                continue
+            await self.answer_goal(goal)
+
+    async def answer_goal(self, goal: Goal) -> dict[str, Any] | None:
+        """Plan from the robot to ``goal`` on the service and publish the Path.
+
+        Returns the service's reply (None when no request was made); an
+        empty Path and a warning when there is no path.
+        """
+        from service.cli.plan import PlanError, query_plan
+
+        frame = self.map_frame()
+        now = time.time_ns()
+        try:
+            T_robot, robot_stamp = self.tf.lookup(frame, self.opts.base_frame.strip("/"))
+        except LookupError as exc:
+            self._publish_path(None, frame, now, f"no robot pose: {exc}")
+            return None
+        stamp = robot_stamp if robot_stamp is not None else now
+        start = (float(T_robot[0, 3]), float(T_robot[1, 3]))
+        gx, gy, gyaw = goal.x, goal.y, goal.yaw
+        if goal.frame not in ("", frame):
+            try:
+                T_goal, _ = self.tf.lookup(frame, goal.frame)
+            except LookupError as exc:
+                self._publish_path(None, frame, stamp, f"the goal's frame: {exc}")
+                return None
+            p = T_goal @ np.array([goal.x, goal.y, 0.0, 1.0])
+            gx, gy, gyaw = float(p[0]), float(p[1]), goal.yaw + yaw_of(T_goal)
+        request = {"start": list(start), "goal": [gx, gy], "options": self.opts.plan_options or {}}
+        try:
+            reply = await query_plan(
+                self.bus, self.keys, request, timeout_s=self.opts.plan_timeout_s
+            )
+        except PlanError as exc:
+            self._publish_path(None, frame, stamp, str(exc))
+            return None
+        if reply.get("frame", frame) != frame:
+            why = (
+                f"the service planned in frame {reply['frame']!r}, the robot's pose is in {frame!r}"
+            )
+            self._publish_path(None, frame, stamp, why)
+            return reply
+        if not reply["found"]:
+            self._publish_path(None, frame, stamp, f"{reply['code']}: {reply['reason']}")
+            return reply
+        poses = path_poses(reply["waypoints"], start, (gx, gy), gyaw)
+        self._publish_path(poses, frame, stamp, None)
+        w = reply.get("worst_cell") or {}
+        log.info(
+            "ros2 bridge: plan to (%.2f, %.2f): %d poses, %.2f m, cost %.2f, worst occupancy %s",
+            gx, gy, len(poses), reply["length_m"], reply["cost"], w.get("occupancy"),
+        )  # fmt: skip
+        return reply
+
+    def _publish_path(self, poses: Any, frame: str, stamp_ns: int, reason: str | None) -> None:
+        assert self._plan_pub is not None, "planning is off (no goal_topic)"
+        cdr = path_cdr(poses if poses is not None else np.zeros((0, 3)), frame=frame,
+                       stamp_ns=stamp_ns)  # fmt: skip
+        self._put(self._plan_pub, cdr)
+        if reason is None:
+            self.stats["plans"] += 1
+            return
+        self.stats["plans_empty"] += 1
+        # Every goal is one click: each unanswered one is worth its own line.
+        log.warning("ros2 bridge: no path for the goal, sent an empty Path: %s", reason)
 
     def counters(self) -> dict[str, int]:
         out = dict(self.stats)

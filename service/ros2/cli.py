@@ -21,6 +21,9 @@ __all__ = [
     "ros2_options",
 ]
 
+#: The footprint radius of the goal's plans (m): travmap plan's default.
+DEFAULT_PLAN_RADIUS_M: Final = 0.3
+
 #: Where rmw_zenoh's nodes expect their router (``ros2 run rmw_zenoh_cpp rmw_zenohd``).
 RMW_ZENOH_ROUTER: Final = "tcp/localhost:7447"
 
@@ -50,6 +53,18 @@ def _domain(text: str) -> int:
     return value
 
 
+def _radius(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        msg = f"not a radius in metres: {text!r}"
+        raise argparse.ArgumentTypeError(msg) from None
+    if not (value >= 0 and value < float("inf")):
+        msg = f"a footprint radius must be >= 0 m, got {text}"
+        raise argparse.ArgumentTypeError(msg)
+    return value
+
+
 def _positive(text: str) -> float:
     value = float(text)
     if not value > 0:
@@ -58,16 +73,21 @@ def _positive(text: str) -> float:
     return value
 
 
-def add_ros2_arguments(parser: argparse.ArgumentParser, *, ingest: bool = True) -> None:
+def add_ros2_arguments(
+    parser: argparse.ArgumentParser, *, ingest: bool = True, goal: bool = True
+) -> None:
     """Add ``--ros2`` and its options (a group of their own).
 
     ingest: also offer the input topics (``replay`` and ``demo`` publish the
-    sensors themselves and may leave them out).
+    sensors themselves and may leave them out). goal: offer the goal-to-path
+    options (where a bridge runs: ``serve``, ``demo``; not ``replay``).
     """
     g = parser.add_argument_group(
         "ROS 2 (rmw_zenoh, no ROS needed)",
-        "Publish the map as nav_msgs/OccupancyGrid (+ map_msgs/OccupancyGridUpdate) for Nav2 and "
-        "take sensors from ROS 2 nodes. Without --zenoh-* options, --ros2 joins rmw_zenoh's "
+        "Publish the map as nav_msgs/OccupancyGrid (+ map_msgs/OccupancyGridUpdate) for Nav2, "
+        "take sensors from ROS 2 nodes"
+        + (", and answer goal poses with paths" if goal else "")
+        + ". Without --zenoh-* options, --ros2 joins rmw_zenoh's "
         f"router at {RMW_ZENOH_ROUTER} as a client.",
     )
     g.add_argument("--ros2", action="store_true", help="speak ROS 2 over rmw_zenoh")
@@ -109,6 +129,37 @@ def add_ros2_arguments(parser: argparse.ArgumentParser, *, ingest: bool = True) 
         action="store_true",
         help="also publish grid_map_msgs/GridMap with every layer on TOPIC/grid_map",
     )
+    if goal:
+        g.add_argument(
+            "--ros-goal-topic",
+            default="/goal_pose",
+            metavar="TOPIC",
+            help="geometry_msgs/PoseStamped goals in (RViz's '2D Goal Pose'); each is answered "
+            "with a nav_msgs/Path from the robot's pose on --ros-plan-topic, planned by the "
+            "service's map/plan; an empty Path (and a warning) when there is none "
+            "(default /goal_pose; '' to turn planning off)",
+        )
+        g.add_argument(
+            "--ros-plan-topic",
+            default=None,
+            metavar="TOPIC",
+            help="the nav_msgs/Path out (default TOPIC/plan: /traversability/plan), "
+            "TRANSIENT_LOCAL depth 1, in the map frame",
+        )
+        g.add_argument(
+            "--ros-base-frame",
+            default="base_link",
+            metavar="FRAME",
+            help="the robot's frame on tf: the path starts at map -> FRAME (default base_link)",
+        )
+        g.add_argument(
+            "--ros-plan-radius",
+            type=_radius,
+            default=DEFAULT_PLAN_RADIUS_M,
+            metavar="M",
+            help="robot footprint radius for the goal's plans, m: cells this close to a lethal "
+            f"one are impassable (default {DEFAULT_PLAN_RADIUS_M}, as travmap plan)",
+        )
     if ingest:
         g.add_argument(
             "--ros-no-ingest", action="store_true", help="publish only; take no ROS 2 sensors"
@@ -148,7 +199,16 @@ def ros2_options(args: argparse.Namespace) -> Any:
         value: str = getattr(args, f"ros_{name.replace('-', '_')}_topic", default)
         return value
 
+    planning: dict[str, Any] = {}
+    if hasattr(args, "ros_goal_topic"):
+        planning = {
+            "goal_topic": args.ros_goal_topic,
+            "plan_topic": args.ros_plan_topic or None,
+            "base_frame": args.ros_base_frame,
+            "plan_options": {"radius_m": args.ros_plan_radius},
+        }
     return Ros2Options(
+        **planning,
         domain=domain,
         namespace=args.ros_namespace,
         topic=args.ros_topic,
@@ -175,6 +235,11 @@ def ros2_argv(args: argparse.Namespace, *, ingest: bool = True) -> list[str]:
     out += ["--ros-key-style", args.ros_key_style, "--ros-full-hz", str(args.ros_full_hz)]
     if args.ros_grid_map:
         out.append("--ros-grid-map")
+    if hasattr(args, "ros_goal_topic"):
+        out += ["--ros-goal-topic", args.ros_goal_topic, "--ros-base-frame", args.ros_base_frame]
+        out += ["--ros-plan-radius", repr(args.ros_plan_radius)]
+        if args.ros_plan_topic:
+            out += ["--ros-plan-topic", args.ros_plan_topic]
     if not ingest or getattr(args, "ros_no_ingest", False):
         out.append("--ros-no-ingest")
     else:

@@ -39,6 +39,10 @@ from service.experiment.runner import RunSpec, StreamSpec, run_group
 from workers.sim.scene import paper_arena
 from workers.sim.sensors import CameraConfig, LidarConfig
 
+# One xdist worker runs the whole module: its module fixtures (the three runs)
+# are built once, not once per worker that gets one of its tests.
+pytestmark = pytest.mark.xdist_group("test_experiment_headline")
+
 SPEEDUP = 4.0
 SMALL_CAMERA = CameraConfig(width=212, height=120, fx=107.0, fy=107.0, pitch_deg=25.0)
 SMALL_LIDAR = LidarConfig(beams=32, columns=256)

@@ -22,6 +22,10 @@ from workers.sim.drive import DriveParams, drive, path_xy
 from workers.terrain_map import MapParams, TerrainMap
 from workers.traversability import TravParams
 
+# One xdist worker runs the whole module: its module fixtures (the long bag and its map)
+# are built once, not once per worker that gets one of its tests.
+pytestmark = pytest.mark.xdist_group("test_long_drive")
+
 BOUND_MB = 1.0
 STORED = ("moments", "zmin", "zmax", "alpha", "step", "rough", "trav", "interp")
 

@@ -49,6 +49,10 @@ from service.keys import Keys
 pytest.importorskip("cryptography", reason="the cryptography package makes the test certificates")
 from tls_certs import Identity, make_ca, make_identity
 
+# One xdist worker runs the whole module: its module fixtures (PKI, router, sessions)
+# are built once, not once per worker that gets one of its tests.
+pytestmark = pytest.mark.xdist_group("test_security")
+
 REPO = Path(__file__).resolve().parents[1]
 DEPLOY = REPO / "deploy" / "zenoh" / "router-secure.json5"
 KEYS = Keys(robot="r1")  # the session-level checks

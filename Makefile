@@ -47,7 +47,7 @@ test: $(STAMP) browser gdal
 test-slow: $(STAMP)
 	$(PY) -m pytest -q -m slow
 
-# The long fuzzing profile: 100,000 examples per decoder (CI runs 2,000).
+# The long fuzzing profile: 100,000 examples per decoder (make test runs 500).
 fuzz: $(STAMP)
 	TRAVMAP_FUZZ_EXAMPLES=100000 $(PY) -m pytest -q tests/test_fuzz.py
 

@@ -120,6 +120,13 @@ def chromium() -> str:
     return path
 
 
+def pytest_report_header(config: pytest.Config) -> str:
+    """The fuzz tests' seed, so a failure's examples replay (tests/test_fuzz.py)."""
+    from test_fuzz import EXAMPLES, FUZZ_SEED
+
+    return f"fuzz seed: {FUZZ_SEED} ({EXAMPLES} examples; TRAVMAP_FUZZ_SEED={FUZZ_SEED} replays)"
+
+
 # TRAVMAP_TEST_CPU=FILE: one JSON line per test with its CPU seconds (this process and
 # the children it waited for) beside its wall time, to find what makes the suite slow
 # on 2 cores (wall time alone hides CPU that other tests' waits overlap).

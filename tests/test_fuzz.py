@@ -7,22 +7,27 @@ schemas (random bytes, mutated real messages, random msgpack structures),
 segmentation replies checked at the seam, VLM replies, scene files and
 config files. ROS CDR ingestion is fuzzed beside its converters.
 
-CI runs ``TRAVMAP_FUZZ_EXAMPLES`` examples per test (default 2,000) with a
-fixed seed (``derandomize``), so a failure reproduces; ``make fuzz`` runs
-the long profile (100,000 each).
+``make test`` runs ``TRAVMAP_FUZZ_EXAMPLES`` examples per test (default 500)
+from a seed that changes with each commit (the low bits of ``git HEAD``), so
+successive CI runs explore new inputs rather than the same fixed 2,000 each
+time; the seed is in pytest's header (``fuzz seed: N``) and
+``TRAVMAP_FUZZ_SEED=N`` replays that run's examples exactly. ``make fuzz``
+runs the long profile (100,000 each).
 """
 
 from __future__ import annotations
 
 import json
 import os
+import subprocess
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import msgpack
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, given, seed, settings
 from hypothesis import strategies as st
 
 from schemas.codec import decode, encode
@@ -50,14 +55,36 @@ from workers.perception.protocols import SegmentationOutput
 from workers.perception.validate import SegmentationReplyError, check_segmentation
 from workers.sim.scene import SceneError, parse_scene
 
-EXAMPLES = int(os.environ.get("TRAVMAP_FUZZ_EXAMPLES", "2000"))
-FUZZ = settings(
+EXAMPLES = int(os.environ.get("TRAVMAP_FUZZ_EXAMPLES", "500"))
+
+
+def fuzz_seed() -> int:
+    """TRAVMAP_FUZZ_SEED, else the commit's (48 low bits of HEAD), else 0 (no git)."""
+    if "TRAVMAP_FUZZ_SEED" in os.environ:
+        return int(os.environ["TRAVMAP_FUZZ_SEED"])
+    try:
+        head = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=Path(__file__).parent, capture_output=True,
+            text=True, timeout=10, check=True,
+        ).stdout.strip()  # fmt: skip
+        return int(head[-12:], 16)
+    except (OSError, ValueError, subprocess.SubprocessError):
+        return 0
+
+
+FUZZ_SEED = fuzz_seed()
+FUZZ_SETTINGS = settings(
     max_examples=EXAMPLES,
-    derandomize=True,  # a fixed seed: a failure in CI reproduces anywhere
     deadline=None,
     database=None,
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture],
 )
+
+
+def FUZZ(test: Callable[..., None]) -> Callable[..., None]:
+    """The fuzz profile: :data:`EXAMPLES` examples from :data:`FUZZ_SEED` (reproducible)."""
+    return seed(FUZZ_SEED)(FUZZ_SETTINGS(test))
+
 
 _IMG = np.zeros((4, 5, 3), np.uint8)
 SAMPLES = [
@@ -341,7 +368,8 @@ def _small_mcap_bytes(compression: str) -> bytes:
 _MCAPS = {c: _small_mcap_bytes(c) for c in ("NONE", "ZSTD", "LZ4")}
 
 
-@settings(FUZZ, max_examples=max(50, EXAMPLES // 10))  # each example writes and reads a file
+@seed(FUZZ_SEED)
+@settings(FUZZ_SETTINGS, max_examples=max(50, EXAMPLES // 10))  # each writes a file
 @given(
     compression=st.sampled_from(sorted(_MCAPS)),
     edits=st.lists(st.tuples(st.integers(0, 10_000), st.integers(0, 255)), max_size=4),

@@ -134,6 +134,70 @@ def test_router_secure_json5_denies_by_default_and_every_rule_is_used() -> None:
     assert used == {r["id"] for r in acl["rules"]}
 
 
+def _is_robot(cn: str) -> bool:
+    """The nameless robot certificate or a fleet robot's (travmap-robot-<robot>)."""
+    return cn == "travmap-robot" or cn.startswith("travmap-robot-")
+
+
+def _robots(grants: dict[str, set[Grant]]) -> list[str]:
+    return sorted(cn.removeprefix("travmap-robot-") for cn in grants if "-robot-" in cn)
+
+
+def test_a_fleet_robot_writes_only_its_own_evidence_and_the_fleet_node_none() -> None:
+    grants = _grants(_acl())
+    robots = _robots(grants)
+    assert {"carter1", "carter2"} <= set(robots)
+    for cn, g in grants.items():
+        for name in [*robots, "robot", "phantom"]:
+            key = Keys(robot=name).fleet_evidence
+            assert _allows(g, "ingress", "put", key) is (cn == f"travmap-robot-{name}"), (cn, key)
+        fleet_reader = _is_robot(cn) or cn == "travmap-fleet"
+        any_report = Keys(robot="carter1").fleet_evidence_all
+        assert _allows(g, "ingress", "declare_subscriber", any_report) is fleet_reader, cn
+        assert _allows(g, "egress", "put", Keys(robot="carter2").fleet_evidence) is fleet_reader
+        table = Keys().fleet_table
+        assert _allows(g, "ingress", "declare_queryable", table) is (cn == "travmap-fleet"), cn
+        assert _allows(g, "ingress", "query", table) is _is_robot(cn), cn
+    # The fleet node may do nothing but keep the table.
+    assert not _allows(grants["travmap-fleet"], "ingress", "put", Keys().health("travmap"))
+    assert not _allows(grants["travmap-fleet"], "egress", "put", Keys().map_traversability)
+
+
+def test_every_per_name_block_is_what_travmap_router_acl_blocks_prints() -> None:
+    """The file's robot and worker blocks are service.acl_blocks' (the generator cannot drift)."""
+    from service.acl_blocks import acl_entries
+
+    acl = _acl()
+    grants = _grants(acl)
+    robot_policy = next(p for p in acl["policies"] if p["id"] == "robot")
+    for kind, names in (("robot", _robots(grants)), ("worker", _workers(grants))):
+        for name in names:
+            want = acl_entries(kind, name)  # type: ignore[arg-type]
+            for part in ("rules", "subjects", "policies"):
+                # Zenoh fills the fields a file leaves out with null: compare the rest.
+                have = {x["id"]: {k: v for k, v in x.items() if v is not None} for x in acl[part]}
+                for entry in want[part]:
+                    assert have.get(entry["id"]) == entry, (kind, name, part)
+            if kind == "robot":
+                assert f"robot-{name}" in robot_policy["subjects"], name
+
+
+def test_travmap_router_prints_acl_blocks_and_refuses_a_bad_spec(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    from service.cli.router import main as router_main
+
+    parser = cli.build_parser()
+    assert router_main(parser.parse_args(["router", "--acl-blocks", "robot:carter3"])) == 0
+    out = capsys.readouterr().out
+    assert '"key_exprs": ["travmap/fleet/evidence/carter3"]' in out
+    assert "travmap-robot-carter3" in out
+    assert '"robot-carter3" to the subjects of the policy "robot"' in out
+    for bad in ("bot:x", "robot", "robot:a/b"):
+        assert router_main(parser.parse_args(["router", "--acl-blocks", bad])) == 2, bad
+        assert "--acl-blocks" in capsys.readouterr().err
+
+
 def _workers(grants: dict[str, set[Grant]]) -> list[str]:
     return sorted(cn.removeprefix("travmap-worker-") for cn in grants if "-worker-" in cn)
 
@@ -149,7 +213,7 @@ def test_only_worker_name_declares_its_token_and_publishes_its_health_and_load()
             token = keys.worker_token(name, "segment", "sim", 2)
             assert _allows(g, "ingress", "liveliness_token", token) is own, (cn, token)
             for key in (keys.health(name), keys.worker_load(name)):
-                if cn != "travmap-robot":  # the robot publishes the service's health
+                if not _is_robot(cn):  # the robot publishes the service's health
                     assert _allows(g, "ingress", "put", key) is own, (cn, key)
             for key in (keys.segment_worker(name), keys.recognize_worker(name)):
                 assert _allows(g, "ingress", "declare_queryable", key) is own, (cn, key)
@@ -194,11 +258,11 @@ def test_readers_may_ask_the_map_publishers_caches_and_writers_may_not() -> None
             ("ingress", "reply", layer),
         ]
         for cn, g in grants.items():
-            is_reader = cn in ("travmap-robot", "travmap-monitor")
+            is_reader = _is_robot(cn) or cn == "travmap-monitor"
             for flow, msg, key in reader:
                 assert _allows(g, flow, msg, key) is is_reader, (cn, flow, msg, key)
             for flow, msg, key in publisher:
-                assert _allows(g, flow, msg, key) is (cn == "travmap-robot"), (cn, flow, msg, key)
+                assert _allows(g, flow, msg, key) is _is_robot(cn), (cn, flow, msg, key)
 
 
 # --- Nav2 -------------------------------------------------------------------------------

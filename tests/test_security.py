@@ -19,7 +19,11 @@ Checked, as the file's header promises, each allowance and each denial:
   worker posing as it;
 * only worker <name> declares a worker token, and only its own: a monitor's
   phantom worker never reaches the service's pool;
-* worker <name> publishes only ``health/<name>`` and ``perception/load/<name>``.
+* worker <name> publishes only ``health/<name>`` and ``perception/load/<name>``;
+* fleet robot <robot> (CN ``travmap-robot-<robot>``) puts only on its own
+  ``travmap/fleet/evidence/<robot>``: robot carter1's report on carter2's key
+  reaches neither the fleet node nor carter2, and the real ``travmap fleet``
+  stores carter1's own report and never the forgery.
 """
 
 from __future__ import annotations
@@ -44,7 +48,12 @@ from conftest import eventually, free_tcp_port
 from schemas.codec import decode
 from schemas.messages import GridMap, Health
 from service.bus import Bus, BusConfig
+from service.fleet.link import FleetLink
+from service.fleet.table import FleetTable
+from service.friction_cache import FrictionCache
 from service.keys import Keys
+from workers.perception.protocols import MaterialAnswer, MaterialGuess
+from workers.traction import Evidence, TractionParams
 
 pytest.importorskip("cryptography", reason="the cryptography package makes the test certificates")
 from tls_certs import Identity, make_ca, make_identity
@@ -60,6 +69,9 @@ ROLES = (
     "travmap-worker-gpu0",
     "travmap-worker-gpu1",
     "travmap-worker",  # a worker certificate with no name: in no policy
+    "travmap-robot-carter1",  # fleet robots: each writes only its own evidence
+    "travmap-robot-carter2",
+    "travmap-fleet",  # travmap fleet: keeps the table
 )
 
 
@@ -198,6 +210,9 @@ def sessions(pki: Pki, router: str) -> Iterator[dict[str, zenoh.Session]]:
             ("gpu0", "travmap-worker-gpu0"),
             ("gpu1", "travmap-worker-gpu1"),
             ("nameless", "travmap-worker"),
+            ("carter1", "travmap-robot-carter1"),
+            ("carter2", "travmap-robot-carter2"),
+            ("fleet", "travmap-fleet"),
         ):
             opened[name] = session(pki, router, role)
         yield opened
@@ -473,6 +488,121 @@ def test_a_worker_publishes_only_its_own_health_and_load(
     assert not loads.has(b"forged"), loads.snapshot()
     for s in subs:
         s.undeclare()  # type: ignore[no-untyped-call]
+
+
+# --- the fleet: each robot writes only its own evidence ---------------------------------
+
+
+def test_a_fleet_robot_puts_only_on_its_own_evidence_key(
+    sessions: dict[str, zenoh.Session],
+) -> None:
+    every = Keys(robot="carter1").fleet_evidence_all
+    at_fleet, at_b = Inbox(), Inbox()
+    subs = [
+        sessions["fleet"].declare_subscriber(every, at_fleet),
+        sessions["carter2"].declare_subscriber(every, at_b),
+    ]
+    own = Keys(robot="carter1").fleet_evidence
+    assert routed(sessions["carter1"], own, at_fleet)
+    assert routed(sessions["carter1"], own, at_b)
+    forged = [
+        ("carter1", Keys(robot="carter2").fleet_evidence),  # robot A as robot B
+        ("carter1", Keys(robot="robot").fleet_evidence),
+        ("service", Keys(robot="carter1").fleet_evidence),  # the nameless robot certificate
+        ("service", Keys(robot="robot").fleet_evidence),
+        ("monitor", Keys(robot="carter1").fleet_evidence),
+        ("gpu0", Keys(robot="carter1").fleet_evidence),
+        ("fleet", Keys(robot="carter1").fleet_evidence),  # the node keeps, never writes
+    ]
+    for who, key in forged:
+        sessions[who].put(key, f"forged by {who} on {key}".encode())
+    sessions["carter1"].put(own, b"carter1's own")
+    assert wait_for(lambda: at_fleet.has(b"carter1's own") and at_b.has(b"carter1's own"))
+    time.sleep(SETTLE_S)
+    # (A session gets its own puts without the router: the fleet's own forgery is
+    # checked at carter2.)
+    assert [p for p in at_b.items if p.startswith(b"forged")] == [], at_b.snapshot()
+    from_others = [p for p in at_fleet.items if not p.startswith(b"forged by fleet")]
+    assert [p for p in from_others if p.startswith(b"forged")] == [], at_fleet.snapshot()
+    for sub in subs:
+        sub.undeclare()  # type: ignore[no-untyped-call]
+
+
+def _snowy_cache(robot: str, n: int) -> tuple[FrictionCache, int]:
+    """A robot's friction cache that slid ``n`` times on snow (mu 0.2)."""
+    cache = FrictionCache()
+    cache.robot = robot
+    guess = MaterialGuess(name="packed snow", mu=0.5)
+    cache.update(MaterialAnswer(materials=(guess,), latency_s=0.1, model="test"), 0.0)
+    snow = cache.registry.resolve("snow")
+    assert snow is not None
+    for k in range(n):
+        ev = Evidence(material=snow, kind="saturated", u=0.2, slip=0.6, alpha=0.3, t_s=float(k))
+        cache.add_evidence(snow, ev, TractionParams())
+    return cache, snow
+
+
+async def test_travmap_fleet_stores_a_robots_own_evidence_and_never_its_forgery(
+    pki: Pki, router: str, tmp_path: Path
+) -> None:
+    """The real ``travmap fleet`` (CN travmap-fleet) and real FleetLinks under the file.
+
+    carter1's session runs two links: its own, and one that publishes a well-formed
+    report *for carter2* on carter2's key (a report the node would store: its robot
+    matches its key). Only the ACL stands between that report and the table.
+    """
+    db = tmp_path / "fleet.sqlite"
+    log = tmp_path / "fleet.log"
+    node = _start(pki, router, "travmap-fleet", log, "fleet", "--db", str(db))
+    try:
+        assert wait_for(lambda: "travmap fleet: table" in log.read_text(), 60.0), log.read_text()
+        async with Bus.open(bus_config(pki, router, "travmap-robot-carter1")) as bus_a:
+            own_cache, _ = _snowy_cache("carter1", 8)
+            forged_cache, _ = _snowy_cache("carter2", 5)
+            own = FleetLink(bus_a, Keys(robot="carter1"), own_cache)
+            forger = FleetLink(bus_a, Keys(robot="carter2"), forged_cache)
+            await own.start(table_timeout_s=1.0)
+            await forger.start(table_timeout_s=1.0)
+            forged = forger.cache.own_evidence()
+            assert forged["snow"].n == 5  # a real report for carter2, ready to send
+
+            def stored() -> set[str]:
+                with FleetTable(db) as t:
+                    return {r.robot for r in t.reports()}
+
+            def carter1_stored() -> bool:
+                # Until the node's subscription reaches the router, a put goes nowhere: both
+                # links re-send their whole report, as a robot does each period.
+                forger.publish(time.monotonic(), force=True)
+                own.publish(time.monotonic(), force=True)
+                return "carter1" in stored()
+
+            assert await eventually(carter1_stored, timeout_s=10.0, interval_s=0.05)
+            for _ in range(5):  # more forgeries, after the route surely exists
+                forger.publish(time.monotonic(), force=True)
+            await asyncio.sleep(SETTLE_S)
+            assert stored() == {"carter1"}
+            own.close()
+            forger.close()
+        # Robot B joins: the table gives it carter1's snow and nothing in its own name.
+        async with Bus.open(bus_config(pki, router, "travmap-robot-carter2")) as bus_b:
+            cache_b, _ = _snowy_cache("carter2", 0)
+            link_b = FleetLink(bus_b, Keys(robot="carter2"), cache_b)
+            await link_b.start(table_timeout_s=2.0)
+            assert cache_b.merged_evidence("snow").n == 8
+            # The same report, from carter2's own certificate, is stored: only the sender
+            # made the difference.
+            link_b.cache = forged_cache
+
+            def carter2_stored() -> bool:
+                link_b.publish(time.monotonic(), force=True)
+                return stored() == {"carter1", "carter2"}
+
+            assert await eventually(carter2_stored, timeout_s=5.0, interval_s=0.05)
+            link_b.close()
+    finally:
+        assert _stop(node) == 0, log.read_text()[-2000:]
+    assert "Traceback" not in log.read_text()
 
 
 # --- the real commands ------------------------------------------------------------------

@@ -243,6 +243,18 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
         help="also dial ENDPOINT, e.g. another router tcp/cloud.example:7447 (repeatable)",
     )
     p.add_argument("--config", metavar="FILE", help="Zenoh JSON5 config, as for zenohd -c FILE")
+    p.add_argument(
+        "--acl-blocks",
+        nargs="+",
+        metavar="KIND:NAME",
+        help=(
+            "print the access-control entries of a fleet robot (robot:carter3, certificate "
+            "CN travmap-robot-carter3: writes only travmap/fleet/evidence/carter3) or a "
+            "worker (worker:gpu2, CN travmap-worker-gpu2) to paste into "
+            "deploy/zenoh/router-secure.json5, and exit. Zenoh's ACL cannot put a "
+            "certificate's name into a key, so each name has rules of its own"
+        ),
+    )
     p.set_defaults(func=main)
     return p
 
@@ -250,6 +262,16 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
 def main(args: argparse.Namespace) -> int:
     import zenoh
 
+    if args.acl_blocks:
+        from service.acl_blocks import format_entries, parse_spec
+
+        try:
+            specs = [parse_spec(s) for s in args.acl_blocks]
+        except ValueError as exc:
+            print(f"travmap router: --acl-blocks {exc}", file=sys.stderr)
+            return EXIT_USAGE
+        print("\n".join(format_entries(kind, name) for kind, name in specs))
+        return EXIT_OK
     try:
         cfg = router_config(
             listen=args.listen or (), connect=args.connect or (), config_path=args.config

@@ -447,20 +447,20 @@ class TractionEstimator:
         c.samples += 1
         pos = np.asarray(position_w, dtype=np.float64).reshape(3)
         fwd = np.asarray(forward_w, dtype=np.float64).reshape(3)
-        vals = (t_s, v_wheel, alpha)
-        if not (
-            np.all(np.isfinite(pos)) and np.all(np.isfinite(fwd)) and all(map(math.isfinite, vals))
-        ):
+        # Checks on Python floats: numpy's per-call overhead on 3-vectors was most of
+        # this method's cost (travmap bench traction: ~35 -> ~10 us per message).
+        fx, fy, fz = fwd.tolist()
+        if not all(map(math.isfinite, (*pos.tolist(), fx, fy, fz, t_s, v_wheel, alpha))):
             c.dropped_bad_input += 1
             self.reset()
             return None
-        norm = float(np.linalg.norm(fwd))
+        norm = math.hypot(fx, fy, fz)
         if norm < 1e-6:
             c.dropped_bad_input += 1
             return None
         fwd = fwd / norm
         sample = _Sample(
-            t_s, pos, fwd, v_wheel, alpha, math.asin(max(-1.0, min(1.0, fwd[2]))), material
+            t_s, pos, fwd, v_wheel, alpha, math.asin(max(-1.0, min(1.0, fz / norm))), material
         )
         if self._win:
             last = self._win[-1].t

@@ -37,6 +37,7 @@ BENCHES: dict[str, str] = {
     "map": "a synthetic 2 km drive: memory, time per scan, publish bytes vs distance",
     "ros2": "OccupancyGrid CDR encoding vs rosbags and pure Python; bytes per window update",
     "plan": "A* on a 400x400 traversability grid vs scikit-image's MCP_Geometric",
+    "traction": "the slip estimator's cost per odometry message vs a plain scipy likelihood",
 }
 
 

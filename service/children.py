@@ -40,7 +40,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import IO, Any
 
@@ -55,6 +55,7 @@ __all__ = [
     "cancel_on_sigterm",
     "descendants",
     "die_with_parent",
+    "pdeathsig_preexec",
     "raise_on_sigterm",
     "terminate_pool",
     "watch_parent",
@@ -83,6 +84,34 @@ def _prctl_pdeathsig(sig: int) -> bool:
         return int(libc.prctl(_PR_SET_PDEATHSIG, int(sig), 0, 0, 0)) == 0
     except (OSError, AttributeError):
         return False
+
+
+def pdeathsig_preexec(sig: int = signal.SIGTERM) -> Callable[[], None] | None:
+    """A ``preexec_fn`` that makes a program we cannot change end with its parent.
+
+    For binaries that cannot call :func:`die_with_parent` themselves (Chromium):
+    between fork and exec the child asks Linux for ``sig`` when its parent
+    thread exits (the flag survives ``execve``), and exits at once if the parent
+    is already gone by then. Use it from the thread that outlives the child (as
+    :meth:`Children.start`). None where there is no prctl (not Linux): start the
+    child without it. libc is resolved here, in the parent, so the forked child
+    runs only the call.
+    """
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        prctl = ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True).prctl
+    except (OSError, AttributeError):
+        return None
+    parent = os.getpid()
+    signum = int(sig)
+
+    def preexec() -> None:
+        prctl(_PR_SET_PDEATHSIG, signum, 0, 0, 0)
+        if os.getppid() != parent:  # the parent died before the prctl took effect
+            os._exit(EXIT_ORPHANED)
+
+    return preexec
 
 
 def die_with_parent(parent_pid: int | None = None) -> None:

@@ -4,7 +4,9 @@ For the page's tests and ``travmap bench live``: Debian's ``chromium``
 (``apt-get install chromium``), started with ``--remote-debugging-port=0``;
 the port is read from its ``DevTools listening on ws://...`` line, so no
 port is guessed. Commands go over a ``websockets`` client to the page
-target. Nothing here is needed to *run* the monitor.
+target. Nothing here is needed to *run* the monitor. The browser ends with
+the process that launched it, even one killed with SIGKILL
+(``PR_SET_PDEATHSIG``, :func:`service.children.pdeathsig_preexec`).
 """
 
 from __future__ import annotations
@@ -16,9 +18,12 @@ import itertools
 import json
 import re
 import shutil
+import signal
 import tempfile
 from collections.abc import AsyncIterator
 from typing import Any, Final
+
+from service.children import pdeathsig_preexec
 
 __all__ = ["Chromium", "ChromiumError", "find_chromium"]
 
@@ -68,6 +73,9 @@ class Chromium:
                 "--remote-debugging-port=0", "--remote-debugging-address=127.0.0.1",
                 f"--user-data-dir={profile}", f"--window-size={width},{height}", "about:blank",
                 stdout=asyncio.subprocess.DEVNULL, stderr=asyncio.subprocess.PIPE,
+                # A parent killed hard (SIGKILL, OOM) runs no finally: the kernel ends
+                # the browser (and the browser its renderers) instead.
+                preexec_fn=pdeathsig_preexec(signal.SIGTERM),
             )  # fmt: skip
             assert proc.stderr is not None
             seen: list[bytes] = []

@@ -9,6 +9,9 @@ the pids recorded before tell whether any process of the run is left.
   parent killed with SIGKILL; also a child that ignores SIGTERM is exited hard
   after ORPHAN_GRACE_S) and Linux PR_SET_PDEATHSIG;
 * Children: stop order (reverse of start), a child that exits is reported;
+* Chromium (service.web.chromium), a binary that cannot watch a pipe: kill -9
+  of the process that launched it, and the browser and its renderers are gone
+  (PR_SET_PDEATHSIG set between fork and exec);
 * `travmap demo` stopped with SIGTERM and killed with SIGKILL, with its
   children up: no process of it 5 s later. The fast pair signals while the
   service warms up (its children started, the robot not yet); the slow ones
@@ -155,6 +158,56 @@ def test_pdeathsig_alone_ends_a_child_whose_parent_was_killed(tmp_path: Path) ->
     assert took < 1.5
 
 
+# A parent that launches Chromium (service.web.chromium, as `bench live` and the page's
+# tests do), prints the browser's pid once its page answers, and waits.
+CHROMIUM_PARENT = textwrap.dedent(
+    """
+    import asyncio, sys
+    from service.web.chromium import Chromium
+
+    async def main():
+        async with Chromium.launch(binary=sys.argv[1]) as browser:
+            await browser.evaluate("1 + 1")
+            print(browser._proc.pid, flush=True)
+            await asyncio.sleep(120)
+
+    asyncio.run(main())
+    """
+)
+
+
+@pytest.mark.timeout(90)
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
+def test_chromium_dies_with_a_parent_killed_with_sigkill(chromium: str) -> None:
+    """kill -9 the process that launched Chromium: the browser and its renderers end."""
+    parent = subprocess.Popen(
+        [sys.executable, "-c", CHROMIUM_PARENT, chromium], stdout=subprocess.PIPE, env=_env()
+    )
+    browser: set[int] = set()
+    try:
+        assert parent.stdout is not None
+        pid = int(parent.stdout.readline())
+        browser = {pid} | descendants(pid)  # zygotes, renderer, GPU/utility processes
+        assert len(browser) > 1, _alive(browser)
+        parent.kill()
+        parent.wait(5)
+        t0 = time.monotonic()
+
+        def all_gone() -> bool:
+            return not _alive(browser)
+
+        gone = _wait_for(all_gone, GONE_WITHIN_S)
+        took = time.monotonic() - t0
+        assert gone, f"left after kill -9 of its parent: {_alive(browser)}"
+        print(f"chromium: {len(browser)} processes gone {took:.2f} s after kill -9 of the parent")
+    finally:
+        if parent.poll() is None:
+            parent.kill()
+            parent.wait(5)
+        for p in _alive(browser):
+            os.kill(p, signal.SIGKILL)
+
+
 @pytest.mark.timeout(60)
 def test_children_stop_in_reverse_order_and_report_one_that_exited(tmp_path: Path) -> None:
     order = tmp_path / "order.txt"
@@ -175,7 +228,7 @@ def test_children_stop_in_reverse_order_and_report_one_that_exited(tmp_path: Pat
         for name in ("router", "service", "robot"):
             kids.start(name, [sys.executable, "-c", code, name], log_path=tmp_path / f"{name}.log")
         for name in kids.names:
-            assert _wait_for(lambda n=name: "up" in (tmp_path / f"{n}.log").read_text(), 20)
+            assert _wait_for(lambda n=name: "up" in (tmp_path / f"{n}.log").read_text(), 20)  # type: ignore[misc]
         kids.check()
         kids.start("short", [sys.executable, "-c", "import sys; sys.exit(3)"])
         assert _wait_for(lambda: kids.exited() is not None, 20)

@@ -57,14 +57,13 @@ from schemas.messages import CameraInfo, DepthImage, Image, PointCloud
 from service.bus import Bus
 from service.config import ServiceConfig
 from service.pipelines.camera import CameraPairing
-from service.pipelines.context import Runtime, map_params_from_config
+from service.pipelines.context import Runtime, map_params_from_config, pose_buffer_from_config
 from service.pipelines.friction import FrictionPipeline
 from service.pipelines.fusion import FusionPipeline
 from service.pipelines.geometry import GeometryPipeline
 from service.pipelines.publish import MapPublisher
 from service.pipelines.tf import TfListener
 from service.pipelines.vlm import VlmScheduler
-from service.poses import PoseBuffer
 from service.ros2.bag import Bag, BagEvent, TopicChoice
 from service.ros2.convert import (
     camera_info_from_ros,
@@ -311,10 +310,7 @@ class BagMapper:
         self.rt = OfflineRuntime(
             cfg=cfg, bus=on, keys=Keys(),
             map=TerrainMap(self.params, store=store),
-            poses=PoseBuffer(
-                horizon_s=cfg.service.pose_buffer_s, tolerance_s=cfg.service.pose_tolerance_s,
-                jump_back_s=cfg.service.clock_jump_s,
-            ),
+            poses=pose_buffer_from_config(cfg),
             cache=cache_from_config(cfg, now_s=0.0), spawn=self._spawn,
             clock=lambda: self._bag_now_s,
         )  # fmt: skip

@@ -282,6 +282,28 @@ class ServiceSection(_Section):
     pose_wait_s: float = Field(
         0.05, ge=0, description="a sensor frame waits this long for its pose to arrive, s"
     )
+    pose_max_abs_m: float = Field(
+        1e6, gt=0, description="a transform further than this from its frame's origin is refused, m"
+    )
+    pose_max_jump_m: float = Field(
+        20.0,
+        gt=0,
+        description=(
+            "a pose further than this (plus pose_max_speed_m_s times the time between) from "
+            "its edge's last is refused, m"
+        ),
+    )
+    pose_max_speed_m_s: float = Field(
+        30.0, ge=0, description="the fastest the robot's pose may move (see pose_max_jump_m), m/s"
+    )
+    pose_confirm_n: int = Field(
+        5,
+        ge=1,
+        description=(
+            "this many refused poses in a row that agree with each other are a relocalisation, "
+            "and are taken"
+        ),
+    )
     lidar_queue: int = Field(
         8,
         ge=1,

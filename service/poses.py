@@ -14,6 +14,16 @@ than ``jump_back_s`` older than the newest of its edge clears every dynamic
 edge, as tf2 does ("jump back in time, clearing buffer"), and counts one in
 ``jumps``. Without this each new pose would be older than the newest ever
 seen, pruned at once, and every lookup would miss for good.
+
+Implausible poses are refused (:class:`ImplausiblePoseError`, counted in
+``refused``) before they can move the map's resident window: a translation
+beyond ``max_abs_m`` from the frame's origin (any edge, static too), or a
+dynamic pose further from its edge's pose nearest in time than
+``max_jump_m + max_speed_m_s * dt``. A real relocalisation (a kidnapped robot,
+a localiser's correction) is taken once ``confirm_n`` refused poses in a row
+agree with each other by the same bound: the edge's history starts over
+there (counted in ``relocalised``). A clock jump back clears the history, so
+the first pose of the new time line is judged only by ``max_abs_m``.
 """
 
 from __future__ import annotations
@@ -27,7 +37,7 @@ import numpy.typing as npt
 from schemas.messages import matrix_to_quaternion, quaternion_to_matrix
 from service.clock_jump import ClockJumpDetector
 
-__all__ = ["PoseBuffer", "matrix_from_quat", "quat_from_matrix"]
+__all__ = ["ImplausiblePoseError", "PoseBuffer", "matrix_from_quat", "quat_from_matrix"]
 
 F64 = npt.NDArray[np.float64]
 
@@ -63,6 +73,10 @@ def _interp(T0: F64, T1: F64, a: float) -> F64:
     return out
 
 
+class ImplausiblePoseError(ValueError):
+    """A transform refused as implausible (absurd coordinate or jump); the message says which."""
+
+
 @dataclass(slots=True)
 class _Track:
     stamps: list[int] = field(default_factory=list)
@@ -77,11 +91,24 @@ class PoseBuffer:
     sample a lookup may be, s. jump_back_s: a stamp this much older than its
     edge's newest is a clock jump back, s (clears the dynamic edges).
     ``jumps`` counts those; ``hits``/``misses`` count lookups.
+    max_abs_m: the farthest a transform's translation may be from its parent
+    frame's origin, m (any coordinate). max_jump_m, max_speed_m_s: a dynamic
+    pose may be at most ``max_jump_m + max_speed_m_s * dt`` from its edge's
+    pose nearest in time (``dt`` s apart). confirm_n: that many refused poses
+    in a row, consistent with each other, are a relocalisation and are taken.
+    ``refused`` and ``relocalised`` count those.
     """
 
     horizon_s: float = 10.0
     tolerance_s: float = 0.05
     jump_back_s: float = 1.0
+    max_abs_m: float = 1e6
+    max_jump_m: float = 20.0
+    max_speed_m_s: float = 30.0
+    confirm_n: int = 5
+    refused: int = 0
+    relocalised: int = 0
+    _candidates: dict[tuple[str, str], _Track] = field(default_factory=dict)
     _dynamic: dict[tuple[str, str], _Track] = field(default_factory=dict)
     _static: dict[tuple[str, str], F64] = field(default_factory=dict)
     _clocks: dict[tuple[str, str], ClockJumpDetector] = field(default_factory=dict)
@@ -96,10 +123,21 @@ class PoseBuffer:
                 f"{self.horizon_s!r}, {self.tolerance_s!r}, {self.jump_back_s!r}"
             )
             raise ValueError(msg)
+        if not (
+            self.max_abs_m > 0 and self.max_jump_m > 0 and self.max_speed_m_s >= 0
+            and self.confirm_n >= 1
+        ):  # fmt: skip
+            msg = (
+                "PoseBuffer needs max_abs_m > 0, max_jump_m > 0, max_speed_m_s >= 0 and "
+                f"confirm_n >= 1, got {self.max_abs_m!r}, {self.max_jump_m!r}, "
+                f"{self.max_speed_m_s!r}, {self.confirm_n!r}"
+            )
+            raise ValueError(msg)
 
     def clear(self) -> None:
         """Drop every dynamic pose (static extrinsics stay: they do not depend on time)."""
         self._dynamic.clear()
+        self._candidates.clear()
         for clock in self._clocks.values():
             clock.reset()
 
@@ -109,6 +147,14 @@ class PoseBuffer:
             msg = f"transform {parent}->{child} must be a finite 4x4 matrix"
             raise ValueError(msg)
         key = (parent, child)
+        far = float(np.abs(T[:3, 3]).max())
+        if far > self.max_abs_m:
+            self.refused += 1
+            msg = (
+                f"transform {parent}->{child} puts {child} {far:.3g} m from {parent}'s origin "
+                f"(more than max_abs_m = {self.max_abs_m:g} m): refused"
+            )
+            raise ImplausiblePoseError(msg)
         if static:
             self._static[key] = T
             return
@@ -120,6 +166,7 @@ class PoseBuffer:
             self.jumps += 1
             self.clear()
             clock.observe(stamp_ns)
+        self._check_jump(key, stamp_ns, T)
         tr = self._dynamic.setdefault(key, _Track())
         k = bisect.bisect_right(tr.stamps, stamp_ns)
         tr.stamps.insert(k, stamp_ns)
@@ -129,6 +176,53 @@ class PoseBuffer:
         if drop:
             del tr.stamps[:drop]
             del tr.poses[:drop]
+
+    def _bound_m(self, dt_ns: int) -> float:
+        return self.max_jump_m + self.max_speed_m_s * abs(dt_ns) * 1e-9
+
+    def _check_jump(self, key: tuple[str, str], stamp_ns: int, T: F64) -> None:
+        """Refuse a pose too far from its edge's nearest in time, unless it is a relocalisation.
+
+        On a relocalisation (``confirm_n`` consistent refused poses) the edge's history
+        is replaced by them and the call returns, so ``T`` is added after them.
+        """
+        tr = self._dynamic.get(key)
+        if tr is None or not tr.stamps:
+            return
+        k = bisect.bisect_left(tr.stamps, stamp_ns)
+        near = min((i for i in (k - 1, k) if 0 <= i < len(tr.stamps)),
+                   key=lambda i: abs(tr.stamps[i] - stamp_ns))  # fmt: skip
+        dt = stamp_ns - tr.stamps[near]
+        d = float(np.linalg.norm(T[:3, 3] - tr.poses[near][:3, 3]))
+        if d <= self._bound_m(dt):
+            self._candidates.pop(key, None)  # back on the track: no relocalisation pending
+            return
+        cand = self._candidates.get(key)
+        if cand is not None and cand.stamps:
+            c_dt = stamp_ns - cand.stamps[-1]
+            if float(np.linalg.norm(T[:3, 3] - cand.poses[-1][:3, 3])) > self._bound_m(c_dt):
+                cand = None  # not the same place as the last refused one: start over
+        if cand is None:
+            cand = self._candidates[key] = _Track()
+        if len(cand.stamps) + 1 >= self.confirm_n:
+            # confirm_n poses (this one the last) agree on the new place: the robot is
+            # there. The edge starts over with the earlier ones; add() inserts this one.
+            self.relocalised += 1
+            order = sorted(range(len(cand.stamps)), key=cand.stamps.__getitem__)
+            self._dynamic[key] = _Track([cand.stamps[i] for i in order],
+                                        [cand.poses[i] for i in order])  # fmt: skip
+            del self._candidates[key]
+            return
+        cand.stamps.append(stamp_ns)
+        cand.poses.append(T)
+        self.refused += 1
+        parent, child = key
+        msg = (
+            f"transform {parent}->{child} jumps {d:.3g} m in {abs(dt) * 1e-9:.3g} s (more than "
+            f"max_jump_m + max_speed_m_s * dt = {self._bound_m(dt):.3g} m): refused "
+            f"({len(cand.stamps)} of {self.confirm_n} in a row to take it as a relocalisation)"
+        )
+        raise ImplausiblePoseError(msg)
 
     def _edge(
         self, parent: str, child: str, stamp_ns: int, *, bracketed: bool = False

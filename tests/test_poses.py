@@ -122,3 +122,87 @@ def test_a_bracketed_lookup_never_takes_the_nearest_pose() -> None:
     # 10 ms after the newest pose: the tolerant lookup gives the newest, the bracketed none.
     assert buf.lookup("map", "base", 1_030_000_000) is not None
     assert buf.lookup("map", "base", 1_030_000_000, bracketed=True) is None
+
+
+# --- plausibility: absurd coordinates and jumps are refused, a relocalisation is taken ---
+
+MS = 1_000_000
+
+
+def _drive(buf: PoseBuffer, n: int, *, v: float = 1.0, t0_ms: int = 0) -> None:
+    """n poses at 10 Hz along x at v m/s."""
+    for k in range(n):
+        buf.add("map", "base", (t0_ms + 100 * k) * MS, _pose(v * 0.1 * k, 0.0))
+
+
+def test_a_pose_1e9_m_away_is_refused_and_the_edge_keeps_its_poses() -> None:
+    from service.poses import ImplausiblePoseError
+
+    buf = PoseBuffer()
+    _drive(buf, 5)
+    with pytest.raises(ImplausiblePoseError, match=r"1e\+09 m from map's origin.*max_abs_m"):
+        buf.add("map", "base", 500 * MS, _pose(1e9, 0.0))
+    # A first pose (no history to compare with) and a static extrinsic are held to it too.
+    with pytest.raises(ImplausiblePoseError, match="max_abs_m"):
+        PoseBuffer().add("map", "base", 0, _pose(2e6, 0.0))
+    with pytest.raises(ImplausiblePoseError, match="max_abs_m"):
+        buf.add("base", "lidar", 0, _pose(1e7, 0.0), static=True)
+    assert buf.refused == 3 - 1  # the fresh buffer counted its own
+    T = buf.lookup("map", "base", 400 * MS)
+    assert T is not None
+    assert T[0, 3] == pytest.approx(0.4)
+
+
+def test_a_jump_beyond_the_bound_is_refused_and_a_fast_drive_is_not() -> None:
+    from service.poses import ImplausiblePoseError
+
+    buf = PoseBuffer(max_jump_m=20.0, max_speed_m_s=30.0)
+    _drive(buf, 10, v=25.0)  # a car at 25 m/s: 2.5 m per pose, inside the bound
+    assert buf.refused == 0
+    # 0.1 s after the last pose (x = 22.5 m), 500 m further on: beyond 20 + 30 * 0.1 m.
+    with pytest.raises(ImplausiblePoseError, match=r"jumps 500 m in 0.1 s .*23 m.*1 of 5"):
+        buf.add("map", "base", 1000 * MS, _pose(522.5, 0.0))
+    # Just inside the bound is taken: the bound is what it says (22.9 m in 0.1 s).
+    buf.add("map", "base", 1000 * MS, _pose(22.5 + 22.9, 0.0))
+    # After a long silence the robot may have gone far: 60 s at 30 m/s.
+    buf.add("map", "base", 61_000 * MS, _pose(1500.0, 0.0))
+    assert buf.refused == 1
+
+
+def test_consistent_refused_poses_are_a_relocalisation_and_are_taken() -> None:
+    from service.poses import ImplausiblePoseError
+
+    buf = PoseBuffer(confirm_n=5)
+    _drive(buf, 5)
+    # A localiser's correction 300 m away, then the robot drives on from there.
+    for k in range(4):
+        with pytest.raises(ImplausiblePoseError, match=f"{k + 1} of 5"):
+            buf.add("map", "base", (500 + 100 * k) * MS, _pose(300.0 + 0.1 * k, 0.0))
+    buf.add("map", "base", 900 * MS, _pose(300.4, 0.0))  # the fifth in a row: taken
+    assert buf.relocalised == 1
+    assert buf.refused == 4
+    T = buf.lookup("map", "base", 650 * MS)
+    assert T is not None
+    assert T[0, 3] == pytest.approx(300.15)  # the refused ones became the history
+    # Scattered absurd jumps never add up to a relocalisation.
+    buf2 = PoseBuffer(confirm_n=3)
+    _drive(buf2, 5)
+    for k, x in enumerate((500.0, -800.0, 2000.0, -3000.0)):
+        with pytest.raises(ImplausiblePoseError, match="1 of 3"):
+            buf2.add("map", "base", (500 + 100 * k) * MS, _pose(x, 0.0))
+    assert buf2.relocalised == 0
+
+
+def test_a_clock_jump_back_lets_the_new_time_line_start_anywhere_plausible() -> None:
+    buf = PoseBuffer()
+    _drive(buf, 5, t0_ms=100_000)
+    buf.add("map", "base", 0, _pose(800.0, 0.0))  # a bag loop: back in time, elsewhere
+    assert buf.jumps == 1
+    assert buf.refused == 0
+
+
+def test_plausibility_settings_are_checked() -> None:
+    with pytest.raises(ValueError, match="max_abs_m > 0"):
+        PoseBuffer(max_abs_m=0.0)
+    with pytest.raises(ValueError, match="confirm_n >= 1"):
+        PoseBuffer(confirm_n=0)

@@ -53,7 +53,13 @@ from workers.tile_store import TileStore
 from workers.traversability import TravParams
 from workers.vertical import VerticalParams
 
-__all__ = ["Runtime", "loop_time", "map_params_from_config", "tile_store_from_config"]
+__all__ = [
+    "Runtime",
+    "loop_time",
+    "map_params_from_config",
+    "pose_buffer_from_config",
+    "tile_store_from_config",
+]
 
 log = logging.getLogger(__name__)
 
@@ -115,6 +121,20 @@ def map_params_from_config(cfg: ServiceConfig) -> MapParams:
         ),
         interpolation=t.interpolation,
         interp_radius=t.interp_radius,
+    )
+
+
+def pose_buffer_from_config(cfg: ServiceConfig) -> PoseBuffer:
+    """The pose buffer ``[service]`` describes: history, tolerance, clock jumps, plausibility."""
+    sv = cfg.service
+    return PoseBuffer(
+        horizon_s=sv.pose_buffer_s,
+        tolerance_s=sv.pose_tolerance_s,
+        jump_back_s=sv.clock_jump_s,
+        max_abs_m=sv.pose_max_abs_m,
+        max_jump_m=sv.pose_max_jump_m,
+        max_speed_m_s=sv.pose_max_speed_m_s,
+        confirm_n=sv.pose_confirm_n,
     )
 
 

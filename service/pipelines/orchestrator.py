@@ -41,7 +41,12 @@ from service.config import ServiceConfig
 from service.friction_cache import FrictionCache, cache_from_config
 from service.keys import Keys
 from service.pipelines.camera import CameraPairing
-from service.pipelines.context import Runtime, map_params_from_config, tile_store_from_config
+from service.pipelines.context import (
+    Runtime,
+    map_params_from_config,
+    pose_buffer_from_config,
+    tile_store_from_config,
+)
 from service.pipelines.friction import FrictionPipeline
 from service.pipelines.fusion import FusionPipeline
 from service.pipelines.geometry import GeometryPipeline
@@ -66,7 +71,8 @@ log = logging.getLogger(__name__)
 COUNTERS = (
     "scans", "frames_camera", "frames_segmented", "frames_skipped", "vlm_requests",
     "vlm_failures", "seg_failures", "trav_updates", "bad_messages", "bad_frames", "no_pose",
-    "nonfinite_points", "clock_jumps", "explain_queries", "errors", *SLIP_COUNTERS,
+    "nonfinite_points", "clock_jumps", "explain_queries", "errors", "poses_refused",
+    "pose_relocalised", *SLIP_COUNTERS,
 )  # fmt: skip
 
 
@@ -100,11 +106,7 @@ class Orchestrator:
             bus=bus,
             keys=keys,
             map=TerrainMap(map_params_from_config(cfg), store=tile_store_from_config(cfg)),
-            poses=PoseBuffer(
-                horizon_s=cfg.service.pose_buffer_s,
-                tolerance_s=cfg.service.pose_tolerance_s,
-                jump_back_s=cfg.service.clock_jump_s,
-            ),
+            poses=pose_buffer_from_config(cfg),
             cache=cache,
             spawn=self._spawn,
             clock=clock,

@@ -8,12 +8,12 @@ past the pose lookup to the kernels:
 
 * clouds all NaN, with inf, empty, and 1e9 m away;
 * a mono8 colour frame, 1x1 frames, depth at another size than colour,
-  depth that matches no colour frame, intrinsics for another size.
-
-Not sent: a well-formed transform that puts the robot 1e9 m away. The
-service accepts it today and slides its resident window there (the moments
-went from 128 x 128 to 128 x 1600 cells when tried), so it is not "changes
-no cell"; a pose plausibility check is an open defect, not a tested claim.
+  depth that matches no colour frame, intrinsics for another size;
+* a transform that puts the robot 1e9 m away, and one 500 m from its last
+  pose 0.5 s later, each followed by a good scan at its stamp. Before the
+  pose plausibility check (service.poses) the service took them and slid its
+  resident window there (the moments went from 128 x 128 to 128 x 1600
+  cells); now both are refused (``poses_refused``) and the scans find no pose.
 
 Each is counted and skipped; no cell of the map changes, and the service
 keeps running (it still answers ``map/explain``).
@@ -156,6 +156,13 @@ async def test_hostile_content_is_counted_and_changes_no_cell() -> None:
             ("color", _rgb(stamp=T0 + 2)),
             ("depth", _depth(H // 2, W // 2, stamp=T0 + 2)),
             ("depth", _depth(stamp=T0 + 3)),  # no colour frame with this stamp, ever
+            # Poses no robot can have, each with a good scan at its stamp (more than the
+            # pose tolerance from T0, less than a clock jump): with the pose taken, the
+            # scan would land there and move the resident window.
+            ("tf", _tf("map", "base_link", T0 + 500_000_000, (500.0, 0, 0))),
+            ("lidar", _cloud(_flat_scan(), stamp=T0 + 500_000_000)),
+            ("tf", _tf("map", "base_link", T0 + 800_000_000, (1e9, 0, 0))),
+            ("lidar", _cloud(_flat_scan(), stamp=T0 + 800_000_000)),
         ]
         for name, payload in hostile:
             pub[name].put(payload)
@@ -171,11 +178,21 @@ async def test_hostile_content_is_counted_and_changes_no_cell() -> None:
 
         # 3 bad clouds (NaN, inf, empty: no finite point), 1 that adds no cell,
         # 4 bad camera pairs.
-        watched = ("bad_messages", "scans_empty", "bad_frames", "seg_failures")
+        watched = (
+            "bad_messages",
+            "scans_empty",
+            "bad_frames",
+            "seg_failures",
+            "poses_refused",
+            "no_pose",
+        )
         assert await _until(
             lambda: grew("bad_messages") >= 3 and grew("scans_empty") >= 1
-            and grew("bad_frames") >= 4
+            and grew("bad_frames") >= 4 and grew("poses_refused") >= 2 and grew("no_pose") >= 2
         ), {k: grew(k) for k in watched}  # fmt: skip
+        assert grew("poses_refused") == 2
+        assert grew("pose_relocalised") == 0
+        assert orch.rt.poses.lookup("map", "base_link", T0 + 500_000_000) is None
         assert grew("nonfinite_points") >= 500 + 2000
         await asyncio.sleep(0.5)
         after = _snapshot(orch)

@@ -6,6 +6,7 @@ A two-ramp scene, a 9 m path and small sensors keep each run to seconds.
 from __future__ import annotations
 
 import asyncio
+import io
 import json
 import math
 import time
@@ -94,17 +95,33 @@ def test_answers_never_arrive_before_request_plus_latency(tiny_scene: str) -> No
     assert len(seen["improved"][2].calls) > 3 * len(seg.calls)
 
 
+class _Terminal(io.StringIO):
+    """A stderr that says it is a terminal: the progress bar draws (service.cli.progress)."""
+
+    def isatty(self) -> bool:
+        return True
+
+
 def test_mini_experiment_all_two_trials(
-    tiny_scene: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    tiny_scene: str,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     out = tmp_path / "exp"
     argv = [
         "experiment", "all", "--trials", "2", "--scene", tiny_scene, "--small-sensors",
         "--out", str(out), "--json",
     ]  # fmt: skip
+    tty = _Terminal()
+    monkeypatch.setattr("sys.stderr", tty)
     t0 = time.monotonic()
     assert cli_main(argv) == 0
     wall = time.monotonic() - t0
+    # The bar counted every run, and the log lines stayed whole above it.
+    assert "experiment exp" in tty.getvalue()
+    assert "14/14" in tty.getvalue()
+    assert "travmap experiment: 14 runs in " in tty.getvalue()
     assert wall < 90.0, f"the mini experiment took {wall:.0f} s"
     stdout = capsys.readouterr().out
     last = json.loads(stdout.strip().splitlines()[-1])
@@ -158,7 +175,10 @@ def test_mini_experiment_all_two_trials(
         assert (out / f).stat().st_size > 1000, f
 
     # --resume: every run is picked up from runs/, nothing is run again.
+    tty.seek(0)
+    tty.truncate()
     assert cli_main([*argv, "--resume"]) == 0
+    assert "14/14" in tty.getvalue()  # the reused runs fill the bar at once
     doc2 = json.loads((out / "results.json").read_text())
     assert doc2["timing"]["runs_reused"] == 14
     assert doc2["timing"]["jobs"] == []

@@ -232,13 +232,19 @@ def _run_scene(
     keep &= {s.key for s in specs}
     t0 = time.perf_counter()
     from service.children import Terminated, raise_on_sigterm
+    from service.cli.progress import Progress
 
     try:
         # SIGTERM unwinds as Ctrl-C does: the pool's workers are ended, not left running.
-        with raise_on_sigterm():
+        # The bar (a terminal only) counts finished runs; log lines go above it.
+        with (
+            raise_on_sigterm(),
+            Progress(total=len(specs), desc=f"experiment {out.name}", unit="run") as bar,
+        ):
             results, timing = run_plan(
-                stream, specs, out, workers=workers, resume=args.resume, keep_maps=keep, log=_say
-            )
+                stream, specs, out, workers=workers, resume=args.resume, keep_maps=keep,
+                log=lambda m: bar.write(f"travmap experiment: {m}"), on_runs=bar.advance,
+            )  # fmt: skip
     except Terminated:
         print("travmap experiment: stopped (SIGTERM); finished runs are kept (--resume)",
               file=sys.stderr)  # fmt: skip

@@ -302,16 +302,21 @@ def run_plan(
     resume: bool = False,
     keep_maps: set[str] | None = None,
     log: Callable[[str], None] | None = None,
+    on_runs: Callable[[int], None] | None = None,
 ) -> tuple[dict[str, dict[str, Any]], dict[str, Any]]:
     """Run what is not finished; returns ``({key: result}, timing)``.
 
     keep_maps: run keys whose final layers are saved to ``out/maps`` (figures).
+    on_runs(n): n more of the ``len(specs)`` runs are finished (reused ones at the
+    start, then each job's as it ends): ``travmap experiment``'s progress bar.
     """
     say = log or (lambda m: None)
     done = load_finished(out, stream, specs) if resume else {}
     todo = [s for s in specs if s.key not in done]
     if done:
         say(f"resuming: {len(done)} of {len(specs)} runs already finished in {out}/runs")
+        if on_runs is not None:
+            on_runs(len(done))
     keep = sorted(keep_maps or set())
     t0 = time.perf_counter()
     jobs = _jobs(todo, workers) if todo else []
@@ -346,6 +351,8 @@ def run_plan(
                         wall = results[0]["group_wall_s"] if results else 0.0
                         timing["jobs"].append({"job": label, "runs": len(results), "wall_s": wall})
                         say(f"{label}: done ({wall:.0f} s)")
+                        if on_runs is not None:
+                            on_runs(len(results))
             except BaseException:
                 terminate_pool(pool)
                 raise

@@ -76,3 +76,23 @@ def test_sim_record_draws_the_bar_on_a_terminal(
     assert "recording" in text
     assert "0.3 / 0.3 s simulated" in text
     assert "wrote" in capsys.readouterr().out
+
+
+def test_run_plan_reports_reused_runs_to_the_bar(tmp_path: Path) -> None:
+    """``travmap experiment``'s bar: run_plan tells it every finished run (here all reused)."""
+    from service.experiment.plan import _save, plan_runs, run_plan
+    from service.experiment.runner import StreamSpec
+
+    stream = StreamSpec()
+    specs = plan_runs(["modes"], 2)
+    for s in specs:
+        _save(tmp_path, stream, {"key": s.key})
+    tty = Terminal()
+    logged: list[str] = []
+    with Progress(total=len(specs), desc="experiment", unit="run", file=tty) as bar:
+        done, timing = run_plan(
+            stream, specs, tmp_path, resume=True, log=logged.append, on_runs=bar.advance
+        )
+    assert len(done) == len(specs) == timing["runs_reused"]
+    assert f"{len(specs)}/{len(specs)}" in tty.getvalue()
+    assert logged[0].startswith(f"resuming: {len(specs)} of {len(specs)} runs")

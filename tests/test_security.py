@@ -542,67 +542,76 @@ def _snowy_cache(robot: str, n: int) -> tuple[FrictionCache, int]:
     return cache, snow
 
 
+@pytest.fixture(scope="module", autouse=True)
+def fleet_node(
+    pki: Pki, router: str, tmp_path_factory: pytest.TempPathFactory
+) -> Iterator[tuple[Path, Path]]:
+    """``travmap fleet`` (CN travmap-fleet), started with the module: (its table, its log)."""
+    d = tmp_path_factory.mktemp("fleet")
+    db, log = d / "fleet.sqlite", d / "fleet.log"
+    node = _start(pki, router, "travmap-fleet", log, "fleet", "--db", str(db))
+    try:
+        yield db, log
+    finally:
+        assert _stop(node) == 0, log.read_text()[-2000:]
+        assert "Traceback" not in log.read_text()
+
+
 async def test_travmap_fleet_stores_a_robots_own_evidence_and_never_its_forgery(
-    pki: Pki, router: str, tmp_path: Path
+    pki: Pki, router: str, fleet_node: tuple[Path, Path]
 ) -> None:
-    """The real ``travmap fleet`` (CN travmap-fleet) and real FleetLinks under the file.
+    """The real ``travmap fleet`` and real FleetLinks under the file.
 
     carter1's session runs two links: its own, and one that publishes a well-formed
     report *for carter2* on carter2's key (a report the node would store: its robot
     matches its key). Only the ACL stands between that report and the table.
     """
-    db = tmp_path / "fleet.sqlite"
-    log = tmp_path / "fleet.log"
-    node = _start(pki, router, "travmap-fleet", log, "fleet", "--db", str(db))
-    try:
-        assert wait_for(lambda: "travmap fleet: table" in log.read_text(), 60.0), log.read_text()
-        async with Bus.open(bus_config(pki, router, "travmap-robot-carter1")) as bus_a:
-            own_cache, _ = _snowy_cache("carter1", 8)
-            forged_cache, _ = _snowy_cache("carter2", 5)
-            own = FleetLink(bus_a, Keys(robot="carter1"), own_cache)
-            forger = FleetLink(bus_a, Keys(robot="carter2"), forged_cache)
-            await own.start(table_timeout_s=1.0)
-            await forger.start(table_timeout_s=1.0)
-            forged = forger.cache.own_evidence()
-            assert forged["snow"].n == 5  # a real report for carter2, ready to send
+    db, log = fleet_node
+    assert wait_for(lambda: "travmap fleet: table" in log.read_text(), 60.0), log.read_text()
+    async with Bus.open(bus_config(pki, router, "travmap-robot-carter1")) as bus_a:
+        own_cache, _ = _snowy_cache("carter1", 8)
+        forged_cache, _ = _snowy_cache("carter2", 5)
+        own = FleetLink(bus_a, Keys(robot="carter1"), own_cache)
+        forger = FleetLink(bus_a, Keys(robot="carter2"), forged_cache)
+        await own.start(table_timeout_s=1.0)
+        await forger.start(table_timeout_s=1.0)
+        forged = forger.cache.own_evidence()
+        assert forged["snow"].n == 5  # a real report for carter2, ready to send
 
-            def stored() -> set[str]:
-                with FleetTable(db) as t:
-                    return {r.robot for r in t.reports()}
+        def stored() -> set[str]:
+            with FleetTable(db) as t:
+                return {r.robot for r in t.reports()}
 
-            def carter1_stored() -> bool:
-                # Until the node's subscription reaches the router, a put goes nowhere: both
-                # links re-send their whole report, as a robot does each period.
-                forger.publish(time.monotonic(), force=True)
-                own.publish(time.monotonic(), force=True)
-                return "carter1" in stored()
+        def carter1_stored() -> bool:
+            # Until the node's subscription reaches the router, a put goes nowhere: both
+            # links re-send their whole report, as a robot does each period.
+            forger.publish(time.monotonic(), force=True)
+            own.publish(time.monotonic(), force=True)
+            return "carter1" in stored()
 
-            assert await eventually(carter1_stored, timeout_s=10.0, interval_s=0.05)
-            for _ in range(5):  # more forgeries, after the route surely exists
-                forger.publish(time.monotonic(), force=True)
-            await asyncio.sleep(SETTLE_S)
-            assert stored() == {"carter1"}
-            own.close()
-            forger.close()
-        # Robot B joins: the table gives it carter1's snow and nothing in its own name.
-        async with Bus.open(bus_config(pki, router, "travmap-robot-carter2")) as bus_b:
-            cache_b, _ = _snowy_cache("carter2", 0)
-            link_b = FleetLink(bus_b, Keys(robot="carter2"), cache_b)
-            await link_b.start(table_timeout_s=2.0)
-            assert cache_b.merged_evidence("snow").n == 8
-            # The same report, from carter2's own certificate, is stored: only the sender
-            # made the difference.
-            link_b.cache = forged_cache
+        assert await eventually(carter1_stored, timeout_s=10.0, interval_s=0.05)
+        for _ in range(5):  # more forgeries, after the route surely exists
+            forger.publish(time.monotonic(), force=True)
+        await asyncio.sleep(SETTLE_S)
+        assert stored() == {"carter1"}
+        own.close()
+        forger.close()
+    # Robot B joins: the table gives it carter1's snow and nothing in its own name.
+    async with Bus.open(bus_config(pki, router, "travmap-robot-carter2")) as bus_b:
+        cache_b, _ = _snowy_cache("carter2", 0)
+        link_b = FleetLink(bus_b, Keys(robot="carter2"), cache_b)
+        await link_b.start(table_timeout_s=2.0)
+        assert cache_b.merged_evidence("snow").n == 8
+        # The same report, from carter2's own certificate, is stored: only the sender
+        # made the difference.
+        link_b.cache = forged_cache
 
-            def carter2_stored() -> bool:
-                link_b.publish(time.monotonic(), force=True)
-                return stored() == {"carter1", "carter2"}
+        def carter2_stored() -> bool:
+            link_b.publish(time.monotonic(), force=True)
+            return stored() == {"carter1", "carter2"}
 
-            assert await eventually(carter2_stored, timeout_s=5.0, interval_s=0.05)
-            link_b.close()
-    finally:
-        assert _stop(node) == 0, log.read_text()[-2000:]
-    assert "Traceback" not in log.read_text()
+        assert await eventually(carter2_stored, timeout_s=5.0, interval_s=0.05)
+        link_b.close()
 
 
 # --- the real commands ------------------------------------------------------------------

@@ -12,7 +12,11 @@ friction is stale, and whether the service went silent or restarted.
 
 ``--web HOST:PORT`` also serves the live page (service.web.server) and
 ``--foxglove HOST:PORT`` Foxglove's WebSocket (service.web.foxglove_bridge);
-both also follow ``tf`` (pose and path), the latter the LiDAR scan.
+both also follow ``tf`` (pose and path), the latter the LiDAR scan. A goal
+set on the page (shift-click, or a click in its "set goal" mode) is planned
+from the robot's newest pose by the service's ``map/plan`` queryable
+(``--plan-radius`` the footprint); the path and its cost are drawn on every
+page and published to Foxglove (``/travmap/plan``, ``/travmap/plan_info``).
 
 ``--once`` waits (up to ``--timeout``) for one traversability grid and one
 health report, prints them and exits: 0, or 1 with a message naming what
@@ -62,7 +66,7 @@ from workers.grid import LETHAL, UNKNOWN
 
 if TYPE_CHECKING:
     from service.bus import Bus, BusConfig, LivelinessWatch, Sample, Subscription
-    from service.web.server import ExplainFn
+    from service.web.server import ExplainFn, PlanFn
 
 __all__ = [
     "MapSummary",
@@ -478,9 +482,15 @@ class MonitorOptions:
     #: friction older than this is flagged stale, s
     stale_friction_s: float = 30.0
     robot: str = "robot"
+    #: the footprint radius a goal set on the page is planned with, m (travmap plan's default)
+    plan_radius_m: float = 0.3
 
     def __post_init__(self) -> None:
         validate_chunk("node name", self.node)
+        r = self.plan_radius_m
+        if not (isinstance(r, int | float) and math.isfinite(r) and r >= 0):
+            msg = f"MonitorOptions.plan_radius_m must be a finite number >= 0 metres, got {r!r}"
+            raise ValueError(msg)
         if self.once and (self.web or self.foxglove):
             msg = "--once prints one report and exits; it cannot serve --web or --foxglove"
             raise ValueError(msg)
@@ -547,6 +557,32 @@ def _explainer(bus: Bus, keys: Keys) -> ExplainFn:
             raise ExplainLookupError(str(exc), status) from None
 
     return explain
+
+
+#: How long a plan for the page may take to come back, s (a 400 x 400 grid plans in ~20 ms).
+PLAN_TIMEOUT_S: Final = 5.0
+
+
+def _planner(bus: Bus, keys: Keys, live: LiveMap, radius_m: float) -> PlanFn:
+    """Plans from the robot's newest pose (``tf``: ``map -> base_link``) to a goal."""
+    from service.cli.plan import PlanError, query_plan
+    from service.web.live import pose_xy_yaw
+    from service.web.server import PlanLookupError
+
+    async def plan(x: float, y: float) -> dict[str, Any]:
+        if live.pose is None:
+            msg = "no robot pose yet (tf map -> base_link): nothing to plan from"
+            raise PlanLookupError(msg, 409)
+        sx, sy, _ = pose_xy_yaw(live.pose)
+        request = {"start": [sx, sy], "goal": [x, y], "options": {"radius_m": radius_m}}
+        try:
+            reply = await query_plan(bus, keys, request, timeout_s=PLAN_TIMEOUT_S)
+        except PlanError as exc:
+            raise PlanLookupError(str(exc), 502) from None
+        reply["pose_stamp_ns"] = live.pose.stamp_ns  # which pose it was planned from
+        return reply
+
+    return plan
 
 
 async def run_monitor(
@@ -620,8 +656,9 @@ async def _start_servers(
         from service.web.server import WebServer
 
         host, port = options.web
+        planner = _planner(bus, keys, state.live, options.plan_radius_m)
         web = WebServer(state.live, host=host, port=port, explain=_explainer(bus, keys),
-                        robot=options.robot)  # fmt: skip
+                        plan=planner, robot=options.robot)  # fmt: skip
         await stack.enter_async_context(web)
         urls["web page"] = web.url
     if options.foxglove is not None:
@@ -704,8 +741,9 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
             "VLM's materials and print a status line every second: map size, known and "
             "interpolated cells, mean cost, lethal cells, scan/frame/VLM counters with rates, "
             "drops and bad messages, workers alive and their load, stale friction, service "
-            "restarts. --web serves a live page of the map (hover a cell for its explanation), "
-            "--foxglove a Foxglove WebSocket (layout: deploy/foxglove/travmap.json). Without "
+            "restarts. --web serves a live page of the map (hover a cell for its explanation, "
+            "shift-click to plan a path from the robot there), --foxglove a Foxglove "
+            "WebSocket (layout: deploy/foxglove/travmap.json). Without "
             "--zenoh-* options it dials the local router (tcp/127.0.0.1:7447)."
         ),
     )
@@ -735,13 +773,21 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
         "--web",
         metavar="HOST:PORT",
         help="also serve the live page here (e.g. 127.0.0.1:8080; 0.0.0.0:8080 for other "
-        "machines): the map with a layer switch, pose and path, cell explanations, health",
+        "machines): the map with a layer switch, pose and path, cell explanations, health, "
+        "and click-to-plan (shift-click a goal: the service's map/plan from the robot's pose)",
+    )
+    p.add_argument(
+        "--plan-radius",
+        type=float,
+        default=0.3,
+        metavar="M",
+        help="robot footprint radius for the page's plans, m (default 0.3, as travmap plan)",
     )
     p.add_argument(
         "--foxglove",
         metavar="HOST:PORT",
         help="also serve Foxglove's WebSocket here (e.g. 127.0.0.1:8765): grids, tf, path, "
-        "scan, health, materials; open deploy/foxglove/travmap.json as the layout",
+        "the page's plan, scan, health, materials; open deploy/foxglove/travmap.json as the layout",
     )
     p.add_argument(
         "--stale-friction",
@@ -773,6 +819,7 @@ def main(args: argparse.Namespace) -> int:
             foxglove=None if args.foxglove is None else parse_host_port(args.foxglove),
             stale_friction_s=args.stale_friction,
             robot=keys.robot,
+            plan_radius_m=args.plan_radius,
         )
         config = operator_bus_config(args)
     except (TypeError, ValueError) as exc:

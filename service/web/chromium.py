@@ -161,6 +161,13 @@ class Chromium:
         """Move the mouse to CSS pixel (x, y) of the viewport (fires mousemove)."""
         await self.send("Input.dispatchMouseEvent", {"type": "mouseMoved", "x": x, "y": y})
 
+    async def click(self, x: float, y: float, *, shift: bool = False) -> None:
+        """A left click at CSS pixel (x, y) (press and release: fires click), with Shift held
+        when ``shift`` (DevTools' modifier bit 8)."""
+        base = {"x": x, "y": y, "button": "left", "clickCount": 1, "modifiers": 8 if shift else 0}
+        for kind in ("mousePressed", "mouseReleased"):
+            await self.send("Input.dispatchMouseEvent", {"type": kind, **base})
+
 
 async def _devtools_url(stream: asyncio.StreamReader, seen: list[bytes]) -> str:
     while True:

@@ -14,6 +14,12 @@ topic                       schema                what
 /travmap/confidence         foxglove.Grid         confidence 0..1
 /tf                         foxglove.FrameTrans.  ``map -> base_link`` (``tf``) and the mounts
 /travmap/path               foxglove.PosesInFrame the robot's path so far
+/travmap/plan               foxglove.PosesInFrame the plan to the goal set on the web page:
+                                                  the waypoints, each facing the next
+                                                  (empty when no path was found)
+/travmap/plan_info          JSON                  that plan's reply without its waypoints:
+                                                  found, code, reason, length_m, cost,
+                                                  worst_cell, start, goal, params
 /travmap/lidar              foxglove.PointCloud   the newest scan, every k-th point (sensor frame)
 /travmap/health             JSON                  the health panel's data (rates, drops, ...)
 /travmap/materials          JSON                  the VLM's newest materials (name, mu, conf.)
@@ -56,6 +62,8 @@ TOPICS: Final = {
     **{name: f"/travmap/{name}" for name in GRID_LAYERS},
     "tf": "/tf",
     "path": "/travmap/path",
+    "plan": "/travmap/plan",
+    "plan_info": "/travmap/plan_info",
     "lidar": "/travmap/lidar",
     "health": "/travmap/health",
     "materials": "/travmap/materials",
@@ -139,6 +147,8 @@ class FoxgloveBridge:
         self._grids = {name: fc.GridChannel(TOPICS[name], context=ctx) for name in GRID_LAYERS}
         self._tf = fc.FrameTransformsChannel(TOPICS["tf"], context=ctx)
         self._path = fc.PosesInFrameChannel(TOPICS["path"], context=ctx)
+        self._plan = fc.PosesInFrameChannel(TOPICS["plan"], context=ctx)
+        self._plan_info = foxglove.Channel(TOPICS["plan_info"], context=ctx)
         self._cloud = fc.PointCloudChannel(TOPICS["lidar"], context=ctx)
         self._health = foxglove.Channel(TOPICS["health"], context=ctx)
         self._materials = foxglove.Channel(TOPICS["materials"], context=ctx)
@@ -198,6 +208,17 @@ class FoxgloveBridge:
         if self._path.has_sinks() and self._due("path", live.path_version):
             self._path.log(self._poses())
             self.sent["path"] += 1
+        if live.plan is not None and self._due("plan", live.plan_version):
+            # One version for both channels: a subscriber of either gets it again on joining.
+            if self._plan.has_sinks():
+                self._plan.log(self._plan_poses(live.plan))
+                self.sent["plan"] += 1
+            if self._plan_info.has_sinks():
+                from service.web.server import _json_safe
+
+                info = {k: v for k, v in live.plan.items() if k != "waypoints"}
+                self._plan_info.log(json.dumps(_json_safe(info)))
+                self.sent["plan_info"] += 1
         if (
             live.cloud is not None
             and self._cloud.has_sinks()
@@ -302,6 +323,22 @@ class FoxgloveBridge:
                    for x, y in self.live.path],
         )  # fmt: skip
 
+    def _plan_poses(self, reply: dict[str, Any]) -> Any:
+        """The plan's waypoints as poses in its frame, each facing the next (the last as
+        the one before it): Foxglove draws them as a line, or as arrows."""
+        from foxglove.messages import Pose, PosesInFrame, Quaternion, Vector3
+
+        pts = [(float(x), float(y)) for x, y in reply.get("waypoints") or []]
+        z = float(self.live.pose.matrix[2, 3]) if self.live.pose is not None else 0.0
+        poses = []
+        for k, (x, y) in enumerate(pts):
+            a, b = (pts[k], pts[k + 1]) if k + 1 < len(pts) else (pts[k - 1], pts[k])
+            half = 0.5 * math.atan2(b[1] - a[1], b[0] - a[0]) if len(pts) > 1 else 0.0
+            q = Quaternion(x=0.0, y=0.0, z=math.sin(half), w=math.cos(half))
+            poses.append(Pose(position=Vector3(x=x, y=y, z=z), orientation=q))
+        return PosesInFrame(timestamp=self._stamp(time.time_ns()),
+                            frame_id=str(reply.get("frame") or "map"), poses=poses)  # fmt: skip
+
     def _points(self) -> Any:
         from foxglove.messages import (
             PackedElementField,
@@ -343,6 +380,10 @@ def layout() -> dict[str, Any]:
 
     topics: dict[str, Any] = {TOPICS[n]: grid(n == "traversability") for n in GRID_LAYERS}
     topics[TOPICS["path"]] = fl.BaseRendererPosesTopicSettings(visible=True)
+    # The plan as a magenta line, as the page draws it (the path is the default style).
+    topics[TOPICS["plan"]] = fl.BaseRendererPosesTopicSettings(
+        visible=True, type="line", line_width=0.08, gradient=("#ff00ff", "#ff00ff")
+    )
     topics[TOPICS["lidar"]] = fl.BaseRendererPointCloudTopicSettings(visible=True)
     three = fl.ThreeDeePanel(
         title="travmap: map, path, scan",
@@ -360,6 +401,9 @@ def layout() -> dict[str, Any]:
             fl.SplitItem(proportion=1, content=fl.RawMessagesPanel(
                 title="VLM materials", config=fl.RawMessagesConfig(
                     topic_path=TOPICS["materials"], expansion="all"))),
+            fl.SplitItem(proportion=1, content=fl.RawMessagesPanel(
+                title="plan: length, cost, worst cell", config=fl.RawMessagesConfig(
+                    topic_path=TOPICS["plan_info"], expansion="all"))),
         ],
     )  # fmt: skip
     lay = fl.Layout(

@@ -1,4 +1,4 @@
-"""What a live viewer keeps of a running service: the map layers, pose, path, health, workers.
+"""What a live viewer keeps of a running service: map layers, pose, path, plan, health, workers.
 
 :class:`LiveMap` is fed decoded messages by the monitor (``travmap monitor
 --web/--foxglove``) and read by the web page's server and the Foxglove
@@ -8,10 +8,11 @@ full grids and windows (``map/<layer>/**``) by a
 from :attr:`LiveMap.version` and the per-layer :class:`LayerState` windows,
 so they send changed rectangles, not whole maps.
 
-Frames: grids and the path are in the map frame (metres); the pose is
-``T_map_base`` from the ``tf`` key. Times: ``*_ns`` are Unix nanoseconds
-(the messages' stamps and publish times), ``*_s`` monotonic seconds of this
-process (ages).
+Frames: grids, the path and the plan are in the map frame (metres); the
+pose is ``T_map_base`` from the ``tf`` key. The plan is the service's newest
+``map/plan`` reply for a goal an operator set (:meth:`LiveMap.on_plan`).
+Times: ``*_ns`` are Unix nanoseconds (the messages' stamps and publish
+times), ``*_s`` monotonic seconds of this process (ages).
 
 The page's binary frame (:func:`layer_frame`) is::
 
@@ -192,6 +193,9 @@ class LiveMap:
     materials_version: int = 0
     cloud: PointCloud | None = None
     cloud_version: int = 0
+    #: the newest map/plan reply (service.pipelines.planning) for an operator's goal, or None
+    plan: dict[str, Any] | None = None
+    plan_version: int = 0
     material_names: dict[int, str] = field(default_factory=dict)
     #: times the service came back with counters or grid seq reset
     restarts: int = 0
@@ -308,6 +312,12 @@ class LiveMap:
     def on_cloud(self, c: PointCloud) -> None:
         self.cloud = c
         self.cloud_version += 1
+        self._bump()
+
+    def on_plan(self, reply: dict[str, Any] | None) -> None:
+        """A ``map/plan`` reply (found or not) for a goal set on a viewer; None clears it."""
+        self.plan = reply
+        self.plan_version += 1
         self._bump()
 
     def _restarted(self) -> None:

@@ -11,10 +11,17 @@ WebSocket). Everything the page needs comes from here:
 ``GET /api/explain``   ``?x=X&y=Y`` (metres, map frame): the service's
                        ``map/explain`` answer as JSON; 404 outside the map,
                        502 when no service answered
+``GET /api/plan``      ``?x=X&y=Y`` (metres, map frame): plan from the
+                       robot's pose to this goal (the service's ``map/plan``);
+                       the reply as JSON, also sent to every page (``plan``)
+                       and to Foxglove. 409 before the robot's pose is known,
+                       502 when no service answered. ``?clear=1`` forgets the
+                       plan; no query: the current plan (or null)
 ``GET /api/state``     the health panel's JSON and each layer's seq and size
 ``WS /ws``             live updates: binary layer frames
                        (:func:`service.web.live.layer_frame`) and JSON text
-                       frames (``hello``, ``pose``, ``path``, ``health``)
+                       frames (``hello``, ``pose``, ``path``, ``plan``,
+                       ``health``)
 =====================  =====================================================
 
 Per client, a sender coalesces: it waits for a change, then sends what
@@ -46,12 +53,22 @@ from websockets.http11 import Request, Response
 from service.render import LAYERS, colormaps_json
 from service.web.live import LiveMap, layer_frame, pose_xy_yaw
 
-__all__ = ["ExplainFn", "ExplainLookupError", "WebServer", "parse_host_port"]
+__all__ = [
+    "ExplainFn",
+    "ExplainLookupError",
+    "PlanFn",
+    "PlanLookupError",
+    "WebServer",
+    "parse_host_port",
+]
 
 log = logging.getLogger(__name__)
 
 #: Answers ``(x, y)`` (metres, map frame) with the explanation's fields.
 ExplainFn = Callable[[float, float], Awaitable[dict[str, Any]]]
+#: Plans from the robot's pose to the goal ``(x, y)`` (metres, map frame): the
+#: service's ``map/plan`` reply (the server keeps it in the LiveMap, for every viewer).
+PlanFn = Callable[[float, float], Awaitable[dict[str, Any]]]
 
 _STATIC: Final = {
     "/": ("index.html", "text/html; charset=utf-8"),
@@ -69,6 +86,10 @@ class ExplainLookupError(Exception):
     def __init__(self, message: str, status: int) -> None:
         super().__init__(message)
         self.status = status
+
+
+class PlanLookupError(ExplainLookupError):
+    """No plan could be asked for (no pose yet, no service); ``status``: the HTTP status."""
 
 
 def parse_host_port(text: str) -> tuple[str, int]:
@@ -107,7 +128,8 @@ class WebServer:
     """Serves ``live`` to browsers on ``host:port`` (port 0: any free one; see :attr:`port`).
 
     explain: asks the service about a cell (None: the page's hover says
-    "explain unavailable"). robot: shown in the title.
+    "explain unavailable"). plan: plans from the robot to a goal (None: the
+    page cannot plan). robot: shown in the title.
     """
 
     def __init__(
@@ -117,11 +139,13 @@ class WebServer:
         host: str = "127.0.0.1",
         port: int = 8080,
         explain: ExplainFn | None = None,
+        plan: PlanFn | None = None,
         robot: str = "robot",
     ) -> None:
         self.live = live
         self.host, self._port = host, port
         self.explain = explain
+        self.plan = plan
         self.robot = robot
         self._server: Server | None = None
         self.clients = 0
@@ -201,6 +225,8 @@ class WebServer:
             return self._json(conn, 200, self.state_json())
         if path == "/api/explain":
             return await self._explain(conn, parse_qs(url.query))
+        if path == "/api/plan":
+            return await self._plan(conn, parse_qs(url.query))
         return self._json(conn, 404, {"error": f"no such page: {path}"})
 
     async def _explain(self, conn: ServerConnection, query: dict[str, list[str]]) -> Response:
@@ -217,6 +243,27 @@ class WebServer:
         except ExplainLookupError as exc:
             return self._json(conn, exc.status, {"error": str(exc)})
         return self._json(conn, 200, {"x": x, "y": y, "fields": fields})
+
+    async def _plan(self, conn: ServerConnection, query: dict[str, list[str]]) -> Response:
+        if query.get("clear"):
+            self.live.on_plan(None)
+            return self._json(conn, 200, None)
+        if not query:
+            return self._json(conn, 200, self.live.plan)
+        try:
+            x, y = float(query["x"][0]), float(query["y"][0])
+            if not (math.isfinite(x) and math.isfinite(y)):
+                raise ValueError
+        except (KeyError, ValueError, IndexError):
+            return self._json(conn, 400, {"error": "need a finite goal x and y, metres: ?x=4&y=1"})
+        if self.plan is None:
+            return self._json(conn, 503, {"error": "this monitor cannot ask the service to plan"})
+        try:
+            reply = await self.plan(x, y)
+        except ExplainLookupError as exc:
+            return self._json(conn, exc.status, {"error": str(exc)})
+        self.live.on_plan(reply)  # every page and Foxglove show it, not only the asker
+        return self._json(conn, 200, reply)
 
     def state_json(self) -> dict[str, Any]:
         """The health panel's data plus, per layer, its seq, size and when it arrived."""
@@ -243,6 +290,9 @@ class WebServer:
             await self._send_json(ws, self._hello())
             await self._send_json(ws, self._path_json())
             client.path_version = self.live.path_version
+            if self.live.plan is not None:
+                await self._send_json(ws, {"type": "plan", "plan": self.live.plan})
+            client.plan_version = self.live.plan_version
             while not reader.done():
                 await self._send_changes(ws, client)
                 wake.clear()
@@ -275,6 +325,7 @@ class WebServer:
             "layers": list(LAYERS),
             "colormaps": colormaps_json(self.live.material_names),
             "explain": self.explain is not None,
+            "plan": self.plan is not None,
         }
 
     def _path_json(self) -> dict[str, Any]:
@@ -320,6 +371,9 @@ class WebServer:
                                                       for x, y in pts[-new:]]})  # fmt: skip
             else:
                 await self._send_json(ws, self._path_json())
+        if client.plan_version != live.plan_version:
+            client.plan_version = live.plan_version
+            await self._send_json(ws, {"type": "plan", "plan": live.plan})
         if now - client.health_sent_s >= HEALTH_PERIOD_S or (
             client.health_version != live.health_version and now - client.health_sent_s >= 0.5
         ):
@@ -372,6 +426,7 @@ class _Client:
         self.pose_version = -1
         self.pose_sent_s = 0.0
         self.path_version = 0
+        self.plan_version = 0
         self.health_version = -1
         self.health_sent_s = 0.0
         self.names = 0

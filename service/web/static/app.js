@@ -32,6 +32,11 @@ const S = {
   pendingLatency: [],  // [pub_ns, seq] waiting for the next paint
   drawnPending: undefined,
   connectedAt: 0,      // ms since the epoch
+  plan: null,          // the newest map/plan reply for a goal set here or on another page
+  planEnabled: true,   // the monitor can ask the service to plan
+  goalMode: false,     // "set goal" on: a plain click sets the goal (else it pins a cell)
+  goalAsked: null,     // [x, y]: the goal asked for, until its plan comes
+  planError: null,     // why the last goal got no plan from the monitor (HTTP error)
 };
 window.__travmap = S;
 
@@ -97,6 +102,8 @@ function onJson(m) {
       S.cm = m.colormaps;
       S.names = Object.assign({}, m.colormaps.materials);
       S.explainEnabled = m.explain;
+      S.planEnabled = m.plan;
+      showPlan();
       $("robot").textContent = m.robot;
       buildLayerButtons(m.layers);
       drawLegend();
@@ -104,6 +111,7 @@ function onJson(m) {
     case "pose": S.pose = m; S.dirty = true; break;
     case "path": S.path = m.points; S.dirty = true; break;
     case "path_append": S.path.push(...m.points); S.dirty = true; break;
+    case "plan": S.plan = m.plan; S.planError = null; S.goalAsked = null; showPlan(); S.dirty = true; break;
     case "health": S.health = m; showHealth(); showConn(); break;
     case "materials": S.names = m.names; drawLegend(); break;
     default: break;
@@ -245,6 +253,13 @@ function buildLayerButtons(names) {
     nav.appendChild(b);
   }
   nav.appendChild(fit);
+  const goal = document.createElement("button");
+  goal.id = "goal-mode";
+  goal.className = "goal" + (S.goalMode ? " on" : "");
+  goal.textContent = "set goal";
+  goal.title = "on: a click on the map sets the goal and plans from the robot (shift-click always does)";
+  goal.onclick = () => { S.goalMode = !S.goalMode; goal.className = "goal" + (S.goalMode ? " on" : ""); };
+  nav.appendChild(goal);
 }
 
 function selectLayer(name) {
@@ -318,6 +333,7 @@ function draw() {
   ctx.drawImage(g.canvas, x0, y0, g.spec.width * g.spec.resolution * v.scale,
                 g.spec.height * g.spec.resolution * v.scale);
   drawPath(v);
+  drawPlan(v);
   drawPose(v);
   drawHover(v);
   drawScaleBar(v);
@@ -343,6 +359,37 @@ function drawPath(v) {
   ctx.stroke();
   ctx.strokeStyle = "#1565c0";
   ctx.lineWidth = 2;
+  ctx.stroke();
+}
+
+// The plan: a magenta line from the robot to the goal over a white one; the goal a ring.
+const PLAN_COLOR = "#ff00ff";
+function drawPlan(v) {
+  const pts = S.plan && S.plan.found ? S.plan.waypoints : [];
+  if (pts.length >= 2) {
+    ctx.beginPath();
+    pts.forEach(([x, y], k) => {
+      const [cx, cy] = w2c(v, x, y);
+      if (k === 0) ctx.moveTo(cx, cy); else ctx.lineTo(cx, cy);
+    });
+    ctx.lineJoin = "round";
+    ctx.strokeStyle = "#ffffff";
+    ctx.lineWidth = 7;
+    ctx.stroke();
+    ctx.strokeStyle = PLAN_COLOR;
+    ctx.lineWidth = 4;
+    ctx.stroke();
+  }
+  const goal = S.goalAsked || (S.plan && S.plan.goal);
+  if (!goal) return;
+  const [gx, gy] = w2c(v, goal[0], goal[1]);
+  ctx.beginPath();
+  ctx.arc(gx, gy, 7, 0, 2 * Math.PI);
+  ctx.strokeStyle = "#ffffff";
+  ctx.lineWidth = 5;
+  ctx.stroke();
+  ctx.strokeStyle = S.plan && S.plan.found && !S.goalAsked ? PLAN_COLOR : "#b71c1c";
+  ctx.lineWidth = 2.5;
   ctx.stroke();
 }
 
@@ -452,7 +499,10 @@ function escapeHtml(s) {
 // --- hover and explain -------------------------------------------------------------
 
 mapCanvas.addEventListener("mousemove", (ev) => { if (!S.pinned) hoverAt(ev); });
-mapCanvas.addEventListener("click", (ev) => { S.pinned = false; hoverAt(ev); S.pinned = true; S.dirty = true; });
+mapCanvas.addEventListener("click", (ev) => {
+  if (ev.shiftKey || S.goalMode) { setGoal(ev); return; }  // a plain click still pins a cell
+  S.pinned = false; hoverAt(ev); S.pinned = true; S.dirty = true;
+});
 mapCanvas.addEventListener("mouseleave", () => { if (!S.pinned) { S.hoverCell = null; S.dirty = true; } });
 
 function hoverAt(ev) {
@@ -467,6 +517,65 @@ function hoverAt(ev) {
   S.hoverCell = { i, j, x, y };
   S.dirty = true;
   explain(x, y);
+}
+
+// --- plan ---------------------------------------------------------------------------
+
+// The clicked point (metres, map frame) is the goal; the monitor plans from the robot's
+// pose (map/plan) and sends the reply to every page, this one included.
+function setGoal(ev) {
+  const v = S.view;
+  if (!v) return;
+  const r = mapCanvas.getBoundingClientRect();
+  const [x, y] = c2w(v, ev.clientX - r.left, ev.clientY - r.top);
+  if (!S.planEnabled) { S.planError = "this monitor cannot ask the service to plan"; showPlan(); return; }
+  S.goalAsked = [x, y];
+  S.planError = null;
+  S.dirty = true;
+  showPlan();
+  fetch(`/api/plan?x=${x}&y=${y}`)
+    .then((resp) => resp.json())
+    .then((a) => {
+      if (a && a.error) { S.planError = a.error; S.goalAsked = null; }
+      else { S.plan = a; S.goalAsked = null; }
+    })
+    .catch((e) => { S.planError = `plan failed: ${e}`; S.goalAsked = null; })
+    .finally(() => { showPlan(); S.dirty = true; });
+}
+
+function clearPlan() {
+  S.plan = null; S.planError = null; S.goalAsked = null; S.dirty = true;
+  showPlan();
+  fetch("/api/plan?clear=1").catch(() => {});
+}
+
+function showPlan() {
+  const el = $("plan");
+  const p = S.plan;
+  if (!S.planEnabled) { el.className = "muted"; el.textContent = "this monitor cannot plan (no map/plan)"; return; }
+  el.className = "";
+  let html;
+  if (S.planError) html = `<span class="bad">${escapeHtml(S.planError)}</span>`;
+  else if (S.goalAsked) html = `<span class="muted">planning to (${S.goalAsked[0].toFixed(2)}, ${S.goalAsked[1].toFixed(2)}) m…</span>`;
+  else if (!p) { el.className = "muted"; el.textContent = "no goal set"; return; }
+  else if (!p.found) html = `<span class="bad" data-field="reason">no path (${escapeHtml(p.code)}): ${escapeHtml(p.reason)}</span>`;
+  else {
+    const w = p.worst_cell;
+    const rows = [
+      ["goal", `(${fmt(p.goal[0], 2)}, ${fmt(p.goal[1], 2)}) m`],
+      ["from", `(${fmt(p.start[0], 2)}, ${fmt(p.start[1], 2)}) m, the robot`],
+      ["length", fmt(p.length_m, 2, " m")],
+      ["cost", fmt(p.cost, 2)],
+      ["worst cell", w ? `O ${w.occupancy} at (${fmt(w.x, 2)}, ${fmt(w.y, 2)})` : "-"],
+      ["cells", String(p.waypoints.length)],
+      ["radius", fmt(p.params.radius_m, 2, " m")],
+      ["planned in", fmt(p.planning_ms, 1, " ms")],
+    ];
+    html = "<table>" + rows.map(([k, val]) => `<tr><td>${k}</td><td data-field="${k}">${val}</td></tr>`).join("") + "</table>" +
+      '<div class="muted">cost: metres of free ground the path is worth (1 + w O / 100 a metre)</div>';
+  }
+  el.innerHTML = html + '<br><button id="plan-clear" type="button">clear</button>';
+  $("plan-clear").onclick = clearPlan;
 }
 
 function explain(x, y) {

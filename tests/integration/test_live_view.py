@@ -7,7 +7,9 @@ Zenoh session, the robot is :func:`service.sim_node.run_sim_node` on another
 laptop. The page is loaded in headless Chromium (driven over the DevTools
 protocol); Foxglove is spoken to with a plain ``websockets`` client using
 the ``foxglove.sdk.v1`` subprotocol, decoding the protobuf with the schema
-the server advertises.
+the server advertises. Both runs also plan: a goal set on the page (a
+shift-click in Chromium, ``/api/plan`` for Foxglove's run) is planned from the
+robot's pose by the service's ``map/plan``, drawn and sent to Foxglove.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import base64
 import contextlib
 import io
 import json
+import math
 import os
 import struct
 from collections.abc import AsyncIterator
@@ -35,12 +38,14 @@ from schemas.windows import GridAssembler
 from service.bus import Bus, BusConfig
 from service.cli.demo import free_port
 from service.cli.monitor import MAP_TOPICS, MonitorOptions, MonitorState, run_monitor
+from service.cli.plan import query_plan
 from service.config import ServiceConfig
 from service.keys import Keys
 from service.perception import PoolSegmenter as ZenohSegmenter
 from service.pipelines import Orchestrator
 from service.render import LAYERS, lut
 from service.sim_node import run_sim_node
+from service.web.live import pose_xy_yaw
 from workers.perception.openai_vlm import OpenAIVLM
 from workers.sim.scene import Scene
 
@@ -151,6 +156,58 @@ async def live_run(
             await vlm.aclose()
 
 
+#: The page's plan line, #ff00ff (service/web/static/app.js, PLAN_COLOR): in no layer's table.
+PLAN_RGB = (255, 0, 255)
+#: The footprint radius the monitor plans the page's goals with (MonitorOptions.plan_radius_m).
+PLAN_RADIUS_M = 0.3
+
+
+def _robot_xy(env: Env) -> tuple[float, float]:
+    assert env.state.live is not None
+    assert env.state.live.pose is not None
+    x, y, _ = pose_xy_yaw(env.state.live.pose)
+    return x, y
+
+
+async def _plannable_goal(env: Env, near: tuple[float, float]) -> tuple[float, float]:
+    """A free known cell centre near ``near`` that map/plan reaches from the robot (metres)."""
+    trav = env.last["map/traversability"]
+    occ, spec = trav.layers["occupancy"], trav.spec
+    ii, jj = np.nonzero((occ >= 0) & (occ <= 30))
+    xy = np.column_stack([spec.origin_x + (jj + 0.5) * spec.resolution,
+                          spec.origin_y + (ii + 0.5) * spec.resolution])  # fmt: skip
+    order = np.argsort(np.hypot(xy[:, 0] - near[0], xy[:, 1] - near[1]))
+    start = list(_robot_xy(env))
+    for k in order[:40:4]:
+        goal = [float(v) for v in xy[k]]
+        req = {"start": start, "goal": goal, "options": {"radius_m": PLAN_RADIUS_M}}
+        if (await query_plan(env.sbus, env.keys, req, timeout_s=5.0))["found"]:
+            return goal[0], goal[1]
+    msg = f"no plannable goal near {near} from the robot at {start}"
+    raise AssertionError(msg)
+
+
+async def _same_plan_from_the_service(env: Env, plan: dict[str, Any]) -> None:
+    """``plan`` starts at the robot and is what map/plan answers for its start and goal."""
+    res = env.last["map/traversability"].spec.resolution
+    assert plan["found"] is True, plan["reason"]
+    assert plan["start"] == pytest.approx(_robot_xy(env), abs=1e-6)
+    wp = plan["waypoints"]
+    assert math.dist(wp[0], plan["start"]) <= res  # the cell centres of start and goal
+    assert math.dist(wp[-1], plan["goal"]) <= res
+    req = {"start": plan["start"], "goal": plan["goal"], "options": {"radius_m": PLAN_RADIUS_M}}
+    direct = await query_plan(env.sbus, env.keys, req, timeout_s=5.0)
+    assert direct["cost"] == pytest.approx(plan["cost"], rel=1e-9)
+    assert direct["length_m"] == pytest.approx(plan["length_m"], rel=1e-9)
+    assert direct["waypoints"] == wp
+    assert plan["params"]["radius_m"] == PLAN_RADIUS_M
+    # Never onto a lethal or unknown cell of the map the service published.
+    trav = env.last["map/traversability"]
+    cells = [trav.spec.world_to_cell((x, y)) for x, y in wp]
+    occ = np.array([trav.layers["occupancy"][int(i), int(j)] for i, j in cells])
+    assert ((occ >= 0) & (occ < 100)).all()
+
+
 def _lut_colors(layer: str) -> set[tuple[int, int, int]]:
     return {tuple(int(v) for v in c) for c in LAYERS[layer].colors()[1:]}
 
@@ -253,7 +310,44 @@ async def test_page_shows_the_map_explains_a_ramp_cell_and_reconnects(
             "document.querySelector('#explain td[data-field=cell]').innerText"
         )
         assert f"i={fields['i']} j={fields['j']}" in cell
+        # A plain click pins the cell, as before; it sets no goal.
+        await browser.click(x, y)
+        await browser.wait_for("__travmap.pinned", timeout_s=2.0)
+        assert await browser.evaluate("__travmap.plan === null && __travmap.goalAsked === null")
+
+        # Click to plan: a shift-click sets the goal, the path is drawn from the robot with
+        # its cost, and it is what map/plan answers (here from the service's own session).
+        goal = await _plannable_goal(env, near=(3.0, 1.0))
+        gx, gy = await browser.evaluate(f"__travmap.worldToPage({goal[0]}, {goal[1]})")
+        await browser.click(gx, gy, shift=True)
+        plan = await browser.wait_for(
+            "__travmap.plan && !__travmap.goalAsked && __travmap.plan", timeout_s=10.0
+        )
+        await _same_plan_from_the_service(env, plan)
+        # The goal is where the click landed: within a pixel or two of the cell centre.
+        assert plan["goal"] == pytest.approx(goal, abs=0.1)
+        shown = await browser.evaluate(
+            "[...document.querySelectorAll('#plan td[data-field]')]"
+            ".map((td) => [td.dataset.field, td.innerText])"
+        )
+        shown = dict(shown)
+        assert shown["cost"] == f"{plan['cost']:.2f}"
+        assert shown["length"] == f"{plan['length_m']:.2f} m"
+        assert shown["cells"] == str(len(plan["waypoints"]))
+        await asyncio.sleep(0.2)  # the next frame draws it
         shot_bytes = await browser.screenshot()
+        shot = _png(shot_bytes)
+        # The magenta line runs along the waypoints (sampled between the ends, where the
+        # robot's arrow and the goal's ring cover it).
+        wp = plan["waypoints"]
+        hits = 0
+        inner = wp[len(wp) // 5 : len(wp) - len(wp) // 5]
+        for px, py in inner:
+            cx, cy = await browser.evaluate(f"__travmap.worldToPage({px}, {py})")
+            near = shot[round(cy) - 1 : round(cy) + 2, round(cx) - 1 : round(cx) + 2]
+            hits += _count_colors(near, {PLAN_RGB}) > 0
+        assert hits >= 0.9 * len(inner), (hits, len(inner))
+        assert _count_colors(shot, {PLAN_RGB}) > 2 * len(wp)
         (tmp_path / "live_page.png").write_bytes(shot_bytes)
         if DOCS_SHOT:
             (REPO / "docs" / "live_page.png").write_bytes(shot_bytes)
@@ -350,10 +444,11 @@ class FoxgloveClient:
 
 @pytest.mark.timeout(150)
 async def test_foxglove_client_receives_grids_matching_the_service_map() -> None:
+    import httpx
     from websockets.asyncio.client import connect
 
     scene = _scene(waypoints=[[0.0, 0.0], [5.0, 0.0]])
-    async with live_run(scene, web=False, foxglove=True, rate=2.0) as env:
+    async with live_run(scene, foxglove=True, rate=2.0) as env:
         url = env.urls["foxglove"]
         async with connect(url, subprotocols=["foxglove.sdk.v1"], max_size=2**26) as ws:
             assert ws.subprotocol == "foxglove.sdk.v1"
@@ -373,6 +468,18 @@ async def test_foxglove_client_receives_grids_matching_the_service_map() -> None
             tf = await fox.next_message(3)
             cloud = await fox.next_message(4)
             health = await fox.next_message(5)
+            # A goal set on the page (its /api/plan, as a shift-click asks) reaches Foxglove.
+            goal = await _plannable_goal(env, near=(1.5, 1.0))
+            async with httpx.AsyncClient(timeout=10.0) as http:
+                r = await http.get(env.urls["web page"] + "api/plan",
+                                   params={"x": goal[0], "y": goal[1]})  # fmt: skip
+            assert r.status_code == 200, r.text
+            plan = r.json()
+            await _same_plan_from_the_service(env, plan)
+            await fox.subscribe("/travmap/plan", 6)
+            await fox.subscribe("/travmap/plan_info", 7)
+            plan_poses = await fox.next_message(6)
+            plan_info = await fox.next_message(7)
 
         trav = env.last["map/traversability"]
         spec = trav.spec
@@ -417,3 +524,12 @@ async def test_foxglove_client_receives_grids_matching_the_service_map() -> None
         assert np.isfinite(xyz).all()
         assert health["service"] == "up"
         assert health["nodes"]["travmap"]["counters"]["scans"] > 10
+        # The plan: its waypoints as poses in the map frame, its cost and length as JSON.
+        assert fox.channels["/travmap/plan"]["schemaName"] == "foxglove.PosesInFrame"
+        assert plan_poses.frame_id == spec.frame
+        xy = [[p.position.x, p.position.y] for p in plan_poses.poses]
+        np.testing.assert_allclose(xy, plan["waypoints"], rtol=0, atol=1e-9)
+        assert plan_info["cost"] == plan["cost"]
+        assert plan_info["length_m"] == plan["length_m"]
+        assert plan_info["start"] == plan["start"]
+        assert plan_info["goal"] == plan["goal"]

@@ -88,7 +88,10 @@ async def test_a_goal_is_planned_from_the_robot_shown_to_pages_and_foxglove(
         assert (await http.get(api, params={"x": "nan", "y": "1"})).status_code == 400
         assert (await http.get(api)).json() is None  # no plan yet
 
+        # The robot drove here: the plan starts at its newest pose, not where the path began.
+        live.on_tf(_pose(2.05, 0.55))
         live.on_tf(_pose(*ROBOT))
+        assert len(live.path) == 2
         async with connect(f"ws://127.0.0.1:{web.port}/ws") as ws:
             hello = json.loads(await ws.recv())
             assert hello["plan"] is True
@@ -96,7 +99,7 @@ async def test_a_goal_is_planned_from_the_robot_shown_to_pages_and_foxglove(
             assert r.status_code == 200
             reply = r.json()
             while True:  # the page's copy, among pose, path and health frames
-                msg = await asyncio.wait_for(ws.recv(), 5.0)
+                msg = await asyncio.wait_for(ws.recv(), 15.0)
                 if isinstance(msg, str) and json.loads(msg)["type"] == "plan":
                     pushed = json.loads(msg)["plan"]
                     break

@@ -76,7 +76,7 @@ async def test_a_goal_is_planned_from_the_robot_shown_to_pages_and_foxglove(
     live = LiveMap()
     plan = _planner(peer_bus, keys, live, 0.1)
     async with (
-        WebServer(live, port=0, plan=plan) as web,
+        WebServer(live, port=0, plan=plan, replan_period_s=0.1) as web,
         FoxgloveBridge(live, port=0) as fox_server,
         httpx.AsyncClient(timeout=10.0) as http,
     ):
@@ -138,6 +138,22 @@ async def test_a_goal_is_planned_from_the_robot_shown_to_pages_and_foxglove(
         assert info["cost"] == reply["cost"]
         assert info["length_m"] == reply["length_m"]
         assert "waypoints" not in info
+
+        # The robot drives on: within replan_move_m (0.25 m) the plan stays, beyond it the
+        # goal is planned again from where the robot is now.
+        live.on_tf(_pose(0.70, 0.55))
+        await asyncio.sleep(0.5)
+        assert web.replans == 0
+        assert live.plan["start"] == list(ROBOT)
+        live.on_tf(_pose(1.05, 0.55))
+        for _ in range(100):
+            if live.plan["start"] != list(ROBOT):
+                break
+            await asyncio.sleep(0.05)
+        assert live.plan["start"] == [1.05, 0.55]
+        assert live.plan["goal"] == list(GOAL)
+        assert live.plan["cost"] < reply["cost"]  # 0.5 m nearer, on the same 10.4 ground
+        assert web.replans == 1
 
         # A goal off the map: an answer (no path, and why), kept and shown like a path.
         off = (await http.get(api, params={"x": 9.0, "y": 1.0})).json()

@@ -16,7 +16,8 @@ both also follow ``tf`` (pose and path), the latter the LiDAR scan. A goal
 set on the page (shift-click, or a click in its "set goal" mode) is planned
 from the robot's newest pose by the service's ``map/plan`` queryable
 (``--plan-radius`` the footprint); the path and its cost are drawn on every
-page and published to Foxglove (``/travmap/plan``, ``/travmap/plan_info``).
+page and published to Foxglove (``/travmap/plan``, ``/travmap/plan_info``),
+and planned again as the robot drives (service.web.server, ``REPLAN_MOVE_M``).
 
 ``--once`` waits (up to ``--timeout``) for one traversability grid and one
 health report, prints them and exits: 0, or 1 with a message naming what

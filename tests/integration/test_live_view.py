@@ -7,9 +7,12 @@ Zenoh session, the robot is :func:`service.sim_node.run_sim_node` on another
 laptop. The page is loaded in headless Chromium (driven over the DevTools
 protocol); Foxglove is spoken to with a plain ``websockets`` client using
 the ``foxglove.sdk.v1`` subprotocol, decoding the protobuf with the schema
-the server advertises. Both runs also plan: a goal set on the page (a
-shift-click in Chromium, ``/api/plan`` for Foxglove's run) is planned from the
-robot's pose by the service's ``map/plan``, drawn and sent to Foxglove.
+the server advertises. The tests share one drive (the module's ``drive``
+fixture: one service and simulator run; the page's test first, the
+monitor's restart last, as it loses the robot's pose). Both views also plan:
+a goal set on the page (a shift-click in Chromium, ``/api/plan`` for
+Foxglove's test) is planned from the robot's pose by the service's
+``map/plan``, drawn and sent to Foxglove.
 """
 
 from __future__ import annotations
@@ -30,6 +33,7 @@ from typing import Any
 import cv2
 import numpy as np
 import pytest
+import pytest_asyncio
 from integration.test_service import SMALL_CAMERA, SMALL_LIDAR, _scene
 
 from schemas.codec import decode, encode
@@ -48,6 +52,10 @@ from service.sim_node import run_sim_node
 from service.web.live import pose_xy_yaw
 from workers.perception.openai_vlm import OpenAIVLM
 from workers.sim.scene import Scene
+
+# One event loop for the module: the drive fixture's sessions live across its tests, which
+# xdist keeps on one worker.
+pytestmark = [pytest.mark.asyncio(loop_scope="module"), pytest.mark.xdist_group("live_view")]
 
 REPO = Path(__file__).resolve().parents[2]
 #: Set to write the page's screenshot to docs/ (the README's picture): `make docs-screenshot`.
@@ -225,14 +233,22 @@ def _count_colors(rgb: np.ndarray, colors: set[tuple[int, int, int]]) -> int:
     return int(np.isin(keys, want).sum())
 
 
+@pytest_asyncio.fixture(scope="module", loop_scope="module")
+async def drive() -> AsyncIterator[Env]:
+    """The drive the module's tests share: the short two-ramp scene from (0, 0) to (8, 0),
+    the monitor serving the page and Foxglove; yields once the robot stopped."""
+    async with live_run(_scene(waypoints=[[0.0, 0.0], [8.0, 0.0]]), foxglove=True) as env:
+        yield env
+
+
 @pytest.mark.timeout(180)
-async def test_page_shows_the_map_explains_a_ramp_cell_and_reconnects(
-    chromium: str, tmp_path: Path
+async def test_page_shows_the_map_explains_a_ramp_cell_and_plans(
+    chromium: str, tmp_path: Path, drive: Env
 ) -> None:
     from service.web.chromium import Chromium
 
-    scene = _scene(waypoints=[[0.0, 0.0], [8.0, 0.0]])
-    async with live_run(scene) as env, Chromium.launch(binary=chromium) as browser:
+    env = drive
+    async with Chromium.launch(binary=chromium) as browser:
         url = env.urls["web page"]
         await browser.goto(url)
         await browser.wait_for("document.body.dataset.seq > 0", timeout_s=15.0)
@@ -371,11 +387,6 @@ async def test_page_shows_the_map_explains_a_ramp_cell_and_reconnects(
         assert "white snow" in names
         assert "grey concrete" in names
 
-        # The monitor restarts (as with its service on the robot): the page reconnects alone.
-        await env.restart_monitor()
-        await browser.wait_for("__travmap.reconnects >= 1 && __travmap.connected", timeout_s=15.0)
-        await browser.wait_for("__travmap.health && __travmap.health.service === 'up'")
-
 
 class _Json:
     @staticmethod
@@ -442,94 +453,107 @@ class FoxgloveClient:
         return await asyncio.wait_for(read(), timeout_s)
 
 
-@pytest.mark.timeout(150)
-async def test_foxglove_client_receives_grids_matching_the_service_map() -> None:
+@pytest.mark.timeout(120)
+async def test_foxglove_client_receives_grids_matching_the_service_map(drive: Env) -> None:
     import httpx
     from websockets.asyncio.client import connect
 
-    scene = _scene(waypoints=[[0.0, 0.0], [5.0, 0.0]])
-    async with live_run(scene, foxglove=True, rate=2.0) as env:
-        url = env.urls["foxglove"]
-        async with connect(url, subprotocols=["foxglove.sdk.v1"], max_size=2**26) as ws:
-            assert ws.subprotocol == "foxglove.sdk.v1"
-            fox = FoxgloveClient(ws)
-            topics = {"/travmap/traversability", "/travmap/slope", "/tf", "/travmap/path",
-                      "/travmap/lidar", "/travmap/health", "/travmap/friction",
-                      "/travmap/confidence", "/travmap/materials"}  # fmt: skip
-            await fox.advertised(topics)
-            assert fox.channels["/travmap/traversability"]["schemaName"] == "foxglove.Grid"
-            await fox.subscribe("/travmap/traversability", 1)
-            await fox.subscribe("/travmap/slope", 2)
-            await fox.subscribe("/tf", 3)
-            await fox.subscribe("/travmap/lidar", 4)
-            await fox.subscribe("/travmap/health", 5)
-            grid = await fox.next_message(1)
-            slope = await fox.next_message(2)
-            tf = await fox.next_message(3)
-            cloud = await fox.next_message(4)
-            health = await fox.next_message(5)
-            # A goal set on the page (its /api/plan, as a shift-click asks) reaches Foxglove.
-            goal = await _plannable_goal(env, near=(1.5, 1.0))
-            async with httpx.AsyncClient(timeout=10.0) as http:
-                r = await http.get(env.urls["web page"] + "api/plan",
-                                   params={"x": goal[0], "y": goal[1]})  # fmt: skip
-            assert r.status_code == 200, r.text
-            plan = r.json()
-            await _same_plan_from_the_service(env, plan)
-            await fox.subscribe("/travmap/plan", 6)
-            await fox.subscribe("/travmap/plan_info", 7)
-            plan_poses = await fox.next_message(6)
-            plan_info = await fox.next_message(7)
+    env = drive
+    url = env.urls["foxglove"]
+    async with connect(url, subprotocols=["foxglove.sdk.v1"], max_size=2**26) as ws:
+        assert ws.subprotocol == "foxglove.sdk.v1"
+        fox = FoxgloveClient(ws)
+        topics = {"/travmap/traversability", "/travmap/slope", "/tf", "/travmap/path",
+                  "/travmap/lidar", "/travmap/health", "/travmap/friction",
+                  "/travmap/confidence", "/travmap/materials"}  # fmt: skip
+        await fox.advertised(topics)
+        assert fox.channels["/travmap/traversability"]["schemaName"] == "foxglove.Grid"
+        await fox.subscribe("/travmap/traversability", 1)
+        await fox.subscribe("/travmap/slope", 2)
+        await fox.subscribe("/tf", 3)
+        await fox.subscribe("/travmap/lidar", 4)
+        await fox.subscribe("/travmap/health", 5)
+        grid = await fox.next_message(1)
+        slope = await fox.next_message(2)
+        tf = await fox.next_message(3)
+        cloud = await fox.next_message(4)
+        health = await fox.next_message(5)
+        # A goal set on the page (its /api/plan, as a shift-click asks) reaches Foxglove.
+        goal = await _plannable_goal(env, near=(1.5, 1.0))
+        async with httpx.AsyncClient(timeout=10.0) as http:
+            r = await http.get(env.urls["web page"] + "api/plan",
+                               params={"x": goal[0], "y": goal[1]})  # fmt: skip
+        assert r.status_code == 200, r.text
+        plan = r.json()
+        await _same_plan_from_the_service(env, plan)
+        await fox.subscribe("/travmap/plan", 6)
+        await fox.subscribe("/travmap/plan_info", 7)
+        plan_poses = await fox.next_message(6)
+        plan_info = await fox.next_message(7)
 
-        trav = env.last["map/traversability"]
-        spec = trav.spec
-        assert grid.column_count == spec.width
-        assert grid.cell_size.x == pytest.approx(spec.resolution)
-        assert (grid.pose.position.x, grid.pose.position.y) == pytest.approx(
-            (spec.origin_x, spec.origin_y)
-        )
-        assert grid.frame_id == spec.frame
-        names = [f.name for f in grid.fields]
-        assert names == ["value", "red", "green", "blue", "alpha"]
-        cells = np.frombuffer(
-            grid.data, dtype=[("value", "<f4"), ("rgb", "u1", 3), ("alpha", "u1")]
-        ).reshape(len(grid.data) // grid.row_stride, grid.column_count)
-        occ = trav.layers["occupancy"]
-        assert cells.shape == occ.shape
-        known = occ >= 0
-        assert known.sum() > 100
-        np.testing.assert_array_equal(cells["value"][known], occ[known].astype(np.float32))
-        assert np.isnan(cells["value"][~known]).all()
-        assert (cells["alpha"][~known] == 0).all()
-        # The colours are the shared table's: code = 1 + round(value / 100 * 254).
-        code = 1 + np.rint(occ[known] / 100.0 * 254).astype(np.int64)
-        np.testing.assert_array_equal(cells["rgb"][known], lut("trav")[code])
+    trav = env.last["map/traversability"]
+    spec = trav.spec
+    assert grid.column_count == spec.width
+    assert grid.cell_size.x == pytest.approx(spec.resolution)
+    assert (grid.pose.position.x, grid.pose.position.y) == pytest.approx(
+        (spec.origin_x, spec.origin_y)
+    )
+    assert grid.frame_id == spec.frame
+    names = [f.name for f in grid.fields]
+    assert names == ["value", "red", "green", "blue", "alpha"]
+    cells = np.frombuffer(
+        grid.data, dtype=[("value", "<f4"), ("rgb", "u1", 3), ("alpha", "u1")]
+    ).reshape(len(grid.data) // grid.row_stride, grid.column_count)
+    occ = trav.layers["occupancy"]
+    assert cells.shape == occ.shape
+    known = occ >= 0
+    assert known.sum() > 100
+    np.testing.assert_array_equal(cells["value"][known], occ[known].astype(np.float32))
+    assert np.isnan(cells["value"][~known]).all()
+    assert (cells["alpha"][~known] == 0).all()
+    # The colours are the shared table's: code = 1 + round(value / 100 * 254).
+    code = 1 + np.rint(occ[known] / 100.0 * 254).astype(np.int64)
+    np.testing.assert_array_equal(cells["rgb"][known], lut("trav")[code])
 
-        slope_cells = np.frombuffer(slope.data, dtype=[("value", "<f4"), ("rgba", "u1", 4)])
-        alpha = env.last["map/slope"].layers["alpha"]
-        np.testing.assert_allclose(
-            slope_cells["value"].reshape(alpha.shape), np.degrees(alpha), rtol=1e-5,
-            equal_nan=True,
-        )  # fmt: skip
-        frames = {(t.parent_frame_id, t.child_frame_id) for t in tf.transforms}
-        assert ("map", "base_link") in frames
-        pose = next(t for t in tf.transforms if t.child_frame_id == "base_link")
-        assert 0.0 <= pose.translation.x <= 5.5  # somewhere on the drive from x=0 to x=5
-        assert ("base_link", "lidar") in frames  # the mount, from tf_static
-        # The scan, every k-th point: 32 beams x 256 columns fit, so all of them came.
-        n_points = len(cloud.data) // cloud.point_stride
-        assert cloud.frame_id == "lidar"
-        assert 0 < n_points <= 32 * 256
-        xyz = np.frombuffer(cloud.data, "<f4").reshape(n_points, 3)
-        assert np.isfinite(xyz).all()
-        assert health["service"] == "up"
-        assert health["nodes"]["travmap"]["counters"]["scans"] > 10
-        # The plan: its waypoints as poses in the map frame, its cost and length as JSON.
-        assert fox.channels["/travmap/plan"]["schemaName"] == "foxglove.PosesInFrame"
-        assert plan_poses.frame_id == spec.frame
-        xy = [[p.position.x, p.position.y] for p in plan_poses.poses]
-        np.testing.assert_allclose(xy, plan["waypoints"], rtol=0, atol=1e-9)
-        assert plan_info["cost"] == plan["cost"]
-        assert plan_info["length_m"] == plan["length_m"]
-        assert plan_info["start"] == plan["start"]
-        assert plan_info["goal"] == plan["goal"]
+    slope_cells = np.frombuffer(slope.data, dtype=[("value", "<f4"), ("rgba", "u1", 4)])
+    alpha = env.last["map/slope"].layers["alpha"]
+    np.testing.assert_allclose(
+        slope_cells["value"].reshape(alpha.shape), np.degrees(alpha), rtol=1e-5,
+        equal_nan=True,
+    )  # fmt: skip
+    frames = {(t.parent_frame_id, t.child_frame_id) for t in tf.transforms}
+    assert ("map", "base_link") in frames
+    pose = next(t for t in tf.transforms if t.child_frame_id == "base_link")
+    assert 0.0 <= pose.translation.x <= 8.5  # somewhere on the drive from x=0 to x=8
+    assert ("base_link", "lidar") in frames  # the mount, from tf_static
+    # The scan, every k-th point: 32 beams x 256 columns fit, so all of them came.
+    n_points = len(cloud.data) // cloud.point_stride
+    assert cloud.frame_id == "lidar"
+    assert 0 < n_points <= 32 * 256
+    xyz = np.frombuffer(cloud.data, "<f4").reshape(n_points, 3)
+    assert np.isfinite(xyz).all()
+    assert health["service"] == "up"
+    assert health["nodes"]["travmap"]["counters"]["scans"] > 10
+    # The plan: its waypoints as poses in the map frame, its cost and length as JSON.
+    assert fox.channels["/travmap/plan"]["schemaName"] == "foxglove.PosesInFrame"
+    assert plan_poses.frame_id == spec.frame
+    xy = [[p.position.x, p.position.y] for p in plan_poses.poses]
+    np.testing.assert_allclose(xy, plan["waypoints"], rtol=0, atol=1e-9)
+    assert plan_info["cost"] == plan["cost"]
+    assert plan_info["length_m"] == plan["length_m"]
+    assert plan_info["start"] == plan["start"]
+    assert plan_info["goal"] == plan["goal"]
+
+
+@pytest.mark.timeout(120)
+async def test_the_page_reconnects_after_the_monitor_restarts(chromium: str, drive: Env) -> None:
+    """Last in the module: the monitor that comes back never hears the (stopped) robot's tf."""
+    from service.web.chromium import Chromium
+
+    async with Chromium.launch(binary=chromium) as browser:
+        await browser.goto(drive.urls["web page"])
+        await browser.wait_for("document.body.dataset.seq > 0", timeout_s=15.0)
+        # The monitor restarts (as with its service on the robot): the page reconnects alone.
+        await drive.restart_monitor()
+        await browser.wait_for("__travmap.reconnects >= 1 && __travmap.connected", timeout_s=15.0)
+        await browser.wait_for("__travmap.health && __travmap.health.service === 'up'")

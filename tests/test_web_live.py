@@ -294,6 +294,7 @@ async def test_web_server_serves_page_tables_state_and_explain() -> None:
             assert hello["type"] == "hello"
             assert hello["explain"] is True
             assert json.loads(await ws.recv())["type"] == "path"
+            assert json.loads(await ws.recv()) == {"type": "plan", "plan": None}
             head, codes, _ = _decode_frame(await ws.recv())
             assert head["full"]
             assert head["seq"] == 4

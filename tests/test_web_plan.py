@@ -98,11 +98,12 @@ async def test_a_goal_is_planned_from_the_robot_shown_to_pages_and_foxglove(
             r = await http.get(api, params={"x": GOAL[0], "y": GOAL[1]})
             assert r.status_code == 200
             reply = r.json()
-            while True:  # the page's copy, among pose, path and health frames
+            plans = []  # what the page is sent, among pose, path and health frames
+            while not plans or plans[-1] is None:
                 msg = await asyncio.wait_for(ws.recv(), 15.0)
                 if isinstance(msg, str) and json.loads(msg)["type"] == "plan":
-                    pushed = json.loads(msg)["plan"]
-                    break
+                    plans.append(json.loads(msg)["plan"])
+            pushed = plans[-1]
         # Planned from the robot's pose, and exactly what map/plan answers for that request.
         assert reply["found"] is True
         assert reply["start"] == list(ROBOT)
@@ -178,3 +179,12 @@ async def test_the_page_says_why_when_no_service_plans(bus: Bus) -> None:
     async with WebServer(live, port=0) as web, httpx.AsyncClient(timeout=10.0) as http:
         r = await http.get(web.url + "api/plan", params={"x": 1, "y": 1})
         assert r.status_code == 503
+
+
+def test_a_bad_plan_radius_is_named() -> None:
+    from service.cli.monitor import MonitorOptions
+
+    for bad in (-0.1, math.nan, math.inf):
+        with pytest.raises(ValueError, match="plan_radius_m must be a finite number >= 0"):
+            MonitorOptions(plan_radius_m=bad)
+    assert MonitorOptions(plan_radius_m=0.0).plan_radius_m == 0.0

@@ -333,8 +333,8 @@ class WebServer:
             await self._send_json(ws, self._hello())
             await self._send_json(ws, self._path_json())
             client.path_version = self.live.path_version
-            if self.live.plan is not None:
-                await self._send_json(ws, {"type": "plan", "plan": self.live.plan})
+            # Null too: a page that outlived a restarted monitor forgets the plan it drew.
+            await self._send_json(ws, {"type": "plan", "plan": self.live.plan})
             client.plan_version = self.live.plan_version
             while not reader.done():
                 await self._send_changes(ws, client)

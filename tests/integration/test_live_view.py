@@ -553,7 +553,11 @@ async def test_the_page_reconnects_after_the_monitor_restarts(chromium: str, dri
     async with Chromium.launch(binary=chromium) as browser:
         await browser.goto(drive.urls["web page"])
         await browser.wait_for("document.body.dataset.seq > 0", timeout_s=15.0)
-        # The monitor restarts (as with its service on the robot): the page reconnects alone.
+        # A page that opens late is sent the plan the others drew (the last test's goal).
+        await browser.wait_for("__travmap.plan && __travmap.plan.found", timeout_s=5.0)
+        # The monitor restarts (as with its service on the robot): the page reconnects alone,
+        # and forgets the plan the old monitor held.
         await drive.restart_monitor()
         await browser.wait_for("__travmap.reconnects >= 1 && __travmap.connected", timeout_s=15.0)
         await browser.wait_for("__travmap.health && __travmap.health.service === 'up'")
+        assert await browser.evaluate("__travmap.plan === null")

@@ -126,10 +126,19 @@ async def test_a_goal_is_planned_from_the_robot_shown_to_pages_and_foxglove(
             fox = FoxgloveClient(ws)
             await fox.advertised({"/travmap/plan", "/travmap/plan_info"})
             assert fox.channels["/travmap/plan"]["schemaName"] == "foxglove.PosesInFrame"
+            # One after the other: a late subscriber of either channel gets the plan too.
             await fox.subscribe("/travmap/plan", 1)
-            await fox.subscribe("/travmap/plan_info", 2)
             poses = await fox.next_message(1)
+            await fox.subscribe("/travmap/plan_info", 2)
             info = await fox.next_message(2)
+            # Cleared on the page: Foxglove's line goes too.
+            assert (await http.get(api, params={"clear": 1})).status_code == 200
+            cleared = await fox.next_message(1)
+            cleared_info = await fox.next_message(2)
+            assert list(cleared.poses) == []
+            assert cleared_info["code"] == "cleared"
+            r = await http.get(api, params={"x": GOAL[0], "y": GOAL[1]})
+            assert r.json()["cost"] == reply["cost"]
         assert poses.frame_id == "map"
         xy = [[p.position.x, p.position.y] for p in poses.poses]
         np.testing.assert_allclose(xy, reply["waypoints"], rtol=0, atol=1e-9)

@@ -20,6 +20,7 @@ topic                       schema                what
 /travmap/plan_info          JSON                  that plan's reply without its waypoints:
                                                   found, code, reason, length_m, cost,
                                                   worst_cell, start, goal, params
+                                                  (code ``cleared`` once the goal is)
 /travmap/lidar              foxglove.PointCloud   the newest scan, every k-th point (sensor frame)
 /travmap/health             JSON                  the health panel's data (rates, drops, ...)
 /travmap/materials          JSON                  the VLM's newest materials (name, mu, conf.)
@@ -208,17 +209,23 @@ class FoxgloveBridge:
         if self._path.has_sinks() and self._due("path", live.path_version):
             self._path.log(self._poses())
             self.sent["path"] += 1
-        if live.plan is not None and self._due("plan", live.plan_version):
-            # One version for both channels: a subscriber of either gets it again on joining.
-            if self._plan.has_sinks():
-                self._plan.log(self._plan_poses(live.plan))
-                self.sent["plan"] += 1
-            if self._plan_info.has_sinks():
-                from service.web.server import _json_safe
+        plan = live.plan
+        if plan is None and live.plan_version:  # cleared: an empty path, and why
+            plan = {"found": False, "code": "cleared", "reason": "the goal was cleared",
+                    "waypoints": []}  # fmt: skip
+        if plan is not None and self._plan.has_sinks() and self._due("plan", live.plan_version):
+            self._plan.log(self._plan_poses(plan))
+            self.sent["plan"] += 1
+        if (
+            plan is not None
+            and self._plan_info.has_sinks()
+            and self._due("plan_info", live.plan_version)
+        ):
+            from service.web.server import _json_safe
 
-                info = {k: v for k, v in live.plan.items() if k != "waypoints"}
-                self._plan_info.log(json.dumps(_json_safe(info)))
-                self.sent["plan_info"] += 1
+            info = {k: v for k, v in plan.items() if k != "waypoints"}
+            self._plan_info.log(json.dumps(_json_safe(info)))
+            self.sent["plan_info"] += 1
         if (
             live.cloud is not None
             and self._cloud.has_sinks()

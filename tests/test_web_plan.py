@@ -14,6 +14,7 @@ from __future__ import annotations
 import asyncio
 import json
 import math
+import struct
 import time
 
 import httpx
@@ -67,6 +68,7 @@ async def test_a_goal_is_planned_from_the_robot_shown_to_pages_and_foxglove(
     from websockets.asyncio.client import connect
 
     from service.web.foxglove_bridge import FoxgloveBridge
+    from service.web.goal import GoalPlanner
     from service.web.server import WebServer
 
     keys = Keys()
@@ -76,8 +78,9 @@ async def test_a_goal_is_planned_from_the_robot_shown_to_pages_and_foxglove(
     live = LiveMap()
     plan = _planner(peer_bus, keys, live, 0.1)
     async with (
-        WebServer(live, port=0, plan=plan, replan_period_s=0.1) as web,
-        FoxgloveBridge(live, port=0) as fox_server,
+        GoalPlanner(live, plan, replan_period_s=0.1) as goal,
+        WebServer(live, port=0, goal=goal) as web,
+        FoxgloveBridge(live, port=0, goal=goal) as fox_server,
         httpx.AsyncClient(timeout=10.0) as http,
     ):
         api = web.url + "api/plan"
@@ -153,7 +156,7 @@ async def test_a_goal_is_planned_from_the_robot_shown_to_pages_and_foxglove(
         # goal is planned again from where the robot is now.
         live.on_tf(_pose(0.70, 0.55))
         await asyncio.sleep(0.5)
-        assert web.replans == 0
+        assert goal.replans == 0
         assert live.plan["start"] == list(ROBOT)
         live.on_tf(_pose(1.05, 0.55))
         for _ in range(100):
@@ -163,7 +166,67 @@ async def test_a_goal_is_planned_from_the_robot_shown_to_pages_and_foxglove(
         assert live.plan["start"] == [1.05, 0.55]
         assert live.plan["goal"] == list(GOAL)
         assert live.plan["cost"] < reply["cost"]  # 0.5 m nearer, on the same 10.4 ground
-        assert web.replans == 1
+        assert goal.replans == 1
+
+        # Foxglove's 3D panel publishes a goal (its publish tool, JSON on a client channel):
+        # planned from the robot like a click, and the plan comes back on /travmap/plan.
+        async with connect(
+            f"ws://127.0.0.1:{fox_server.port}", subprotocols=["foxglove.sdk.v1"], max_size=2**24
+        ) as ws:
+            fox = FoxgloveClient(ws)
+            await fox.advertised({"/travmap/plan"})
+            await fox.subscribe("/travmap/plan", 1)
+            await fox.next_message(1)  # the current plan, on subscribing
+            for cid, topic, schema in (
+                (1, "/move_base_simple/goal", "geometry_msgs/PoseStamped"),
+                (2, "/clicked_point", "geometry_msgs/msg/PointStamped"),
+            ):
+                await ws.send(
+                    json.dumps(
+                        {
+                            "op": "advertise",
+                            "channels": [
+                                {
+                                    "id": cid,
+                                    "topic": topic,
+                                    "encoding": "json",
+                                    "schemaName": schema,
+                                }
+                            ],
+                        }
+                    )
+                )
+            await asyncio.sleep(0.2)  # the advertisement before the data (one socket, in order)
+            await ws.send(
+                b"\x01"
+                + struct.pack("<I", 2)
+                + json.dumps(
+                    {
+                        "header": {"stamp": {"sec": 0, "nanosec": 0}, "frame_id": "odom"},
+                        "point": {"x": 2.05, "y": 2.55, "z": 0.0},
+                    }
+                ).encode()
+            )  # another frame: refused
+            await ws.send(
+                b"\x01"
+                + struct.pack("<I", 1)
+                + json.dumps(
+                    {
+                        "header": {"stamp": {"sec": 0, "nsec": 0}, "frame_id": "map"},
+                        "pose": {
+                            "position": {"x": 2.05, "y": 2.55, "z": 0.0},
+                            "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0},
+                        },
+                    }
+                ).encode()
+            )
+            published = await fox.next_message(1)
+        end = [published.poses[-1].position.x, published.poses[-1].position.y]
+        assert end == pytest.approx([2.05, 2.55])
+        assert goal.goal == (2.05, 2.55)
+        assert live.plan["goal"] == [2.05, 2.55]
+        assert live.plan["start"] == [1.05, 0.55]  # from the robot
+        assert (fox_server.goals_taken, fox_server.goals_refused) == (1, 1)
 
         # A goal off the map: an answer (no path, and why), kept and shown like a path.
         off = (await http.get(api, params={"x": 9.0, "y": 1.0})).json()
@@ -175,12 +238,13 @@ async def test_a_goal_is_planned_from_the_robot_shown_to_pages_and_foxglove(
 
 
 async def test_the_page_says_why_when_no_service_plans(bus: Bus) -> None:
+    from service.web.goal import GoalPlanner
     from service.web.server import WebServer
 
     live = LiveMap()
     live.on_tf(_pose(*ROBOT))
-    plan = _planner(bus, Keys(robot="nobody"), live, 0.3)
-    async with WebServer(live, port=0, plan=plan) as web, httpx.AsyncClient(timeout=10.0) as http:
+    goal = GoalPlanner(live, _planner(bus, Keys(robot="nobody"), live, 0.3))
+    async with WebServer(live, port=0, goal=goal) as web, httpx.AsyncClient(timeout=10.0) as http:
         r = await http.get(web.url + "api/plan", params={"x": 1, "y": 1})
         assert r.status_code == 502
         assert "no travmap service answered" in r.json()["error"]
@@ -197,3 +261,24 @@ def test_a_bad_plan_radius_is_named() -> None:
         with pytest.raises(ValueError, match="plan_radius_m must be a finite number >= 0"):
             MonitorOptions(plan_radius_m=bad)
     assert MonitorOptions(plan_radius_m=0.0).plan_radius_m == 0.0
+
+
+def test_a_published_goal_is_read_in_the_map_frame_only() -> None:
+    from service.web.goal import goal_from_message
+
+    pose = {"header": {"frame_id": "map"}, "pose": {"position": {"x": 1.5, "y": -2.0, "z": 0}}}
+    assert goal_from_message("geometry_msgs/PoseStamped", json.dumps(pose).encode(), "map") == (
+        1.5, -2.0,
+    )  # fmt: skip
+    point = json.dumps({"header": {"frame_id": "/map"}, "point": {"x": 3, "y": 4, "z": 0}})
+    assert goal_from_message("geometry_msgs/msg/PointStamped", point.encode(), "map") == (3.0, 4.0)
+    for schema, data, why in (
+        ("geometry_msgs/PoseWithCovarianceStamped", b"{}", "PoseStamped or PointStamped"),
+        ("geometry_msgs/PoseStamped", b"not json", "unreadable"),
+        ("geometry_msgs/PoseStamped", b'{"pose": {}}', "unreadable"),
+        ("geometry_msgs/PoseStamped", json.dumps({**pose, "header": {"frame_id": "odom"}}).encode(),
+         "frame 'odom'"),
+        ("geometry_msgs/PointStamped", b'{"point": {"x": NaN, "y": 0}}', "not finite"),
+    ):  # fmt: skip
+        with pytest.raises(ValueError, match=why):
+            goal_from_message(schema, data, "map")

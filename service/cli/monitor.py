@@ -13,11 +13,12 @@ friction is stale, and whether the service went silent or restarted.
 ``--web HOST:PORT`` also serves the live page (service.web.server) and
 ``--foxglove HOST:PORT`` Foxglove's WebSocket (service.web.foxglove_bridge);
 both also follow ``tf`` (pose and path), the latter the LiDAR scan. A goal
-set on the page (shift-click, or a click in its "set goal" mode) is planned
+set on the page (shift-click, or a click in its "set goal" mode) or published
+from Foxglove's 3D panel (a pose or point, service.web.foxglove_bridge) is planned
 from the robot's newest pose by the service's ``map/plan`` queryable
 (``--plan-radius`` the footprint); the path and its cost are drawn on every
 page and published to Foxglove (``/travmap/plan``, ``/travmap/plan_info``),
-and planned again as the robot drives (service.web.server, ``REPLAN_MOVE_M``).
+and planned again as the robot drives (service.web.goal, ``REPLAN_MOVE_M``).
 
 ``--once`` waits (up to ``--timeout``) for one traversability grid and one
 health report, prints them and exits: 0, or 1 with a message naming what
@@ -67,7 +68,8 @@ from workers.grid import LETHAL, UNKNOWN
 
 if TYPE_CHECKING:
     from service.bus import Bus, BusConfig, LivelinessWatch, Sample, Subscription
-    from service.web.server import ExplainFn, PlanFn
+    from service.web.goal import PlanFn
+    from service.web.server import ExplainFn
 
 __all__ = [
     "MapSummary",
@@ -567,8 +569,8 @@ PLAN_TIMEOUT_S: Final = 5.0
 def _planner(bus: Bus, keys: Keys, live: LiveMap, radius_m: float) -> PlanFn:
     """Plans from the robot's newest pose (``tf``: ``map -> base_link``) to a goal."""
     from service.cli.plan import PlanError, query_plan
+    from service.web.goal import PlanLookupError
     from service.web.live import pose_xy_yaw
-    from service.web.server import PlanLookupError
 
     async def plan(x: float, y: float) -> dict[str, Any]:
         if live.pose is None:
@@ -651,22 +653,27 @@ async def _start_servers(
     options: MonitorOptions,
 ) -> dict[str, str]:
     """Start --web and --foxglove (closed with ``stack``); their URLs by name."""
+    from service.web.goal import GoalPlanner
+
     urls: dict[str, str] = {}
     assert state.live is not None
+    # One goal for both views: set on the page or in Foxglove, drawn on both.
+    goal = GoalPlanner(state.live, _planner(bus, keys, state.live, options.plan_radius_m))
+    if options.web is not None or options.foxglove is not None:
+        await stack.enter_async_context(goal)
     if options.web is not None:
         from service.web.server import WebServer
 
         host, port = options.web
-        planner = _planner(bus, keys, state.live, options.plan_radius_m)
         web = WebServer(state.live, host=host, port=port, explain=_explainer(bus, keys),
-                        plan=planner, robot=options.robot)  # fmt: skip
+                        goal=goal, robot=options.robot)  # fmt: skip
         await stack.enter_async_context(web)
         urls["web page"] = web.url
     if options.foxglove is not None:
         from service.web.foxglove_bridge import FoxgloveBridge
 
         host, port = options.foxglove
-        fox = FoxgloveBridge(state.live, host=host, port=port)
+        fox = FoxgloveBridge(state.live, host=host, port=port, goal=goal)
         await stack.enter_async_context(fox)
         urls["foxglove"] = f"ws://{host}:{fox.port}"
     return urls

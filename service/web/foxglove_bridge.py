@@ -26,6 +26,13 @@ topic                       schema                what
 /travmap/materials          JSON                  the VLM's newest materials (name, mu, conf.)
 ==========================  ====================  ===========================================
 
+Goals from Foxglove: with a :class:`~service.web.goal.GoalPlanner` the server
+offers ``clientPublish`` (JSON), so the 3D panel's publish tool sets the goal
+as a shift-click on the page does: a *Pose* (``geometry_msgs/PoseStamped``,
+default topic ``/move_base_simple/goal``) or a *Point* (``PointStamped``,
+``/clicked_point``) in the map frame, on any topic. The plan comes back on
+``/travmap/plan``.
+
 Every grid carries five fields per cell: ``value`` (float32, the layer in
 its display unit, NaN unknown) and ``red``, ``green``, ``blue``, ``alpha``
 (uint8): the colours of :mod:`service.render`, so Foxglove's "RGBA fields"
@@ -51,6 +58,7 @@ import numpy.typing as npt
 from foxglove.websocket import ServerListener
 
 from service.render import LayerStyle, codes
+from service.web.goal import GoalPlanner, PlanLookupError, goal_from_message
 from service.web.live import LayerState, LiveMap
 
 __all__ = ["GRID_LAYERS", "TOPICS", "FoxgloveBridge", "grid_cells", "layout"]
@@ -100,13 +108,31 @@ class _Listener(ServerListener):
     once, instead of waiting for the next change.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, on_goal: Any = None) -> None:
         self._lock = threading.Lock()
         self._topics: set[str] = set()
+        #: (client id, client channel id) -> the schema name it advertised
+        self._client_channels: dict[tuple[int, int], str] = {}
+        #: called (on the SDK's thread) with (schema name, JSON bytes) of a client's message
+        self._on_goal = on_goal
 
     def on_subscribe(self, client: Any, channel: Any) -> None:
         with self._lock:
             self._topics.add(str(channel.topic))
+
+    def on_client_advertise(self, client: Any, channel: Any) -> None:
+        with self._lock:
+            self._client_channels[(int(client.id), int(channel.id))] = str(channel.schema_name)
+
+    def on_client_unadvertise(self, client: Any, client_channel_id: int) -> None:
+        with self._lock:
+            self._client_channels.pop((int(client.id), int(client_channel_id)), None)
+
+    def on_message_data(self, client: Any, client_channel_id: int, data: bytes) -> None:
+        with self._lock:
+            schema = self._client_channels.get((int(client.id), int(client_channel_id)))
+        if schema is not None and self._on_goal is not None:
+            self._on_goal(schema, bytes(data))
 
     def take(self) -> set[str]:
         with self._lock:
@@ -117,8 +143,19 @@ class _Listener(ServerListener):
 class FoxgloveBridge:
     """Publishes ``live`` on a foxglove-sdk WebSocket server at ``host:port`` (0: any port)."""
 
-    def __init__(self, live: LiveMap, *, host: str = "127.0.0.1", port: int = 8765) -> None:
+    def __init__(
+        self,
+        live: LiveMap,
+        *,
+        host: str = "127.0.0.1",
+        port: int = 8765,
+        goal: GoalPlanner | None = None,
+    ) -> None:
         self.live = live
+        self.goal = goal
+        #: goals Foxglove published that were planned / refused (wrong type, frame, no pose)
+        self.goals_taken = 0
+        self.goals_refused = 0
         self.host, self._port = host, port
         self._server: Any = None
         self._task: asyncio.Task[None] | None = None
@@ -133,13 +170,18 @@ class FoxgloveBridge:
         """Start the server and the publishing task; OSError when the port cannot be bound."""
         import foxglove
         from foxglove import channels as fc
+        from foxglove.websocket import Capability
 
         self._ctx = foxglove.Context()
-        self._listener = _Listener()
+        self._loop = asyncio.get_running_loop()
+        self._listener = _Listener(self._goal_message if self.goal is not None else None)
+        publish = self.goal is not None  # clients may publish goals (JSON, as Foxglove does)
         try:
             self._server = foxglove.start_server(
                 name="travmap", host=self.host, port=self._port, context=self._ctx,
                 server_listener=self._listener,
+                capabilities=[Capability.ClientPublish] if publish else None,
+                supported_encodings=["json"] if publish else None,
             )  # fmt: skip
         except Exception as exc:  # the SDK raises its own error type for a bind failure
             msg = f"cannot start the Foxglove server on {self.host}:{self._port}: {exc}"
@@ -181,6 +223,35 @@ class FoxgloveBridge:
             except Exception:
                 # One bad message must not end the bridge; it is logged and the next tick tries.
                 log.exception("foxglove bridge: publishing failed")
+
+    def _goal_message(self, schema: str, data: bytes) -> None:
+        """A client's message (the SDK's thread): plan to it on the event loop."""
+        self._loop.call_soon_threadsafe(self._take_goal, schema, data)
+
+    def _take_goal(self, schema: str, data: bytes) -> None:
+        assert self.goal is not None
+        trav = self.live.layers.get("map/traversability")
+        frame = trav.grid.spec.frame if trav is not None else "map"
+        try:
+            x, y = goal_from_message(schema, data, frame)
+        except ValueError as exc:
+            self.goals_refused += 1
+            log.warning("foxglove: ignored a published goal: %s", exc)
+            return
+        task = asyncio.ensure_future(self.goal.set(x, y))
+        task.add_done_callback(self._goal_done)
+
+    def _goal_done(self, task: asyncio.Future[dict[str, Any]]) -> None:
+        if task.cancelled():
+            return
+        exc = task.exception()
+        if isinstance(exc, PlanLookupError):
+            self.goals_refused += 1
+            log.warning("foxglove: cannot plan to the published goal: %s", exc)
+        elif exc is not None:
+            log.error("foxglove: planning a published goal failed", exc_info=exc)
+        else:
+            self.goals_taken += 1
 
     def _due(self, key: str, version: int) -> bool:
         if self._seen.get(key) == version:

@@ -17,8 +17,8 @@ WebSocket). Everything the page needs comes from here:
                        and to Foxglove. 409 before the robot's pose is known,
                        502 when no service answered. ``?clear=1`` forgets the
                        plan and its goal; no query: the current plan (or null).
-                       While a goal is set, the server plans again from the
-                       robot each time it has moved ``replan_move_m``
+                       While a goal is set it is planned again as the robot
+                       drives (:class:`service.web.goal.GoalPlanner`)
 ``GET /api/state``     the health panel's JSON and each layer's seq and size
 ``WS /ws``             live updates: binary layer frames
                        (:func:`service.web.live.layer_frame`) and JSON text
@@ -53,24 +53,15 @@ from websockets.exceptions import ConnectionClosed
 from websockets.http11 import Request, Response
 
 from service.render import LAYERS, colormaps_json
+from service.web.goal import GoalPlanner, PlanLookupError
 from service.web.live import LiveMap, layer_frame, pose_xy_yaw
 
-__all__ = [
-    "ExplainFn",
-    "ExplainLookupError",
-    "PlanFn",
-    "PlanLookupError",
-    "WebServer",
-    "parse_host_port",
-]
+__all__ = ["ExplainFn", "ExplainLookupError", "WebServer", "parse_host_port"]
 
 log = logging.getLogger(__name__)
 
 #: Answers ``(x, y)`` (metres, map frame) with the explanation's fields.
 ExplainFn = Callable[[float, float], Awaitable[dict[str, Any]]]
-#: Plans from the robot's pose to the goal ``(x, y)`` (metres, map frame): the
-#: service's ``map/plan`` reply (the server keeps it in the LiveMap, for every viewer).
-PlanFn = Callable[[float, float], Awaitable[dict[str, Any]]]
 
 _STATIC: Final = {
     "/": ("index.html", "text/html; charset=utf-8"),
@@ -80,10 +71,6 @@ _STATIC: Final = {
 }
 HEALTH_PERIOD_S: Final = 1.0
 POSE_MIN_PERIOD_S: Final = 0.05
-#: A goal is planned again from the robot once it moved this far from the plan's start, m.
-REPLAN_MOVE_M: Final = 0.25
-#: How often the robot's progress towards a goal is checked, s (at most one plan per check).
-REPLAN_PERIOD_S: Final = 1.0
 
 
 class ExplainLookupError(Exception):
@@ -92,10 +79,6 @@ class ExplainLookupError(Exception):
     def __init__(self, message: str, status: int) -> None:
         super().__init__(message)
         self.status = status
-
-
-class PlanLookupError(ExplainLookupError):
-    """No plan could be asked for (no pose yet, no service); ``status``: the HTTP status."""
 
 
 def parse_host_port(text: str) -> tuple[str, int]:
@@ -134,11 +117,9 @@ class WebServer:
     """Serves ``live`` to browsers on ``host:port`` (port 0: any free one; see :attr:`port`).
 
     explain: asks the service about a cell (None: the page's hover says
-    "explain unavailable"). plan: plans from the robot to a goal (None: the
-    page cannot plan); while a goal is set it is planned again whenever the
-    robot has moved ``replan_move_m`` metres from the plan's start (checked
-    every ``replan_period_s``; 0 or less: one plan per goal), so the drawn
-    path starts at the robot. robot: shown in the title.
+    "explain unavailable"). goal: plans a clicked goal from the robot and
+    keeps it (None: the page cannot plan; its owner starts and closes it).
+    robot: shown in the title.
     """
 
     def __init__(
@@ -148,20 +129,13 @@ class WebServer:
         host: str = "127.0.0.1",
         port: int = 8080,
         explain: ExplainFn | None = None,
-        plan: PlanFn | None = None,
+        goal: GoalPlanner | None = None,
         robot: str = "robot",
-        replan_move_m: float = REPLAN_MOVE_M,
-        replan_period_s: float = REPLAN_PERIOD_S,
     ) -> None:
         self.live = live
         self.host, self._port = host, port
         self.explain = explain
-        self.plan = plan
-        self.replan_move_m, self.replan_period_s = replan_move_m, replan_period_s
-        #: the goal the page set last, (x, y) metres, map frame; None: none (or cleared)
-        self.goal: tuple[float, float] | None = None
-        self.replans = 0
-        self._replanner: asyncio.Task[None] | None = None
+        self.goal = goal
         self.robot = robot
         self._server: Server | None = None
         self.clients = 0
@@ -194,14 +168,11 @@ class WebServer:
             raise OSError(msg) from None
         if self.explain is not None:
             self._namer = asyncio.create_task(self._name_materials())
-        if self.plan is not None and self.replan_move_m > 0:
-            self._replanner = asyncio.create_task(self._follow_goal())
 
     async def close(self) -> None:
-        for task in (self._namer, self._replanner):
-            if task is not None:
-                task.cancel()
-                await asyncio.gather(task, return_exceptions=True)
+        if self._namer is not None:
+            self._namer.cancel()
+            await asyncio.gather(self._namer, return_exceptions=True)
         if self._server is not None:
             self._server.close()
             with contextlib.suppress(TimeoutError):
@@ -265,8 +236,8 @@ class WebServer:
 
     async def _plan(self, conn: ServerConnection, query: dict[str, list[str]]) -> Response:
         if query.get("clear"):
-            self.goal = None
-            self.live.on_plan(None)
+            if self.goal is not None:
+                self.goal.clear()
             return self._json(conn, 200, None)
         if not query:
             return self._json(conn, 200, self.live.plan)
@@ -276,37 +247,13 @@ class WebServer:
                 raise ValueError
         except (KeyError, ValueError, IndexError):
             return self._json(conn, 400, {"error": "need a finite goal x and y, metres: ?x=4&y=1"})
-        if self.plan is None:
+        if self.goal is None:
             return self._json(conn, 503, {"error": "this monitor cannot ask the service to plan"})
         try:
-            reply = await self.plan(x, y)
-        except ExplainLookupError as exc:
+            reply = await self.goal.set(x, y)
+        except PlanLookupError as exc:
             return self._json(conn, exc.status, {"error": str(exc)})
-        self.goal = (x, y)
-        self.live.on_plan(reply)  # every page and Foxglove show it, not only the asker
         return self._json(conn, 200, reply)
-
-    async def _follow_goal(self) -> None:
-        """Plan the goal again from the robot whenever it moved ``replan_move_m`` since the
-        plan's start: the drawn path keeps starting at the robot as it drives."""
-        assert self.plan is not None
-        while True:
-            await asyncio.sleep(self.replan_period_s)
-            goal, shown, pose = self.goal, self.live.plan, self.live.pose
-            if goal is None or shown is None or pose is None:
-                continue
-            x, y, _ = pose_xy_yaw(pose)
-            start = shown.get("start") or [x, y]
-            if math.dist((x, y), (float(start[0]), float(start[1]))) < self.replan_move_m:
-                continue
-            try:
-                reply = await self.plan(*goal)
-            except ExplainLookupError as exc:
-                log.debug("replanning to %s failed: %s", goal, exc)  # the last plan stays
-                continue
-            if self.goal == goal:  # not cleared or replaced meanwhile
-                self.replans += 1
-                self.live.on_plan(reply)
 
     def state_json(self) -> dict[str, Any]:
         """The health panel's data plus, per layer, its seq, size and when it arrived."""
@@ -368,7 +315,7 @@ class WebServer:
             "layers": list(LAYERS),
             "colormaps": colormaps_json(self.live.material_names),
             "explain": self.explain is not None,
-            "plan": self.plan is not None,
+            "plan": self.goal is not None,
         }
 
     def _path_json(self) -> dict[str, Any]:

@@ -170,6 +170,11 @@ async def test_a_goal_is_planned_from_the_robot_shown_to_pages_and_foxglove(
 
         # Foxglove's 3D panel publishes a goal (its publish tool, JSON on a client channel):
         # planned from the robot like a click, and the plan comes back on /travmap/plan.
+        # What the app sends, as in the open-source Foxglove Studio's successor (Lichtblick):
+        # players/FoxgloveWebSocketPlayer/index.ts #advertiseChannel advertises
+        # {topic, encoding: "json" (the server's), schemaName} and publish() sends
+        # JSON.stringify(msg); panels/ThreeDeeRender/publish.ts makePoseMessage /
+        # makePointMessage make {header: {stamp, frame_id: <fixed frame>}, pose | point}.
         async with connect(
             f"ws://127.0.0.1:{fox_server.port}", subprotocols=["foxglove.sdk.v1"], max_size=2**24
         ) as ws:

@@ -368,6 +368,31 @@ async def test_page_shows_the_map_explains_a_ramp_cell_and_plans(
         if DOCS_SHOT:
             (REPO / "docs" / "live_page.png").write_bytes(shot_bytes)
 
+        # "set goal" on: a plain click sets the goal too. "clear" forgets it, here and in
+        # the monitor (every view).
+        await browser.evaluate("document.getElementById('goal-mode').click()")
+        goal2 = await _plannable_goal(env, near=(6.5, -0.8))
+        gx, gy = await browser.evaluate(f"__travmap.worldToPage({goal2[0]}, {goal2[1]})")
+        await browser.click(gx, gy)
+        plan2 = await browser.wait_for(
+            "__travmap.plan && !__travmap.goalAsked && "
+            f"Math.abs(__travmap.plan.goal[0] - {goal2[0]}) < 0.1 && __travmap.plan",
+            timeout_s=10.0,
+        )
+        await _same_plan_from_the_service(env, plan2)
+        await browser.evaluate("document.getElementById('plan-clear').click()")
+        await browser.wait_for(
+            "__travmap.plan === null && document.getElementById('plan').innerText"
+            ".includes('no goal set')",
+            timeout_s=5.0,
+        )
+        assert env.state.live is not None
+        for _ in range(100):
+            if env.state.live.plan is None:
+                break
+            await asyncio.sleep(0.05)
+        assert env.state.live.plan is None
+
         # A layer switch redraws with that layer's colours.
         await browser.evaluate("document.querySelector('button[data-layer=slope]').click()")
         await browser.wait_for("__travmap.drawnSeq.slope > 0", timeout_s=5.0)

@@ -55,7 +55,7 @@ from workers.sim.scene import Scene
 
 # One event loop for the module: the drive fixture's sessions live across its tests, which
 # xdist keeps on one worker.
-pytestmark = [pytest.mark.asyncio(loop_scope="module"), pytest.mark.xdist_group("live_view")]
+pytestmark = [pytest.mark.asyncio(loop_scope="module"), pytest.mark.xdist_group("test_live_view")]
 
 REPO = Path(__file__).resolve().parents[2]
 #: Set to write the page's screenshot to docs/ (the README's picture): `make docs-screenshot`.

@@ -11,10 +11,19 @@ WebSocket). Everything the page needs comes from here:
 ``GET /api/explain``   ``?x=X&y=Y`` (metres, map frame): the service's
                        ``map/explain`` answer as JSON; 404 outside the map,
                        502 when no service answered
+``GET /api/plan``      ``?x=X&y=Y`` (metres, map frame): plan from the
+                       robot's pose to this goal (the service's ``map/plan``);
+                       the reply as JSON, also sent to every page (``plan``)
+                       and to Foxglove. 409 before the robot's pose is known,
+                       502 when no service answered. ``?clear=1`` forgets the
+                       plan and its goal; no query: the current plan (or null).
+                       While a goal is set it is planned again as the robot
+                       drives (:class:`service.web.goal.GoalPlanner`)
 ``GET /api/state``     the health panel's JSON and each layer's seq and size
 ``WS /ws``             live updates: binary layer frames
                        (:func:`service.web.live.layer_frame`) and JSON text
-                       frames (``hello``, ``pose``, ``path``, ``health``)
+                       frames (``hello``, ``pose``, ``path``, ``plan``,
+                       ``health``)
 =====================  =====================================================
 
 Per client, a sender coalesces: it waits for a change, then sends what
@@ -44,6 +53,7 @@ from websockets.exceptions import ConnectionClosed
 from websockets.http11 import Request, Response
 
 from service.render import LAYERS, colormaps_json
+from service.web.goal import GoalPlanner, PlanLookupError
 from service.web.live import LiveMap, layer_frame, pose_xy_yaw
 
 __all__ = ["ExplainFn", "ExplainLookupError", "WebServer", "parse_host_port"]
@@ -107,7 +117,9 @@ class WebServer:
     """Serves ``live`` to browsers on ``host:port`` (port 0: any free one; see :attr:`port`).
 
     explain: asks the service about a cell (None: the page's hover says
-    "explain unavailable"). robot: shown in the title.
+    "explain unavailable"). goal: plans a clicked goal from the robot and
+    keeps it (None: the page cannot plan; its owner starts and closes it).
+    robot: shown in the title.
     """
 
     def __init__(
@@ -117,11 +129,13 @@ class WebServer:
         host: str = "127.0.0.1",
         port: int = 8080,
         explain: ExplainFn | None = None,
+        goal: GoalPlanner | None = None,
         robot: str = "robot",
     ) -> None:
         self.live = live
         self.host, self._port = host, port
         self.explain = explain
+        self.goal = goal
         self.robot = robot
         self._server: Server | None = None
         self.clients = 0
@@ -201,6 +215,8 @@ class WebServer:
             return self._json(conn, 200, self.state_json())
         if path == "/api/explain":
             return await self._explain(conn, parse_qs(url.query))
+        if path == "/api/plan":
+            return await self._plan(conn, parse_qs(url.query))
         return self._json(conn, 404, {"error": f"no such page: {path}"})
 
     async def _explain(self, conn: ServerConnection, query: dict[str, list[str]]) -> Response:
@@ -217,6 +233,27 @@ class WebServer:
         except ExplainLookupError as exc:
             return self._json(conn, exc.status, {"error": str(exc)})
         return self._json(conn, 200, {"x": x, "y": y, "fields": fields})
+
+    async def _plan(self, conn: ServerConnection, query: dict[str, list[str]]) -> Response:
+        if query.get("clear"):
+            if self.goal is not None:
+                self.goal.clear()
+            return self._json(conn, 200, None)
+        if not query:
+            return self._json(conn, 200, self.live.plan)
+        try:
+            x, y = float(query["x"][0]), float(query["y"][0])
+            if not (math.isfinite(x) and math.isfinite(y)):
+                raise ValueError
+        except (KeyError, ValueError, IndexError):
+            return self._json(conn, 400, {"error": "need a finite goal x and y, metres: ?x=4&y=1"})
+        if self.goal is None:
+            return self._json(conn, 503, {"error": "this monitor cannot ask the service to plan"})
+        try:
+            reply = await self.goal.set(x, y)
+        except PlanLookupError as exc:
+            return self._json(conn, exc.status, {"error": str(exc)})
+        return self._json(conn, 200, reply)
 
     def state_json(self) -> dict[str, Any]:
         """The health panel's data plus, per layer, its seq, size and when it arrived."""
@@ -243,6 +280,9 @@ class WebServer:
             await self._send_json(ws, self._hello())
             await self._send_json(ws, self._path_json())
             client.path_version = self.live.path_version
+            # Null too: a page that outlived a restarted monitor forgets the plan it drew.
+            await self._send_json(ws, {"type": "plan", "plan": self.live.plan})
+            client.plan_version = self.live.plan_version
             while not reader.done():
                 await self._send_changes(ws, client)
                 wake.clear()
@@ -275,6 +315,7 @@ class WebServer:
             "layers": list(LAYERS),
             "colormaps": colormaps_json(self.live.material_names),
             "explain": self.explain is not None,
+            "plan": self.goal is not None,
         }
 
     def _path_json(self) -> dict[str, Any]:
@@ -320,6 +361,9 @@ class WebServer:
                                                       for x, y in pts[-new:]]})  # fmt: skip
             else:
                 await self._send_json(ws, self._path_json())
+        if client.plan_version != live.plan_version:
+            client.plan_version = live.plan_version
+            await self._send_json(ws, {"type": "plan", "plan": live.plan})
         if now - client.health_sent_s >= HEALTH_PERIOD_S or (
             client.health_version != live.health_version and now - client.health_sent_s >= 0.5
         ):
@@ -372,6 +416,7 @@ class _Client:
         self.pose_version = -1
         self.pose_sent_s = 0.0
         self.path_version = 0
+        self.plan_version = 0
         self.health_version = -1
         self.health_sent_s = 0.0
         self.names = 0

@@ -394,7 +394,8 @@ class BagMapper:
         try:
             g = self.cfg.geometry
             gate = (g.min_range_m, g.max_range_m)
-            for item in _prefetch(bag.events(choice), self.prefetch, reader_cpu, gate):
+            events = bag.events(choice, cloud_views=True)
+            for item in _prefetch(events, self.prefetch, reader_cpu, gate):
                 log_ns = item.event.log_ns
                 self._bag_now_s = log_ns * 1e-9
                 await self._handle(item)

@@ -36,6 +36,7 @@ from workers.geometry import (
 )
 from workers.grid import LayerWindow, TiledGrid, TileStats, Window
 from workers.interpolation import interpolate
+from workers.map_kernels import finish_refit, step_lethal_fast
 from workers.tile_store import TileStore
 from workers.traversability import (
     CellExplanation,
@@ -249,11 +250,8 @@ class TerrainMap:
         L["alpha"][s] = fit.alpha
         L["step"][s] = fit.step
         L["rough"][s] = fit.rough
-        mom = L["moments"][s]
-        with np.errstate(invalid="ignore", divide="ignore"):
-            L["zmean"][s] = np.where(mom[..., 0] > 0, mom[..., 3] / mom[..., 0], np.nan)
-        known = np.isfinite(fit.alpha)
-        L["slope_t"][s][known] = stamp_s
+        # zmean = m_z / n and the slope stamp of the fitted cells, in one pass.
+        finish_refit(L["moments"], fit.alpha, L["zmean"], L["slope_t"], window, stamp_s)
         self.scans += 1
         self._mark(window)
         return window
@@ -380,7 +378,8 @@ class TerrainMap:
         if step_limit is not None:
             # A step the robot cannot drive over is lethal, known slope or not (a face
             # often has no plane to fit); the cell is then measured, not interpolated.
-            stepped = step_lethal(L, w, spec.resolution, step_limit)
+            # step_lethal's rule, compiled (tests/test_map_kernels.py: the same cells)
+            stepped = step_lethal_fast(L, w, spec.resolution, step_limit)
             trav[stepped] = 100.0
             conf[stepped] = np.where(np.isfinite(conf[stepped]), conf[stepped], 0.5)
         L["trav"][s] = trav

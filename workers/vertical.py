@@ -73,6 +73,25 @@ class VerticalParams:
                 raise ValueError(msg)
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _sub_cell(x, y, ox, oy, fine, sub, inv_sub):  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba helper
+    """Sub-cell (si, sj) of world point (x, y) and its cell (si // sub, sj // sub).
+
+    The cell without an integer division (~25 cycles, four of them per point were
+    most of the kernel's time): the float quotient is within one of it and the two
+    corrections make it exact (for si >= 0, the only ones used).
+    """
+    si = int(math.floor((y - oy) / fine))
+    sj = int(math.floor((x - ox) / fine))
+    i = int(si * inv_sub)
+    i += 1 if (i + 1) * sub <= si else 0
+    i -= 1 if i * sub > si else 0
+    j = int(sj * inv_sub)
+    j += 1 if (j + 1) * sub <= sj else 0
+    j -= 1 if j * sub > sj else 0
+    return si, sj, i, j
+
+
 def _mark_py(  # noqa: PLR0917 - numba calls it positionally
     pts: npt.NDArray[np.floating[Any]],
     ox: float,
@@ -94,56 +113,67 @@ def _mark_py(  # noqa: PLR0917 - numba calls it positionally
     """Returns (marked, blocks used); (-1, used) when the pool is full (nothing changed)."""
     n = pts.shape[0]
     h, w = zmin.shape
-    fi = np.empty(n, np.int64)  # sub-cell row from the grid origin, -1 outside
-    fj = np.empty(n, np.int64)
+    inv_sub = 1.0 / sub
     # Pass 1: each touched cell's height range, this scan joined with the map's.
+    # Per point only its flat cell index (-1 outside) is kept, not four indices
+    # (32 bytes a point, whose memory traffic cost more than the arithmetic that
+    # recomputes them for the few points of stepped cells).
+    cell = np.empty(n, np.int64)
     slo = zmin.copy()
     shi = zmax.copy()
+    lo = slo.reshape(-1)
+    hi = shi.reshape(-1)
     for p in range(n):
-        si = int(math.floor((pts[p, 1] - oy) / fine))
-        sj = int(math.floor((pts[p, 0] - ox) / fine))
-        i = si // sub
-        j = sj // sub
+        si, sj, i, j = _sub_cell(pts[p, 0], pts[p, 1], ox, oy, fine, sub, inv_sub)
         if si < 0 or sj < 0 or i >= h or j >= w:
-            fi[p] = -1
+            cell[p] = -1
             continue
-        fi[p] = si
-        fj[p] = sj
+        c = i * w + j
+        cell[p] = c
         z = np.float32(pts[p, 2])
-        slo[i, j] = min(slo[i, j], z)
-        shi[i, j] = max(shi[i, j], z)
+        lo[c] = min(lo[c], z)
+        hi[c] = max(hi[c], z)
     # The points of stepped cells, and blocks for the cells that have none yet
     # (all or nothing: a full pool changes nothing and asks for a bigger one).
+    # Their sub-cells and cells go in lists of their own (only m entries are
+    # written: the untouched pages of np.empty cost nothing).
     idx = np.empty(n, np.int64)
+    fi = np.empty(n, np.int64)  # sub-cell row / column from the grid origin
+    fj = np.empty(n, np.int64)
+    cell_i = np.empty(n, np.int64)  # and the cell's
+    cell_j = np.empty(n, np.int64)
     m = 0
     need = 0
     for p in range(n):
-        if fi[p] < 0:
+        c = cell[p]
+        if c < 0:
             continue
-        i = fi[p] // sub
-        j = fj[p] // sub
-        if shi[i, j] - slo[i, j] > mixed_dz:
+        if hi[c] - lo[c] > mixed_dz:
+            si, sj, i, j = _sub_cell(pts[p, 0], pts[p, 1], ox, oy, fine, sub, inv_sub)
             idx[m] = p
+            fi[m] = si
+            fj[m] = sj
+            cell_i[m] = i
+            cell_j[m] = j
             m += 1
             if block[i, j] == -1:
                 block[i, j] = -2
                 need += 1
     if used + need > plo.shape[0]:
         for q in range(m):
-            p = idx[q]
-            if block[fi[p] // sub, fj[p] // sub] == -2:
-                block[fi[p] // sub, fj[p] // sub] = -1
+            if block[cell_i[q], cell_j[q]] == -2:
+                block[cell_i[q], cell_j[q]] = -1
         return -1, used
     # Pass 2: remember the sub-cell height ranges of stepped cells.
     for q in range(m):
         p = idx[q]
-        i = fi[p] // sub
-        j = fj[p] // sub
+        i = cell_i[q]
+        j = cell_j[q]
         if block[i, j] == -2:
             block[i, j] = used
             used += 1
         b = block[i, j]
-        k = (fi[p] - i * sub) * sub + (fj[p] - j * sub)
+        k = (fi[q] - i * sub) * sub + (fj[q] - j * sub)
         z = np.float32(pts[p, 2])
         if pcnt[b, k] == 0:
             plo[b, k] = z
@@ -156,16 +186,16 @@ def _mark_py(  # noqa: PLR0917 - numba calls it positionally
     marked = 0
     for q in range(m):
         p = idx[q]
-        i = fi[p] // sub
-        j = fj[p] // sub
+        i = cell_i[q]
+        j = cell_j[q]
         b = block[i, j]
-        k = (fi[p] - i * sub) * sub + (fj[p] - j * sub)
+        k = (fi[q] - i * sub) * sub + (fj[q] - j * sub)
         face = phi[b, k] - plo[b, k] > sub_dz
         if not face and pcnt[b, k] < min_pts:
             for di in range(-1, 2):
                 for dj in range(-1, 2):
-                    qi = fi[p] + di
-                    qj = fj[p] + dj
+                    qi = fi[q] + di
+                    qj = fj[q] + dj
                     ci = qi // sub
                     cj = qj // sub
                     if qi < 0 or qj < 0 or ci >= h or cj >= w:

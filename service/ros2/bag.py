@@ -29,7 +29,7 @@ from pathlib import Path
 from typing import Any, Final, Literal
 
 from service.ros2.convert import COLOR_ENCODINGS, DEPTH_ENCODINGS, is_depth_format
-from service.ros2.errors import BagError
+from service.ros2.errors import BagError, ConversionError
 
 __all__ = [
     "CAMERA_INFO",
@@ -400,14 +400,27 @@ class Bag:
 
     # -- messages ------------------------------------------------------------------------
     def events(
-        self, choice: TopicChoice, *, start_ns: int | None = None, stop_ns: int | None = None
+        self,
+        choice: TopicChoice,
+        *,
+        start_ns: int | None = None,
+        stop_ns: int | None = None,
+        cloud_views: bool = False,
     ) -> Iterator[BagEvent]:
         """The chosen topics' messages in log-time order, deserialised.
 
         A message that does not deserialise is counted (``counts.undecodable``)
         and skipped. A read failure (truncated or corrupt file) raises BagError
         after everything before it was yielded.
+        cloud_views: a rosbag2 bag's PointCloud2 messages are parsed by hand
+        (:func:`service.ros2.cdr_cloud.pointcloud2_from_cdr`: the same
+        attributes, ``data`` a view of the stored bytes) instead of by rosbags;
+        bytes that do not parse go to rosbags, which decides as before.
         """
+        from service.ros2.cdr_cloud import pointcloud2_from_cdr
+
+        # Only rosbag2 stores CDR; a ROS 1 bag's wire format is rosbags' to read.
+        views = cloud_views and self.format != "ros1"
         roles = choice.roles()
         conns = [c for c in self.reader.connections if c.topic in roles]
         if not conns:
@@ -435,7 +448,14 @@ class Bag:
             try:
                 # A memoryview: rosbags slices the CDR payload, and slicing bytes
                 # would copy a 6 MB scan.
-                msg_obj = self.reader.deserialize(memoryview(raw), conn.msgtype)
+                msg_obj = None
+                if views and conn.msgtype == POINTCLOUD2:
+                    try:
+                        msg_obj = pointcloud2_from_cdr(raw)
+                    except ConversionError:
+                        msg_obj = None  # rosbags says what is wrong with it
+                if msg_obj is None:
+                    msg_obj = self.reader.deserialize(memoryview(raw), conn.msgtype)
             except self._errors as exc:
                 bad[conn.topic] = bad.get(conn.topic, 0) + 1
                 log.warning(

@@ -107,6 +107,12 @@ class MapRun:
     # their kernels in, one call at a time): the process's, less the reader's, s
     cpu_main_s: float = 0.0
     cpu_reader_s: float = 0.0  # CPU time of the reader thread (read, decode, convert), s
+    #: CPU time per stage, s: the reader's ``read`` (bag I/O, decompression),
+    #: ``decode`` (CDR to message), ``convert`` (message to points: no-return drop,
+    #: range gate; TF to transforms); the map's ``transform``, ``geometry``,
+    #: ``fusion``, ``traversability`` (:attr:`workers.terrain_map.TerrainMap.cpu`);
+    #: ``other``: the rest of the mapping thread (pipelines, poses, the loop).
+    stages: dict[str, float] = field(default_factory=dict)
     bag_s: float = 0.0
     error: str | None = None
 
@@ -185,19 +191,24 @@ def _prefetch(
     depth: int,
     cpu: list[float] | None = None,
     range_m: tuple[float, float] | None = None,
+    stages: dict[str, float] | None = None,
 ) -> Iterator[_Converted]:
     """Read and convert ahead in a thread; a BagError is re-raised in the caller's thread.
 
     cpu: if given, the reader thread's CPU time (s) is appended when it ends.
+    stages: if given, its ``convert`` CPU time (s) is added there.
     """
     q: queue.Queue[Any] = queue.Queue(maxsize=depth)
     stop = threading.Event()
 
     def work() -> None:
         c0 = time.thread_time()
+        t_convert = 0.0
         try:
             for ev in events:
+                t0 = time.thread_time()
                 item = _convert(ev, range_m)
+                t_convert += time.thread_time() - t0
                 while not stop.is_set():
                     try:
                         q.put(item, timeout=0.1)
@@ -210,6 +221,8 @@ def _prefetch(
         except BaseException as exc:  # handed to the consumer, which re-raises it
             q.put(exc)
         finally:
+            if stages is not None:
+                stages["convert"] = stages.get("convert", 0.0) + t_convert
             if cpu is not None:
                 cpu.append(time.thread_time() - c0)
 
@@ -285,13 +298,16 @@ class BagMapper:
         recorder: Any = None,
         record_period_s: float = 1.0,
         store: TileStore | None = None,
+        cloud_views: bool = True,
     ) -> None:
         """``recognizer`` and ``segmenter`` (both, or neither) turn perception on;
         ``store``: where tiles that leave the resident window go (default memory);
         ``bus`` is where the VLM scheduler announces materials (None: nowhere).
         ``recorder`` (a :class:`service.ros2.record.GridRecorder`, open) gets the
         full traversability, slope and friction grids every ``record_period_s`` of
-        bag time and at the end."""
+        bag time and at the end. ``cloud_views``: PointCloud2 parsed from its CDR
+        bytes, points a view (:mod:`service.ros2.cdr_cloud`); False: rosbags'
+        deserialiser (the peer ``travmap bench bag --baseline`` compares)."""
         from service.friction_cache import cache_from_config
         from service.keys import Keys
 
@@ -341,6 +357,7 @@ class BagMapper:
             self.stats[name] += 0  # every counter shows in the stats, zero or not
         self.progress = progress
         self.prefetch = prefetch
+        self.cloud_views = cloud_views
         #: Every frame named in the bag's TF so far.
         self.frames: set[str] = set()
         self._pending: deque[PointCloud] = deque()
@@ -386,16 +403,18 @@ class BagMapper:
         self._bag_now_s = bag.start_ns * 1e-9
         self.rt.cache = cache_from_config(self.cfg, now_s=self._bag_now_s)
         result = MapRun(world_frame=self.world_frame)
-        t0, c0 = time.perf_counter(), time.process_time()
+        cpu0 = dict(self.map.cpu)
+        t0, c0, m0 = time.perf_counter(), time.process_time(), time.thread_time()
         reader_cpu: list[float] = []
+        reader_stages: dict[str, float] = {}
         span = max(bag.end_ns - bag.start_ns, 1)
         last_progress = 0.0
         log_ns = bag.start_ns
         try:
             g = self.cfg.geometry
             gate = (g.min_range_m, g.max_range_m)
-            events = bag.events(choice, cloud_views=True)
-            for item in _prefetch(events, self.prefetch, reader_cpu, gate):
+            events = bag.events(choice, cloud_views=self.cloud_views, cpu=reader_stages)
+            for item in _prefetch(events, self.prefetch, reader_cpu, gate, reader_stages):
                 log_ns = item.event.log_ns
                 self._bag_now_s = log_ns * 1e-9
                 await self._handle(item)
@@ -414,8 +433,14 @@ class BagMapper:
             self.progress(done / 1e9, span / 1e9, self.stats)
         result.wall_s = time.perf_counter() - t0
         result.cpu_s = time.process_time() - c0
+        main_s = time.thread_time() - m0  # this thread: the loop and every kernel
         result.cpu_reader_s = sum(reader_cpu)
         result.cpu_main_s = max(0.0, result.cpu_s - result.cpu_reader_s)
+        stages = {k: reader_stages.get(k, 0.0) for k in ("read", "decode", "convert")}
+        stages.update({k: v - cpu0.get(k, 0.0) for k, v in self.map.cpu.items()})
+        mapped = sum(stages[k] for k in self.map.cpu)
+        stages["other"] = max(0.0, main_s - mapped)
+        result.stages = stages
         result.bag_s = (log_ns - bag.start_ns) / 1e9 if result.error else span / 1e9
         result.stats = dict(self.stats)
         return result

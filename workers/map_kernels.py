@@ -59,6 +59,44 @@ def finish_refit(
 
 
 @njit(cache=True, nogil=True)
+def _step_needs_tan(z, zmin, zmax, alpha, i0, j0, limit, need):  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel
+    """need (h, w): the cells whose tangent can decide a test of the step rule.
+
+    Both tests subtract a non-negative rise (a tangent of a slope in [0, pi/2)
+    times a length) from a height difference: where the difference is at most
+    the limit (or NaN) the test fails whatever the tangent, since subtracting a
+    non-negative number never rounds upwards. So a tangent is needed only for a
+    cell whose range, or an edge of which, exceeds the limit, and for a cell
+    whose slope is outside [0, 1.5] rad (where it could be negative). Returns
+    the count.
+    """
+    h, w = need.shape
+    k = 0
+    for a in range(h):
+        for b in range(w):
+            rng = np.float64(zmax[i0 + a, j0 + b] - zmin[i0 + a, j0 + b])
+            al = alpha[i0 + a, j0 + b]
+            odd = not (al >= 0.0 and al <= 1.5) and not math.isnan(al)
+            need[a, b] = rng > limit or odd
+    for a in range(h - 1):
+        for b in range(w):
+            dz = abs(np.float64(z[i0 + a + 1, j0 + b]) - np.float64(z[i0 + a, j0 + b]))
+            if dz > limit:
+                need[a, b] = True
+                need[a + 1, b] = True
+    for a in range(h):
+        for b in range(w - 1):
+            dz = abs(np.float64(z[i0 + a, j0 + b + 1]) - np.float64(z[i0 + a, j0 + b]))
+            if dz > limit:
+                need[a, b] = True
+                need[a, b + 1] = True
+    for a in range(h):
+        for b in range(w):
+            k += 1 if need[a, b] else 0
+    return k
+
+
+@njit(cache=True, nogil=True)
 def _step(z, zmin, zmax, tan_a, i0, j0, c_in, res, limit, out):  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel
     """out (h, w) over rows i0.., cols j0.. of the layers (the window grown by one,
     clipped); tan_a: its (h, w) tangents. The expressions of step_lethal, term for term."""
@@ -96,14 +134,23 @@ def step_lethal_fast(
     ``limit_m`` (m) inside the cell or across an edge, beyond their slope's rise.
 
     The tangents are numpy's (``np.tan``), as in the reference, so a cell on the
-    threshold falls the same side of it.
+    threshold falls the same side of it; they are computed only for the cells
+    whose tangent can decide a test (``_step_needs_tan``: a step somewhere near).
     """
     zmean, zmin, zmax, alpha = L["zmean"], L["zmin"], L["zmax"], L["alpha"]
     h, wd = zmean.shape
     i0, i1, j0, j1 = max(w.i0 - 1, 0), min(w.i1 + 1, h), max(w.j0 - 1, 0), min(w.j1 + 1, wd)
-    a = alpha[i0:i1, j0:j1].astype(np.float64)
-    np.nan_to_num(a, copy=False, nan=0.0)
-    tan_a = np.tan(a, out=a)
+    need = np.empty((i1 - i0, j1 - j0), dtype=np.bool_)
+    k = _step_needs_tan(zmean, zmin, zmax, alpha, i0, j0, float(limit_m), need)
+    if 4 * k > need.size:  # steps everywhere: a gather would cost more than it saves
+        tan_a = np.tan(np.nan_to_num(alpha[i0:i1, j0:j1].astype(np.float64), nan=0.0))
+    else:
+        # numpy's tangent (~20 ns a cell, most of the rule's cost) where it can
+        # decide a test; elsewhere 0 stands in and decides nothing.
+        tan_a = np.zeros((i1 - i0, j1 - j0))
+        if k:
+            a = alpha[i0:i1, j0:j1][need].astype(np.float64)
+            tan_a[need] = np.tan(np.nan_to_num(a, nan=0.0))
     out = np.empty((i1 - i0, j1 - j0), dtype=np.bool_)
     # The tangent's tolerance of eqs. in step_lethal: res * sqrt(2), a Python float first.
     c_in = res * math.sqrt(2.0)

@@ -5,12 +5,14 @@ the pure kernels in order — geometry (eqs. 1-3), friction projection and
 fusion (eqs. 4-10), traversability (eqs. 11-15), interpolation (eqs. 16-18)
 — and keeps track of the changed window, as a Nav2 layer does
 (``updateBounds`` then ``updateCosts``). No I/O, no clock: callers pass
-stamps in seconds.
+stamps in seconds (the one clock read is the CPU time per stage, ``cpu``, a
+profile that changes nothing).
 """
 
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -148,6 +150,13 @@ class TerrainMap:
         self._dirty = Window.none()
         self.scans = 0
         self.frames = 0
+        #: CPU time (s, of the calling thread) spent per stage: ``transform`` (sensor
+        #: to world, range gate), ``geometry`` (vertical filter, moments, plane fit),
+        #: ``fusion`` (friction fusion, eqs. 4-10), ``traversability`` (eqs. 11-18 and
+        #: the step rule). For profiles (``travmap bench bag``); two clock reads a stage.
+        self.cpu: dict[str, float] = dict.fromkeys(
+            ("transform", "geometry", "fusion", "traversability"), 0.0
+        )
 
     @property
     def spec(self) -> GridSpec | None:
@@ -208,7 +217,22 @@ class TerrainMap:
         if points_s.ndim != 2 or points_s.shape[0] == 0:
             msg = f"scan must be a non-empty (N, 3) array, got shape {points_s.shape}"
             raise ValueError(msg)
+        c0 = time.thread_time()
         points_w, box = sensor_to_world(points_s, T_w_s, min_range=min_range, max_range=max_range)
+        c1 = time.thread_time()
+        self.cpu["transform"] += c1 - c0
+        try:
+            return self._integrate_world(points_w, box, stamp_s)
+        finally:
+            self.cpu["geometry"] += time.thread_time() - c1
+
+    def _integrate_world(
+        self,
+        points_w: npt.NDArray[np.float64],
+        box: tuple[float, float, float, float] | None,
+        stamp_s: float,
+    ) -> Window:
+        """integrate_scan after the transform: world points (m) and their xy box."""
         if box is None:
             return Window.none()
         self._ensure((box[0], box[1]), (box[2], box[3]))
@@ -304,6 +328,7 @@ class TerrainMap:
         stamp_s: float,
     ) -> Window:
         """Fuse an observation projected against ``spec`` (from ``begin_friction``)."""
+        c0 = time.thread_time()
         obs = self._rebase(spec, obs)
         L = self.grid.layers
         window = fuse_friction(
@@ -319,6 +344,7 @@ class TerrainMap:
         )
         self.frames += 1
         self._mark(window)
+        self.cpu["fusion"] += time.thread_time() - c0
         return window
 
     def _rebase(self, spec: GridSpec, obs: FrictionObservation) -> FrictionObservation:
@@ -362,6 +388,13 @@ class TerrainMap:
 
     def update_traversability(self, window: Window) -> Window:
         """Recompute O_trav (and interpolation) over ``window``; returns what changed."""
+        c0 = time.thread_time()
+        try:
+            return self._update_traversability(window)
+        finally:
+            self.cpu["traversability"] += time.thread_time() - c0
+
+    def _update_traversability(self, window: Window) -> Window:
         spec = self.grid.spec
         if spec is None or window.empty:
             return Window.none()

@@ -23,11 +23,13 @@ from __future__ import annotations
 import logging
 import sqlite3
 import struct
+import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Final, Literal
 
+from service.ros2.cdr_cloud import pointcloud2_from_cdr
 from service.ros2.convert import COLOR_ENCODINGS, DEPTH_ENCODINGS, is_depth_format
 from service.ros2.errors import BagError, ConversionError
 
@@ -406,6 +408,7 @@ class Bag:
         start_ns: int | None = None,
         stop_ns: int | None = None,
         cloud_views: bool = False,
+        cpu: dict[str, float] | None = None,
     ) -> Iterator[BagEvent]:
         """The chosen topics' messages in log-time order, deserialised.
 
@@ -416,9 +419,9 @@ class Bag:
         (:func:`service.ros2.cdr_cloud.pointcloud2_from_cdr`: the same
         attributes, ``data`` a view of the stored bytes) instead of by rosbags;
         bytes that do not parse go to rosbags, which decides as before.
+        cpu: if given, the calling thread's CPU time (s) is added to ``cpu["read"]``
+        (reading and decompressing the bag) and ``cpu["decode"]`` (bytes to message).
         """
-        from service.ros2.cdr_cloud import pointcloud2_from_cdr
-
         # Only rosbag2 stores CDR; a ROS 1 bag's wire format is rosbags' to read.
         views = cloud_views and self.format != "ros1"
         roles = choice.roles()
@@ -426,48 +429,66 @@ class Bag:
         if not conns:
             return
         it = self.reader.messages(connections=conns, start=start_ns, stop=stop_ns)
-        read = self.counts.read
-        bad = self.counts.undecodable
         last_ns = self.start_ns
         n = 0
-        while True:
-            try:
-                item = next(it)
-            except StopIteration:
-                return
-            except self._errors as exc:
-                at = (last_ns - self.start_ns) / 1e9
-                msg = (
-                    f"{self.path}: the bag is corrupt or truncated after {n} messages "
-                    f"({at:.2f} s into it): {_why(exc)}"
-                )
-                raise BagError(msg) from None
-            conn, t, raw = item
-            last_ns = int(t)
-            n += 1
-            try:
-                # A memoryview: rosbags slices the CDR payload, and slicing bytes
-                # would copy a 6 MB scan.
-                msg_obj = None
-                if views and conn.msgtype == POINTCLOUD2:
-                    try:
-                        msg_obj = pointcloud2_from_cdr(raw)
-                    except ConversionError:
-                        msg_obj = None  # rosbags says what is wrong with it
-                if msg_obj is None:
-                    msg_obj = self.reader.deserialize(memoryview(raw), conn.msgtype)
-            except self._errors as exc:
-                bad[conn.topic] = bad.get(conn.topic, 0) + 1
-                log.warning(
-                    "%s: skipping an undecodable %s on %s: %s",
-                    self.path,
-                    conn.msgtype,
-                    conn.topic,
-                    _why(exc),
-                )
-                continue
-            read[conn.topic] = read.get(conn.topic, 0) + 1
-            yield BagEvent(roles[conn.topic], conn.topic, last_ns, msg_obj, raw, conn.msgtype)
+        clock = time.thread_time
+        t_read = t_decode = 0.0
+        try:
+            while True:
+                t0 = clock()
+                try:
+                    item = next(it)
+                except StopIteration:
+                    return
+                except self._errors as exc:
+                    at = (last_ns - self.start_ns) / 1e9
+                    msg = (
+                        f"{self.path}: the bag is corrupt or truncated after {n} messages "
+                        f"({at:.2f} s into it): {_why(exc)}"
+                    )
+                    raise BagError(msg) from None
+                t1 = clock()
+                t_read += t1 - t0
+                ev = self._decoded(item, roles, views)
+                t_decode += clock() - t1
+                n += 1
+                last_ns = int(item[1])
+                if ev is not None:
+                    yield ev
+        finally:
+            if cpu is not None:
+                cpu["read"] = cpu.get("read", 0.0) + t_read
+                cpu["decode"] = cpu.get("decode", 0.0) + t_decode
+
+    def _decoded(self, item: Any, roles: dict[str, EventKind], views: bool) -> BagEvent | None:
+        """One message read from the bag as an event; None if it does not deserialise
+        (counted in ``counts.undecodable``)."""
+        read = self.counts.read
+        bad = self.counts.undecodable
+        conn, t, raw = item
+        try:
+            # A memoryview: rosbags slices the CDR payload, and slicing bytes
+            # would copy a 6 MB scan.
+            msg_obj = None
+            if views and conn.msgtype == POINTCLOUD2:
+                try:
+                    msg_obj = pointcloud2_from_cdr(raw)
+                except ConversionError:
+                    msg_obj = None  # rosbags says what is wrong with it
+            if msg_obj is None:
+                msg_obj = self.reader.deserialize(memoryview(raw), conn.msgtype)
+        except self._errors as exc:
+            bad[conn.topic] = bad.get(conn.topic, 0) + 1
+            log.warning(
+                "%s: skipping an undecodable %s on %s: %s",
+                self.path,
+                conn.msgtype,
+                conn.topic,
+                _why(exc),
+            )
+            return None
+        read[conn.topic] = read.get(conn.topic, 0) + 1
+        return BagEvent(roles[conn.topic], conn.topic, int(t), msg_obj, raw, conn.msgtype)
 
 
 def _why(exc: BaseException) -> str:

@@ -1,0 +1,145 @@
+"""The compiled per-scan bookkeeping (workers.map_kernels) against the numpy it replaced.
+
+Bit for bit: the map's layers after ``travmap map`` must not change. The
+numpy expressions are the ones TerrainMap used before (zmean, slope stamp),
+and ``step_lethal`` itself for the step rule; the layers are random with the
+map's fills (+inf/-inf heights, NaN means and slopes) and windows that touch
+the grid's edges. Also the branch-light ``sensor_to_world`` against
+``transform_points`` and a plain range gate.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import pytest
+
+from workers.geometry import sensor_to_world, transform_points
+from workers.grid import Window
+from workers.map_kernels import finish_refit, step_lethal_fast
+from workers.terrain_map import step_lethal
+
+WINDOWS = [Window(0, 40, 0, 30), Window(5, 17, 3, 29), Window(39, 40, 0, 1), Window(10, 11, 4, 25)]
+
+
+def _layers(seed: int, h: int = 40, w: int = 30) -> dict[str, npt.NDArray[Any]]:
+    rng = np.random.default_rng(seed)
+    zmin = rng.normal(0, 0.2, (h, w)).astype(np.float32)
+    zmax = zmin + rng.exponential(0.1, (h, w)).astype(np.float32)
+    zmean = ((zmin + zmax) / 2 + rng.normal(0, 0.3, (h, w))).astype(np.float32)
+    alpha = rng.uniform(0, 1.2, (h, w)).astype(np.float32)
+    empty = rng.random((h, w)) < 0.2
+    zmin[empty], zmax[empty], zmean[empty] = np.inf, -np.inf, np.nan
+    alpha[empty | (rng.random((h, w)) < 0.1)] = np.nan
+    return {"zmin": zmin, "zmax": zmax, "zmean": zmean, "alpha": alpha}
+
+
+@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("limit", [0.05, 0.3])
+def test_the_compiled_step_rule_marks_the_cells_step_lethal_marks(seed: int, limit: float) -> None:
+    L = _layers(seed)
+    for w in WINDOWS:
+        ref = step_lethal(L, w, 0.25, limit)
+        fast = step_lethal_fast(L, w, 0.25, limit)
+        assert fast.shape == ref.shape == w.shape
+        assert np.array_equal(fast, ref), f"window {w}"
+    assert step_lethal(L, WINDOWS[0], 0.25, limit).any()  # the test has steps to find
+
+
+def test_the_step_rule_at_its_threshold_falls_the_same_side() -> None:
+    """Heights built so that range - rise is within an ulp of the limit: the compiled
+    rule must round as numpy does (float32 range, float64 tangent terms)."""
+    L = _layers(7, 6, 6)
+    L["alpha"][:] = 0.0
+    L["zmin"][:] = 0.0
+    L["zmax"][:] = np.float32(0.3)
+    L["zmean"][:] = 0.0
+    L["zmean"][:, 3:] = np.nextafter(np.float32(0.3), np.float32(1))  # an edge just over
+    w = Window(0, 6, 0, 6)
+    for limit in (float(np.float32(0.3)), 0.3, 0.29999999, 0.30000001):
+        assert np.array_equal(step_lethal_fast(L, w, 0.25, limit), step_lethal(L, w, 0.25, limit))
+
+
+def test_finish_refit_writes_zmean_and_the_stamp_as_the_numpy_did() -> None:
+    rng = np.random.default_rng(3)
+    h, w = 30, 20
+    moments = rng.normal(0, 5, (h, w, 10))
+    moments[..., 0] = rng.integers(0, 4, (h, w)).astype(np.float64)  # counts, 0 = empty
+    zmean = np.full((h, w), 7.0, np.float32)
+    slope_t = np.full((h, w), -1.0)
+    ref_z, ref_t = zmean.copy(), slope_t.copy()
+    win = Window(3, 25, 0, 20)
+    alpha = rng.uniform(0, 1, win.shape).astype(np.float32)
+    alpha[rng.random(win.shape) < 0.3] = np.nan
+    finish_refit(moments, alpha, zmean, slope_t, win, 12.5)
+    # What TerrainMap.integrate_scan did before (numpy):
+    s = win.slices
+    mom = moments[s]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ref_z[s] = np.where(mom[..., 0] > 0, mom[..., 3] / mom[..., 0], np.nan)
+    ref_t[s][np.isfinite(alpha)] = 12.5
+    assert np.array_equal(zmean.view(np.uint32), ref_z.view(np.uint32))  # NaNs too
+    assert np.array_equal(slope_t, ref_t)
+    with pytest.raises(ValueError, match="window's shape"):
+        finish_refit(moments, alpha[1:], zmean, slope_t, win, 0.0)
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_sensor_to_world_moves_and_gates_as_the_reference(dtype: type) -> None:
+    rng = np.random.default_rng(5)
+    pts = rng.uniform(-30, 30, (5000, 3)).astype(dtype)
+    c, s = np.cos(0.7), np.sin(0.7)
+    T = np.array([[c, -s, 0, 3.0], [s, c, 0, -2.0], [0, 0, 1, 0.4], [0, 0, 0, 1]])
+    out, box = sensor_to_world(pts, T, min_range=1.0, max_range=25.0)
+    r2 = np.einsum("ij,ij->i", pts.astype(np.float64), pts.astype(np.float64))
+    keep = (r2 >= 1.0) & (r2 <= 625.0)
+    # The kernel's arithmetic, elementwise in numpy: R p + t summed left to right
+    # (the old per-point loop's order; a matmul sums in its own order).
+    x, y, z = (pts[keep, k].astype(np.float64) for k in range(3))
+    R, t = T[:3, :3], T[:3, 3]
+    ref = np.stack([R[k, 0] * x + R[k, 1] * y + R[k, 2] * z + t[k] for k in range(3)], axis=1)
+    assert np.array_equal(out, ref)
+    assert np.allclose(out, transform_points(pts[keep], T), rtol=0, atol=1e-9)
+    assert box == (ref[:, 0].min(), ref[:, 1].min(), ref[:, 0].max(), ref[:, 1].max())
+    none, nobox = sensor_to_world(pts, T, min_range=100.0, max_range=200.0)
+    assert none.shape == (0, 3) and nobox is None
+    pts[7, 1] = np.nan
+    with pytest.raises(ValueError, match="1 of 5000 points are NaN"):
+        sensor_to_world(pts, T)
+
+
+def _ramp_with_a_kerb(h: int, w: int) -> dict[str, npt.NDArray[Any]]:
+    """A mapped surface as a drive sees it: a gentle ramp, 2 cm of noise, one 15 cm
+    kerb across it, a fifth of the cells unseen."""
+    rng = np.random.default_rng(2)
+    jj = np.arange(w)[None, :].repeat(h, 0)
+    zmean = (0.25 * jj * np.tan(0.1) + rng.normal(0, 0.005, (h, w))).astype(np.float32)
+    zmean[:, w // 2 :] += 0.15
+    zmin = (zmean - rng.uniform(0, 0.03, (h, w))).astype(np.float32)
+    zmax = (zmean + rng.uniform(0, 0.03, (h, w))).astype(np.float32)
+    alpha = np.full((h, w), 0.1, np.float32) + rng.normal(0, 0.02, (h, w)).astype(np.float32)
+    unseen = rng.random((h, w)) < 0.2
+    zmin[unseen], zmax[unseen], zmean[unseen], alpha[unseen] = np.inf, -np.inf, np.nan, np.nan
+    return {"zmin": zmin, "zmax": zmax, "zmean": zmean, "alpha": alpha}
+
+
+def test_the_compiled_step_rule_is_faster_than_the_numpy() -> None:
+    """Measured 3.3x on a 200 x 150 window of a ramp with one kerb (0.41 vs 1.35 ms: a
+    tangent only where a step is near); asserted >= 2x, thread CPU time, best of
+    interleaved rounds (a busy machine slows both alike)."""
+    L = _ramp_with_a_kerb(200, 150)
+    w = Window(1, 199, 1, 149)
+    assert np.array_equal(step_lethal_fast(L, w, 0.25, 0.1), step_lethal(L, w, 0.25, 0.1))
+    assert step_lethal(L, w, 0.25, 0.1).sum() > 100  # the kerb is found
+    best = {"fast": np.inf, "numpy": np.inf}
+    for _ in range(15):
+        for name, fn in (("fast", step_lethal_fast), ("numpy", step_lethal)):
+            t0 = time.thread_time()
+            for _ in range(5):
+                fn(L, w, 0.25, 0.1)
+            best[name] = min(best[name], time.thread_time() - t0)
+    ratio = best["numpy"] / best["fast"]
+    assert ratio >= 2.0, f"the compiled step rule is only {ratio:.2f}x numpy ({best})"

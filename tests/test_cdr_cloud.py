@@ -67,7 +67,8 @@ def test_an_organised_ouster_cloud_with_nan_reads_as_rosbags_reads_it(
         assert np.shares_memory(ours.data, np.frombuffer(raw, dtype=np.uint8))
         assert (ours.height, ours.width, ours.point_step) == (16, 64, 48)
         xyz = ours.data.reshape(16, 64, 48)[..., :12].copy().view("<f4")
-        assert np.isnan(xyz).any() and np.isfinite(xyz).any()  # no-returns are there
+        assert np.isnan(xyz).any()  # no-returns are there
+        assert np.isfinite(xyz).any()
         a, b = cloud_from_ros(ours, range_m=(0.5, 20.0)), cloud_from_ros(ref, range_m=(0.5, 20.0))
         assert np.array_equal(a.cloud.xyz, b.cloud.xyz)
         assert (a.cloud.stamp_ns, a.cloud.frame, a.no_return, a.out_of_range) == (
@@ -160,13 +161,16 @@ def test_the_bag_reader_gives_the_same_events_with_views_and_with_rosbags(tmp_pa
         cpu: dict[str, float] = {}
         fast = list(bag.events(choice, cloud_views=True, cpu=cpu))
         slow = list(bag.events(choice))
-    assert [(e.kind, e.topic, e.log_ns) for e in fast] == [(e.kind, e.topic, e.log_ns) for e in slow]
+    assert [(e.kind, e.topic, e.log_ns) for e in fast] == [
+        (e.kind, e.topic, e.log_ns) for e in slow
+    ]
     lidar = [(a, b) for a, b in zip(fast, slow, strict=True) if a.kind == "lidar"]
     assert len(lidar) == 3
     for a, b in lidar:
         assert type(a.msg).__name__ == "CdrPointCloud2"
         _same(a.msg, b.msg)
-    assert cpu["read"] > 0 and cpu["decode"] > 0
+    assert cpu["read"] > 0
+    assert cpu["decode"] > 0
 
 
 def test_bytes_that_are_no_whole_cloud_are_refused_and_the_bag_reader_asks_rosbags(

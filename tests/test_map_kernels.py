@@ -74,7 +74,7 @@ def test_finish_refit_writes_zmean_and_the_stamp_as_the_numpy_did() -> None:
     win = Window(3, 25, 0, 20)
     alpha = rng.uniform(0, 1, win.shape).astype(np.float32)
     alpha[rng.random(win.shape) < 0.3] = np.nan
-    finish_refit(moments, alpha, zmean, slope_t, win, 12.5)
+    finish_refit(moments, alpha, zmean, slope_t, win, stamp_s=12.5)
     # What TerrainMap.integrate_scan did before (numpy):
     s = win.slices
     mom = moments[s]
@@ -84,13 +84,13 @@ def test_finish_refit_writes_zmean_and_the_stamp_as_the_numpy_did() -> None:
     assert np.array_equal(zmean.view(np.uint32), ref_z.view(np.uint32))  # NaNs too
     assert np.array_equal(slope_t, ref_t)
     with pytest.raises(ValueError, match="window's shape"):
-        finish_refit(moments, alpha[1:], zmean, slope_t, win, 0.0)
+        finish_refit(moments, alpha[1:], zmean, slope_t, win, stamp_s=0.0)
 
 
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
 def test_sensor_to_world_moves_and_gates_as_the_reference(dtype: type) -> None:
     rng = np.random.default_rng(5)
-    pts = rng.uniform(-30, 30, (5000, 3)).astype(dtype)
+    pts: npt.NDArray[Any] = rng.uniform(-30, 30, (5000, 3)).astype(dtype)
     c, s = np.cos(0.7), np.sin(0.7)
     T = np.array([[c, -s, 0, 3.0], [s, c, 0, -2.0], [0, 0, 1, 0.4], [0, 0, 0, 1]])
     out, box = sensor_to_world(pts, T, min_range=1.0, max_range=25.0)
@@ -105,7 +105,8 @@ def test_sensor_to_world_moves_and_gates_as_the_reference(dtype: type) -> None:
     assert np.allclose(out, transform_points(pts[keep], T), rtol=0, atol=1e-9)
     assert box == (ref[:, 0].min(), ref[:, 1].min(), ref[:, 0].max(), ref[:, 1].max())
     none, nobox = sensor_to_world(pts, T, min_range=100.0, max_range=200.0)
-    assert none.shape == (0, 3) and nobox is None
+    assert none.shape == (0, 3)
+    assert nobox is None
     pts[7, 1] = np.nan
     with pytest.raises(ValueError, match="1 of 5000 points are NaN"):
         sensor_to_world(pts, T)
@@ -124,6 +125,31 @@ def _ramp_with_a_kerb(h: int, w: int) -> dict[str, npt.NDArray[Any]]:
     unseen = rng.random((h, w)) < 0.2
     zmin[unseen], zmax[unseen], zmean[unseen], alpha[unseen] = np.inf, -np.inf, np.nan, np.nan
     return {"zmin": zmin, "zmax": zmax, "zmean": zmean, "alpha": alpha}
+
+
+def test_where_few_cells_step_their_tangents_still_decide() -> None:
+    """The sparse path (a tangent only near a step): cells whose height range is over
+    the limit but explained by their slope (not steps), and some it does not explain
+    (steps), on ground with no edge over the limit; plus negative and > pi/2 slopes."""
+    L = _ramp_with_a_kerb(60, 40)
+    L["zmean"][:, 20:] -= 0.15  # no kerb: no edge over the limit
+    rng = np.random.default_rng(9)
+    cells = rng.choice(60 * 40, 40, replace=False)
+    ii, jj = np.unravel_index(cells, (60, 40))
+    L["zmin"][ii, jj] = 0.0
+    L["zmax"][ii, jj] = 0.2  # over 0.1 m; 0.6 rad explains 0.24 m of it, 0.1 rad 0.04 m
+    L["alpha"][ii[:20], jj[:20]] = 0.6
+    L["alpha"][ii[20:30], jj[20:30]] = 0.1
+    # Slopes a fit never gives (a restored map could): a negative tangent makes a
+    # range under the limit a step, so these need theirs too.
+    L["zmax"][ii[30:], jj[30:]] = 0.08
+    L["alpha"][ii[30:35], jj[30:35]] = -0.6
+    L["alpha"][ii[35:], jj[35:]] = 2.0
+    w = Window(0, 60, 0, 40)
+    ref = step_lethal(L, w, 0.25, 0.1)
+    assert 10 <= ref.sum() < 40  # some explained, some not
+    assert ref[ii[30:], jj[30:]].all()  # the negative tangents
+    assert np.array_equal(step_lethal_fast(L, w, 0.25, 0.1), ref)
 
 
 def test_the_compiled_step_rule_is_faster_than_the_numpy() -> None:

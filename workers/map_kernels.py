@@ -45,6 +45,7 @@ def finish_refit(
     zmean: npt.NDArray[np.float32],
     slope_t: npt.NDArray[np.float64],
     window: Window,
+    *,
     stamp_s: float,
 ) -> None:
     """Over ``window``: ``zmean = m_z / n`` (m; NaN where a cell has no points) and

@@ -275,7 +275,7 @@ class TerrainMap:
         L["step"][s] = fit.step
         L["rough"][s] = fit.rough
         # zmean = m_z / n and the slope stamp of the fitted cells, in one pass.
-        finish_refit(L["moments"], fit.alpha, L["zmean"], L["slope_t"], window, stamp_s)
+        finish_refit(L["moments"], fit.alpha, L["zmean"], L["slope_t"], window, stamp_s=stamp_s)
         self.scans += 1
         self._mark(window)
         return window

@@ -147,9 +147,7 @@ _fields_cache: dict[tuple[bool, bytes], tuple[tuple[CdrPointField, ...], int]] =
 _FIELDS_CACHE_MAX: Final = 64
 
 
-def _parse_fields(
-    r: _Reader, little: bool
-) -> tuple[tuple[CdrPointField, ...], int]:
+def _parse_fields(r: _Reader, little: bool) -> tuple[tuple[CdrPointField, ...], int]:
     """The fields list at ``r.pos`` (its count aligned to 4), and its byte length."""
     start = _align4(r.pos)
     n_fields = r.uint("fields' length")

@@ -195,9 +195,7 @@ def format_table(r: dict[str, Any]) -> str:
         ("CPU, one free core per thread", "speed_x_real_time_2_free_cores"),
         ("CPU, all on one core", "speed_x_real_time_1_core"),
     ]
-    speed_rows = [
-        (name, x(r, key), *((x(base, key),) if base else ())) for name, key in speeds
-    ]
+    speed_rows = [(name, x(r, key), *((x(base, key),) if base else ())) for name, key in speeds]
     npts = r.get("points_per_scan")
     pts = f" of {npts:,} points" if npts else ""
     written = f" (written in {r['write_s']:.1f} s, untimed)" if r.get("write_s") else ""

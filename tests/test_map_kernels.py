@@ -153,8 +153,9 @@ def test_where_few_cells_step_their_tangents_still_decide() -> None:
 
 
 def test_the_compiled_step_rule_is_faster_than_the_numpy() -> None:
-    """Measured 3.3x on a 200 x 150 window of a ramp with one kerb (0.41 vs 1.35 ms: a
-    tangent only where a step is near); asserted >= 2x, thread CPU time, best of
+    """Measured 12x on a 200 x 150 window of a ramp with one kerb (0.22 vs 2.8 ms a
+    call on the shared machine, load ~10: the tests and tangents only where a height
+    difference is over the limit); asserted >= 3x, thread CPU time, best of
     interleaved rounds (a busy machine slows both alike)."""
     L = _ramp_with_a_kerb(200, 150)
     w = Window(1, 199, 1, 149)
@@ -168,4 +169,4 @@ def test_the_compiled_step_rule_is_faster_than_the_numpy() -> None:
                 fn(L, w, 0.25, 0.1)
             best[name] = min(best[name], time.thread_time() - t0)
     ratio = best["numpy"] / best["fast"]
-    assert ratio >= 2.0, f"the compiled step rule is only {ratio:.2f}x numpy ({best})"
+    assert ratio >= 3.0, f"the compiled step rule is only {ratio:.2f}x numpy ({best})"

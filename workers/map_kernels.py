@@ -59,72 +59,80 @@ def finish_refit(
     _finish_refit(moments, alpha, zmean, slope_t, window.i0, window.j0, float(stamp_s))
 
 
-@njit(cache=True, nogil=True)
-def _step_needs_tan(z, zmin, zmax, alpha, i0, j0, limit, need):  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel
-    """need (h, w): the cells whose tangent can decide a test of the step rule.
+@njit(cache=True, nogil=True, inline="always")
+def _dz(z, i, j, k, m):  # type: ignore[no-untyped-def]  # numba helper
+    """|z[k, m] - z[i, j]| in float64 (step_lethal's np.diff of the widened heights)."""
+    return abs(np.float64(z[k, m]) - np.float64(z[i, j]))
 
-    Both tests subtract a non-negative rise (a tangent of a slope in [0, pi/2)
-    times a length) from a height difference: where the difference is at most
-    the limit (or NaN) the test fails whatever the tangent, since subtracting a
-    non-negative number never rounds upwards. So a tangent is needed only for a
-    cell whose range, or an edge of which, exceeds the limit, and for a cell
-    whose slope is outside [0, 1.5] rad (where it could be negative). Returns
-    the count.
+
+@njit(cache=True, nogil=True)
+def _step_candidates(z, zmin, zmax, alpha, i0, j0, h, w, limit, need, cells):  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel
+    """The cells of the (h, w) block at (i0, j0) where step_lethal's rule can say yes.
+
+    Both of its tests subtract a non-negative rise (the tangent of a slope in
+    [0, pi/2) times a length) from a height difference; where the difference is
+    at most the limit (or NaN) the test fails whatever the tangent, since
+    subtracting a non-negative number never rounds upwards. So only a cell whose
+    own range exceeds the limit, or with an edge whose height difference does,
+    can be a step; and a cell whose slope is outside [0, 1.5] rad (its tangent
+    could be negative) is taken as a candidate too. need (h, w) bool, zeroed:
+    set True at those; cells (h w, 2): their (row, column) in the block, in
+    row-major order. Returns how many.
     """
-    h, w = need.shape
+    for a in range(h):
+        for b in range(w):
+            i = i0 + a
+            j = j0 + b
+            rng = np.float64(zmax[i, j] - zmin[i, j])
+            al = alpha[i, j]
+            v = rng > limit or (not (al >= 0.0 and al <= 1.5) and not math.isnan(al))
+            if b + 1 < w and _dz(z, i, j, i, j + 1) > limit:
+                need[a, b + 1] = True
+                v = True
+            if a + 1 < h and _dz(z, i, j, i + 1, j) > limit:
+                need[a + 1, b] = True
+                v = True
+            if v:
+                need[a, b] = True
     k = 0
     for a in range(h):
         for b in range(w):
-            rng = np.float64(zmax[i0 + a, j0 + b] - zmin[i0 + a, j0 + b])
-            al = alpha[i0 + a, j0 + b]
-            odd = not (al >= 0.0 and al <= 1.5) and not math.isnan(al)
-            need[a, b] = rng > limit or odd
-    for a in range(h - 1):
-        for b in range(w):
-            dz = abs(np.float64(z[i0 + a + 1, j0 + b]) - np.float64(z[i0 + a, j0 + b]))
-            if dz > limit:
-                need[a, b] = True
-                need[a + 1, b] = True
-    for a in range(h):
-        for b in range(w - 1):
-            dz = abs(np.float64(z[i0 + a, j0 + b + 1]) - np.float64(z[i0 + a, j0 + b]))
-            if dz > limit:
-                need[a, b] = True
-                need[a, b + 1] = True
-    for a in range(h):
-        for b in range(w):
-            k += 1 if need[a, b] else 0
+            if need[a, b]:
+                cells[k, 0] = a
+                cells[k, 1] = b
+                k += 1
     return k
 
 
 @njit(cache=True, nogil=True)
-def _step(z, zmin, zmax, tan_a, i0, j0, c_in, res, limit, out):  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel
-    """out (h, w) over rows i0.., cols j0.. of the layers (the window grown by one,
-    clipped); tan_a: its (h, w) tangents. The expressions of step_lethal, term for term."""
+def _step_at(z, zmin, zmax, tan_a, i0, j0, cells, k, c_in, res, limit, out):  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel
+    """step_lethal's two tests, term for term, at the k candidate cells only (out is
+    False elsewhere, zeroed by the caller); tan_a (h, w) holds their tangents (an
+    edge over the limit makes both of its cells candidates, so both are there)."""
     h, w = out.shape
-    for a in range(h):
-        for b in range(w):
-            # zmax - zmin in float32, then widened (numpy's order)
-            rng = np.float64(zmax[i0 + a, j0 + b] - zmin[i0 + a, j0 + b])
-            out[a, b] = (rng - c_in * tan_a[a, b]) > limit
-    for a in range(h - 1):  # edges between rows a and a + 1
-        for b in range(w):
-            dz = abs(np.float64(z[i0 + a + 1, j0 + b]) - np.float64(z[i0 + a, j0 + b]))
-            t0 = tan_a[a, b]
-            t1 = tan_a[a + 1, b]
-            rise = res * (t0 if t0 >= t1 else t1)
-            if (dz - rise) > limit:
-                out[a, b] = True
-                out[a + 1, b] = True
-    for a in range(h):  # edges between columns b and b + 1
-        for b in range(w - 1):
-            dz = abs(np.float64(z[i0 + a, j0 + b + 1]) - np.float64(z[i0 + a, j0 + b]))
-            t0 = tan_a[a, b]
-            t1 = tan_a[a, b + 1]
-            rise = res * (t0 if t0 >= t1 else t1)
-            if (dz - rise) > limit:
-                out[a, b] = True
-                out[a, b + 1] = True
+    for q in range(k):
+        a = cells[q, 0]
+        b = cells[q, 1]
+        i = i0 + a
+        j = j0 + b
+        # zmax - zmin in float32, then widened (numpy's order)
+        rng = np.float64(zmax[i, j] - zmin[i, j])
+        hit = (rng - c_in * tan_a[a, b]) > limit
+        t = tan_a[a, b]
+        # each of the four edges, as np.maximum of the two tangents
+        if a > 0:
+            u = tan_a[a - 1, b]
+            hit = hit or (_dz(z, i - 1, j, i, j) - res * (u if u >= t else t)) > limit
+        if a + 1 < h:
+            u = tan_a[a + 1, b]
+            hit = hit or (_dz(z, i, j, i + 1, j) - res * (t if t >= u else u)) > limit
+        if b > 0:
+            u = tan_a[a, b - 1]
+            hit = hit or (_dz(z, i, j - 1, i, j) - res * (u if u >= t else t)) > limit
+        if b + 1 < w:
+            u = tan_a[a, b + 1]
+            hit = hit or (_dz(z, i, j, i, j + 1) - res * (t if t >= u else u)) > limit
+        out[a, b] = hit
 
 
 def step_lethal_fast(
@@ -135,26 +143,29 @@ def step_lethal_fast(
     ``limit_m`` (m) inside the cell or across an edge, beyond their slope's rise.
 
     The tangents are numpy's (``np.tan``), as in the reference, so a cell on the
-    threshold falls the same side of it; they are computed only for the cells
-    whose tangent can decide a test (``_step_needs_tan``: a step somewhere near).
+    threshold falls the same side of it. Both tests run only at the cells where
+    they can pass (``_step_candidates``: a height difference over the limit), a
+    few in a thousand on a drive, so the rule costs one pass over the heights.
     """
     zmean, zmin, zmax, alpha = L["zmean"], L["zmin"], L["zmax"], L["alpha"]
     h, wd = zmean.shape
     i0, i1, j0, j1 = max(w.i0 - 1, 0), min(w.i1 + 1, h), max(w.j0 - 1, 0), min(w.j1 + 1, wd)
-    need = np.empty((i1 - i0, j1 - j0), dtype=np.bool_)
-    k = _step_needs_tan(zmean, zmin, zmax, alpha, i0, j0, float(limit_m), need)
-    if 4 * k > need.size:  # steps everywhere: a gather would cost more than it saves
-        tan_a = np.tan(np.nan_to_num(alpha[i0:i1, j0:j1].astype(np.float64), nan=0.0))
-    else:
-        # numpy's tangent (~20 ns a cell, most of the rule's cost) where it can
-        # decide a test; elsewhere 0 stands in and decides nothing.
-        tan_a = np.zeros((i1 - i0, j1 - j0))
-        if k:
-            a = alpha[i0:i1, j0:j1][need].astype(np.float64)
-            tan_a[need] = np.tan(np.nan_to_num(a, nan=0.0))
-    out = np.empty((i1 - i0, j1 - j0), dtype=np.bool_)
-    # The tangent's tolerance of eqs. in step_lethal: res * sqrt(2), a Python float first.
-    c_in = res * math.sqrt(2.0)
-    _step(zmean, zmin, zmax, tan_a, i0, j0, float(c_in), float(res), float(limit_m), out)
+    bh, bw = i1 - i0, j1 - j0
+    need = np.zeros((bh, bw), dtype=np.bool_)
+    cells = np.empty((bh * bw, 2), dtype=np.int64)  # pages touched only for candidates
+    k = _step_candidates(zmean, zmin, zmax, alpha, i0, j0, bh, bw, float(limit_m), need, cells)
+    out = np.zeros((bh, bw), dtype=np.bool_)
+    if k:
+        # numpy's tangent (~20 ns a cell: the rule's main cost when taken everywhere)
+        # at the candidates; elsewhere 0 stands in and is never read for a decision.
+        ca, cb = cells[:k, 0], cells[:k, 1]
+        tan_a = np.zeros((bh, bw))
+        a = alpha[i0:i1, j0:j1][ca, cb].astype(np.float64)
+        tan_a[ca, cb] = np.tan(np.nan_to_num(a, nan=0.0))
+        # The rule's tolerance for the cell's own slope: res * sqrt(2), a Python
+        # float first, as step_lethal multiplies it.
+        c_in = res * math.sqrt(2.0)
+        _step_at(zmean, zmin, zmax, tan_a, i0, j0, cells, k, float(c_in), float(res),
+                 float(limit_m), out)  # fmt: skip
     inside: npt.NDArray[np.bool_] = out[w.i0 - i0 : w.i1 - i0, w.j0 - j0 : w.j1 - j0]
     return inside

@@ -182,6 +182,10 @@ def interpolate(
 
 @numba.njit(cache=True, nogil=True)
 def _terms(trav, conf, measured, eps, cwo, cw, logit):  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel
+    # Confidences repeat (geometry only, every measured cell has the assumed mu's):
+    # the last one's log-odds are reused, the same value without another log.
+    last_c = np.nan
+    last_logit = 0.0
     for i in range(trav.shape[0]):
         for j in range(trav.shape[1]):
             if not measured[i, j]:
@@ -195,7 +199,10 @@ def _terms(trav, conf, measured, eps, cwo, cw, logit):  # type: ignore[no-untype
             o = 0.0 if math.isnan(o) else min(max(o, 0.0), 100.0)
             cw[i, j] = c
             cwo[i, j] = c * o
-            logit[i, j] = math.log(c / (1.0 - c))
+            if c != last_c:
+                last_c = c
+                last_logit = math.log(c / (1.0 - c))
+            logit[i, j] = last_logit
 
 
 @numba.njit(cache=True, nogil=True)

@@ -5,12 +5,14 @@ the pure kernels in order — geometry (eqs. 1-3), friction projection and
 fusion (eqs. 4-10), traversability (eqs. 11-15), interpolation (eqs. 16-18)
 — and keeps track of the changed window, as a Nav2 layer does
 (``updateBounds`` then ``updateCosts``). No I/O, no clock: callers pass
-stamps in seconds.
+stamps in seconds (the one clock read is the CPU time per stage, ``cpu``, a
+profile that changes nothing).
 """
 
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -36,6 +38,7 @@ from workers.geometry import (
 )
 from workers.grid import LayerWindow, TiledGrid, TileStats, Window
 from workers.interpolation import interpolate
+from workers.map_kernels import finish_refit, step_lethal_fast
 from workers.tile_store import TileStore
 from workers.traversability import (
     CellExplanation,
@@ -147,6 +150,13 @@ class TerrainMap:
         self._dirty = Window.none()
         self.scans = 0
         self.frames = 0
+        #: CPU time (s, of the calling thread) spent per stage: ``transform`` (sensor
+        #: to world, range gate), ``geometry`` (vertical filter, moments, plane fit),
+        #: ``fusion`` (friction fusion, eqs. 4-10), ``traversability`` (eqs. 11-18 and
+        #: the step rule). For profiles (``travmap bench bag``); two clock reads a stage.
+        self.cpu: dict[str, float] = dict.fromkeys(
+            ("transform", "geometry", "fusion", "traversability"), 0.0
+        )
 
     @property
     def spec(self) -> GridSpec | None:
@@ -207,7 +217,22 @@ class TerrainMap:
         if points_s.ndim != 2 or points_s.shape[0] == 0:
             msg = f"scan must be a non-empty (N, 3) array, got shape {points_s.shape}"
             raise ValueError(msg)
+        c0 = time.thread_time()
         points_w, box = sensor_to_world(points_s, T_w_s, min_range=min_range, max_range=max_range)
+        c1 = time.thread_time()
+        self.cpu["transform"] += c1 - c0
+        try:
+            return self._integrate_world(points_w, box, stamp_s)
+        finally:
+            self.cpu["geometry"] += time.thread_time() - c1
+
+    def _integrate_world(
+        self,
+        points_w: npt.NDArray[np.float64],
+        box: tuple[float, float, float, float] | None,
+        stamp_s: float,
+    ) -> Window:
+        """integrate_scan after the transform: world points (m) and their xy box."""
         if box is None:
             return Window.none()
         self._ensure((box[0], box[1]), (box[2], box[3]))
@@ -249,11 +274,8 @@ class TerrainMap:
         L["alpha"][s] = fit.alpha
         L["step"][s] = fit.step
         L["rough"][s] = fit.rough
-        mom = L["moments"][s]
-        with np.errstate(invalid="ignore", divide="ignore"):
-            L["zmean"][s] = np.where(mom[..., 0] > 0, mom[..., 3] / mom[..., 0], np.nan)
-        known = np.isfinite(fit.alpha)
-        L["slope_t"][s][known] = stamp_s
+        # zmean = m_z / n and the slope stamp of the fitted cells, in one pass.
+        finish_refit(L["moments"], fit.alpha, L["zmean"], L["slope_t"], window, stamp_s=stamp_s)
         self.scans += 1
         self._mark(window)
         return window
@@ -306,6 +328,7 @@ class TerrainMap:
         stamp_s: float,
     ) -> Window:
         """Fuse an observation projected against ``spec`` (from ``begin_friction``)."""
+        c0 = time.thread_time()
         obs = self._rebase(spec, obs)
         L = self.grid.layers
         window = fuse_friction(
@@ -321,6 +344,7 @@ class TerrainMap:
         )
         self.frames += 1
         self._mark(window)
+        self.cpu["fusion"] += time.thread_time() - c0
         return window
 
     def _rebase(self, spec: GridSpec, obs: FrictionObservation) -> FrictionObservation:
@@ -364,6 +388,13 @@ class TerrainMap:
 
     def update_traversability(self, window: Window) -> Window:
         """Recompute O_trav (and interpolation) over ``window``; returns what changed."""
+        c0 = time.thread_time()
+        try:
+            return self._update_traversability(window)
+        finally:
+            self.cpu["traversability"] += time.thread_time() - c0
+
+    def _update_traversability(self, window: Window) -> Window:
         spec = self.grid.spec
         if spec is None or window.empty:
             return Window.none()
@@ -380,7 +411,8 @@ class TerrainMap:
         if step_limit is not None:
             # A step the robot cannot drive over is lethal, known slope or not (a face
             # often has no plane to fit); the cell is then measured, not interpolated.
-            stepped = step_lethal(L, w, spec.resolution, step_limit)
+            # step_lethal's rule, compiled (tests/test_map_kernels.py: the same cells)
+            stepped = step_lethal_fast(L, w, spec.resolution, step_limit)
             trav[stepped] = 100.0
             conf[stepped] = np.where(np.isfinite(conf[stepped]), conf[stepped], 0.5)
         L["trav"][s] = trav

@@ -66,106 +66,70 @@ def _dz(z, i, j, k, m):  # type: ignore[no-untyped-def]  # numba helper
 
 
 @njit(cache=True, nogil=True)
-def _step_candidates(z, zmin, zmax, alpha, i0, j0, h, w, limit, need, cells):  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel
-    """The cells of the (h, w) block at (i0, j0) where step_lethal's rule can say yes.
+def _step_box(z, zmin, zmax, alpha, i0, j0, h, w, limit):  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel
+    """The bounding box, in the (h, w) block at (i0, j0), of the cells where
+    step_lethal's rule can say yes: (r0, r1, c0, c1), half-open; r0 >= r1 if none.
 
     Both of its tests subtract a non-negative rise (the tangent of a slope in
     [0, pi/2) times a length) from a height difference; where the difference is
     at most the limit (or NaN) the test fails whatever the tangent, since
     subtracting a non-negative number never rounds upwards. So only a cell whose
-    own range exceeds the limit, or with an edge whose height difference does,
-    can be a step; and a cell whose slope is outside [0, 1.5] rad (its tangent
-    could be negative) is taken as a candidate too. need (h, w) bool, zeroed:
-    set True at those; cells (h w, 2): their (row, column) in the block, in
-    row-major order. Returns how many.
+    own range exceeds the limit, or an edge's two cells where their height
+    difference does, can be a step; a cell whose slope is outside [0, 1.5] rad
+    (its tangent could be negative; the rule takes the least slope of a 3 x 3
+    neighbourhood) brings its 3 x 3 neighbourhood in too. One pass, no stores:
+    a few in a thousand cells are candidates on a drive.
     """
+    r0, r1, c0, c1 = h, 0, w, 0
     for a in range(h):
-        for b in range(w):
-            i = i0 + a
-            j = j0 + b
-            rng = np.float64(zmax[i, j] - zmin[i, j])
-            al = alpha[i, j]
-            v = rng > limit or (not (al >= 0.0 and al <= 1.5) and not math.isnan(al))
-            if b + 1 < w and _dz(z, i, j, i, j + 1) > limit:
-                need[a, b + 1] = True
-                v = True
-            if a + 1 < h and _dz(z, i, j, i + 1, j) > limit:
-                need[a + 1, b] = True
-                v = True
-            if v:
-                need[a, b] = True
-    k = 0
-    for a in range(h):
-        for b in range(w):
-            if need[a, b]:
-                cells[k, 0] = a
-                cells[k, 1] = b
-                k += 1
-    return k
-
-
-@njit(cache=True, nogil=True)
-def _step_at(z, zmin, zmax, tan_a, i0, j0, cells, k, c_in, res, limit, out):  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel
-    """step_lethal's two tests, term for term, at the k candidate cells only (out is
-    False elsewhere, zeroed by the caller); tan_a (h, w) holds their tangents (an
-    edge over the limit makes both of its cells candidates, so both are there)."""
-    h, w = out.shape
-    for q in range(k):
-        a = cells[q, 0]
-        b = cells[q, 1]
         i = i0 + a
-        j = j0 + b
-        # zmax - zmin in float32, then widened (numpy's order)
-        rng = np.float64(zmax[i, j] - zmin[i, j])
-        hit = (rng - c_in * tan_a[a, b]) > limit
-        t = tan_a[a, b]
-        # each of the four edges, as np.maximum of the two tangents
-        if a > 0:
-            u = tan_a[a - 1, b]
-            hit = hit or (_dz(z, i - 1, j, i, j) - res * (u if u >= t else t)) > limit
-        if a + 1 < h:
-            u = tan_a[a + 1, b]
-            hit = hit or (_dz(z, i, j, i + 1, j) - res * (t if t >= u else u)) > limit
-        if b > 0:
-            u = tan_a[a, b - 1]
-            hit = hit or (_dz(z, i, j - 1, i, j) - res * (u if u >= t else t)) > limit
-        if b + 1 < w:
-            u = tan_a[a, b + 1]
-            hit = hit or (_dz(z, i, j, i, j + 1) - res * (t if t >= u else u)) > limit
-        out[a, b] = hit
+        for b in range(w):
+            j = j0 + b
+            # the tests without short circuits (a branch per cell only where one
+            # passes, rarely: 0.33 ms a 200 x 150 block with them, 0.17 without)
+            inside = np.float64(zmax[i, j] - zmin[i, j]) > limit
+            right = b + 1 < w and _dz(z, i, j, i, j + 1) > limit
+            down = a + 1 < h and _dz(z, i, j, i + 1, j) > limit
+            al = alpha[i, j]
+            odd = (al < 0.0) | (al > 1.5)  # NaN: neither
+            if inside | right | down | odd:
+                lo_a, hi_a, lo_b, hi_b = a, a + 1 + down, b, b + 1 + right
+                if odd:
+                    lo_a, hi_a = max(a - 1, 0), min(a + 2, h)
+                    lo_b, hi_b = max(b - 1, 0), min(b + 2, w)
+                r0 = min(r0, lo_a)
+                r1 = max(r1, hi_a)
+                c0 = min(c0, lo_b)
+                c1 = max(c1, hi_b)
+    return r0, r1, c0, c1
 
 
 def step_lethal_fast(
     L: dict[str, npt.NDArray[Any]], w: Window, res: float, limit_m: float
 ) -> npt.NDArray[np.bool_]:
-    """:func:`workers.terrain_map.step_lethal` in one compiled pass (same cells, same
-    arithmetic): the (h, w) cells of window ``w`` whose surface steps by more than
-    ``limit_m`` (m) inside the cell or across an edge, beyond their slope's rise.
+    """:func:`workers.terrain_map.step_lethal` where it can say yes, and False elsewhere
+    without asking it: the (h, w) cells of window ``w`` whose surface steps by more
+    than ``limit_m`` (m) beyond what the slope nearby explains.
 
-    The tangents are numpy's (``np.tan``), as in the reference, so a cell on the
-    threshold falls the same side of it. Both tests run only at the cells where
-    they can pass (``_step_candidates``: a height difference over the limit), a
-    few in a thousand on a drive, so the rule costs one pass over the heights.
+    One compiled pass finds the cells where the rule can pass (``_step_box``:
+    a height difference over the limit, or a slope whose tangent could be negative
+    nearby), a few in a thousand on a drive; the rule itself (numpy, the reference)
+    then runs on their bounding window only. The rule reads two rings of cells
+    around any window it is given, so its answer there is the one it gives for all
+    of ``w``: the same cells, bit for bit, whatever the rule (tests/test_map_kernels.py).
     """
+    from workers.terrain_map import step_lethal  # the rule lives with the map
+
     zmean, zmin, zmax, alpha = L["zmean"], L["zmin"], L["zmax"], L["alpha"]
     h, wd = zmean.shape
     i0, i1, j0, j1 = max(w.i0 - 1, 0), min(w.i1 + 1, h), max(w.j0 - 1, 0), min(w.j1 + 1, wd)
-    bh, bw = i1 - i0, j1 - j0
-    need = np.zeros((bh, bw), dtype=np.bool_)
-    cells = np.empty((bh * bw, 2), dtype=np.int64)  # pages touched only for candidates
-    k = _step_candidates(zmean, zmin, zmax, alpha, i0, j0, bh, bw, float(limit_m), need, cells)
-    out = np.zeros((bh, bw), dtype=np.bool_)
-    if k:
-        # numpy's tangent (~20 ns a cell: the rule's main cost when taken everywhere)
-        # at the candidates; elsewhere 0 stands in and is never read for a decision.
-        ca, cb = cells[:k, 0], cells[:k, 1]
-        tan_a = np.zeros((bh, bw))
-        a = alpha[i0:i1, j0:j1][ca, cb].astype(np.float64)
-        tan_a[ca, cb] = np.tan(np.nan_to_num(a, nan=0.0))
-        # The rule's tolerance for the cell's own slope: res * sqrt(2), a Python
-        # float first, as step_lethal multiplies it.
-        c_in = res * math.sqrt(2.0)
-        _step_at(zmean, zmin, zmax, tan_a, i0, j0, cells, k, float(c_in), float(res),
-                 float(limit_m), out)  # fmt: skip
-    inside: npt.NDArray[np.bool_] = out[w.i0 - i0 : w.i1 - i0, w.j0 - j0 : w.j1 - j0]
-    return inside
+    r0, r1, c0, c1 = _step_box(zmean, zmin, zmax, alpha, i0, j0, i1 - i0, j1 - j0, float(limit_m))
+    out = np.zeros(w.shape, dtype=np.bool_)
+    # the box in map cells, cut to w (the ring around w only brings its edges in)
+    a0, a1 = max(i0 + r0, w.i0), min(i0 + r1, w.i1)
+    b0, b1 = max(j0 + c0, w.j0), min(j0 + c1, w.j1)
+    if a1 > a0 and b1 > b0:  # none: r0 = h > r1 = 0
+        out[a0 - w.i0 : a1 - w.i0, b0 - w.j0 : b1 - w.j0] = step_lethal(
+            L, Window(a0, a1, b0, b1), res, limit_m
+        )
+    return out

@@ -9,18 +9,21 @@ layers from real LiDAR-like point clouds.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
 from workers.grid import Window
 from workers.terrain_map import MapParams, TerrainMap, step_lethal
 from workers.traversability import TravParams
 
 
-def _map(z_of_x: object, *, step_lethal_m: float | None = 0.15) -> TerrainMap:
+def _map(z_of_x: Callable[[float], float], *, step_lethal_m: float | None = 0.15) -> TerrainMap:
     rng = np.random.default_rng(0)
     xy = rng.uniform(-4.0, 4.0, (60000, 2))
-    z = np.vectorize(z_of_x)(xy[:, 0]) + rng.normal(0, 0.005, len(xy))  # type: ignore[call-overload]
+    z = np.vectorize(z_of_x)(xy[:, 0]) + rng.normal(0, 0.005, len(xy))
     m = TerrainMap(MapParams(trav=TravParams(mu_default=0.6, step_lethal_m=step_lethal_m)))
     m.integrate_scan(np.column_stack([xy, z]).astype(np.float32), np.eye(4), 0.0)
     m.update_traversability(m.take_dirty())
@@ -62,3 +65,62 @@ def test_the_map_makes_step_cells_lethal_only_when_asked() -> None:
     assert (on.grid.layers["trav"][beside] == 100).all()
     assert not on.grid.layers["assumed"][beside].any()  # lethal by geometry, not assumed
     assert (off.grid.layers["trav"][beside] < 100).mean() > 0.5  # the paper: eq. 11 only
+
+
+def _layers(z: npt.NDArray[np.float64], alpha_deg: npt.NDArray[np.float64]) -> dict[str, Any]:
+    """Map layers of a surface given per cell: mean height z (m), fitted slope (deg), and
+    a point range of a flat cell (0.02 m)."""
+    return {
+        "zmean": z.astype(np.float32),
+        "zmin": (z - 0.01).astype(np.float32),
+        "zmax": (z + 0.01).astype(np.float32),
+        "alpha": np.radians(alpha_deg).astype(np.float32),
+    }
+
+
+def test_a_slope_fitted_across_the_face_does_not_explain_the_face_away() -> None:
+    # The paper arena, measured: a ramp's side face 0.24 m high, the ground cell beside
+    # it fitted 26 deg (its plane straddles the face), the ramp cell 9 deg. The rise
+    # allowance is the lesser slope's (9 deg: 0.04 m over 0.25 m), so 0.24 m is a step.
+    z = np.zeros((5, 5))
+    z[3:, :] = 0.24
+    alpha = np.full((5, 5), 9.0)
+    alpha[:3, :] = 0.0
+    alpha[2, :] = 26.0
+    hit = step_lethal(_layers(z, alpha), Window.full(z.shape), 0.25, 0.15)
+    assert hit[2].all()
+    assert hit[3].all()
+    assert not hit[:2].any()
+    assert not hit[4].any()
+
+
+def test_a_cell_whose_own_fit_straddles_a_face_is_a_step() -> None:
+    # A face inside a cell: its points range over 0.30 m and its fitted slope is steep
+    # (50 deg: rise over the diagonal 0.42 m, which would excuse it); the flat ground
+    # around it shows the range is a step.
+    z = np.zeros((5, 5))
+    alpha = np.zeros((5, 5))
+    L = _layers(z, alpha)
+    L["zmax"][2, 2] = 0.30
+    L["alpha"][2, 2] = math.radians(50.0)
+    hit = step_lethal(L, Window.full(z.shape), 0.25, 0.15)
+    assert hit[2, 2]
+    assert hit.sum() == 1
+
+
+def test_a_step_met_only_at_a_corner_is_a_step_for_both_cells() -> None:
+    # Two cells that share only a corner, 0.3 m apart in height; their 4-neighbours
+    # (unknown) give no edge to test.
+    z = np.full((4, 4), np.nan)
+    z[1, 1], z[2, 2] = 0.0, 0.3
+    hit = step_lethal(_layers(z, np.zeros((4, 4))), Window.full(z.shape), 0.25, 0.15)
+    assert hit[1, 1]
+    assert hit[2, 2]
+    assert hit.sum() == 2
+
+
+def test_a_steep_ramp_onto_flat_ground_is_no_step() -> None:
+    # A 28 deg ramp's low end on flat ground (continuous: no face) sampled by points.
+    steep = math.tan(math.radians(28.0))
+    ramp = _map(lambda x: steep * x if x > 0.0 else 0.0)
+    assert not _lethal_columns(ramp)

@@ -108,15 +108,22 @@ def test_a_cell_whose_own_fit_straddles_a_face_is_a_step() -> None:
     assert hit.sum() == 1
 
 
-def test_a_step_met_only_at_a_corner_is_a_step_for_both_cells() -> None:
-    # Two cells that share only a corner, 0.3 m apart in height; their 4-neighbours
-    # (unknown) give no edge to test.
-    z = np.full((4, 4), np.nan)
-    z[1, 1], z[2, 2] = 0.0, 0.3
-    hit = step_lethal(_layers(z, np.zeros((4, 4))), Window.full(z.shape), 0.25, 0.15)
-    assert hit[1, 1]
+def test_a_face_inside_one_cell_marks_that_cell_not_its_clean_neighbour() -> None:
+    # A ramp 0.3 m high over columns 3-4 whose side face bulges into cell (2, 2): its
+    # points range from the ground to the top, its mean is the top's. The clean ground
+    # cell (2, 1) beside it is 0.3 m lower, but the face is inside (2, 2), not on their
+    # edge; elsewhere the face runs on the edge between columns 2 and 3.
+    z = np.zeros((5, 5))
+    z[:, 3:] = 0.3
+    z[2, 2] = 0.3
+    L = _layers(z, np.zeros((5, 5)))
+    L["zmin"][2, 2] = 0.0
+    hit = step_lethal(L, Window.full(z.shape), 0.25, 0.15)
     assert hit[2, 2]
-    assert hit.sum() == 2
+    assert not hit[2, 1]
+    assert hit[[0, 1, 3, 4], 2].all()
+    assert hit[[0, 1, 3, 4], 3].all()
+    assert not hit[:, [0, 1, 4]].any()
 
 
 def test_a_steep_ramp_onto_flat_ground_is_no_step() -> None:

@@ -94,16 +94,17 @@ def step_lethal(
     L: dict[str, npt.NDArray[Any]], w: Window, res: float, limit_m: float
 ) -> npt.NDArray[np.bool_]:
     """Cells of window ``w`` the robot cannot drive: the surface changes height by more
-    than ``limit_m`` (m) inside the cell or across its edge or corner to one of its 8
-    neighbours, beyond what the surface's slope explains (the physical truth's rule,
-    measured; docs/DESIGN.md "Steps on the map").
+    than ``limit_m`` (m) inside the cell or across its edge to a 4-neighbour, beyond
+    what the surface's slope explains (the physical truth's rule, measured;
+    docs/DESIGN.md "Steps on the map").
 
     Inside: the cell's point range ``zmax - zmin`` less the rise of a plane over the
-    cell's diagonal (``res sqrt 2 tan alpha``). Across an edge (a 4-neighbour, ``res``
-    apart) or a corner (a diagonal neighbour, ``res sqrt 2``): the neighbours' mean
-    heights differ by more than ``limit_m`` plus the rise over that distance; both
-    cells of such a pair are lethal (the face runs between them, and the truth marks
-    every cell a face touches, corners included).
+    cell's diagonal (``res sqrt 2 tan alpha``): the face runs through the cell. Across
+    an edge: the neighbours' mean heights differ by more than ``limit_m`` plus the
+    rise over one cell. The face then runs through one of the two cells or along
+    their shared edge: a cell whose own range shows the step holds it, and its clean
+    neighbour is not marked for it; where neither does, the face lies on the edge
+    and both cells are lethal (the truth marks every cell a face touches).
 
     The slope that excuses a height change is the *least* nearby one, not the cell's
     own: a plane fitted over a step straddles the face, so the cells beside a kerb
@@ -111,13 +112,14 @@ def step_lethal(
     paper arena: the ground cell beside a ramp's 0.24 m side face fitted 26 deg, its
     allowance 0.12 m, and the face went unseen). On a continuous slope every cell
     has the same slope, so the least is that slope: a 28 deg ramp stays no step.
-    Across a pair the lesser of the two slopes is used; inside a cell, the least of
-    its 3 x 3 neighbourhood. Unknown heights never make a step; an unknown slope
+    Inside a cell the least slope of its 3 x 3 neighbourhood is used, across an
+    edge the lesser of the two. Unknown heights never make a step; an unknown slope
     counts as flat (no allowance). Pure numpy.
     """
     h, wd = L["zmean"].shape
-    # One ring of neighbours around the window: pairs and the 3 x 3 minimum reach it.
-    i0, i1, j0, j1 = max(w.i0 - 1, 0), min(w.i1 + 1, h), max(w.j0 - 1, 0), min(w.j1 + 1, wd)
+    # Two rings of neighbours around the window: an edge test on the window's border
+    # asks whether the cell beyond holds the face, whose 3 x 3 minimum reaches one more.
+    i0, i1, j0, j1 = max(w.i0 - 2, 0), min(w.i1 + 2, h), max(w.j0 - 2, 0), min(w.j1 + 2, wd)
     z = L["zmean"][i0:i1, j0:j1].astype(np.float64)
     alpha = L["alpha"][i0:i1, j0:j1].astype(np.float64)
     tan_a = np.tan(np.nan_to_num(alpha, nan=0.0))
@@ -125,23 +127,27 @@ def step_lethal(
     hh, ww = z.shape
     # The least slope of each cell's 3 x 3 neighbourhood (cells with a known slope;
     # none known: flat). Edges of the array repeat their row / column.
-    known_tan = np.where(np.isfinite(alpha), tan_a, np.inf)
-    pad = np.pad(known_tan, 1, mode="edge")
+    pad = np.pad(np.where(np.isfinite(alpha), tan_a, np.inf), 1, mode="edge")
     least = np.min(
         [pad[1 + di : 1 + di + hh, 1 + dj : 1 + dj + ww] for di in (-1, 0, 1) for dj in (-1, 0, 1)],
         axis=0,
     )
     least = np.where(np.isfinite(least), least, 0.0)
     with np.errstate(invalid="ignore"):
-        out = (rng - res * math.sqrt(2.0) * least) > limit_m
-        # (di, dj) with a cell and its neighbour at (i + di, j + dj): axial, then diagonal.
-        for di, dj in ((1, 0), (0, 1), (1, 1), (1, -1)):
-            a = (slice(0, hh - di), slice(max(-dj, 0), ww - max(dj, 0)))
-            b = (slice(di, hh), slice(max(dj, 0), ww - max(-dj, 0)))
-            rise = res * math.hypot(di, dj) * np.minimum(tan_a[a], tan_a[b])
-            edge = (np.abs(z[a] - z[b]) - rise) > limit_m
-            out[a] |= edge
-            out[b] |= edge
+        holds = (rng - res * math.sqrt(2.0) * least) > limit_m  # the face runs inside
+        out = holds.copy()
+        for axis in (0, 1):
+            dz = np.abs(np.diff(z, axis=axis))
+            lo = np.delete(tan_a, -1, axis=axis)
+            hi = np.delete(tan_a, 0, axis=axis)
+            edge = (dz - res * np.minimum(lo, hi)) > limit_m
+            first, second = np.delete(holds, -1, axis=axis), np.delete(holds, 0, axis=axis)
+            if axis == 0:
+                out[:-1] |= edge & ~second
+                out[1:] |= edge & ~first
+            else:
+                out[:, :-1] |= edge & ~second
+                out[:, 1:] |= edge & ~first
     inside: npt.NDArray[np.bool_] = out[w.i0 - i0 : w.i1 - i0, w.j0 - j0 : w.j1 - j0]
     return inside
 

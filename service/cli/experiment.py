@@ -214,6 +214,7 @@ def _run_scene(
     )
     from service.experiment.report import table_md, write_figures, write_report
     from service.experiment.runner import StreamSpec
+    from workers.sim.scene import load_scene
     from workers.sim.sensors import CameraConfig, LidarConfig
 
     camera = lidar = None
@@ -230,6 +231,10 @@ def _run_scene(
     specs = plan_runs(names, args.trials)
     keep = {"paper@1", "paper-no-continuity@1", "paper-slowed@1", "improved@1"}
     keep &= {s.key for s in specs}
+    if "decisions" in names:
+        # The decisions' worst-case figures replan on every run's map (a few kB each).
+        rows = {r.variant for r in EXPERIMENTS["decisions"].rows}
+        keep |= {s.key for s in specs if s.variant.name in rows}
     t0 = time.perf_counter()
     from service.children import Terminated, raise_on_sigterm
 
@@ -247,7 +252,9 @@ def _run_scene(
         print(f"travmap experiment: a run failed: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 1, {}
     aggs = {n: aggregate(n, trials_of(n, args.trials), results) for n in names}
-    figures = write_figures(out, aggs, {k: map_file(out, k) for k in keep})
+    figures = write_figures(
+        out, aggs, {k: map_file(out, k) for k in keep}, resolution=load_scene(scene).resolution
+    )
     command = "travmap " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:] else ""
     columns: dict[str, Sequence[str]] = {n: EXPERIMENTS[n].columns for n in names}
     timing["total_wall_s"] = round(time.perf_counter() - t0, 1)

@@ -9,7 +9,10 @@ Figures (PNG, drawn with OpenCV through :mod:`service.render`; no matplotlib):
   paper's Fig. 6), trial 1;
 * ``modes.png``: paper / improved / the paper's truth / the physical truth, trial 1;
 * ``<experiment>_bars.png``: RMSE and coverage, mean with +-sigma error
-  bars, ours beside the paper's.
+  bars, ours beside the paper's;
+* ``decisions_worst_<variant>.png``: the decisions' worst unsafe path and
+  longest detour over all trials, on the map and on the physical truth
+  (:mod:`service.experiment.decision_figures`).
 """
 
 from __future__ import annotations
@@ -269,8 +272,17 @@ def _load(path: Path) -> dict[str, npt.NDArray[np.float64]] | None:
         return None
 
 
-def write_figures(out: Path, aggs: dict[str, dict[str, Any]], maps: dict[str, Path]) -> list[str]:
-    """Every figure the experiments' results allow; returns the file names written."""
+def write_figures(
+    out: Path,
+    aggs: dict[str, dict[str, Any]],
+    maps: dict[str, Path],
+    *,
+    resolution: float | None = None,
+) -> list[str]:
+    """Every figure the experiments' results allow; returns the file names written.
+
+    resolution: the scene's cell edge, m; the decisions' worst cases are drawn
+    only when it is given (they replan on the saved maps)."""
     written: list[str] = []
     for name, agg in aggs.items():
         labels = [r["label"] for r in agg["rows"]]
@@ -337,4 +349,12 @@ def write_figures(out: Path, aggs: dict[str, dict[str, Any]], maps: dict[str, Pa
         )
     if "modes" in aggs:
         trav_panel([("paper@1", "paper mode"), ("improved@1", "improved mode")], "modes.png")
+    if "decisions" in aggs and resolution is not None:
+        from service.experiment.decision_figures import write_decision_figures
+
+        agg = aggs["decisions"]
+        files, _ = write_decision_figures(
+            out, [r["variant"] for r in agg["rows"]], agg["trials"], maps, resolution
+        )
+        written += files
     return written

@@ -31,7 +31,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
-from typing import Any, Literal, cast
+from typing import TYPE_CHECKING, Any, Literal, cast
 
 import numpy as np
 
@@ -53,7 +53,18 @@ from workers.sim.sensors import CameraConfig, LidarConfig
 from workers.sim.simulator import CameraFrame, LidarScan, Simulator
 from workers.sim.vlm_server import VLMSimServer
 
-__all__ = ["EPOCH_NS", "RunSpec", "StreamSpec", "Variant", "run_group", "run_group_async"]
+if TYPE_CHECKING:
+    from workers.planning import PlanParams
+
+__all__ = [
+    "EPOCH_NS",
+    "RunSpec",
+    "StreamSpec",
+    "Variant",
+    "decision_params",
+    "run_group",
+    "run_group_async",
+]
 
 log = logging.getLogger(__name__)
 
@@ -330,14 +341,21 @@ async def run_group_async(
     return out
 
 
+def decision_params() -> PlanParams:
+    """The planner the decisions are scored with: defaults, the demo's 0.3 m footprint."""
+    from workers.decisions import ROBOT_RADIUS_M
+    from workers.planning import PlanParams
+
+    return PlanParams(radius_m=ROBOT_RADIUS_M)
+
+
 def _decisions(layers: dict[str, Any], resolution: float, *, seed: int) -> dict[str, Any]:
     """The run's decision metrics against the physical truth: flat (``dec_*``, in %) and whole."""
-    from workers.decisions import ROBOT_RADIUS_M, decision_metrics
-    from workers.planning import PlanParams
+    from workers.decisions import decision_metrics
 
     m = decision_metrics(
         layers["est"], layers["gt_physical"], resolution, pairs=200, seed=seed,
-        params=PlanParams(radius_m=ROBOT_RADIUS_M),
+        params=decision_params(),
     ).to_dict()  # fmt: skip
     cells = m["cells"]
 

@@ -96,6 +96,7 @@ def test_all_unknown_map() -> None:
     (o,) = m2.pairs
     assert o.safe
     assert o.excess == pytest.approx(0.0, abs=1e-12)
+    assert o.true_cost is not None
     assert o.map_cost == pytest.approx(2.0 * o.true_cost, rel=1e-12)
 
 
@@ -164,3 +165,20 @@ def test_demo_decisions_on_the_arena_truth() -> None:
     assert d["cells"]["false_safe_rate"] == 1.0
     assert d["safe_rate"] < 1.0
     assert d["worst_unsafe"]["lethal_cells"] > 0
+
+
+def test_a_face_one_cell_off_is_false_safe_but_not_exposed() -> None:
+    # The truth's wall is two cells thick (rows 10-11: a face on their shared edge);
+    # the map marks row 11 only. Row 10 is false-safe cell by cell, but the 0.1 m
+    # footprint (one cell) keeps the robot's centre off it: not exposed. A gap the
+    # map shows in both rows (columns 5-8) is exposed, except the gap's row-11 ends,
+    # one cell from the wall's lethal cells.
+    truth = np.zeros((21, 41), np.int8)
+    truth[10:12, :] = 100
+    shown = truth.copy()
+    shown[10, :] = 0
+    shown[10:12, 5:9] = 0
+    m = evaluate_pairs(shown, truth, RES, [], PlanParams(radius_m=0.1)).to_dict()
+    assert m["cells"]["false_safe"] == 41 + 4
+    assert m["false_safe_exposed"] == 4 + 2  # row 10, columns 5-8; row 11, columns 6-7
+    assert m["false_safe_exposed_rate"] == pytest.approx(6 / 82)

@@ -13,16 +13,18 @@ The virtual clock makes a run deterministic (same seeds, same numbers on
 any CPU load). Measured (seed 1): paper mode RMSE 21.13 against the paper's
 truth (15.55 against the physical one), coverage 100 %, 22 frames
 segmented. Improved mode, which makes a step the robot cannot drive over
-lethal (``trav.step_lethal_m``): RMSE 9.16 against the physical truth (our
-goal; 13.53 before the step rule), 17.85 against the paper's (which calls
-the ramps' faces free ground), 22.16 with its assumed-mu cells; coverage
-100 % (95.68 % without assumed-mu cells), 239 frames. Perfect perception
-(the true mu, the same pipeline): 7.27 physical.
+lethal (``trav.step_lethal_m``, the least-slope rule of docs/DESIGN.md): RMSE
+8.83 against the physical truth (our goal; 9.16 with the own-slope rule,
+13.53 before any step rule), 18.45 against the paper's (which calls the
+ramps' faces free ground), 22.43 with its assumed-mu cells; coverage 100 %
+(95.68 % without assumed-mu cells and 239 frames before the least-slope rule;
+not re-read since, the bounds held). Perfect perception (the true
+mu, the same pipeline): 6.77 physical.
 
 Decisions (200 seeded pairs, 0.3 m footprint, against the physical truth):
-improved found 100 %, safe 91.5 % (70.5 % before the step rule), false-safe
-cells 21.7 % (65.7 % before), false-lethal 0.22 %; paper mode safe 93.0 %,
-found 93.0 %, false-lethal 2.35 %. The bounds sit just outside these, so a
+improved found 100 %, safe 95.5 % (91.5 % with the own-slope rule, 70.5 %
+before any), false-safe cells 15.5 % (21.7 %, 65.7 %), false-lethal 0.18 %;
+paper mode safe 93.0 %, found 93.0 %, false-lethal 2.35 %. The bounds sit just outside these, so a
 regression fails.
 """
 
@@ -84,11 +86,11 @@ def test_paper_mode_headline(runs: dict[str, dict[str, Any]]) -> None:
 
 def test_improved_mode_headline(runs: dict[str, dict[str, Any]]) -> None:
     m, p = runs["improved"], runs["paper"]
-    assert m["rmse_physical"] <= 9.8, m  # measured 9.16 (13.53 without the step rule)
+    assert m["rmse_physical"] <= 9.5, m  # measured 8.83 (13.53 without the step rule)
     # Against the physical truth (our goal): measured 1.70x lower than paper mode.
     assert m["rmse_physical"] * 1.5 <= p["rmse_physical"], (m["rmse_physical"], p)
-    assert m["rmse"] <= 18.5, m  # paper's truth: measured 17.85 (its faces are "free")
-    assert m["rmse_with_assumed"] <= 23.0, m  # measured 22.16
+    assert m["rmse"] <= 19.0, m  # paper's truth: measured 18.45 (its faces are "free")
+    assert m["rmse_with_assumed"] <= 23.0, m  # measured 22.43
     assert m["coverage_pct"] >= 99.5, m
     assert m["coverage_without_assumed_pct"] >= 94.0, m  # measured 95.68
     assert m["frames_segmented"] >= 200, m  # at the segmenter's rate, not the VLM's
@@ -97,11 +99,12 @@ def test_improved_mode_headline(runs: dict[str, dict[str, Any]]) -> None:
 def test_decisions_headline(runs: dict[str, dict[str, Any]]) -> None:
     m, p, best = runs["improved"], runs["paper"], runs["perfect"]
     assert m["dec_found"] >= 99.0, m  # measured 100
-    assert m["dec_safe"] >= 90.0, m  # measured 91.5 (70.5 without the step rule)
-    assert m["dec_false_safe"] <= 25.0, m  # measured 21.7 (65.7 without)
-    assert m["dec_false_lethal"] <= 0.5, m  # measured 0.22
+    # measured 95.5 (91.5 with the own-slope step rule, 70.5 without a step rule)
+    assert m["dec_safe"] >= 94.0, m
+    assert m["dec_false_safe"] <= 17.5, m  # measured 15.5 (21.7, 65.7)
+    assert m["dec_false_lethal"] <= 0.5, m  # measured 0.18
     assert m["dec_excess_median"] <= 1.0, m  # measured 0
     assert p["dec_found"] < m["dec_found"], (p["dec_found"], m["dec_found"])  # 93 vs 100
     # Perfect perception: the same pipeline given the true mu.
-    assert best["rmse_physical"] <= 8.0, best  # measured 7.27
+    assert best["rmse_physical"] <= 7.5, best  # measured 6.77
     assert best["rmse_physical"] < m["rmse_physical"]

@@ -24,7 +24,13 @@ for both):
 * **cell confusion**: false-safe cells (lethal in truth, known and below
   lethal on the map) over the truth-lethal cells; false-lethal cells (free
   in truth, lethal on the map) over the truth-free cells. Map-unknown cells
-  count as ``unknown_cost`` when the planner costs them, else as neither.
+  count as ``unknown_cost`` when the planner costs them, else as neither;
+* **exposed false-safe cells** (``false_safe_exposed``, and its rate over the
+  truth-lethal cells): the truth-lethal cells the planner may still put the
+  robot's centre on, i.e. not covered by the inflated footprint of a
+  map-lethal cell (nor unknown and impassable). A face the map places one
+  cell off is false-safe cell by cell yet not exposed: the footprint keeps
+  paths off it.
 """
 
 from __future__ import annotations
@@ -277,7 +283,15 @@ def evaluate_pairs(
         _one_pair(s, g, resolution, truth_cost, map_cost, truth_bare, truth_blocked, t_lethal)
         for s, g in pairs
     ]
-    return DecisionMetrics(outcomes, cell_confusion(m, t, params), None)
+    cells = cell_confusion(m, t, params)
+    # Of the false-safe cells, those the planner may put the robot's centre on: not
+    # covered by the footprint of a map-lethal cell (nor unknown and impassable).
+    exposed = int((t_lethal & np.isfinite(map_cost)).sum())
+    extra = {
+        "false_safe_exposed": exposed,
+        "false_safe_exposed_rate": exposed / cells.truth_lethal if cells.truth_lethal else None,
+    }
+    return DecisionMetrics(outcomes, cells, None, extra)
 
 
 def decision_metrics(

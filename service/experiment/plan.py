@@ -171,14 +171,16 @@ EXPERIMENTS: dict[str, Experiment] = {
                 "dec_safe",
                 "dec_excess_median",
                 "dec_false_safe",
+                "dec_false_safe_exposed",
                 "dec_false_lethal",
             ),
             "200 seeded start/goal pairs per run, both ends free in the physical truth, "
             "0.3 m footprint (workers/decisions.py): found = the map has a path where the "
             "truth has one, safe = the planned path enters no truth-lethal cell, excess = its "
             "true cost over the optimal's - 1 (median), false-safe = truth-lethal cells below "
-            "lethal on the map over the truth-lethal cells, false-lethal = truth-free cells "
-            "lethal on the map over the truth-free cells; all in %.",
+            "lethal on the map over the truth-lethal cells (exposed: those not under the "
+            "footprint of a map-lethal cell, where a planned path may go), false-lethal = "
+            "truth-free cells lethal on the map over the truth-free cells; all in %.",
         ),
     )
 }
@@ -377,6 +379,7 @@ _METRIC_FIELD = {
     "dec_excess_median": "dec_excess_median",
     "dec_false_safe": "dec_false_safe",
     "dec_false_lethal": "dec_false_lethal",
+    "dec_false_safe_exposed": "dec_false_safe_exposed",
 }
 
 

@@ -52,6 +52,7 @@ _COLUMN_TITLES = {
     "dec_safe": "safe %",
     "dec_excess_median": "excess cost % (median)",
     "dec_false_safe": "false-safe cells %",
+    "dec_false_safe_exposed": "false-safe exposed %",
     "dec_false_lethal": "false-lethal cells %",
 }
 

@@ -369,6 +369,7 @@ def _decisions(layers: dict[str, Any], resolution: float, *, seed: int) -> dict[
         "dec_excess_p95": pct(m["excess_p95"]),
         "dec_false_safe": pct(cells.get("false_safe_rate")),
         "dec_false_lethal": pct(cells.get("false_lethal_rate")),
+        "dec_false_safe_exposed": pct(m.get("false_safe_exposed_rate")),
         "decisions": m,
     }
 

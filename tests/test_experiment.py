@@ -154,8 +154,12 @@ def test_mini_experiment_all_two_trials(
     assert all(r["virtual_s"] > 5 * r["sim_s"] for r in slowed)
     no_interp = [r for r in doc["runs"] if r["variant"] == "paper-no-interpolation"]
     assert all(r["coverage_measured_pct"] == r["coverage_pct"] for r in no_interp)
-    for f in ("fig5_continuity.png", "fig6_realtime.png", "modes.png", "modes_bars.png"):
+    for f in ("fig5_continuity.png", "fig6_realtime.png", "modes.png", "modes_bars.png",
+              "decisions_worst_paper.png", "decisions_worst_improved.png",
+              "decisions_worst_perfect.png"):  # fmt: skip
         assert (out / f).stat().st_size > 1000, f
+    worst = json.loads((out / "decisions_worst.json").read_text())
+    assert set(worst) == {"paper", "improved", "perfect"}
 
     # --resume: every run is picked up from runs/, nothing is run again.
     assert cli_main([*argv, "--resume"]) == 0

@@ -14,10 +14,24 @@ topic                       schema                what
 /travmap/confidence         foxglove.Grid         confidence 0..1
 /tf                         foxglove.FrameTrans.  ``map -> base_link`` (``tf``) and the mounts
 /travmap/path               foxglove.PosesInFrame the robot's path so far
+/travmap/plan               foxglove.PosesInFrame the plan to the goal set on the web page:
+                                                  the waypoints, each facing the next
+                                                  (empty when no path was found)
+/travmap/plan_info          JSON                  that plan's reply without its waypoints:
+                                                  found, code, reason, length_m, cost,
+                                                  worst_cell, start, goal, params
+                                                  (code ``cleared`` once the goal is)
 /travmap/lidar              foxglove.PointCloud   the newest scan, every k-th point (sensor frame)
 /travmap/health             JSON                  the health panel's data (rates, drops, ...)
 /travmap/materials          JSON                  the VLM's newest materials (name, mu, conf.)
 ==========================  ====================  ===========================================
+
+Goals from Foxglove: with a :class:`~service.web.goal.GoalPlanner` the server
+offers ``clientPublish`` (JSON), so the 3D panel's publish tool sets the goal
+as a shift-click on the page does: a *Pose* (``geometry_msgs/PoseStamped``,
+default topic ``/move_base_simple/goal``) or a *Point* (``PointStamped``,
+``/clicked_point``) in the map frame, on any topic. The plan comes back on
+``/travmap/plan``.
 
 Every grid carries five fields per cell: ``value`` (float32, the layer in
 its display unit, NaN unknown) and ``red``, ``green``, ``blue``, ``alpha``
@@ -44,6 +58,7 @@ import numpy.typing as npt
 from foxglove.websocket import ServerListener
 
 from service.render import LayerStyle, codes
+from service.web.goal import GoalPlanner, PlanLookupError, goal_from_message
 from service.web.live import LayerState, LiveMap
 
 __all__ = ["GRID_LAYERS", "TOPICS", "FoxgloveBridge", "grid_cells", "layout"]
@@ -56,6 +71,8 @@ TOPICS: Final = {
     **{name: f"/travmap/{name}" for name in GRID_LAYERS},
     "tf": "/tf",
     "path": "/travmap/path",
+    "plan": "/travmap/plan",
+    "plan_info": "/travmap/plan_info",
     "lidar": "/travmap/lidar",
     "health": "/travmap/health",
     "materials": "/travmap/materials",
@@ -91,13 +108,31 @@ class _Listener(ServerListener):
     once, instead of waiting for the next change.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, on_goal: Any = None) -> None:
         self._lock = threading.Lock()
         self._topics: set[str] = set()
+        #: (client id, client channel id) -> the schema name it advertised
+        self._client_channels: dict[tuple[int, int], str] = {}
+        #: called (on the SDK's thread) with (schema name, JSON bytes) of a client's message
+        self._on_goal = on_goal
 
     def on_subscribe(self, client: Any, channel: Any) -> None:
         with self._lock:
             self._topics.add(str(channel.topic))
+
+    def on_client_advertise(self, client: Any, channel: Any) -> None:
+        with self._lock:
+            self._client_channels[(int(client.id), int(channel.id))] = str(channel.schema_name)
+
+    def on_client_unadvertise(self, client: Any, client_channel_id: int) -> None:
+        with self._lock:
+            self._client_channels.pop((int(client.id), int(client_channel_id)), None)
+
+    def on_message_data(self, client: Any, client_channel_id: int, data: bytes) -> None:
+        with self._lock:
+            schema = self._client_channels.get((int(client.id), int(client_channel_id)))
+        if schema is not None and self._on_goal is not None:
+            self._on_goal(schema, bytes(data))
 
     def take(self) -> set[str]:
         with self._lock:
@@ -108,8 +143,19 @@ class _Listener(ServerListener):
 class FoxgloveBridge:
     """Publishes ``live`` on a foxglove-sdk WebSocket server at ``host:port`` (0: any port)."""
 
-    def __init__(self, live: LiveMap, *, host: str = "127.0.0.1", port: int = 8765) -> None:
+    def __init__(
+        self,
+        live: LiveMap,
+        *,
+        host: str = "127.0.0.1",
+        port: int = 8765,
+        goal: GoalPlanner | None = None,
+    ) -> None:
         self.live = live
+        self.goal = goal
+        #: goals Foxglove published that were planned / refused (wrong type, frame, no pose)
+        self.goals_taken = 0
+        self.goals_refused = 0
         self.host, self._port = host, port
         self._server: Any = None
         self._task: asyncio.Task[None] | None = None
@@ -124,13 +170,18 @@ class FoxgloveBridge:
         """Start the server and the publishing task; OSError when the port cannot be bound."""
         import foxglove
         from foxglove import channels as fc
+        from foxglove.websocket import Capability
 
         self._ctx = foxglove.Context()
-        self._listener = _Listener()
+        self._loop = asyncio.get_running_loop()
+        self._listener = _Listener(self._goal_message if self.goal is not None else None)
+        publish = self.goal is not None  # clients may publish goals (JSON, as Foxglove does)
         try:
             self._server = foxglove.start_server(
                 name="travmap", host=self.host, port=self._port, context=self._ctx,
                 server_listener=self._listener,
+                capabilities=[Capability.ClientPublish] if publish else None,
+                supported_encodings=["json"] if publish else None,
             )  # fmt: skip
         except Exception as exc:  # the SDK raises its own error type for a bind failure
             msg = f"cannot start the Foxglove server on {self.host}:{self._port}: {exc}"
@@ -139,6 +190,8 @@ class FoxgloveBridge:
         self._grids = {name: fc.GridChannel(TOPICS[name], context=ctx) for name in GRID_LAYERS}
         self._tf = fc.FrameTransformsChannel(TOPICS["tf"], context=ctx)
         self._path = fc.PosesInFrameChannel(TOPICS["path"], context=ctx)
+        self._plan = fc.PosesInFrameChannel(TOPICS["plan"], context=ctx)
+        self._plan_info = foxglove.Channel(TOPICS["plan_info"], context=ctx)
         self._cloud = fc.PointCloudChannel(TOPICS["lidar"], context=ctx)
         self._health = foxglove.Channel(TOPICS["health"], context=ctx)
         self._materials = foxglove.Channel(TOPICS["materials"], context=ctx)
@@ -171,6 +224,35 @@ class FoxgloveBridge:
                 # One bad message must not end the bridge; it is logged and the next tick tries.
                 log.exception("foxglove bridge: publishing failed")
 
+    def _goal_message(self, schema: str, data: bytes) -> None:
+        """A client's message (the SDK's thread): plan to it on the event loop."""
+        self._loop.call_soon_threadsafe(self._take_goal, schema, data)
+
+    def _take_goal(self, schema: str, data: bytes) -> None:
+        assert self.goal is not None
+        trav = self.live.layers.get("map/traversability")
+        frame = trav.grid.spec.frame if trav is not None else "map"
+        try:
+            x, y = goal_from_message(schema, data, frame)
+        except ValueError as exc:
+            self.goals_refused += 1
+            log.warning("foxglove: ignored a published goal: %s", exc)
+            return
+        task = asyncio.ensure_future(self.goal.set(x, y))
+        task.add_done_callback(self._goal_done)
+
+    def _goal_done(self, task: asyncio.Future[dict[str, Any]]) -> None:
+        if task.cancelled():
+            return
+        exc = task.exception()
+        if isinstance(exc, PlanLookupError):
+            self.goals_refused += 1
+            log.warning("foxglove: cannot plan to the published goal: %s", exc)
+        elif exc is not None:
+            log.error("foxglove: planning a published goal failed", exc_info=exc)
+        else:
+            self.goals_taken += 1
+
     def _due(self, key: str, version: int) -> bool:
         if self._seen.get(key) == version:
             return False
@@ -198,6 +280,23 @@ class FoxgloveBridge:
         if self._path.has_sinks() and self._due("path", live.path_version):
             self._path.log(self._poses())
             self.sent["path"] += 1
+        plan = live.plan
+        if plan is None and live.plan_version:  # cleared: an empty path, and why
+            plan = {"found": False, "code": "cleared", "reason": "the goal was cleared",
+                    "waypoints": []}  # fmt: skip
+        if plan is not None and self._plan.has_sinks() and self._due("plan", live.plan_version):
+            self._plan.log(self._plan_poses(plan))
+            self.sent["plan"] += 1
+        if (
+            plan is not None
+            and self._plan_info.has_sinks()
+            and self._due("plan_info", live.plan_version)
+        ):
+            from service.web.server import _json_safe
+
+            info = {k: v for k, v in plan.items() if k != "waypoints"}
+            self._plan_info.log(json.dumps(_json_safe(info)))
+            self.sent["plan_info"] += 1
         if (
             live.cloud is not None
             and self._cloud.has_sinks()
@@ -302,6 +401,22 @@ class FoxgloveBridge:
                    for x, y in self.live.path],
         )  # fmt: skip
 
+    def _plan_poses(self, reply: dict[str, Any]) -> Any:
+        """The plan's waypoints as poses in its frame, each facing the next (the last as
+        the one before it): Foxglove draws them as a line, or as arrows."""
+        from foxglove.messages import Pose, PosesInFrame, Quaternion, Vector3
+
+        pts = [(float(x), float(y)) for x, y in reply.get("waypoints") or []]
+        z = float(self.live.pose.matrix[2, 3]) if self.live.pose is not None else 0.0
+        poses = []
+        for k, (x, y) in enumerate(pts):
+            a, b = (pts[k], pts[k + 1]) if k + 1 < len(pts) else (pts[k - 1], pts[k])
+            half = 0.5 * math.atan2(b[1] - a[1], b[0] - a[0]) if len(pts) > 1 else 0.0
+            q = Quaternion(x=0.0, y=0.0, z=math.sin(half), w=math.cos(half))
+            poses.append(Pose(position=Vector3(x=x, y=y, z=z), orientation=q))
+        return PosesInFrame(timestamp=self._stamp(time.time_ns()),
+                            frame_id=str(reply.get("frame") or "map"), poses=poses)  # fmt: skip
+
     def _points(self) -> Any:
         from foxglove.messages import (
             PackedElementField,
@@ -343,6 +458,10 @@ def layout() -> dict[str, Any]:
 
     topics: dict[str, Any] = {TOPICS[n]: grid(n == "traversability") for n in GRID_LAYERS}
     topics[TOPICS["path"]] = fl.BaseRendererPosesTopicSettings(visible=True)
+    # The plan as a magenta line, as the page draws it (the path is the default style).
+    topics[TOPICS["plan"]] = fl.BaseRendererPosesTopicSettings(
+        visible=True, type="line", line_width=0.08, gradient=("#ff00ff", "#ff00ff")
+    )
     topics[TOPICS["lidar"]] = fl.BaseRendererPointCloudTopicSettings(visible=True)
     three = fl.ThreeDeePanel(
         title="travmap: map, path, scan",
@@ -360,6 +479,9 @@ def layout() -> dict[str, Any]:
             fl.SplitItem(proportion=1, content=fl.RawMessagesPanel(
                 title="VLM materials", config=fl.RawMessagesConfig(
                     topic_path=TOPICS["materials"], expansion="all"))),
+            fl.SplitItem(proportion=1, content=fl.RawMessagesPanel(
+                title="plan: length, cost, worst cell", config=fl.RawMessagesConfig(
+                    topic_path=TOPICS["plan_info"], expansion="all"))),
         ],
     )  # fmt: skip
     lay = fl.Layout(

@@ -106,6 +106,10 @@ def test_decisions_headline(runs: dict[str, dict[str, Any]]) -> None:
     # measured 95.5 (91.5 with the own-slope step rule, 70.5 without a step rule)
     assert m["dec_safe"] >= 94.0, m
     assert m["dec_false_safe"] <= 17.5, m  # measured 15.5 (21.7, 65.7)
+    # Of them, outside every map-lethal cell's footprint (where a path may go): 4.6 %;
+    # paper mode 13.7 %.
+    assert m["dec_false_safe_exposed"] <= 5.5, m
+    assert m["dec_false_safe_exposed"] < p["dec_false_safe_exposed"], (m, p)
     assert m["dec_false_lethal"] <= 0.5, m  # measured 0.18
     assert m["dec_excess_median"] <= 1.0, m  # measured 0
     assert p["dec_found"] < m["dec_found"], (p["dec_found"], m["dec_found"])  # 93 vs 100

@@ -411,6 +411,9 @@ async def run_demo(opts: DemoOptions) -> dict[str, Any]:
             "trav_latency_ms_p99": float(np.percentile(lat, 99)),
             "service_latency_ms_p50": mon.gauges.get("scan_to_grid_ms_p50"),
             "service_latency_ms_p99": mon.gauges.get("scan_to_grid_ms_p99"),
+            # Where the service's latency goes, per stage and per map-lock holder (ms):
+            # service/pipelines/latency.py.
+            "service_stages_ms": _stage_table(mon.gauges),
             "wall_s": round(wall, 2),
             "mode": opts.mode,
             "scene": scene.name,
@@ -438,6 +441,16 @@ async def run_demo(opts: DemoOptions) -> dict[str, Any]:
     metrics["files"] = write_grid_files(out, layers["est"], scene.grid_spec())
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
     return metrics
+
+
+def _stage_table(gauges: dict[str, float]) -> dict[str, dict[str, float]]:
+    """``stage_<name>_ms_p50``/``_p99`` gauges as {name: {"p50": ms, "p99": ms}}."""
+    out: dict[str, dict[str, float]] = {}
+    for k, v in gauges.items():
+        if k.startswith("stage_") and k.endswith(("_ms_p50", "_ms_p99")):
+            name, q = k[len("stage_") : -len("_ms_p50")], k[-3:]
+            out.setdefault(name, {})[q] = round(float(v), 3)
+    return out
 
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:

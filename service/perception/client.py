@@ -437,11 +437,17 @@ class PoolSegmenter(PoolClient):
         check_rgb(rgb)
         ps = tuple(prompts)
         req_id = uuid.uuid4().hex
-        try:
+        def build() -> bytes:
             req = segmentation_request(
                 req_id, rgb, ps, stamp_ns=stamp_ns, transport=self.transport,
                 quality=self.jpeg_quality,
             )  # fmt: skip
+            return encode(req)
+
+        try:
+            # In a worker thread: the JPEG encoding (~5-10 ms for 848x480) on the event
+            # loop held up every scan that arrived meanwhile (issue 22: the latency tail).
+            payload = await asyncio.to_thread(build)
         except (TypeError, ValueError) as exc:
             raise perr.SegmenterError(f"cannot build the request: {exc}") from None
         size = (int(rgb.shape[0]), int(rgb.shape[1]))
@@ -456,7 +462,7 @@ class PoolSegmenter(PoolClient):
                 raise _BadReply(why)
             return res
 
-        res, dt = await self._dispatch(encode(req), accept)
+        res, dt = await self._dispatch(payload, accept)
         return SegmentationOutput(
             prompts=ps,
             masks=res.masks,
@@ -531,10 +537,12 @@ class PoolRecognizer(PoolClient):
         """
         check_rgb(rgb)
         req_id = uuid.uuid4().hex
+        # The JPEG in a worker thread, off the event loop (the scan path runs there).
+        jpeg = await asyncio.to_thread(encode_jpeg, rgb, self.jpeg_quality)
         req = RecognizeRequest(
             request_id=req_id,
             stamp_ns=0,
-            jpeg=encode_jpeg(rgb, self.jpeg_quality),
+            jpeg=jpeg,
             hints=tuple(MaterialInfo(name=h.name, mu=h.mu, confidence=h.confidence) for h in hints),
         )
 

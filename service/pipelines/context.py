@@ -16,12 +16,20 @@ structure (its resident window, which slides and grows) changes inside those
 calls, so they never overlap; pure kernels that only read a snapshot (the
 friction projection) run outside it. The consistency rules are in
 docs/DESIGN.md.
+
+The lock is a :class:`PriorityLock`: the scan path (geometry, fusion) asks
+with ``priority=True`` and goes before any waiting camera, slope, health or
+query work, so a scan waits at most for the one holder already inside, not
+for a queue of them (the scan-to-grid tail, issue 22). Every holder's time
+is kept per name (``lock_hold_<who>``) for health.
 """
 
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import contextlib
+import functools
 import logging
 import math
 import threading
@@ -44,6 +52,7 @@ from service.friction_cache import FrictionCache
 from service.keys import Keys
 from service.lograte import RateLimitedLog
 from service.loop_lag import LoopLagMonitor
+from service.pipelines.latency import StageStats
 from service.poses import PoseBuffer
 from workers.friction import FrictionParams
 from workers.geometry import SlopeParams
@@ -54,6 +63,7 @@ from workers.traversability import TravParams
 from workers.vertical import VerticalParams
 
 __all__ = [
+    "PriorityLock",
     "Runtime",
     "loop_time",
     "map_params_from_config",
@@ -78,6 +88,59 @@ def loop_time() -> float:
 
 
 Spawn = Callable[[Awaitable[Any], str], None]
+
+
+class PriorityLock:
+    """A mutex whose priority waiters go before the others (none is interrupted).
+
+    ``with lock:`` takes it as a normal waiter; :meth:`hold` with
+    ``priority=True`` as a priority one: while any priority waiter waits, a
+    released lock goes to one of them, never to a normal waiter. Normal
+    waiters can starve only while priority work keeps the lock busy, which
+    the scan path (a few ms per scan at 10-20 Hz) never does.
+    """
+
+    def __init__(self) -> None:
+        self._cv = threading.Condition(threading.Lock())
+        self._held = False
+        self._urgent = 0
+
+    def acquire(self, priority: bool = False) -> None:
+        with self._cv:
+            if priority:
+                self._urgent += 1
+                try:
+                    while self._held:
+                        self._cv.wait()
+                finally:
+                    self._urgent -= 1
+            else:
+                while self._held or self._urgent:
+                    self._cv.wait()
+            self._held = True
+
+    def release(self) -> None:
+        with self._cv:
+            self._held = False
+            self._cv.notify_all()
+
+    def locked(self) -> bool:
+        return self._held
+
+    def __enter__(self) -> PriorityLock:
+        self.acquire()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.release()
+
+    @contextlib.contextmanager
+    def hold(self, *, priority: bool = False) -> Any:
+        self.acquire(priority)
+        try:
+            yield self
+        finally:
+            self.release()
 
 
 def map_params_from_config(cfg: ServiceConfig) -> MapParams:
@@ -178,8 +241,16 @@ class Runtime:
     pose_arrived: asyncio.Event = field(default_factory=asyncio.Event)
     #: :func:`loop_time` of the last dynamic transform (None: none yet), for health.
     last_pose_mono: float | None = None
-    #: Held by every call that touches the map's arrays (in worker threads).
-    map_lock: threading.Lock = field(default_factory=threading.Lock)
+    #: Held by every call that touches the map's arrays (in worker threads); the scan
+    #: path goes first (``in_map(priority=True)``).
+    map_lock: PriorityLock = field(default_factory=PriorityLock)
+    #: Per-stage scan latency and map-lock hold times (ms), for health.
+    stages: StageStats = field(default_factory=StageStats)
+    #: The scan path's own threads: geometry and fusion never queue for a thread of
+    #: the default pool behind projections and normal waiters at the map lock.
+    scan_executor: concurrent.futures.ThreadPoolExecutor = field(
+        default_factory=lambda: concurrent.futures.ThreadPoolExecutor(2, "scan-path")
+    )
     #: Event-loop lag (p50/p99/max), for health.
     lag: LoopLagMonitor = field(default_factory=LoopLagMonitor)
     #: Warnings about bad input: one line per key and reason per period, counted.
@@ -218,18 +289,51 @@ class Runtime:
             log.exception("%s failed", what)
         return None
 
-    def _locked(self, fn: Callable[[], Any]) -> Any:
-        with self.map_lock:
-            return fn()
+    def _locked(
+        self, fn: Callable[[], Any], who: str, priority: bool, on_lock: Callable[[], Any] | None
+    ) -> Any:
+        with self.map_lock.hold(priority=priority):
+            t0 = time.perf_counter()
+            try:
+                if on_lock is not None:
+                    on_lock()
+                return fn()
+            finally:
+                self.stages.add(f"lock_hold_{who}", (time.perf_counter() - t0) * 1e3)
 
-    async def in_map(self, fn: Callable[[], Any]) -> Any:
-        """``fn()`` in a worker thread, holding the map lock: the event loop runs on."""
-        return await asyncio.to_thread(self._locked, fn)
+    async def in_map(
+        self,
+        fn: Callable[[], Any],
+        *,
+        who: str = "other",
+        priority: bool = False,
+        on_lock: Callable[[], Any] | None = None,
+    ) -> Any:
+        """``fn()`` in a worker thread, holding the map lock: the event loop runs on.
 
-    async def apply(self, what: str, update: Callable[[], Window]) -> Window | None:
+        ``who`` names the holder in health (``lock_hold_<who>``); ``priority``:
+        the scan path, which goes before waiting normal holders; ``on_lock`` is
+        called in the thread once the lock is taken (for stage marks).
+        """
+        call = functools.partial(self._locked, fn, who, priority, on_lock)
+        if priority:
+            return await asyncio.get_running_loop().run_in_executor(self.scan_executor, call)
+        return await asyncio.to_thread(call)
+
+    async def apply(
+        self,
+        what: str,
+        update: Callable[[], Window],
+        *,
+        who: str = "other",
+        priority: bool = False,
+        on_lock: Callable[[], Any] | None = None,
+    ) -> Window | None:
         """``counted`` for a map update run in a worker thread (``in_map``); the
         counting stays on the loop."""
-        return await self.guard(what, self.in_map(update))
+        return await self.guard(
+            what, self.in_map(update, who=who, priority=priority, on_lock=on_lock)
+        )
 
     async def guard(self, what: str, update: Awaitable[Window]) -> Window | None:
         """``counted`` for an awaitable map update."""

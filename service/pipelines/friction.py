@@ -108,7 +108,9 @@ class FrictionPipeline:
         runs outside the map lock (so it overlaps the geometry kernels on another
         core); covering the camera's reach and fusing hold it."""
         rt = self.rt
-        spec, surface = await rt.in_map(lambda: rt.map.begin_friction(frame.T_w_c))
+        spec, surface = await rt.in_map(
+            lambda: rt.map.begin_friction(frame.T_w_c), who="camera_begin"
+        )
         obs = await asyncio.to_thread(
             project_masks, masks, np.asarray(confidences, dtype=np.float32)[keep], frame.depth,
             frame.intrinsics, frame.T_w_c, spec, rt.map.params.friction, surface_z=surface,
@@ -116,7 +118,8 @@ class FrictionPipeline:
         window: Window = await rt.in_map(
             lambda: rt.map.end_friction(
                 spec, obs, mu=mu, material_ids=ids, stamp_s=frame.stamp_ns * 1e-9
-            )
+            ),
+            who="camera_fuse",
         )
         return window
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import time
 
 from service.pipelines.context import Runtime, loop_time
 from service.pipelines.publish import MapPublisher
@@ -30,18 +31,22 @@ class FusionPipeline:
         """In a worker thread, holding the map lock: fuse, then encode and publish
         (the grid is read while no other pipeline can move or write the map)."""
         rt = self.rt
+        locked_ns = time.time_ns()
         window = rt.map.take_dirty()
         if window.empty:
             return None
         changed = rt.map.update_traversability(window)
-        self.publisher.traversability(changed)
+        self.publisher.traversability(changed, locked_ns=locked_ns)
         return changed
 
     async def update(self) -> Window | None:
         """Fuse and publish what changed since the last call; the window, or None."""
         rt = self.rt
         try:
-            changed: Window | None = await rt.in_map(self._update_locked)
+            # On the scan path: before waiting camera, slope and health work.
+            changed: Window | None = await rt.in_map(
+                self._update_locked, who="fusion", priority=True
+            )
         except Exception:
             rt.stats["errors"] += 1
             log.exception("fusion failed")

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import functools
+import time
 from typing import Any
 
 import numpy as np
@@ -17,6 +18,7 @@ import numpy as np
 from schemas.codec import read_publish_time
 from schemas.messages import PointCloud
 from service.pipelines.context import Runtime
+from service.pipelines.latency import ScanTrace
 from service.pipelines.publish import MapPublisher
 from workers.grid import Window
 
@@ -31,17 +33,26 @@ class GeometryPipeline:
         self.publisher = publisher
 
     async def process(
-        self, msg: PointCloud, sent_ns: int, *, finite: bool = False
+        self,
+        msg: PointCloud,
+        sent_ns: int,
+        *,
+        finite: bool = False,
+        trace: ScanTrace | None = None,
     ) -> Window | None:
         """Integrate one scan; None when it was skipped (no pose, bad points).
 
         ``sent_ns``: when the scan left the robot (or arrived), for latency.
         ``finite``: the caller already dropped non-finite points (the bag
         reader's converter does), so the check is skipped (~0.3 ms a scan).
+        ``trace``: the scan's stage marks so far (service/pipelines/latency.py);
+        None starts one at ``sent_ns``.
         """
         rt = self.rt
         g = rt.cfg.geometry
+        tr = ScanTrace(sent_ns) if trace is None else trace
         T = await rt.wait_pose(msg.frame, msg.stamp_ns)
+        tr.mark("pose")
         if T is None:
             rt.stats["no_pose"] += 1
             return None
@@ -52,17 +63,31 @@ class GeometryPipeline:
                 # Organised clouds mark "no return" with NaN: drop and count them.
                 rt.stats["nonfinite_points"] += int((~ok).sum())
                 xyz = xyz[ok]
+        tr.mark("filter")
+        integrate = functools.partial(
+            rt.map.integrate_scan,
+            xyz,
+            T,
+            msg.stamp_ns * 1e-9,
+            min_range=g.min_range_m,
+            max_range=g.max_range_m,
+        )
+
+        def timed() -> Window:
+            try:
+                return integrate()
+            finally:
+                tr.mark("geometry")
+
+        # The scan path goes before waiting camera/slope/health work at the map lock.
         window = await rt.apply(
             f"scan {msg.stamp_ns}",
-            functools.partial(
-                rt.map.integrate_scan,
-                xyz,
-                T,
-                msg.stamp_ns * 1e-9,
-                min_range=g.min_range_m,
-                max_range=g.max_range_m,
-            ),
+            timed,
+            who="geometry",
+            priority=True,
+            on_lock=functools.partial(tr.mark, "lock_wait"),
         )
+        tr.mark("handoff")
         if window is None:
             return None
         if window.empty:
@@ -72,19 +97,27 @@ class GeometryPipeline:
             return window
         rt.stats["scans"] += 1
         self.publisher.scan_arrived(sent_ns, msg.stamp_ns)
+        if isinstance(self.publisher, MapPublisher):  # the bag mapper's has no latency
+            self.publisher.trace_scan(tr)
         rt.fusion_wake.set()
         return window
 
     async def run(self, sub: Any) -> None:
         async for sample in sub:
+            taken = time.time_ns()
+            sent = read_publish_time(sample.attachment)
+            sent_ns = sent if sent is not None else sample.recv_ns
+            trace = ScanTrace(sent_ns)
+            trace.mark("transport", max(sample.recv_ns, sent_ns))
+            trace.mark("queue", taken)
             msg = self.rt.decode(sample, PointCloud)
             if msg is None:
                 continue
-            sent = read_publish_time(sample.attachment)
-            window = await self.process(msg, sent if sent is not None else sample.recv_ns)
+            trace.mark("decode")
+            window = await self.process(msg, sent_ns, trace=trace)
             if window is None or window.empty:
                 continue
             # Let the fusion pipeline publish traversability first; slope is not
             # on the latency path.
             await asyncio.sleep(0)
-            await self.rt.in_map(functools.partial(self.publisher.slope, window))
+            await self.rt.in_map(functools.partial(self.publisher.slope, window), who="slope")

@@ -24,6 +24,7 @@ that consumer is behind (``travmap soak`` samples them).
 from __future__ import annotations
 
 import asyncio
+import functools
 import logging
 import time
 from collections import deque
@@ -160,7 +161,11 @@ class HealthReporter:
             await asyncio.sleep(self.rt.cfg.service.health_period_s)
             # Keeps the cached full grids (what late joiners get) no older than this period.
             # It reads the map's arrays: under the map lock, as every reader does.
-            await self.rt.in_map(self.publisher.refresh)
+            # One stream per hold: the scan path never waits for all four grids.
+            for key in self.publisher.streams:
+                await self.rt.in_map(
+                    functools.partial(self.publisher.refresh_one, key), who="refresh"
+                )
             self._pub.put(encode(self.message()))
             self.rt.warn.flush()
 
@@ -178,8 +183,10 @@ class Explainer:
             q = decode(query.payload, CellQuery)
             names = rt.cache.names()
             now = rt.clock()
-            ex = await rt.in_map(lambda: rt.map.explain(q.x, q.y, now, names))
-            material, _ = await rt.in_map(lambda: rt.map.ground_under(q.x, q.y, (1.0, 0.0)))
+            ex = await rt.in_map(lambda: rt.map.explain(q.x, q.y, now, names), who="explain")
+            material, _ = await rt.in_map(
+                lambda: rt.map.ground_under(q.x, q.y, (1.0, 0.0)), who="explain"
+            )
         except (SchemaError, ValueError) as exc:
             msg = f"cannot explain: {exc}"
             raise ValueError(msg) from None

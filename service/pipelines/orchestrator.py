@@ -224,6 +224,7 @@ class Orchestrator:
             sys.setswitchinterval(switch)
             await persistence.save()  # the last state, on an orderly stop
             await asyncio.to_thread(publisher.close)  # the last grids out, off the loop
+            rt.scan_executor.shutdown(wait=False)
             if self.cfg.cache.path and len(rt.cache):
                 with contextlib.suppress(OSError):
                     rt.cache.save(self.cfg.cache.path)

@@ -96,7 +96,7 @@ class MapPersistence:
             rt.map.settle()
             return rt.map.spec, {k: v.copy() for k, v in rt.map.layers.items()}
 
-        spec, layers = await rt.in_map(copy)
+        spec, layers = await rt.in_map(copy, who="snapshot")
         cache = rt.cache.to_dict() if len(rt.cache) else None
         try:
             n = await asyncio.to_thread(

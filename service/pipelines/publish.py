@@ -24,6 +24,7 @@ from schemas.codec import publish_time
 from service.bus import Bus
 from service.clock_jump import ClockJumpDetector
 from service.pipelines.context import Runtime, loop_time
+from service.pipelines.latency import ScanTrace
 from service.pipelines.streams import GridStream, LayerSource
 from service.put_thread import PutThread
 from workers.friction import friction_mu
@@ -96,7 +97,17 @@ class MapPublisher:
         # virtual-clock loop, and a put from another thread would race it.
         self.put_thread = PutThread("map-puts") if isinstance(rt.bus, Bus) else None
         self.streams: dict[str, GridStream] = {
-            key: GridStream(rt.bus, key, full_hz=hz, clock=loop_time, put_thread=self.put_thread)
+            key: GridStream(
+                rt.bus,
+                key,
+                full_hz=hz,
+                clock=loop_time,
+                put_thread=self.put_thread,
+                # Submit -> sent of each traversability grid (off the latency path).
+                put_timer=(
+                    (lambda ms: rt.stages.add("put", ms)) if key == k.map_traversability else None
+                ),
+            )
             for key in (k.map_traversability, k.map_slope, k.map_friction, k.map_confidence)
         }
         self._last_pub: dict[str, float] = {}
@@ -110,6 +121,8 @@ class MapPublisher:
         # and the last latencies (ms) from there to publication, for health.
         self._pending_scans: deque[int] = deque(maxlen=1000)
         self.latency_ms: deque[float] = deque(maxlen=500)
+        # Stage marks of the scans not yet in a grid (service/pipelines/latency.py).
+        self._pending_traces: deque[ScanTrace] = deque(maxlen=1000)
 
     def scan_arrived(self, sent_ns: int, stamp_ns: int) -> None:
         """A scan changed the map: its latency runs until the next traversability grid."""
@@ -119,6 +132,10 @@ class MapPublisher:
             self.stamp_ns = stamp_ns
         else:
             self.stamp_ns = max(self.stamp_ns, stamp_ns)
+
+    def trace_scan(self, trace: ScanTrace) -> None:
+        """``trace``'s scan is in the map: its fusion stages end with the next grid."""
+        self._pending_traces.append(trace)
 
     def friction_changed(self) -> None:
         self._friction_changed = True
@@ -166,12 +183,18 @@ class MapPublisher:
         Called about once a second (health), so a late joiner's cached full
         grid is never older than that, even when the map stops changing.
         """
-        if self.rt.map.spec is None:
+        for key in self.streams:
+            self.refresh_one(key)
+
+    def refresh_one(self, key: str) -> None:
+        """:meth:`refresh` for one stream (health takes the map lock once per stream,
+        so a scan waits for one full grid's encoding at most, not four)."""
+        spec = self.rt.map.spec
+        stream = self.streams[key]
+        if spec is None or not stream.windows_since_full:
             return
-        for key, stream in self.streams.items():
-            if stream.windows_since_full:
-                layers, kinds = self._layers(key)
-                stream.publish_full(self.rt.map.spec, layers, kinds, stamp_ns=self.stamp_ns)
+        layers, kinds = self._layers(key)
+        stream.publish_full(spec, layers, kinds, stamp_ns=self.stamp_ns)
 
     def _due(self, topic: str, hz: float) -> bool:
         """Rate limit per topic: at most ``hz`` publications a second."""
@@ -191,18 +214,28 @@ class MapPublisher:
             return
         self._send(key, *self._layers(key), changed)
 
-    def traversability(self, changed: Window) -> None:
-        """The fusion pipeline's output: traversability every update, the rest capped."""
+    def traversability(self, changed: Window, *, locked_ns: int | None = None) -> None:
+        """The fusion pipeline's output: traversability every update, the rest capped.
+
+        ``locked_ns``: when fusion took the map lock (wall clock, ns), which
+        ends the pending scans' ``fusion_wait`` stage.
+        """
         rt = self.rt
         if rt.map.spec is None:
             return
         k = rt.keys
         sv = rt.cfg.service
         now_ns = time.time_ns()
+        t0 = time.perf_counter()
         trav = k.map_traversability
         self._send(trav, *self._layers(trav), changed, attachment=publish_time(now_ns))
         self.latency_ms.extend((now_ns - r) / 1e6 for r in self._pending_scans)
         self._pending_scans.clear()
+        for tr in self._pending_traces:
+            tr.mark("fusion_wait", now_ns if locked_ns is None else min(locked_ns, now_ns))
+            tr.mark("fusion", now_ns)
+            rt.stages.add_trace(tr)
+        self._pending_traces.clear()
         if self._friction_changed:
             if self._due("friction", sv.friction_publish_hz):
                 self._friction_changed = False
@@ -213,12 +246,17 @@ class MapPublisher:
             self._send(k.map_confidence, *self._layers(k.map_confidence), changed)
         else:
             self._hold(k.map_confidence, changed)
+        rt.stages.add("encode", (time.perf_counter() - t0) * 1e3)
 
     def latency_gauges(self) -> dict[str, float]:
+        """Scan-to-grid p50/p99 (ms), and the same per stage and per map-lock holder
+        (``stage_<name>_ms_p50``/``_p99``, service/pipelines/latency.py)."""
+        stages = self.rt.stages.gauges()
         if not self.latency_ms:
-            return {}
+            return stages
         lat = np.fromiter(self.latency_ms, dtype=np.float64)
         return {
             "scan_to_grid_ms_p50": float(np.percentile(lat, 50)),
             "scan_to_grid_ms_p99": float(np.percentile(lat, 99)),
+            **stages,
         }

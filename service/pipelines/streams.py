@@ -71,13 +71,17 @@ class GridStream:
         full_hz: float = 1.0,
         clock: Callable[[], float] = time.monotonic,
         put_thread: PutThread | None = None,
+        put_timer: Callable[[float], None] | None = None,
     ) -> None:
+        """``put_timer``: called with each put's submit-to-sent time (ms), on the
+        put thread (with a put thread only)."""
         if not full_hz > 0:
             msg = f"full_hz must be > 0, got {full_hz}"
             raise ValueError(msg)
         self.key = key
         self.window_key = Keys.window(key)
         self._puts = put_thread
+        self._put_timer = put_timer
         congestion: Congestion = "block" if put_thread is None else "drop"
         self._full = bus.advanced_publisher(key, cache=1, congestion=congestion)
         self._win = bus.publisher(self.window_key, congestion=congestion)
@@ -204,8 +208,18 @@ class GridStream:
     ) -> None:
         if self._puts is None:
             pub.put(data, attachment=attachment)
-        else:
+            return
+        timer = self._put_timer
+        if timer is None:
             self._puts.submit(topic, lambda: pub.put(data, attachment=attachment), depth=depth)
+            return
+        t0 = time.perf_counter()
+
+        def put() -> None:
+            pub.put(data, attachment=attachment)
+            timer((time.perf_counter() - t0) * 1e3)
+
+        self._puts.submit(topic, put, depth=depth)
 
     def counters(self) -> dict[str, int]:
         return {

@@ -549,7 +549,9 @@ class OpenAIVLM:
         if self._closed:
             msg = "OpenAIVLM is closed"
             raise VLMError(msg)
-        body = self.request_body(rgb, hints)
+        # JPEG + base64 of the frame in a worker thread: on the event loop it held up
+        # the service's scan path for ~10 ms per request (issue 22).
+        body = await asyncio.to_thread(self.request_body, rgb, hints)
         t0 = time.monotonic()
         try:
             resp = await self._post(body)

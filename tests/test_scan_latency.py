@@ -52,14 +52,18 @@ def _ground(rng: np.random.Generator, n: int = 3000) -> np.ndarray:
 
 
 @pytest.mark.timeout(30)
+@pytest.mark.parametrize("inline", [True, False], ids=["fused-in-scan-hold", "fusion-task"])
 async def test_stage_gauges_exist_and_add_up_to_the_scan_to_grid_latency(
-    bus: Bus, peer_bus: Bus
+    bus: Bus, peer_bus: Bus, inline: bool
 ) -> None:
+    """inline: the orchestrator's default (no fusion rate cap); else the fusion task."""
     rt = _runtime(bus)
-    rt.map.integrate_scan(_ground(np.random.default_rng(1)), rt.poses.lookup("map", "lidar", 0), 0)
+    T0 = rt.poses.lookup("map", "lidar", 0)
+    assert T0 is not None
+    rt.map.integrate_scan(_ground(np.random.default_rng(1)), T0, 0)
     publisher = MapPublisher(rt)
-    geometry = GeometryPipeline(rt, publisher)
     fusion = FusionPipeline(rt, publisher)
+    geometry = GeometryPipeline(rt, publisher, fusion if inline else None)
     traces: list[ScanTrace] = []
     add_trace = rt.stages.add_trace
 
@@ -67,7 +71,7 @@ async def test_stage_gauges_exist_and_add_up_to_the_scan_to_grid_latency(
         traces.append(tr)
         add_trace(tr)
 
-    rt.stages.add_trace = keep  # type: ignore[method-assign]
+    rt.stages.add_trace = keep  # type: ignore[method-assign,assignment]
     tasks = [
         asyncio.create_task(geometry.run(bus.subscribe(rt.keys.lidar, maxsize=8))),
         asyncio.create_task(fusion.run()),
@@ -97,10 +101,19 @@ async def test_stage_gauges_exist_and_add_up_to_the_scan_to_grid_latency(
         assert sum(d.values()) == pytest.approx(total, abs=0.01), (d, total)
     g = publisher.latency_gauges()
     for stage in STAGES:
-        assert f"stage_{stage}_ms_p50" in g and f"stage_{stage}_ms_p99" in g, sorted(g)
+        assert f"stage_{stage}_ms_p50" in g, sorted(g)
+        assert f"stage_{stage}_ms_p99" in g, sorted(g)
     assert g["stage_total_ms_p50"] == pytest.approx(g["scan_to_grid_ms_p50"], abs=0.01)
-    assert "stage_encode_ms_p99" in g and "stage_put_ms_p99" in g  # off the path, timed
-    assert "stage_lock_hold_geometry_ms_p99" in g and "stage_lock_hold_fusion_ms_p99" in g
+    # Off the path, and the holders of the map lock, timed too.
+    for name in ("encode", "put", "lock_hold_geometry"):
+        assert f"stage_{name}_ms_p99" in g, sorted(g)
+    if inline:
+        # One hold from the scan to its grid: no hop back to the loop, no second wait.
+        assert g["stage_handoff_ms_p99"] == 0.0
+        assert g["stage_fusion_wait_ms_p99"] == 0.0
+        assert rt.stats["trav_updates"] == len(traces)
+    else:
+        assert "stage_lock_hold_fusion_ms_p99" in g
 
 
 @pytest.mark.timeout(30)
@@ -122,9 +135,7 @@ async def test_a_scan_is_not_queued_behind_long_camera_work_at_the_map_lock() ->
         time.sleep(0.1)
         done.append(time.monotonic())
 
-    camera = [
-        asyncio.create_task(rt.in_map(slow_fuse, who="camera_fuse")) for _ in range(8)
-    ]
+    camera = [asyncio.create_task(rt.in_map(slow_fuse, who="camera_fuse")) for _ in range(8)]
     await asyncio.sleep(0.02)  # one inside, the rest waiting (or waiting for a thread)
     trace = ScanTrace(time.time_ns())
     trace.mark("decode")
@@ -132,7 +143,8 @@ async def test_a_scan_is_not_queued_behind_long_camera_work_at_the_map_lock() ->
     window = await geometry.process(msg, trace.sent_ns, trace=trace)
     scan_done = time.monotonic()
     await asyncio.gather(*camera)
-    assert window is not None and not window.empty
+    assert window is not None
+    assert not window.empty
     d = trace.durations_ms()
     # Behind at most the one holder inside (100 ms) plus scheduling on a loaded machine.
     assert d["lock_wait"] < 300.0, d

@@ -437,6 +437,7 @@ class PoolSegmenter(PoolClient):
         check_rgb(rgb)
         ps = tuple(prompts)
         req_id = uuid.uuid4().hex
+
         def build() -> bytes:
             req = segmentation_request(
                 req_id, rgb, ps, stamp_ns=stamp_ns, transport=self.transport,

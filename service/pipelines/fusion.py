@@ -27,17 +27,24 @@ class FusionPipeline:
         self.rt = rt
         self.publisher = publisher
 
-    def _update_locked(self) -> Window | None:
+    def fuse_locked(self, *, locked_ns: int | None = None) -> Window | None:
         """In a worker thread, holding the map lock: fuse, then encode and publish
-        (the grid is read while no other pipeline can move or write the map)."""
+        (the grid is read while no other pipeline can move or write the map).
+
+        Called by :meth:`update`, and by the geometry pipeline in a scan's own
+        hold. ``locked_ns``: when the lock was taken (wall clock, ns; now if None).
+        """
         rt = self.rt
-        locked_ns = time.time_ns()
+        locked_ns = time.time_ns() if locked_ns is None else locked_ns
         window = rt.map.take_dirty()
         if window.empty:
             return None
         changed = rt.map.update_traversability(window)
         self.publisher.traversability(changed, locked_ns=locked_ns)
         return changed
+
+    def _update_locked(self) -> Window | None:
+        return self.fuse_locked()
 
     async def update(self) -> Window | None:
         """Fuse and publish what changed since the last call; the window, or None."""

@@ -2,8 +2,10 @@
 
 Never awaits perception: a scan is decoded, posed (waiting briefly for its
 transform, as a tf2 message filter does), accumulated into the per-cell
-moments and refitted over the cells it touched; the changed window wakes the
-fusion pipeline, and the slope layers are published (rate capped).
+moments and refitted over the cells it touched; the changed window is fused
+and its traversability published in the same map-lock hold (or, with a
+fusion rate cap, wakes the fusion pipeline), and the slope layers are
+published (rate capped). The stages are timed (service/pipelines/latency.py).
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import numpy as np
 from schemas.codec import read_publish_time
 from schemas.messages import PointCloud
 from service.pipelines.context import Runtime
+from service.pipelines.fusion import FusionPipeline
 from service.pipelines.latency import ScanTrace
 from service.pipelines.publish import MapPublisher
 from workers.grid import Window
@@ -28,9 +31,15 @@ __all__ = ["GeometryPipeline"]
 class GeometryPipeline:
     """Owns ``sensors/lidar``; writes the slope layers of the map."""
 
-    def __init__(self, rt: Runtime, publisher: MapPublisher) -> None:
+    def __init__(
+        self, rt: Runtime, publisher: MapPublisher, fusion: FusionPipeline | None = None
+    ) -> None:
+        """``fusion``: fuse and publish traversability in the scan's own lock hold
+        (the orchestrator passes it when fusion publishes on every change); None:
+        wake the fusion pipeline instead."""
         self.rt = rt
         self.publisher = publisher
+        self.fusion = fusion
 
     async def process(
         self,
@@ -56,38 +65,44 @@ class GeometryPipeline:
         if T is None:
             rt.stats["no_pose"] += 1
             return None
-        xyz = msg.xyz
-        if not finite:
-            ok = np.isfinite(xyz).all(axis=1)
-            if not ok.all():
-                # Organised clouds mark "no return" with NaN: drop and count them.
-                rt.stats["nonfinite_points"] += int((~ok).sum())
-                xyz = xyz[ok]
-        tr.mark("filter")
-        integrate = functools.partial(
-            rt.map.integrate_scan,
-            xyz,
-            T,
-            msg.stamp_ns * 1e-9,
-            min_range=g.min_range_m,
-            max_range=g.max_range_m,
-        )
+        fusion = self.fusion if isinstance(self.publisher, MapPublisher) else None
+        stamp_s = msg.stamp_ns * 1e-9
+        lo, hi = g.min_range_m, g.max_range_m
+        dropped = 0
 
-        def timed() -> Window:
-            try:
-                return integrate()
-            finally:
-                tr.mark("geometry")
+        def scan_path() -> Window:
+            """In a scan-path thread, holding the map lock: the non-finite filter (numpy,
+            off the event loop), the geometry kernel and, with ``fusion``, traversability
+            and its publication in the same hold (no hop back to the loop and no second
+            wait for the lock between a scan and its grid)."""
+            nonlocal dropped
+            xyz = msg.xyz
+            if not finite:
+                ok = np.isfinite(xyz).all(axis=1)
+                if not ok.all():
+                    # Organised clouds mark "no return" with NaN: drop and count them.
+                    dropped = int((~ok).sum())
+                    xyz = xyz[ok]
+            tr.mark("filter")
+            window: Window = rt.map.integrate_scan(xyz, T, stamp_s, min_range=lo, max_range=hi)
+            t = tr.mark("geometry")
+            if fusion is not None and not window.empty:
+                self.publisher.scan_arrived(sent_ns, msg.stamp_ns)
+                self.publisher.trace_scan(tr)
+                tr.mark("handoff", t)  # none: fusion runs here
+                fusion.fuse_locked(locked_ns=t)
+            return window
 
         # The scan path goes before waiting camera/slope/health work at the map lock.
         window = await rt.apply(
             f"scan {msg.stamp_ns}",
-            timed,
+            scan_path,
             who="geometry",
             priority=True,
             on_lock=functools.partial(tr.mark, "lock_wait"),
         )
-        tr.mark("handoff")
+        if dropped:
+            rt.stats["nonfinite_points"] += dropped
         if window is None:
             return None
         if window.empty:
@@ -96,6 +111,10 @@ class GeometryPipeline:
             rt.stats["scans_empty"] += 1
             return window
         rt.stats["scans"] += 1
+        if fusion is not None:
+            rt.stats["trav_updates"] += 1  # fused in the scan's own hold
+            return window
+        tr.mark("handoff")
         self.publisher.scan_arrived(sent_ns, msg.stamp_ns)
         if isinstance(self.publisher, MapPublisher):  # the bag mapper's has no latency
             self.publisher.trace_scan(tr)

@@ -11,11 +11,12 @@ the scan-to-grid latency exactly:
 ``queue``      bus callback -> the geometry task takes it (subscription queue)
 ``decode``     message decode and size checks
 ``pose``       waiting for the scan stamp's transform (``Runtime.wait_pose``)
-``filter``     dropping non-finite points
-``lock_wait``  handing to a worker thread and waiting for the map lock
+``lock_wait``  handing to a scan-path thread and waiting for the map lock
+``filter``     dropping non-finite points (numpy, in that thread)
 ``geometry``   the geometry kernel (``TerrainMap.integrate_scan``), lock held
-``handoff``    worker thread -> back on the event loop
-``fusion_wait`` fusion task woken, thread, and the map lock again
+``handoff``    worker thread -> back on the event loop (0 when fusion runs in
+               the scan's own hold, the default: no fusion rate cap)
+``fusion_wait`` fusion task woken, thread, and the map lock again (0 likewise)
 ``fusion``     ``take_dirty`` + ``update_traversability``, lock held, to the
                grid's publish-time stamp
 =============  ==============================================================
@@ -45,8 +46,8 @@ STAGES: tuple[str, ...] = (
     "queue",
     "decode",
     "pose",
-    "filter",
     "lock_wait",
+    "filter",
     "geometry",
     "handoff",
     "fusion_wait",

@@ -175,11 +175,14 @@ class Orchestrator:
         log.info("kernels warm in %.2f s", time.perf_counter() - t0)
         publisher = MapPublisher(rt)
         tf = TfListener(rt)
-        geometry = GeometryPipeline(rt, publisher)
+        fusion = FusionPipeline(rt, publisher)
+        # With no fusion rate cap a scan's grid is fused in the scan's own lock hold.
+        geometry = GeometryPipeline(
+            rt, publisher, fusion if self.cfg.trav.publish_min_interval_s == 0 else None
+        )
         camera = CameraPairing(rt)
         vlm = VlmScheduler(rt, self.recognizer)
         friction = FrictionPipeline(rt, self.segmenter, camera, vlm, publisher)
-        fusion = FusionPipeline(rt, publisher)
         health = HealthReporter(
             rt, self.node, publisher, vlm, segmenter=self.segmenter, recognizer=self.recognizer
         )

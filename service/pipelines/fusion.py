@@ -61,6 +61,8 @@ class FusionPipeline:
         if changed is None:
             return None
         rt.stats["trav_updates"] += 1
+        # Friction and confidence in a normal hold: a scan waiting goes first.
+        await rt.in_map(self.publisher.secondary, who="secondary")
         return changed
 
     async def run(self) -> None:

@@ -139,4 +139,10 @@ class GeometryPipeline:
             # Let the fusion pipeline publish traversability first; slope is not
             # on the latency path.
             await asyncio.sleep(0)
-            await self.rt.in_map(functools.partial(self.publisher.slope, window), who="slope")
+            await self.rt.in_map(functools.partial(self._after, window), who="slope")
+
+    def _after(self, window: Window) -> None:
+        """Off the scan path, holding the lock: slope, and friction/confidence if fused."""
+        self.publisher.slope(window)
+        if isinstance(self.publisher, MapPublisher):
+            self.publisher.secondary()

@@ -19,6 +19,10 @@ The reasons go in the log (once per change) and, as 1/0 gauges
 
 ``queue_<key>`` gauges: samples buffered now per subscription, i.e. how far
 that consumer is behind (``travmap soak`` samples them).
+
+``stage_<name>_ms_p50`` / ``_p99`` gauges: where the scan-to-grid latency
+goes, per stage, and how long each map-lock holder holds it
+(``lock_hold_<who>``), from the last 500 (service/pipelines/latency.py).
 """
 
 from __future__ import annotations

@@ -112,6 +112,8 @@ class MapPublisher:
         }
         self._last_pub: dict[str, float] = {}
         self._friction_changed = False
+        # Cells fused whose friction/confidence publication is still to be decided.
+        self._secondary = Window.none()
         #: Stamp (ns) of the newest scan in the map: the grids' stamp.
         self.stamp_ns = 0
         # After a jump back (bag loop) the stamp starts over, rather than freeze at
@@ -224,7 +226,6 @@ class MapPublisher:
         if rt.map.spec is None:
             return
         k = rt.keys
-        sv = rt.cfg.service
         now_ns = time.time_ns()
         t0 = time.perf_counter()
         trav = k.map_traversability
@@ -236,6 +237,21 @@ class MapPublisher:
             tr.mark("fusion", now_ns)
             rt.stages.add_trace(tr)
         self._pending_traces.clear()
+        # Friction and confidence follow in their own (normal) hold of the lock, so the
+        # scan path's hold ends with the traversability grid (see :meth:`secondary`).
+        self._secondary = self._secondary.union(changed)
+        rt.stages.add("encode", (time.perf_counter() - t0) * 1e3)
+
+    def secondary(self) -> None:
+        """Friction and confidence for the cells fused since the last call, each at its
+        capped rate (held changes merge into the next window). Holding the map lock,
+        after :meth:`traversability`; off the scan path."""
+        rt = self.rt
+        changed, self._secondary = self._secondary, Window.none()
+        if rt.map.spec is None or changed.empty:
+            return
+        k = rt.keys
+        sv = rt.cfg.service
         if self._friction_changed:
             if self._due("friction", sv.friction_publish_hz):
                 self._friction_changed = False
@@ -246,7 +262,6 @@ class MapPublisher:
             self._send(k.map_confidence, *self._layers(k.map_confidence), changed)
         else:
             self._hold(k.map_confidence, changed)
-        rt.stages.add("encode", (time.perf_counter() - t0) * 1e3)
 
     def latency_gauges(self) -> dict[str, float]:
         """Scan-to-grid p50/p99 (ms), and the same per stage and per map-lock holder

@@ -29,13 +29,12 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import AsyncIterator, Iterator
+from collections.abc import AsyncIterator, Callable, Iterator
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
-from conftest import free_tcp_port
 
 from schemas.codec import encode
 from schemas.messages import PointCloud, Transform
@@ -47,6 +46,7 @@ from service.keys import Keys
 from service.perception import PoolSegmenter as ZenohSegmenter
 from service.pipelines import Orchestrator
 from service.sim_node import run_sim_node
+from tests.conftest import free_tcp_port
 from workers.perception.fake import ScriptedRecognizer, ScriptedSegmenter
 from workers.perception.protocols import MaterialAnswer, MaterialGuess
 from workers.sim.scene import Scene, parse_scene
@@ -77,15 +77,21 @@ def _scene() -> Scene:
 
 
 class Trace:
-    """The service's counters sampled over time."""
+    """The service's counters sampled over time; ``reached`` is set once ``until`` holds."""
 
-    def __init__(self, orch: Orchestrator) -> None:
+    def __init__(
+        self, orch: Orchestrator, until: Callable[[Trace], bool] = lambda t: False
+    ) -> None:
         self.orch = orch
+        self.until = until
+        self.reached = asyncio.Event()
         self.samples: list[dict[str, int]] = []
 
     async def run(self) -> None:
         while True:
             self.samples.append(dict(self.orch.stats))
+            if self.until(self):
+                self.reached.set()
             await asyncio.sleep(0.1)
 
     def first(self, key: str, at_least: int) -> int:
@@ -94,6 +100,26 @@ class Trace:
 
     def grew(self, key: str, since: int) -> int:
         return self.samples[-1][key] - self.samples[since][key]
+
+
+#: What each VLM drill must see once the VLM has started failing: geometry at the
+#: LiDAR's rate (scans, traversability updates) and frames segmented with the cached
+#: frictions. The drive ends as soon as the counters have all grown this much, or at
+#: the end of its path (18 s of sim time, 9 s at rate 2), whichever is first.
+DRILL_GROWTH = {"scans": 20, "trav_updates": 10, "frames_segmented": 5}
+
+
+def _drill_start(trace: Trace, fault: str) -> int:
+    """The sample of the first failing request: the second one; every one when down."""
+    return trace.first("vlm_requests", 1 if fault == "down" else 2)
+
+
+def _drill_done(trace: Trace, fault: str) -> bool:
+    """The drill has seen what it asserts: a failure, then the growth of DRILL_GROWTH."""
+    if not trace.samples or trace.samples[-1]["vlm_failures"] < 1:
+        return False
+    start = _drill_start(trace, fault)
+    return start >= 0 and all(trace.grew(k, start) >= n for k, n in DRILL_GROWTH.items())
 
 
 @pytest.mark.timeout(120)
@@ -140,12 +166,14 @@ async def test_the_map_keeps_updating_whatever_the_vlm_does(fault: str, tmp_path
         )
         stop = asyncio.Event()
         service = asyncio.create_task(orch.run(stop))
-        trace = Trace(orch)
+        # The robot stops once the drill has seen what it asserts (a wait on the
+        # condition, not on the whole path); the assertions below are checked as before.
+        trace = Trace(orch, until=lambda t: _drill_done(t, fault))
         tracer = asyncio.create_task(trace.run())
         await run_sim_node(
             _scene(), BusConfig(connect=(ep,), shared_memory=False), robot="drill", rate=2.0,
             vlm_port=vport, vlm_latency_s=(0.2, 0.2), seg_latency_s=0.05, camera=CAMERA,
-            lidar=LIDAR, vlm_faults=plan,
+            lidar=LIDAR, vlm_faults=plan, stop=trace.reached,
         )  # fmt: skip
         await asyncio.sleep(0.3)
         tracer.cancel()
@@ -154,14 +182,13 @@ async def test_the_map_keeps_updating_whatever_the_vlm_does(fault: str, tmp_path
         await service  # raises if a task failed
         await vlm.aclose()
     # From the first failing request on (the second one; every one when down) ...
-    start = trace.first("vlm_requests", 1 if fault == "down" else 2)
+    start = _drill_start(trace, fault)
     assert start >= 0, trace.samples[-1]
     assert trace.samples[-1]["vlm_failures"] >= 1, trace.samples[-1]
     # ... geometry goes on at the LiDAR's rate and frames are segmented with the
     # cached frictions.
-    assert trace.grew("scans", start) >= 20, trace.samples[-1]
-    assert trace.grew("trav_updates", start) >= 10, trace.samples[-1]
-    assert trace.grew("frames_segmented", start) >= 5, trace.samples[-1]
+    for key, n in DRILL_GROWTH.items():
+        assert trace.grew(key, start) >= n, (key, trace.samples[-1])
 
 
 # --- routers ---------------------------------------------------------------------------

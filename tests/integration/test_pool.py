@@ -345,11 +345,13 @@ async def test_service_maps_geometry_only_while_no_worker_and_resumes(tmp_path: 
         ws.start("only", latency=0.05)
         await _ready(seg, 1, ws)
         robot_bus = BusConfig(mode="client", connect=(ep,), shared_memory=False)
+        # The 18 s path bounds the drill; the robot stops as soon as the phases are seen.
+        robot_stop = asyncio.Event()
         robot = asyncio.create_task(
             run_sim_node(
                 _scene(waypoints=[[0.0, 0.0], [9.0, 0.0]]), robot_bus, rate=1.0, vlm_port=vport,
                 vlm_latency_s=(0.3, 0.3), camera=SMALL_CAMERA,
-                lidar=SMALL_LIDAR, segmenter=False,
+                lidar=SMALL_LIDAR, segmenter=False, stop=robot_stop,
             )
         )  # fmt: skip
 
@@ -382,6 +384,7 @@ async def test_service_maps_geometry_only_while_no_worker_and_resumes(tmp_path: 
             )
             phases["back_health"] = {"health": len(health)}
         finally:
+            robot_stop.set()
             ws.stop_all()
             await robot
             stop.set()

@@ -403,9 +403,13 @@ def test_demo_command_writes_results(tmp_path: Path) -> None:
     scene_file = tmp_path / "short.json"
     scene_file.write_text(json.dumps(SHORT_SCENE))
     out = tmp_path / "out"
+    # 10 s of the 18 s path (the robot at the ramps' centre line, both in view): the
+    # demo's full-size sensors cost CPU per simulated second (measured under load:
+    # 22 CPU-s for 10 s, 35 for the whole path), and the map's scores are the same
+    # (rmse 20.8 at 10 s, 21.2 at 12 s; ramp coverage 100 %).
     proc = subprocess.run(
         [sys.executable, "-m", "service", "demo", "--scene", str(scene_file), "--rate", "2.0",
-         "--vlm-latency", "0.5,1.0", "--out", str(out), "--json"],
+         "--duration", "10", "--vlm-latency", "0.5,1.0", "--out", str(out), "--json"],
         capture_output=True, text=True, timeout=110, check=False,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-3000:]

@@ -9,7 +9,7 @@ import asyncio
 import io
 import json
 import math
-import time
+import resource
 from pathlib import Path
 from typing import Any
 
@@ -95,6 +95,18 @@ def test_answers_never_arrive_before_request_plus_latency(tiny_scene: str) -> No
     assert len(seen["improved"][2].calls) > 3 * len(seg.calls)
 
 
+def _cpu_s() -> float:
+    """CPU seconds of this process and of its waited-for children (the experiment's
+    worker processes: ``run_plan``'s pool is joined before ``cli_main`` returns)."""
+    me = resource.getrusage(resource.RUSAGE_SELF)
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
+
+
+#: CPU seconds the mini experiment (14 runs) may take; see the test.
+MINI_CPU_BOUND_S = 90.0
+
+
 class _Terminal(io.StringIO):
     """A stderr that says it is a terminal: the progress bar draws (service.cli.progress)."""
 
@@ -102,6 +114,9 @@ class _Terminal(io.StringIO):
         return True
 
 
+# The CPU bound below is the speed check; the wall limit only catches a hang (a loaded
+# 2-core machine stretches the 14 runs' wall time several-fold).
+@pytest.mark.timeout(600)
 def test_mini_experiment_all_two_trials(
     tiny_scene: str,
     tmp_path: Path,
@@ -115,14 +130,19 @@ def test_mini_experiment_all_two_trials(
     ]  # fmt: skip
     tty = _Terminal()
     monkeypatch.setattr("sys.stderr", tty)
-    t0 = time.monotonic()
+    cpu0 = _cpu_s()
     assert cli_main(argv) == 0
-    wall = time.monotonic() - t0
+    cpu = _cpu_s() - cpu0
     # The bar counted every run, and the log lines stayed whole above it.
     assert "experiment exp" in tty.getvalue()
     assert "14/14" in tty.getvalue()
     assert "travmap experiment: 14 runs in " in tty.getvalue()
-    assert wall < 90.0, f"the mini experiment took {wall:.0f} s"
+    # A CPU-time bound, not a wall one (the runs are on the virtual clock: only CPU makes
+    # them slow, and a loaded machine's wall time says nothing about them). Measured:
+    # 43 CPU-s for the 14 runs (`travmap experiment all` alone, 2 loaded cores, its
+    # /usr/bin/time user + sys); the bound is about twice that.
+    print(f"the mini experiment: {cpu:.1f} CPU-s")  # shown with -rP
+    assert cpu < MINI_CPU_BOUND_S, f"the mini experiment took {cpu:.0f} CPU-s"
     stdout = capsys.readouterr().out
     last = json.loads(stdout.strip().splitlines()[-1])
     assert set(last) == {"continuity", "interpolation", "realtime", "modes", "decisions"}

@@ -25,11 +25,17 @@ from service.cli.demo import free_port
 from service.cli.monitor import MonitorOptions, MonitorState, run_monitor
 from service.keys import Keys
 
+#: The service's health period here, s (default 1): the first service's six reports
+#: take 1.5 s, not 6. The monitor's thresholds (silent after 3 s) are its own.
+HEALTH_PERIOD_S = "0.25"
+
 
 def _serve(ep: str) -> subprocess.Popen[bytes]:
     return subprocess.Popen(
         [sys.executable, "-m", "service", "serve", "--zenoh-mode", "client", "--zenoh-connect", ep],
-        env=dict(os.environ, PYTHONUNBUFFERED="1"),
+        env=dict(
+            os.environ, PYTHONUNBUFFERED="1", TRAVMAP_SERVICE__HEALTH_PERIOD_S=HEALTH_PERIOD_S
+        ),
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
     )  # fmt: skip
 

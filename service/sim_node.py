@@ -3,7 +3,12 @@
 One process plays the arena at ``rate`` times real time and publishes what a
 real robot would: ``sensors/lidar``, ``sensors/camera/{color,depth,info}``
 ``tf`` (``map -> base_link`` at every sensor stamp) and ``tf_static`` (the
-sensor mounts). Stamps are wall-clock ns at the start plus sim time; with
+sensor mounts), and at ``odom_rate_hz`` (50 Hz) ``sensors/odom`` (the twist
+the wheel speeds imply) and ``sensors/cmd_vel`` (the command), each with a
+``tf`` at its stamp, as a robot's odometry publishes its transform. On a
+scene whose trajectory has ``traction`` on, the robot slips (workers.sim.slip_path):
+odometry, command and the true pose then differ as on a real robot.
+Stamps are wall-clock ns at the start plus sim time; with
 ``loops`` the path is replayed from the same epoch, so at every new loop the
 clock jumps back (as ``ros2 bag play --loop`` does).
 Beside it, honest about being simulated, it serves the perception a real
@@ -32,7 +37,7 @@ import time
 import numpy as np
 
 from schemas.codec import encode, publish_time
-from schemas.messages import CameraInfo, DepthImage, Health, Image, PointCloud, Transform
+from schemas.messages import CameraInfo, DepthImage, Health, Image, PointCloud, Transform, Twist
 from service.bus import Bus, BusConfig
 from service.keys import Keys
 from service.perception.backends import serve_sim_labels
@@ -41,10 +46,10 @@ from workers.sim.frames import FrameRegistry, MaterialTable
 from workers.sim.scene import Scene, load_scene
 from workers.sim.segmenter import SimSegmenter, registry_label_source
 from workers.sim.sensors import CameraConfig, LidarConfig
-from workers.sim.simulator import CameraFrame, LidarScan, Simulator
+from workers.sim.simulator import CameraFrame, LidarScan, OdomSample, Simulator
 from workers.sim.vlm_server import FaultPlan, VLMBias, VLMSimServer, parse_vlm_bias
 
-__all__ = ["run_sim_node", "seconds_range", "sim_status_key"]
+__all__ = ["ODOM_HZ", "odom_messages", "run_sim_node", "seconds_range", "sim_status_key"]
 
 log = logging.getLogger(__name__)
 
@@ -53,6 +58,27 @@ SMALL_CAMERA = CameraConfig(width=212, height=120, fx=107.0, fy=107.0, pitch_deg
 SMALL_LIDAR = LidarConfig(beams=32, columns=256)
 
 FRAME_MAP, FRAME_BASE, FRAME_LIDAR, FRAME_CAMERA = "map", "base_link", "lidar", "camera_optical"
+#: Wheel odometry and command rate, Hz (a differential drive's odometry runs at 20-100 Hz).
+ODOM_HZ = 50.0
+
+
+def odom_messages(ev: OdomSample, stamp_ns: int) -> tuple[Twist, Twist]:
+    """``(sensors/odom, sensors/cmd_vel)`` of one odometry sample, base frame.
+
+    The odometry twist is what the wheel speeds imply (nav_msgs/Odometry's
+    twist in ``base_link``), the command what the drive was told
+    (geometry_msgs/Twist); both x forward, yaw rate about z.
+    """
+    z3 = np.zeros(3)
+    odom = Twist(
+        stamp_ns=stamp_ns, frame=FRAME_BASE,
+        linear=np.array([ev.v_wheel, 0.0, 0.0]), angular=np.array([0.0, 0.0, ev.w]),
+    )  # fmt: skip
+    cmd = Twist(
+        stamp_ns=stamp_ns, frame=FRAME_BASE, linear=np.array([ev.v_cmd, 0.0, 0.0]),
+        angular=z3 if ev.w == 0.0 else np.array([0.0, 0.0, ev.w]),
+    )  # fmt: skip
+    return odom, cmd
 
 
 def sim_status_key(keys: Keys) -> str:
@@ -87,6 +113,7 @@ async def run_sim_node(
     epoch_ns: int | None = None,
     stop: asyncio.Event | None = None,
     vlm_bias: VLMBias | None = None,
+    odom_rate_hz: float | None = ODOM_HZ,
 ) -> dict[str, int]:
     """Play the scene ``loops`` times (0: until ``stop``); returns counts of what was published.
 
@@ -101,9 +128,10 @@ async def run_sim_node(
     OS1-128-like 128x1024); tests use small ones. ``segmenter=False`` leaves
     segmentation to worker processes (``travmap worker segment --backend sim``),
     which ask this node for each frame's labels on ``sim/labels``.
+    ``odom_rate_hz``: ``sensors/odom`` and ``sensors/cmd_vel`` rate (None: none).
     """
     keys = Keys(robot=robot)
-    sim = Simulator(scene, seed=seed, camera=camera, lidar=lidar)
+    sim = Simulator(scene, seed=seed, camera=camera, lidar=lidar, odom_rate_hz=odom_rate_hz)
     end = sim.duration_s if duration_s is None else min(duration_s, sim.duration_s)
     table = material_table(scene)
     # Long enough for the paper's pipeline: a frame is segmented only after the
@@ -114,7 +142,15 @@ async def run_sim_node(
         msg = f"loops must be >= 0 (0: forever), got {loops}"
         raise ValueError(msg)
     # sim_ms: simulated time played, all loops (over wall time: the rate achieved).
-    counts = {"scans": 0, "frames": 0, "late": 0, "loops": 0, "loops_started": 0, "sim_ms": 0}
+    counts = {
+        "scans": 0,
+        "frames": 0,
+        "odom": 0,
+        "late": 0,
+        "loops": 0,
+        "loops_started": 0,
+        "sim_ms": 0,
+    }
     with VLMSimServer(
         registry,
         table,
@@ -143,6 +179,8 @@ async def run_sim_node(
                 "depth": bus.publisher(keys.camera_depth, congestion="drop"),
                 "info": bus.publisher(keys.camera_info, congestion="block"),
                 "status": bus.publisher(sim_status_key(keys), congestion="block"),
+                "odom": bus.publisher(keys.odom, congestion="block"),
+                "cmd_vel": bus.publisher(keys.cmd_vel, congestion="block"),
             }
             intr = sim.intrinsics
             K = np.array(
@@ -236,6 +274,11 @@ async def run_sim_node(
                             )
                         )
                         counts["frames"] += 1
+                    elif isinstance(ev, OdomSample):
+                        odom, cmd = odom_messages(ev, stamp)
+                        pub["odom"].put(encode(odom))
+                        pub["cmd_vel"].put(encode(cmd))
+                        counts["odom"] += 1
                     if ev.t - last_status >= 0.5:
                         last_status = ev.t
                         statics()
@@ -281,6 +324,13 @@ def main(argv: list[str] | None = None) -> int:
         type=seconds_range,
         default=(3.0, 6.0),
         help="LOW,HIGH s (paper: 3,6)",
+    )
+    p.add_argument(
+        "--odom-rate",
+        type=float,
+        default=ODOM_HZ,
+        metavar="HZ",
+        help=f"sensors/odom and sensors/cmd_vel rate, Hz (default {ODOM_HZ:g}; 0: none)",
     )
     p.add_argument("--seg-latency", type=float, default=0.15, help="segmentation latency, s")
     p.add_argument(
@@ -352,6 +402,7 @@ def main(argv: list[str] | None = None) -> int:
             segmenter=not args.no_segmenter,
             loops=args.loops,
             vlm_bias=bias,
+            odom_rate_hz=args.odom_rate if args.odom_rate > 0 else None,
             camera=SMALL_CAMERA if args.small_sensors else None,
             lidar=SMALL_LIDAR if args.small_sensors else None,
             stop=stop,

@@ -426,8 +426,20 @@ async def run_demo(opts: DemoOptions) -> dict[str, Any]:
             },
             "seg_retries": h.get("seg_retries", 0),
             "vlm": opts.vlm_url or "simulator",
+            "vlm_bias": opts.vlm_bias,
+            # Friction learnt from wheel slip (sensors/odom): evidence windows and slides.
+            "slip_evidence": h.get("slip_evidence", 0),
+            "slides": h.get("slides", 0),
         }
     )
+    from service.learning_score import mu_by_material, mu_from_gauges
+
+    # mu per material, before (the VLM's answer) and after learning (what the map uses),
+    # from the service's last health: its mu_vlm[...] and mu_used[...] gauges.
+    learnt = mu_by_material(scene, mu_from_gauges(mon.gauges))
+    metrics["mu_by_material"] = learnt["materials"]
+    metrics["mu_mae_before"] = learnt["mu_mae_before"]
+    metrics["mu_mae_after"] = learnt["mu_mae_after"]
     for k, v in list(metrics.items()):
         if isinstance(v, float):
             metrics[k] = round(v, 3) if math.isfinite(v) else None
@@ -543,7 +555,10 @@ def _table(m: dict[str, Any]) -> str:
         ("arena known %", m["known_pct"]),
         ("  without assumed %", m["known_without_assumed_pct"]),
         ("slope MAE deg", m["slope_mae_deg"]),
-        ("mu MAE", m["mu_mae"]), ("LiDAR scans", m["scans_lidar"]),
+        ("mu MAE", m["mu_mae"]),
+        ("mu MAE/material, VLM", m.get("mu_mae_before")),
+        ("  after learning", m.get("mu_mae_after")),
+        ("slip evidence", m.get("slip_evidence")), ("LiDAR scans", m["scans_lidar"]),
         ("camera frames", m["frames_camera"]),
         ("frames segmented", m["frames_segmented"]), ("VLM requests", m["vlm_requests"]),
         ("trav updates", m["trav_updates"]), ("trav latency p50 ms", m["trav_latency_ms_p50"]),

@@ -22,7 +22,7 @@ from typing import Any
 
 __all__ = ["add_parser", "main"]
 
-_CHOICES = ("continuity", "interpolation", "realtime", "modes", "decisions", "all")
+_CHOICES = ("continuity", "interpolation", "realtime", "modes", "decisions", "learning", "all")
 
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:
@@ -38,8 +38,10 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
             "interpolation: Table IV, on vs off (9). realtime: Table V, rate 1.0 vs 0.17, "
             "coverage over the ramps (4). modes: paper vs improved mode on the same streams "
             "and seeds (4). decisions: paper, improved and perfect perception judged by the "
-            "paths a planner takes on their maps, against the physical truth (3). all: every "
-            "one, shared runs run once. Trial k uses perception "
+            "paths a planner takes on their maps, against the physical truth (3). learning: "
+            "friction learnt from wheel slip vs none, under the biased VLM preset, on the "
+            "slip-ramps scene (the robot slips on its path; 2). all: every "
+            "one but learning, shared runs run once. Trial k uses perception "
             "seed k; the sensor stream is the same for every trial, as the paper's ROS bag."
         ),
     )
@@ -91,6 +93,13 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
         "OUT/generated-K/, with a table over all scenes in OUT/scenes.md",
     )
     p.add_argument(
+        "--vlm-bias",
+        metavar="SPEC",
+        default=None,
+        help="the simulated VLM's bias: 'preset' (a real model's errors) or MATERIAL=DELTA,... "
+        "(learning's default: preset; the others': none)",
+    )
+    p.add_argument(
         "--small-sensors",
         action="store_true",
         help="212x120 camera and 32x256 LiDAR, for quick checks (not the paper's sensors)",
@@ -136,6 +145,16 @@ def main(args: argparse.Namespace) -> int:
     except (OSError, ValueError) as exc:
         print(f"travmap experiment: {exc}", file=sys.stderr)
         return 2
+    if args.vlm_bias is not None:
+        from workers.sim.vlm_server import parse_vlm_bias
+
+        try:
+            parse_vlm_bias(args.vlm_bias)
+        except ValueError as exc:
+            print(f"travmap experiment: {exc}", file=sys.stderr)
+            return 2
+    if args.which == "learning":
+        return _run_learning(args)
     from service.experiment.plan import EXPERIMENTS
 
     names = list(EXPERIMENTS) if args.which == "all" else [args.which]
@@ -167,6 +186,37 @@ def main(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps({lbl: {n: {r["variant"]: _compact(r) for r in a[n]["rows"]}
                                 for n in names} for lbl, a in per_scene.items()}))  # fmt: skip
+    return 0
+
+
+def _run_learning(args: argparse.Namespace) -> int:
+    """``experiment learning``: no learning vs learning, under the biased VLM."""
+    from service.experiment.learning import learning_scene_path, run_learning
+    from service.experiment.runner import StreamSpec
+    from workers.sim.sensors import CameraConfig, LidarConfig
+
+    camera = lidar = None
+    if args.small_sensors:
+        camera = CameraConfig(width=212, height=120, fx=107.0, fy=107.0, pitch_deg=25.0)
+        lidar = LidarConfig(beams=32, columns=256)
+    stream = StreamSpec(
+        scene=args.scene or learning_scene_path(), sensor_seed=args.sensor_seed, camera=camera,
+        lidar=lidar, duration_s=args.duration, vlm_latency_s=args.vlm_latency, decisions=True,
+        vlm_bias=args.vlm_bias or "preset",
+    )  # fmt: skip
+    t0 = time.perf_counter()
+    try:
+        doc = run_learning(stream, args.trials or 2, args.out, log=_say)
+    except ValueError as exc:
+        print(f"travmap experiment: {exc}", file=sys.stderr)
+        return 2
+    from service.experiment.learning import report_md
+
+    print(report_md(doc))
+    print(f"\ntravmap experiment: report.md, results.json and mu_vs_time.png in {args.out}/ "
+          f"({time.perf_counter() - t0:.0f} s)")  # fmt: skip
+    if args.json:
+        print(json.dumps(doc["rows"]))
     return 0
 
 

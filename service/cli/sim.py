@@ -190,13 +190,19 @@ def summary(scene: Scene) -> str:
     lines.append(
         f"ramp area: {area:g} m^2, {int(gt.ramp_mask.sum())} cells with their centre on a ramp"
     )
-    traj = Trajectory(scene.trajectory, Terrain.from_scene(scene))
+    traj = Trajectory(scene.trajectory, Terrain.from_scene(scene), frictions=scene.frictions)
     t = scene.trajectory
     lines.append(
         f"trajectory: {len(t.waypoints)} waypoints, {traj.length_m:.1f} m at {t.speed:g} m/s, "
         f"{traj.duration_s:.1f} s (turns at {t.turn_rate_deg_s:g} deg/s); "
         f"sensor height {t.sensor_height:g} m"
     )
+    if traj.drive is not None:
+        d = traj.drive
+        lines.append(
+            f"traction drive: {d.legs} legs, {d.stalls} given up (stalled), wheels saturated "
+            f"{100 * float(d.slipping.mean()):.1f} % of the time"
+        )
     return "\n".join(lines) + "\n"
 
 

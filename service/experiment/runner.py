@@ -45,13 +45,21 @@ from service.experiment.perception import SimRecognizer, TimedSegmenter
 from service.experiment.score import score_maps
 from service.keys import Keys
 from service.pipelines.orchestrator import Orchestrator
-from service.sim_node import FRAME_BASE, FRAME_CAMERA, FRAME_LIDAR, FRAME_MAP, material_table
+from service.sim_node import (
+    FRAME_BASE,
+    FRAME_CAMERA,
+    FRAME_LIDAR,
+    FRAME_MAP,
+    ODOM_HZ,
+    material_table,
+    odom_messages,
+)
 from workers.sim.frames import FrameRegistry
 from workers.sim.scene import Scene, load_scene
 from workers.sim.segmenter import SimSegmenter, registry_label_source
 from workers.sim.sensors import CameraConfig, LidarConfig
-from workers.sim.simulator import CameraFrame, LidarScan, Simulator
-from workers.sim.vlm_server import VLMSimServer
+from workers.sim.simulator import CameraFrame, LidarScan, OdomSample, Simulator
+from workers.sim.vlm_server import VLMBias, VLMSimServer, parse_vlm_bias
 
 __all__ = ["EPOCH_NS", "RunSpec", "StreamSpec", "Variant", "run_group", "run_group_async"]
 
@@ -75,6 +83,8 @@ class Variant:
     (marked ``assumed``); False leaves them to interpolation, as paper mode does.
     mu_noise: the simulated VLM's mu noise for this variant (None: the stream's);
     0 is perfect perception: the true friction given to the same pipeline.
+    learning: ``learning.enabled``: learn mu from the wheel odometry a traction
+    scene publishes (False: the VLM's mu, unchanged).
     """
 
     name: str
@@ -84,6 +94,7 @@ class Variant:
     rate: float = 1.0
     assume_mu: bool = True
     mu_noise: float | None = None
+    learning: bool = True
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.rate) and self.rate > 0):
@@ -97,6 +108,7 @@ class Variant:
             trav={"interpolation": self.interpolation}
             | ({} if self.assume_mu else {"mu_assumed": None}),
             cache={"continuity": self.continuity},
+            learning={"enabled": self.learning},
         )
 
 
@@ -123,6 +135,9 @@ class StreamSpec:
     vlm_latency_s: VLM answer time range, s. seg_latency_s: segmenter time, s.
     mu_noise: half-width of the VLM's uniform mu noise.
     decisions: also score decisions (found, safe, excess cost, cell confusion).
+    vlm_bias: the simulated VLM's systematic errors (``--vlm-bias``: 'preset' or
+    ``MATERIAL=DELTA,...``; None: unbiased). A scene whose trajectory has
+    ``traction`` on also publishes wheel odometry and the command at 50 Hz.
     """
 
     scene: str | None = None
@@ -136,10 +151,13 @@ class StreamSpec:
     #: Score each run's decisions too (planning on the map vs the physical truth,
     #: workers/decisions.py: 200 seeded pairs, 0.3 m footprint); ~1 s a run.
     decisions: bool = False
+    vlm_bias: str | None = None
 
     def fingerprint(self) -> dict[str, Any]:
         """What a finished run must share with this stream to be reused (``--resume``)."""
         d = asdict(self)
+        if d["vlm_bias"] is None:
+            del d["vlm_bias"]  # the runs finished before it existed stay reusable
         d["vlm_latency_s"] = list(self.vlm_latency_s)
         for k in ("camera", "lidar"):
             if d[k] is not None:
@@ -170,6 +188,7 @@ async def run_group_async(
     progress: Callable[[float, float], None] | None = None,
     keep_layers: bool = False,
     observe: Callable[[RunSpec, Orchestrator, SimRecognizer, TimedSegmenter], None] | None = None,
+    sample: Callable[[float, RunSpec, Orchestrator], None] | None = None,
 ) -> list[dict[str, Any]]:
     """Play ``stream`` once into one orchestrator per spec; score each at the end.
 
@@ -180,6 +199,8 @@ async def run_group_async(
     with ``keep_layers``, the aligned ``est``/``mu`` layers and both truths, ``gt``
     and ``gt_physical``, as arrays).
     ``observe`` sees each run's orchestrator and perception after the run (tests).
+    ``sample(t_sim, spec, orchestrator)`` is called for every run once per simulated
+    second, during the run (``travmap experiment learning``'s mu against time).
     """
     if not specs:
         return []
@@ -190,7 +211,13 @@ async def run_group_async(
     rate = rates.pop()
     loop = asyncio.get_running_loop()
     scene: Scene = load_scene(stream.scene)
-    sim = Simulator(scene, seed=stream.sensor_seed, camera=stream.camera, lidar=stream.lidar)
+    # Odometry only where the drive slips (a traction scene): kinematic scenes'
+    # streams, and so their published numbers, stay as they were.
+    odom_hz = ODOM_HZ if scene.trajectory.traction else None
+    sim = Simulator(
+        scene, seed=stream.sensor_seed, camera=stream.camera, lidar=stream.lidar,
+        odom_rate_hz=odom_hz,
+    )  # fmt: skip
     end = sim.duration_s if stream.duration_s is None else min(stream.duration_s, sim.duration_s)
     table = material_table(scene)
     cam_hz = sim.camera_rate_hz or 10.0
@@ -208,8 +235,12 @@ async def run_group_async(
         cfg = spec.variant.config()
         bus = MemoryBus()
         noise = stream.mu_noise if spec.variant.mu_noise is None else spec.variant.mu_noise
+        bias: VLMBias | None = (
+            None if stream.vlm_bias is None else parse_vlm_bias(stream.vlm_bias, seed=spec.seed)
+        )
         server = VLMSimServer(
             registry, table, latency_s=stream.vlm_latency_s, mu_noise=noise, seed=spec.seed,
+            bias=bias,
         )  # fmt: skip
         rec = SimRecognizer(server, mu_max=cfg.friction.mu_max)
         seg = TimedSegmenter(
@@ -242,7 +273,7 @@ async def run_group_async(
     t0 = loop.time()
     statics()
     last_status = -math.inf
-    last_progress = -math.inf
+    last_progress = last_sample = -math.inf
     for ev in sim.events(0.0, end):
         # Rendering took no loop time; now wait for the event's moment.
         await asyncio.sleep(max(0.0, t0 + ev.t / rate - loop.time()))
@@ -269,9 +300,17 @@ async def run_group_async(
             put(keys.camera_depth, encode(DepthImage(
                 stamp_ns=stamp, frame=FRAME_CAMERA, data=ev.depth, seq=ev.seq,
             )))  # fmt: skip
+        elif isinstance(ev, OdomSample):
+            odom, cmd = odom_messages(ev, stamp)
+            put(keys.odom, encode(odom))
+            put(keys.cmd_vel, encode(cmd))
         if ev.t - last_status >= 0.5:
             last_status = ev.t
             statics()
+        if sample is not None and ev.t - last_sample >= 1.0:
+            last_sample = ev.t
+            for r in runs:
+                sample(ev.t, r.spec, r.orch)
         if progress is not None and ev.t - last_progress >= 5.0:
             last_progress = ev.t
             progress(ev.t, end)
@@ -362,8 +401,16 @@ def run_group(
     progress: Callable[[float, float], None] | None = None,
     keep_layers: bool = False,
     observe: Callable[[RunSpec, Orchestrator, SimRecognizer, TimedSegmenter], None] | None = None,
+    sample: Callable[[float, RunSpec, Orchestrator], None] | None = None,
 ) -> list[dict[str, Any]]:
     """:func:`run_group_async` on a fresh virtual-clock loop (blocks until done)."""
     return run_virtual(
-        run_group_async(stream, specs, progress=progress, keep_layers=keep_layers, observe=observe)
+        run_group_async(
+            stream,
+            specs,
+            progress=progress,
+            keep_layers=keep_layers,
+            observe=observe,
+            sample=sample,
+        )
     )

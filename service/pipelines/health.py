@@ -114,6 +114,18 @@ class HealthReporter:
             out.append("dropping")
         return out
 
+    def material_gauges(self) -> dict[str, float]:
+        """Per material (its fleet-wide name): ``mu_vlm[...]``, the VLM's answer (the
+        prior's mean), and ``mu_used[...]``, the mu the map uses (learnt where the
+        wheels said more). ``travmap demo`` scores both against the truth."""
+        cache = self.rt.cache
+        out: dict[str, float] = {}
+        for mid in cache.materials:
+            name = cache.fleet_name(mid)
+            out[f"mu_vlm[{name}]"] = float(cache.prior_of(mid)[0])
+            out[f"mu_used[{name}]"] = float(cache.mu_of(mid))
+        return out
+
     def message(self) -> Health:
         rt = self.rt
         counters = dict(rt.stats)
@@ -148,6 +160,7 @@ class HealthReporter:
                 **pool_gauges,
                 **rt.lag.gauges(),
                 **self.tile_gauges(),
+                **self.material_gauges(),
                 **{f"queue_{k}": float(d) for k, d in rt.bus.queue_depths().items()},
                 **{f"degraded_{r}": 1.0 for r in reasons},
             },

@@ -247,7 +247,7 @@ def record_mcap(
                 put(TOPIC_TF, build.tf(ev.t, stamp), stamp)
                 if isinstance(ev, LidarScan):
                     put(TOPIC_POINTS, build.points(ev, stamp), stamp)
-                else:
+                elif isinstance(ev, CameraFrame):  # (no odometry stream: odom_rate_hz unset)
                     put(TOPIC_INFO, build.camera_info(ev, stamp), stamp)
                     put(TOPIC_COLOR, build.image(ev.rgb, "rgb8", stamp), stamp)
                     put(TOPIC_DEPTH, build.image(ev.depth, "32FC1", stamp), stamp)

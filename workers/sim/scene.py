@@ -24,7 +24,10 @@ Optional fields: top-level ``version`` (1) and ``description``; per material
 ``color`` (RGB 0-255, default derived from the name), ``aliases``, ``note``
 (free text, e.g. where the value comes from) and ``estimate`` (true when the
 friction has no trustworthy table value); per trajectory ``turn_rate_deg_s``
-(in-place turn rate at waypoints, default 60). Unknown fields are rejected,
+(in-place turn rate at waypoints, default 60) and ``traction`` (true: the
+robot is driven under the traction limit and slips, stalls and slides with
+each material's friction, :mod:`workers.sim.slip_path`; default false:
+kinematic). Unknown fields are rejected,
 so a typo never silently falls back to a default.
 
 A ramp is a wedge: in its local frame (origin at ``center``, +x along
@@ -161,6 +164,9 @@ class TrajectorySpec:
     sensor_height: float
     waypoints: tuple[tuple[float, float], ...]
     turn_rate_deg_s: float = DEFAULT_TURN_RATE_DEG_S
+    #: Drive under the traction limit (workers.sim.slip_path): the robot slips,
+    #: stalls and slides on its path with each material's true friction.
+    traction: bool = False
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -252,7 +258,8 @@ class Scene:
                 "sensor_height": self.trajectory.sensor_height,
                 "waypoints": [list(w) for w in self.trajectory.waypoints],
                 "turn_rate_deg_s": self.trajectory.turn_rate_deg_s,
-            },
+            }
+            | ({"traction": True} if self.trajectory.traction else {}),
         }
         return out
 
@@ -371,7 +378,7 @@ def _ramp(value: object, field: str, materials: Sequence[str]) -> Ramp:
 
 def _trajectory(value: object, field: str) -> TrajectorySpec:
     obj = _mapping(value, field)
-    _only(obj, field, {"speed", "sensor_height", "waypoints"}, {"turn_rate_deg_s"})
+    _only(obj, field, {"speed", "sensor_height", "waypoints"}, {"turn_rate_deg_s", "traction"})
     items = _list(obj["waypoints"], f"{field}.waypoints")
     if len(items) < 2:
         raise SceneError(f"{field}.waypoints", f"needs at least 2 points, got {len(items)}")
@@ -384,11 +391,15 @@ def _trajectory(value: object, field: str) -> TrajectorySpec:
     rate = DEFAULT_TURN_RATE_DEG_S
     if "turn_rate_deg_s" in obj:
         rate = _positive(obj["turn_rate_deg_s"], f"{field}.turn_rate_deg_s")
+    traction = obj.get("traction", False)
+    if not isinstance(traction, bool):
+        raise SceneError(f"{field}.traction", f"must be true or false, got {traction!r}")
     return TrajectorySpec(
         speed=_positive(obj["speed"], f"{field}.speed"),
         sensor_height=_positive(obj["sensor_height"], f"{field}.sensor_height"),
         waypoints=points,
         turn_rate_deg_s=rate,
+        traction=traction,
     )
 
 

@@ -31,12 +31,12 @@ from workers.sim.sensors import (
 from workers.sim.terrain import Terrain
 from workers.sim.trajectory import Trajectory
 
-__all__ = ["CameraFrame", "LidarScan", "SensorEvent", "Simulator"]
+__all__ = ["CameraFrame", "LidarScan", "OdomSample", "SensorEvent", "Simulator"]
 
 F32 = npt.NDArray[np.float32]
 F64 = npt.NDArray[np.float64]
 
-_LIDAR, _CAMERA = 1, 2  # stream ids: seed material and the tie-break order
+_LIDAR, _CAMERA, _ODOM = 1, 2, 3  # stream ids: seed material and the tie-break order
 
 
 def _frozen(a: npt.NDArray[np.generic]) -> None:
@@ -88,7 +88,28 @@ class CameraFrame:
         return round(self.t * 1e9)
 
 
-SensorEvent = LidarScan | CameraFrame
+@dataclass(frozen=True, slots=True, kw_only=True)
+class OdomSample:
+    """Wheel odometry and the command at one instant (base frame: x forward, z up).
+
+    t: seconds from the start. seq: sample number. v_wheel: the forward speed
+    the wheel speeds imply, m/s (with noise; on a traction drive it differs
+    from the true speed by the slip). v_cmd: the commanded forward speed, m/s.
+    w: the yaw rate, rad/s (commanded and odometry alike: turns are kinematic).
+    """
+
+    t: float
+    seq: int
+    v_wheel: float
+    v_cmd: float
+    w: float
+
+    @property
+    def stamp_ns(self) -> int:
+        return round(self.t * 1e9)
+
+
+SensorEvent = LidarScan | CameraFrame | OdomSample
 
 
 def _check_rate(name: str, rate: float | None) -> None:
@@ -105,6 +126,7 @@ class Simulator:
         seed: noise seed; the same seed gives the same events.
         camera, lidar: sensor configurations (defaults: D455-like, OS1-128-like).
         camera_rate_hz, lidar_rate_hz: event rates; None disables that sensor.
+        odom_rate_hz: wheel odometry (and command) rate; None (default): none.
     """
 
     def __init__(
@@ -116,9 +138,12 @@ class Simulator:
         lidar: LidarConfig | None = None,
         camera_rate_hz: float | None = 10.0,
         lidar_rate_hz: float | None = 10.0,
+        odom_rate_hz: float | None = None,
     ) -> None:
         _check_rate("camera_rate_hz", camera_rate_hz)
         _check_rate("lidar_rate_hz", lidar_rate_hz)
+        _check_rate("odom_rate_hz", odom_rate_hz)
+        self.odom_rate_hz = odom_rate_hz
         self.scene = scene
         self.seed = int(seed)
         self.camera = CameraConfig() if camera is None else camera
@@ -127,7 +152,9 @@ class Simulator:
         self.lidar_rate_hz = lidar_rate_hz
         self.terrain = Terrain.from_scene(scene)
         self.wedges = Wedges.from_terrain(self.terrain)
-        self.trajectory = Trajectory(scene.trajectory, self.terrain)
+        self.trajectory = Trajectory(
+            scene.trajectory, self.terrain, frictions=scene.frictions, seed=self.seed
+        )
         h = scene.trajectory.sensor_height
         self.T_base_c: F64 = camera_mount(self.camera, h)
         self.T_base_l: F64 = lidar_mount(self.lidar, h)
@@ -187,6 +214,19 @@ class Simulator:
             intrinsics=self.intrinsics,
         )  # fmt: skip
 
+    @property
+    def n_odom_samples(self) -> int:
+        return self._count(self.odom_rate_hz)
+
+    def odom_sample(self, seq: int) -> OdomSample:
+        """Odometry sample ``seq`` (at ``seq / odom_rate_hz`` s)."""
+        if self.odom_rate_hz is None or not 0 <= seq < self.n_odom_samples:
+            msg = f"odometry seq must be in [0, {self.n_odom_samples}), got {seq}"
+            raise ValueError(msg)
+        t = seq / self.odom_rate_hz
+        v_wheel, v_cmd, w = self.trajectory.odometry_at(t)
+        return OdomSample(t=t, seq=seq, v_wheel=v_wheel, v_cmd=v_cmd, w=w)
+
     def lidar_scan(self, seq: int) -> LidarScan:
         """Render LiDAR scan ``seq`` (at ``seq / lidar_rate_hz`` s)."""
         if self.lidar_rate_hz is None or not 0 <= seq < self.n_lidar_scans:
@@ -201,10 +241,12 @@ class Simulator:
 
     def events(self, t0: float = 0.0, t1: float | None = None) -> Iterator[SensorEvent]:
         """Sensor events with ``t0 <= t < t1`` (``t1=None``: to the end, inclusive), in
-        time order, LiDAR first at equal times. Each is rendered when it is yielded."""
+        time order, LiDAR first at equal times (then camera, then odometry). Each is
+        rendered when it is yielded."""
         streams: list[tuple[int, float | None, int]] = [
             (_LIDAR, self.lidar_rate_hz, self.n_lidar_scans),
             (_CAMERA, self.camera_rate_hz, self.n_camera_frames),
+            (_ODOM, self.odom_rate_hz, self.n_odom_samples),
         ]
         queue: list[tuple[float, int, int]] = []
         for stream, rate, n in streams:
@@ -218,4 +260,9 @@ class Simulator:
         heapq.heapify(queue)
         while queue:
             _, stream, seq = heapq.heappop(queue)
-            yield self.lidar_scan(seq) if stream == _LIDAR else self.camera_frame(seq)
+            if stream == _LIDAR:
+                yield self.lidar_scan(seq)
+            elif stream == _CAMERA:
+                yield self.camera_frame(seq)
+            else:
+                yield self.odom_sample(seq)

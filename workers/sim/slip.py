@@ -32,7 +32,7 @@ import numpy.typing as npt
 
 from workers.traction import G, TractionParams, traction_used
 
-__all__ = ["ProfileSegment", "SlipDrive", "SlipDriveParams", "simulate_slip_drive"]
+__all__ = ["ProfileSegment", "SlipDrive", "SlipDriveParams", "drive_step", "simulate_slip_drive"]
 
 F64 = npt.NDArray[np.float64]
 I64 = npt.NDArray[np.int64]
@@ -99,6 +99,50 @@ def _segment_at(starts: F64, s: float) -> int:
     return int(np.clip(np.searchsorted(starts, s, side="right") - 1, 0, len(starts) - 1))
 
 
+def drive_step(  # noqa: PLR0917 - the state and the ground, in order
+    v: float,
+    v_c: float,
+    alpha: float,
+    mu: float,
+    dp: SlipDriveParams,
+    tp: TractionParams,
+    rng: np.random.Generator,
+) -> tuple[float, float, bool]:
+    """One step of the traction-limited drive (module docstring).
+
+    v: the body's speed along base x (m/s, + forward). v_c: the commanded
+    speed (m/s). alpha: pitch along base x (rad, + nose-up). mu: the true
+    friction under the wheels. Returns ``(a, v_wheel, saturated)``: the
+    body's acceleration (m/s^2), the speed the wheels turn at (m/s, before
+    odometry noise; the slip curve's slip plus ``slip_noise``) and whether
+    the wheels spun or skidded (demand beyond ``mu``). Draws one normal from
+    ``rng`` (the slip's noise).
+    """
+    a_d = max(-dp.a_max, min(dp.a_max, (v_c - v) / dp.tau_s))
+    u_d = traction_used(a_d, alpha, v if v != 0.0 else v_c, tp.rolling_resistance)
+    spin = abs(u_d) >= mu
+    if not spin:
+        a = a_d
+        slip = tp.slip_s0 * math.atanh(min(abs(u_d) / max(mu, 1e-9), 0.999))
+        slip = math.copysign(slip, u_d) + rng.normal(0.0, dp.slip_noise)
+    else:
+        u = math.copysign(mu, u_d)
+        rr = tp.rolling_resistance * G * math.cos(alpha) * ((v > 0.0) - (v < 0.0))
+        a = G * (u * math.cos(alpha) - math.sin(alpha)) - rr
+        slip = math.copysign(dp.spin_slip, u_d) + rng.normal(0.0, 0.02)
+    # Wheel speed from the slip definition (workers.traction.slip_ratio):
+    # s = (v_w - v) / max(|v_w|, |v|).
+    if abs(v) < 1e-6:
+        v_w = v_c if spin else 0.0
+    elif slip >= 0.0:
+        v_w = v / (1.0 - min(slip, 0.95)) if v > 0 else v * (1.0 - slip)
+    else:
+        v_w = v * (1.0 + max(slip, -0.95)) if v > 0 else v / (1.0 + max(slip, -0.95))
+    if spin and v < 0.0 < v_c:
+        v_w = v_c  # sliding back while the wheels still drive forward
+    return float(a), float(v_w), spin
+
+
 def simulate_slip_drive(
     segments: Sequence[ProfileSegment],
     *,
@@ -141,28 +185,7 @@ def simulate_slip_drive(
         sg = segments[i]
         al = sg.alpha_rad
         v_c = dp.v_cmd if prof is None else float(prof[min(k, len(prof) - 1)])
-        a_d = float(np.clip((v_c - v) / dp.tau_s, -dp.a_max, dp.a_max))
-        u_d = traction_used(a_d, al, v if v != 0.0 else v_c, tp.rolling_resistance)
-        spin = abs(u_d) >= sg.mu
-        if not spin:
-            a = a_d
-            slip = tp.slip_s0 * math.atanh(min(abs(u_d) / max(sg.mu, 1e-9), 0.999))
-            slip = math.copysign(slip, u_d) + rng.normal(0.0, dp.slip_noise)
-        else:
-            u = math.copysign(sg.mu, u_d)
-            rr = tp.rolling_resistance * G * math.cos(al) * (np.sign(v) if v != 0.0 else 0.0)
-            a = G * (u * math.cos(al) - math.sin(al)) - rr
-            slip = math.copysign(dp.spin_slip, u_d) + rng.normal(0.0, 0.02)
-        # Wheel speed from the slip definition (workers.traction.slip_ratio):
-        # s = (v_w - v) / max(|v_w|, |v|).
-        if abs(v) < 1e-6:
-            v_w = v_c if spin else 0.0
-        elif slip >= 0.0:
-            v_w = v / (1.0 - min(slip, 0.95)) if v > 0 else v * (1.0 - slip)
-        else:
-            v_w = v * (1.0 + max(slip, -0.95)) if v > 0 else v / (1.0 + max(slip, -0.95))
-        if spin and v < 0.0 < v_c:
-            v_w = v_c  # sliding back while the wheels still drive forward
+        a, v_w, spin = drive_step(v, v_c, al, sg.mu, dp, tp, rng)
         # Record this instant, then integrate.
         frac = (max(s, 0.0) - starts[i]) / max(lengths[i], 1e-9)
         p = np.array([x0[i] + frac * dx[i], 0.0, z0[i] + frac * dz[i]])

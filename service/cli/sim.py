@@ -82,6 +82,12 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     )
     gen.add_argument("--seed", type=int, required=True, help="the scene's seed")
     gen.add_argument("--out", metavar="FILE", required=True, help="scene JSON to write")
+    gen.add_argument(
+        "--traction",
+        action="store_true",
+        help="drive under the traction limit (the robot slips, stalls, slides) and climb "
+        "and descend up to three ramps, the slippery one among them",
+    )
 
     rec = ssub.add_parser("record", help="record the sensor streams as a rosbag2 MCAP")
     rec.add_argument("--scene", metavar="FILE", help=scene_help)
@@ -119,7 +125,7 @@ def main(args: argparse.Namespace) -> int:
         args.sim_parser.print_help(sys.stderr)
         return EXIT_USAGE
     if command == "generate":
-        return _generate(args.seed, Path(args.out))
+        return _generate(args.seed, Path(args.out), traction=args.traction)
     try:
         scene = _load(args.scene)
     except SceneError as exc:
@@ -133,13 +139,13 @@ def main(args: argparse.Namespace) -> int:
     return _record(scene, args)
 
 
-def _generate(seed: int, out: Path) -> int:
+def _generate(seed: int, out: Path, *, traction: bool = False) -> int:
     import json
 
     from workers.sim.generate import generate_scene_dict
     from workers.sim.scene import parse_scene
 
-    doc = generate_scene_dict(seed)
+    doc = generate_scene_dict(seed, traction=traction)
     scene = parse_scene(doc)  # what is written is a valid scene, checked as any other
     try:
         out.parent.mkdir(parents=True, exist_ok=True)

@@ -178,3 +178,19 @@ def test_the_estimator_recovers_each_materials_mu_from_the_slip_ramps_drive() ->
     p = posterior(0.55, 0.1, ev[rubber], tp)
     assert p.mean > 0.6
     assert p.used <= 0.55 + tp.max_raise + 1e-9
+
+
+def test_generated_traction_scenes_climb_the_slippery_ramp_and_others_stay_as_they_were() -> None:
+    from workers.sim.generate import SLIPPERY, generate_scene, generate_scene_dict
+
+    plain = generate_scene_dict(2)
+    assert "traction" not in plain["trajectory"]
+    assert plain == generate_scene_dict(2, traction=False)
+    s = generate_scene(2, traction=True)
+    assert s.trajectory.traction
+    d = _traj(s).drive
+    assert d is not None
+    # Ramp 0 is always slippery; the path climbs it, and the wheels saturate somewhere.
+    assert s.ramps[0].material in SLIPPERY
+    assert s.material_id(s.ramps[0].material) in set(d.material.tolist())
+    assert d.slipping.any()

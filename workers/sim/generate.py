@@ -13,6 +13,13 @@
   the gap between them, so the map's step ring, narrow passages and slopes
   all come into play.
 
+With ``traction=True`` the robot is driven under the traction limit
+(``trajectory.traction``, :mod:`workers.sim.slip_path`) and the path also
+climbs up to three ramps (the slippery one among them) from their low edge
+to 70 % of their length, turns on the slope and descends, so it spins,
+slips or slides where the material says. Without it (the default) a seed
+gives the same scene as before.
+
 The document is the scene file format (:mod:`workers.sim.scene`), so it is
 validated by :func:`~workers.sim.scene.parse_scene` like any hand-written
 scene. Pure: numpy and the standard library; metres, degrees as in the file.
@@ -74,7 +81,18 @@ def _beside(r: Ramp, rng: np.random.Generator, offset_m: float) -> tuple[float, 
     return (r.center[0] + along * c - side * d * s, r.center[1] + along * s + side * d * c)
 
 
-def generate_scene_dict(seed: int, *, gap_m: float = 1.0) -> dict[str, Any]:
+def _climb(r: Ramp) -> list[tuple[float, float]]:
+    """Waypoints that climb ramp ``r`` from 1.2 m before its low edge to 70 % of its
+    length, turn on the slope, and come back down to the start."""
+    c, s = math.cos(r.yaw), math.sin(r.yaw)
+    foot = -r.length / 2 - 1.2
+    up = -r.length / 2 + 0.7 * r.length
+    f = (r.center[0] + foot * c, r.center[1] + foot * s)
+    u = (r.center[0] + up * c, r.center[1] + up * s)
+    return [f, u, f]
+
+
+def generate_scene_dict(seed: int, *, gap_m: float = 1.0, traction: bool = False) -> dict[str, Any]:
     """The scene document for ``seed`` (see the module docstring)."""
     rng = np.random.default_rng(seed)
     n = int(rng.integers(6, 16))
@@ -100,6 +118,8 @@ def generate_scene_dict(seed: int, *, gap_m: float = 1.0) -> dict[str, Any]:
     order = sorted(range(len(ramps)), key=lambda i: math.atan2(ramps[i].center[1],
                                                                 ramps[i].center[0]))  # fmt: skip
     waypoints: list[tuple[float, float]] = [(-half + 1.0, -half + 1.0)]
+    # Traction scenes climb the first (slippery) ramp and two others, after passing beside.
+    climbs = {0, *order[:2]} if traction else set()
     for k in order[: max(4, len(order) // 2)]:
         r = ramps[k]
         others = [o for o in ramps if o is not r]
@@ -110,6 +130,11 @@ def generate_scene_dict(seed: int, *, gap_m: float = 1.0) -> dict[str, Any]:
             waypoints.append(mid)
         else:
             waypoints.append(_beside(r, rng, float(rng.uniform(0.6, 1.2))))
+        if k in climbs:
+            waypoints += _climb(r)
+            climbs.discard(k)
+    for k in sorted(climbs):  # the slippery ramp, if the path did not pass it
+        waypoints += _climb(ramps[k])
     waypoints.append((half - 1.0, half - 1.0))
     lim = half - 0.5
     clipped = [
@@ -153,10 +178,11 @@ def generate_scene_dict(seed: int, *, gap_m: float = 1.0) -> dict[str, Any]:
             "sensor_height": 0.8,
             "turn_rate_deg_s": 60.0,
             "waypoints": [list(w) for w in waypoints],
-        },
+        }
+        | ({"traction": True} if traction else {}),
     }
 
 
-def generate_scene(seed: int, *, gap_m: float = 1.0) -> Scene:
+def generate_scene(seed: int, *, gap_m: float = 1.0, traction: bool = False) -> Scene:
     """The validated :class:`Scene` for ``seed``."""
-    return parse_scene(generate_scene_dict(seed, gap_m=gap_m))
+    return parse_scene(generate_scene_dict(seed, gap_m=gap_m, traction=traction))

@@ -174,24 +174,10 @@ def _saturated(mu: float, t: float = 0.0) -> Evidence:
     return Evidence(material=1, kind="saturated", u=mu, slip=0.6, alpha=0.2, t_s=t)
 
 
-def test_one_mislabelled_window_does_not_undo_a_materials_measurements() -> None:
-    """Robust floor: four saturated windows at mu 0.16 and then one grip bound at
-    u = 0.45 (the map's snow label on an OSB ramp's foot) leave mu near 0.16."""
-    p = TractionParams()
-    ev = MaterialEvidence()
-    for k in range(4):
-        ev.add(_saturated(0.16, k), p)
-    ev.add(Evidence(material=1, kind="grip", u=0.45, slip=0.0, alpha=0.3, t_s=9.0), p)
-    post = posterior(0.47, 0.1, ev, p)
-    assert post.used == pytest.approx(0.16, abs=0.02)
-
-
 def test_one_outlier_never_makes_a_surface_look_safer() -> None:
     p = TractionParams()
     ev = MaterialEvidence()
-    # One window claiming mu = 0.7 on a 0.4 prior (one claiming 1.2, 8 prior sigmas
-    # off, is an outlier the robust floor, outlier_loglik, keeps from moving it at all).
-    ev.add(_saturated(0.7), p)
+    ev.add(_saturated(1.2), p)  # one window claiming mu = 1.2 on a 0.4 prior
     post = posterior(0.4, 0.1, ev, p)
     assert post.mean > 0.5  # the posterior believes it ...
     assert post.used <= 0.4  # ... the map does not, yet

@@ -117,9 +117,6 @@ class TractionParams:
     quantile: the posterior quantile the map uses (e.g. 0.1: conservative,
         the value 90 % of the posterior lies above); None (default) uses the
         posterior mean, which with no evidence is the VLM's answer unchanged.
-    outlier_loglik: the most one window's log-likelihood may fall below its
-        best (a robust floor: a window may be wrong, e.g. its material label
-        at a ramp's edge; 12.5 = a 5-sigma disagreement).
     """
 
     rolling_resistance: float = 0.02
@@ -138,7 +135,6 @@ class TractionParams:
     min_obs_to_raise: int = 3
     max_raise: float = 0.1
     quantile: float | None = None
-    outlier_loglik: float = 12.5
 
     def __post_init__(self) -> None:
         checks = {
@@ -158,7 +154,6 @@ class TractionParams:
             "min_obs_to_raise": self.min_obs_to_raise >= 1,
             "max_raise": self.max_raise >= 0.0,
             "quantile": self.quantile is None or 0.0 < self.quantile < 1.0,
-            "outlier_loglik": self.outlier_loglik > 0.0,
         }
         for name, ok in checks.items():
             if not ok:
@@ -285,12 +280,7 @@ class MaterialEvidence:
         return self.n_grip + self.n_partial + self.n_saturated
 
     def add(self, ev: Evidence, params: TractionParams) -> None:
-        ll = evidence_loglik(ev, params)
-        # An outlier model: a window may be plain wrong (the map's material under the
-        # robot mislabelled at a ramp's edge, a pitch off at a kink), so no single
-        # window may rule any mu out by more than ``outlier_loglik``: a mislabelled
-        # grip bound cannot undo a material's saturated measurements.
-        self.loglik = self.loglik + np.maximum(ll - ll.max(), -params.outlier_loglik)
+        self.loglik = self.loglik + evidence_loglik(ev, params)
         if ev.kind == "grip":
             self.n_grip += 1
         elif ev.kind == "partial":

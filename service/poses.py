@@ -145,7 +145,11 @@ class PoseBuffer:
             return tr.poses[k]
         if 0 < k < len(tr.stamps):
             t0, t1 = tr.stamps[k - 1], tr.stamps[k]
-            if t1 - t0 <= 2 * tol or min(stamp_ns - t0, t1 - stamp_ns) <= tol:
+            # A bracketed lookup (a velocity) never interpolates across a gap in the
+            # poses (tf dropped under load): over a turn in place or a stop, the
+            # straight line between the two ends is a motion that never happened.
+            near_end = not bracketed and min(stamp_ns - t0, t1 - stamp_ns) <= tol
+            if t1 - t0 <= 2 * tol or near_end:
                 return _interp(tr.poses[k - 1], tr.poses[k], (stamp_ns - t0) / (t1 - t0))
             return None
         if bracketed:
@@ -167,8 +171,9 @@ class PoseBuffer:
         """``T_target_child`` at ``stamp_ns`` by chaining edges up to ``target``; None on a miss.
 
         bracketed: only an exact stamp or an interpolation between two poses
-        around it, never the nearest pose within the tolerance (a velocity
-        estimate from poses must not take a pose from another instant).
+        around it at most ``2 tolerance_s`` apart, never the nearest pose within
+        the tolerance nor a line across a gap (a velocity estimate from poses
+        must not take a pose from another instant).
         """
         T = np.eye(4)
         frame = child

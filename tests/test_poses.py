@@ -122,3 +122,16 @@ def test_a_bracketed_lookup_never_takes_the_nearest_pose() -> None:
     # 10 ms after the newest pose: the tolerant lookup gives the newest, the bracketed none.
     assert buf.lookup("map", "base", 1_030_000_000) is not None
     assert buf.lookup("map", "base", 1_030_000_000, bracketed=True) is None
+
+
+def test_a_bracketed_lookup_never_interpolates_across_a_gap() -> None:
+    # tf dropped for 2 s (a turn in place): 40 ms after the older pose, the tolerant
+    # lookup interpolates, the bracketed one (a velocity) refuses. Seen in a loaded
+    # `travmap demo`: lines across such gaps made "slides" on flat concrete.
+    buf = PoseBuffer(horizon_s=10.0, tolerance_s=0.05)
+    T1 = np.eye(4)
+    T1[0, 3] = 1.0
+    buf.add("map", "base", 1_000_000_000, np.eye(4))
+    buf.add("map", "base", 3_000_000_000, T1)
+    assert buf.lookup("map", "base", 1_040_000_000) is not None
+    assert buf.lookup("map", "base", 1_040_000_000, bracketed=True) is None

@@ -232,7 +232,7 @@ def mu_time_figure(
     from service.learning_score import canonical_name
 
     img = np.full((height, width, 3), 255, dtype=np.uint8)
-    left, right, top, bottom = 56, 150, 34, 46
+    left, right, top, bottom = 56, 175, 34, 46
     ink = (30, 30, 30)
     t_max = max((t for s in timeline.values() for t, _ in s), default=1.0) or 1.0
     mu_max = 1.0
@@ -272,7 +272,7 @@ def mu_time_figure(
                 cv2.line(img, (x, y), (min(x + 6, width - right), y), c, 1)
         label = name if mat is None else f"{name} (true {truth[mat]:.2f})"
         cv2.line(img, (width - right + 8, legend_y - 4), (width - right + 24, legend_y - 4), c, 2)
-        text(label[:18], (width - right + 28, legend_y), 0.36)
+        text(label[:22], (width - right + 28, legend_y), 0.36)
         legend_y += 16
     text("dashed: truth", (width - right + 8, legend_y + 6), 0.36)
     del vlm  # the VLM's answer is the line's start (learning moves it from there)

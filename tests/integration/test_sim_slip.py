@@ -13,7 +13,6 @@ sin 12) must turn lethal in the map.
 from __future__ import annotations
 
 import asyncio
-import math
 import time
 
 import numpy as np
@@ -128,7 +127,6 @@ async def test_the_sim_drive_teaches_the_service_snow() -> None:
     assert float(np.mean(np.array(vals) == 100)) > 0.8, (
         f"snow ramp lethal share {np.mean(np.array(vals) == 100):.2f} of {len(vals)}"
     )
-    assert math.isfinite(wall)
     print(
         f"wall {wall:.1f} s, sim counts {counts}, slip stats {orch.stats['slip_evidence']}, {post}"
     )

@@ -2,8 +2,8 @@
 
 import sys
 
-from service.children import watch_parent
 from service.cli import main
+from service.runtime.children import watch_parent
 
 # Started by a travmap command (demo, soak, bench): end when that parent ends.
 watch_parent()

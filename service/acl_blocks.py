@@ -28,7 +28,7 @@ from __future__ import annotations
 import json
 from typing import Any, Final, Literal
 
-from service.keys import validate_chunk
+from service.runtime.keys import validate_chunk
 
 __all__ = ["KINDS", "AclEntries", "acl_entries", "format_entries", "parse_spec"]
 

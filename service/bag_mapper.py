@@ -54,8 +54,6 @@ from typing import Any
 import numpy as np
 
 from schemas.messages import CameraInfo, DepthImage, Image, PointCloud
-from service.bus import Bus
-from service.config import ServiceConfig
 from service.pipelines.camera import CameraPairing
 from service.pipelines.context import Runtime, map_params_from_config, pose_buffer_from_config
 from service.pipelines.friction import FrictionPipeline
@@ -73,6 +71,8 @@ from service.ros2.convert import (
     transforms_from_ros,
 )
 from service.ros2.errors import BagError, ConversionError
+from service.runtime.bus import Bus
+from service.runtime.config import ServiceConfig
 from workers.grid import Window
 from workers.perception.protocols import MaterialRecognizer, Segmenter
 from workers.terrain_map import TerrainMap
@@ -308,7 +308,7 @@ class BagMapper:
         bytes, points a view (:mod:`service.ros2.cdr_cloud`); False: rosbags'
         deserialiser (the peer ``travmap bench bag --baseline`` compares)."""
         from service.friction_cache import cache_from_config
-        from service.keys import Keys
+        from service.runtime.keys import Keys
 
         cfg = cfg.replace(grid={"frame": world_frame})
         self.cfg = cfg

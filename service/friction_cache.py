@@ -47,7 +47,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from service.config import ServiceConfig
+from service.runtime.config import ServiceConfig
 from service.store.container import set_aside, write_atomic
 from workers.materials import MaterialRegistry, material_key, normalise_name, shares_word
 from workers.perception.protocols import MaterialAnswer, MaterialGuess

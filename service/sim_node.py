@@ -38,10 +38,10 @@ import numpy as np
 
 from schemas.codec import encode, publish_time
 from schemas.messages import CameraInfo, DepthImage, Health, Image, PointCloud, Transform, Twist
-from service.bus import Bus, BusConfig
-from service.keys import Keys
 from service.perception.backends import serve_sim_labels
 from service.perception.worker import SegmentWorker
+from service.runtime.bus import Bus, BusConfig
+from service.runtime.keys import Keys
 from workers.sim.frames import FrameRegistry, MaterialTable
 from workers.sim.scene import Scene, load_scene
 from workers.sim.segmenter import SimSegmenter, registry_label_source
@@ -414,7 +414,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    from service.children import watch_parent
+    from service.runtime.children import watch_parent
 
     watch_parent()  # started by `travmap demo`/`soak`: end when that parent ends
     sys.exit(main())

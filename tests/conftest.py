@@ -29,7 +29,7 @@ from collections.abc import AsyncIterator, Callable
 
 import pytest
 
-from service.bus import Bus, BusConfig
+from service.runtime.bus import Bus, BusConfig
 
 
 def free_tcp_port() -> int:

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service.config import ConfigError, ServiceConfig
 from service.pipelines.context import map_params_from_config
+from service.runtime.config import ConfigError, ServiceConfig
 from workers.friction import CameraIntrinsics
 from workers.terrain_map import TerrainMap
 from workers.traversability import trav_occupancy

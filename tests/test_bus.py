@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 from conftest import eventually, free_tcp_port
 
-from service.bus import (
+from service.runtime.bus import (
     Bus,
     BusClosedError,
     BusConfig,
@@ -321,7 +321,7 @@ def test_a_process_that_opens_a_bus_exits_promptly(tmp_path: Path) -> None:
         textwrap.dedent(
             f"""
             import asyncio
-            from service.bus import Bus, BusConfig
+            from service.runtime.bus import Bus, BusConfig
 
             async def main():
                 cfg = BusConfig(listen=("tcp/127.0.0.1:{free_tcp_port()}",), shared_memory=False)

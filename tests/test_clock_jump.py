@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from service.clock_jump import ClockJumpDetector
+from service.runtime.clock_jump import ClockJumpDetector
 
 S = 1_000_000_000
 

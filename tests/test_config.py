@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 from service.cli import main as cli_main
-from service.config import ConfigError, ServiceConfig, load_config
+from service.runtime.config import ConfigError, ServiceConfig, load_config
 
 
 def test_defaults_round_trip_through_toml(tmp_path: Path) -> None:

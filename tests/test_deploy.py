@@ -14,8 +14,8 @@ import zenoh
 from ruamel.yaml import YAML  # a dependency of rosbags, so always installed
 
 from service import cli
-from service.config import load_config
-from service.keys import Keys
+from service.runtime.config import load_config
+from service.runtime.keys import Keys
 
 DEPLOY = Path(__file__).resolve().parents[1] / "deploy"
 ROUTER = DEPLOY / "zenoh" / "router.json5"

@@ -17,16 +17,16 @@ import pytest
 
 from schemas.codec import decode
 from schemas.messages import GridMap
-from service.bus import Bus, BusConfig
 from service.cli import main as cli_main
 from service.cli.demo import free_port
 from service.experiment.perception import SimRecognizer, TimedSegmenter
 from service.experiment.plan import VARIANTS
 from service.experiment.runner import RunSpec, StreamSpec, run_group
 from service.experiment.score import score_maps
-from service.keys import Keys
 from service.perception import PoolSegmenter as ZenohSegmenter
 from service.pipelines.orchestrator import Orchestrator
+from service.runtime.bus import Bus, BusConfig
+from service.runtime.keys import Keys
 from service.sim_node import run_sim_node
 from workers.perception.openai_vlm import OpenAIVLM
 from workers.sim.scene import load_scene

@@ -19,12 +19,12 @@ from pathlib import Path
 
 import pytest
 
-from service.bus import Bus, BusConfig
 from service.fleet.link import FleetLink
 from service.fleet.table import FleetTable
 from service.fleet.wire import FleetReport, decode_report, decode_table, encode_report
 from service.friction_cache import FrictionCache
-from service.keys import Keys
+from service.runtime.bus import Bus, BusConfig
+from service.runtime.keys import Keys
 from tests.conftest import eventually, free_tcp_port
 from workers.perception.protocols import MaterialAnswer, MaterialGuess
 from workers.traction import Evidence, MaterialEvidence, TractionParams

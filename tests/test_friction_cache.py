@@ -10,8 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from service.config import ServiceConfig
 from service.friction_cache import FrictionCache, cache_from_config
+from service.runtime.config import ServiceConfig
 from workers.perception.protocols import MaterialAnswer, MaterialGuess
 
 

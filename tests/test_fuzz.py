@@ -48,7 +48,7 @@ from schemas.messages import (
     SegmentationResult,
     Transform,
 )
-from service.config import ConfigError, load_config
+from service.runtime.config import ConfigError, load_config
 from workers.perception.errors import VLMResponseError
 from workers.perception.openai_vlm import parse_materials
 from workers.perception.protocols import SegmentationOutput

@@ -7,7 +7,7 @@ import re
 import pytest
 import zenoh
 
-from service.keys import Keys
+from service.runtime.keys import Keys
 
 
 def test_default_layout_matches_the_documented_table() -> None:
@@ -31,7 +31,7 @@ def test_default_layout_matches_the_documented_table() -> None:
 
 def test_docstring_table_lists_every_key() -> None:
     # The table is copied into the README: it must not drift from the code.
-    import service.keys as mod
+    import service.runtime.keys as mod
 
     doc = mod.__doc__ or ""
     rows = dict(re.findall(r"^\| (\S+)\s+\| (\S+)\s+\|", doc, flags=re.MULTILINE))
@@ -80,7 +80,7 @@ def test_zenoh_accepts_every_key_and_the_wildcards_match() -> None:
 
 
 def test_worker_tokens_carry_name_role_backend_and_capacity() -> None:
-    from service.keys import parse_worker_token
+    from service.runtime.keys import parse_worker_token
 
     k = Keys()
     key = k.worker_token("gpu0", "segment", "sam3-onnx", 4)

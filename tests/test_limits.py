@@ -18,8 +18,8 @@ from schemas.messages import (
     PointCloud,
     SegmentationRequest,
 )
-from service.config import ServiceConfig
-from service.lograte import RateLimitedLog
+from service.runtime.config import ServiceConfig
+from service.runtime.lograte import RateLimitedLog
 
 TIGHT = MessageLimits(
     max_bytes=1000, max_points=10, max_pixels=100, max_grid_cells=50, max_prompts=2,

@@ -1,4 +1,4 @@
-"""service/loop_lag.py: event-loop lag, and kernels in worker threads keep it low."""
+"""service/runtime/loop_lag.py: event-loop lag, and kernels in worker threads keep it low."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-from service.loop_lag import LoopLagMonitor
+from service.runtime.loop_lag import LoopLagMonitor
 from workers.sim.drive import DriveParams, drive
 from workers.terrain_map import MapParams, TerrainMap
 

@@ -265,8 +265,8 @@ def test_real_os1_128_scan_in_a_bag(tmp_path: Path, capsys: pytest.CaptureFixtur
     assert stats["points_no_return"] == 0  # the archive has no NaN or zero points
     slope = np.load(out / "slope_deg.npy")
     # The bag path loses nothing: the same map as the kernels fed the raw array directly.
-    from service.config import ServiceConfig
     from service.pipelines import map_params_from_config
+    from service.runtime.config import ServiceConfig
     from workers.terrain_map import TerrainMap
 
     cfg = ServiceConfig()
@@ -307,10 +307,10 @@ async def test_perception_through_a_zenoh_segmentation_worker(
     pipelines: the VLM a scripted double at its Protocol, the segmenter a real
     worker on loopback Zenoh (perception/segment) answering the pool client."""
     from service.bag_mapper import BagMapper
-    from service.config import ServiceConfig
-    from service.keys import Keys
     from service.perception import PoolSegmenter, SegmentWorker
     from service.ros2.bag import Bag
+    from service.runtime.config import ServiceConfig
+    from service.runtime.keys import Keys
     from workers.perception.fake import ScriptedRecognizer, ScriptedSegmenter
     from workers.perception.protocols import MaterialGuess
 
@@ -379,8 +379,8 @@ def test_perception_with_sam3_onnx_in_process_and_a_learnt_cache(
     """`--segmenter sam3-onnx`: the real onnxruntime backend on tiny graphs in SAM3's
     export format, prompted from a friction cache learnt earlier (the VLM is down)."""
     pytest.importorskip("onnx")
-    from service.config import load_config
     from service.friction_cache import cache_from_config
+    from service.runtime.config import load_config
     from tests.conftest import free_tcp_port
     from workers.perception.protocols import MaterialAnswer, MaterialGuess
     from workers.perception.sam3_tiny import TinySam3, write_tiny_sam3
@@ -439,8 +439,8 @@ def test_progress_bar_on_stderr(tmp_path: Path, capsys: pytest.CaptureFixture[st
 
 def test_paper_mode_asks_the_vlm_for_every_frame(tmp_path: Path) -> None:
     from service.bag_mapper import BagMapper
-    from service.config import ServiceConfig
     from service.ros2.bag import Bag
+    from service.runtime.config import ServiceConfig
     from workers.perception.fake import ScriptedRecognizer, ScriptedSegmenter
     from workers.perception.protocols import MaterialGuess
 

@@ -28,7 +28,6 @@ from hypothesis.extra import numpy as hnp
 from schemas.codec import encode
 from schemas.grid import GridSpec
 from schemas.messages import CellExplanationMsg, CellQuery, GridMap, Health
-from service.bus import Bus, BusConfig, Query, Sample
 from service.cli.explain import DISCOVERY_S, format_explanation, run_explain
 from service.cli.monitor import (
     MonitorOptions,
@@ -38,7 +37,8 @@ from service.cli.monitor import (
     run_monitor,
     summarize_traversability,
 )
-from service.keys import Keys
+from service.runtime.bus import Bus, BusConfig, Query, Sample
+from service.runtime.keys import Keys
 
 REPO = Path(__file__).resolve().parents[1]
 KEYS = Keys()

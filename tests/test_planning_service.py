@@ -14,10 +14,10 @@ import numpy as np
 import pytest
 
 from schemas.grid import GridSpec
-from service.bus import Bus
 from service.cli.plan import PlanError, query_plan
-from service.keys import Keys
 from service.pipelines.planning import Planner, runtime_snapshot
+from service.runtime.bus import Bus
+from service.runtime.keys import Keys
 
 REPO = Path(__file__).resolve().parents[1]
 SPEC = GridSpec(origin_x=0.0, origin_y=0.0, resolution=0.1, width=40, height=30, frame="map")

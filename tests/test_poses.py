@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service.poses import PoseBuffer, matrix_from_quat, quat_from_matrix
+from service.runtime.poses import PoseBuffer, matrix_from_quat, quat_from_matrix
 
 
 def _pose(x: float, yaw: float) -> np.ndarray:
@@ -136,7 +136,7 @@ def _drive(buf: PoseBuffer, n: int, *, v: float = 1.0, t0_ms: int = 0) -> None:
 
 
 def test_a_pose_1e9_m_away_is_refused_and_the_edge_keeps_its_poses() -> None:
-    from service.poses import ImplausiblePoseError
+    from service.runtime.poses import ImplausiblePoseError
 
     buf = PoseBuffer()
     _drive(buf, 5)
@@ -154,7 +154,7 @@ def test_a_pose_1e9_m_away_is_refused_and_the_edge_keeps_its_poses() -> None:
 
 
 def test_a_jump_beyond_the_bound_is_refused_and_a_fast_drive_is_not() -> None:
-    from service.poses import ImplausiblePoseError
+    from service.runtime.poses import ImplausiblePoseError
 
     buf = PoseBuffer(max_jump_m=20.0, max_speed_m_s=30.0)
     _drive(buf, 10, v=25.0)  # a car at 25 m/s: 2.5 m per pose, inside the bound
@@ -170,7 +170,7 @@ def test_a_jump_beyond_the_bound_is_refused_and_a_fast_drive_is_not() -> None:
 
 
 def test_consistent_refused_poses_are_a_relocalisation_and_are_taken() -> None:
-    from service.poses import ImplausiblePoseError
+    from service.runtime.poses import ImplausiblePoseError
 
     buf = PoseBuffer(confirm_n=5)
     _drive(buf, 5)

@@ -7,7 +7,7 @@ import time
 
 import pytest
 
-from service.put_thread import PutThread
+from service.runtime.put_thread import PutThread
 
 
 def test_puts_run_in_order_off_the_callers_thread() -> None:

@@ -1,6 +1,6 @@
 """One quaternion helper (schemas/messages.py): the pose buffer and the sim recorder use it.
 
-service/poses.py (slerp between poses) and workers/sim/record.py (the recorded
+service/runtime/poses.py (slerp between poses) and workers/sim/record.py (the recorded
 tf) once had their own Shepperd conversions; they now return exactly what
 ``matrix_to_quaternion`` returns, including at the 180-degree rotations
 where the trace is -1.
@@ -15,7 +15,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from schemas.messages import matrix_to_quaternion, quaternion_to_matrix
-from service.poses import matrix_from_quat, quat_from_matrix
+from service.runtime.poses import matrix_from_quat, quat_from_matrix
 from workers.sim.record import quaternion_xyzw
 
 quaternions = st.tuples(*[st.floats(-1.0, 1.0, allow_nan=False)] * 4).filter(

@@ -14,14 +14,14 @@ import pytest
 
 from schemas.codec import decode, read_publish_time
 from schemas.messages import CameraInfo, DepthImage, Image, PointCloud, Transform
-from service.bus import Bus, BusConfig
 from service.cli.replay import replay
-from service.config import ServiceConfig
-from service.keys import Keys
 from service.pipelines import Orchestrator
 from service.ros2.bag import Bag
 from service.ros2.convert import cloud_from_ros
 from service.ros2.synthetic import TOPIC_POINTS, RampScene
+from service.runtime.bus import Bus, BusConfig
+from service.runtime.config import ServiceConfig
+from service.runtime.keys import Keys
 from tests.conftest import eventually, free_tcp_port
 from tests.ros2_bags import write_bag
 from workers.perception.fake import ScriptedRecognizer, ScriptedSegmenter

@@ -11,7 +11,6 @@ import numpy.typing as npt
 import pytest
 
 from schemas.messages import DepthImage, Image, PointCloud, Transform
-from service.poses import PoseBuffer
 from service.ros2.convert import (
     add_tf_message,
     camera_info_from_ros,
@@ -30,6 +29,7 @@ from service.ros2.convert import (
 from service.ros2.errors import ConversionError
 from service.ros2.kernels import compact_returns, compact_returns_reference
 from service.ros2.synthetic import OUSTER_DTYPE
+from service.runtime.poses import PoseBuffer
 from tests.ros2_bags import ros1_store, ros2_store
 
 STAMP = 1_700_000_000_123_456_789

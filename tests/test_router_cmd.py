@@ -17,7 +17,6 @@ import pytest
 from conftest import free_tcp_port
 
 from service import cli
-from service.bus import Bus, BusConfig
 from service.cli.router import (
     DEFAULT_ROUTER,
     RouterConfigError,
@@ -25,6 +24,7 @@ from service.cli.router import (
     operator_bus_config,
     router_config,
 )
+from service.runtime.bus import Bus, BusConfig
 
 REPO = Path(__file__).resolve().parents[1]
 ROUTER_JSON5 = REPO / "deploy" / "zenoh" / "router.json5"

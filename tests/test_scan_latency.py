@@ -17,16 +17,16 @@ import pytest
 
 from schemas.codec import encode, publish_time
 from schemas.messages import PointCloud
-from service.bus import Bus
-from service.config import ServiceConfig
 from service.friction_cache import FrictionCache
-from service.keys import Keys
 from service.pipelines.context import PriorityLock, Runtime, map_params_from_config
 from service.pipelines.fusion import FusionPipeline
 from service.pipelines.geometry import GeometryPipeline
 from service.pipelines.latency import STAGES, ScanTrace
 from service.pipelines.publish import MapPublisher
-from service.poses import PoseBuffer
+from service.runtime.bus import Bus
+from service.runtime.config import ServiceConfig
+from service.runtime.keys import Keys
+from service.runtime.poses import PoseBuffer
 from tests.conftest import eventually
 from workers.terrain_map import TerrainMap
 

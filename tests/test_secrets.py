@@ -23,7 +23,7 @@ import pytest
 
 from service import cli
 from service.cli.serve import read_api_key_file, vlm_client
-from service.config import ServiceConfig
+from service.runtime.config import ServiceConfig
 from workers.perception.errors import VLMError
 from workers.secrets import REDACTED, RedactingFilter, redact, register_secret
 

@@ -3,7 +3,7 @@
 The router is the real command (``travmap router --config``) running the
 deploy file itself, with only its certificate paths pointed at throwaway
 certificates made here (``tls_certs.py``); one router serves the whole
-module. Clients are real Zenoh sessions built by :class:`service.bus.BusConfig`
+module. Clients are real Zenoh sessions built by :class:`service.runtime.bus.BusConfig`
 with the ``--zenoh-tls-*`` options, and, for the end-to-end checks, the real
 commands: ``travmap serve`` (robot), ``travmap worker segment`` (worker
 gpu0), ``travmap replay`` (robot) and ``travmap monitor --once`` (monitor).
@@ -47,11 +47,11 @@ from conftest import eventually, free_tcp_port
 
 from schemas.codec import decode
 from schemas.messages import GridMap, Health
-from service.bus import Bus, BusConfig
 from service.fleet.link import FleetLink
 from service.fleet.table import FleetTable
 from service.friction_cache import FrictionCache
-from service.keys import Keys
+from service.runtime.bus import Bus, BusConfig
+from service.runtime.keys import Keys
 from workers.perception.protocols import MaterialAnswer, MaterialGuess
 from workers.traction import Evidence, TractionParams
 
@@ -273,7 +273,7 @@ def test_a_monitor_reads_the_map_but_cannot_write_it(sessions: dict[str, zenoh.S
 
 
 def _grid_publisher(s: zenoh.Session, key: str) -> zenoh.ext.AdvancedPublisher:
-    """As :meth:`service.bus.Bus.advanced_publisher` declares the map's full grids."""
+    """As :meth:`service.runtime.bus.Bus.advanced_publisher` declares the map's full grids."""
     return zenoh.ext.declare_advanced_publisher(
         s,
         key,

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from service.cli.serve import vlm_client
-from service.config import ServiceConfig
+from service.runtime.config import ServiceConfig
 from workers.perception.openai_vlm import InsecureKeyError
 
 ANSWER = {
@@ -90,7 +90,7 @@ def test_a_key_over_plain_http_to_another_host_is_refused_unless_allowed(
 
 
 def test_timeout_settings_are_validated() -> None:
-    from service.config import ConfigError
+    from service.runtime.config import ConfigError
 
     with pytest.raises(ConfigError, match="timeout_min_s"):
         ServiceConfig().replace(vlm={"timeout_min_s": 50.0, "timeout_max_s": 10.0})

@@ -10,9 +10,9 @@ from schemas.codec import decode
 from schemas.grid import GridSpec
 from schemas.messages import GridMap, GridWindow
 from schemas.windows import GridAssembler
-from service.bus import Bus
-from service.keys import Keys
 from service.pipelines.streams import GridStream
+from service.runtime.bus import Bus
+from service.runtime.keys import Keys
 from tests.conftest import eventually
 from workers.grid import Window
 

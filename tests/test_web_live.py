@@ -23,7 +23,7 @@ from schemas.grid import GridSpec
 from schemas.messages import GridMap, GridWindow, Health, Transform
 from schemas.windows import crop_window
 from service import render
-from service.keys import Keys
+from service.runtime.keys import Keys
 from service.web.live import LiveMap, layer_frame
 
 REPO = Path(__file__).resolve().parents[1]
@@ -191,7 +191,7 @@ def test_pose_path_and_workers() -> None:
         m[:3, 3] = (0.01 * k, 0.0, 0.5)
         live.on_tf(Transform(stamp_ns=k + 1, parent="map", child="base_link", matrix=m))
     assert len(live.path) == 6  # 0.29 m in 5 cm steps
-    # Token keys as service.keys.Keys.worker_token makes them: name/role/backend/capacity.
+    # Token keys as service.runtime.keys.Keys.worker_token makes them: name/role/backend/capacity.
     live.on_worker(Keys().worker_token("sam3-a", "segment", "sam3", 2), True)
     live.on_worker(Keys().worker_token("sam3-b", "segment", "sam3", 1), True)
     live.on_worker(Keys().worker_token("sam3-b", "segment", "sam3", 1), False)

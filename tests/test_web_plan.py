@@ -24,11 +24,11 @@ from integration.test_live_view import FoxgloveClient
 
 from schemas.grid import GridSpec
 from schemas.messages import Transform
-from service.bus import Bus
 from service.cli.monitor import _planner
 from service.cli.plan import query_plan
-from service.keys import Keys
 from service.pipelines.planning import Planner
+from service.runtime.bus import Bus
+from service.runtime.keys import Keys
 from service.web.live import LiveMap
 from workers.planning import PlanParams, plan_world
 from workers.traversability import to_occupancy_int8

@@ -27,10 +27,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 def warm() -> float:
     """Compile (or load) the kernels; the seconds it took."""
     t0 = time.perf_counter()
-    from service.config import ServiceConfig
     from service.pipelines.context import map_params_from_config
     from service.pipelines.orchestrator import Orchestrator
     from service.ros2.kernels import warm_up as warm_ros2
+    from service.runtime.config import ServiceConfig
     from workers.terrain_map import TerrainMap
 
     warm_ros2()

@@ -37,7 +37,7 @@ COMMANDS: tuple[tuple[str, str], ...] = (
     ("service.cli.router", "run a Zenoh router (for edge/cloud deployments without zenohd)"),
     ("service.cli.bench", "benchmarks against named peers, printed side by side"),
     ("service.cli.soak", "replay the arena in a loop against the service; RSS, drops, latency"),
-    ("service.config", "print or check the configuration"),
+    ("service.runtime.config", "print or check the configuration"),
 )
 
 EXIT_OK = 0

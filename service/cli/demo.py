@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from service.children import Children, cancel_on_sigterm
+from service.runtime.children import Children, cancel_on_sigterm
 
 __all__ = ["EXIT_TERMINATED", "DemoOptions", "add_parser", "main", "run_demo"]
 
@@ -174,7 +174,7 @@ async def _watch(bus: Any, keys: Any, mon: _Monitor, stop: asyncio.Event) -> Non
     from schemas.codec import decode, peek_header, read_publish_time
     from schemas.errors import SchemaError
     from schemas.messages import Health
-    from service.keys import Keys
+    from service.runtime.keys import Keys
     from service.sim_node import sim_status_key
 
     subs = {
@@ -289,8 +289,8 @@ def write_pictures(
 
 
 async def run_demo(opts: DemoOptions) -> dict[str, Any]:
-    from service.bus import Bus, BusConfig
-    from service.keys import Keys
+    from service.runtime.bus import Bus, BusConfig
+    from service.runtime.keys import Keys
     from workers.sim.scene import load_scene
 
     scene = load_scene(opts.scene)
@@ -355,7 +355,7 @@ async def run_demo(opts: DemoOptions) -> dict[str, Any]:
         try:
             # Stopped in reverse order (the robot, the workers, then the service) however
             # this block ends: done, failed, cancelled by SIGTERM or Ctrl-C. Each child
-            # also ends by itself if this process dies (service.children).
+            # also ends by itself if this process dies (service.runtime.children).
             with cancel_on_sigterm(), Children() as kids:
                 kids.start("service", svc_cmd, env=env, log_path=out / "service.log")
                 for i, cmd in enumerate(worker_cmds):

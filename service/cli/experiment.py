@@ -286,8 +286,8 @@ def _run_scene(
         rows = {r.variant for r in EXPERIMENTS["decisions"].rows}
         keep |= {s.key for s in specs if s.variant.name in rows}
     t0 = time.perf_counter()
-    from service.children import Terminated, raise_on_sigterm
     from service.cli.progress import Progress
+    from service.runtime.children import Terminated, raise_on_sigterm
 
     try:
         # SIGTERM unwinds as Ctrl-C does: the pool's workers are ended, not left running.

@@ -25,10 +25,10 @@ from typing import TYPE_CHECKING, Any, Final, TextIO
 from schemas.codec import decode, encode
 from schemas.errors import SchemaError
 from schemas.messages import CellExplanationMsg, CellQuery
-from service.keys import Keys
+from service.runtime.keys import Keys
 
 if TYPE_CHECKING:
-    from service.bus import Bus, BusConfig
+    from service.runtime.bus import Bus, BusConfig
 
 __all__ = ["ExplainError", "add_parser", "format_explanation", "main", "query_cell", "run_explain"]
 
@@ -140,7 +140,7 @@ async def run_explain(
     err: TextIO | None = None,
 ) -> int:
     """Open a session on ``config``, ask, print (text or one JSON object); the exit status."""
-    from service.bus import Bus, BusError
+    from service.runtime.bus import Bus, BusError
 
     out = sys.stdout if out is None else out
     err = sys.stderr if err is None else err

@@ -52,11 +52,11 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
 
 
 async def _run(args: argparse.Namespace, cfg: Any) -> int:
-    from service.bus import Bus
     from service.cli.serve import bus_config, install_stop_signals
     from service.fleet.node import FleetNode
     from service.fleet.table import FleetTable
-    from service.keys import Keys
+    from service.runtime.bus import Bus
+    from service.runtime.keys import Keys
 
     stop = asyncio.Event()
     install_stop_signals(stop)
@@ -72,9 +72,9 @@ async def _run(args: argparse.Namespace, cfg: Any) -> int:
 
 
 def main(args: argparse.Namespace) -> int:
-    from service.bus import BusError
     from service.cli.serve import apply_cli_overrides
-    from service.config import ConfigError, load_config
+    from service.runtime.bus import BusError
+    from service.runtime.config import ConfigError, load_config
 
     try:
         cfg = apply_cli_overrides(load_config(args.config), args)

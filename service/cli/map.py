@@ -192,9 +192,9 @@ def main(args: argparse.Namespace) -> int:
 def _run(args: argparse.Namespace) -> tuple[int, list[str], dict[str, Any]]:
     from service.bag_mapper import pick_world_frame
     from service.cli.serve import apply_cli_overrides
-    from service.config import ConfigError, load_config
     from service.ros2.bag import Bag
     from service.ros2.errors import BagError
+    from service.runtime.config import ConfigError, load_config
 
     try:
         cfg = apply_cli_overrides(load_config(args.config), args)
@@ -435,10 +435,10 @@ def _run_with_perception(
     import asyncio
 
     from service.bag_mapper import BagMapper
-    from service.bus import Bus, BusError
     from service.cli.serve import bus_config, vlm_client
-    from service.keys import Keys
     from service.perception.client import PoolRecognizer, PoolSegmenter
+    from service.runtime.bus import Bus, BusError
+    from service.runtime.keys import Keys
     from workers.perception.backends import make_segmenter
     from workers.perception.errors import PerceptionError
 

@@ -62,12 +62,12 @@ from schemas.messages import (
     PointCloud,
     Transform,
 )
-from service.keys import Keys, validate_chunk
+from service.runtime.keys import Keys, validate_chunk
 from service.web.live import LiveMap, friction_json, workers_json
 from workers.grid import LETHAL, UNKNOWN
 
 if TYPE_CHECKING:
-    from service.bus import Bus, BusConfig, LivelinessWatch, Sample, Subscription
+    from service.runtime.bus import Bus, BusConfig, LivelinessWatch, Sample, Subscription
     from service.web.goal import PlanFn
     from service.web.server import ExplainFn
 
@@ -607,7 +607,7 @@ async def run_monitor(
     Returns the exit status: 0, or 1 when ``once`` timed out, the bus could
     not open or a server could not bind (the message goes to ``err``).
     """
-    from service.bus import Bus, BusError
+    from service.runtime.bus import Bus, BusError
 
     out = sys.stdout if out is None else out
     err = sys.stderr if err is None else err

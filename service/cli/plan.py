@@ -32,10 +32,10 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Final
 
-from service.keys import Keys
+from service.runtime.keys import Keys
 
 if TYPE_CHECKING:
-    from service.bus import Bus, BusConfig
+    from service.runtime.bus import Bus, BusConfig
 
 __all__ = ["PlanError", "add_parser", "load_map", "main", "query_plan"]
 
@@ -200,7 +200,7 @@ async def query_plan(
 
 
 async def _live(config: BusConfig, keys: Keys, request: dict[str, Any], timeout_s: float) -> Any:
-    from service.bus import Bus, BusError
+    from service.runtime.bus import Bus, BusError
 
     try:
         async with Bus.open(config) as bus:

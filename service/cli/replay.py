@@ -315,12 +315,12 @@ async def _replay_ros2(
 
 
 def main(args: argparse.Namespace) -> int:
-    from service.bus import Bus, BusConfig, BusError
     from service.cli.serve import install_stop_signals
-    from service.keys import Keys
     from service.ros2.bag import Bag
     from service.ros2.cli import RMW_ZENOH_ROUTER, ros2_options
     from service.ros2.errors import BagError
+    from service.runtime.bus import Bus, BusConfig, BusError
+    from service.runtime.keys import Keys
 
     try:
         fmt = Bag(args.bag).format  # the path and format, checked before joining the network

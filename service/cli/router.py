@@ -41,7 +41,7 @@ from typing import TYPE_CHECKING, Any, Final
 if TYPE_CHECKING:
     import zenoh
 
-    from service.bus import BusConfig
+    from service.runtime.bus import BusConfig
 
 __all__ = [
     "DEFAULT_LISTEN",
@@ -62,7 +62,8 @@ DEFAULT_ROUTER: Final = "tcp/127.0.0.1:7447"
 
 # Zenoh's JSON5 errors read 'Json5Err(Message { msg: "<the message>", location: ... })'.
 _JSON5_MSG: Final = re.compile(r'msg: "(.*?)(?<!\\)"')
-# <protocol>/<address>[#<config>], as service.bus checks it, for a message naming the option.
+# <protocol>/<address>[#<config>], as service.runtime.bus checks it, for a message
+# naming the option.
 _ENDPOINT: Final = re.compile(r"^[a-z][a-z0-9-]*/\S+$")
 
 EXIT_OK: Final = 0
@@ -200,7 +201,7 @@ def operator_bus_config(args: argparse.Namespace) -> BusConfig:
     Mode defaults to ``peer``, which works against a router and against a
     service that listens itself; scouting stays off.
     """
-    from service.bus import BusConfig
+    from service.runtime.bus import BusConfig
 
     listen = tuple(getattr(args, "zenoh_listen", None) or ())
     connect = tuple(getattr(args, "zenoh_connect", None) or ())

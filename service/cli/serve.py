@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from service.config import ConfigError, ServiceConfig, load_config
+from service.runtime.config import ConfigError, ServiceConfig, load_config
 
 __all__ = ["add_parser", "apply_cli_overrides", "main", "run_service", "vlm_client"]
 
@@ -26,8 +26,8 @@ log = logging.getLogger(__name__)
 
 
 def add_common_bus_arguments(p: argparse.ArgumentParser) -> None:
-    """``--robot`` and the Zenoh options of :func:`service.bus.add_bus_arguments`."""
-    from service.bus import add_bus_arguments
+    """``--robot`` and the Zenoh options of :func:`service.runtime.bus.add_bus_arguments`."""
+    from service.runtime.bus import add_bus_arguments
 
     p.add_argument("--robot", help="robot name: keys live under travmap/<robot>/ (default robot)")
     add_bus_arguments(p)
@@ -109,7 +109,7 @@ def apply_cli_overrides(cfg: ServiceConfig, args: argparse.Namespace) -> Service
 
 
 def bus_config(cfg: ServiceConfig) -> Any:
-    from service.bus import BusConfig
+    from service.runtime.bus import BusConfig
 
     b = cfg.bus
     return BusConfig(
@@ -179,11 +179,11 @@ async def run_service(
     beside the service on the same bus; record: write the output grids there
     (:class:`service.ros2.record.GridRecorder`).
     """
-    from service.bus import Bus
     from service.friction_cache import cache_from_config
-    from service.keys import Keys
     from service.perception.client import PoolRecognizer, PoolSegmenter
     from service.pipelines import Orchestrator
+    from service.runtime.bus import Bus
+    from service.runtime.keys import Keys
     from workers.perception.protocols import MaterialRecognizer
 
     keys = Keys(robot=cfg.bus.robot)
@@ -263,8 +263,8 @@ def main(args: argparse.Namespace) -> int:
         install_stop_signals(stop)
         return await run_service(cfg, stop, ros2=ros2, record=record)
 
-    from service.bus import BusError
     from service.pipelines import OrchestratorError
+    from service.runtime.bus import BusError
     from workers.perception.openai_vlm import InsecureKeyError
 
     try:

@@ -7,7 +7,7 @@ Starts, on loopback only (as ``travmap demo`` does):
 3. the simulated robot (``python -m service.sim_node --loops N``) replaying the
    arena at ``--rate`` times real time, from the same stamps at every loop, so
    the service's clock jumps back at each new loop (a bag loop, a simulator
-   restart: ``service/clock_jump.py``), until the time is up.
+   restart: ``service/runtime/clock_jump.py``), until the time is up.
 
 Every ``--sample-s`` seconds it records the service process's RSS
 (``/proc/<pid>/status`` VmRSS), and from the service's newest health message
@@ -355,10 +355,10 @@ def write_chart(path: Path, rows: list[dict[str, Any]], warmup_s: float) -> None
 
 async def run_soak(opts: SoakOptions) -> dict[str, Any]:
     """Run the soak; the report (summary, targets, time series). RuntimeError on a crash."""
-    from service.bus import Bus, BusConfig
-    from service.children import Children
     from service.cli.demo import free_port
-    from service.keys import Keys
+    from service.runtime.bus import Bus, BusConfig
+    from service.runtime.children import Children
+    from service.runtime.keys import Keys
     from service.sim_node import SMALL_CAMERA, SMALL_LIDAR
     from workers.sim.scene import load_scene
     from workers.sim.simulator import Simulator
@@ -408,7 +408,7 @@ async def run_soak(opts: SoakOptions) -> dict[str, Any]:
         stop = asyncio.Event()
         listener = asyncio.create_task(_listen(bus, keys, latest, stop))
         # Stopped in reverse order however the run ends; each child also ends by
-        # itself if this process dies (service.children).
+        # itself if this process dies (service.runtime.children).
         kids = Children()
         try:
             svc = kids.start("service", svc_cmd, env=env, log_path=out / "service.log")

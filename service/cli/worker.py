@@ -160,7 +160,7 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
 
 
 async def _run(args: argparse.Namespace, cfg: Any, stop: asyncio.Event) -> int:
-    from service.keys import Keys
+    from service.runtime.keys import Keys
 
     keys = Keys(robot=cfg.bus.robot)
     name = args.name or f"{args.backend}-{os.getpid()}"
@@ -194,9 +194,9 @@ async def _serve(
     args: argparse.Namespace, cfg: Any, stop: asyncio.Event, keys: Any, name: str, *,
     frames: Any, sim_vlm: Any,
 ) -> int:  # fmt: skip
-    from service.bus import Bus
     from service.cli.serve import bus_config
     from service.perception.worker import PerceptionWorker, RecognizeWorker, SegmentWorker
+    from service.runtime.bus import Bus
 
     async with Bus.open(bus_config(cfg)) as bus:
         worker: PerceptionWorker
@@ -273,8 +273,8 @@ async def _serve(
 
 def main(args: argparse.Namespace) -> int:
     from service.cli.serve import apply_cli_overrides, install_stop_signals
-    from service.config import ConfigError, load_config
-    from service.keys import validate_chunk
+    from service.runtime.config import ConfigError, load_config
+    from service.runtime.keys import validate_chunk
 
     prog = f"travmap worker {args.role}"
     try:

@@ -9,7 +9,7 @@ the bus and the perception transports differ:
   orchestrator runs on it unchanged, and its ``clock=`` argument (material
   ages, VLM scheduling) is given epoch + loop time.
 * **bus** — :class:`membus.MemoryBus` implements the part of
-  :class:`service.bus.Bus` the orchestrator uses (publisher, subscribe,
+  :class:`service.runtime.bus.Bus` the orchestrator uses (publisher, subscribe,
   queryable, get, stats) with the same buffering and drop semantics, on the
   loop instead of Zenoh's threads (which cannot be virtualised).
 * **perception** — :mod:`perception`: the VLM simulator's own answering code

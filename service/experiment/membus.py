@@ -1,4 +1,4 @@
-"""An in-process bus for experiments: the part of :class:`service.bus.Bus` the
+"""An in-process bus for experiments: the part of :class:`service.runtime.bus.Bus` the
 orchestrator uses, delivered on the event loop instead of Zenoh's threads.
 
 Why a double: Zenoh delivers samples on its own threads in wall time, so a
@@ -32,7 +32,7 @@ from typing import Self
 
 import zenoh
 
-from service.bus import BusClosedError, Query, Reply, Sample
+from service.runtime.bus import BusClosedError, Query, Reply, Sample
 
 __all__ = ["MemoryBus"]
 
@@ -141,7 +141,7 @@ class _Queryable:
 
 
 class MemoryBus:
-    """The orchestrator's view of :class:`service.bus.Bus`, in one process and one loop.
+    """The orchestrator's view of :class:`service.runtime.bus.Bus`, in one process and one loop.
 
     All methods must be called from the running loop's thread.
     """
@@ -271,7 +271,8 @@ class MemoryBus:
 
     # -- bookkeeping --
     def queue_depths(self) -> dict[str, int]:
-        """Samples buffered now per subscribed key, as :meth:`service.bus.Bus.queue_depths`."""
+        """Samples buffered now per subscribed key, as
+        :meth:`service.runtime.bus.Bus.queue_depths`."""
         depths: Counter[str] = Counter()
         for sub in self._subs:
             depths[sub.key] += len(sub._buf)

@@ -25,8 +25,8 @@ from typing import Any
 
 import numpy as np
 
-from service.children import die_with_parent, terminate_pool
 from service.experiment.runner import RunSpec, StreamSpec, Variant, run_group
+from service.runtime.children import die_with_parent, terminate_pool
 
 __all__ = [
     "EXPERIMENTS",
@@ -330,7 +330,7 @@ def run_plan(
         )
         ctx = multiprocessing.get_context("spawn")
         # Each worker ends with this process (prctl); a failed run, Ctrl-C or SIGTERM
-        # ends the other runs now instead of waiting minutes for them (service.children).
+        # ends the other runs now instead of waiting minutes for them (service.runtime.children).
         with ProcessPoolExecutor(
             max_workers=min(workers, len(jobs)), mp_context=ctx, initializer=die_with_parent
         ) as pool:

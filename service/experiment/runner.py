@@ -37,14 +37,14 @@ import numpy as np
 
 from schemas.codec import decode, encode, publish_time
 from schemas.messages import CameraInfo, DepthImage, GridMap, Image, PointCloud, Transform
-from service.bus import Bus
-from service.config import ServiceConfig
 from service.experiment.clock import run_virtual
 from service.experiment.membus import MemoryBus
 from service.experiment.perception import SimRecognizer, TimedSegmenter
 from service.experiment.score import score_maps
-from service.keys import Keys
 from service.pipelines.orchestrator import Orchestrator
+from service.runtime.bus import Bus
+from service.runtime.config import ServiceConfig
+from service.runtime.keys import Keys
 from service.sim_node import (
     FRAME_BASE,
     FRAME_CAMERA,

@@ -14,10 +14,10 @@ import logging
 from collections import Counter
 from collections.abc import Callable
 
-from service.bus import Bus, BusError, Publisher, Subscription
 from service.fleet.wire import FleetReport, decode_report, decode_table, encode_report
 from service.friction_cache import FrictionCache
-from service.keys import Keys
+from service.runtime.bus import Bus, BusError, Publisher, Subscription
+from service.runtime.keys import Keys
 
 __all__ = ["FleetLink"]
 

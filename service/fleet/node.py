@@ -14,10 +14,10 @@ import asyncio
 import logging
 from collections import Counter
 
-from service.bus import Bus, Query
 from service.fleet.table import FleetTable
 from service.fleet.wire import decode_report, encode_table
-from service.keys import Keys
+from service.runtime.bus import Bus, Query
+from service.runtime.keys import Keys
 
 __all__ = ["FleetNode"]
 

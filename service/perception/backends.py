@@ -24,8 +24,8 @@ import numpy.typing as npt
 from schemas.codec import decode, encode
 from schemas.errors import SchemaError
 from schemas.messages import Image
-from service.bus import Bus, BusError, Query
-from service.keys import Keys
+from service.runtime.bus import Bus, BusError, Query
+from service.runtime.keys import Keys
 from workers.perception import backends as perception_backends
 from workers.perception.errors import SegmenterError
 from workers.perception.protocols import SegmentationOutput, Segmenter

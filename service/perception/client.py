@@ -53,10 +53,10 @@ from schemas.messages import (
     RecognizeResult,
     SegmentationResult,
 )
-from service.bus import Bus, BusError, LivelinessWatch, Subscription
-from service.keys import Keys, parse_worker_token
 from service.perception.frames import FrameTransport, encode_jpeg, segmentation_request
 from service.perception.validate import check_recognition, check_segmentation
+from service.runtime.bus import Bus, BusError, LivelinessWatch, Subscription
+from service.runtime.keys import Keys, parse_worker_token
 from workers.perception import errors as perr
 from workers.perception.protocols import (
     MaterialAnswer,

@@ -43,9 +43,9 @@ from schemas.messages import (
     SegmentationRequest,
     SegmentationResult,
 )
-from service.bus import Bus, BusClosedError, Publisher, Query
-from service.keys import Keys, validate_chunk
 from service.perception.frames import decode_jpeg, request_frame
+from service.runtime.bus import Bus, BusClosedError, Publisher, Query
+from service.runtime.keys import Keys, validate_chunk
 from workers.perception.errors import PerceptionError
 from workers.perception.protocols import MaterialGuess, MaterialRecognizer, Segmenter
 

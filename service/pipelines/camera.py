@@ -21,8 +21,8 @@ import numpy as np
 import numpy.typing as npt
 
 from schemas.messages import CameraInfo, DepthImage, Image
-from service.clock_jump import ClockJumpDetector
 from service.pipelines.context import Runtime
+from service.runtime.clock_jump import ClockJumpDetector
 from workers.friction import CameraIntrinsics
 from workers.perception.validate import CameraFrameError, check_camera_frame
 

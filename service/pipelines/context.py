@@ -46,14 +46,14 @@ import numpy.typing as npt
 from schemas.codec import decode
 from schemas.errors import SchemaError
 from schemas.limits import MessageLimits, check, check_size
-from service.bus import Bus, Sample
-from service.config import ServiceConfig
 from service.friction_cache import FrictionCache
-from service.keys import Keys
-from service.lograte import RateLimitedLog
-from service.loop_lag import LoopLagMonitor
 from service.pipelines.latency import StageStats
-from service.poses import PoseBuffer
+from service.runtime.bus import Bus, Sample
+from service.runtime.config import ServiceConfig
+from service.runtime.keys import Keys
+from service.runtime.lograte import RateLimitedLog
+from service.runtime.loop_lag import LoopLagMonitor
+from service.runtime.poses import PoseBuffer
 from workers.friction import FrictionParams
 from workers.geometry import SlopeParams
 from workers.grid import Window

@@ -51,7 +51,7 @@ RISING: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("segmentation_failing", ("seg_failures",)),
     ("vlm_failing", ("vlm_failures",)),
     ("input_rejected", ("bad_messages", "bad_frames")),
-    # A transform refused as implausible (service.poses): the map keeps its place.
+    # A transform refused as implausible (service.runtime.poses): the map keeps its place.
     ("pose_refused", ("poses_refused",)),
     # A scan (or a camera's reach) wider than the resident window: the window
     # covers its centre and the points beyond are dropped (grid.max_extent_m or

@@ -36,10 +36,7 @@ import numpy as np
 
 from schemas.codec import decode, encode
 from schemas.messages import DepthImage, Image, PointCloud
-from service.bus import Bus
-from service.config import ServiceConfig
 from service.friction_cache import FrictionCache, cache_from_config
-from service.keys import Keys
 from service.pipelines.camera import CameraPairing
 from service.pipelines.context import (
     Runtime,
@@ -58,7 +55,10 @@ from service.pipelines.publish import MapPublisher
 from service.pipelines.slip import SLIP_COUNTERS, SlipPipeline
 from service.pipelines.tf import TfListener
 from service.pipelines.vlm import VlmScheduler
-from service.poses import PoseBuffer
+from service.runtime.bus import Bus
+from service.runtime.config import ServiceConfig
+from service.runtime.keys import Keys
+from service.runtime.poses import PoseBuffer
 from workers.friction import CameraIntrinsics
 from workers.perception.protocols import MaterialRecognizer, Segmenter
 from workers.terrain_map import TerrainMap

@@ -21,12 +21,12 @@ from typing import Any
 import numpy as np
 
 from schemas.codec import publish_time
-from service.bus import Bus
-from service.clock_jump import ClockJumpDetector
 from service.pipelines.context import Runtime, loop_time
 from service.pipelines.latency import ScanTrace
 from service.pipelines.streams import GridStream, LayerSource
-from service.put_thread import PutThread
+from service.runtime.bus import Bus
+from service.runtime.clock_jump import ClockJumpDetector
+from service.runtime.put_thread import PutThread
 from workers.friction import friction_mu
 from workers.grid import Window
 from workers.traversability import to_occupancy_int8

@@ -12,7 +12,7 @@ the first update, and whenever the grid's spec changed (the map grew: old
 windows no longer line up). Changes that a rate cap held back are merged
 into the pending window, so none is lost between two publications.
 
-With a :class:`~service.put_thread.PutThread` (the service's streams) the
+With a :class:`~service.runtime.put_thread.PutThread` (the service's streams) the
 puts leave the event loop, and both publishers use CongestionControl DROP,
 as rmw_zenoh's KEEP_LAST publishers do: a monitor whose link stalls (a
 stopped process, a saturated uplink) misses grids, which its assembler sees
@@ -32,9 +32,9 @@ import numpy as np
 from schemas.codec import encode
 from schemas.grid import GridSpec
 from schemas.messages import GridMap, GridWindow
-from service.bus import Bus, Congestion
-from service.keys import Keys
-from service.put_thread import PutThread
+from service.runtime.bus import Bus, Congestion
+from service.runtime.keys import Keys
+from service.runtime.put_thread import PutThread
 from workers.grid import Window
 
 __all__ = ["GridStream", "LayerSource"]

@@ -7,7 +7,7 @@ from typing import Any
 
 from schemas.messages import Transform
 from service.pipelines.context import Runtime, loop_time
-from service.poses import ImplausiblePoseError
+from service.runtime.poses import ImplausiblePoseError
 
 __all__ = ["TfListener"]
 
@@ -15,7 +15,7 @@ log = logging.getLogger(__name__)
 
 
 class TfListener:
-    """Feeds :class:`service.poses.PoseBuffer` and wakes pose waits."""
+    """Feeds :class:`service.runtime.poses.PoseBuffer` and wakes pose waits."""
 
     def __init__(self, rt: Runtime) -> None:
         self.rt = rt
@@ -25,7 +25,7 @@ class TfListener:
 
         A jump back in time (the pose buffer clears itself, as tf2) is counted in
         ``clock_jumps``. An implausible pose (an absurd coordinate, a jump beyond
-        ``[service] pose_max_jump_m``; :class:`service.poses.PoseBuffer`) is refused,
+        ``[service] pose_max_jump_m``; :class:`service.runtime.poses.PoseBuffer`) is refused,
         counted in ``poses_refused`` and logged (rate-limited); health reports
         ``pose_refused`` while they rise. A relocalisation that the buffer takes
         is counted in ``pose_relocalised`` and logged.

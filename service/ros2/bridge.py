@@ -1,6 +1,6 @@
 """The ROS 2 bridge: our map out as Nav2's messages, ROS 2 sensors in, over rmw_zenoh.
 
-It runs beside the service on the same :class:`~service.bus.Bus` (or in a
+It runs beside the service on the same :class:`~service.runtime.bus.Bus` (or in a
 process of its own on the same network) and talks to the service only
 through the bus, like any other subscriber:
 
@@ -40,7 +40,7 @@ layer and its update cycle from the Nav2 source; ``test_nav2_stream.py``
 feeds it from this bridge.
 
 **Puts off the loop.** Every ROS 2 put goes through one
-:class:`~service.put_thread.PutThread` (in order; a topic's KEEP_LAST depth
+:class:`~service.runtime.put_thread.PutThread` (in order; a topic's KEEP_LAST depth
 waiting at most, the oldest pushed out and counted ``ros2_put_dropped``),
 and its KEEP_LAST publishers use Zenoh's DROP as rmw_zenoh does: a stalled
 subscriber link (a Nav2 process stopped in a debugger, a Wi-Fi link at its
@@ -96,9 +96,6 @@ from schemas.codec import decode, encode, publish_time
 from schemas.errors import SchemaError
 from schemas.messages import GridMap, GridWindow, Transform
 from schemas.windows import GridAssembler
-from service.bus import Bus, Publisher, Sample, Subscription
-from service.keys import Keys
-from service.put_thread import PutThread
 from service.ros2.errors import Ros2Error
 from service.ros2.goal import (
     PATH,
@@ -138,6 +135,9 @@ from service.ros2.rmw_zenoh import (
     msgtype_of_dds,
     rmw_zenoh_congestion,
 )
+from service.runtime.bus import Bus, Publisher, Sample, Subscription
+from service.runtime.keys import Keys
+from service.runtime.put_thread import PutThread
 
 __all__ = ["Ros2Bridge", "Ros2Options"]
 

@@ -36,8 +36,8 @@ import numpy as np
 import numpy.typing as npt
 
 from schemas.messages import CameraInfo, DepthImage, Image, PointCloud, Transform
-from service.poses import PoseBuffer
 from service.ros2.errors import ConversionError
+from service.runtime.poses import PoseBuffer
 
 __all__ = [
     "COLOR_ENCODINGS",

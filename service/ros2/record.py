@@ -37,7 +37,6 @@ from schemas.codec import decode
 from schemas.errors import SchemaError
 from schemas.messages import GridMap, GridWindow
 from schemas.windows import GridAssembler
-from service.keys import Keys
 from service.ros2.errors import Ros2Error
 from service.ros2.msgdefs import OCCUPANCY_GRID, OCCUPANCY_GRID_UPDATE, typestore
 from service.ros2.occupancy import (
@@ -46,6 +45,7 @@ from service.ros2.occupancy import (
     occupancy_update_cdr,
     slope_to_occupancy,
 )
+from service.runtime.keys import Keys
 
 __all__ = ["GridRecorder", "RecordError", "foxglove_path"]
 

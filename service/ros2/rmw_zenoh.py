@@ -67,9 +67,9 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Final, Literal, Self
 
-from service.bus import Bus, Congestion, LivelinessToken, Publisher, Sample, Subscription
 from service.ros2.errors import Ros2Error
 from service.ros2.msgdefs import type_hash
+from service.runtime.bus import Bus, Congestion, LivelinessToken, Publisher, Sample, Subscription
 
 __all__ = [
     "ATTACHMENT_SIZE",
@@ -547,7 +547,7 @@ class Ros2Subscription:
 
 @dataclass
 class Ros2Node:
-    """One ROS 2 node on a :class:`~service.bus.Bus`: its token and its entities.
+    """One ROS 2 node on a :class:`~service.runtime.bus.Bus`: its token and its entities.
 
     ``open()`` declares the node's liveliness token; ``publisher`` /
     ``subscription`` add entities with theirs; ``close()`` withdraws them all

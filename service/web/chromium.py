@@ -6,7 +6,7 @@ the port is read from its ``DevTools listening on ws://...`` line, so no
 port is guessed. Commands go over a ``websockets`` client to the page
 target. Nothing here is needed to *run* the monitor. The browser ends with
 the process that launched it, even one killed with SIGKILL
-(``PR_SET_PDEATHSIG``, :func:`service.children.pdeathsig_preexec`).
+(``PR_SET_PDEATHSIG``, :func:`service.runtime.children.pdeathsig_preexec`).
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ import tempfile
 from collections.abc import AsyncIterator
 from typing import Any, Final
 
-from service.children import pdeathsig_preexec
+from service.runtime.children import pdeathsig_preexec
 
 __all__ = ["Chromium", "ChromiumError", "find_chromium"]
 

@@ -1,7 +1,7 @@
-"""Children end with their parent (issue 19 section 5): service.children, and `travmap demo`.
+"""Children end with their parent (issue 19 section 5): service.runtime.children, `travmap demo`.
 
 Real processes throughout. A parent's descendants are read from /proc while
-it lives (service.children.descendants); after the parent is stopped or
+it lives (service.runtime.children.descendants); after the parent is stopped or
 killed, each of those pids is checked again: an orphan is re-parented, so only
 the pids recorded before tell whether any process of the run is left.
 
@@ -33,7 +33,7 @@ from pathlib import Path
 
 import pytest
 
-from service.children import (
+from service.runtime.children import (
     ORPHAN_GRACE_S,
     ChildExitedError,
     Children,
@@ -77,7 +77,7 @@ def _env() -> dict[str, str]:
 PARENT = textwrap.dedent(
     """
     import sys, time
-    from service.children import Children
+    from service.runtime.children import Children
     kids = Children()
     p = kids.start("child", [sys.executable, "-c", sys.argv[1], sys.argv[2]])
     print(p.pid, flush=True)
@@ -89,7 +89,7 @@ PARENT = textwrap.dedent(
 # prctl only (no watcher thread).
 PIPE_ONLY = textwrap.dedent(
     """
-    import sys, time, service.children as c
+    import sys, time, service.runtime.children as c
     c._prctl_pdeathsig = lambda sig: False
     if c.watch_parent():
         open(sys.argv[1], "w").close()
@@ -101,7 +101,7 @@ PIPE_ONLY_IGNORING_SIGTERM = "import signal; signal.signal(signal.SIGTERM, signa
 )
 PRCTL_ONLY = textwrap.dedent(
     """
-    import os, sys, time, service.children as c
+    import os, sys, time, service.runtime.children as c
     if c._prctl_pdeathsig(15):  # what die_with_parent arms, alone
         open(sys.argv[1], "w").close()
     time.sleep(120)

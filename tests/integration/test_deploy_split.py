@@ -31,8 +31,8 @@ import pytest
 
 from schemas.codec import decode
 from schemas.messages import GridMap, Health
-from service.bus import Bus, BusConfig
-from service.keys import Keys
+from service.runtime.bus import Bus, BusConfig
+from service.runtime.keys import Keys
 from tests.conftest import free_tcp_port
 from tests.integration.test_service import SHORT_SCENE
 

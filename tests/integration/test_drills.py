@@ -38,13 +38,13 @@ import pytest
 
 from schemas.codec import encode
 from schemas.messages import PointCloud, Transform
-from service.bus import Bus, BusConfig
 from service.cli.serve import vlm_client
-from service.config import ServiceConfig
 from service.friction_cache import FrictionCache
-from service.keys import Keys
 from service.perception import PoolSegmenter as ZenohSegmenter
 from service.pipelines import Orchestrator
+from service.runtime.bus import Bus, BusConfig
+from service.runtime.config import ServiceConfig
+from service.runtime.keys import Keys
 from service.sim_node import run_sim_node
 from tests.conftest import free_tcp_port
 from workers.perception.fake import ScriptedRecognizer, ScriptedSegmenter

@@ -25,14 +25,14 @@ import pytest
 
 from schemas.codec import decode, encode
 from schemas.messages import CameraInfo, DepthImage, GridMap, Health, Image, PointCloud, Transform
-from service.bus import Bus, BusConfig
 from service.cli.demo import free_port
-from service.config import ServiceConfig
 from service.friction_cache import FrictionCache
-from service.keys import Keys
 from service.perception import PoolSegmenter as ZenohSegmenter
 from service.perception import SegmentWorker as SegmentationWorker
 from service.pipelines import Orchestrator
+from service.runtime.bus import Bus, BusConfig
+from service.runtime.config import ServiceConfig
+from service.runtime.keys import Keys
 from tests.conftest import eventually
 from workers.perception.errors import VLMError
 from workers.perception.fake import ScriptedRecognizer
@@ -382,7 +382,7 @@ async def test_scans_that_add_no_cells_leave_nothing_pending(bus: Bus) -> None:
     from service.pipelines.context import Runtime, map_params_from_config
     from service.pipelines.geometry import GeometryPipeline
     from service.pipelines.publish import MapPublisher
-    from service.poses import PoseBuffer
+    from service.runtime.poses import PoseBuffer
     from workers.terrain_map import TerrainMap
 
     cfg = _config()

@@ -11,7 +11,7 @@ past the pose lookup to the kernels:
   depth that matches no colour frame, intrinsics for another size;
 * a transform that puts the robot 1e9 m away, and one 500 m from its last
   pose 0.5 s later, each followed by a good scan at its stamp. Before the
-  pose plausibility check (service.poses) the service took them and slid its
+  pose plausibility check (service.runtime.poses) the service took them and slid its
   resident window there (the moments went from 128 x 128 to 128 x 1600
   cells); now both are refused (``poses_refused``) and the scans find no pose.
 
@@ -31,10 +31,10 @@ from conftest import free_tcp_port
 
 from schemas.codec import encode
 from schemas.messages import CameraInfo, CellQuery, DepthImage, Image, PointCloud, Transform
-from service.bus import Bus, BusConfig
-from service.config import ServiceConfig
-from service.keys import Keys
 from service.pipelines import Orchestrator
+from service.runtime.bus import Bus, BusConfig
+from service.runtime.config import ServiceConfig
+from service.runtime.keys import Keys
 from workers.perception.fake import ScriptedRecognizer, ScriptedSegmenter
 from workers.perception.protocols import MaterialGuess
 

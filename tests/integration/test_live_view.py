@@ -39,15 +39,15 @@ from integration.test_service import SMALL_CAMERA, SMALL_LIDAR, _scene
 from schemas.codec import decode, encode
 from schemas.messages import CellExplanationMsg, CellQuery, GridMap, GridWindow
 from schemas.windows import GridAssembler
-from service.bus import Bus, BusConfig
 from service.cli.demo import free_port
 from service.cli.monitor import MAP_TOPICS, MonitorOptions, MonitorState, run_monitor
 from service.cli.plan import query_plan
-from service.config import ServiceConfig
-from service.keys import Keys
 from service.perception import PoolSegmenter as ZenohSegmenter
 from service.pipelines import Orchestrator
 from service.render import LAYERS, lut
+from service.runtime.bus import Bus, BusConfig
+from service.runtime.config import ServiceConfig
+from service.runtime.keys import Keys
 from service.sim_node import run_sim_node
 from service.web.live import pose_xy_yaw
 from workers.perception.openai_vlm import OpenAIVLM

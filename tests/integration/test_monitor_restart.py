@@ -20,10 +20,10 @@ from typing import Any
 
 import pytest
 
-from service.bus import Bus, BusConfig
 from service.cli.demo import free_port
 from service.cli.monitor import MonitorOptions, MonitorState, run_monitor
-from service.keys import Keys
+from service.runtime.bus import Bus, BusConfig
+from service.runtime.keys import Keys
 
 #: The service's health period here, s (default 1): the first service's six reports
 #: take 1.5 s, not 6. The monitor's thresholds (silent after 3 s) are its own.

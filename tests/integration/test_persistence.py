@@ -30,10 +30,10 @@ from schemas.codec import decode, encode
 from schemas.grid import GridSpec
 from schemas.messages import GridMap, GridWindow, PointCloud, Transform
 from schemas.windows import GridAssembler
-from service.bus import Bus, BusConfig
-from service.config import ServiceConfig
-from service.keys import Keys
 from service.pipelines import Orchestrator
+from service.runtime.bus import Bus, BusConfig
+from service.runtime.config import ServiceConfig
+from service.runtime.keys import Keys
 from service.store.snapshot import SnapshotError, load_snapshot, save_snapshot
 from workers.perception.fake import ScriptedRecognizer, ScriptedSegmenter
 

@@ -24,10 +24,10 @@ import pytest
 
 from schemas.codec import decode
 from schemas.messages import Health
-from service.bus import Bus, BusConfig
-from service.keys import Keys
 from service.perception.backends import serve_sim_labels
 from service.perception.client import PoolSegmenter, pool_report
+from service.runtime.bus import Bus, BusConfig
+from service.runtime.keys import Keys
 from tests.conftest import eventually, free_tcp_port
 from workers.perception.errors import SegmenterError
 from workers.sim.frames import FrameRegistry
@@ -301,8 +301,8 @@ async def test_bad_replies_are_counted_logged_once_and_skipped(
 async def test_service_maps_geometry_only_while_no_worker_and_resumes(tmp_path: Path) -> None:
     """The real orchestrator, the simulated robot, and one worker process killed mid-run."""
     from schemas.messages import GridMap, GridWindow
-    from service.config import ServiceConfig
     from service.pipelines import Orchestrator
+    from service.runtime.config import ServiceConfig
     from service.sim_node import run_sim_node
     from tests.integration.test_service import SHORT_SCENE, SMALL_CAMERA, SMALL_LIDAR, _scene
     from workers.perception.openai_vlm import OpenAIVLM

@@ -19,9 +19,9 @@ import pytest
 
 from schemas.codec import decode
 from schemas.messages import Health
-from service.bus import Bus, BusConfig
-from service.keys import Keys
 from service.perception.client import PoolRecognizer
+from service.runtime.bus import Bus, BusConfig
+from service.runtime.keys import Keys
 from tests.conftest import eventually, free_tcp_port
 from workers.perception.errors import (
     VLMError,

@@ -26,12 +26,12 @@ import pytest
 from schemas.codec import decode, encode
 from schemas.messages import CellExplanationMsg, CellQuery, GridMap, GridWindow, Health
 from schemas.windows import GridAssembler
-from service.bus import Bus, BusConfig
 from service.cli.demo import free_port as free_tcp_port
-from service.config import ServiceConfig
-from service.keys import Keys
 from service.perception import PoolSegmenter as ZenohSegmenter
 from service.pipelines import Orchestrator
+from service.runtime.bus import Bus, BusConfig
+from service.runtime.config import ServiceConfig
+from service.runtime.keys import Keys
 from service.sim_node import run_sim_node
 from tests.conftest import eventually
 from workers.perception.openai_vlm import OpenAIVLM

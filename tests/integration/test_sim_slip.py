@@ -21,11 +21,11 @@ import pytest
 from schemas.codec import decode, encode
 from schemas.messages import GridMap, GridWindow, Transform
 from schemas.windows import GridAssembler
-from service.bus import Bus, BusConfig
-from service.config import ServiceConfig
-from service.keys import Keys
 from service.perception import PoolSegmenter as ZenohSegmenter
 from service.pipelines import Orchestrator
+from service.runtime.bus import Bus, BusConfig
+from service.runtime.config import ServiceConfig
+from service.runtime.keys import Keys
 from service.sim_node import FRAME_BASE, FRAME_MAP, ODOM_HZ, odom_messages, run_sim_node
 from tests.conftest import free_tcp_port
 from workers.friction import friction_occupancy

@@ -24,9 +24,9 @@ import cv2
 import numpy as np
 import pytest
 
-from service.bus import Bus, BusConfig
-from service.keys import Keys
 from service.perception.client import PoolRecognizer
+from service.runtime.bus import Bus, BusConfig
+from service.runtime.keys import Keys
 from service.sim_node import material_table
 from tests.conftest import eventually, free_tcp_port
 from tests.integration.test_service import SHORT_SCENE, SMALL_CAMERA

@@ -21,10 +21,10 @@ import pytest
 from schemas.codec import decode, encode
 from schemas.messages import CellExplanationMsg, CellQuery, GridMap, GridWindow, Transform, Twist
 from schemas.windows import GridAssembler
-from service.bus import Bus, BusConfig
-from service.config import ServiceConfig
-from service.keys import Keys
 from service.pipelines import Orchestrator
+from service.runtime.bus import Bus, BusConfig
+from service.runtime.config import ServiceConfig
+from service.runtime.keys import Keys
 from tests.conftest import eventually, free_tcp_port
 from workers.friction import friction_occupancy
 from workers.perception.protocols import MaterialAnswer, MaterialGuess

@@ -18,13 +18,13 @@ import pytest
 
 from schemas.codec import decode
 from schemas.messages import GridMap
-from service.bus import Bus, BusConfig
 from service.cli.demo import free_port
 from service.cli.serve import vlm_client
-from service.config import ServiceConfig
-from service.keys import Keys
 from service.perception import PoolSegmenter as ZenohSegmenter
 from service.pipelines import Orchestrator
+from service.runtime.bus import Bus, BusConfig
+from service.runtime.config import ServiceConfig
+from service.runtime.keys import Keys
 from service.sim_node import run_sim_node
 from tests.integration.test_service import SMALL_CAMERA, SMALL_LIDAR, _scene
 

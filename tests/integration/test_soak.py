@@ -23,9 +23,9 @@ from conftest import eventually, free_tcp_port
 
 from schemas.codec import decode
 from schemas.messages import Transform
-from service.bus import Bus, BusConfig
 from service.cli.soak import SoakOptions, _Latest, evaluate, read_rss_mib
-from service.keys import Keys
+from service.runtime.bus import Bus, BusConfig
+from service.runtime.keys import Keys
 from service.sim_node import SMALL_CAMERA, SMALL_LIDAR, run_sim_node
 from workers.sim.scene import parse_scene
 

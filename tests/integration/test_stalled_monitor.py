@@ -26,11 +26,11 @@ import pytest
 from schemas.codec import decode
 from schemas.grid import GridSpec
 from schemas.messages import GridMap, GridWindow
-from service.bus import Bus, BusConfig
-from service.keys import Keys
-from service.loop_lag import LoopLagMonitor
 from service.pipelines.streams import GridStream
-from service.put_thread import PutThread
+from service.runtime.bus import Bus, BusConfig
+from service.runtime.keys import Keys
+from service.runtime.loop_lag import LoopLagMonitor
+from service.runtime.put_thread import PutThread
 from tests.conftest import eventually, free_tcp_port
 from workers.grid import Window
 

@@ -34,10 +34,10 @@ import zenoh.ext
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 from schemas.grid import GridSpec
-from service.bus import Bus, BusConfig
-from service.keys import Keys
 from service.pipelines.streams import GridStream
 from service.ros2.bridge import Ros2Bridge, Ros2Options
+from service.runtime.bus import Bus, BusConfig
+from service.runtime.keys import Keys
 from tests.conftest import eventually, free_tcp_port
 from tests.ros2.nav2_static_layer import Costmap2DROS, Params, interpret
 from tests.ros2.test_ros2_out import OCC, UPD, UPDATE_MSG, zconfig

@@ -14,11 +14,11 @@ from rosbags.interfaces import QosDurability
 from schemas.grid import GridSpec
 from schemas.messages import GridMap
 from schemas.windows import crop_window
-from service.bus import Bus, BusConfig
-from service.keys import Keys
 from service.pipelines.streams import GridStream
 from service.ros2.msgdefs import typestore
 from service.ros2.record import GridRecorder, RecordError, foxglove_path
+from service.runtime.bus import Bus, BusConfig
+from service.runtime.keys import Keys
 from workers.grid import Window
 
 SPEC = GridSpec(origin_x=-2.0, origin_y=1.0, resolution=0.5, width=12, height=8)

@@ -7,8 +7,8 @@ import argparse
 import pytest
 
 from service.cli.serve import add_parser, apply_cli_overrides
-from service.config import ServiceConfig
 from service.ros2.cli import RMW_ZENOH_ROUTER, add_ros2_arguments, ros2_argv, ros2_options
+from service.runtime.config import ServiceConfig
 
 
 def serve_args(*argv: str) -> argparse.Namespace:

@@ -24,13 +24,13 @@ import zenoh
 
 from schemas.grid import GridSpec
 from schemas.messages import Transform
-from service.bus import Bus, BusConfig
-from service.keys import Keys
 from service.pipelines.planning import Planner
 from service.pipelines.streams import GridStream
 from service.ros2.bridge import Ros2Bridge, Ros2Options
 from service.ros2.errors import ConversionError
 from service.ros2.goal import PATH, POSE_STAMPED, TfTree, goal_from_ros, path_cdr, path_poses
+from service.runtime.bus import Bus, BusConfig
+from service.runtime.keys import Keys
 from tests.conftest import eventually
 from tests.ros2.test_ros2_in import Robot
 from tests.ros2.test_ros2_out import router, zconfig  # noqa: F401  (fixture)

@@ -26,13 +26,13 @@ from rosbags.highlevel import AnyReader
 from schemas.codec import decode
 from schemas.messages import GridMap, GridWindow
 from schemas.windows import GridAssembler
-from service.bus import Bus, BusConfig
-from service.config import ServiceConfig
-from service.keys import Keys
 from service.perception import PoolSegmenter as ZenohSegmenter
 from service.pipelines import Orchestrator
 from service.ros2.bridge import Ros2Bridge, Ros2Options
 from service.ros2.synthetic import TOPIC_POINTS, RampScene
+from service.runtime.bus import Bus, BusConfig
+from service.runtime.config import ServiceConfig
+from service.runtime.keys import Keys
 from tests.conftest import eventually, free_tcp_port
 from tests.ros2.test_ros2_out import router, zconfig  # noqa: F401  (fixture)
 from tests.ros2_bags import ros2_store, write_bag

@@ -19,9 +19,7 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 
 from schemas.codec import decode
 from schemas.messages import Twist
-from service.bus import Bus, BusConfig
 from service.cli.replay import replay
-from service.keys import Keys
 from service.ros2.bridge import Ros2Bridge, Ros2Options
 from service.ros2.errors import ConversionError
 from service.ros2.odometry import (
@@ -31,6 +29,8 @@ from service.ros2.odometry import (
     twist_from_odometry,
     twist_from_ros,
 )
+from service.runtime.bus import Bus, BusConfig
+from service.runtime.keys import Keys
 from tests.conftest import eventually
 from tests.ros2.test_ros2_in import Robot
 from tests.ros2.test_ros2_out import router, zconfig  # noqa: F401  (fixture)

@@ -9,7 +9,7 @@ rmw_zenoh declares KEEP_LAST publishers with DROP
 (``rmw_zenoh_cpp/src/detail/rmw_publisher_data.cpp``, ``PublisherData::make``:
 ``Z_CONGESTION_CONTROL_DROP`` unless KEEP_ALL and RELIABLE) and so do we,
 and every put runs on the bridge's put thread, not the loop. The loop's
-lag (``service.loop_lag``, as health reports it) stays low while the bridge
+lag (``service.runtime.loop_lag``, as health reports it) stays low while the bridge
 publishes 640 kB grids at up to 10 Hz into the stalled link, the put thread counts
 what it dropped, and the subscriber, woken, sees gaps in the attachment's
 sequence numbers where Zenoh dropped.
@@ -28,12 +28,12 @@ import numpy as np
 import pytest
 
 from schemas.grid import GridSpec
-from service.bus import Bus, BusConfig
-from service.keys import Keys
-from service.loop_lag import LoopLagMonitor
 from service.pipelines.streams import GridStream
 from service.ros2.bridge import Ros2Bridge, Ros2Options
 from service.ros2.msgdefs import OCCUPANCY_GRID, type_hash
+from service.runtime.bus import Bus, BusConfig
+from service.runtime.keys import Keys
+from service.runtime.loop_lag import LoopLagMonitor
 from tests.conftest import eventually, free_tcp_port
 from workers.grid import Window
 

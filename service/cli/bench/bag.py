@@ -72,8 +72,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def _map_once(path: Path, *, cloud_views: bool) -> dict[str, Any]:
     """Map the bag at ``path`` and export it (timed apart); the figures of one run."""
     from service.bag_mapper import BagMapper
-    from service.config import load_config
     from service.ros2.bag import Bag
+    from service.runtime.config import load_config
     from service.store.map_export import export_map
 
     cfg = load_config(None)

@@ -81,7 +81,7 @@ async def _publish(
     from schemas.grid import GridSpec
     from schemas.messages import GridMap, Health
     from schemas.windows import crop_window
-    from service.keys import Keys
+    from service.runtime.keys import Keys
 
     spec = GridSpec(origin_x=-size * 0.125, origin_y=-size * 0.125, resolution=0.25,
                     width=size, height=size)  # fmt: skip
@@ -160,10 +160,10 @@ def _stats(xs: list[float]) -> dict[str, float | None]:
 
 
 async def _run(opts: argparse.Namespace) -> dict[str, Any]:
-    from service.bus import Bus, BusConfig
-    from service.children import Children
     from service.cli.demo import free_port
-    from service.keys import Keys
+    from service.runtime.bus import Bus, BusConfig
+    from service.runtime.children import Children
+    from service.runtime.keys import Keys
     from service.web.chromium import Chromium, ChromiumError, find_chromium
 
     keys = Keys()
@@ -253,7 +253,7 @@ def run(opts: argparse.Namespace) -> dict[str, Any]:
     if opts.size < 1 or opts.hz <= 0 or opts.seconds <= 0 or opts.window < 0:
         msg = "--size, --hz and --seconds must be > 0 and --window >= 0"
         raise ValueError(msg)
-    from service.children import cancel_on_sigterm
+    from service.runtime.children import cancel_on_sigterm
 
     async def main() -> dict[str, Any]:
         with cancel_on_sigterm():  # SIGTERM stops the measured processes as Ctrl-C does
@@ -288,8 +288,8 @@ def format_table(r: dict[str, Any]) -> str:
 async def _subscribe(ep: str) -> None:
     """The peer: receive the four map streams (full grids and windows) and health,
     keep only the byte counts."""
-    from service.bus import Bus, BusConfig
-    from service.keys import Keys
+    from service.runtime.bus import Bus, BusConfig
+    from service.runtime.keys import Keys
 
     keys = Keys()
     n = 0
@@ -307,7 +307,7 @@ async def _subscribe(ep: str) -> None:
 
 
 if __name__ == "__main__":
-    from service.children import watch_parent
+    from service.runtime.children import watch_parent
 
     watch_parent()  # started by `travmap bench live`: end when it ends
     if len(sys.argv) == 3 and sys.argv[1] == "--subscribe":

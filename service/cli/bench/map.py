@@ -201,7 +201,7 @@ def _drive(args: argparse.Namespace, bounded: bool, store_dir: str | None) -> di
 
 
 def _child(args: argparse.Namespace, bounded: bool, store_dir: str | None, q: Any) -> None:
-    from service.children import die_with_parent
+    from service.runtime.children import die_with_parent
 
     die_with_parent()  # a killed bench leaves no drive running
     try:

@@ -79,10 +79,10 @@ def _median_ms(samples: list[float]) -> float:
 
 
 async def _dispatch(repeat: int, rgb: npt.NDArray[np.uint8]) -> dict[str, float]:
-    from service.bus import Bus, BusConfig
     from service.cli.demo import free_port
-    from service.keys import Keys
     from service.perception.worker import SegmentWorker
+    from service.runtime.bus import Bus, BusConfig
+    from service.runtime.keys import Keys
 
     h, w = rgb.shape[:2]
     seg = _InstantSegmenter(h, w)
@@ -157,7 +157,7 @@ class _Timing(httpx.AsyncBaseTransport):
 
 def _vlm_server(frames: list[tuple[Any, Any]], table: Any, port: Any, stop: Any) -> None:
     """The VLM simulator in a process of its own (so the client's time is the client's)."""
-    from service.children import die_with_parent
+    from service.runtime.children import die_with_parent
     from workers.sim.frames import FrameRegistry
 
     die_with_parent()  # a killed bench leaves no server waiting on its stop event
@@ -179,7 +179,7 @@ def _null_server(port: Any, stop: Any) -> None:
     import threading
     from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
-    from service.children import die_with_parent
+    from service.runtime.children import die_with_parent
 
     die_with_parent()
 

@@ -35,7 +35,7 @@ import numpy as np
 import numpy.typing as npt
 
 from schemas.messages import matrix_to_quaternion, quaternion_to_matrix
-from service.clock_jump import ClockJumpDetector
+from service.runtime.clock_jump import ClockJumpDetector
 
 __all__ = ["ImplausiblePoseError", "PoseBuffer", "matrix_from_quat", "quat_from_matrix"]
 

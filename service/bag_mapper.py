@@ -249,8 +249,17 @@ class OfflineRuntime(Runtime):
     time. The map lock is still taken, as every writer must.
     """
 
-    async def in_map(self, fn: Callable[[], Any]) -> Any:
-        return self._locked(fn)
+    async def in_map(
+        self,
+        fn: Callable[[], Any],
+        *,
+        who: str = "other",
+        priority: bool = False,
+        on_lock: Callable[[], Any] | None = None,
+    ) -> Any:
+        """``fn()`` inline, holding the map lock (``who``, ``on_lock`` as the base's;
+        ``priority`` means nothing here: there is no other holder to go before)."""
+        return self._locked(fn, who, priority, on_lock)
 
 
 class BagPublisher(MapPublisher):
@@ -274,8 +283,14 @@ class BagPublisher(MapPublisher):
     def slope(self, changed: Window) -> None:
         """Not published offline."""
 
-    def traversability(self, changed: Window) -> None:
+    def traversability(self, changed: Window, *, locked_ns: int | None = None) -> None:
         """Not published offline."""
+
+    def secondary(self) -> None:
+        """Friction and confidence: not published offline."""
+
+    def trace_scan(self, trace: Any) -> None:
+        """Scan latency is not traced offline (no publication ends it)."""
 
     def latency_gauges(self) -> dict[str, float]:
         return {}

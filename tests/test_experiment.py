@@ -141,9 +141,9 @@ def test_mini_experiment_all_two_trials(
     # them slow, and a loaded machine's wall time says nothing about them). Measured:
     # 43 CPU-s for the 14 runs (`travmap experiment all` alone, 2 loaded cores, its
     # /usr/bin/time user + sys); the bound is about twice that.
+    stdout = capsys.readouterr().out  # before the print below: its last line is the JSON
     print(f"the mini experiment: {cpu:.1f} CPU-s")  # shown with -rP
     assert cpu < MINI_CPU_BOUND_S, f"the mini experiment took {cpu:.0f} CPU-s"
-    stdout = capsys.readouterr().out
     last = json.loads(stdout.strip().splitlines()[-1])
     assert set(last) == {"continuity", "interpolation", "realtime", "modes", "decisions"}
     assert set(last["modes"]) == {"paper", "improved"}

@@ -335,19 +335,34 @@ async def test_signals_stop_the_service_within_two_seconds(
 
 async def _fill_the_map(bus: Bus, keys: Keys, snap_path: Path) -> None:
     """A 3 x 3 tour of 40 m squares 40 m apart, then one more scan after the periodic
-    snapshot has the nine, so the stop has a snapshot of its own to write."""
+    snapshot has the nine, so the stop has a snapshot of its own to write. (A tour
+    that jumped 89 m in 1 s had its poses refused as implausible, and no scan
+    after the third was mapped.)"""
     from schemas.messages import PointCloud, Transform
     from service.store.snapshot import load_snapshot
 
     tf = bus.publisher(keys.tf, congestion="block")
     lidar = bus.publisher(keys.lidar, congestion="block")
     assert await lidar.wait_matching(10.0)
-    centres = [(x, y) for y in (-40.0, 0.0, 40.0) for x in (-40.0, 0.0, 40.0)]
-    for k, (x, y) in enumerate([*centres, (0.0, 0.0)]):
-        stamp = 1_000_000_000 * (k + 1)
+    # A snake, 1 s a leg: every move is one the pose check takes as driven
+    # (service/runtime/poses.py: within 20 m + 30 m/s dt of the last pose); all
+    # ten poses within the pose buffer's 10 s horizon.
+    centres = [(x, y) for y in (-40.0, 0.0, 40.0) for x in (-40.0, 0.0, 40.0)[:: 1 - 2 * (y == 0)]]
+    tour = [*centres, (40.0, 0.0)]
+    stamps = [1_000_000_000 * (k + 1) for k in range(len(tour))]
+    # The poses first, as a robot's tf runs ahead of its scans: a scan that came
+    # before its own pose (the two keys are separate streams) would be dropped.
+    sub = bus.subscribe(keys.health("travmap"))
+    for stamp, (x, y) in zip(stamps, tour, strict=True):
         T = np.eye(4)
         T[:2, 3] = (x, y)
         tf.put(encode(Transform(stamp_ns=stamp, parent="map", child="lidar", matrix=T)))
+    tf_key = f"bus_{keys.tf}:received"
+    while True:
+        h = decode((await asyncio.wait_for(sub.get(), 30.0)).payload, Health)
+        if h.counters.get(tf_key, 0) >= len(tour):
+            break
+    for k, stamp in enumerate(stamps):
         lidar.put(encode(PointCloud(stamp_ns=stamp, frame="lidar", xyz=_flat_scan(k), fields={})))
         if k == len(centres) - 1:
 
@@ -355,7 +370,6 @@ async def _fill_the_map(bus: Bus, keys: Keys, snap_path: Path) -> None:
                 return snap_path.exists() and load_snapshot(snap_path).scans >= 9
 
             assert await eventually(nine, timeout_s=60.0, interval_s=0.2)
-    sub = bus.subscribe(keys.health("travmap"))
     while True:  # the tenth scan is in the map
         h = decode((await asyncio.wait_for(sub.get(), 30.0)).payload, Health)
         if h.counters.get("scans", 0) >= 10:

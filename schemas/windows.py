@@ -13,6 +13,14 @@ Rules a subscriber follows (:class:`GridAssembler` implements them):
   full grid again. A full grid with the ``seq`` of the window last pasted is
   taken: the producer's idle refresh (``MapPublisher.refresh``) sends one,
   and it mends a subscriber that lost a window before it;
+* full grids and windows travel on two keys, so a full grid can arrive after
+  windows newer than it (a 480 kB grid takes longer than a 5 kB window).
+  Such a full grid, newer than the one held, is still taken, and the windows
+  pasted since with a higher ``seq`` are pasted again on top of it: the cells
+  it changed (a full grid goes out instead of that update's window) are not
+  lost (rejected as stale, they were lost until the next full grid that came
+  in order). Only if the log of recent windows no longer holds them all is
+  it stale;
 * a window applies only on top of a grid of the same ``spec`` (when the map
   grows the producer sends a full grid first) and only if its ``seq`` is
   newer than the grid's (an older window is stale: dropped);
@@ -22,6 +30,8 @@ Pure functions over messages: no I/O, no clock.
 """
 
 from __future__ import annotations
+
+from collections import deque
 
 import numpy as np
 import numpy.typing as npt
@@ -109,15 +119,25 @@ class GridAssembler:
     Holds writable copies of the layers and pastes windows in place (a
     window costs its own size, not the map's). Counts what it did in
     ``fulls``, ``windows``, ``stale`` (older than the grid), ``orphans``
-    (before any full grid or for another spec) and ``mismatched``.
+    (before any full grid or for another spec), ``mismatched`` and
+    ``replayed`` (windows pasted again over a full grid that came after them).
     """
 
-    def __init__(self) -> None:
+    def __init__(self, *, log_windows: int = 256) -> None:
+        """log_windows: how many recent windows are kept to paste again over a
+        full grid that arrives after them (see the module rules)."""
         self._layers: dict[str, npt.NDArray[np.generic]] = {}
         self._grid: GridMap | None = None  # the last full grid (metadata; layers are ours)
         self._latest: tuple[int, int, Window] | None = None  # (stamp, seq, window) since it
         self._built: GridMap | None = None
+        # The windows pasted since the full grid held, oldest first (seq ascending),
+        # to paste again over a full grid that arrives after them; the newest
+        # ``log_windows``. ``_log_cut``: the highest seq that left the log.
+        self._log: deque[GridWindow] = deque()
+        self._log_cut = -1
+        self.log_windows = log_windows
         self.fulls = 0
+        self.replayed = 0
         self.windows = 0
         self.stale = 0
         self.orphans = 0
@@ -166,9 +186,14 @@ class GridAssembler:
             # At the seq of the last window pasted, a full grid is the idle refresh: it
             # holds every cell, so it mends a window lost on the way (DROP).
             same = msg.seq == held and self._latest is None
+            replay: list[GridWindow] = []
             if held is not None and (msg.seq < held or same) and msg.stamp_ns <= held_stamp:
-                self.stale += 1
-                return False
+                if not self._overtaken(msg):
+                    self.stale += 1
+                    return False
+                # Newer than the full grid held, older than windows pasted since:
+                # take it, then those windows again (they are newer than it).
+                replay = [w for w in self._log if w.seq > msg.seq]
             self._layers = {k: np.array(v) for k, v in msg.layers.items()}
             self._grid = GridMap(
                 stamp_ns=msg.stamp_ns,
@@ -180,8 +205,28 @@ class GridAssembler:
             )
             self._latest = None
             self._built = None
+            self._log.clear()
+            self._log_cut = msg.seq
             self.fulls += 1
+            for w in replay:
+                if self._paste(w):
+                    self.replayed += 1
             return True
+        return self._paste(msg)
+
+    def _overtaken(self, msg: GridMap) -> bool:
+        """Whether ``msg``, older than the latest window, is newer than the full grid
+        held and every window pasted after it is still in the log."""
+        base = self._grid
+        return (
+            base is not None
+            and self._latest is not None
+            and msg.spec == base.spec
+            and msg.seq > base.seq
+            and msg.seq >= self._log_cut
+        )
+
+    def _paste(self, msg: GridWindow) -> bool:
         grid = self._grid
         if grid is None or msg.spec != grid.spec:
             self.orphans += 1
@@ -201,6 +246,9 @@ class GridAssembler:
         self._latest = (msg.stamp_ns, msg.seq, msg.window)
         self._built = None
         self.windows += 1
+        self._log.append(msg)
+        while len(self._log) > self.log_windows:
+            self._log_cut = self._log.popleft().seq
         return True
 
     def counters(self) -> dict[str, int]:
@@ -210,4 +258,5 @@ class GridAssembler:
             "stale": self.stale,
             "orphans": self.orphans,
             "mismatched": self.mismatched,
+            "replayed": self.replayed,
         }

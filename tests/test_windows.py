@@ -144,3 +144,73 @@ def test_a_lost_window_is_mended_by_the_idle_refresh_at_the_same_seq() -> None:
     # The same full grid twice is not news.
     assert not lossy.push(refresh)
     assert lossy.stale == 1
+
+
+def _producer_stream(
+    rng: np.random.Generator, n: int, full_every: int
+) -> tuple[list[GridMap | GridWindow], dict[str, np.ndarray]]:
+    """A producer as service/pipelines/streams.py's GridStream publishes: one seq per
+    update, each update a window of what changed, or (every ``full_every``-th) the
+    full grid instead, carrying that update's change as its window. Returns the
+    messages in the order sent and the producer's final layers."""
+    g1 = grid(1, rng)
+    producer = {k: np.array(v) for k, v in g1.layers.items()}
+    out: list[GridMap | GridWindow] = [g1]
+    for seq in range(2, n + 2):
+        new = grid(seq, rng)
+        i0, j0 = int(rng.integers(0, 5)), int(rng.integers(0, 7))  # in the 7 x 9 grid
+        w = (i0, i0 + int(rng.integers(1, 4)), j0, j0 + int(rng.integers(1, 4)))
+        for k, arr in producer.items():
+            arr[w[0] : w[1], w[2] : w[3]] = new.layers[k][w[0] : w[1], w[2] : w[3]]
+        full = GridMap(
+            stamp_ns=seq, spec=SPEC, layers={k: v.copy() for k, v in producer.items()},
+            kinds=dict(g1.kinds), seq=seq, window=w,
+        )  # fmt: skip
+        out.append(full if seq % full_every == 0 else crop_window(full, w))
+    return out, producer
+
+
+def test_a_full_grid_overtaken_by_windows_keeps_its_change_and_theirs() -> None:
+    """Full grids and windows go on two keys (streams.py: the advanced publisher and
+    the window key), and a 480 kB grid arrives after the 5 kB window sent just after
+    it. Taken with the newer windows pasted again, nothing is lost; rejected as
+    stale (as before), that update's cells were lost until a full grid came in
+    order."""
+    rng = np.random.default_rng(5)
+    sent, producer = _producer_stream(rng, 40, full_every=5)
+    # Each full grid after the first arrives after the next two windows.
+    arrived = list(sent)
+    for k in range(len(arrived) - 3, 0, -1):
+        if isinstance(arrived[k], GridMap):
+            arrived.insert(k + 2, arrived.pop(k))
+    assert [m.seq for m in arrived] != [m.seq for m in sent]
+    asm = GridAssembler()
+    for m in arrived:
+        asm.push(m)
+    assert asm.replayed > 0
+    assert asm.stale == 0
+    for k, arr in producer.items():
+        np.testing.assert_array_equal(asm.grid.layers[k], arr)  # type: ignore[union-attr]
+    assert asm.seq == sent[-1].seq
+
+
+def test_an_overtaken_full_grid_whose_windows_left_the_log_is_stale() -> None:
+    """With one window logged, a full grid overtaken by two windows cannot be mended
+    over (the first left the log): it is refused (stale) and the windows stay."""
+    rng = np.random.default_rng(6)
+    sent, _ = _producer_stream(rng, 4, full_every=3)  # 1 full, 2 window, 3 full, 4, 5 windows
+    full1, w2, full3, w4, w5 = sent
+    assert isinstance(full3, GridMap)
+    asm = GridAssembler(log_windows=1)
+    for m in (full1, w2, w4, w5):  # w4 leaves the log when w5 comes
+        assert asm.push(m)
+    assert not asm.push(full3)
+    assert asm.stale == 1
+    assert asm.seq == 5
+    # With the log long enough the same order loses nothing.
+    asm2 = GridAssembler()
+    for m in (full1, w2, w4, w5, full3):
+        assert asm2.push(m)
+    assert asm2.replayed == 2
+    # A full grid older than the one held is stale whatever the log holds.
+    assert not asm2.push(full1)

@@ -421,6 +421,10 @@ async def run_demo(opts: DemoOptions) -> dict[str, Any]:
             "seed": opts.seed,
             "bad_messages": h.get("bad_messages", 0),
             "no_pose": h.get("no_pose", 0),
+            # How this process assembled each map stream (schemas/windows.py): full
+            # grids, windows, stale ones, and windows pasted again over a full grid
+            # that arrived after them.
+            "streams": {name: asm.counters() for name, asm in mon.assemblers.items()},
             # From the service's health: answers per segmentation worker, retries elsewhere.
             "requests_per_worker": {
                 k.removeprefix("seg_requests[").removesuffix("]"): v

@@ -241,8 +241,10 @@ class LiveMap:
             return None
         grid = asm.grid
         assert grid is not None
-        # (a full grid at the held seq is the producer's idle refresh, not a restart)
-        went_back = isinstance(msg, GridMap) and held_seq is not None and msg.seq < held_seq
+        # A restarted service: what is held now is older than before (a full grid at
+        # the held seq is the idle refresh; one overtaken by windows has them pasted
+        # again, so the seq held is the same as before).
+        went_back = isinstance(msg, GridMap) and held_seq is not None and (asm.seq or 0) < held_seq
         if went_back and topic == MAP_TOPICS[0]:
             self._restarted()
         fresh = prev is None or prev.grid.spec != grid.spec or went_back

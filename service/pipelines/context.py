@@ -354,17 +354,25 @@ class Runtime:
         """T_map_child at ``stamp_ns``, waiting up to ``pose_wait_s`` for its transform.
 
         As a tf2 message filter does: a sensor message and the pose of its
-        stamp travel on different keys and may arrive in either order.
-        bracketed: only a pose interpolated between the poses around the stamp
-        (:meth:`PoseBuffer.lookup`), never the nearest one: for velocities.
+        stamp travel on different keys and may arrive in either order. Until the
+        deadline only a pose at the stamp, or interpolated between poses around
+        it, is taken (tf2 never extrapolates); then, unless ``bracketed`` (for
+        velocities: never the nearest one), the nearest pose within the
+        tolerance (:meth:`PoseBuffer.lookup`). Taking the nearest at once put
+        scans at a pose up to 50 ms old whenever a 50 Hz odometry tf had arrived
+        before the scan's own: at a ramp's foot the pitch of the instant before
+        tilted the scan, and its far points made swaths of false steps
+        (tests/test_context.py).
         """
         target = self.cfg.grid.frame
         deadline = loop_time() + self.cfg.service.pose_wait_s
         while True:
-            T = self.poses.lookup(target, child, stamp_ns, bracketed=bracketed)
+            T = self.poses.lookup(target, child, stamp_ns, bracketed=True)
             remaining = deadline - loop_time()
-            if T is not None or remaining <= 0:
+            if T is not None:
                 return T
+            if remaining <= 0:
+                return None if bracketed else self.poses.lookup(target, child, stamp_ns)
             self.pose_arrived.clear()
             # asyncio.timeout: wait_for (3.11) can lose a cancellation that lands as
             # the event fires, and the task then outlives the service's stop.

@@ -8,6 +8,7 @@ compiles on first call), on one thread.
 
 from __future__ import annotations
 
+import argparse
 import json
 import math
 import os
@@ -16,7 +17,15 @@ import time
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any, TextIO
 
-__all__ = ["jsonable", "median_ms", "print_json_last", "single_thread", "table"]
+__all__ = [
+    "add_cpu_time",
+    "bench_clock",
+    "jsonable",
+    "median_ms",
+    "print_json_last",
+    "single_thread",
+    "table",
+]
 
 _THREAD_VARS = (
     "NUMBA_NUM_THREADS",
@@ -34,6 +43,22 @@ def single_thread() -> None:
     """
     for var in _THREAD_VARS:
         os.environ.setdefault(var, "1")
+
+
+def add_cpu_time(parser: argparse.ArgumentParser) -> None:
+    """The ``--cpu-time`` option: time the thread's CPU, not the wall (see :func:`bench_clock`)."""
+    parser.add_argument(
+        "--cpu-time",
+        action="store_true",
+        help="time this thread's CPU time, not wall time (the honest number on a shared machine)",
+    )
+
+
+def bench_clock(args: argparse.Namespace) -> tuple[Callable[[], int], str]:
+    """The clock (ns) ``--cpu-time`` chose, and its name for the JSON's ``clock``."""
+    if args.cpu_time:
+        return time.thread_time_ns, "thread CPU time"
+    return time.perf_counter_ns, "wall"
 
 
 def median_ms(

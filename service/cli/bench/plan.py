@@ -23,14 +23,13 @@ from __future__ import annotations
 
 import argparse
 import math
-import time
 from typing import Any
 
 import cv2
 import numpy as np
 import numpy.typing as npt
 
-from service.cli.bench.common import median_ms, table
+from service.cli.bench.common import add_cpu_time, bench_clock, median_ms, table
 from workers.planning import (
     PlanParams,
     PlanResult,
@@ -93,11 +92,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--warmup", type=int, default=2, help="untimed runs first (default 2)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the synthetic grids (0)")
-    parser.add_argument(
-        "--cpu-time",
-        action="store_true",
-        help="time this thread's CPU time, not wall time (the honest number on a shared machine)",
-    )
+    add_cpu_time(parser)
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
@@ -112,7 +107,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         msg = "--size must be >= 8, --repeat >= 1, --reference-repeat and --warmup >= 0"
         raise ValueError(msg)
     params = PlanParams(radius_m=RADIUS_M)
-    clock = time.thread_time_ns if args.cpu_time else time.perf_counter_ns
+    clock, clock_name = bench_clock(args)
     grids: dict[str, Any] = {}
     for name, uniform in (("terrain", False), ("uniform", True)):
         occ = synthetic_map(n, seed=args.seed, uniform=uniform)
@@ -177,7 +172,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "radius_m": RADIUS_M,
         "cost_weight": params.cost_weight,
         "scikit_image": str(getattr(skimage, "__version__", "?")),
-        "clock": "thread CPU time" if args.cpu_time else "wall",
+        "clock": clock_name,
         "target_ms": 20.0,
         "grids": grids,
     }

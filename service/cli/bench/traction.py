@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -40,7 +39,7 @@ import numpy.typing as npt
 
 from schemas.codec import decode, encode
 from schemas.messages import Twist
-from service.cli.bench.common import median_ms, table
+from service.cli.bench.common import add_cpu_time, bench_clock, median_ms, table
 from workers.sim.slip import ProfileSegment, SlipDrive, SlipDriveParams, simulate_slip_drive
 from workers.traction import (
     MU_GRID,
@@ -173,11 +172,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--repeat", type=int, default=7, help="timed passes (default 7)")
     parser.add_argument("--warmup", type=int, default=1, help="untimed passes first (default 1)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the simulated drives (0)")
-    parser.add_argument(
-        "--cpu-time",
-        action="store_true",
-        help="time this thread's CPU time, not wall time (the honest number on a shared machine)",
-    )
+    add_cpu_time(parser)
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
@@ -190,7 +185,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     if args.repeat < 1 or args.warmup < 0:
         msg = "--repeat must be >= 1 and --warmup >= 0"
         raise ValueError(msg)
-    clock = time.thread_time_ns if args.cpu_time else time.perf_counter_ns
+    clock, clock_name = bench_clock(args)
     params = TractionParams()
     msgs = _messages(drives(args.seed))
     n_msgs = sum(len(d) for d in msgs)
@@ -285,7 +280,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "odom_hz": 50.0,
         "mu_grid": int(MU_GRID.size),
         "scipy": str(getattr(scipy, "__version__", "?")),
-        "clock": "thread CPU time" if args.cpu_time else "wall",
+        "clock": clock_name,
         "target_ms_per_msg": TARGET_MS,
         "ours_ms_per_msg": round(per_msg, 5),
         "scipy_likelihood_ms_per_msg": round(peer_ms / n_msgs, 5),

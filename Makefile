@@ -6,9 +6,15 @@ STAMP  := $(VENV)/.installed
 
 .PHONY: demo test test-slow fuzz lint typecheck bench browser gdal docs-screenshot clean
 
+# uv resolves and installs the same requirements as pip in ~10 s where pip takes
+# ~80 s (a fresh clone's `make test`, issue 22); pip is the fallback when uv cannot
+# be had or fails (an index only pip's configuration knows, say).
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install -q --disable-pip-version-check -e '.[dev]'
+	@{ $(PY) -m pip install -q --disable-pip-version-check uv && \
+	   $(VENV)/bin/uv pip install -q --python $(PY) -e '.[dev]'; } || \
+	 { echo "uv unavailable or failed: installing with pip"; \
+	   $(PY) -m pip install -q --disable-pip-version-check -e '.[dev]'; }
 	@touch $(STAMP)
 
 demo: $(STAMP)

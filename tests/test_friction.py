@@ -20,6 +20,7 @@ from workers.friction import (
     FrictionObservation,
     FrictionParams,
     backproject,
+    depth_edges,
     depth_to_metres,
     friction_mu,
     friction_occupancy,
@@ -519,3 +520,56 @@ def test_points_off_the_mapped_surface_are_dropped(project: Project) -> None:
     assert len(as_dict(obs2)) == 100
     with pytest.raises(ValueError, match="surface_z must have the grid's shape"):
         project(masks, np.array([0.9]), flat_depth(), DOWN, down_pose(), SPEC, surface_z=near[:5])
+
+
+# ---------------------------------------------------------------- mask bleed at depth edges
+
+
+def test_depth_edges_mark_occlusion_jumps_not_grazing_ground() -> None:
+    # Ground seen at a grazing angle grows ~12 % in depth per row (a 212 x 120
+    # camera 0.8 m up, 10 m ahead); an occlusion edge jumps 70 % (a ramp's top
+    # at 6 m against the ground at 10 m behind it).
+    rows = 10.0 * 1.12 ** np.arange(-5, 5, dtype=np.float64)
+    grazing = np.repeat(rows[:, None], 8, axis=1).astype(np.float32)
+    assert not depth_edges(grazing, 0.25, 2).any()
+    occl = np.full((12, 8), 10.0, np.float32)
+    occl[:6] = 6.0  # rows 0-5 the near ramp, rows 6-11 the far ground
+    occl[0, 0] = 0.0  # no return: marks nothing
+    occl[11, 7] = np.nan
+    e = depth_edges(occl, 0.25, 0)
+    assert np.flatnonzero(e.any(axis=1)).tolist() == [5, 6]  # both sides of the jump
+    e2 = depth_edges(occl, 0.25, 2)
+    assert np.flatnonzero(e2.all(axis=1)).tolist() == [3, 4, 5, 6, 7, 8]  # dilated by 2
+    assert not e2[0].any()
+    assert not e2[11].any()
+
+
+@pytest.mark.parametrize("project", IMPLS, ids=IMPL_IDS)
+def test_a_mask_bleeding_across_an_occlusion_edge_projects_as_the_exact_mask(
+    project: Project,
+) -> None:
+    """A box top 0.8 m up under columns u < 40 (depth 1.2 m), the ground beyond (2 m):
+    the box's mask bled 2 px onto the ground (as SAM's and the simulator's do) paints
+    the box's material onto ground cells, unless pixels near the depth jump are dropped.
+    The snow ramp's mask bled onto the OSB ramp 4 m behind its top that way, and
+    that first label stuck (docs/DESIGN.md, "Mask bleed at depth edges")."""
+    depth = flat_depth()
+    depth[:, :40] = 1.2
+    exact = np.zeros((1, 100, 100), bool)
+    exact[0, :, :40] = True
+    bled = np.zeros((1, 100, 100), bool)
+    bled[0, :, :42] = True
+    conf = np.array([0.9])
+    on = FrictionParams(depth_edge_rel=0.25, depth_edge_px=2)
+    off = FrictionParams()
+    got = {
+        (name, p.depth_edge_rel): as_dict(project(m, conf, depth, DOWN, down_pose(), SPEC, p))
+        for name, m in (("exact", exact), ("bled", bled))
+        for p in (on, off)
+    }
+    # Without the filter the bled columns (ground, x = -0.19 and -0.17 m) add pixels
+    # to cell column 4 that the box never covered.
+    assert got["bled", None] != got["exact", None]
+    assert got["bled", 0.25] == got["exact", 0.25]
+    # The filter drops only a band at the edge: the box's other cells are all there.
+    assert len(got["exact", 0.25]) >= len(got["exact", None]) - 10

@@ -47,11 +47,12 @@ def test_the_report_and_the_figure() -> None:
     doc = {
         "scene": "slip-ramps", "vlm_bias": "preset", "trials": 1, "driven_materials": ["snow"],
         "rows": [{"variant": v, "rmse_physical": 10.0, "rmse_ramps_physical": 20.0,
-                  "mu_mae": 0.1, "mae[snow]": 0.05, "false_safe_driven": 0.0,
+                  "mu_mae": 0.1, "mae[snow]": 0.05, "false_safe_driven": 3.0,
+                  "false_safe_driven_no_step": 0.0,
                   "dec_safe": 99.0, "dec_found": 98.0} for v in ("no-learning", "learning")],
     }  # fmt: skip
     md = report_md(doc)
-    assert "| learning | 10.00 | 20.00 | 0.100 | 0.050 | 0.0 | 99.0 | 98.0 |" in md
+    assert "| learning | 10.00 | 20.00 | 0.100 | 0.050 | 3.0 | 0.0 | 99.0 | 98.0 |" in md
     img = mu_time_figure({"snow": [(0.0, 0.5), (50.0, 0.2)]}, paper_arena(), {"snow": 0.2}, {})
     assert img.shape == (400, 720, 3)
     assert (img != 255).any()

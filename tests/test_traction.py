@@ -127,6 +127,21 @@ def test_partial_slip_gives_the_slip_slope_estimate() -> None:
     assert post.std < 0.05
 
 
+def test_the_force_balance_takes_the_poses_pitch_the_map_only_checks_it() -> None:
+    # At a ramp's foot the map's pitch (a height difference over +-0.5 m) straddles
+    # the kink and reads low: 1.5 deg here, inside the 4 deg check. The body is
+    # pitched as the pose says, and u must come from that: with the map's pitch,
+    # tan(10.5 deg) for tan(12 deg) read snow's 0.20 as ~0.17 (slip-ramps, before).
+    d = simulate_slip_drive(
+        _ramp(12, 0.2, 10.0), drive=SlipDriveParams(v0=0.6, max_duration_s=20), seed=5
+    )
+    est = TractionEstimator()
+    ev, items = _feed(d, est, alpha=d.alpha - math.radians(1.5))
+    assert items
+    assert all(e.alpha == pytest.approx(math.radians(12), abs=math.radians(0.3)) for e in items)
+    assert posterior(0.5, PRIOR_STD, ev, est.params).mean == pytest.approx(0.2, abs=0.02)
+
+
 def test_a_wrong_slope_sign_is_refused_not_believed() -> None:
     # The map's pitch with the wrong sign (a slope without its direction):
     # the estimator sees it disagree with the pose's pitch and drops the window.
@@ -185,6 +200,32 @@ def test_one_outlier_never_makes_a_surface_look_safer() -> None:
         ev.add(_saturated(1.2, k), p)
     # Many consistent windows raise it, but never past the bound.
     assert posterior(0.4, 0.1, ev, p).used == pytest.approx(0.4 + p.max_raise)
+
+
+def test_a_raise_goes_no_higher_than_the_posteriors_lower_tail() -> None:
+    # Partial slip on rubber says ~0.8 where the VLM said 0.55. Three scattered
+    # windows move the mean up; the map takes only the posterior's 5 % quantile,
+    # which many consistent windows move up too (never past max_raise).
+    p = TractionParams()
+
+    def partial(mu: float, t: float) -> Evidence:
+        u = 0.38
+        return Evidence(material=1, kind="partial", u=u, slip=p.slip_s0 * math.atanh(u / mu),
+                        alpha=0.35, t_s=t, sigma_slip=0.008)  # fmt: skip
+
+    few = MaterialEvidence()
+    for k, mu in enumerate((0.7, 0.95, 0.8)):
+        few.add(partial(mu, k), p)
+    post_few = posterior(0.55, 0.1, few, p)
+    assert post_few.mean > 0.7
+    assert 0.55 <= post_few.used < post_few.mean - 0.05
+    many = MaterialEvidence()
+    for k in range(30):
+        many.add(partial(0.8 + 0.05 * math.sin(k), k), p)
+    post_many = posterior(0.55, 0.1, many, p)
+    assert post_many.used > post_few.used
+    assert post_many.used == pytest.approx(0.8, abs=0.06)
+    assert post_many.used <= 0.55 + p.max_raise + 1e-9
 
 
 def test_lowering_is_immediate_and_a_slide_is_lethal_on_its_slope() -> None:

@@ -40,6 +40,7 @@ __all__ = [
     "FrictionObservation",
     "FrictionParams",
     "backproject",
+    "depth_edges",
     "depth_to_metres",
     "friction_mu",
     "friction_occupancy",
@@ -73,6 +74,15 @@ class FrictionParams:
         dropped, metres. Beyond the paper: without it, the many pixels of a
         vertical face seen from the side paint its material onto the ground
         cell beside it.
+    depth_edge_rel: pixels within ``depth_edge_px`` of a depth discontinuity
+        (two 4-neighbours whose depths differ by more than this fraction of
+        the nearer one) are not projected; None projects them (the paper).
+        Beyond the paper: a mask that bleeds a pixel or two across an
+        occlusion edge (SAM's masks do, and so do the simulator's) puts the
+        near surface's material on the far one, metres behind: a snow ramp's
+        mask painted snow onto the OSB ramp 4 m beyond its top, and that
+        first, wrong label stuck (docs/DESIGN.md, "Mask bleed at depth edges").
+    depth_edge_px: how far from a depth discontinuity pixels are dropped, pixels.
     """
 
     mu_max: float = 1.5
@@ -81,6 +91,8 @@ class FrictionParams:
     pixel_stride: int = 1
     min_pixels: int = 1
     surface_tol: float = 0.1
+    depth_edge_rel: float | None = None
+    depth_edge_px: int = 2
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.mu_max) and self.mu_max > 0):
@@ -100,6 +112,15 @@ class FrictionParams:
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 msg = f"FrictionParams.{name} must be an integer >= 1, got {v!r}"
                 raise ValueError(msg)
+        if self.depth_edge_rel is not None and not (
+            math.isfinite(self.depth_edge_rel) and self.depth_edge_rel > 0
+        ):
+            msg = f"FrictionParams.depth_edge_rel must be finite and > 0, got {self.depth_edge_rel}"
+            raise ValueError(msg)
+        v = self.depth_edge_px
+        if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+            msg = f"FrictionParams.depth_edge_px must be an integer >= 0, got {v!r}"
+            raise ValueError(msg)
 
 
 @dataclass(frozen=True, kw_only=True, slots=True)
@@ -423,6 +444,51 @@ def _check_masks(
     return m, c
 
 
+def depth_edges(depth: npt.NDArray[np.floating[Any]], rel: float, px: int) -> npt.NDArray[np.bool_]:
+    """Pixels within ``px`` pixels of a depth discontinuity, (H, W) bool.
+
+    A discontinuity lies between two 4-neighbours with valid depths (finite,
+    > 0) that differ by more than ``rel`` times the nearer one: relative,
+    because a surface seen at a grazing angle grows in depth with range (flat
+    ground 10 m ahead of a camera 0.8 m up: ~12 % per row at fy = 107 px,
+    ~3 % at 430), and an occlusion edge jumps far more (a ramp's top edge at
+    6 m against the ground 10 m behind it: 70 %). Both pixels of a pair are
+    marked (a mask may bleed either way), then the marks are dilated by ``px``
+    (the segmenter's boundary error). A no-return pixel marks nothing.
+    """
+    z = np.asarray(depth, dtype=np.float32)
+    with np.errstate(invalid="ignore"):
+        zv = np.where(np.isfinite(z) & (z > 0), z, np.float32(np.nan))
+        edge = np.zeros(zv.shape, dtype=np.uint8)
+        # Across columns, then across rows; both pixels of a jumping pair are marked.
+        jump = np.abs(zv[:, :-1] - zv[:, 1:]) > np.float32(rel) * np.fmin(zv[:, :-1], zv[:, 1:])
+        edge[:, :-1] |= jump
+        edge[:, 1:] |= jump
+        jump = np.abs(zv[:-1] - zv[1:]) > np.float32(rel) * np.fmin(zv[:-1], zv[1:])  # NaN: False
+        edge[:-1] |= jump
+        edge[1:] |= jump
+    if px > 0 and edge.any():
+        import cv2
+
+        kernel = np.ones((2 * px + 1, 2 * px + 1), dtype=np.uint8)
+        edge = np.asarray(cv2.dilate(edge, kernel), dtype=np.uint8)
+    return edge.view(np.bool_)
+
+
+def _without_depth_edges(
+    d: npt.NDArray[np.floating[Any]], params: FrictionParams
+) -> npt.NDArray[np.floating[Any]]:
+    """``d`` with the pixels near depth discontinuities set to no return (0)."""
+    if params.depth_edge_rel is None:
+        return d
+    edge = depth_edges(d, params.depth_edge_rel, params.depth_edge_px)
+    if not edge.any():
+        return d
+    out = d.copy()
+    out[edge] = 0
+    return out
+
+
 def backproject(
     depth: npt.ArrayLike,
     intrinsics: CameraIntrinsics,
@@ -462,7 +528,7 @@ def project_masks_reference(  # noqa: PLR0917 - the positional contract of docs/
 ) -> FrictionObservation:
     """Slow, obvious :func:`project_masks`: float64, per-pixel winner, a Counter per cell."""
     T = _check_pose(T_w_c)
-    d = _check_depth(depth, intrinsics)
+    d = _without_depth_edges(_check_depth(depth, intrinsics), params)
     m, conf = _check_masks(masks, confidences, d.shape)
     surf = _check_surface(surface_z, spec)
     n_masks = m.shape[0]
@@ -623,7 +689,7 @@ def project_masks(  # noqa: PLR0917 - the positional contract of docs/DESIGN.md
     a point within rounding of a cell edge.
     """
     T = _check_pose(T_w_c)
-    d = _check_depth(depth, intrinsics)
+    d = _without_depth_edges(_check_depth(depth, intrinsics), params)
     m, conf = _check_masks(masks, confidences, d.shape)
     surf = _check_surface(surface_z, spec)
     n_masks = m.shape[0]

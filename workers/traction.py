@@ -113,7 +113,12 @@ class TractionParams:
         however much the VLM's answers agree (their agreement is not accuracy).
     min_obs_to_raise: observations a material needs before evidence may make
         it look safer (higher mu) than the VLM said.
-    max_raise: the most evidence may raise mu above the prior mean.
+    max_raise: the most evidence may raise mu above the prior mean. Raising
+        leans on the partial-slip regime, and so on ``slip_s0``: this cap is
+        what a wrong ``s0`` can cost at most.
+    raise_quantile: above the prior mean, mu goes no higher than this quantile
+        of the posterior (its lower tail): a few scattered windows move the
+        mean but not the tail, many consistent ones move both.
     quantile: the posterior quantile the map uses (e.g. 0.1: conservative,
         the value 90 % of the posterior lies above); None (default) uses the
         posterior mean, which with no evidence is the VLM's answer unchanged.
@@ -133,7 +138,8 @@ class TractionParams:
     max_alpha_mismatch_rad: float = math.radians(4.0)
     prior_std_floor: float = 0.05
     min_obs_to_raise: int = 3
-    max_raise: float = 0.1
+    max_raise: float = 0.25
+    raise_quantile: float = 0.05
     quantile: float | None = None
 
     def __post_init__(self) -> None:
@@ -153,6 +159,7 @@ class TractionParams:
             "prior_std_floor": self.prior_std_floor > 0.0,
             "min_obs_to_raise": self.min_obs_to_raise >= 1,
             "max_raise": self.max_raise >= 0.0,
+            "raise_quantile": 0.0 < self.raise_quantile < 0.5,
             "quantile": self.quantile is None or 0.0 < self.quantile < 1.0,
         }
         for name, ok in checks.items():
@@ -354,22 +361,23 @@ def used_mu(prior_mean: float, p: F64, ev: MaterialEvidence, params: TractionPar
     """The mu the map uses: the posterior's quantile (or mean), with the safety rules.
 
     * never above the prior mean with fewer than ``min_obs_to_raise``
-      observations, and never more than ``max_raise`` above it (a noisy or
-      wrong observation must not make a surface look safer);
+      observations; above it, never past the posterior's ``raise_quantile``
+      nor more than ``max_raise`` (a noisy or wrong observation must not make
+      a surface look safer);
     * lowering is free: evidence that the ground is worse is acted on at once;
     * a slide pins mu at or below what the slide measured.
     """
+    cdf = np.cumsum(p)
     if params.quantile is None:
         value = float(p @ MU_GRID)
     else:
-        cdf = np.cumsum(p)
         value = float(np.interp(params.quantile, cdf, MU_GRID))
     if value > prior_mean:
-        value = (
-            prior_mean
-            if ev.n < params.min_obs_to_raise
-            else min(value, prior_mean + params.max_raise)
-        )
+        if ev.n < params.min_obs_to_raise:
+            value = prior_mean
+        else:
+            tail = float(np.interp(params.raise_quantile, cdf, MU_GRID))
+            value = min(value, max(tail, prior_mean), prior_mean + params.max_raise)
     if ev.slide_mu is not None:
         value = min(value, ev.slide_mu)
     return value
@@ -516,11 +524,17 @@ class TractionEstimator:
         se_v = math.sqrt(max(cov[1, 1], 0.0))
         se_a = math.sqrt(max(cov[2, 2], 0.0))
         se_vw = float(np.std(off)) / math.sqrt(len(w))
-        alpha = float(np.mean([s.alpha for s in w]))
+        alpha_map = float(np.mean([s.alpha for s in w]))
         alpha_pose = float(np.mean([s.alpha_pose for s in w]))
-        if abs(alpha - alpha_pose) > p.max_alpha_mismatch_rad:
+        if abs(alpha_map - alpha_pose) > p.max_alpha_mismatch_rad:
             c.dropped_alpha += 1
             return None
+        # The force balance takes the body's own pitch, the localised pose's: gravity
+        # pulls the body as it is tilted. The map's pitch is its check (a wrong slope
+        # sign, a map not there yet). At a ramp's foot, where a climb on snow stalls,
+        # the map's height difference over +-0.5 m straddles the kink and reads 1-2 deg
+        # low, which made u, and so the snow's mu, read 20 % low (0.16 for 0.20).
+        alpha = alpha_pose
         if max(abs(v), abs(v_w)) < p.min_speed_m_s:
             c.dropped_slow += 1
             return None

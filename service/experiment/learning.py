@@ -100,6 +100,9 @@ def run_learning(
     gt = ground_truth(scene)
     driven = _driven(scene)
     mask = np.isin(gt.material, list(driven)) & (gt.ramp >= 0)
+    # The same cells less those the truth makes lethal by a step (a wedge's side
+    # wall, its crest): what friction decides, where learning can make a difference.
+    mask_friction = mask & ~gt.step
     names = scene.material_names
     rows: list[dict[str, Any]] = []
     timeline: dict[str, list[tuple[float, float]]] = {}
@@ -134,6 +137,7 @@ def run_learning(
                 "mu_mae_vlm": mu["mu_mae_before"],
                 "mu_by_material": mu["materials"],
                 "false_safe_driven": _false_safe(layers, mask),
+                "false_safe_driven_no_step": _false_safe(layers, mask_friction),
                 "driven_cells": int(mask.sum()),
                 "dec_safe": res.get("dec_safe"),
                 "dec_found": res.get("dec_found"),
@@ -172,7 +176,8 @@ def _aggregate(rows: list[dict[str, Any]], driven: list[str]) -> list[dict[str, 
         rs = [r for r in rows if r["variant"] == v.name]
         a: dict[str, Any] = {"variant": v.name, "n": len(rs)}
         for key in ("rmse_physical", "rmse_ramps_physical", "mu_mae", "mu_mae_vlm",
-                    "false_safe_driven", "dec_safe", "dec_found", "dec_false_safe"):  # fmt: skip
+                    "false_safe_driven", "false_safe_driven_no_step", "dec_safe", "dec_found",
+                    "dec_false_safe"):  # fmt: skip
             a[key] = _mean([r[key] for r in rs])
         for m in driven:
             a[f"mae[{m}]"] = _mean([r["mu_by_material"].get(m, {}).get("err_after") for r in rs])
@@ -188,7 +193,7 @@ def report_md(doc: dict[str, Any]) -> str:
         return "-" if x is None else f"{x:.{nd}f}"
 
     head = ["version", "RMSE phys", "RMSE ramps phys", "mu MAE", *(f"MAE {m}" for m in driven),
-            "false-safe driven cells", "safe %", "found %"]  # fmt: skip
+            "false-safe driven cells", "of them not steps", "safe %", "found %"]  # fmt: skip
     lines = [
         f"## Friction from wheel slip: {doc['scene']}, VLM bias {doc['vlm_bias']!r}, "
         f"{doc['trials']} trial(s)",
@@ -200,7 +205,8 @@ def report_md(doc: dict[str, Any]) -> str:
         cells = [
             r["variant"], f(r["rmse_physical"], 2), f(r["rmse_ramps_physical"], 2),
             f(r["mu_mae"]), *(f(r[f"mae[{m}]"]) for m in driven),
-            f(r["false_safe_driven"], 1), f(r["dec_safe"], 1), f(r["dec_found"], 1),
+            f(r["false_safe_driven"], 1), f(r.get("false_safe_driven_no_step"), 1),
+            f(r["dec_safe"], 1), f(r["dec_found"], 1),
         ]  # fmt: skip
         lines.append("| " + " | ".join(cells) + " |")
     lines += [
@@ -208,7 +214,9 @@ def report_md(doc: dict[str, Any]) -> str:
         "mu MAE: over the materials the service named, the mu the map uses against the "
         "scene's truth (without learning: the VLM's answer). False-safe driven cells: cells "
         "of the ramp materials the robot drove on, lethal in the physical truth, that the "
-        "map calls drivable. The fleet (2-3 robots) is not in this table yet.",
+        "map calls drivable; of them not steps: less the cells the truth makes lethal by a "
+        "step (a ramp's side wall or crest, which friction does not decide). "
+        "The fleet (2-3 robots) is not in this table yet.",
     ]
     return "\n".join(lines)
 

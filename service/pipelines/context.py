@@ -174,6 +174,8 @@ def map_params_from_config(cfg: ServiceConfig) -> MapParams:
             conf_eps=f.conf_eps,
             pixel_stride=f.pixel_stride,
             surface_tol=f.surface_tol,
+            depth_edge_rel=None if paper else f.depth_edge_rel,
+            depth_edge_px=f.depth_edge_px,
         ),
         trav=TravParams(
             mu_max=f.mu_max,

@@ -109,6 +109,18 @@ class FrictionSection(_Section):
         True, description="drop pixels off the LiDAR surface, e.g. walls (beyond the paper)"
     )
     surface_tol: float = Field(0.1, gt=0, description="how far off the surface a pixel may lie, m")
+    depth_edge_rel: float | None = Field(
+        0.25,
+        gt=0,
+        description=(
+            "improved mode: pixels near a depth jump of more than this fraction are not "
+            "projected (a mask bleeding across an occlusion edge; beyond the paper); "
+            "unset = project them"
+        ),
+    )
+    depth_edge_px: int = Field(
+        2, ge=0, description="how far from a depth jump pixels are dropped, pixels"
+    )
 
 
 class TravSection(_Section):
@@ -364,8 +376,12 @@ class LearningSection(_Section):
         "unset: the posterior mean",
     )  # fmt: skip
     max_raise: float = Field(
-        0.1, ge=0, description="most that evidence may raise mu above the VLM's answer"
+        0.25, ge=0, description="most that evidence may raise mu above the VLM's answer"
     )
+    raise_quantile: float = Field(
+        0.05, gt=0, lt=0.5,
+        description="above the VLM's answer, mu rises no higher than this posterior quantile",
+    )  # fmt: skip
     min_obs_to_raise: int = Field(
         3, ge=1, description="observations before evidence may raise mu above the VLM's answer"
     )
@@ -386,6 +402,7 @@ class LearningSection(_Section):
             window_s=self.window_s,
             min_obs_to_raise=self.min_obs_to_raise,
             max_raise=self.max_raise,
+            raise_quantile=self.raise_quantile,
             quantile=self.quantile,
         )
 

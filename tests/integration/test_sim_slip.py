@@ -107,10 +107,10 @@ async def test_the_sim_drive_teaches_the_service_snow() -> None:
     assert snow, f"no snow in the cache: {[orch.cache.fleet_name(m) for m in orch.cache.materials]}"
     post = orch.cache.posterior_of(snow[0], params)
     # The biased VLM said about 0.5 (preset +0.3, words' spread 0.1); the wheels say
-    # 0.2, read a little low at the ramp's foot (see the fast test below).
+    # 0.2 (see the fast test below).
     assert post.prior_mean > 0.35, post
     assert post.n >= 2, post
-    assert 0.12 <= post.used <= 0.23, post
+    assert post.used == pytest.approx(0.2, abs=0.03), post
     assert orch.stats["slip_evidence"] >= 2
     # The snow ramp is lethal in truth; the map must say so where it has it.
     g = trav.grid
@@ -197,9 +197,10 @@ async def test_the_sim_odometry_teaches_the_service_snow_fast() -> None:
             await service
     post = orch.cache.posterior_of(snow, cfg.learning.traction_params())
     assert post.n >= 2, (post, orch.stats)
-    # From the VLM's 0.5 to about the truth, 0.2. It reads low (0.15-0.17 measured):
-    # the climb stalls within 0.4 m of the ramp's foot, where the map's pitch (its
-    # heights 0.5 m ahead and behind, service ground_under) straddles the kink and
-    # reads low, and a low pitch makes the same deceleration mean a lower mu.
-    assert 0.12 <= post.used <= 0.23, post
+    # From the VLM's 0.5 to the truth, 0.2, within 0.03 (the estimator's claim). The
+    # climb stalls within 0.4 m of the ramp's foot, where the map's pitch (its heights
+    # 0.5 m ahead and behind, service ground_under) straddles the kink and reads low:
+    # with that pitch in the force balance mu read 0.15-0.17; the pose's pitch is
+    # the body's (workers/traction.py, docs/DESIGN.md "Which pitch").
+    assert post.used == pytest.approx(0.2, abs=0.03), post
     assert orch.stats["slip_evidence"] >= 2

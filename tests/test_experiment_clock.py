@@ -111,3 +111,31 @@ def test_memory_bus_delivers_later_keeps_newest_and_counts_drops() -> None:
             await sub.__anext__()
 
     run_virtual(main())
+
+
+def test_a_bridge_carries_matching_keys_one_way_and_never_on_again() -> None:
+    """Two robots' buses of a fleet: A's fleet reports reach B, nothing else does."""
+
+    async def main() -> None:
+        a, b, c = MemoryBus(), MemoryBus(), MemoryBus()
+        a.bridge(b, "travmap/fleet/evidence/*")
+        b.bridge(c, "travmap/fleet/evidence/*")  # a chain: B must not pass A's on to C
+        on_b = b.subscribe("travmap/**", maxsize=8)
+        on_c = c.subscribe("travmap/**", maxsize=8)
+        a.put("travmap/fleet/evidence/a", b"report")
+        a.put("travmap/a/map/traversability", b"grid")  # a robot's own key stays home
+        await asyncio.sleep(0)
+        got = await on_b.get()
+        assert (got.key, got.payload) == ("travmap/fleet/evidence/a", b"report")
+        assert on_b.received == 1
+        assert on_c.received == 0
+        assert b.latest("travmap/a/map/traversability") is None
+        b.put("travmap/fleet/evidence/b", b"b's")  # B's own report does go on to C
+        await asyncio.sleep(0)
+        assert (await on_c.get()).key == "travmap/fleet/evidence/b"
+        await b.aclose()
+        a.put("travmap/fleet/evidence/a", b"again")  # a closed peer is skipped
+        await a.aclose()
+        await c.aclose()
+
+    run_virtual(main())

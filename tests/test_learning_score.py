@@ -56,3 +56,27 @@ def test_the_report_and_the_figure() -> None:
     img = mu_time_figure({"snow": [(0.0, 0.5), (50.0, 0.2)]}, paper_arena(), {"snow": 0.2}, {})
     assert img.shape == (400, 720, 3)
     assert (img != 255).any()
+
+
+def test_the_fleet_rows_split_the_wheels_and_share_nothing_else() -> None:
+    from service.experiment.learning import trial_specs
+
+    specs = {s.variant.name: s for s in trial_specs(3, 100.0)}
+    a, b, alone = specs["fleet-robot-a"], specs["fleet-robot-b"], specs["robot-b-alone"]
+    # A's wheels report the first half, B's the second: no window is counted twice.
+    assert a.wheels_at(0.0)
+    assert a.wheels_at(99.9)
+    assert not a.wheels_at(100.0)
+    assert not b.wheels_at(99.9)
+    assert b.wheels_at(100.0)
+    assert b.wheels_at(1e6)
+    assert alone.odom_s == b.odom_s
+    assert specs["learning"].wheels_at(1e6)
+    # Fleet robots report under their own names; B alone does not report at all.
+    assert (a.config().bus.robot, a.config().learning.fleet) == ("a", True)
+    assert (b.config().bus.robot, b.config().learning.fleet) == ("b", True)
+    assert (alone.config().bus.robot, alone.config().learning.fleet) == ("b", False)
+    assert specs["no-learning"].config().learning.enabled is False
+    assert {s.seed for s in specs.values()} == {3}
+    assert a.key == "fleet-robot-a@3/a"
+    assert specs["learning"].key == "learning@3"  # unchanged: --resume finds old runs

@@ -15,9 +15,16 @@ Per run it reports the RMSE against the physical truth (all cells, ramps),
 the mu MAE per material before (the VLM's answer) and after learning (the
 mu the map uses; :mod:`service.learning_score`), false-safe cells on the
 driven ramp materials (physically lethal cells the map calls drivable) and
-the decision metrics (workers/decisions.py). The fleet row (2-3 robots
-sharing evidence) is not run here: each robot would need its own stream on
-one virtual clock, which the runner does not do yet.
+the decision metrics (workers/decisions.py).
+
+**The fleet.** Two robots, A and B, share one drive's wheel evidence: A's
+wheels report odometry for the first half of the drive, B's for the second
+(:attr:`RunSpec.odom_s`), so no window is counted twice, and each sees the
+whole stream's cameras and LiDAR. With ``learning.fleet`` their reports cross
+between their buses as a router would carry them (:meth:`MemoryBus.bridge`).
+``robot B alone`` is B without the fleet: what B learns from its own wheels.
+On ``slip-ramps`` A drives snow twice and OSB once, B OSB once and rubber
+twice, so B alone never learns snow and the fleet's B does, from A.
 
 The figure ``mu_vs_time.png`` draws, for trial 1 of the learning run, the
 mu the map uses for each material against simulated time, with the truth
@@ -49,8 +56,24 @@ LEARNING_SCENE = "slip-ramps.json"
 VARIANTS = (
     Variant(name="no-learning", mode="improved", continuity="canonical", learning=False),
     Variant(name="learning", mode="improved", continuity="canonical", learning=True),
+    Variant(name="robot-b-alone", mode="improved", continuity="canonical", learning=True),
+    Variant(name="fleet-robot-a", mode="improved", continuity="canonical", learning=True),
+    Variant(name="fleet-robot-b", mode="improved", continuity="canonical", learning=True),
 )
 LETHAL = 100.0
+
+
+def trial_specs(seed: int, split_s: float) -> list[RunSpec]:
+    """One trial's runs: no learning, learning, and the fleet of A and B split at ``split_s``."""
+    first, second = (0.0, split_s), (split_s, math.inf)
+    v = {x.name: x for x in VARIANTS}
+    return [
+        RunSpec(variant=v["no-learning"], seed=seed),
+        RunSpec(variant=v["learning"], seed=seed),
+        RunSpec(variant=v["robot-b-alone"], seed=seed, robot="b", odom_s=second),
+        RunSpec(variant=v["fleet-robot-a"], seed=seed, robot="a", fleet="ab", odom_s=first),
+        RunSpec(variant=v["fleet-robot-b"], seed=seed, robot="b", fleet="ab", odom_s=second),
+    ]
 
 
 def learning_scene_path() -> str:
@@ -99,6 +122,12 @@ def run_learning(
         raise ValueError(msg)
     gt = ground_truth(scene)
     driven = _driven(scene)
+    # The fleet's split: half the drive each (slip-ramps: 108 of 215 s).
+    from workers.sim.simulator import Simulator
+
+    split_s = 0.5 * Simulator(scene, camera_rate_hz=None, lidar_rate_hz=None).duration_s
+    if stream.duration_s is not None:
+        split_s = min(split_s, 0.5 * stream.duration_s)
     mask = np.isin(gt.material, list(driven)) & (gt.ramp >= 0)
     # The same cells less those the truth makes lethal by a step (a wedge's side
     # wall, its crest): what friction decides, where learning can make a difference.
@@ -107,7 +136,7 @@ def run_learning(
     rows: list[dict[str, Any]] = []
     timeline: dict[str, list[tuple[float, float]]] = {}
     for k in range(1, trials + 1):
-        specs = [RunSpec(variant=v, seed=k) for v in VARIANTS]
+        specs = trial_specs(k, split_s)
         finals: dict[str, dict[str, tuple[float, float]]] = {}
 
         def observe(
@@ -116,7 +145,7 @@ def run_learning(
             finals[spec.key] = _cache_mu(orch)
 
         def sample(t: float, spec: RunSpec, orch: Orchestrator, k: int = k) -> None:
-            if k == 1 and spec.variant.learning:
+            if k == 1 and spec.variant.name == "learning":
                 for name, (_, used) in _cache_mu(orch).items():
                     timeline.setdefault(name, []).append((t, used))
 
@@ -150,6 +179,7 @@ def run_learning(
         "vlm_bias": stream.vlm_bias,
         "trials": trials,
         "driven_materials": [names[m] for m in sorted(driven)],
+        "fleet_split_s": round(split_s, 2),
         "rows": agg,
         "runs": rows,
         "timeline": {n: [[round(t, 2), round(v, 4)] for t, v in s] for n, s in timeline.items()},
@@ -216,7 +246,10 @@ def report_md(doc: dict[str, Any]) -> str:
         "of the ramp materials the robot drove on, lethal in the physical truth, that the "
         "map calls drivable; of them not steps: less the cells the truth makes lethal by a "
         "step (a ramp's side wall or crest, which friction does not decide). "
-        "The fleet (2-3 robots) is not in this table yet.",
+        f"The fleet: robots A and B split the drive's wheel odometry at "
+        f"t = {doc.get('fleet_split_s', 0):.0f} s (A the first half, B the second) and "
+        "share their evidence; robot B alone learns from its own half only. Each robot "
+        "maps the whole stream.",
     ]
     return "\n".join(lines)
 

@@ -154,6 +154,7 @@ class MemoryBus:
         self.puts: Counter[str] = Counter()
         """Samples put, by key."""
         self._closed = False
+        self._bridges: list[tuple[str, MemoryBus]] = []
 
     @classmethod
     @contextlib.asynccontextmanager
@@ -198,8 +199,20 @@ class MemoryBus:
             raise ValueError(msg)
         return self.publisher(key, congestion=congestion)
 
+    def bridge(self, other: MemoryBus, key_expr: str) -> None:
+        """Carry this bus's puts on keys matching ``key_expr`` to ``other`` too, as a
+        router carries one robot's fleet reports to another's session (one way;
+        bridge both buses for both ways). A carried sample is not carried on again."""
+        self._bridges.append((key_expr, other))
+
     def put(self, key: str, payload: bytes, *, attachment: bytes | None = None) -> None:
         """Deliver to every matching subscription on the next loop iteration."""
+        self._deliver(key, payload, attachment)
+        for expr, other in self._bridges:
+            if _matches(expr, key) and not other.closed:
+                other._deliver(key, payload, attachment)
+
+    def _deliver(self, key: str, payload: bytes, attachment: bytes | None) -> None:
         self._check_open()
         sample = Sample(key=key, payload=payload, attachment=attachment, recv_ns=time.time_ns())
         self._latest[key] = sample

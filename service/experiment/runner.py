@@ -129,10 +129,31 @@ class RunSpec:
 
     variant: Variant
     seed: int
+    #: The robot's name (``bus.robot``: its keys' root, its fleet reports' sender).
+    robot: str = "robot"
+    #: Runs that share a fleet name share their slip evidence (``learning.fleet``):
+    #: each one's fleet reports reach the others' buses, as a router carries them.
+    fleet: str | None = None
+    #: Simulated seconds ``[start, end)`` in which this robot's wheels report
+    #: odometry (None: the whole drive). Splits one drive's wheel evidence between
+    #: the robots of a fleet, so none of it is counted twice.
+    odom_s: tuple[float, float] | None = None
 
     @property
     def key(self) -> str:
-        return f"{self.variant.name}@{self.seed}"
+        base = f"{self.variant.name}@{self.seed}"
+        return base if self.robot == "robot" else f"{base}/{self.robot}"
+
+    def config(self) -> ServiceConfig:
+        """The variant's configuration, as this robot of its fleet."""
+        cfg = self.variant.config()
+        if self.robot != "robot" or self.fleet is not None:
+            cfg = cfg.replace(bus={"robot": self.robot}, learning={"fleet": self.fleet is not None})
+        return cfg
+
+    def wheels_at(self, t_s: float) -> bool:
+        """Whether this robot's wheels report at simulated time ``t_s``."""
+        return self.odom_s is None or self.odom_s[0] <= t_s < self.odom_s[1]
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -179,6 +200,7 @@ class StreamSpec:
 @dataclass
 class _Run:
     spec: RunSpec
+    keys: Keys
     bus: MemoryBus
     orch: Orchestrator
     recognizer: SimRecognizer
@@ -236,14 +258,19 @@ async def run_group_async(
     # the frame it asked about): latency in loop time, times frames per loop second.
     hi = stream.vlm_latency_s[1]
     registry = FrameRegistry(maxlen=int((hi + 10.0) * cam_hz * rate) + 16)
-    keys = Keys(robot="robot")
+    for name in {s.fleet for s in specs} - {None}:
+        robots = [s.robot for s in specs if s.fleet == name]
+        if len(set(robots)) != len(robots):
+            msg = f"the robots of fleet {name!r} need names of their own, got {robots}"
+            raise ValueError(msg)
 
     def clock() -> float:
         return EPOCH_NS * 1e-9 + loop.time()
 
     runs: list[_Run] = []
     for spec in specs:
-        cfg = spec.variant.config()
+        cfg = spec.config()
+        keys = Keys(robot=spec.robot)
         bus = MemoryBus()
         noise = stream.mu_noise if spec.variant.mu_noise is None else spec.variant.mu_noise
         bias: VLMBias | None = (
@@ -262,13 +289,26 @@ async def run_group_async(
         # The orchestrator is typed against the Zenoh bus; MemoryBus has the
         # part of its interface the orchestrator uses (see membus.py).
         orch = Orchestrator(cfg, cast(Bus, bus), keys, rec, seg, clock=clock)
-        runs.append(_Run(spec, bus, orch, rec, seg))
+        runs.append(_Run(spec, keys, bus, orch, rec, seg))
+    for a in runs:  # a fleet's reports cross between its robots' buses
+        for b in runs:
+            if a is not b and a.spec.fleet is not None and a.spec.fleet == b.spec.fleet:
+                a.bus.bridge(b.bus, a.keys.fleet_evidence_all)
     for r in runs:
         r.task = asyncio.create_task(r.orch.run(r.stop), name=f"orchestrator {r.spec.key}")
 
-    def put(key: str, payload: bytes, attachment: bytes | None = None) -> None:
+    def put(
+        key: Callable[[Keys], str],
+        payload: bytes,
+        attachment: bytes | None = None,
+        *,
+        wheels_t: float | None = None,
+    ) -> None:
+        """Put on every run's bus under its own robot's key (odometry: only the runs
+        whose wheels report at ``wheels_t``)."""
         for r in runs:
-            r.bus.put(key, payload, attachment=attachment)
+            if wheels_t is None or r.spec.wheels_at(wheels_t):
+                r.bus.put(key(r.keys), payload, attachment=attachment)
 
     intr = sim.intrinsics
     K = np.array([[intr.fx, 0, intr.cx], [0, intr.fy, intr.cy], [0, 0, 1]], dtype=np.float64)
@@ -276,7 +316,7 @@ async def run_group_async(
     def statics() -> None:
         for child, T in ((FRAME_LIDAR, sim.T_base_l), (FRAME_CAMERA, sim.T_base_c)):
             msg = Transform(stamp_ns=EPOCH_NS, parent=FRAME_BASE, child=child, matrix=T)
-            put(keys.tf_static, encode(msg))
+            put(lambda k: k.tf_static, encode(msg))
 
     wall0 = time.perf_counter()
     # Let every orchestrator warm its kernels and subscribe (loop time stands still meanwhile).
@@ -295,26 +335,26 @@ async def run_group_async(
         pose = Transform(
             stamp_ns=stamp, parent=FRAME_MAP, child=FRAME_BASE, matrix=sim.pose_at(ev.t)
         )
-        put(keys.tf, encode(pose))
+        put(lambda k: k.tf, encode(pose))
         if isinstance(ev, LidarScan):
             cloud = PointCloud(stamp_ns=stamp, frame=FRAME_LIDAR, xyz=ev.points_sensor, fields={})
-            put(keys.lidar, encode(cloud), publish_time(time.time_ns()))
+            put(lambda k: k.lidar, encode(cloud), publish_time(time.time_ns()))
         elif isinstance(ev, CameraFrame):
             registry.register(stamp, ev.rgb, ev.labels)
-            put(keys.camera_info, encode(CameraInfo(
+            put(lambda k: k.camera_info, encode(CameraInfo(
                 stamp_ns=stamp, frame=FRAME_CAMERA, width=intr.width, height=intr.height, K=K,
                 distortion_model="none", D=np.zeros(0),
             )))  # fmt: skip
-            put(keys.camera_color, encode(Image(
+            put(lambda k: k.camera_color, encode(Image(
                 stamp_ns=stamp, frame=FRAME_CAMERA, encoding="rgb8", data=ev.rgb, seq=ev.seq,
             )))  # fmt: skip
-            put(keys.camera_depth, encode(DepthImage(
+            put(lambda k: k.camera_depth, encode(DepthImage(
                 stamp_ns=stamp, frame=FRAME_CAMERA, data=ev.depth, seq=ev.seq,
             )))  # fmt: skip
         elif isinstance(ev, OdomSample):
             odom, cmd = odom_messages(ev, stamp)
-            put(keys.odom, encode(odom))
-            put(keys.cmd_vel, encode(cmd))
+            put(lambda k: k.odom, encode(odom), wheels_t=ev.t)
+            put(lambda k: k.cmd_vel, encode(cmd), wheels_t=ev.t)
         if ev.t - last_status >= 0.5:
             last_status = ev.t
             statics()
@@ -338,9 +378,9 @@ async def run_group_async(
     for r in runs:
         metrics, layers = score_maps(
             scene,
-            _latest_grid(r.bus, keys.map_traversability),
-            _latest_grid(r.bus, keys.map_slope),
-            _latest_grid(r.bus, keys.map_friction),
+            _latest_grid(r.bus, r.keys.map_traversability),
+            _latest_grid(r.bus, r.keys.map_slope),
+            _latest_grid(r.bus, r.keys.map_friction),
         )
         if observe is not None:
             observe(r.spec, r.orch, r.recognizer, r.segmenter)

@@ -52,6 +52,7 @@ def test_robot_b_learns_snow_from_robot_a_on_the_virtual_clock() -> None:
     post_a = a.cache.posterior_of(snow(a), params)
     post_b = b.cache.posterior_of(snow(b), params)
     assert a.stats["slip_evidence"] >= 2
+    assert a.stats["odom_straddling"] > 0  # the snow ramp's foot: wheels on two materials
     assert b.stats.get("odom", 0) == 0  # B's wheels said nothing ...
     assert b.cache.own_evidence() == {}
     assert set(b.cache.evidence["snow"]) == {"a"}  # ... what it knows of snow is A's

@@ -142,6 +142,22 @@ def test_the_force_balance_takes_the_poses_pitch_the_map_only_checks_it() -> Non
     assert posterior(0.5, PRIOR_STD, ev, est.params).mean == pytest.approx(0.2, abs=0.02)
 
 
+def test_slip_at_next_to_no_traction_is_a_bound_not_a_measurement() -> None:
+    # Flat concrete (0.75) at cruise: u is rolling resistance, 0.02. Wheel odometry
+    # 5 % fast (a worn tyre's radius, a turn) reads as 5 % slip, which the slip
+    # curve would explain only by mu ~ u: ice. It must stay a bound (mu >= u).
+    flat = [ProfileSegment(length_m=8.0, alpha_rad=0.0, material=1, mu=0.75)]
+    d = simulate_slip_drive(flat, drive=SlipDriveParams(v0=0.6), seed=7)
+    d = dataclasses.replace(d, v_wheel=d.v_wheel * 1.05)
+    est = TractionEstimator()
+    ev, items = _feed(d, est)
+    assert len(items) >= 10
+    assert all(e.kind == "grip" for e in items), {e.kind for e in items}
+    assert est.counters.partial_at_no_traction >= 10
+    post = posterior(0.66, 0.05, ev, est.params)
+    assert post.used == pytest.approx(0.66, abs=0.01)
+
+
 def test_a_wrong_slope_sign_is_refused_not_believed() -> None:
     # The map's pitch with the wrong sign (a slope without its direction):
     # the estimator sees it disagree with the pose's pitch and drops the window.

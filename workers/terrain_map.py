@@ -506,6 +506,27 @@ class TerrainMap:
             return material, math.nan
         return material, math.atan2(dz, run)
 
+    def materials_along(
+        self, x: float, y: float, forward_xy: tuple[float, float], offsets_m: tuple[float, ...]
+    ) -> list[int]:
+        """The material ids at ``offsets_m`` (m, + ahead) from world point (x, y) along
+        the horizontal direction ``forward_xy``; -1 off the map or unknown.
+
+        What the wheels stand on, ahead of and behind the base origin (the slip
+        pipeline's check that a window's traction came from one material).
+        """
+        spec = self.grid.spec
+        fx, fy = forward_xy
+        n = math.hypot(fx, fy)
+        if spec is None or n < 1e-9:
+            return [-1] * len(offsets_m)
+        fx, fy = fx / n, fy / n
+        pts = np.array([[x + d * fx, y + d * fy] for d in offsets_m]).reshape(-1, 2)
+        i, j = spec.world_to_cell(pts)
+        inside = spec.contains(i, j)
+        mat = self.grid.layers["material"]
+        return [int(mat[a, b]) if ok else -1 for a, b, ok in zip(i, j, inside, strict=True)]
+
     def set_material_mu(self, material_id: int, mu: float) -> Window:
         """Give every resident cell of ``material_id`` the friction ``mu`` (learnt from
         wheel slip); the changed cells' window, marked dirty for fusion.

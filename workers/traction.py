@@ -398,6 +398,8 @@ class EstimatorCounters:
     dropped_inconsistent: int = 0
     dropped_unsteady: int = 0
     dropped_bad_input: int = 0
+    #: Partial-slip windows taken as a bound only: |u| under 2 sigma_u.
+    partial_at_no_traction: int = 0
 
 
 @dataclass(slots=True)
@@ -550,6 +552,12 @@ class TractionEstimator:
             kind = "saturated"
         else:
             kind = "partial"
+        if kind == "partial" and au < 2 * sig_u:
+            # Slip at next to no traction says nothing of mu: the curve is flat at
+            # u = 0, so a few % of slip there (a wheel radius a little off, a turn's
+            # odometry) would read as mu ~ u, ice on dry concrete. A bound only.
+            kind = "grip"
+            c.partial_at_no_traction += 1
         if kind != "grip" and au > 2 * p.sigma_u and (u > 0) != (s > 0):
             # Slip against the traction's sign: the odometry or pose is wrong.
             c.dropped_inconsistent += 1

@@ -240,7 +240,7 @@ class Orchestrator:
         """Slip evidence from odometry; with ``learning.fleet``, shared with the other robots."""
         rt, k, spawn = self.rt, self.rt.keys, self._spawn
         link = None
-        slip = SlipPipeline(rt, params)
+        slip = SlipPipeline(rt, params, footprint_m=self.cfg.learning.footprint_m)
         if self.cfg.learning.fleet:
             from service.fleet.link import FleetLink
 

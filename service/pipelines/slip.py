@@ -31,7 +31,10 @@ __all__ = ["SlipPipeline"]
 log = logging.getLogger(__name__)
 
 #: Counters the health message shows from the start.
-SLIP_COUNTERS = ("odom", "slip_evidence", "slides", "mu_updates", "odom_no_pose", "odom_off_map")
+SLIP_COUNTERS = (
+    "odom", "slip_evidence", "slides", "mu_updates", "odom_no_pose", "odom_off_map",
+    "odom_straddling",
+)  # fmt: skip
 
 
 class SlipPipeline:
@@ -43,9 +46,13 @@ class SlipPipeline:
         params: TractionParams,
         *,
         on_evidence: Callable[[], None] | None = None,
+        footprint_m: float = 0.15,
     ) -> None:
         self.rt = rt
         self.params = params
+        #: m: a sample counts for a material only when the map has that material this
+        #: far ahead of and behind the base origin too (config ``learning.footprint_m``).
+        self.footprint_m = footprint_m
         self.estimator = TractionEstimator(params)
         self.on_evidence = on_evidence
         self.cmd_v: float | None = None
@@ -64,13 +71,23 @@ class SlipPipeline:
             return
         pos, fwd = T[:3, 3], T[:3, 0]
         x, y = float(pos[0]), float(pos[1])
-        material, pitch = await rt.in_map(
-            lambda: rt.map.ground_under(x, y, (float(fwd[0]), float(fwd[1])))
+        heading = (float(fwd[0]), float(fwd[1]))
+        half = self.footprint_m
+        (material, pitch), wheels = await rt.in_map(
+            lambda: (
+                rt.map.ground_under(x, y, heading),
+                rt.map.materials_along(x, y, heading, (-half, half)) if half > 0 else [],
+            )
         )
         if material < 0 or not math.isfinite(pitch):
             rt.stats["odom_off_map"] += 1
             self.estimator.reset()
             return
+        if any(m != material for m in wheels):
+            # The wheels stand on two materials (a ramp's foot): the traction this
+            # window measures is neither's. The sample makes its window "mixed".
+            rt.stats["odom_straddling"] += 1
+            material = -1
         ev = self.estimator.observe(
             msg.stamp_ns * 1e-9, pos, fwd, float(msg.linear[0]), pitch, material
         )

@@ -388,6 +388,12 @@ class LearningSection(_Section):
     rolling_resistance: float = Field(0.02, ge=0, lt=0.5, description="c_rr of the wheels")
     slip_s0: float = Field(0.08, gt=0, description="slip curve scale s0: u = mu tanh(s / s0)")
     window_s: float = Field(0.5, gt=0, description="one piece of evidence per window, s")
+    footprint_m: float = Field(
+        0.15, ge=0, description="evidence is taken only where the map's material is the same "
+        "this far ahead of and behind the base, m: half the wheelbase of a real robot; the "
+        "default, half a 0.25 m cell plus the pose's error, suits a point contact (the "
+        "simulator's); 0: the base alone",
+    )  # fmt: skip
     fleet: bool = Field(
         False, description="share evidence on travmap/fleet/evidence/<robot>, merge the others'"
     )

@@ -63,6 +63,7 @@ async def _run(args: argparse.Namespace, cfg: Any) -> int:
     with FleetTable(args.db) as table:
         async with Bus.open(bus_config(cfg)) as bus:
             node = FleetNode(bus, Keys(robot=cfg.bus.robot), table)
+            node.start()  # the queryable exists before the line that says we are ready
             print(
                 f"travmap fleet: table {table.path} {table.counts()}", file=sys.stderr, flush=True
             )

@@ -16,7 +16,7 @@ from collections import Counter
 
 from service.fleet.table import FleetTable
 from service.fleet.wire import decode_report, encode_table
-from service.runtime.bus import Bus, Query
+from service.runtime.bus import Bus, Query, Subscription
 from service.runtime.keys import Keys
 
 __all__ = ["FleetNode"]
@@ -33,6 +33,7 @@ class FleetNode:
         self.table = table
         self.stats: Counter[str] = Counter()
         self._warned: set[str] = set()
+        self._sub: Subscription | None = None
 
     def handle(self, key: str, payload: bytes) -> bool:
         """One report from the bus; True when it was stored."""
@@ -60,10 +61,18 @@ class FleetNode:
         self.stats["table_queries"] += 1
         return encode_table(self.table.reports())
 
+    def start(self) -> None:
+        """Declare the reports' subscription and the table's queryable. ``travmap fleet``
+        says it is ready only after this: a robot that joins at once must find the table."""
+        if self._sub is None:
+            self._sub = self.bus.subscribe(self.keys.fleet_evidence_all, maxsize=256)
+            self.bus.queryable(self.keys.fleet_table, self._answer)
+            log.info("fleet: table %s, %s", self.table.path, self.table.counts())
+
     async def run(self, stop: asyncio.Event) -> None:
-        sub = self.bus.subscribe(self.keys.fleet_evidence_all, maxsize=256)
-        self.bus.queryable(self.keys.fleet_table, self._answer)
-        log.info("fleet: table %s, %s", self.table.path, self.table.counts())
+        self.start()
+        sub = self._sub
+        assert sub is not None
         stopper = asyncio.create_task(stop.wait())
         try:
             while not stop.is_set():

@@ -83,9 +83,10 @@ class SlipPipeline:
             rt.stats["odom_off_map"] += 1
             self.estimator.reset()
             return
-        if any(m != material for m in wheels):
+        if any(m >= 0 and m != material for m in wheels):
             # The wheels stand on two materials (a ramp's foot): the traction this
-            # window measures is neither's. The sample makes its window "mixed".
+            # window measures is neither's. The sample makes its window "mixed". An
+            # unknown cell (-1: friction not seen there yet) is no sign of a boundary.
             rt.stats["odom_straddling"] += 1
             material = -1
         ev = self.estimator.observe(

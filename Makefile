@@ -35,8 +35,11 @@ gdal:
 		    DEBIAN_FRONTEND=noninteractive apt-get install -y -q gdal-bin >/dev/null; }; }; } || \
 		echo "gdal-bin unavailable: tests/test_dem.py's gdaldem check will skip"
 
-# pytest-xdist workers for the parallel tier (one per core).
-TEST_WORKERS ?= auto
+# pytest-xdist workers for the parallel tier: one more than the cores. A quarter of
+# that tier is waiting (real-time sims, processes starting, sockets), which a third
+# worker on 2 cores fills: 286 s against 385 s with one per core, the same clone and
+# code (issue 22); a fourth gained nothing (292 s) and starved a replay test.
+TEST_WORKERS ?= $(shell $(PYTHON) -c 'import os; print((os.cpu_count() or 1) + 1)')
 
 # numba's kernels compile into their on-disk cache (a fresh clone: ~65 s of CPU)
 # beside mypy (~45 s cold), one per core; then the suite in two tiers: everything

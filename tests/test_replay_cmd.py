@@ -232,8 +232,10 @@ def test_replay_ros2_onto_rmw_zenoh_keys(tmp_path: Path) -> None:
         tokens = client.liveliness().declare_subscriber("@ros2_lv/0/**", lambda s: None)
         time.sleep(0.3)
         r = subprocess.run(
+            # 1.5 s for the router to route the publisher's declaration to our subscriber:
+            # 0.5 s lost the first scan with 4 test workers on 2 cores.
             [sys.executable, "-m", "service", "replay", str(bag.path), "--ros2", "--rate", "4",
-             "--zenoh-connect", ep, "--zenoh-mode", "client", "--start-delay", "0.5"],
+             "--zenoh-connect", ep, "--zenoh-mode", "client", "--start-delay", "1.5"],
             capture_output=True, text=True, timeout=90, check=False,
         )  # fmt: skip
         assert r.returncode == 0, r.stderr

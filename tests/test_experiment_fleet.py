@@ -17,10 +17,7 @@ import pytest
 
 from service.experiment.learning import VARIANTS, learning_scene_path
 from service.experiment.runner import RunSpec, StreamSpec, run_group
-from workers.sim.sensors import CameraConfig, LidarConfig
-
-SMALL_CAMERA = CameraConfig(width=212, height=120, fx=107.0, fy=107.0, pitch_deg=25.0)
-SMALL_LIDAR = LidarConfig(beams=32, columns=256)
+from service.sim_node import SMALL_CAMERA, SMALL_LIDAR
 
 
 @pytest.mark.slow  # ~25 s: two orchestrators over the first 24 s of slip-ramps (one snow stall)

@@ -193,12 +193,11 @@ def _run_learning(args: argparse.Namespace) -> int:
     """``experiment learning``: no learning vs learning, under the biased VLM."""
     from service.experiment.learning import learning_scene_path, run_learning
     from service.experiment.runner import StreamSpec
-    from workers.sim.sensors import CameraConfig, LidarConfig
+    from service.sim_node import SMALL_CAMERA, SMALL_LIDAR
 
     camera = lidar = None
     if args.small_sensors:
-        camera = CameraConfig(width=212, height=120, fx=107.0, fy=107.0, pitch_deg=25.0)
-        lidar = LidarConfig(beams=32, columns=256)
+        camera, lidar = SMALL_CAMERA, SMALL_LIDAR
     stream = StreamSpec(
         scene=args.scene or learning_scene_path(), sensor_seed=args.sensor_seed, camera=camera,
         lidar=lidar, duration_s=args.duration, vlm_latency_s=args.vlm_latency, decisions=True,
@@ -264,13 +263,12 @@ def _run_scene(
     )
     from service.experiment.report import table_md, write_figures, write_report
     from service.experiment.runner import StreamSpec
+    from service.sim_node import SMALL_CAMERA, SMALL_LIDAR
     from workers.sim.scene import load_scene
-    from workers.sim.sensors import CameraConfig, LidarConfig
 
     camera = lidar = None
     if args.small_sensors:
-        camera = CameraConfig(width=212, height=120, fx=107.0, fy=107.0, pitch_deg=25.0)
-        lidar = LidarConfig(beams=32, columns=256)
+        camera, lidar = SMALL_CAMERA, SMALL_LIDAR
     stream = StreamSpec(
         scene=scene, sensor_seed=args.sensor_seed, camera=camera, lidar=lidar,
         duration_s=args.duration, vlm_latency_s=args.vlm_latency,

@@ -47,6 +47,7 @@ from service.learning_score import mu_by_material
 from service.pipelines.orchestrator import Orchestrator
 from workers.sim.ground_truth import ground_truth
 from workers.sim.scene import Scene, load_scene
+from workers.sim.simulator import Simulator
 
 __all__ = ["LEARNING_SCENE", "VARIANTS", "learning_scene_path", "run_learning"]
 
@@ -88,11 +89,8 @@ def _cache_mu(orch: Orchestrator) -> dict[str, tuple[float, float]]:
     return {cache.fleet_name(m): (cache.prior_of(m)[0], cache.mu_of(m)) for m in cache.materials}
 
 
-def _driven(scene: Scene) -> set[int]:
+def _driven(scene: Scene, sim: Simulator) -> set[int]:
     """Ramp material ids the robot's wheels touched (its traction drive, else all ramps')."""
-    from workers.sim.simulator import Simulator
-
-    sim = Simulator(scene, camera_rate_hz=None, lidar_rate_hz=None)
     d = sim.trajectory.drive
     ramp_ids = set(scene.ramp_material_ids)
     if d is None:
@@ -121,11 +119,10 @@ def run_learning(
         msg = f"scene {scene.name!r}: its trajectory has no 'traction': true, so nothing slips"
         raise ValueError(msg)
     gt = ground_truth(scene)
-    driven = _driven(scene)
+    sim = Simulator(scene, camera_rate_hz=None, lidar_rate_hz=None)  # the drive, no sensors
+    driven = _driven(scene, sim)
     # The fleet's split: half the drive each (slip-ramps: 108 of 215 s).
-    from workers.sim.simulator import Simulator
-
-    split_s = 0.5 * Simulator(scene, camera_rate_hz=None, lidar_rate_hz=None).duration_s
+    split_s = 0.5 * sim.duration_s
     if stream.duration_s is not None:
         split_s = min(split_s, 0.5 * stream.duration_s)
     mask = np.isin(gt.material, list(driven)) & (gt.ramp >= 0)

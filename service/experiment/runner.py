@@ -146,10 +146,9 @@ class RunSpec:
 
     def config(self) -> ServiceConfig:
         """The variant's configuration, as this robot of its fleet."""
-        cfg = self.variant.config()
-        if self.robot != "robot" or self.fleet is not None:
-            cfg = cfg.replace(bus={"robot": self.robot}, learning={"fleet": self.fleet is not None})
-        return cfg
+        return self.variant.config().replace(
+            bus={"robot": self.robot}, learning={"fleet": self.fleet is not None}
+        )
 
     def wheels_at(self, t_s: float) -> bool:
         """Whether this robot's wheels report at simulated time ``t_s``."""

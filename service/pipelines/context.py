@@ -364,7 +364,7 @@ class Runtime:
         scans at a pose up to 50 ms old whenever a 50 Hz odometry tf had arrived
         before the scan's own: at a ramp's foot the pitch of the instant before
         tilted the scan, and its far points made swaths of false steps
-        (tests/test_context.py).
+        (tests/test_wait_pose.py).
         """
         target = self.cfg.grid.frame
         deadline = loop_time() + self.cfg.service.pose_wait_s

@@ -41,15 +41,27 @@ gdal:
 # code (issue 22); a fourth gained nothing (292 s) and starved a replay test.
 TEST_WORKERS ?= $(shell $(PYTHON) -c 'import os; print((os.cpu_count() or 1) + 1)')
 
+# Bytecode is written even where the environment says not to (container images
+# often set PYTHONDONTWRITEBYTECODE=1, and uv installs without .pyc files). The
+# suite starts some hundred Python processes (serve, sim_node, workers, the CLI):
+# without .pyc files each compiles numpy, numba, zenoh and travmap from source
+# (~3 s of CPU where a cached import takes ~1 s), and each pytest collection
+# rewrites every test module's asserts again (16 s against 4.6 s).
+unexport PYTHONDONTWRITEBYTECODE
+
 # numba's kernels compile into their on-disk cache (a fresh clone: ~65 s of CPU)
-# beside mypy (~45 s cold), one per core; then the suite in two tiers: everything
-# in parallel, and the `serial` tests (they time latencies and rates) alone after it.
-# Each tier prints its 15 slowest tests (pyproject's --durations).
+# beside mypy (~45 s cold); a collection writes the .pyc files (travmap's, its
+# dependencies' and pytest's rewritten tests) before the xdist workers all import
+# them at once. Then the suite in two tiers: everything in parallel, and the
+# `serial` tests (they time latencies and rates) alone after it. Each tier prints
+# its 15 slowest tests (pyproject's --durations).
 test: $(STAMP) browser gdal
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 	@$(PY) tests/warm_kernels.py & warm=$$!; \
-		$(VENV)/bin/mypy || { wait $$warm; exit 1; }; wait $$warm
+		$(PY) -m pytest -q --collect-only -p no:cacheprovider >/dev/null & collect=$$!; \
+		$(VENV)/bin/mypy || { wait $$warm $$collect; exit 1; }; \
+		wait $$warm; w=$$?; wait $$collect && [ $$w = 0 ]
 	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadgroup -m 'not slow and not serial'
 	$(PY) -m pytest -q -m 'serial and not slow'
 

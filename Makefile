@@ -35,12 +35,12 @@ gdal:
 		    DEBIAN_FRONTEND=noninteractive apt-get install -y -q gdal-bin >/dev/null; }; }; } || \
 		echo "gdal-bin unavailable: tests/test_dem.py's gdaldem check will skip"
 
-# pytest-xdist workers for the parallel tier: two more than the cores. A quarter of
-# that tier is waiting (real-time sims, processes starting, sockets), which extra
-# workers fill. On 2 cores, the same clone and code (issue 22): one per core 385 s,
-# 3 workers 286 s; with the .pyc files written (below), 3 workers 233 s and
-# 4 workers 220 s.
-TEST_WORKERS ?= $(shell $(PYTHON) -c 'import os; print((os.cpu_count() or 1) + 2)')
+# pytest-xdist workers for the parallel tier: one more than the cores. A quarter of
+# that tier is waiting (real-time sims, processes starting, sockets), which a third
+# worker on 2 cores fills: 286 s against 385 s with one per core, the same clone and
+# code (issue 22). A fourth gains little (220 s against 233 s with the .pyc files
+# written, below) and starves the real-time tests: a replay lost its first scans.
+TEST_WORKERS ?= $(shell $(PYTHON) -c 'import os; print((os.cpu_count() or 1) + 1)')
 
 # Bytecode is written even where the environment says not to (container images
 # often set PYTHONDONTWRITEBYTECODE=1, and uv installs without .pyc files). The

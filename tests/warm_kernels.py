@@ -44,33 +44,7 @@ def warm() -> float:
 
     Planner.warm_up()
     _warm_readers()
-    _warm_checked_clouds()
     return time.perf_counter() - t0
-
-
-def _warm_checked_clouds() -> None:
-    """What the service's own warm-up leaves out and most test modules call: the
-    non-finite check on float32 and float64 clouds (the service passes
-    ``assume_finite``), the range gate without a pose, and the fit with normals."""
-    import numpy as np
-
-    from schemas.grid import GridSpec
-    from workers.geometry import N_MOMENTS, SlopeParams, accumulate_moments, fit_slope
-    from workers.grid import Window
-
-    spec = GridSpec(origin_x=-2.0, origin_y=-2.0, resolution=0.5, width=8, height=8)
-    rng = np.random.default_rng(0)
-    pts = np.column_stack([rng.uniform(-1.5, 1.5, (200, 2)), rng.normal(0, 0.01, 200)])
-    for dtype in (np.float32, np.float64):
-        moments = np.zeros((*spec.shape, N_MOMENTS))
-        zmin = np.full(spec.shape, np.inf, dtype=np.float32)
-        zmax = np.full(spec.shape, -np.inf, dtype=np.float32)
-        accumulate_moments(moments, zmin, zmax, spec, pts.astype(dtype))
-        accumulate_moments(moments, zmin, zmax, spec, pts.astype(dtype), max_range=10.0)
-        fit_slope(
-            moments, zmin, zmax, Window.full(spec.shape), SlopeParams(),
-            resolution=spec.resolution,
-        )  # fmt: skip
 
 
 def _warm_readers() -> None:

@@ -29,6 +29,7 @@ import argparse
 import math
 import multiprocessing as mp
 import os
+import queue
 import statistics
 import sys
 import tempfile
@@ -211,11 +212,21 @@ def _child(args: argparse.Namespace, bounded: bool, store_dir: str | None, q: An
 
 
 def _in_process(args: argparse.Namespace, bounded: bool, store_dir: str | None) -> dict[str, Any]:
-    ctx = mp.get_context("fork")  # numba's compiled kernels come along
+    # spawn, not fork: a fork of a process with threads (a Zenoh session's, a put
+    # thread's) can inherit a lock some other thread held, and the child hangs on it
+    # (seen under pytest-xdist). The child loads numba's kernels from the disk cache.
+    ctx = mp.get_context("spawn")
     q = ctx.Queue()
     p = ctx.Process(target=_child, args=(args, bounded, store_dir, q))
     p.start()
-    status, payload = q.get()
+    while True:
+        try:
+            status, payload = q.get(timeout=1.0)
+            break
+        except queue.Empty:
+            if not p.is_alive():  # died before it could say why (killed, out of memory)
+                msg = f"the {'bounded' if bounded else 'lifted'} run's process exited {p.exitcode}"
+                raise RuntimeError(msg) from None
     p.join()
     if status != "ok":
         msg = f"the {'bounded' if bounded else 'lifted'} run failed: {payload}"

@@ -52,6 +52,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
 from schemas.messages import CameraInfo, DepthImage, Image, PointCloud
 from service.pipelines.camera import CameraPairing
@@ -260,6 +261,20 @@ class OfflineRuntime(Runtime):
         """``fn()`` inline, holding the map lock (``who``, ``on_lock`` as the base's;
         ``priority`` means nothing here: there is no other holder to go before)."""
         return self._locked(fn, who, priority, on_lock)
+
+    async def wait_pose(
+        self, child: str, stamp_ns: int, *, bracketed: bool = False
+    ) -> npt.NDArray[np.float64] | None:
+        """The base's lookup without its wait: offline no pose can arrive while a
+        scan waits (the bag's reader feeds this loop), and :meth:`BagMapper._drain`
+        holds each scan until the bag's TF has passed its stamp. Waiting the base's
+        ``pose_wait_s`` (50 ms) for a pose that could not come made every scan of a
+        bag whose TF ends before it (or runs at the scan rate) cost that much."""
+        target = self.cfg.grid.frame
+        T = self.poses.lookup(target, child, stamp_ns, bracketed=True)
+        if T is not None or bracketed:
+            return T
+        return self.poses.lookup(target, child, stamp_ns)
 
 
 class BagPublisher(MapPublisher):
@@ -556,9 +571,14 @@ class BagMapper:
         tol = int(self.rt.poses.tolerance_s * 1e9)
         while self._pending:
             cloud = self._pending[0]
-            T = self.rt.poses.lookup(self.world_frame, cloud.frame, cloud.stamp_ns)
-            if T is None and not final and self._newest_tf_ns < cloud.stamp_ns + tol:
-                return  # its pose may still come
+            # As serve's wait_pose: a pose at the stamp or on both sides of it first
+            # (tf2 never extrapolates); the nearest one within the tolerance only once
+            # the bag's TF is past the stamp by the tolerance, or at the end.
+            T = self.rt.poses.lookup(self.world_frame, cloud.frame, cloud.stamp_ns, bracketed=True)
+            if T is None:
+                if not final and self._newest_tf_ns < cloud.stamp_ns + tol:
+                    return  # its pose may still come
+                T = self.rt.poses.lookup(self.world_frame, cloud.frame, cloud.stamp_ns)
             self._pending.popleft()
             if T is None:
                 self.stats["no_pose"] += 1

@@ -521,3 +521,90 @@ def test_record_writes_the_grids_for_ros2_and_foxglove(
     assert (last.info.height, last.info.width) == trav.shape
     np.testing.assert_array_equal(np.asarray(last.data, np.int8).reshape(trav.shape), trav)
     assert "recorded" in stdout
+
+
+def test_no_scan_waits_for_a_pose_that_cannot_arrive(tmp_path: Path) -> None:
+    """Offline nothing arrives while a scan waits for its pose: serve's ``pose_wait_s``
+    must cost nothing. Before the fix each scan of ``bench bag`` waited the 50 ms for a
+    pose after its stamp that the bag's reader could not deliver meanwhile: 1.6x real
+    time against 8x (63 ms a scan of wall clock for 19 ms of CPU). With a 2 s wait
+    configured, the bag's scans would take 2 s each."""
+    from service.bag_mapper import BagMapper
+    from service.ros2.bag import Bag
+    from service.runtime.config import ServiceConfig
+
+    bag = write_bag(tmp_path, "mcap", scene=SCENE, camera=False)
+    cfg = ServiceConfig().replace(service={"pose_wait_s": 2.0})
+    mapper = BagMapper(cfg, world_frame="map")
+    with Bag(bag.path) as b:
+        run = mapper.run(b, b.choose())
+    assert run.stats["scans"] == bag.counts[TOPIC_POINTS] >= 5
+    assert run.stats["no_pose"] == 0
+    assert run.wall_s < 2.0, f"{run.wall_s:.2f} s for {run.stats['scans']} scans"
+
+
+async def test_the_offline_pose_lookup_takes_the_nearest_pose_at_once() -> None:
+    """The last scan of a bag whose TF stops first: the nearest pose within the
+    tolerance, without the wait serve makes for a pose after the stamp."""
+    import asyncio
+
+    from service.bag_mapper import BagMapper
+    from service.runtime.config import ServiceConfig
+
+    cfg = ServiceConfig().replace(service={"pose_wait_s": 5.0})
+    rt = BagMapper(cfg, world_frame="map").rt
+    T = np.eye(4)
+    T[0, 3] = 1.5
+    rt.poses.add("map", "lidar", 1_000_000_000, T)
+    got = await asyncio.wait_for(rt.wait_pose("lidar", 1_020_000_000), timeout=1.0)
+    assert got is not None
+    np.testing.assert_allclose(got, T)
+    # A velocity's lookup never takes the nearest pose.
+    assert (
+        await asyncio.wait_for(rt.wait_pose("lidar", 1_020_000_000, bracketed=True), timeout=1.0)
+        is None
+    )
+
+
+async def test_a_scan_between_two_tf_stamps_waits_for_the_later_one_and_interpolates() -> None:
+    """As serve's ``wait_pose`` (tests/test_wait_pose.py): a scan whose stamp lies between
+    two TF messages takes the pose interpolated between them, not the earlier one that
+    is already within the tolerance. The bag mapper holds it until the bag's TF has
+    passed its stamp (the reader delivers the later TF after the scan)."""
+    from schemas.messages import PointCloud
+    from service.bag_mapper import BagMapper
+    from service.runtime.config import ServiceConfig
+
+    mapper = BagMapper(ServiceConfig(), world_frame="map")
+    rt = mapper.rt
+    used: list[np.ndarray[Any, Any]] = []
+    lookup = rt.wait_pose
+
+    async def record(child: str, stamp_ns: int, **kw: Any) -> np.ndarray[Any, Any] | None:
+        T = await lookup(child, stamp_ns, **kw)
+        if T is not None:
+            used.append(T)
+        return T
+
+    rt.wait_pose = record  # type: ignore[method-assign]
+
+    def at(x: float) -> np.ndarray[Any, Any]:
+        T = np.eye(4)
+        T[0, 3], T[2, 3] = x, 1.0
+        return T
+
+    rng = np.random.default_rng(0)
+    pts = np.column_stack([rng.uniform(-3, 3, (500, 2)), np.full(500, -1.0)]).astype(np.float32)
+    rt.poses.add("map", "lidar", 1_000_000_000, at(0.0))
+    mapper._newest_tf_ns = 1_000_000_000
+    # 40 ms after that pose: within the 50 ms tolerance, but a later pose is yet to come.
+    mapper._pending.append(PointCloud(stamp_ns=1_040_000_000, frame="lidar", xyz=pts, fields={}))
+    await mapper._drain(final=False)
+    assert len(mapper._pending) == 1  # held
+    assert not used
+    rt.poses.add("map", "lidar", 1_100_000_000, at(1.0))
+    mapper._newest_tf_ns = 1_100_000_000
+    await mapper._drain(final=False)
+    assert not mapper._pending
+    assert len(used) == 1
+    assert used[0][0, 3] == pytest.approx(0.4, abs=1e-6)

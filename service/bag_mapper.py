@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
 import queue
 import threading
 import time
@@ -328,6 +329,7 @@ class BagMapper:
         record_period_s: float = 1.0,
         store: TileStore | None = None,
         cloud_views: bool = True,
+        fuse_period_s: float = 0.5,
     ) -> None:
         """``recognizer`` and ``segmenter`` (both, or neither) turn perception on;
         ``store``: where tiles that leave the resident window go (default memory);
@@ -336,7 +338,9 @@ class BagMapper:
         full traversability, slope and friction grids every ``record_period_s`` of
         bag time and at the end. ``cloud_views``: PointCloud2 parsed from its CDR
         bytes, points a view (:mod:`service.ros2.cdr_cloud`); False: rosbags'
-        deserialiser (the peer ``travmap bench bag --baseline`` compares)."""
+        deserialiser (the peer ``travmap bench bag --baseline`` compares).
+        ``fuse_period_s``: bag time between two traversability passes (0: after
+        every scan); the outputs are written after a last pass at the end."""
         from service.friction_cache import cache_from_config
         from service.runtime.keys import Keys
 
@@ -364,6 +368,11 @@ class BagMapper:
         self.recorder = recorder
         self.record_period_s = record_period_s
         self._recorded_s = -float("inf")
+        if not (math.isfinite(fuse_period_s) and fuse_period_s >= 0):
+            msg = f"fuse_period_s must be a finite number >= 0 s, got {fuse_period_s!r}"
+            raise ValueError(msg)
+        self.fuse_period_s = fuse_period_s
+        self._fused_s = -float("inf")
         self.tf = TfListener(self.rt)
         self.geometry = GeometryPipeline(self.rt, self.publisher)
         self.fusion = FusionPipeline(self.rt, self.publisher)
@@ -590,11 +599,19 @@ class BagMapper:
             # The converter kept only finite returns: no second isfinite pass.
             window = await self.geometry.process(cloud, time.time_ns(), finite=True)
             if window is not None and not window.empty:
-                await self.fusion.update()
-                if self.recorder is not None and (
-                    cloud.stamp_ns * 1e-9 - self._recorded_s >= self.record_period_s
-                ):
-                    self._recorded_s = cloud.stamp_ns * 1e-9
+                stamp_s = cloud.stamp_ns * 1e-9
+                record = self.recorder is not None and (
+                    stamp_s - self._recorded_s >= self.record_period_s
+                )
+                # Fusion at its own rate, as serve's fusion cap: the scans between two
+                # passes grow one dirty window, fused once. Nothing is lost: the last
+                # pass runs at the end, one before every recorded grid, and the map
+                # brings the cells that leave for the store up to date first.
+                if record or stamp_s - self._fused_s >= self.fuse_period_s:
+                    self._fused_s = stamp_s
+                    await self.fusion.update()
+                if record:
+                    self._recorded_s = stamp_s
                     self.record()
 
     def record(self) -> None:

@@ -307,3 +307,31 @@ def test_export_holds_the_memory_bound_while_writing(tmp_path: Path) -> None:
     assert f"tile {victim.stem}:" in bad.left_out[0]
     assert "cannot read it back" in bad.left_out[0]
     assert bad.tiles_written <= report.tiles_written
+
+
+def test_cells_that_slide_out_before_fusion_go_to_the_store_with_their_traversability() -> None:
+    """A caller that fuses at its own rate (serve's fusion cap, the bag mapper) may
+    integrate scans that move the resident window before the next fusion pass. The
+    cells that leave for the store then get their traversability first: before, the
+    dirty window was clipped at the slide and the stored tiles kept it unknown."""
+    params = MapParams(
+        max_extent_m=40.0, trav=TravParams(mu_default=0.6), interpolation=False
+    )  # fmt: skip
+    m = TerrainMap(params)
+    rng = np.random.default_rng(1)
+
+    def scan_at(x: float) -> None:
+        pts = np.column_stack([rng.uniform(-4, 4, (4000, 2)), rng.normal(0, 0.005, 4000) - 1.0])
+        T = np.eye(4)
+        T[0, 3], T[2, 3] = x, 1.0
+        m.integrate_scan(pts, T, 0.0)
+
+    scan_at(0.0)
+    m.update_traversability(m.take_dirty())  # the first patch fused as usual
+    scan_at(10.0)  # not fused yet ...
+    scan_at(200.0)  # ... when this scan slides the window 190 m: both patches leave
+    assert m.grid.evictions > 0
+    back = m.local_window((10.0, 0.0), 2.0, ["trav", "alpha"]).layers
+    assert np.isfinite(back["alpha"]).mean() > 0.9  # the geometry went to the store
+    known = np.isfinite(back["trav"]).mean()
+    assert known > 0.9, f"{known:.0%} of the unfused patch has a traversability"

@@ -608,3 +608,32 @@ async def test_a_scan_between_two_tf_stamps_waits_for_the_later_one_and_interpol
     assert not mapper._pending
     assert len(used) == 1
     assert used[0][0, 3] == pytest.approx(0.4, abs=1e-6)
+
+
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+def test_fusion_at_its_own_rate_writes_the_map_fusion_after_every_scan_writes(
+    tmp_path: Path, storage: str
+) -> None:
+    """The bag mapper fuses every 0.5 s of bag time, not after every scan (1.9 -> 0.4
+    CPU ms a scan of ``bench bag``): its outputs equal those of a pass after every scan,
+    layer by layer. (A slide with cells still unfused: tests/test_long_drive.py.)"""
+    from service.bag_mapper import BagMapper
+    from service.ros2.bag import Bag
+    from service.runtime.config import ServiceConfig
+
+    bag = write_bag(tmp_path, storage, scene=SCENE, camera=False)
+    cfg = ServiceConfig()
+    out: list[dict[str, np.ndarray[Any, Any]]] = []
+    for period in (0.0, 0.5):
+        mapper = BagMapper(cfg, world_frame="map", fuse_period_s=period)
+        with Bag(bag.path) as b:
+            run = mapper.run(b, b.choose())
+        assert run.stats["scans"] >= 5
+        out.append(mapper.layers())
+        if period:
+            assert run.stats["trav_updates"] < run.stats["scans"]
+    every, paced = out
+    assert np.isfinite(every["slope_deg"]).sum() > 100
+    assert (every["traversability"] >= 0).sum() > 100
+    for name, layer in every.items():
+        np.testing.assert_array_equal(paced[name], layer, err_msg=name)

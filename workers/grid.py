@@ -42,6 +42,9 @@ FREE = 0
 LETHAL = 100
 """Highest occupancy value: not traversable (the body slides, or too steep)."""
 
+#: A tile range (i0, i1, j0, j1): tile rows then columns, half-open.
+_Range = tuple[int, int, int, int]
+
 
 @dataclass(frozen=True, slots=True)
 class Window:
@@ -309,6 +312,25 @@ class TiledGrid:
         (i, j) before is (i + di, j + dj) after; negative after a slide, and
         cells that left the window are in the store). (0, 0) when nothing moved.
         """
+        need, cur, new = self._plan(xy_min, xy_max)
+        side = self.max_side_tiles
+        if side is not None and max(need[1] - need[0], need[3] - need[2]) > side:
+            self.clipped += 1  # the window covers the box's centre; the rest is dropped
+        if new == cur:
+            return (0, 0)
+        return self._move_to(new)
+
+    def would_move(self, xy_min: tuple[float, float], xy_max: tuple[float, float]) -> bool:
+        """Whether :meth:`ensure` of this box would grow or slide the window (and
+        may send tiles to the store); changes nothing."""
+        _, cur, new = self._plan(xy_min, xy_max)
+        return new != cur
+
+    def _plan(
+        self, xy_min: tuple[float, float], xy_max: tuple[float, float]
+    ) -> tuple[_Range, _Range | None, _Range]:
+        """The tile range the box needs, the current one (None before any cell), and
+        the one :meth:`ensure` would move to."""
         if not all(math.isfinite(v) for v in (*xy_min, *xy_max)):
             msg = f"TiledGrid.ensure needs a finite box, got min={xy_min}, max={xy_max}"
             raise ValueError(msg)
@@ -320,8 +342,6 @@ class TiledGrid:
             math.floor(xy_max[0] / t) + 1,
         )
         side = self.max_side_tiles
-        if side is not None and max(need[1] - need[0], need[3] - need[2]) > side:
-            self.clipped += 1  # the window covers the box's centre; the rest is dropped
         cur = self._tile_range() if self.spec is not None else None
         if cur is None:
             new = (
@@ -333,9 +353,7 @@ class TiledGrid:
                 *_fit_axis(need[0], need[1], (cur[0], cur[1]), side),
                 *_fit_axis(need[2], need[3], (cur[2], cur[3]), side),
             )
-        if new == cur:
-            return (0, 0)
-        return self._move_to(new)
+        return need, cur, new
 
     def _move_to(self, new: tuple[int, int, int, int]) -> tuple[int, int]:
         t = self.tile_m

@@ -196,6 +196,11 @@ class TerrainMap:
         return self.grid.layers
 
     def _ensure(self, xy_min: tuple[float, float], xy_max: tuple[float, float]) -> None:
+        if not self._dirty.empty and self.grid.would_move(xy_min, xy_max):
+            # Tiles go to the store as they are: cells still waiting for fusion (a
+            # caller fusing at its own rate) get their traversability first, or a
+            # stored tile would keep it stale (the window stays dirty to publish).
+            self.settle()
         evicted = self.grid.evictions
         di, dj = self.grid.ensure(xy_min, xy_max)
         if self.grid.evictions != evicted and self._vertical is not None:

@@ -53,7 +53,6 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-import numpy.typing as npt
 
 from schemas.messages import CameraInfo, DepthImage, Image, PointCloud
 from service.pipelines.camera import CameraPairing
@@ -263,20 +262,6 @@ class OfflineRuntime(Runtime):
         ``priority`` means nothing here: there is no other holder to go before)."""
         return self._locked(fn, who, priority, on_lock)
 
-    async def wait_pose(
-        self, child: str, stamp_ns: int, *, bracketed: bool = False
-    ) -> npt.NDArray[np.float64] | None:
-        """The base's lookup without its wait: offline no pose can arrive while a
-        scan waits (the bag's reader feeds this loop), and :meth:`BagMapper._drain`
-        holds each scan until the bag's TF has passed its stamp. Waiting the base's
-        ``pose_wait_s`` (50 ms) for a pose that could not come made every scan of a
-        bag whose TF ends before it (or runs at the scan rate) cost that much."""
-        target = self.cfg.grid.frame
-        T = self.poses.lookup(target, child, stamp_ns, bracketed=True)
-        if T is not None or bracketed:
-            return T
-        return self.poses.lookup(target, child, stamp_ns)
-
 
 class BagPublisher(MapPublisher):
     """The pipelines' output seam, offline: nothing is sent (the map is written at the end).
@@ -344,7 +329,10 @@ class BagMapper:
         from service.friction_cache import cache_from_config
         from service.runtime.keys import Keys
 
-        cfg = cfg.replace(grid={"frame": world_frame})
+        # No wait for a pose: offline none can arrive while a scan waits (the bag's
+        # reader feeds this loop), and ``_drain`` holds each scan until the bag's TF
+        # has passed its stamp. serve's 50 ms wait made every scan cost that much.
+        cfg = cfg.replace(grid={"frame": world_frame}, service={"pose_wait_s": 0.0})
         self.cfg = cfg
         self.world_frame = world_frame
         self.params = map_params_from_config(cfg)

@@ -347,7 +347,9 @@ class BagMapper:
         on: Any = bus if bus is not None else _NoBus()
         self.rt = OfflineRuntime(
             cfg=cfg, bus=on, keys=Keys(),
-            map=TerrainMap(self.params, store=store),
+            # Slope fits wait for the next read (a fusion pass, a frame, the end): the
+            # same layers, fewer fits (TerrainMap's defer_fits).
+            map=TerrainMap(self.params, store=store, defer_fits=True),
             poses=pose_buffer_from_config(cfg),
             cache=cache_from_config(cfg, now_s=0.0), spawn=self._spawn,
             clock=lambda: self._bag_now_s,

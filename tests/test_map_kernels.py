@@ -97,7 +97,7 @@ def test_the_step_rule_at_its_threshold_falls_the_same_side() -> None:
         assert np.array_equal(step_lethal_fast(L, w, 0.25, limit), step_lethal(L, w, 0.25, limit))
 
 
-def test_finish_refit_writes_zmean_and_the_stamp_as_the_numpy_did() -> None:
+def test_finish_refit_writes_zmean_and_the_stamp_of_a_fitted_slope() -> None:
     rng = np.random.default_rng(3)
     h, w = 30, 20
     moments = rng.normal(0, 5, (h, w, 10))
@@ -114,9 +114,10 @@ def test_finish_refit_writes_zmean_and_the_stamp_as_the_numpy_did() -> None:
     mom = moments[s]
     with np.errstate(invalid="ignore", divide="ignore"):
         ref_z[s] = np.where(mom[..., 0] > 0, mom[..., 3] / mom[..., 0], np.nan)
-    ref_t[s][np.isfinite(alpha)] = 12.5
+    ref_t[s] = np.where(np.isfinite(alpha), 12.5, np.nan)  # no slope: no stamp
     assert np.array_equal(zmean.view(np.uint32), ref_z.view(np.uint32))  # NaNs too
-    assert np.array_equal(slope_t, ref_t)
+    assert np.array_equal(slope_t, ref_t, equal_nan=True)
+    assert slope_t[0, 0] == -1.0  # outside the window: untouched
     with pytest.raises(ValueError, match="window's shape"):
         finish_refit(moments, alpha[1:], zmean, slope_t, win, stamp_s=0.0)
 

@@ -24,7 +24,7 @@ from numba import njit
 
 from workers.grid import Window
 
-__all__ = ["finish_refit", "step_lethal_fast"]
+__all__ = ["finish_refit", "finish_refits", "rows_without", "step_lethal_fast"]
 
 
 @njit(cache=True, nogil=True)
@@ -35,8 +35,8 @@ def _finish_refit(moments, alpha, zmean, slope_t, i0, j0, stamp):  # type: ignor
             n = moments[i0 + a, j0 + b, 0]
             # float64 quotient rounded once to float32, as numpy's assignment does
             zmean[i0 + a, j0 + b] = np.float32(moments[i0 + a, j0 + b, 3] / n) if n > 0 else np.nan
-            if math.isfinite(alpha[a, b]):
-                slope_t[i0 + a, j0 + b] = stamp
+            # A cell the refit left without a slope has no slope stamp either.
+            slope_t[i0 + a, j0 + b] = stamp if math.isfinite(alpha[a, b]) else np.nan
 
 
 def finish_refit(
@@ -50,13 +50,92 @@ def finish_refit(
 ) -> None:
     """Over ``window``: ``zmean = m_z / n`` (m; NaN where a cell has no points) and
     ``slope_t = stamp_s`` (s) where the fit gave a slope (``alpha``, the window's own
-    (h, w) array, finite). In place, on the map's layers (moments (H, W, 10))."""
+    (h, w) array, finite), NaN where it gave none: the stamp says when the cell's
+    slope was fitted, and a cell whose refit lost its slope has none to date (before
+    the deferred fits it kept the stamp of its last slope; only ``explain``'s age
+    reads it). In place, on the map's layers (moments (H, W, 10))."""
     if alpha.shape != window.shape:
         msg = f"alpha must have the window's shape {window.shape}, got {alpha.shape}"
         raise ValueError(msg)
     if window.empty:
         return
     _finish_refit(moments, alpha, zmean, slope_t, window.i0, window.j0, float(stamp_s))
+
+
+@njit(cache=True, nogil=True)
+def _finish_refits(moments, alpha, zmean, slope_t, i0, j0, wins, stamps):  # type: ignore[no-untyped-def]  # noqa: PLR0917 - numba kernel
+    h, w = alpha.shape
+    for a in range(h):
+        for b in range(w):
+            n = moments[i0 + a, j0 + b, 0]
+            zmean[i0 + a, j0 + b] = np.float32(moments[i0 + a, j0 + b, 3] / n) if n > 0 else np.nan
+    # In scan order, so a cell keeps the stamp of the last scan whose window held it.
+    for q in range(wins.shape[0]):
+        for i in range(wins[q, 0], wins[q, 1]):
+            for j in range(wins[q, 2], wins[q, 3]):
+                slope_t[i, j] = stamps[q] if math.isfinite(alpha[i - i0, j - j0]) else np.nan
+
+
+def finish_refits(  # noqa: PLR0917 - finish_refit's layers, then the scans
+    moments: npt.NDArray[np.float64],
+    alpha: npt.NDArray[np.float32],
+    zmean: npt.NDArray[np.float32],
+    slope_t: npt.NDArray[np.float64],
+    window: Window,
+    scans: list[tuple[Window, float]],
+) -> None:
+    """:func:`finish_refit` of several scans' refits done as one fit over ``window``
+    (their union): ``zmean = m_z / n`` (m) over ``window``, and ``slope_t`` (s) of
+    each cell in a scan's window set to the stamp of the last of ``scans`` (window,
+    stamp_s; in scan order, each inside ``window``) whose window holds it, NaN if
+    the fit left it no slope: as one :func:`finish_refit` per scan would have left
+    it, since a cell's last fit is the one of the last window that holds it. Cells
+    of ``window`` outside every scan's window keep their stamp: their
+    neighbourhoods did not change, so neither did their fit
+    (:class:`workers.terrain_map.TerrainMap`'s deferred fits).
+    """
+    if alpha.shape != window.shape:
+        msg = f"alpha must have the window's shape {window.shape}, got {alpha.shape}"
+        raise ValueError(msg)
+    if window.empty:
+        return
+    wins = np.array([(w.i0, w.i1, w.j0, w.j1) for w, _ in scans], dtype=np.int64).reshape(-1, 4)
+    if len(wins) and (
+        (wins[:, 0] < window.i0).any() or (wins[:, 1] > window.i1).any()
+        or (wins[:, 2] < window.j0).any() or (wins[:, 3] > window.j1).any()
+    ):  # fmt: skip
+        msg = f"every scan's window must lie inside {window}"
+        raise ValueError(msg)
+    stamps = np.array([s for _, s in scans], dtype=np.float64)
+    _finish_refits(moments, alpha, zmean, slope_t, window.i0, window.j0, wins, stamps)
+
+
+@njit(cache=True, nogil=True)
+def _rows_without(points, mask, out):  # type: ignore[no-untyped-def]  # numba kernel
+    k = 0
+    for p in range(points.shape[0]):
+        if not mask[p]:
+            out[k, 0] = points[p, 0]
+            out[k, 1] = points[p, 1]
+            out[k, 2] = points[p, 2]
+            k += 1
+    return k
+
+
+def rows_without(
+    points: npt.NDArray[np.float64], mask: npt.NDArray[np.bool_]
+) -> npt.NDArray[np.float64]:
+    """``points[~mask]`` of an (N, 3) float64 cloud, in order: one compiled pass
+    (numpy's boolean index of a 2-D array took ~3 ms for 131k points, this ~0.3)."""
+    if points.ndim != 2 or points.shape[1] != 3 or points.dtype != np.float64:
+        msg = f"points must be an (N, 3) float64 array, got {points.shape} {points.dtype}"
+        raise ValueError(msg)
+    if mask.shape != (points.shape[0],) or mask.dtype != np.bool_:
+        msg = f"mask must be a bool array of shape ({len(points)},), got {mask.shape} {mask.dtype}"
+        raise ValueError(msg)
+    out = np.empty((points.shape[0] - int(np.count_nonzero(mask)), 3))
+    _rows_without(points, mask, out)
+    return out
 
 
 @njit(cache=True, nogil=True, inline="always")

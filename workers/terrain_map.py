@@ -38,7 +38,7 @@ from workers.geometry import (
 )
 from workers.grid import LayerWindow, TiledGrid, TileStats, Window
 from workers.interpolation import interpolate
-from workers.map_kernels import finish_refit, step_lethal_fast
+from workers.map_kernels import finish_refit, finish_refits, rows_without, step_lethal_fast
 from workers.tile_store import TileStore
 from workers.traversability import (
     CellExplanation,
@@ -158,9 +158,24 @@ def step_lethal(
 class TerrainMap:
     """All layers of the map, grown as data arrives; see docs/DESIGN.md for the table."""
 
-    def __init__(self, params: MapParams | None = None, *, store: TileStore | None = None) -> None:
+    def __init__(
+        self,
+        params: MapParams | None = None,
+        *,
+        store: TileStore | None = None,
+        defer_fits: bool = False,
+    ) -> None:
         """store: where tiles that leave the resident window go (default: memory;
-        ``service.store.tiles.DiskTileStore`` bounds the process's memory)."""
+        ``service.store.tiles.DiskTileStore`` bounds the process's memory).
+
+        defer_fits: refit the slope of the cells scans touched only when a layer
+        is next read (:meth:`fit_pending`), in one pass over their union, instead
+        of after every scan. The layers then read the same, bit for bit (a cell's
+        fit depends only on its neighbourhood's moments, which only scans change;
+        tests/test_terrain_map_defer.py), for a fraction of the fits when scans
+        overlap: the bag mapper's choice, where nothing reads the slope between
+        fusion passes. ``serve`` fits every scan, so each grid it publishes is the
+        scan's."""
         self.params = params or MapParams()
         p = self.params
         self.grid = TiledGrid(
@@ -177,6 +192,9 @@ class TerrainMap:
             self.grid.add_layer(name, dtype, fill, channels, stored=name != "vblock")
         self._vertical = VerticalFilter(p.vertical) if p.vertical is not None else None
         self._dirty = Window.none()
+        self._defer_fits = defer_fits
+        # Deferred fits: each scan's refit window and stamp, in scan order.
+        self._pending_fits: list[tuple[Window, float]] = []
         self.scans = 0
         self.frames = 0
         #: CPU time (s, of the calling thread) spent per stage: ``transform`` (sensor
@@ -193,9 +211,58 @@ class TerrainMap:
 
     @property
     def layers(self) -> dict[str, npt.NDArray[Any]]:
+        """Every layer, the slope fitted up to the last scan (deferred fits run first)."""
+        self.fit_pending()
         return self.grid.layers
 
+    @property
+    def fits_pending(self) -> int:
+        """Scans whose slope refit waits for the next read (``defer_fits``)."""
+        return len(self._pending_fits)
+
+    def fit_pending(self) -> None:
+        """Run the deferred slope refits (``defer_fits``): one fit over the union of the
+        waiting scans' windows, with each cell's stamp the last scan's that touched it."""
+        if not self._pending_fits:
+            return
+        c0 = time.thread_time()
+        scans, self._pending_fits = self._pending_fits, []
+        window = Window.none()
+        for w, _ in scans:
+            window = window.union(w)
+        self._fit(window, scans)
+        self.cpu["geometry"] += time.thread_time() - c0
+
+    def _fit(self, window: Window, scans: list[tuple[Window, float]]) -> None:
+        """Refit alpha, step and roughness over ``window``, then zmean and the stamps."""
+        spec = self.grid.spec
+        assert spec is not None
+        L = self.grid.layers
+        fit = fit_slope(
+            L["moments"],
+            L["zmin"],
+            L["zmax"],
+            window,
+            self.params.slope,
+            resolution=spec.resolution,
+            normals=False,  # the map keeps alpha, step and roughness only
+        )
+        s = window.slices
+        L["alpha"][s] = fit.alpha
+        L["step"][s] = fit.step
+        L["rough"][s] = fit.rough
+        if len(scans) == 1 and scans[0][0] == window:
+            # zmean = m_z / n and the slope stamp of the fitted cells, in one pass.
+            finish_refit(
+                L["moments"], fit.alpha, L["zmean"], L["slope_t"], window, stamp_s=scans[0][1]
+            )
+        else:
+            finish_refits(L["moments"], fit.alpha, L["zmean"], L["slope_t"], window, scans)
+
     def _ensure(self, xy_min: tuple[float, float], xy_max: tuple[float, float]) -> None:
+        if self._pending_fits and self.grid.would_move(xy_min, xy_max):
+            # The waiting windows are in the cells of the grid as it is now.
+            self.fit_pending()
         if not self._dirty.empty and self.grid.would_move(xy_min, xy_max):
             # Tiles go to the store as they are: cells still waiting for fusion (a
             # caller fusing at its own rate) get their traversability first, or a
@@ -225,6 +292,7 @@ class TerrainMap:
             msg = f"radius_m must be a finite number > 0 m, got {radius_m!r}"
             raise ValueError(msg)
         x, y = center_xy
+        self.fit_pending()
         return self.grid.read_window(
             (x - radius_m, y - radius_m), (x + radius_m, y + radius_m), names
         )
@@ -278,7 +346,7 @@ class TerrainMap:
         if self._vertical is not None:
             vert = self._vertical.mark(points_w, spec, L["zmin"], L["zmax"], L["vblock"])
             if vert.any():
-                surface = points_w[~vert]
+                surface = rows_without(points_w, vert)
         touched = accumulate_moments(
             L["moments"],
             L["zmin"],
@@ -295,21 +363,10 @@ class TerrainMap:
         if touched.empty:
             return touched
         window = touched.grow(self.params.slope.neighbour_radius, spec.shape)
-        fit = fit_slope(
-            L["moments"],
-            L["zmin"],
-            L["zmax"],
-            window,
-            self.params.slope,
-            resolution=spec.resolution,
-            normals=False,  # the map keeps alpha, step and roughness only
-        )
-        s = window.slices
-        L["alpha"][s] = fit.alpha
-        L["step"][s] = fit.step
-        L["rough"][s] = fit.rough
-        # zmean = m_z / n and the slope stamp of the fitted cells, in one pass.
-        finish_refit(L["moments"], fit.alpha, L["zmean"], L["slope_t"], window, stamp_s=stamp_s)
+        if self._defer_fits:
+            self._pending_fits.append((window, stamp_s))
+        else:
+            self._fit(window, [(window, stamp_s)])
         self.scans += 1
         self._mark(window)
         return window
@@ -346,6 +403,7 @@ class TerrainMap:
         d = self.params.friction.d_max
         cam = T_w_c[:3, 3]
         self._ensure((float(cam[0] - d), float(cam[1] - d)), (float(cam[0] + d), float(cam[1] + d)))
+        self.fit_pending()  # the surface check reads zmean
         spec = self.grid.spec
         assert spec is not None
         # The LiDAR's surface height tells which pixels lie on a drivable surface.
@@ -403,6 +461,7 @@ class TerrainMap:
 
     def restore(self, spec: GridSpec, layers: dict[str, npt.NDArray[Any]], *, scans: int) -> Window:
         """Put back a snapshot's layers; the whole map is dirty (fusion republishes it)."""
+        self._pending_fits = []  # their windows were cells of the grid replaced here
         self.grid.restore(spec, layers)
         self.scans = scans
         self._dirty = Window.full(spec.shape)
@@ -422,6 +481,7 @@ class TerrainMap:
 
     def update_traversability(self, window: Window) -> Window:
         """Recompute O_trav (and interpolation) over ``window``; returns what changed."""
+        self.fit_pending()  # its own CPU goes to "geometry"
         c0 = time.thread_time()
         try:
             return self._update_traversability(window)
@@ -486,6 +546,7 @@ class TerrainMap:
         spec = self.grid.spec
         if spec is None:
             return -1, math.nan
+        self.fit_pending()
         L = self.grid.layers
         fx, fy = forward_xy
         n = math.hypot(fx, fy)
@@ -556,4 +617,4 @@ class TerrainMap:
         if spec is None:
             msg = "the map is empty"
             raise ValueError(msg)
-        return explain_cell(self.grid.layers, spec, x, y, now_s, names, params=self.params.trav)
+        return explain_cell(self.layers, spec, x, y, now_s, names, params=self.params.trav)

@@ -289,6 +289,7 @@ def export_map(
     with a disk store the whole bound is the writer's; the map is then empty in
     memory, its cells in the store. Raises OSError when ``out`` cannot be written.
     """
+    terrain.fit_pending()  # a mapper that defers its slope fits: up to its last scan
     grid = terrain.grid
     mu_max = float(terrain.params.friction.mu_max)
     spec, trange = map_extent(grid)

@@ -32,6 +32,7 @@ from typing import Any, Final, Literal
 from service.ros2.cdr_cloud import pointcloud2_from_cdr
 from service.ros2.convert import COLOR_ENCODINGS, DEPTH_ENCODINGS, is_depth_format
 from service.ros2.errors import BagError, ConversionError
+from service.ros2.mcap_views import view_messages
 
 __all__ = [
     "CAMERA_INFO",
@@ -415,7 +416,9 @@ class Bag:
         A message that does not deserialise is counted (``counts.undecodable``)
         and skipped. A read failure (truncated or corrupt file) raises BagError
         after everything before it was yielded.
-        cloud_views: a rosbag2 bag's PointCloud2 messages are parsed by hand
+        cloud_views: an indexed MCAP bag's payloads are views of the mapped file
+        (:func:`service.ros2.mcap_views.view_messages`), and a rosbag2 bag's
+        PointCloud2 messages are parsed by hand
         (:func:`service.ros2.cdr_cloud.pointcloud2_from_cdr`: the same
         attributes, ``data`` a view of the stored bytes) instead of by rosbags;
         bytes that do not parse go to rosbags, which decides as before.
@@ -428,7 +431,11 @@ class Bag:
         conns = [c for c in self.reader.connections if c.topic in roles]
         if not conns:
             return
-        it = self.reader.messages(connections=conns, start=start_ns, stop=stop_ns)
+        # Views of the mapped file where it is indexed MCAP (service/ros2/mcap_views.py:
+        # the same messages, no copy of a 6 MB scan); rosbags reads anything else.
+        it = (view_messages(self.reader, conns, start_ns, stop_ns) if views else None) or (
+            self.reader.messages(connections=conns, start=start_ns, stop=stop_ns)
+        )
         last_ns = self.start_ns
         n = 0
         clock = time.thread_time

@@ -131,3 +131,60 @@ def test_a_steep_ramp_onto_flat_ground_is_no_step() -> None:
     steep = math.tan(math.radians(28.0))
     ramp = _map(lambda x: steep * x if x > 0.0 else 0.0)
     assert not _lethal_columns(ramp)
+
+
+def _kerb_with_holes(beside_lethal: bool) -> TerrainMap:
+    """A 0.3 m kerb along x = 0 (its two cells lethal), flat ground either side, and no
+    point in two cells: one beside the kerb, one 2 m from it."""
+    rng = np.random.default_rng(1)
+    xy = rng.uniform(-4.0, 4.0, (80000, 2))
+    holes = ((-0.25, 0.0, 1.0, 1.25), (-2.0, -1.75, 1.0, 1.25))  # x0, x1, y0, y1
+    for x0, x1, y0, y1 in holes:
+        xy = xy[~((xy[:, 0] >= x0) & (xy[:, 0] < x1) & (xy[:, 1] >= y0) & (xy[:, 1] < y1))]
+    z = np.where(xy[:, 0] > 0.0, 0.3, 0.0) + rng.normal(0, 0.005, len(xy))
+    m = TerrainMap(
+        MapParams(
+            trav=TravParams(mu_default=0.6, step_lethal_m=0.15), interp_beside_lethal=beside_lethal
+        )
+    )
+    m.integrate_scan(np.column_stack([xy, z]).astype(np.float32), np.eye(4), 0.0)
+    m.update_traversability(m.take_dirty())
+    return m
+
+
+def _at(m: TerrainMap, name: str, x: float, y: float) -> Any:
+    spec = m.grid.spec
+    assert spec is not None
+    i, j = spec.world_to_cell(np.array([x, y]))
+    return m.grid.layers[name][int(i), int(j)]
+
+
+def test_no_guess_beside_a_lethal_cell_but_the_paper_fills_it() -> None:
+    guarded, filled = _kerb_with_holes(False), _kerb_with_holes(True)
+    for m in (guarded, filled):
+        assert _at(m, "trav", -0.125, 0.875) == 100.0  # the kerb's ground-side cell, lethal
+        assert _at(m, "trav", 0.125, 0.875) == 100.0  # and its top-side one
+        assert _at(m, "zmax", -0.125, 1.125) == -np.inf  # the hole beside them: no point
+        # The far hole: its neighbours are flat ground, filled either way.
+        assert _at(m, "interp", -1.875, 1.125)
+        assert 0.0 <= _at(m, "trav", -1.875, 1.125) < 60.0
+    # Beside the kerb the mean of eqs. 16-18 would call the hole drivable ...
+    assert _at(filled, "interp", -0.125, 1.125)
+    assert _at(filled, "trav", -0.125, 1.125) < 100.0
+    # ... where the guarded map says it does not know.
+    assert not _at(guarded, "interp", -0.125, 1.125)
+    assert np.isnan(_at(guarded, "trav", -0.125, 1.125))
+
+
+def test_improved_mode_leaves_cells_beside_lethal_ones_unknown_and_paper_mode_fills_them() -> None:
+    from service.pipelines.context import map_params_from_config
+    from service.runtime.config import ServiceConfig
+
+    def params(mode: str, **trav: object) -> MapParams:
+        cfg = ServiceConfig().replace(service={"mode": mode}, trav=trav)
+        return map_params_from_config(cfg)
+
+    assert not params("improved").interp_beside_lethal
+    assert params("improved", interp_beside_lethal=True).interp_beside_lethal
+    assert params("paper").interp_beside_lethal  # the paper's eqs. 16-18, always
+    assert params("paper", interp_beside_lethal=False).interp_beside_lethal

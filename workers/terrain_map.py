@@ -69,6 +69,10 @@ class MapParams:
     surface_check: bool = True
     interpolation: bool = True
     interp_radius: int = 2
+    # Beyond the paper: False leaves an unknown cell unknown (never interpolated)
+    # where a measured cell of its 3 x 3 is lethal (docs/DESIGN.md "No guess beside
+    # a lethal cell"). True fills it from its neighbours' mean, as eqs. 16-18 do.
+    interp_beside_lethal: bool = True
 
 
 LAYERS: tuple[tuple[str, str, Any, tuple[int, ...]], ...] = (
@@ -153,6 +157,24 @@ def step_lethal(
                 out[:, 1:] |= edge & ~first
     inside: npt.NDArray[np.bool_] = out[w.i0 - i0 : w.i1 - i0, w.j0 - j0 : w.j1 - j0]
     return inside
+
+
+def _beside_lethal(
+    trav: npt.NDArray[np.float32], measured: npt.NDArray[np.bool_], w: Window
+) -> npt.NDArray[np.bool_]:
+    """(h, w) cells of window ``w`` with a measured lethal cell (O >= 100) in their
+    3 x 3 neighbourhood (the map's edge: no cell beyond). Pure numpy."""
+    h, wd = trav.shape
+    i0, i1, j0, j1 = max(w.i0 - 1, 0), min(w.i1 + 1, h), max(w.j0 - 1, 0), min(w.j1 + 1, wd)
+    with np.errstate(invalid="ignore"):
+        lethal = np.pad(measured[i0:i1, j0:j1] & (trav[i0:i1, j0:j1] >= 100.0), 1)
+    hh, ww = i1 - i0, j1 - j0
+    near = np.zeros((hh, ww), dtype=np.bool_)
+    for di in (0, 1, 2):
+        for dj in (0, 1, 2):
+            near |= lethal[di : di + hh, dj : dj + ww]
+    out: npt.NDArray[np.bool_] = near[w.i0 - i0 : w.i1 - i0, w.j0 - j0 : w.j1 - j0]
+    return out
 
 
 class TerrainMap:
@@ -522,6 +544,8 @@ class TerrainMap:
             res = interpolate(L["trav"], L["trav_c"], measured, w, radius=r)
             rs = res.window.slices
             fill = res.interp_mask
+            if not self.params.interp_beside_lethal:
+                fill = fill & ~_beside_lethal(L["trav"], measured, res.window)
             L["trav"][rs][fill] = res.values[fill]
             L["trav_c"][rs][fill] = res.confidence[fill]
             L["interp"][rs] = fill

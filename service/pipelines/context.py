@@ -186,6 +186,7 @@ def map_params_from_config(cfg: ServiceConfig) -> MapParams:
         ),
         interpolation=t.interpolation,
         interp_radius=t.interp_radius,
+        interp_beside_lethal=paper or t.interp_beside_lethal,
     )
 
 

@@ -152,6 +152,14 @@ class TravSection(_Section):
     )
     interpolation: bool = Field(True, description="fill unknown cells from measured neighbours")
     interp_radius: int = Field(2, ge=1, le=3, description="half-size of the window (2 = 5x5)")
+    interp_beside_lethal: bool = Field(
+        False,
+        description=(
+            "improved mode: also fill an unknown cell beside a lethal one from its neighbours' "
+            "mean (the paper's eqs. 16-18 do); off = leave it unknown, as a lethal cell marks "
+            "a change the mean would hide. Paper mode always fills"
+        ),
+    )
     publish_min_interval_s: float = Field(
         0.0, ge=0, description="fusion publishes at most this often (0: on every change)"
     )

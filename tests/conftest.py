@@ -135,6 +135,7 @@ _CPU_LOG = __import__("os").environ.get("TRAVMAP_TEST_CPU")
 
 if _CPU_LOG:
     import json as _json
+    import os as _os
     import resource as _resource
 
     def _cpu_s() -> float:
@@ -146,6 +147,13 @@ if _CPU_LOG:
     def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None) -> object:
         c0, t0 = _cpu_s(), time.perf_counter()
         yield
-        line = {"test": item.nodeid, "cpu_s": _cpu_s() - c0, "wall_s": time.perf_counter() - t0}
+        line = {
+            "test": item.nodeid,
+            "cpu_s": _cpu_s() - c0,
+            "wall_s": time.perf_counter() - t0,
+            # When it ended (s since the epoch) and on which xdist worker: the tier's tail.
+            "end_s": time.time(),
+            "worker": _os.environ.get("PYTEST_XDIST_WORKER", "main"),
+        }
         with open(_CPU_LOG, "a") as f:
             f.write(_json.dumps(line) + "\n")

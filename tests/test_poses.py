@@ -219,3 +219,36 @@ def test_a_bracketed_lookup_never_interpolates_across_a_gap() -> None:
     buf.add("map", "base", 3_000_000_000, T1)
     assert buf.lookup("map", "base", 1_040_000_000) is not None
     assert buf.lookup("map", "base", 1_040_000_000, bracketed=True) is None
+
+
+def test_a_repeated_lookup_is_answered_again_only_while_nothing_changed() -> None:
+    buf = PoseBuffer(tolerance_s=0.05)
+    buf.add("map", "base", 0, _pose(0.0, 0.0))
+    buf.add("map", "base", 100_000_000, _pose(1.0, 0.0))
+    first = buf.lookup("map", "base", 90_000_000, bracketed=True)
+    assert first is not None
+    assert first[0, 3] == pytest.approx(0.9)
+    first[0, 3] = 42.0  # the caller's copy: the next answer must not see it
+    again = buf.lookup("map", "base", 90_000_000, bracketed=True)
+    assert again is not None
+    assert again[0, 3] == pytest.approx(0.9)
+    again[0, 3] = 43.0  # nor this one
+    third = buf.lookup("map", "base", 90_000_000, bracketed=True)
+    assert third is not None
+    assert third[0, 3] == pytest.approx(0.9)
+    assert buf.hits == 3
+    # A pose nearer the stamp arrives: the answer is computed afresh.
+    buf.add("map", "base", 90_000_000, _pose(5.0, 0.0))
+    now = buf.lookup("map", "base", 90_000_000, bracketed=True)
+    assert now is not None
+    assert now[0, 3] == pytest.approx(5.0)
+    # A miss is a miss again, and counted, until the pose it lacked arrives.
+    assert buf.lookup("map", "base", 300_000_000, bracketed=True) is None
+    assert buf.lookup("map", "base", 300_000_000, bracketed=True) is None
+    assert buf.misses == 2
+    buf.add("map", "base", 300_000_000, _pose(3.0, 0.0))
+    late = buf.lookup("map", "base", 300_000_000, bracketed=True)
+    assert late is not None
+    assert late[0, 3] == pytest.approx(3.0)
+    buf.clear()
+    assert buf.lookup("map", "base", 300_000_000) is None

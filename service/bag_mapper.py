@@ -587,7 +587,8 @@ class BagMapper:
                 continue
             # The service's own per-scan path: pose, range gate, moments, refit.
             # The converter kept only finite returns: no second isfinite pass.
-            window = await self.geometry.process(cloud, time.time_ns(), finite=True)
+            # The pose found above is the one wait_pose would find (no wait offline).
+            window = await self.geometry.process(cloud, time.time_ns(), finite=True, pose=T)
             if window is not None and not window.empty:
                 stamp_s = cloud.stamp_ns * 1e-9
                 record = self.recorder is not None and (

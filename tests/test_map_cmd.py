@@ -543,6 +543,22 @@ def test_no_scan_waits_for_a_pose_that_cannot_arrive(tmp_path: Path) -> None:
     assert run.wall_s < 2.0, f"{run.wall_s:.2f} s for {run.stats['scans']} scans"
 
 
+def test_each_scan_s_pose_is_found_once(tmp_path: Path) -> None:
+    """The drain finds a scan's pose (interpolated once the TF has passed its stamp) and
+    hands it to the geometry pipeline, which used to look the same pose up again
+    (0.2-0.4 ms a scan of ``bench bag``'s mapping thread)."""
+    from service.bag_mapper import BagMapper
+    from service.ros2.bag import Bag
+    from service.runtime.config import ServiceConfig
+
+    bag = write_bag(tmp_path, "mcap", scene=SCENE, camera=False)
+    mapper = BagMapper(ServiceConfig(), world_frame="map")
+    with Bag(bag.path) as b:
+        run = mapper.run(b, b.choose())
+    assert run.stats["scans"] == bag.counts[TOPIC_POINTS] >= 5
+    assert mapper.rt.poses.hits == run.stats["scans"]  # one lookup found each pose
+
+
 async def test_the_offline_pose_lookup_takes_the_nearest_pose_at_once() -> None:
     """The last scan of a bag whose TF stops first: the nearest pose within the
     tolerance, without the wait serve makes for a pose after the stamp."""
@@ -577,16 +593,14 @@ async def test_a_scan_between_two_tf_stamps_waits_for_the_later_one_and_interpol
 
     mapper = BagMapper(ServiceConfig(), world_frame="map")
     rt = mapper.rt
-    used: list[np.ndarray[Any, Any]] = []
-    lookup = rt.wait_pose
+    used: list[np.ndarray[Any, Any]] = []  # the poses scans were integrated at
+    integrate = rt.map.integrate_scan
 
-    async def record(child: str, stamp_ns: int, **kw: Any) -> np.ndarray[Any, Any] | None:
-        T = await lookup(child, stamp_ns, **kw)
-        if T is not None:
-            used.append(T)
-        return T
+    def record(points: Any, T: np.ndarray[Any, Any], *a: Any, **kw: Any) -> Any:
+        used.append(T)
+        return integrate(points, T, *a, **kw)
 
-    rt.wait_pose = record  # type: ignore[method-assign]
+    rt.map.integrate_scan = record  # type: ignore[method-assign]
 
     def at(x: float) -> np.ndarray[Any, Any]:
         T = np.eye(4)

@@ -221,7 +221,7 @@ def test_a_bracketed_lookup_never_interpolates_across_a_gap() -> None:
     assert buf.lookup("map", "base", 1_040_000_000, bracketed=True) is None
 
 
-def test_a_repeated_lookup_is_answered_again_only_while_nothing_changed() -> None:
+def test_a_repeated_lookup_sees_every_pose_added_and_hands_out_a_fresh_array() -> None:
     buf = PoseBuffer(tolerance_s=0.05)
     buf.add("map", "base", 0, _pose(0.0, 0.0))
     buf.add("map", "base", 100_000_000, _pose(1.0, 0.0))

@@ -282,10 +282,9 @@ class TerrainMap:
             finish_refits(L["moments"], fit.alpha, L["zmean"], L["slope_t"], window, scans)
 
     def _ensure(self, xy_min: tuple[float, float], xy_max: tuple[float, float]) -> None:
-        if self._pending_fits and self.grid.would_move(xy_min, xy_max):
-            # The waiting windows are in the cells of the grid as it is now.
+        if (self._pending_fits or not self._dirty.empty) and self.grid.would_move(xy_min, xy_max):
+            # The waiting fit windows are in the cells of the grid as it is now.
             self.fit_pending()
-        if not self._dirty.empty and self.grid.would_move(xy_min, xy_max):
             # Tiles go to the store as they are: cells still waiting for fusion (a
             # caller fusing at its own rate) get their traversability first, or a
             # stored tile would keep it stale (the window stays dirty to publish).

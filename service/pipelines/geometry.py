@@ -16,6 +16,7 @@ import time
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
 from schemas.codec import read_publish_time
 from schemas.messages import PointCloud
@@ -48,6 +49,7 @@ class GeometryPipeline:
         *,
         finite: bool = False,
         trace: ScanTrace | None = None,
+        pose: npt.NDArray[np.float64] | None = None,
     ) -> Window | None:
         """Integrate one scan; None when it was skipped (no pose, bad points).
 
@@ -56,11 +58,14 @@ class GeometryPipeline:
         reader's converter does), so the check is skipped (~0.3 ms a scan).
         ``trace``: the scan's stage marks so far (service/pipelines/latency.py);
         None starts one at ``sent_ns``.
+        ``pose``: the scan's pose (4x4, sensor -> map) where the caller already
+        looked it up as ``wait_pose`` would (the bag mapper's drain); None: wait
+        for it here.
         """
         rt = self.rt
         g = rt.cfg.geometry
         tr = ScanTrace(sent_ns) if trace is None else trace
-        T = await rt.wait_pose(msg.frame, msg.stamp_ns)
+        T = pose if pose is not None else await rt.wait_pose(msg.frame, msg.stamp_ns)
         tr.mark("pose")
         if T is None:
             rt.stats["no_pose"] += 1

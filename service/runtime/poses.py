@@ -115,12 +115,6 @@ class PoseBuffer:
     misses: int = 0
     hits: int = 0
     jumps: int = 0
-    # The last lookup's arguments, with the buffer's version then, and its answer: a
-    # scan's pose is asked for twice in a row (the bag mapper's drain, then the
-    # geometry pipeline's wait_pose), 0.2-0.4 ms each. Any add or clear bumps the
-    # version, so an answer is only reused while nothing it came from changed.
-    _version: int = 0
-    _memo: tuple[tuple[int, str, str, int, bool], F64 | None] | None = None
 
     def __post_init__(self) -> None:
         if not self.horizon_s > 0 or not self.tolerance_s >= 0 or not self.jump_back_s > 0:
@@ -142,7 +136,6 @@ class PoseBuffer:
 
     def clear(self) -> None:
         """Drop every dynamic pose (static extrinsics stay: they do not depend on time)."""
-        self._version += 1
         self._dynamic.clear()
         self._candidates.clear()
         for clock in self._clocks.values():
@@ -150,7 +143,6 @@ class PoseBuffer:
 
     def add(self, parent: str, child: str, stamp_ns: int, T: F64, *, static: bool = False) -> None:
         """Record ``T_parent_child`` at ``stamp_ns``. Out-of-order stamps are inserted in order."""
-        self._version += 1  # first: even a refused pose may change the candidates
         if T.shape != (4, 4) or not np.isfinite(T).all():
             msg = f"transform {parent}->{child} must be a finite 4x4 matrix"
             raise ValueError(msg)
@@ -277,20 +269,6 @@ class PoseBuffer:
         the tolerance nor a line across a gap (a velocity estimate from poses
         must not take a pose from another instant).
         """
-        key = (self._version, target, child, stamp_ns, bracketed)
-        if self._memo is not None and self._memo[0] == key:
-            found = self._memo[1]
-            if found is None:
-                self.misses += 1
-                return None
-            self.hits += 1
-            return found.copy()  # the caller may change its copy
-        T = self._chain(target, child, stamp_ns, bracketed)
-        self._memo = (key, None if T is None else T.copy())
-        return T
-
-    def _chain(self, target: str, child: str, stamp_ns: int, bracketed: bool) -> F64 | None:
-        """:meth:`lookup` without the memo: the edges chained up to ``target``."""
         T = np.eye(4)
         frame = child
         for _ in range(8):

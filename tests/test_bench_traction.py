@@ -11,9 +11,14 @@ from __future__ import annotations
 import argparse
 import json
 
+import pytest
+
 from service.cli.bench import traction
 
 
+# A ratio of two CPU timings, side by side: under the parallel tier's three workers on
+# two cores the cache contention moved it to 1.52x against its 1.5x bound (CI at 32324e8).
+@pytest.mark.serial
 def test_the_estimator_costs_under_a_tenth_of_a_millisecond_per_message() -> None:
     parser = argparse.ArgumentParser()
     traction.add_arguments(parser)
